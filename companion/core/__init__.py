@@ -1,0 +1,4 @@
+"""The pure control core: camera model, image features, flow, adaptive law, actuation.
+
+Nothing in this package does I/O, reads clocks or keeps globals: numbers in, numbers out.
+"""

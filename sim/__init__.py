@@ -1,0 +1,1 @@
+"""The SITL stand-in: JSBSim physics, autopilot emulation over MAVLink, camera renderer."""
