@@ -1,0 +1,1 @@
+"""MAVLink link to the autopilot: mode tables, connection, setpoint stream."""
