@@ -1,0 +1,135 @@
+"""Image features of the paper's Section III: q (eq. 9), Q (eq. 11), delta (eq. 12).
+
+All vectors are in the body frame unless a name says otherwise (`_A` / `_ned` for the
+inertial frame). `eta_body` is the floor normal in the body frame, R^T e3 (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.errors import (
+    DegenerateTargets,
+    NonFiniteInput,
+    TargetAboveHorizon,
+    require_finite,
+)
+
+E3 = np.array([0.0, 0.0, 1.0])
+
+# Q's smallest eigenvalue relative to n below which the target geometry is called degenerate
+# (collinear targets give exactly 0; a usable view of the paper's pattern from 12 m gives
+# about 4 (0.25/12)^2 / 4 ~ 4e-4 relative, so the floor sits well below that).
+MIN_RELATIVE_EIGENVALUE = 1e-7
+
+
+@dataclass(frozen=True)
+class Features:
+    q: np.ndarray  # (3,) sum of unit rays, eq. 9
+    Q: np.ndarray  # (3, 3) sum cos(alpha_i) (I - p_i p_i^T), eq. 11
+    cos_alpha: np.ndarray  # (n,) <p_i, eta>
+
+
+@dataclass(frozen=True)
+class GoalFeature:
+    q_star_A: np.ndarray  # (3,) the goal feature in the inertial frame
+    Q0: np.ndarray  # (3, 3) Q at the goal (body aligned with the inertial frame)
+    Q0_inv: np.ndarray
+
+
+def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
+    """q and Q from unit rays to the targets. Raises a typed error on degenerate input.
+
+    Needs at least 3 non-collinear targets (then Q > 0), every ray below the horizon
+    (cos(alpha_i) > 0: a target on the floor can only be seen looking down).
+    """
+    p = np.asarray(rays_body, dtype=np.float64).reshape(-1, 3)
+    eta = np.asarray(eta_body, dtype=np.float64).reshape(3)
+    require_finite("target rays", p)
+    require_finite("floor normal eta", eta)
+    n = p.shape[0]
+    if n < 3:
+        raise DegenerateTargets(f"need at least 3 targets, got {n}")
+    norms = np.linalg.norm(p, axis=1)
+    if np.any(np.abs(norms - 1.0) > 1e-6):
+        p = p / norms[:, None]
+    eta_norm = np.linalg.norm(eta)
+    if abs(eta_norm - 1.0) > 1e-6:
+        if eta_norm == 0.0:
+            raise NonFiniteInput("floor normal eta is zero")
+        eta = eta / eta_norm
+    cos_alpha = p @ eta
+    if np.any(cos_alpha <= 0.0):
+        bad = np.flatnonzero(cos_alpha <= 0.0).tolist()
+        raise TargetAboveHorizon(
+            f"target ray(s) {bad} on or above the horizon (cos(alpha) = "
+            f"{np.round(cos_alpha[bad], 4).tolist()}), so they cannot be on the floor below"
+        )
+    q = p.sum(axis=0)
+    # sum_i c_i (I - p_i p_i^T) = (sum c_i) I - P^T diag(c) P
+    Q = cos_alpha.sum() * np.eye(3) - (p * cos_alpha[:, None]).T @ p
+    eig_min = np.linalg.eigvalsh(Q)[0]
+    if eig_min <= MIN_RELATIVE_EIGENVALUE * n:
+        raise DegenerateTargets(
+            f"targets are collinear or coincident as seen (smallest eigenvalue of Q {eig_min:.3g})"
+        )
+    return Features(q=q, Q=Q, cos_alpha=cos_alpha)
+
+
+def true_rays_body(points_ned: np.ndarray, position_ned: np.ndarray, R_ned_body: np.ndarray) -> np.ndarray:
+    """Exact unit rays from the body origin to inertial points (the ideal spherical camera)."""
+    rel = (np.asarray(points_ned, float) - np.asarray(position_ned, float)) @ np.asarray(R_ned_body, float)
+    return rel / np.linalg.norm(rel, axis=1, keepdims=True)
+
+
+def features_at(points_ned: np.ndarray, position_ned: np.ndarray, R_ned_body: np.ndarray) -> Features:
+    """Features seen by the ideal spherical camera from a pose."""
+    R = np.asarray(R_ned_body, float)
+    return rays_to_features(true_rays_body(points_ned, position_ned, R), R.T @ E3)
+
+
+def goal_feature(points_ned: np.ndarray, goal_ned: np.ndarray) -> GoalFeature:
+    """q*_A and Q0 at a goal position over the target layout (body level, R = I)."""
+    f = features_at(points_ned, goal_ned, np.eye(3))
+    return GoalFeature(q_star_A=f.q, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q))
+
+
+def goal_from_q_star(q_star_A: np.ndarray, points_ned: np.ndarray) -> GoalFeature:
+    """A goal given as q*_A: Q0 at the position over the pattern centre that yields |q*|.
+
+    For a symmetric pattern the goal position is straight above its centre, at the height
+    whose feature magnitude matches q*_A; found by bisection (|q| grows with height, from 0
+    on the floor towards n far above).
+    """
+    q_star = np.asarray(q_star_A, float).reshape(3)
+    require_finite("goal feature q*", q_star)
+    pts = np.asarray(points_ned, float)
+    n = len(pts)
+    target = float(np.linalg.norm(q_star))
+    if not 0.0 < target < n:
+        raise DegenerateTargets(f"|q*| = {target:.4f} must lie in (0, {n}) for {n} targets")
+    centre = pts.mean(axis=0)
+    lo, hi = 1e-3, 1e4  # heights, m
+
+    def mag(h: float) -> float:
+        rel = pts - (centre - h * E3)
+        return float(np.linalg.norm((rel / np.linalg.norm(rel, axis=1, keepdims=True)).sum(axis=0)))
+
+    if not (mag(lo) <= target <= mag(hi)):
+        raise DegenerateTargets(f"no height over the pattern gives |q*| = {target:.4f}")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mag(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    height = 0.5 * (lo + hi)
+    f = features_at(pts, centre - height * E3, np.eye(3))
+    return GoalFeature(q_star_A=q_star, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q))
+
+
+def image_error(q: np.ndarray, q_star_A: np.ndarray, R_ned_body: np.ndarray) -> np.ndarray:
+    """delta = q - R^T q*_A (eq. 12): the goal is fixed in the inertial frame."""
+    return np.asarray(q, float) - np.asarray(R_ned_body, float).T @ np.asarray(q_star_A, float)
