@@ -37,6 +37,7 @@ class GoalFeature:
     q_star_A: np.ndarray  # (3,) the goal feature in the inertial frame
     Q0: np.ndarray  # (3, 3) Q at the goal (body aligned with the inertial frame)
     Q0_inv: np.ndarray
+    position_ned: np.ndarray  # (3,) the Cartesian goal this feature corresponds to
 
 
 def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
@@ -93,7 +94,9 @@ def features_at(points_ned: np.ndarray, position_ned: np.ndarray, R_ned_body: np
 def goal_feature(points_ned: np.ndarray, goal_ned: np.ndarray) -> GoalFeature:
     """q*_A and Q0 at a goal position over the target layout (body level, R = I)."""
     f = features_at(points_ned, goal_ned, np.eye(3))
-    return GoalFeature(q_star_A=f.q, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q))
+    return GoalFeature(
+        q_star_A=f.q, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q), position_ned=np.asarray(goal_ned, float)
+    )
 
 
 def goal_from_q_star(q_star_A: np.ndarray, points_ned: np.ndarray) -> GoalFeature:
@@ -126,8 +129,9 @@ def goal_from_q_star(q_star_A: np.ndarray, points_ned: np.ndarray) -> GoalFeatur
         else:
             hi = mid
     height = 0.5 * (lo + hi)
-    f = features_at(pts, centre - height * E3, np.eye(3))
-    return GoalFeature(q_star_A=q_star, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q))
+    position = centre - height * E3
+    f = features_at(pts, position, np.eye(3))
+    return GoalFeature(q_star_A=q_star, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q), position_ned=position)
 
 
 def image_error(q: np.ndarray, q_star_A: np.ndarray, R_ned_body: np.ndarray) -> np.ndarray:
