@@ -1,0 +1,390 @@
+"""What a camera sees of a floor disc: its outline in pixels and the outline's area centroid.
+
+A vision pipeline measures the centroid of the blob it segments, and that is the area centroid
+of the disc's *projected outline*, not the projection of the disc's centre (perspective and lens
+distortion both move them apart). This module computes that outline and centroid from a pose,
+so the renderer paints exactly this shape and the goal feature q* can be computed from what the
+vision will measure at the goal.
+
+Method: sample the circle in NED, move the samples to the optical frame, clip the 3-D polygon to
+a cone a little wider than the image's field of view (so nothing behind the camera, or far
+outside the lens's calibrated range, is projected), project with the camera model (distortion
+included), then clip the pixel polygon to the image rectangle and take its shoelace centroid.
+The vertex count adapts to the disc's size in pixels so that the chord error stays below a
+tolerance (0.01 px by default).
+
+Pixel convention: OpenCV's, pixel centres at integer coordinates, so the image covers
+[-0.5, W - 0.5] x [-0.5, H - 0.5] and `cv2.moments` of a rendered mask agrees with these
+centroids. Pure functions: numbers in, numbers out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.camera_model import CameraModel
+from companion.core.errors import CameraModelError, CoreError, require_finite
+
+# Smallest visible area that counts as "seen" (px^2): a sliver below this is noise for a detector.
+MIN_VISIBLE_AREA_PX2 = 1e-3
+MIN_VERTICES = 24
+MAX_VERTICES = 720
+# Fisheye lenses are limited to the front hemisphere here (project_cam needs z > 0).
+_MAX_FIELD_DEG = 89.5
+
+
+class DiscNotVisible(CoreError):
+    """A disc the caller needs is not (wholly) in the image from this pose."""
+
+
+@dataclass(frozen=True)
+class DiscProjection:
+    """One disc as the camera sees it.
+
+    outline_px: the projected outline (n, 2), possibly extending beyond the image; empty when
+        the disc is wholly outside the camera's field.
+    visible_px: the outline clipped to the image rectangle (m, 2); empty when not in the image.
+    centroid_px: area centroid of the visible part (2,), or None when nothing is visible.
+    area_px: area of the visible part; full_area_px: area of the whole projected outline.
+    fully_visible: the whole disc is in front of the camera and inside the image.
+    """
+
+    name: str
+    outline_px: np.ndarray
+    visible_px: np.ndarray
+    centroid_px: np.ndarray | None
+    area_px: float
+    full_area_px: float
+    fully_visible: bool
+
+    @property
+    def visible(self) -> bool:
+        return self.centroid_px is not None
+
+
+# ------------------------------------------------------------------------------ polygon helpers
+
+
+def polygon_area_centroid(polygon: np.ndarray) -> tuple[float, np.ndarray | None]:
+    """Unsigned area and area centroid of a simple polygon (n, 2) by the shoelace formula."""
+    poly = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+    if len(poly) < 3:
+        return 0.0, None
+    # Shift to a local origin first: it keeps the cross products well conditioned.
+    origin = poly.mean(axis=0)
+    x, y = (poly - origin).T
+    xn = np.concatenate((x[1:], x[:1]))
+    yn = np.concatenate((y[1:], y[:1]))
+    cross = x * yn - xn * y
+    signed_area = 0.5 * cross.sum()
+    if abs(signed_area) < 1e-12:
+        return 0.0, None
+    cx = ((x + xn) * cross).sum() / (6.0 * signed_area)
+    cy = ((y + yn) * cross).sum() / (6.0 * signed_area)
+    return abs(float(signed_area)), origin + np.array([cx, cy])
+
+
+def _clip_half_plane(poly: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman step: keep the part of a closed polygon where `values` >= 0.
+
+    `values` is the signed distance of each vertex; crossings are interpolated linearly, which
+    is exact for a plane and close enough for the field cone (clipped edges lie outside the
+    image anyway).
+    """
+    if len(poly) == 0:
+        return poly
+    inside = values >= 0.0
+    if inside.all():
+        return poly
+    if not inside.any():
+        return poly[:0]
+    out = []
+    n = len(poly)
+    for i in range(n):
+        j = (i + 1) % n
+        a, b = poly[i], poly[j]
+        fa, fb = values[i], values[j]
+        if inside[i]:
+            out.append(a)
+        if inside[i] != inside[j]:
+            t = fa / (fa - fb)
+            out.append(a + t * (b - a))
+    return np.array(out, dtype=np.float64).reshape(-1, poly.shape[1])
+
+
+def clip_polygon_to_rect(
+    polygon: np.ndarray, x_min: float, y_min: float, x_max: float, y_max: float
+) -> np.ndarray:
+    """The part of a polygon (n, 2) inside an axis-aligned rectangle (a convex clip)."""
+    poly = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
+    if len(poly) == 0:
+        return poly
+    inside_all = (
+        (poly[:, 0] >= x_min).all()
+        and (poly[:, 0] <= x_max).all()
+        and (poly[:, 1] >= y_min).all()
+        and (poly[:, 1] <= y_max).all()
+    )
+    if inside_all:
+        return poly
+    for axis, bound, sign in ((0, x_min, 1.0), (0, x_max, -1.0), (1, y_min, 1.0), (1, y_max, -1.0)):
+        poly = _clip_half_plane(poly, sign * (poly[:, axis] - bound))
+        if len(poly) == 0:
+            break
+    return poly
+
+
+def image_rect(camera: CameraModel) -> tuple[float, float, float, float]:
+    """The image's area in pixel coordinates (pixel centres at integers)."""
+    return -0.5, -0.5, camera.width - 0.5, camera.height - 0.5
+
+
+# ------------------------------------------------------------------------------- field of view
+
+
+def _fisheye_theta_from_distorted(theta_d: float, dist: np.ndarray) -> float:
+    """Invert theta_d = theta (1 + k1 t^2 + k2 t^4 + k3 t^6 + k4 t^8) by bisection on [0, pi]."""
+    k1, k2, k3, k4 = dist[:4]
+
+    def forward(t: float) -> float:
+        t2 = t * t
+        return t * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+    lo, hi = 0.0, math.pi
+    if forward(hi) < theta_d:  # the model never reaches this radius: use the whole hemisphere
+        return hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if forward(mid) < theta_d:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def field_limit_cos(camera: CameraModel) -> float:
+    """cos of the half-angle of a cone a little wider than the image's field of view.
+
+    Outline samples outside this cone are clipped before projection: they are off the image,
+    and a lens model extrapolated far beyond its calibrated field folds back into it.
+    """
+    w, h = camera.width, camera.height
+    border = np.array(
+        [[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5],
+         [w / 2, -0.5], [w / 2, h - 0.5], [-0.5, h / 2], [w - 0.5, h / 2]]
+    )
+    if camera.kind == "fisheye":
+        K = camera.K
+        xn = (border[:, 0] - K[0, 2]) / K[0, 0]
+        yn = (border[:, 1] - K[1, 2]) / K[1, 1]
+        theta = max(_fisheye_theta_from_distorted(float(r), camera.dist) for r in np.hypot(xn, yn))
+    elif camera.kind == "pinhole":
+        rays = camera.pixels_to_rays_cam(border)
+        theta = float(np.max(np.arccos(np.clip(rays[:, 2], -1.0, 1.0))))
+    else:
+        raise CameraModelError("the ideal spherical camera has no pixels")
+    limit = min(theta * 1.05 + math.radians(2.0), math.radians(_MAX_FIELD_DEG))
+    return math.cos(limit)
+
+
+# ------------------------------------------------------------------------------ the projection
+
+_UNIT_CIRCLES: dict[int, np.ndarray] = {}
+
+
+def _unit_circle(n: int) -> np.ndarray:
+    """(n, 2) cos/sin samples, cached: the renderer asks for the same few counts every frame."""
+    circle = _UNIT_CIRCLES.get(n)
+    if circle is None:
+        phi = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        circle = np.column_stack([np.cos(phi), np.sin(phi)])
+        if len(_UNIT_CIRCLES) < 64:
+            _UNIT_CIRCLES[n] = circle
+    return circle
+
+
+def _circle_ned(center_ned: np.ndarray, radius_m: float, n: int) -> np.ndarray:
+    pts = np.empty((n, 3))
+    pts[:, :2] = center_ned[:2] + radius_m * _unit_circle(n)
+    pts[:, 2] = center_ned[2]
+    return pts
+
+
+def _ned_to_cam(camera: CameraModel, position_ned: np.ndarray, R_ned_body: np.ndarray):
+    """The affine map NED -> optical frame as (A, b): p_cam = p_ned @ A + b."""
+    A = R_ned_body @ camera.R_body_cam
+    b = -(position_ned @ A) - camera.t_body_cam @ camera.R_body_cam
+    return A, b
+
+
+def _vertex_count(r_px: float, tol_px: float) -> int:
+    """Enough vertices that the chord sagitta r (1 - cos(pi/n)) stays below tol_px."""
+    n = math.ceil(math.pi * math.sqrt(max(r_px, 0.0) / (2.0 * tol_px)))
+    return int(min(max(n, MIN_VERTICES), MAX_VERTICES))
+
+
+def _finish(camera, name, pts_cam, cos_limit, rect) -> DiscProjection:
+    """Clip one disc's optical-frame outline to the field cone, project, clip to the image."""
+    empty = np.zeros((0, 2))
+    in_field = pts_cam[:, 2] - cos_limit * np.sqrt(np.einsum("ij,ij->i", pts_cam, pts_cam))
+    whole_in_field = bool(in_field.min() >= 0.0)
+    if not whole_in_field:
+        pts_cam = _clip_half_plane(pts_cam, in_field)
+        # Interpolation onto the cone can land a hair outside it; keep z strictly positive.
+        if len(pts_cam):
+            pts_cam = pts_cam[pts_cam[:, 2] > 0]
+        if len(pts_cam) < 3:
+            return DiscProjection(name, empty, empty, None, 0.0, 0.0, False)
+    outline = camera.project_cam(pts_cam)
+    return _from_outline(name, outline, whole_in_field, rect)
+
+
+def _from_outline(name, outline, whole_in_field, rect) -> DiscProjection:
+    empty = np.zeros((0, 2))
+    full_area, full_centroid = polygon_area_centroid(outline)
+    lo = outline.min(axis=0)
+    hi = outline.max(axis=0)
+    inside = lo[0] >= rect[0] and lo[1] >= rect[1] and hi[0] <= rect[2] and hi[1] <= rect[3]
+    if inside:
+        visible, area, centroid = outline, full_area, full_centroid
+    else:
+        visible = clip_polygon_to_rect(outline, *rect)
+        area, centroid = polygon_area_centroid(visible)
+    if centroid is None or area < MIN_VISIBLE_AREA_PX2:
+        return DiscProjection(name, outline, empty, None, 0.0, full_area, False)
+    return DiscProjection(name, outline, visible, centroid, area, full_area, whole_in_field and inside)
+
+
+def project_discs(
+    camera: CameraModel,
+    centers_ned: np.ndarray,
+    radii_m: np.ndarray,
+    position_ned: np.ndarray,
+    R_ned_body: np.ndarray,
+    *,
+    names: list[str] | None = None,
+    tol_px: float = 0.01,
+    cos_limit: float | None = None,
+) -> list[DiscProjection]:
+    """Project horizontal discs (centres (n, 3) in NED, radii in m) seen from a pose.
+
+    position_ned: the body origin in NED; R_ned_body: rotation body -> NED. cos_limit: from
+    `field_limit_cos(camera)`; pass it when projecting every frame with one camera. All discs
+    go through the lens model in two batched calls (a size probe, then the outlines).
+    """
+    centers = np.asarray(centers_ned, dtype=np.float64).reshape(-1, 3)
+    radii = np.asarray(radii_m, dtype=np.float64).ravel()
+    position = np.asarray(position_ned, dtype=np.float64).ravel()
+    R = np.asarray(R_ned_body, dtype=np.float64).reshape(3, 3)
+    require_finite("disc centres", centers)
+    require_finite("camera position", position)
+    require_finite("attitude", R)
+    if position.size != 3:
+        raise CameraModelError("the position must be a 3-vector (NED, m)")
+    if radii.size != len(centers) or not np.all(radii > 0) or not np.all(np.isfinite(radii)):
+        raise CameraModelError(f"need one positive finite radius per disc, got {radii.tolist()}")
+    if not tol_px > 0:
+        raise CameraModelError(f"tol_px must be positive, got {tol_px!r}")
+    names = list(names) if names is not None else [str(i) for i in range(len(centers))]
+    if cos_limit is None:
+        cos_limit = field_limit_cos(camera)
+    rect = image_rect(camera)
+    A, b = _ned_to_cam(camera, position, R)
+
+    # Size probe: 8 rim points per disc give its radius in pixels, hence its vertex count.
+    n_disc = len(centers)
+    probe_ned = np.concatenate([_circle_ned(c, r, 8) for c, r in zip(centers, radii, strict=True)])
+    probe = probe_ned @ A + b
+    probe_ok = probe[:, 2] >= cos_limit * np.linalg.norm(probe, axis=1)
+    counts = np.full(n_disc, MAX_VERTICES // 2)
+    ok_disc = probe_ok.reshape(n_disc, 8).all(axis=1)
+    if ok_disc.any():
+        rows = np.repeat(ok_disc, 8)
+        px = camera.project_cam(probe[rows]).reshape(-1, 8, 2)
+        r_px = 0.5 * np.linalg.norm(px[:, :4] - px[:, 4:], axis=2).max(axis=1)
+        counts[ok_disc] = [_vertex_count(float(r), tol_px) for r in r_px]
+
+    outlines_cam = [
+        _circle_ned(c, r, int(n)) @ A + b for c, r, n in zip(centers, radii, counts, strict=True)
+    ]
+    # Discs wholly inside the field cone share one lens call; the rest are clipped one by one.
+    results: list[DiscProjection | None] = [None] * n_disc
+    easy = []
+    for i, pts in enumerate(outlines_cam):
+        in_field = pts[:, 2] >= cos_limit * np.sqrt(np.einsum("ij,ij->i", pts, pts))
+        if in_field.all():
+            easy.append(i)
+        else:
+            results[i] = _finish(camera, names[i], pts, cos_limit, rect)
+    if easy:
+        projected = camera.project_cam(np.concatenate([outlines_cam[i] for i in easy]))
+        start = 0
+        for i in easy:
+            n = len(outlines_cam[i])
+            results[i] = _from_outline(names[i], projected[start:start + n], True, rect)
+            start += n
+    return results  # type: ignore[return-value]
+
+
+def project_disc(
+    camera: CameraModel,
+    center_ned: np.ndarray,
+    radius_m: float,
+    position_ned: np.ndarray,
+    R_ned_body: np.ndarray,
+    *,
+    name: str = "",
+    tol_px: float = 0.01,
+    cos_limit: float | None = None,
+) -> DiscProjection:
+    """One horizontal disc (centre in NED, radius in m) seen from a pose; see project_discs."""
+    if not (isinstance(radius_m, (int, float)) and math.isfinite(radius_m) and radius_m > 0):
+        raise CameraModelError(f"disc radius must be positive and finite, got {radius_m!r}")
+    return project_discs(
+        camera, np.asarray(center_ned, dtype=np.float64).reshape(1, 3), np.array([radius_m]),
+        position_ned, R_ned_body, names=[name], tol_px=tol_px, cos_limit=cos_limit,
+    )[0]
+
+
+def project_targets(
+    camera: CameraModel,
+    targets,  # companion.config.TargetsConfig
+    position_ned: np.ndarray,
+    R_ned_body: np.ndarray,
+    *,
+    tol_px: float = 0.01,
+    cos_limit: float | None = None,
+) -> list[DiscProjection]:
+    """Every configured disc (floor z = 0, pattern yaw applied) as seen from a pose."""
+    radii = np.array([blob.radius_m for blob in targets.blobs])
+    return project_discs(
+        camera, targets.points_inertial(), radii, position_ned, R_ned_body,
+        names=[blob.name for blob in targets.blobs], tol_px=tol_px, cos_limit=cos_limit,
+    )
+
+
+def area_centroids_px(
+    camera: CameraModel,
+    targets,  # companion.config.TargetsConfig
+    position_ned: np.ndarray,
+    R_ned_body: np.ndarray,
+    *,
+    require_whole: bool = True,
+    tol_px: float = 0.01,
+) -> np.ndarray:
+    """Pixel centroids (n, 2), in target order, that a vision centroid measures from a pose.
+
+    Raises DiscNotVisible naming the discs that are not (wholly, with require_whole) in view.
+    Feed the result to `camera.pixels_to_rays_body` to get the rays of eq. 6 (e.g. for q*).
+    """
+    projections = project_targets(camera, targets, position_ned, R_ned_body, tol_px=tol_px)
+    missing = [
+        p.name for p in projections if not (p.fully_visible if require_whole else p.visible)
+    ]
+    if missing:
+        what = "wholly in view" if require_whole else "visible"
+        raise DiscNotVisible(f"discs not {what} from {np.round(position_ned, 3).tolist()}: {missing}")
+    return np.array([p.centroid_px for p in projections])
