@@ -1,0 +1,361 @@
+"""The companion's safety state machine (pure): it never fights the pilot.
+
+States: idle (link not open), waiting_for_autopilot, ready (streaming neutral setpoints),
+engaged (the visual servo flies), failsafe (level hover at hover thrust, then ask the
+autopilot for hold or land).
+
+Rules (issue 4, section 5; MAVLINK.md 4.5):
+- Engaging needs the autopilot armed, in the attitude-control mode (PX4 OFFBOARD, ArduPilot
+  GUIDED_NOGPS), no dialect blocker (ArduPilot GUID_OPTIONS / angle boost), a fresh
+  attitude stream, all targets in view, and an explicit engage request or the configured
+  engage-on-mode, which fires at most once per run.
+- Engaged only while armed and in that mode: leaving it disengages at once, back to ready,
+  and nothing ever re-engages by itself.
+- Failsafes while engaged: targets lost longer than a configured time, attitude stream stale,
+  non-finite numbers or Q near singular (reported by the control loop), depth estimate out
+  of bounds. The companion then levels at hover thrust for a configured time and asks for
+  hold (only with a valid position) or land, retrying until the autopilot changes mode.
+- A lost autopilot heartbeat stops all commanding (waiting_for_autopilot).
+
+`step(machine, observation, config, request)` returns the next machine and a list of
+actions (transitions to log and send as STATUSTEXT, mode requests, replies, resets). The
+service does the I/O; this module only decides.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum
+
+
+class State(str, Enum):
+    IDLE = "idle"
+    WAITING_FOR_AUTOPILOT = "waiting_for_autopilot"
+    READY = "ready"
+    ENGAGED = "engaged"
+    FAILSAFE = "failsafe"
+
+
+class SetpointKind(str, Enum):
+    NONE = "none"  # send nothing (ArduPilot outside GUIDED_NOGPS, no autopilot)
+    NEUTRAL = "neutral"  # level, yaw held, thrust 0 on the ground / hover in the air
+    CONTROL = "control"  # the visual servo's command
+    FAILSAFE_LEVEL = "failsafe_level"  # level, yaw held, hover thrust
+
+
+class Request(str, Enum):
+    ENGAGE = "engage"
+    DISENGAGE = "disengage"
+
+
+# MAVLink MAV_SEVERITY values for the STATUSTEXT of a transition.
+SEVERITY_CRITICAL = 2
+SEVERITY_WARNING = 4
+SEVERITY_NOTICE = 5
+SEVERITY_INFO = 6
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    heartbeat_timeout_s: float = 3.0
+    attitude_timeout_s: float = 0.5
+    targets_lost_timeout_s: float = 0.5
+    failsafe_hover_s: float = 2.0
+    failsafe_action: str = "hold"  # "hold" (needs a valid position) or "land"
+    failsafe_retry_s: float = 2.0
+    engage_on_mode: bool = False
+    min_depth_m: float = 0.3
+    max_depth_m: float = 30.0
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the service knows at one instant (service clock, seconds)."""
+
+    t_s: float
+    link_open: bool = True
+    heartbeat_age_s: float | None = None  # None: never heard
+    armed: bool = False
+    in_control_mode: bool = False  # OFFBOARD / GUIDED_NOGPS
+    mode_name: str = "?"
+    dialect: str = "px4"  # "px4" or "ardupilot"
+    landed: bool | None = None  # EXTENDED_SYS_STATE; None: unknown
+    position_valid: bool = False
+    system_critical: bool = False
+    attitude_age_s: float | None = None
+    targets_visible: bool = False  # the latest frame shows every target
+    fault: str | None = None  # the control loop's numeric fault this step, in words
+    depth_estimate_m: float | None = None
+    engage_blocker: str | None = None  # e.g. "GUID_OPTIONS bit 3 is not set"
+
+
+@dataclass(frozen=True)
+class Machine:
+    state: State = State.IDLE
+    since_s: float = 0.0
+    reason: str = "starting"
+    engage_on_mode_fired: bool = False
+    engage_on_mode_pending: bool = False
+    was_armed_in_mode: bool = False
+    targets_lost_since_s: float | None = None
+    failsafe_request_s: float | None = None
+    failsafe_reason: str = ""
+
+
+# ---------------------------------------------------------------------------------- actions
+
+
+@dataclass(frozen=True)
+class Transition:
+    from_state: State
+    to_state: State
+    reason: str
+    t_s: float
+    severity: int = SEVERITY_INFO
+
+    def text(self) -> str:
+        return f"IBVS {self.to_state.value}: {self.reason}"
+
+
+@dataclass(frozen=True)
+class RequestMode:
+    mode: str  # "hold" or "land"
+    reason: str
+
+
+@dataclass(frozen=True)
+class Reply:
+    request: Request
+    accepted: bool
+    message: str
+
+
+@dataclass(frozen=True)
+class ResetEstimator:
+    """Engagement starts dhat from its configured initial value and rhohat from 1."""
+
+
+Action = Transition | RequestMode | Reply | ResetEstimator
+
+
+@dataclass
+class _Step:
+    machine: Machine
+    obs: Observation
+    actions: list[Action] = field(default_factory=list)
+
+    def go(self, to: State, reason: str, severity: int = SEVERITY_INFO, **changes) -> None:
+        m = self.machine
+        self.actions.append(Transition(m.state, to, reason, self.obs.t_s, severity))
+        self.machine = replace(m, state=to, since_s=self.obs.t_s, reason=reason, **changes)
+
+
+# ------------------------------------------------------------------------------------ logic
+
+
+def _heartbeat_ok(obs: Observation, cfg: SafetyConfig) -> bool:
+    return obs.heartbeat_age_s is not None and obs.heartbeat_age_s <= cfg.heartbeat_timeout_s
+
+
+def _attitude_ok(obs: Observation, cfg: SafetyConfig) -> bool:
+    return obs.attitude_age_s is not None and obs.attitude_age_s <= cfg.attitude_timeout_s
+
+
+def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
+    """Why engaging is not allowed now, in words; None when it is."""
+    control_mode = "GUIDED_NOGPS" if obs.dialect == "ardupilot" else "OFFBOARD"
+    if not _heartbeat_ok(obs, cfg):
+        return "no autopilot heartbeat"
+    if not obs.armed:
+        return "the vehicle is not armed"
+    if not obs.in_control_mode:
+        return f"the autopilot is in {obs.mode_name}, not {control_mode}"
+    if obs.engage_blocker:
+        return obs.engage_blocker
+    if obs.system_critical:
+        return "the autopilot reports a critical state"
+    if not _attitude_ok(obs, cfg):
+        return "the attitude stream is stale"
+    if not obs.targets_visible:
+        return "not all targets are in view"
+    return None
+
+
+def failsafe_cause(machine: Machine, obs: Observation, cfg: SafetyConfig) -> str | None:
+    """The failsafe condition that holds now while engaged, if any."""
+    if not _attitude_ok(obs, cfg):
+        age = "never received" if obs.attitude_age_s is None else f"{obs.attitude_age_s:.2f} s old"
+        return f"attitude stream stale ({age})"
+    if obs.fault:
+        return obs.fault
+    d = obs.depth_estimate_m
+    if d is not None and (not math.isfinite(d) or not cfg.min_depth_m <= d <= cfg.max_depth_m):
+        return f"depth estimate {d:.2f} m outside [{cfg.min_depth_m}, {cfg.max_depth_m}] m"
+    lost = machine.targets_lost_since_s
+    if lost is not None and obs.t_s - lost > cfg.targets_lost_timeout_s:
+        return f"targets lost for {obs.t_s - lost:.2f} s"
+    return None
+
+
+def step(
+    machine: Machine, obs: Observation, cfg: SafetyConfig, request: Request | None = None
+) -> tuple[Machine, list[Action]]:
+    """Advance the machine by one observation (and at most one operator request)."""
+    s = _Step(machine, obs)
+    _track_targets(s)
+    _track_engage_on_mode(s, cfg)
+
+    if not obs.link_open:
+        if s.machine.state != State.IDLE:
+            s.go(State.IDLE, "link closed")
+        _reply_refused(s, request, "the link is closed")
+        return s.machine, s.actions
+
+    state = s.machine.state
+    if state == State.IDLE:
+        s.go(State.WAITING_FOR_AUTOPILOT, "link open, waiting for the autopilot")
+        state = s.machine.state
+    if not _heartbeat_ok(obs, cfg):
+        if state != State.WAITING_FOR_AUTOPILOT:
+            severity = SEVERITY_CRITICAL if state in (State.ENGAGED, State.FAILSAFE) else SEVERITY_WARNING
+            s.go(State.WAITING_FOR_AUTOPILOT, "autopilot heartbeat lost", severity)
+        _reply_refused(s, request, "no autopilot heartbeat")
+        return s.machine, s.actions
+    if state == State.WAITING_FOR_AUTOPILOT:
+        s.go(State.READY, f"autopilot found ({obs.dialect}, {obs.mode_name})")
+        state = s.machine.state
+
+    if state == State.READY:
+        _ready(s, cfg, request)
+    elif state == State.ENGAGED:
+        _engaged(s, cfg, request)
+    elif state == State.FAILSAFE:
+        _failsafe(s, cfg, request)
+    return s.machine, s.actions
+
+
+def _track_targets(s: _Step) -> None:
+    m, obs = s.machine, s.obs
+    if obs.targets_visible:
+        if m.targets_lost_since_s is not None:
+            s.machine = replace(m, targets_lost_since_s=None)
+    elif m.targets_lost_since_s is None:
+        s.machine = replace(m, targets_lost_since_s=obs.t_s)
+
+
+def _track_engage_on_mode(s: _Step, cfg: SafetyConfig) -> None:
+    """Engage-on-mode arms on the rising edge of 'armed and in mode', once per run."""
+    m, obs = s.machine, s.obs
+    armed_in_mode = obs.armed and obs.in_control_mode and _heartbeat_ok(obs, cfg)
+    pending = m.engage_on_mode_pending
+    if cfg.engage_on_mode and not m.engage_on_mode_fired and armed_in_mode and not m.was_armed_in_mode:
+        pending = True
+    if not armed_in_mode:
+        pending = False
+    s.machine = replace(m, was_armed_in_mode=armed_in_mode, engage_on_mode_pending=pending)
+
+
+def _reply_refused(s: _Step, request: Request | None, why: str) -> None:
+    if request is not None:
+        s.actions.append(Reply(request, False, why))
+
+
+def _engage(s: _Step, reason: str, request: Request | None) -> None:
+    s.go(State.ENGAGED, reason, SEVERITY_NOTICE, targets_lost_since_s=None,
+         failsafe_request_s=None, engage_on_mode_pending=False)
+    s.actions.append(ResetEstimator())
+    if request is not None:
+        s.actions.append(Reply(request, True, "engaged"))
+
+
+def _ready(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
+    obs = s.obs
+    if request == Request.DISENGAGE:
+        s.actions.append(Reply(request, True, "not engaged"))
+        return
+    if request == Request.ENGAGE:
+        why = engage_refusal(obs, cfg)
+        if why is None:
+            _engage(s, "engaged by operator", request)
+        else:
+            s.actions.append(Reply(request, False, f"cannot engage: {why}"))
+        return
+    if s.machine.engage_on_mode_pending and engage_refusal(obs, cfg) is None:
+        s.machine = replace(s.machine, engage_on_mode_fired=True)
+        _engage(s, f"engaged on entering {obs.mode_name}", None)
+
+
+def _left_control(obs: Observation) -> str | None:
+    if not obs.armed:
+        return "vehicle disarmed"
+    if not obs.in_control_mode:
+        return f"autopilot left the control mode (now {obs.mode_name})"
+    if obs.system_critical:
+        return "autopilot reports a critical state"
+    return None
+
+
+def _engaged(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
+    obs = s.obs
+    left = _left_control(obs)
+    if left is not None:
+        s.go(State.READY, left, SEVERITY_WARNING)
+        _reply_refused(s, request, left)
+        return
+    if request == Request.DISENGAGE:
+        s.go(State.READY, "disengaged by operator", SEVERITY_NOTICE)
+        s.actions.append(Reply(request, True, "disengaged"))
+        return
+    if request == Request.ENGAGE:
+        s.actions.append(Reply(request, True, "already engaged"))
+    cause = failsafe_cause(s.machine, obs, cfg)
+    if cause is not None:
+        s.go(State.FAILSAFE, cause, SEVERITY_CRITICAL, failsafe_request_s=None, failsafe_reason=cause)
+
+
+def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
+    obs = s.obs
+    left = _left_control(obs)
+    if left is not None:
+        s.go(State.READY, f"failsafe over: {left}", SEVERITY_WARNING)
+        _reply_refused(s, request, left)
+        return
+    if request == Request.DISENGAGE:
+        s.go(State.READY, "failsafe cancelled by operator", SEVERITY_NOTICE)
+        s.actions.append(Reply(request, True, "disengaged"))
+        return
+    if request == Request.ENGAGE:
+        s.actions.append(Reply(request, False, f"cannot engage: in failsafe ({s.machine.reason})"))
+    m = s.machine
+    if obs.t_s - m.since_s < cfg.failsafe_hover_s:
+        return
+    if m.failsafe_request_s is not None and obs.t_s - m.failsafe_request_s < cfg.failsafe_retry_s:
+        return
+    if cfg.failsafe_action == "hold" and obs.position_valid:
+        mode = "hold"
+        why = f"failsafe ({m.failsafe_reason}): asking the autopilot to hold"
+    else:
+        mode = "land"
+        no_pos = " (no valid position for hold)" if cfg.failsafe_action == "hold" else ""
+        why = f"failsafe ({m.failsafe_reason}): asking the autopilot to land{no_pos}"
+    s.actions.append(RequestMode(mode, why))
+    s.machine = replace(m, failsafe_request_s=obs.t_s)
+
+
+def setpoint_kind(machine: Machine, obs: Observation) -> SetpointKind:
+    """What the setpoint stream carries in this state (dialect semantics, MAVLINK.md 4.3).
+
+    PX4 needs the stream from `ready` on, so the switch to OFFBOARD is accepted. ArduPilot
+    must not see a setpoint outside GUIDED_NOGPS: in GUIDED it would end position hold.
+    """
+    state = machine.state
+    if state in (State.IDLE, State.WAITING_FOR_AUTOPILOT):
+        return SetpointKind.NONE
+    if obs.dialect == "ardupilot" and not obs.in_control_mode:
+        return SetpointKind.NONE
+    if state == State.ENGAGED:
+        return SetpointKind.CONTROL
+    if state == State.FAILSAFE:
+        return SetpointKind.FAILSAFE_LEVEL
+    return SetpointKind.NEUTRAL

@@ -1,0 +1,292 @@
+"""The safety state machine: every transition and every failsafe (pure, simulated time)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from companion.service.state_machine import (
+    Machine,
+    Observation,
+    Reply,
+    Request,
+    RequestMode,
+    ResetEstimator,
+    SafetyConfig,
+    SetpointKind,
+    State,
+    Transition,
+    setpoint_kind,
+    step,
+)
+
+CFG = SafetyConfig(targets_lost_timeout_s=0.5, attitude_timeout_s=0.5, failsafe_hover_s=2.0,
+                   failsafe_retry_s=2.0, heartbeat_timeout_s=3.0)
+
+GOOD = Observation(
+    t_s=0.0, heartbeat_age_s=0.1, armed=True, in_control_mode=True, mode_name="OFFBOARD",
+    landed=False, position_valid=True, attitude_age_s=0.01, targets_visible=True,
+    depth_estimate_m=3.0,
+)
+
+
+def run(machine, obs, cfg=CFG, request=None):
+    return step(machine, obs, cfg, request)
+
+
+def ready_machine(obs=GOOD, cfg=CFG):
+    m, _ = run(Machine(), replace(obs, armed=False, in_control_mode=False, mode_name="HOLD"), cfg)
+    assert m.state == State.READY
+    return m
+
+
+def engaged_machine(t=0.0):
+    m = ready_machine()
+    m, actions = run(m, replace(GOOD, t_s=t), request=Request.ENGAGE)
+    assert m.state == State.ENGAGED
+    return m
+
+
+def transitions(actions):
+    return [(a.from_state, a.to_state) for a in actions if isinstance(a, Transition)]
+
+
+def replies(actions):
+    return [a for a in actions if isinstance(a, Reply)]
+
+
+# ------------------------------------------------------------------------- start-up states
+
+
+def test_idle_until_link_open_then_waiting():
+    m, actions = run(Machine(), replace(GOOD, link_open=False))
+    assert m.state == State.IDLE and not actions
+    m, actions = run(m, replace(GOOD, heartbeat_age_s=None))
+    assert m.state == State.WAITING_FOR_AUTOPILOT
+    assert transitions(actions) == [(State.IDLE, State.WAITING_FOR_AUTOPILOT)]
+
+
+def test_waiting_to_ready_on_heartbeat():
+    m, _ = run(Machine(), replace(GOOD, heartbeat_age_s=None))
+    m, actions = run(m, replace(GOOD, t_s=1.0, armed=False))
+    assert m.state == State.READY
+    assert (State.WAITING_FOR_AUTOPILOT, State.READY) in transitions(actions)
+
+
+def test_heartbeat_lost_from_every_active_state():
+    for m in (ready_machine(), engaged_machine()):
+        m2, actions = run(m, replace(GOOD, t_s=5.0, heartbeat_age_s=3.5))
+        assert m2.state == State.WAITING_FOR_AUTOPILOT
+        assert "heartbeat lost" in actions[-1].reason
+
+
+def test_link_closed_goes_idle():
+    m, _ = run(engaged_machine(), replace(GOOD, link_open=False, t_s=1.0))
+    assert m.state == State.IDLE
+
+
+# ----------------------------------------------------------------------------------- engage
+
+
+def test_engage_needs_each_precondition():
+    cases = {
+        "not armed": replace(GOOD, armed=False),
+        "OFFBOARD": replace(GOOD, in_control_mode=False, mode_name="POSCTL"),
+        "attitude": replace(GOOD, attitude_age_s=2.0),
+        "targets": replace(GOOD, targets_visible=False),
+        "GUID_OPTIONS": replace(GOOD, dialect="ardupilot", engage_blocker="GUID_OPTIONS bit 3 is not set"),
+        "critical": replace(GOOD, system_critical=True),
+    }
+    for words, obs in cases.items():
+        m, actions = run(ready_machine(), obs, request=Request.ENGAGE)
+        assert m.state == State.READY, words
+        (reply,) = replies(actions)
+        assert not reply.accepted and words in reply.message, (words, reply.message)
+
+
+def test_explicit_engage_resets_estimator_and_replies():
+    m, actions = run(ready_machine(), GOOD, request=Request.ENGAGE)
+    assert m.state == State.ENGAGED
+    assert any(isinstance(a, ResetEstimator) for a in actions)
+    assert replies(actions)[0].accepted
+    assert transitions(actions) == [(State.READY, State.ENGAGED)]
+
+
+def test_ready_never_engages_without_request():
+    m = ready_machine()
+    for i in range(100):
+        m, actions = run(m, replace(GOOD, t_s=i * 0.02))
+        assert m.state == State.READY
+
+
+def test_engage_on_mode_fires_once():
+    cfg = replace(CFG, engage_on_mode=True)
+    m = ready_machine(cfg=cfg)
+    m, _ = run(m, replace(GOOD, t_s=1.0), cfg)
+    assert m.state == State.ENGAGED
+    # The pilot leaves the mode: disengage; coming back does not re-engage.
+    m, _ = run(m, replace(GOOD, t_s=2.0, in_control_mode=False, mode_name="POSCTL"), cfg)
+    assert m.state == State.READY
+    m, _ = run(m, replace(GOOD, t_s=3.0), cfg)
+    assert m.state == State.READY
+
+
+def test_engage_on_mode_waits_for_targets_while_in_mode():
+    cfg = replace(CFG, engage_on_mode=True)
+    m = ready_machine(cfg=cfg)
+    m, _ = run(m, replace(GOOD, t_s=1.0, targets_visible=False), cfg)
+    assert m.state == State.READY
+    m, _ = run(m, replace(GOOD, t_s=1.1), cfg)
+    assert m.state == State.ENGAGED
+
+
+def test_engage_on_mode_off_means_no_auto_engage():
+    m = ready_machine()
+    m, _ = run(m, replace(GOOD, t_s=1.0))
+    assert m.state == State.READY
+
+
+# -------------------------------------------------------------------------------- disengage
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (dict(in_control_mode=False, mode_name="POSCTL"), "left the control mode"),
+        (dict(armed=False), "disarmed"),
+        (dict(system_critical=True), "critical"),
+    ],
+)
+def test_leaving_mode_disengages_at_once(change, words):
+    m, actions = run(engaged_machine(), replace(GOOD, t_s=0.02, **change))
+    assert m.state == State.READY
+    assert words in actions[-1].reason
+
+
+def test_operator_disengage():
+    m, actions = run(engaged_machine(), replace(GOOD, t_s=0.1), request=Request.DISENGAGE)
+    assert m.state == State.READY
+    assert replies(actions)[0].accepted
+
+
+def test_disengage_when_ready_is_harmless():
+    m, actions = run(ready_machine(), GOOD, request=Request.DISENGAGE)
+    assert m.state == State.READY and replies(actions)[0].accepted
+
+
+# -------------------------------------------------------------------------------- failsafes
+
+
+def test_targets_lost_after_timeout_only():
+    m = engaged_machine()
+    m, _ = run(m, replace(GOOD, t_s=0.1, targets_visible=False))
+    m, _ = run(m, replace(GOOD, t_s=0.55, targets_visible=False))
+    assert m.state == State.ENGAGED  # 0.45 s < 0.5 s
+    m, _ = run(m, replace(GOOD, t_s=0.7, targets_visible=True))  # back in view: timer resets
+    m, _ = run(m, replace(GOOD, t_s=0.8, targets_visible=False))
+    m, _ = run(m, replace(GOOD, t_s=1.2, targets_visible=False))
+    assert m.state == State.ENGAGED
+    m, actions = run(m, replace(GOOD, t_s=1.35, targets_visible=False))
+    assert m.state == State.FAILSAFE and "targets lost" in actions[-1].reason
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (dict(attitude_age_s=0.8), "attitude stream stale"),
+        (dict(attitude_age_s=None), "attitude stream stale"),
+        (dict(fault="non-finite numbers in the law"), "non-finite"),
+        (dict(fault="Q near singular"), "singular"),
+        (dict(depth_estimate_m=45.0), "depth estimate"),
+        (dict(depth_estimate_m=0.1), "depth estimate"),
+        (dict(depth_estimate_m=float("nan")), "depth estimate"),
+    ],
+)
+def test_each_failsafe(change, words):
+    m, actions = run(engaged_machine(), replace(GOOD, t_s=0.1, **change))
+    assert m.state == State.FAILSAFE
+    assert words in actions[-1].reason
+
+
+def test_paper_depths_do_not_trip_the_failsafe():
+    m = engaged_machine()
+    m, _ = run(m, replace(GOOD, t_s=0.1, depth_estimate_m=12.5))
+    assert m.state == State.ENGAGED
+
+
+def _into_failsafe(obs=GOOD):
+    m, _ = run(engaged_machine(), replace(obs, t_s=0.1, fault="Q near singular"))
+    assert m.state == State.FAILSAFE
+    return m
+
+
+def test_failsafe_hovers_then_asks_hold_with_position():
+    m = _into_failsafe()
+    m, actions = run(m, replace(GOOD, t_s=1.0))
+    assert not [a for a in actions if isinstance(a, RequestMode)]
+    m, actions = run(m, replace(GOOD, t_s=2.2))
+    (req,) = [a for a in actions if isinstance(a, RequestMode)]
+    assert req.mode == "hold"
+    # No repeat until the retry time, then again while the autopilot has not switched.
+    m, actions = run(m, replace(GOOD, t_s=3.0))
+    assert not [a for a in actions if isinstance(a, RequestMode)]
+    m, actions = run(m, replace(GOOD, t_s=4.3))
+    assert [a for a in actions if isinstance(a, RequestMode)]
+    # The autopilot switches to hold: failsafe over, ready, never re-engaged.
+    m, actions = run(m, replace(GOOD, t_s=4.5, in_control_mode=False, mode_name="HOLD"))
+    assert m.state == State.READY
+
+
+def test_failsafe_lands_without_position():
+    m = _into_failsafe()
+    m, actions = run(m, replace(GOOD, t_s=2.2, position_valid=False))
+    (req,) = [a for a in actions if isinstance(a, RequestMode)]
+    assert req.mode == "land" and "no valid position" in req.reason
+
+
+def test_failsafe_land_configured():
+    cfg = replace(CFG, failsafe_action="land")
+    m, _ = run(engaged_machine(), replace(GOOD, t_s=0.1, fault="x"), cfg)
+    m, actions = run(m, replace(GOOD, t_s=2.2), cfg)
+    assert [a for a in actions if isinstance(a, RequestMode)][0].mode == "land"
+
+
+def test_failsafe_refuses_engage_and_allows_disengage():
+    m = _into_failsafe()
+    m, actions = run(m, replace(GOOD, t_s=0.5), request=Request.ENGAGE)
+    assert m.state == State.FAILSAFE and not replies(actions)[0].accepted
+    m, actions = run(m, replace(GOOD, t_s=0.6), request=Request.DISENGAGE)
+    assert m.state == State.READY
+
+
+def test_pilot_taking_over_during_failsafe():
+    m = _into_failsafe()
+    m, _ = run(m, replace(GOOD, t_s=0.5, in_control_mode=False, mode_name="POSCTL"))
+    assert m.state == State.READY
+
+
+# ------------------------------------------------------------------------ setpoint semantics
+
+
+def test_setpoint_kinds_px4():
+    m = ready_machine()
+    not_in_mode = replace(GOOD, in_control_mode=False)
+    assert setpoint_kind(m, not_in_mode) == SetpointKind.NEUTRAL  # PX4 streams from ready
+    assert setpoint_kind(engaged_machine(), GOOD) == SetpointKind.CONTROL
+    assert setpoint_kind(_into_failsafe(), GOOD) == SetpointKind.FAILSAFE_LEVEL
+    assert setpoint_kind(Machine(), GOOD) == SetpointKind.NONE
+
+
+def test_setpoint_kinds_ardupilot_only_in_guided_nogps():
+    ap = replace(GOOD, dialect="ardupilot", mode_name="GUIDED", in_control_mode=False)
+    m = ready_machine(ap)
+    assert setpoint_kind(m, ap) == SetpointKind.NONE
+    assert setpoint_kind(m, replace(ap, in_control_mode=True)) == SetpointKind.NEUTRAL
+
+
+def test_transition_text_for_statustext():
+    m, actions = run(ready_machine(), GOOD, request=Request.ENGAGE)
+    t = [a for a in actions if isinstance(a, Transition)][0]
+    assert t.text().startswith("IBVS engaged")
+    assert len(t.text()) <= 200
