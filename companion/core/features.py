@@ -19,10 +19,10 @@ from companion.core.errors import (
 
 E3 = np.array([0.0, 0.0, 1.0])
 
-# Q's smallest eigenvalue relative to n below which the target geometry is called degenerate
-# (collinear targets give exactly 0; a usable view of the paper's pattern from 12 m gives
-# about 4 (0.25/12)^2 / 4 ~ 4e-4 relative, so the floor sits well below that).
-MIN_RELATIVE_EIGENVALUE = 1e-7
+# Smallest eigenvalue (relative to n) of the rays' Gram matrix, and of Q, below which the
+# geometry is degenerate: exactly 0 for collinear or coincident targets, while the paper's
+# pattern seen from 30 m still gives about 1e-5, far above this floor.
+MIN_RELATIVE_EIGENVALUE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -68,13 +68,17 @@ def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
             f"target ray(s) {bad} on or above the horizon (cos(alpha) = "
             f"{np.round(cos_alpha[bad], 4).tolist()}), so they cannot be on the floor below"
         )
+    # Collinear targets put every ray in one plane through the camera: the ray matrix then
+    # has rank 2 (the paper needs >= 3 non-collinear targets for Q > 0 everywhere).
+    if np.linalg.eigvalsh(p.T @ p)[0] <= MIN_RELATIVE_EIGENVALUE * n:
+        raise DegenerateTargets(f"the {n} targets are collinear (or coincident) as seen: need 3 non-collinear")
     q = p.sum(axis=0)
     # sum_i c_i (I - p_i p_i^T) = (sum c_i) I - P^T diag(c) P
     Q = cos_alpha.sum() * np.eye(3) - (p * cos_alpha[:, None]).T @ p
     eig_min = np.linalg.eigvalsh(Q)[0]
     if eig_min <= MIN_RELATIVE_EIGENVALUE * n:
         raise DegenerateTargets(
-            f"targets are collinear or coincident as seen (smallest eigenvalue of Q {eig_min:.3g})"
+            f"Q is singular for this view (smallest eigenvalue {eig_min:.3g})"
         )
     return Features(q=q, Q=Q, cos_alpha=cos_alpha)
 
