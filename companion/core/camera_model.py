@@ -29,6 +29,9 @@ R_BODY_FROM_CAM_DOWN = np.array(
 )
 
 
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+
+
 def mount_rotation(roll_deg: float = 0.0, pitch_deg: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
     """Body-from-camera rotation: the default downward mount, rotated in the body frame."""
     tweak = Rotation.from_euler("ZYX", [yaw_deg, pitch_deg, roll_deg], degrees=True).as_matrix()
@@ -98,9 +101,13 @@ class CameraModel:
         if not np.all(np.isfinite(px)):
             raise CameraModelError("pixel coordinates are not finite")
         if self.kind == "fisheye":
-            norm = cv2.fisheye.undistortPoints(px, self.K, self.dist)
+            norm = cv2.fisheye.undistortPoints(
+                px, self.K, self.dist, None, None, None, _UNDISTORT_CRITERIA
+            )
         else:
-            norm = cv2.undistortPoints(px, self.K, self.dist)
+            # OpenCV's default of 5 fixed-point iterations leaves ~1e-4 rad at wide angles,
+            # a fifth of the centroid noise budget; iterate to convergence instead.
+            norm = cv2.undistortPoints(px, self.K, self.dist, None, None, None, _UNDISTORT_CRITERIA)
         norm = norm.reshape(-1, 2)
         rays = np.column_stack([norm, np.ones(len(norm))])
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
