@@ -1,0 +1,331 @@
+"""Tracking the targets' blobs across frames.
+
+Each target is searched in a window around its predicted position (constant velocity in
+pixels), of its own colour only (association by colour = by name). A blob is accepted when it
+passes the detector's gates, lies within the jump gate of the prediction and its area is
+consistent with the previous frame's. A target not found in its window, or not yet tracked, is
+searched in the whole frame, where a candidate must also agree in size and position with the
+other targets found (so a stray blob of the right colour elsewhere is not taken for a lost
+target). Every frame yields a `Detections`: each target found (sub-pixel centroid, area,
+confidence) or missing (with the reason), and whether the frame shows the targets required.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.config import TargetsConfig
+from companion.vision.config import VisionConfig
+from companion.vision.detector import Blob, BlobDetector, Rect, validate_frame, window_around
+
+
+@dataclass(frozen=True)
+class TargetDetection:
+    """One target in one frame: found with a centroid, or missing with the reason."""
+
+    name: str
+    found: bool
+    x_px: float = math.nan
+    y_px: float = math.nan
+    area_px2: float = 0.0
+    confidence: float = 0.0
+    source: str = "none"  # "window" (tracked), "full" (full-frame search) or "none"
+    reason: str = ""  # why it is missing (empty when found)
+    window: Rect | None = None  # the search window used this frame, if any
+
+    @property
+    def centroid_px(self) -> tuple[float, float] | None:
+        return (self.x_px, self.y_px) if self.found else None
+
+
+@dataclass(frozen=True)
+class Detections:
+    """The vision output for one frame, targets in configuration order."""
+
+    targets: tuple[TargetDetection, ...]
+    required: int  # how many targets a usable frame must show
+    frame_index: int
+    t_s: float | None = None
+    full_frame_search: bool = False  # whether this frame needed a full-frame search
+
+    @property
+    def n_found(self) -> int:
+        return sum(t.found for t in self.targets)
+
+    @property
+    def all_found(self) -> bool:
+        """Every configured target was found."""
+        return self.n_found == len(self.targets)
+
+    @property
+    def usable(self) -> bool:
+        """At least `required` targets were found (vision.required_targets; default all)."""
+        return self.n_found >= self.required
+
+    @property
+    def missing(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.targets if not t.found)
+
+    def by_name(self, name: str) -> TargetDetection:
+        for t in self.targets:
+            if t.name == name:
+                return t
+        raise KeyError(f"no target named {name!r}")
+
+    def centroids_px(self) -> np.ndarray:
+        """(n, 2) array of (x, y) pixel centroids in configuration order; NaN rows if missing."""
+        return np.array([[t.x_px, t.y_px] for t in self.targets], dtype=np.float64)
+
+    def summary(self) -> str:
+        head = f"{self.n_found}/{len(self.targets)} targets"
+        if self.all_found:
+            return head + " found"
+        gone = "; ".join(f"{t.name}: {t.reason}" for t in self.targets if not t.found)
+        return f"{head} found, missing {gone}"
+
+
+@dataclass
+class _Track:
+    x: float = math.nan
+    y: float = math.nan
+    vx: float = 0.0  # px per time unit (seconds when frames carry times, else frames)
+    vy: float = 0.0
+    area: float = 0.0
+    t: float = 0.0
+    misses: int = 0
+    alive: bool = False
+
+    @property
+    def radius(self) -> float:
+        return math.sqrt(max(self.area, 0.0) / math.pi)
+
+
+# After this many frames without a detection, a track is dropped (no more window search).
+_COAST_FRAMES = 3
+
+
+@dataclass
+class BlobTracker:
+    """Stateful tracker: call `update(frame, t_s)` once per frame."""
+
+    targets: TargetsConfig
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    width_px: int | None = None
+    height_px: int | None = None
+
+    def __post_init__(self) -> None:
+        self.detector = BlobDetector(self.targets, self.vision)
+        self.names = [b.name for b in self.targets.blobs]
+        n = len(self.names)
+        req = self.vision.required_targets
+        if req is not None and req > n:
+            from companion.config import ConfigError
+
+            raise ConfigError(
+                f"vision.required_targets is {req} but only {n} targets are configured")
+        self.required = req if req is not None else n
+        self._radius_m = {b.name: b.radius_m for b in self.targets.blobs}
+        pts = self.targets.points_inertial()[:, :2]
+        spread = float(np.max(np.linalg.norm(pts[:, None] - pts[None, :], axis=2)))
+        # Largest target-to-target distance in units of the smallest radius: bounds how far a
+        # reacquired blob may be from the others (times vision.acquire_spread_factor).
+        self._spread_radii = max(spread / min(self._radius_m.values()), 2.0)
+        self.reset()
+
+    def reset(self) -> None:
+        self._tracks = {n: _Track() for n in self.names}
+        self._frame_index = -1
+        self._t_prev: float | None = None
+
+    # ------------------------------------------------------------------ per frame
+
+    def update(self, frame: np.ndarray, t_s: float | None = None) -> Detections:
+        """Detect and track the targets in one frame (raises FrameError on a bad frame)."""
+        frame = validate_frame(frame, self.width_px, self.height_px)
+        H, W = frame.shape[:2]
+        self._frame_index += 1
+        t = float(t_s) if t_s is not None else float(self._frame_index)
+        if not math.isfinite(t):
+            from companion.vision.detector import FrameError
+
+            raise FrameError(f"frame time is not finite: {t_s!r}")
+        results: dict[str, TargetDetection] = {}
+        windows: dict[str, Rect] = {}
+        reasons: dict[str, str] = {}
+        for name in self.names:
+            tr = self._tracks[name]
+            if not tr.alive:
+                reasons[name] = "not tracked yet"
+                continue
+            dt = t - tr.t
+            px, py = tr.x + tr.vx * dt, tr.y + tr.vy * dt
+            if not (-tr.radius <= px < W + tr.radius and -tr.radius <= py < H + tr.radius):
+                reasons[name] = "left the image"
+                continue
+            half = self._window_half(tr, dt)
+            rect = window_around(px, py, half, W, H)
+            windows[name] = rect
+            blob, why = self._search_window(frame, name, rect, tr, (px, py))
+            if blob is not None:
+                results[name] = self._accept(name, blob, t, "window", rect)
+            else:
+                reasons[name] = why
+        lost = [n for n in self.names if n not in results]
+        full = bool(lost)
+        if lost:
+            found_blobs = {n: d for n, d in results.items()}
+            picked, why_full = self._acquire(frame, lost, found_blobs)
+            for name in lost:
+                if name in picked:
+                    results[name] = self._accept(name, picked[name], t, "full", windows.get(name))
+                else:
+                    reason = reasons.get(name, "")
+                    if reason in ("", "not tracked yet") or why_full.get(name, "").startswith(
+                            "rejected"):
+                        reason = why_full.get(name, reason)
+                    results[name] = TargetDetection(name, False, reason=reason or "not found",
+                                                    window=windows.get(name))
+                    self._miss(name)
+        self._t_prev = t
+        return Detections(tuple(results[n] for n in self.names), self.required,
+                          self._frame_index, t_s, full)
+
+    # ------------------------------------------------------------------ helpers
+
+    def _window_half(self, tr: _Track, dt: float) -> float:
+        cfg = self.vision
+        motion = math.hypot(tr.vx, tr.vy) * abs(dt)
+        half = cfg.search_radius_factor * max(tr.radius, 1.0) + cfg.search_motion_factor * motion
+        half *= 1.0 + tr.misses  # a coasting track's prediction is less certain
+        return min(max(half, cfg.search_min_half_px), cfg.search_max_half_px)
+
+    def _expected_radius(self, name: str, tr: _Track) -> float | None:
+        return tr.radius if tr.alive else None
+
+    def _search_window(self, frame: np.ndarray, name: str, rect: Rect, tr: _Track,
+                       pred: tuple[float, float]) -> tuple[Blob | None, str]:
+        cfg = self.vision
+        H, W = frame.shape[:2]
+        blobs = self.detector.measure_window(frame, name, rect, expect_radius_px=tr.radius)
+        if not blobs:
+            return None, "no blob of its colour in the search window"
+        best, best_d, why = None, math.inf, ""
+        for b in blobs:
+            if b.rejected is not None:
+                why = why or f"rejected: {b.rejected}"
+                continue
+            d = math.hypot(b.x_px - pred[0], b.y_px - pred[1])
+            if d > cfg.max_jump_px + 2.0 * max(tr.radius, 1.0):
+                why = why or f"jumped {d:.0f} px from its prediction"
+                continue
+            if not self._area_consistent(b.area_px2, tr.area, cfg.max_area_ratio):
+                why = why or f"area changed from {tr.area:.0f} to {b.area_px2:.0f} px2"
+                continue
+            if d < best_d:
+                best, best_d = b, d
+        if best is None:
+            return None, why or "no acceptable blob in the search window"
+        # A blob cut by the window's edge (not the image's) has a biased centroid: re-measure
+        # it in a window grown around it.
+        x0, y0, x1, y1 = rect
+        bx0, by0, bx1, by1 = best.bbox
+        m = cfg.support_margin_px
+        if ((bx0 - m < x0 and x0 > 0) or (by0 - m < y0 and y0 > 0)
+                or (bx1 + m > x1 and x1 < W) or (by1 + m > y1 and y1 < H)):
+            half = max(bx1 - bx0, by1 - by0) + m + 4
+            again = window_around(best.x_px, best.y_px, half, W, H)
+            regrown = [b for b in self.detector.measure_window(frame, name, again, tr.radius)
+                       if b.rejected is None]
+            if regrown:
+                best = min(regrown, key=lambda b: math.hypot(b.x_px - pred[0], b.y_px - pred[1]))
+        return best, ""
+
+    @staticmethod
+    def _area_consistent(area: float, ref: float, ratio: float, slack_px2: float = 6.0) -> bool:
+        if ref <= 0 or abs(area - ref) <= slack_px2:
+            return True
+        return 1.0 / ratio <= area / ref <= ratio
+
+    def _acquire(self, frame: np.ndarray, lost: list[str], found: dict[str, TargetDetection]
+                 ) -> tuple[dict[str, Blob], dict[str, str]]:
+        """Full-frame search for the lost targets, consistent with those already found."""
+        cfg = self.vision
+        cands = self.detector.search_full_frame(frame, lost)
+        why: dict[str, str] = {}
+        # Reference scale: area per squared target radius of the targets found, or, if none,
+        # the median over the lost targets' largest acceptable candidates.
+        def norm_area(name: str, area: float) -> float:
+            return area / self._radius_m[name] ** 2
+
+        ok = {n: [b for b in cands[n] if b.rejected is None] for n in lost}
+        for n in lost:
+            if not cands[n]:
+                why[n] = "no blob of its colour in the frame"
+            elif not ok[n]:
+                why[n] = f"rejected: {cands[n][0].rejected}"
+        ref_pts = [(d.x_px, d.y_px) for d in found.values()]
+        ref_norm = [norm_area(n, d.area_px2) for n, d in found.items()]
+        if not ref_norm:
+            largest = [norm_area(n, max(ok[n], key=lambda b: b.area_px2).area_px2)
+                       for n in lost if ok[n]]
+            ref_norm = largest
+        picked: dict[str, Blob] = {}
+        if not ref_norm:
+            return picked, why
+        ref = float(np.median(ref_norm))
+        for n in lost:
+            scored = []
+            for b in ok[n]:
+                r = norm_area(n, b.area_px2) / ref
+                if not 1.0 / cfg.acquire_area_ratio <= r <= cfg.acquire_area_ratio:
+                    continue
+                scored.append((abs(math.log(r)), b))
+            if not scored:
+                if ok[n]:
+                    why[n] = "no blob of its colour with the size of the other targets"
+                continue
+            scored.sort(key=lambda sb: sb[0])
+            picked[n] = scored[0][1]
+        # Position consistency: every pick must lie within the pattern's extent (in radii) of
+        # the other targets; drop the worst offender until the set agrees.
+        while picked:
+            pts = ref_pts + [(b.x_px, b.y_px) for b in picked.values()]
+            if len(pts) < 2:
+                break
+            radius = math.sqrt(ref * min(self._radius_m.values()) ** 2 / math.pi)
+            reach = cfg.acquire_spread_factor * self._spread_radii * max(radius, 2.0)
+            centre = np.median(np.asarray(pts), axis=0)
+            worst, worst_d = None, reach
+            for n, b in picked.items():
+                d = math.hypot(b.x_px - centre[0], b.y_px - centre[1])
+                if d > worst_d:
+                    worst, worst_d = n, d
+            if worst is None:
+                break
+            why[worst] = "the only blob of its colour is far from the other targets"
+            del picked[worst]
+        return picked, why
+
+    def _accept(self, name: str, blob: Blob, t: float, source: str, window: Rect | None
+                ) -> TargetDetection:
+        tr = self._tracks[name]
+        if tr.alive and tr.misses == 0 and t > tr.t:
+            dt = t - tr.t
+            tr.vx, tr.vy = (blob.x_px - tr.x) / dt, (blob.y_px - tr.y) / dt
+        else:
+            tr.vx = tr.vy = 0.0
+        tr.x, tr.y, tr.area, tr.t = blob.x_px, blob.y_px, blob.area_px2, t
+        tr.misses, tr.alive = 0, True
+        return TargetDetection(name, True, blob.x_px, blob.y_px, blob.area_px2, blob.confidence,
+                               source, "", window)
+
+    def _miss(self, name: str) -> None:
+        tr = self._tracks[name]
+        if tr.alive:
+            tr.misses += 1
+            if tr.misses > _COAST_FRAMES:
+                tr.alive = False
+                tr.vx = tr.vy = 0.0
