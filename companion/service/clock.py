@@ -1,0 +1,113 @@
+"""One clock for the service's periodic work: the autopilot's time since boot, in seconds.
+
+Everything the dynamics depend on (W differencing, dhat/rhohat integration, attitude
+interpolation) and every timeout and failsafe timer runs on this clock (DESIGN.md, "Time").
+
+- `RealTimeClock` (hardware, a real-time stand-in): the autopilot's clock is estimated from
+  the time stamps it sends (`companion.link.clock.AutopilotClock`), and periods elapse in
+  wall time. Before any stamp arrives the local monotonic clock stands in (offset 0).
+- `LockstepClock` (a lockstep stand-in, docs/LOCKSTEP.md): time is the last tick marker's
+  `time_boot_ms`; it advances only when the stand-in says so, so results do not depend on
+  the host's load, and `wait_period` returns once per tick.
+
+Both offer `now()`, `observe(autopilot_s)` (a received stamp) and `wait_period(period_s)`
+(sleep to the next step, return its time).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Protocol
+
+from companion.link.clock import AutopilotClock
+
+
+class ServiceClock(Protocol):
+    lockstep: bool
+
+    def now(self) -> float: ...
+
+    def observe(self, autopilot_s: float) -> None: ...
+
+    async def wait_period(self, period_s: float) -> float: ...
+
+
+class RealTimeClock:
+    """Autopilot time estimated from one-way stamps; periods in wall time, drift-free."""
+
+    lockstep = False
+
+    def __init__(self, monotonic=time.monotonic) -> None:
+        self._monotonic = monotonic
+        self._estimator = AutopilotClock()
+        self._last_stamp: float | None = None
+        self._next_deadline_local: float | None = None
+
+    def now(self) -> float:
+        local = self._monotonic()
+        ap = self._estimator.to_autopilot_s(local)
+        return local if ap is None else ap
+
+    def observe(self, autopilot_s: float) -> None:
+        if not math.isfinite(autopilot_s):
+            return
+        if self._last_stamp is not None and autopilot_s < self._last_stamp - 1.0:
+            self._estimator.reset()  # the autopilot rebooted: its clock restarted
+        self._last_stamp = autopilot_s
+        self._estimator.add_one_way(autopilot_s, self._monotonic())
+
+    async def wait_period(self, period_s: float) -> float:
+        """Sleep to the next deadline of a fixed-rate schedule; skip missed deadlines."""
+        local = self._monotonic()
+        if self._next_deadline_local is None:
+            self._next_deadline_local = local
+        self._next_deadline_local += period_s
+        if self._next_deadline_local < local:
+            # Overran by more than a period: restart the schedule instead of bursting.
+            self._next_deadline_local = local
+        await asyncio.sleep(max(0.0, self._next_deadline_local - local))
+        return self.now()
+
+
+class LockstepClock:
+    """Simulated time from the stand-in's tick markers; one step per tick."""
+
+    lockstep = True
+
+    def __init__(self) -> None:
+        self._now = 0.0
+        self._ticks: asyncio.Queue[float] = asyncio.Queue()
+        self.last_tick_ms: int | None = None
+        self.last_frame_seq: int = -1
+
+    def now(self) -> float:
+        return self._now
+
+    def observe(self, autopilot_s: float) -> None:
+        # Telemetry stamps never run ahead of the tick they belong to; they may move time
+        # forward between ticks (before the first marker), never backwards.
+        if math.isfinite(autopilot_s) and autopilot_s > self._now:
+            self._now = autopilot_s
+
+    def on_tick(self, time_boot_ms: int, frame_seq: int = -1) -> None:
+        """A TICK marker arrived: time is now t_k; wake the periodic loop."""
+        self.last_tick_ms = int(time_boot_ms)
+        self.last_frame_seq = int(frame_seq)
+        self._now = max(self._now, time_boot_ms / 1000.0)
+        self._ticks.put_nowait(time_boot_ms / 1000.0)
+
+    async def wait_period(self, period_s: float) -> float:
+        """Wait for the next tick (every tick is acknowledged, whatever the period)."""
+        t = await self._ticks.get()
+        # Ticks queued while a step ran are collapsed to the newest: acknowledge the latest.
+        while not self._ticks.empty():
+            t = self._ticks.get_nowait()
+        return t
+
+
+def make_clock(kind: str) -> RealTimeClock | LockstepClock:
+    if kind == "lockstep":
+        return LockstepClock()
+    return RealTimeClock()

@@ -1,0 +1,104 @@
+"""Configuration of the onboard service: the `[service]` table and the whole companion config.
+
+`CompanionConfig` is the shared `ControlConfig` (targets, camera, goal, gains, estimator,
+vehicle, limits) plus `[service]`. Load it with `load_companion_config(path)`: every error is a
+`ConfigError` naming the file and the key.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+
+from companion.config import (
+    ConfigError,
+    ControlConfig,
+    FiniteFloat,
+    NonNegFloat,
+    PositiveFloat,
+    Section,
+    load,
+)
+
+__all__ = ["ServiceConfig", "HoverEstimatorConfig", "CompanionConfig", "load_companion_config",
+           "ConfigError"]
+
+
+class HoverEstimatorConfig(Section):
+    """Online hover-thrust estimate from HIGHRES_IMU (an extension beyond the paper)."""
+
+    enabled: bool = True
+    accel_noise_m_s2: PositiveFloat = 1.0
+    process_noise_per_s: NonNegFloat = 1e-5
+    initial_std: PositiveFloat = 0.1
+    min_thrust_for_update: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.15
+
+
+class ServiceConfig(Section):
+    # MAVLink connection as users know it: udpin:0.0.0.0:14540, udpout:HOST:PORT, tcp:HOST:PORT,
+    # or a serial device (/dev/ttyAMA0) with `baud`.
+    link_url: str = "udpin:0.0.0.0:14540"
+    baud: Annotated[int, Field(gt=0)] = 921600
+    source_system: Annotated[int, Field(ge=1, le=255)] = 1
+    source_component: Annotated[int, Field(ge=1, le=255)] = 191
+    # Camera: sim://HOST:PORT (the stand-in), a device index, a V4L2 path, an RTSP/HTTP URL or
+    # a video file.
+    camera_source: str = "sim://127.0.0.1:5610"
+    debug_view_port: Annotated[int, Field(ge=0, le=65535)] = 0  # 0 = off, e.g. 8091
+    # "realtime": the autopilot clock estimated from time stamps; "lockstep": paced by the
+    # stand-in's tick markers (docs/LOCKSTEP.md).
+    clock: Literal["realtime", "lockstep"] = "realtime"
+    setpoint_rate_hz: Annotated[float, Field(ge=20, le=500, allow_inf_nan=False)] = 50.0
+    attitude_rate_hz: Annotated[float, Field(ge=20, le=1000, allow_inf_nan=False)] = 100.0
+    imu_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 100.0
+    telemetry_rate_hz: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 10.0
+    # Safety (issue 4, section 5).
+    engage_on_mode: bool = False
+    heartbeat_timeout_s: PositiveFloat = 3.0
+    attitude_timeout_s: PositiveFloat = 0.5
+    targets_lost_timeout_s: PositiveFloat = 0.5
+    failsafe_hover_s: NonNegFloat = 2.0
+    failsafe_action: Literal["hold", "land"] = "hold"
+    failsafe_retry_s: PositiveFloat = 2.0
+    # Q's smallest eigenvalue below which the target geometry counts as singular. The depth
+    # row of Q is about n (r/d)^2: 1.7e-3 for the default pattern at 12 m (the paper's run
+    # reaches that), 3e-4 at about 29 m.
+    q_min_eigenvalue: PositiveFloat = 3e-4
+    # Heading: "hold" keeps the yaw at engagement; "fixed" flies `yaw_deg`.
+    yaw_mode: Literal["hold", "fixed"] = "hold"
+    yaw_deg: FiniteFloat = 0.0
+    # Hover thrust: "config" uses vehicle.hover_thrust; "autopilot" reads MPC_THR_HOVER /
+    # MOT_THST_HOVER at start-up (and falls back to the config value).
+    hover_thrust_source: Literal["config", "autopilot"] = "config"
+    motor_curve_factor: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+    hover_estimator: HoverEstimatorConfig = Field(default_factory=HoverEstimatorConfig)
+    # ArduPilot: ATC_ANGLE_BOOST divides the thrust by cos(tilt); with this on the companion
+    # multiplies its thrust by cos(tilt) so the boost cancels (otherwise boost must be off).
+    ardupilot_compensate_angle_boost: bool = False
+    # Logs: a flight log and a .tlog per run under this directory (relative to the cwd).
+    log_dir: str = "logs"
+    tlog: bool = True
+    log_flush_s: PositiveFloat = 1.0
+    seed: Annotated[int, Field(ge=0)] = 0
+    # Control socket (Unix, owner-only); empty: $XDG_RUNTIME_DIR/ibvs/companion.sock.
+    control_socket: str = ""
+
+
+class CompanionConfig(ControlConfig):
+    service: ServiceConfig = Field(default_factory=ServiceConfig)
+
+    @model_validator(mode="after")
+    def _rates(self) -> CompanionConfig:
+        if self.service.setpoint_rate_hz < self.camera.rate_hz:
+            raise ValueError(
+                f"service.setpoint_rate_hz ({self.service.setpoint_rate_hz}) must be at least "
+                f"the camera rate ({self.camera.rate_hz} Hz)"
+            )
+        return self
+
+
+def load_companion_config(path: str | Path) -> CompanionConfig:
+    """Load and validate a companion config; raises ConfigError naming file and key."""
+    return load(CompanionConfig, path)

@@ -1,0 +1,461 @@
+"""The control loop: frames and attitude in, attitude setpoints out (no I/O, no clock).
+
+Per camera frame (exposure time t on the autopilot clock):
+1. attitude R(t) and Omega(t) interpolated from the time-stamped ATTITUDE(_QUATERNION)
+   stream (slerp between the two samples around t),
+2. the body-frame rays paired with R(t): eta = R^T e3, q and Q (eq. 9, 11),
+   delta = q - R^T q*_A (eq. 12),
+3. W by differencing this frame's features against the previous frame's (inertial form by
+   default, FLIGHT-NOTES item 5), optionally low-passed,
+4. the law's U and F (eq. 22), and F turned into a limited thrust vector in NED.
+
+Per setpoint tick (>= 20 Hz and >= the camera rate): dhat and rhohat are integrated on the
+autopilot clock with the latest frame's W, eta and U held; the latest frame's thrust vector
+is held fixed in the inertial frame and re-sent (the attitude re-derived), through the
+tilt/thrust rate limiter. Outside `engaged` the tick produces the neutral or failsafe
+setpoint. HIGHRES_IMU samples feed the hover-thrust estimator.
+
+Numerical trouble is never a NaN on the wire: it becomes a `fault` (in words) that the
+state machine turns into a failsafe.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core import features as feat
+from companion.core import flow as flowmod
+from companion.core import hover_estimator as hover
+from companion.core import law
+from companion.core.actuation import (
+    ActuationLimits,
+    AttitudeCommand,
+    force_to_attitude,
+    level_command,
+    quaternion_to_rotation,
+    rate_limit,
+    thrust_vector_to_attitude,
+    yaw_of,
+)
+from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, TargetAboveHorizon
+from companion.service.state_machine import SetpointKind
+
+E3 = np.array([0.0, 0.0, 1.0])
+MAX_FRAME_GAP_S = 0.5  # a longer gap between frames restarts the W differencing
+MAX_ATTITUDE_EXTRAPOLATION_S = 0.05
+
+
+# -------------------------------------------------------------------------- attitude buffer
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    dot = float(q0 @ q1)
+    if dot < 0.0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = math.acos(dot)
+    sin_t = math.sin(theta)
+    q = (math.sin((1 - s) * theta) * q0 + math.sin(s * theta) * q1) / sin_t
+    return q / np.linalg.norm(q)
+
+
+def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """ZYX Euler angles (ATTITUDE message) to [w, x, y, z] body->NED."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+class AttitudeBuffer:
+    """Time-stamped attitude samples; interpolation at any recent time."""
+
+    def __init__(self, capacity: int = 400) -> None:
+        self.capacity = capacity
+        self._t: list[float] = []
+        self._q: list[np.ndarray] = []
+        self._w: list[np.ndarray] = []
+
+    def add(self, t_s: float, q_wxyz, omega_body) -> bool:
+        """Add a sample; refuse (False) non-finite or non-increasing ones."""
+        q = np.asarray(q_wxyz, float).reshape(4)
+        w = np.asarray(omega_body, float).reshape(3)
+        n = float(np.linalg.norm(q))
+        if not (math.isfinite(t_s) and np.all(np.isfinite(q)) and np.all(np.isfinite(w))):
+            return False
+        if abs(n - 1.0) > 0.01:
+            return False
+        if self._t and t_s <= self._t[-1]:
+            if t_s < self._t[-1] - 1.0:
+                self.clear()  # the autopilot rebooted
+            else:
+                return False
+        self._t.append(t_s)
+        self._q.append(q / n)
+        self._w.append(w)
+        if len(self._t) > self.capacity:
+            del self._t[0], self._q[0], self._w[0]
+        return True
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._q.clear()
+        self._w.clear()
+
+    @property
+    def latest_time(self) -> float | None:
+        return self._t[-1] if self._t else None
+
+    def latest(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if not self._t:
+            return None
+        return quaternion_to_rotation(self._q[-1]), self._w[-1]
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(R body->NED, Omega body) at t, or None when t is outside what the buffer covers."""
+        if not self._t or t_s < self._t[0]:
+            return None
+        if t_s >= self._t[-1]:
+            ahead = t_s - self._t[-1]
+            if ahead > MAX_ATTITUDE_EXTRAPOLATION_S:
+                return None
+            # Short extrapolation with the body rates (first order): R exp(Omega dt)
+            R = quaternion_to_rotation(self._q[-1])
+            om = self._w[-1]
+            angle = float(np.linalg.norm(om)) * ahead
+            if angle > 1e-12:
+                axis = om / np.linalg.norm(om)
+                K = law.skew(axis)
+                R = R @ (np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K)
+            return R, om
+        i = bisect.bisect_right(self._t, t_s)
+        t0, t1 = self._t[i - 1], self._t[i]
+        s = (t_s - t0) / (t1 - t0)
+        q = _slerp(self._q[i - 1], self._q[i], s)
+        w = (1 - s) * self._w[i - 1] + s * self._w[i]
+        return quaternion_to_rotation(q), w
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    mass_kg: float
+    hover_thrust: float
+    limits: ActuationLimits
+    gains: law.Gains
+    goal: feat.GoalFeature
+    dhat0_m: float
+    rhohat0: float
+    flow: str  # "inertial", "body", "literal"
+    flow_lowpass_hz: float
+    freeze_adaptation_when_saturated: bool
+    rhohat_bounds: tuple[float, float]
+    q_min_eigenvalue: float
+    yaw_mode: str = "hold"  # "hold" or "fixed"
+    yaw_rad: float = 0.0
+    hover_estimator: hover.HoverEstimatorParams | None = None
+    compensate_angle_boost: bool = False
+
+    @classmethod
+    def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
+        """From a `companion.service.config.CompanionConfig`."""
+        points = cfg.targets.points_inertial()
+        if cfg.goal.position_m is not None:
+            goal = feat.goal_feature(points, np.array(cfg.goal.position_m))
+        else:
+            goal = feat.goal_from_q_star(np.array(cfg.goal.q_star), points)
+        svc = cfg.service
+        he = svc.hover_estimator
+        params = None
+        if he.enabled:
+            params = hover.HoverEstimatorParams(
+                accel_noise_m_s2=he.accel_noise_m_s2,
+                process_noise_per_s=he.process_noise_per_s,
+                initial_std=he.initial_std,
+                motor_time_constant_s=cfg.vehicle.motor_time_constant_ms / 1000.0,
+                motor_curve_factor=svc.motor_curve_factor,
+                min_thrust_for_update=he.min_thrust_for_update,
+            )
+        return cls(
+            mass_kg=cfg.vehicle.mass_kg,
+            hover_thrust=cfg.vehicle.hover_thrust if hover_thrust is None else hover_thrust,
+            limits=ActuationLimits.from_config(cfg.limits, svc.motor_curve_factor),
+            gains=law.Gains.from_config(cfg.gains),
+            goal=goal,
+            dhat0_m=cfg.estimator.dhat0_m,
+            rhohat0=cfg.estimator.rhohat0,
+            flow=cfg.estimator.flow,
+            flow_lowpass_hz=cfg.estimator.flow_lowpass_hz,
+            freeze_adaptation_when_saturated=cfg.estimator.freeze_adaptation_when_saturated,
+            rhohat_bounds=(cfg.estimator.rhohat_min, cfg.estimator.rhohat_max),
+            q_min_eigenvalue=svc.q_min_eigenvalue,
+            yaw_mode=svc.yaw_mode,
+            yaw_rad=math.radians(svc.yaw_deg),
+            hover_estimator=params,
+            compensate_angle_boost=svc.ardupilot_compensate_angle_boost,
+        )
+
+
+@dataclass
+class FrameRecord:
+    """What one frame produced (for the log and the next frame's differencing)."""
+
+    t_s: float
+    q: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    omega: np.ndarray
+    delta: np.ndarray | None = None
+    W_body: np.ndarray | None = None
+    terms: law.LawTerms | None = None
+    eta_body: np.ndarray | None = None
+    command: AttitudeCommand | None = None
+    q_eig_min: float = 0.0
+
+
+@dataclass
+class LoopTelemetry:
+    dhat: float = float("nan")
+    rhohat: float = float("nan")
+    delta_norm: float = float("nan")
+    lyapunov_measurable: float = float("nan")
+    hover_thrust: float = float("nan")
+    W: list[float] = field(default_factory=lambda: [float("nan")] * 3)
+    delta: list[float] = field(default_factory=lambda: [float("nan")] * 3)
+    q: list[float] = field(default_factory=lambda: [float("nan")] * 3)
+    frames: int = 0
+    frames_rejected: int = 0
+
+
+class ControlLoop:
+    """The servo's state between I/O events. Every method takes the autopilot time."""
+
+    def __init__(self, settings: LoopSettings) -> None:
+        self.s = settings
+        self.attitude = AttitudeBuffer()
+        self.adaptive = law.AdaptiveState(settings.dhat0_m, settings.rhohat0)
+        self._lowpass = flowmod.LowPassFilter(settings.flow_lowpass_hz)
+        self._prev: FrameRecord | None = None
+        self.latest: FrameRecord | None = None
+        self._t_integrated: float | None = None
+        self._held_thrust_ned: np.ndarray | None = None
+        self.last_command: AttitudeCommand | None = None
+        self._last_tick_t: float | None = None
+        self.yaw_ref: float = 0.0
+        self.targets_visible = False
+        self.fault: str | None = None
+        self.hover_est = (
+            hover.initial_estimate(settings.hover_thrust, settings.hover_estimator)
+            if settings.hover_estimator is not None
+            else None
+        )
+        self.telemetry = LoopTelemetry(hover_thrust=settings.hover_thrust)
+
+    # ------------------------------------------------------------------------- inputs
+
+    @property
+    def hover_thrust(self) -> float:
+        return self.hover_est.hover_thrust if self.hover_est is not None else self.s.hover_thrust
+
+    def on_attitude(self, t_s: float, q_wxyz, omega_body) -> bool:
+        return self.attitude.add(t_s, q_wxyz, omega_body)
+
+    def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool) -> None:
+        """A HIGHRES_IMU sample: refine the hover thrust while flying the servo."""
+        if self.hover_est is None or self.last_command is None:
+            return
+        self.hover_est = hover.update(
+            self.hover_est, self.s.hover_estimator, t_s, self.last_command.thrust,
+            specific_force_z, airborne=airborne and engaged,
+        )
+        self.telemetry.hover_thrust = self.hover_est.hover_thrust
+
+    def engage(self, t_s: float) -> None:
+        """Start the servo: dhat from its initial value, rhohat from 1 (its configured start)."""
+        self.adaptive = law.AdaptiveState(self.s.dhat0_m, self.s.rhohat0)
+        self._lowpass.reset()
+        self._prev = None
+        self.latest = None
+        self._held_thrust_ned = None
+        self._t_integrated = t_s
+        self.fault = None
+        latest = self.attitude.latest()
+        current_yaw = yaw_of(latest[0]) if latest is not None else 0.0
+        self.yaw_ref = self.s.yaw_rad if self.s.yaw_mode == "fixed" else current_yaw
+
+    def on_frame(self, t_s: float, rays_body: np.ndarray | None, all_found: bool,
+                 engaged: bool) -> FrameRecord | None:
+        """A frame's rays (body frame, unit) at exposure time t. Returns what it produced."""
+        self.telemetry.frames += 1
+        if rays_body is None or not all_found:
+            self.targets_visible = False
+            return None
+        pose = self.attitude.at(t_s)
+        if pose is None:
+            self.telemetry.frames_rejected += 1
+            self.targets_visible = False
+            return None
+        R, omega = pose
+        eta = R.T @ E3
+        try:
+            f = feat.rays_to_features(rays_body, eta)
+        except TargetAboveHorizon:
+            self.targets_visible = False
+            self.telemetry.frames_rejected += 1
+            return None
+        except DegenerateTargets as exc:
+            self.targets_visible = False
+            if engaged:
+                self.fault = f"Q near singular ({exc})"
+            return None
+        except NonFiniteInput as exc:
+            self.targets_visible = False
+            if engaged:
+                self.fault = f"non-finite numbers in the rays ({exc})"
+            return None
+        self.targets_visible = True
+        eig_min = float(np.linalg.eigvalsh(f.Q)[0])
+        rec = FrameRecord(t_s=t_s, q=f.q, Q=f.Q, R=R, omega=omega, eta_body=eta, q_eig_min=eig_min)
+        rec.delta = feat.image_error(f.q, self.s.goal.q_star_A, R)
+        self.telemetry.q = f.q.tolist()
+        self.telemetry.delta = rec.delta.tolist()
+        self.telemetry.delta_norm = float(np.linalg.norm(rec.delta))
+        if engaged:
+            if eig_min < self.s.q_min_eigenvalue:
+                self.fault = f"Q near singular (smallest eigenvalue {eig_min:.2e})"
+            else:
+                try:
+                    self._control_from_frame(rec)
+                except CoreError as exc:
+                    self.fault = f"non-finite numbers in the law ({exc})"
+        self._prev = rec
+        self.latest = rec
+        return rec
+
+    def _flow(self, rec: FrameRecord) -> np.ndarray:
+        prev = self._prev
+        if prev is None or not 0.0 < rec.t_s - prev.t_s <= MAX_FRAME_GAP_S:
+            self._lowpass.reset()
+            return np.zeros(3)  # first frame: assume at rest (the paper's start)
+        dt = rec.t_s - prev.t_s
+        if self.s.flow == "inertial":
+            est = flowmod.flow_inertial(prev.q, prev.R, prev.Q, rec.q, rec.R, rec.Q, dt, t_curr=rec.t_s)
+        else:
+            est = flowmod.flow_body(prev.q, prev.Q, rec.q, rec.Q, rec.omega, dt,
+                                    literal=self.s.flow == "literal", R_ned_body=rec.R, t_curr=rec.t_s)
+        # Low-pass in the inertial frame (the body frame turns between frames), use in the body.
+        W_A = self._lowpass.update(est.W_A, est.t_s)
+        return rec.R.T @ W_A
+
+    def _control_from_frame(self, rec: FrameRecord) -> None:
+        W = self._flow(rec)
+        terms = law.compute_law(self.s.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
+                                self.s.goal.Q0_inv)
+        F = law.force(self.adaptive, terms, self.s.mass_kg)
+        cmd = force_to_attitude(F, rec.R, self.yaw_ref, self.s.mass_kg, self.hover_thrust,
+                                self.s.limits)
+        rec.W_body, rec.terms, rec.command = W, terms, cmd
+        self._held_thrust_ned = cmd.thrust_ned
+        self.telemetry.W = W.tolist()
+        self.telemetry.lyapunov_measurable = law.lyapunov_measurable(self.s.gains, terms)
+
+    # --------------------------------------------------------------------------- ticks
+
+    def _integrate(self, t_s: float) -> None:
+        rec = self.latest
+        if self._t_integrated is None:
+            self._t_integrated = t_s
+            return
+        dt = t_s - self._t_integrated
+        self._t_integrated = t_s
+        if rec is None or rec.terms is None or dt <= 0.0:
+            return
+        dt = min(dt, MAX_FRAME_GAP_S)
+        freeze = (
+            self.s.freeze_adaptation_when_saturated
+            and self.last_command is not None
+            and self.last_command.limited
+        )
+        self.adaptive = law.integrate_adaptation(
+            self.adaptive, self.s.gains, rec.W_body, rec.eta_body, rec.terms, dt,
+            freeze_rhohat=freeze, rhohat_bounds=self.s.rhohat_bounds,
+        )
+
+    def tick(self, t_s: float, kind: SetpointKind, landed: bool | None) -> AttitudeCommand | None:
+        """One setpoint period: the command to send now (None: send nothing)."""
+        dt = 0.0 if self._last_tick_t is None else max(0.0, t_s - self._last_tick_t)
+        self._last_tick_t = t_s
+        hover_u = self.hover_thrust
+        latest = self.attitude.latest()
+        current_yaw = yaw_of(latest[0]) if latest is not None else 0.0
+        if kind == SetpointKind.NONE:
+            self.last_command = None
+            return None
+        if kind == SetpointKind.CONTROL:
+            try:
+                self._integrate(t_s)
+            except CoreError as exc:
+                self.fault = f"non-finite numbers in the adaptation ({exc})"
+            if self._held_thrust_ned is None:
+                desired = level_command(self.yaw_ref, hover_u)  # no frame yet since engaging
+            else:
+                desired = thrust_vector_to_attitude(self._held_thrust_ned, self.yaw_ref,
+                                                    self.s.mass_kg, hover_u, self.s.limits)
+        elif kind == SetpointKind.FAILSAFE_LEVEL:
+            desired = level_command(self.yaw_ref, hover_u)
+        else:  # neutral: level, the current yaw, 0 on the ground and hover in the air
+            self.yaw_ref = current_yaw if self.s.yaw_mode == "hold" else self.s.yaw_rad
+            desired = level_command(self.yaw_ref, hover_u if landed is False else 0.0)
+        cmd = rate_limit(self.last_command, desired, dt, self.s.mass_kg, hover_u, self.s.limits)
+        if not (np.all(np.isfinite(cmd.q_wxyz)) and math.isfinite(cmd.thrust)):
+            self.fault = "non-finite setpoint"
+            cmd = level_command(self.yaw_ref, hover_u)
+        self.last_command = cmd
+        self.telemetry.dhat = self.adaptive.dhat
+        self.telemetry.rhohat = self.adaptive.rhohat
+        return cmd
+
+    def wire_thrust(self, cmd: AttitudeCommand, dialect: str) -> float:
+        """The `thrust` field for the wire: clamped, angle boost compensated if asked."""
+        u = cmd.thrust
+        if dialect == "ardupilot" and self.s.compensate_angle_boost:
+            u *= math.cos(cmd.tilt_rad)  # ArduPilot divides by cos(tilt) again
+        return float(min(max(u, 0.0), 1.0))
+
+    def take_fault(self) -> str | None:
+        """The fault of this step (cleared once read)."""
+        fault, self.fault = self.fault, None
+        return fault
+
+
+class OverrunWatchdog:
+    """Counts control steps that overran their period (never silently late)."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.steps = 0
+        self.overruns = 0
+        self.worst_s = 0.0
+
+    def record(self, duration_s: float) -> bool:
+        self.steps += 1
+        self.worst_s = max(self.worst_s, duration_s)
+        if duration_s > self.period_s:
+            self.overruns += 1
+            return True
+        return False
