@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from companion.core.errors import CoreError
+from companion.core.errors import CoreError, NonFiniteInput
 from companion.core.features import E3, features_at, image_error
 from companion.core.flow import flow_body
 from companion.core.law import AdaptiveState, Gains, LawTerms, compute_law, lyapunov
@@ -95,30 +95,13 @@ def _simulate_sampled(sc: PaperScenario) -> PaperRun:
     for k in range(n_frames):
         t_k = k * frame_dt
         try:
-            f = features_at(sc.points_ned, xi, np.eye(3))
+            f, pos_t, vel_t, dhat_t, rhohat_t = _advance_frame(sc, prev, xi, v, state, tau, h, frame_dt)
         except CoreError as exc:
-            # The loop has left the region where the law is defined (e.g. so far away that
-            # the targets coalesce): end the run and say why, rather than crash.
+            # The loop has left the region where the law is defined (targets coalescing far
+            # away, a non-finite state after divergence): end the run and say why.
             stop_reason = f"t = {t_k:.2f} s: {exc}"
             break
-        if prev is None:
-            # Before a second frame there is nothing to difference: the vehicle starts at rest
-            # in the paper's run, so the held flow is the exact initial W.
-            W = v / (-xi[2])
-        else:
-            W = flow_body(prev.q, prev.Q, f.q, f.Q, np.zeros(3), frame_dt, literal=sc.flow == "literal").W_body
         prev = f
-        terms = compute_law(sc.gains, image_error(f.q, sc.q_star_A, np.eye(3)), W, f.Q, E3, None, sc.Q0_inv)
-        U = terms.U
-        s = float(W @ E3)
-        r1 = -sc.gains.lam * float(U @ terms.eps)
-        dhat_t = state.dhat * np.exp(-s * tau)
-        rhohat_t = state.rhohat + r1 * tau
-        g = rhohat_t * dhat_t  # acceleration = g(t) U  (F/m)
-        G1 = np.concatenate([[0.0], np.cumsum(0.5 * (g[1:] + g[:-1]) * h)])
-        G2 = np.concatenate([[0.0], np.cumsum(0.5 * (G1[1:] + G1[:-1]) * h)])
-        vel_t = v[None, :] + G1[:, None] * U[None, :]
-        pos_t = xi[None, :] + tau[:, None] * v[None, :] + G2[:, None] * U[None, :]
         # record outputs inside [t_k, t_k + frame_dt)
         while next_out < t_k + frame_dt - 1e-12 and next_out <= sc.duration_s + 1e-9:
             j = int(round((next_out - t_k) / h))
@@ -140,6 +123,31 @@ def _simulate_sampled(sc: PaperScenario) -> PaperRun:
         rows_dh.append(state.dhat)
         rows_rh.append(state.rhohat)
     return _finish(sc, rows_t, rows_x, rows_v, rows_dh, rows_rh, stop_reason)
+
+
+def _advance_frame(sc: PaperScenario, prev, xi, v, state: AdaptiveState, tau, h, frame_dt):
+    """One camera period: sample the camera, hold its outputs, integrate the continuous law."""
+    f = features_at(sc.points_ned, xi, np.eye(3))
+    if prev is None:
+        # Before a second frame there is nothing to difference: the vehicle starts at rest
+        # in the paper's run, so the held flow is the exact initial W.
+        W = v / (-xi[2])
+    else:
+        W = flow_body(prev.q, prev.Q, f.q, f.Q, np.zeros(3), frame_dt, literal=sc.flow == "literal").W_body
+    terms = compute_law(sc.gains, image_error(f.q, sc.q_star_A, np.eye(3)), W, f.Q, E3, None, sc.Q0_inv)
+    U = terms.U
+    r1 = -sc.gains.lam * float(U @ terms.eps)
+    with np.errstate(over="ignore", invalid="ignore"):
+        dhat_t = state.dhat * np.exp(-float(W @ E3) * tau)
+        rhohat_t = state.rhohat + r1 * tau
+        g = rhohat_t * dhat_t  # acceleration = g(t) U  (F/m)
+        G1 = np.concatenate([[0.0], np.cumsum(0.5 * (g[1:] + g[:-1]) * h)])
+        G2 = np.concatenate([[0.0], np.cumsum(0.5 * (G1[1:] + G1[:-1]) * h)])
+        vel_t = v[None, :] + G1[:, None] * U[None, :]
+        pos_t = xi[None, :] + tau[:, None] * v[None, :] + G2[:, None] * U[None, :]
+    if not (np.isfinite(pos_t).all() and np.isfinite(vel_t).all() and np.isfinite(g).all()):
+        raise NonFiniteInput("the closed loop diverged: the state is no longer finite")
+    return f, pos_t, vel_t, dhat_t, rhohat_t
 
 
 def _simulate_continuous(sc: PaperScenario) -> PaperRun:
