@@ -272,8 +272,9 @@ def project_discs(
     """Project horizontal discs (centres (n, 3) in NED, radii in m) seen from a pose.
 
     position_ned: the body origin in NED; R_ned_body: rotation body -> NED. cos_limit: from
-    `field_limit_cos(camera)`; pass it when projecting every frame with one camera. All discs
-    go through the lens model in two batched calls (a size probe, then the outlines).
+    `field_limit_cos(camera)`; pass it when projecting every frame with one camera. The
+    renderer calls this every frame, so the common case (every disc inside the field cone) is
+    vectorized: two lens calls (a size probe, then all outlines) and no per-vertex Python.
     """
     centers = np.asarray(centers_ned, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii_m, dtype=np.float64).ravel()
@@ -294,39 +295,69 @@ def project_discs(
     rect = image_rect(camera)
     A, b = _ned_to_cam(camera, position, R)
 
-    # Size probe: 8 rim points per disc give its radius in pixels, hence its vertex count.
-    n_disc = len(centers)
-    probe_ned = np.concatenate([_circle_ned(c, r, 8) for c, r in zip(centers, radii, strict=True)])
-    probe = probe_ned @ A + b
-    probe_ok = probe[:, 2] >= cos_limit * np.linalg.norm(probe, axis=1)
-    counts = np.full(n_disc, MAX_VERTICES // 2)
-    ok_disc = probe_ok.reshape(n_disc, 8).all(axis=1)
-    if ok_disc.any():
-        rows = np.repeat(ok_disc, 8)
-        px = camera.project_cam(probe[rows]).reshape(-1, 8, 2)
-        r_px = 0.5 * np.linalg.norm(px[:, :4] - px[:, 4:], axis=2).max(axis=1)
-        counts[ok_disc] = [_vertex_count(float(r), tol_px) for r in r_px]
+    # One vertex count for all discs (vectorizes everything), from an upper bound on the
+    # largest disc's radius in pixels: no lens call needed.
+    n = _vertex_count(_radius_px_bound(camera, centers, radii, A, b, cos_limit), tol_px)
+    ned = np.empty((len(centers), n, 3))
+    ned[:, :, :2] = centers[:, None, :2] + radii[:, None, None] * _unit_circle(n)
+    ned[:, :, 2] = centers[:, None, 2]
+    rims = ned @ A + b  # (discs, n, 3) in the optical frame
+    in_field = rims[..., 2] - cos_limit * np.sqrt(np.einsum("dij,dij->di", rims, rims))
+    disc_in_field = in_field.min(axis=1) >= 0.0
 
-    outlines_cam = [
-        _circle_ned(c, r, int(n)) @ A + b for c, r, n in zip(centers, radii, counts, strict=True)
-    ]
-    # Discs wholly inside the field cone share one lens call; the rest are clipped one by one.
-    results: list[DiscProjection | None] = [None] * n_disc
-    easy = []
-    for i, pts in enumerate(outlines_cam):
-        in_field = pts[:, 2] >= cos_limit * np.sqrt(np.einsum("ij,ij->i", pts, pts))
-        if in_field.all():
-            easy.append(i)
-        else:
-            results[i] = _finish(camera, names[i], pts, cos_limit, rect)
-    if easy:
-        projected = camera.project_cam(np.concatenate([outlines_cam[i] for i in easy]))
-        start = 0
-        for i in easy:
-            n = len(outlines_cam[i])
-            results[i] = _from_outline(names[i], projected[start:start + n], True, rect)
-            start += n
+    results: list[DiscProjection | None] = [None] * len(centers)
+    for i in np.flatnonzero(~disc_in_field):
+        results[i] = _finish(camera, names[i], rims[i], cos_limit, rect)
+    easy = np.flatnonzero(disc_in_field)
+    if len(easy):
+        outlines = camera.project_cam(rims[easy].reshape(-1, 3)).reshape(len(easy), n, 2)
+        areas, centroids = _batched_area_centroid(outlines)
+        lo = outlines.min(axis=1)
+        hi = outlines.max(axis=1)
+        inside = (lo[:, 0] >= rect[0]) & (lo[:, 1] >= rect[1]) & (hi[:, 0] <= rect[2]) & (
+            hi[:, 1] <= rect[3]
+        )
+        for k, i in enumerate(easy):
+            outline = outlines[k]
+            if inside[k] and areas[k] >= MIN_VISIBLE_AREA_PX2:
+                area = float(areas[k])
+                results[i] = DiscProjection(names[i], outline, outline, centroids[k], area, area, True)
+            else:
+                results[i] = _from_outline(names[i], outline, True, rect)
     return results  # type: ignore[return-value]
+
+
+def _radius_px_bound(camera, centers, radii, A, b, cos_limit) -> float:
+    """An upper bound on the largest disc's radius in pixels (sets the vertex count).
+
+    Seen face-on at range |p| and angle theta off the axis, a radius R spans at most
+    f R / |p| times the lens's largest local stretch there: theta / sin(theta) for a fisheye,
+    1 / cos^2(theta) for a pinhole; distortion is allowed 50 %.
+    """
+    c = centers @ A + b
+    rng = np.sqrt(np.einsum("ij,ij->i", c, c))
+    cos_t = np.clip(c[:, 2] / np.maximum(rng - radii, 1e-6), cos_limit, 1.0)
+    if camera.kind == "fisheye":
+        theta = np.arccos(cos_t)
+        stretch = np.where(theta > 1e-6, theta / np.maximum(np.sin(theta), 1e-6), 1.0)
+    else:
+        stretch = 1.0 / (cos_t * cos_t)
+    f = max(camera.K[0, 0], camera.K[1, 1])
+    return float(np.max(1.5 * f * radii / np.maximum(rng - radii, 1e-6) * stretch))
+
+
+def _batched_area_centroid(polys: np.ndarray):
+    """Shoelace areas and centroids of polygons stacked as (k, n, 2)."""
+    p = polys - polys[:, :1]  # local origins keep the cross products well conditioned
+    q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
+    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
+    signed = 0.5 * cross.sum(axis=1)
+    degenerate = np.abs(signed) < 1e-12
+    safe = np.where(degenerate, 1.0, signed)
+    cx = ((p[..., 0] + q[..., 0]) * cross).sum(axis=1) / (6.0 * safe)
+    cy = ((p[..., 1] + q[..., 1]) * cross).sum(axis=1) / (6.0 * safe)
+    areas = np.where(degenerate, 0.0, np.abs(signed))
+    return areas, polys[:, 0] + np.column_stack([cx, cy])
 
 
 def project_disc(

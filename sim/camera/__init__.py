@@ -1,0 +1,1 @@
+"""The stand-in's camera: renderer, raw-frame server for the companion, and its benchmark."""

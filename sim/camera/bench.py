@@ -1,0 +1,100 @@
+"""Rendering-cost benchmark of the stand-in's camera (printed by `ibvs bench`, never pass/fail).
+
+Renders a flight-like sequence (from the paper's start pose towards the goal, tilting by up to
+10 degrees) with noise and distortion on, and reports the median and 99th percentile per frame
+for the default fisheye at 640x480, the same lens scaled to 1280x720, and a distorted wide
+pinhole at 640x480. Single-threaded OpenCV, as on one core of the stand-in's machine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
+from sim.camera.renderer import CameraRenderer
+
+
+def _default_camera() -> CameraConfig:
+    return validate(CameraConfig, read_toml(CONFIG_DIR / "camera_default.toml")["camera"])
+
+
+def _default_targets() -> TargetsConfig:
+    return validate(TargetsConfig, read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
+
+
+def _scaled(cam: CameraConfig, width: int, height: int) -> CameraConfig:
+    """The same lens on a larger sensor: focal lengths scale with the width."""
+    k = width / cam.width_px
+    return cam.model_copy(
+        update={
+            "width_px": width, "height_px": height, "fx_px": cam.fx_px * k,
+            "fy_px": cam.fy_px * k, "cx_px": (width - 1) / 2, "cy_px": (height - 1) / 2,
+        }
+    )
+
+
+def _wide_pinhole() -> CameraConfig:
+    # About 120 degrees horizontal with barrel distortion: a typical wide board camera.
+    return CameraConfig(
+        model="pinhole", fx_px=190.0, fy_px=190.0, distortion=[-0.28, 0.07, 0.0, 0.0, -0.008]
+    )
+
+
+def _poses(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    start, goal = np.array([2.0, 1.5, -3.0]), np.array([0.0, 0.0, -1.0])
+    poses = []
+    for i in range(n):
+        s = i / max(n - 1, 1)
+        pos = start + (goal - start) * (1 - math.cos(math.pi * s)) / 2
+        tilt = np.radians(10.0) * np.array([math.sin(7.0 * s), math.cos(5.0 * s), 0.0])
+        quat_xyzw = Rotation.from_rotvec(tilt).as_quat()
+        poses.append((pos, np.roll(quat_xyzw, 1)))
+    return poses
+
+
+def _time_renderer(renderer: CameraRenderer, poses, repeats: int) -> tuple[float, float]:
+    for pos, q in poses[:20]:  # warm caches and allocators
+        renderer.render(pos, q)
+    times = []
+    for _ in range(repeats):
+        for pos, q in poses:
+            t0 = time.perf_counter()
+            renderer.render(pos, q)
+            times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1e3
+    return float(np.median(ms)), float(np.percentile(ms, 99))
+
+
+def bench_render(n_poses: int = 200, repeats: int = 2, seed: int = 0) -> dict:
+    """Median / p99 render time in ms per frame, noise and distortion on, one thread."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        targets = _default_targets()
+        cam = _default_camera()
+        poses = _poses(n_poses)
+        cases = {
+            "render_fisheye_640x480": cam,
+            "render_fisheye_1280x720": _scaled(cam, 1280, 720),
+            "render_pinhole_640x480": _wide_pinhole(),
+        }
+        out: dict = {}
+        for name, cfg in cases.items():
+            renderer = CameraRenderer(cfg, targets, np.random.default_rng(seed), noise_std=2.0)
+            median, p99 = _time_renderer(renderer, poses, repeats)
+            out[f"{name}_median_ms"] = round(median, 3)
+            out[f"{name}_p99_ms"] = round(p99, 3)
+        out["frames_per_case"] = n_poses * repeats
+        return out
+    finally:
+        cv2.setNumThreads(threads)
+
+
+if __name__ == "__main__":  # pragma: no cover - manual use
+    for key, value in bench_render().items():
+        print(f"{key}: {value}")

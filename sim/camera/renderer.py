@@ -1,0 +1,197 @@
+"""The stand-in's downward camera: coloured floor discs rendered from the true pose.
+
+Rendering has a budget of about 1 ms per 640x480 frame on one core, so it never touches the
+whole frame with anything expensive:
+
+- Lens distortion is applied to the disc *outlines* (`companion.core.disc_projection` projects
+  sampled rims through the camera model), never to the image: a plain floor looks the same
+  distorted or not, so no full-frame remap is needed.
+- Each disc is filled only inside its bounding box, supersampled (up to 8x8 per pixel) and
+  box-filtered down, so edge pixels carry their true area coverage and the rendered blob's
+  intensity centroid matches the polygon's area centroid to a few hundredths of a pixel.
+- Lighting (a mild vignette and a gradient) is a precomputed gain map; the floor image is
+  precomputed with it, discs are shaded with the same map.
+- Sensor noise comes from a precomputed bank of Gaussian noise split into positive and
+  negative parts (uint8). Each frame reads the bank at a fresh random offset (seeded), and
+  applies it with two saturating adds, the only full-frame passes besides one copy.
+
+Output: (H, W, 3) uint8 BGR, a new array every frame (callers may keep it, e.g. a frame
+server sending it in the background).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from companion.config import CameraConfig, TargetsConfig
+from companion.core.camera_model import CameraModel
+from companion.core.disc_projection import DiscProjection, field_limit_cos, project_discs
+
+# Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
+# large in pixels, so their centroid needs less help).
+_MAX_SUPERSAMPLED_PX = 25_000
+# fillPoly's fixed-point vertices: 8 fractional bits.
+_FIX_SHIFT = 8
+_FIX_ONE = float(1 << _FIX_SHIFT)
+# How far cv2.fillPoly's filled area reaches beyond a smooth outline (in the pixels it fills):
+# 0.45 + 0.9 / radius, measured on ellipses of radius 3-120 px.
+_FILL_GROWTH_PX = 0.45
+_FILL_GROWTH_PX2 = 0.9
+# Extra bank length beyond one frame: the number of distinct noise offsets.
+_NOISE_BANK_EXTRA = 1 << 20
+
+
+def quat_wxyz_to_matrix(quat_wxyz) -> np.ndarray:
+    """Rotation matrix (body -> NED) of a Hamilton quaternion [w, x, y, z]; normalizes it."""
+    w, x, y, z = (float(v) for v in quat_wxyz)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (n > 1e-9 and math.isfinite(n)):
+        raise ValueError(f"attitude quaternion is zero or not finite: {list(quat_wxyz)}")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _lighting_gain(width: int, height: int, vignette: float, gradient: float) -> np.ndarray:
+    """Per-pixel brightness gain (H, W) float32: radial fall-off plus a diagonal gradient."""
+    xs = (np.arange(width, dtype=np.float32) - (width - 1) / 2) / (width / 2)
+    ys = (np.arange(height, dtype=np.float32) - (height - 1) / 2) / (height / 2)
+    xx, yy = np.meshgrid(xs, ys)
+    r2 = (xx * xx + yy * yy) / 2.0  # 1 at the corners
+    return (1.0 - vignette * r2 + gradient * 0.5 * (xx - yy)).astype(np.float32)
+
+
+class CameraRenderer:
+    """Renders the configured floor pattern through the configured camera from a pose.
+
+    camera: a CameraConfig or a ready CameraModel (intrinsics, distortion, mount).
+    targets: the disc layout and colours (RGB in the config; rendered as BGR).
+    rng: the stand-in's seeded generator; the noise bank and every per-frame offset come
+        from it, so the same seed gives the same frames.
+    noise_std: sensor noise in grey levels (0 disables it).
+    """
+
+    def __init__(
+        self,
+        camera: CameraConfig | CameraModel,
+        targets: TargetsConfig,
+        rng: np.random.Generator,
+        noise_std: float = 2.0,
+        *,
+        floor_bgr: tuple[int, int, int] = (118, 124, 128),
+        vignette: float = 0.25,
+        gradient: float = 0.08,
+        supersample: int = 8,
+        tol_px: float = 0.02,
+    ) -> None:
+        self.camera = camera if isinstance(camera, CameraModel) else CameraModel.from_config(camera)
+        if self.camera.kind == "sphere":
+            raise ValueError("the ideal spherical camera has no pixels: nothing to render")
+        if not (noise_std >= 0 and math.isfinite(noise_std)):
+            raise ValueError(f"noise_std must be >= 0 grey levels, got {noise_std!r}")
+        if not 1 <= int(supersample) <= 16:
+            raise ValueError(f"supersample must be 1..16, got {supersample!r}")
+        self.targets = targets
+        self.rng = rng
+        self.noise_std = float(noise_std)
+        self.supersample = int(supersample)
+        self.tol_px = float(tol_px)
+        self.width, self.height = self.camera.width, self.camera.height
+        self._cos_limit = field_limit_cos(self.camera)
+        self._centres = targets.points_inertial()
+        self._radii = np.array([b.radius_m for b in targets.blobs])
+        self._names = [b.name for b in targets.blobs]
+
+        self._gain = _lighting_gain(self.width, self.height, vignette, gradient)
+        floor = np.asarray(floor_bgr, dtype=np.float32)
+        self._floor = self._lit(floor)
+        # Each disc's colour under the same lighting, precomputed: blending reads only the ROI.
+        self._lit_discs = [self._lit(np.asarray(b.rgb[::-1], np.float32)) for b in targets.blobs]
+        self._frame_bytes = self.width * self.height * 3
+        self._noise_pos = self._noise_neg = None
+        if self.noise_std > 0:
+            noise = np.rint(rng.normal(0.0, self.noise_std, self._frame_bytes + _NOISE_BANK_EXTRA))
+            self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
+            self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+        self.last_projections: list[DiscProjection] = []
+
+    def _lit(self, bgr: np.ndarray) -> np.ndarray:
+        return np.clip(self._gain[..., None] * bgr + 0.5, 0, 255).astype(np.uint8)
+
+    # ------------------------------------------------------------------------------ frames
+
+    def render(self, position_ned, quat_wxyz) -> np.ndarray:
+        """The frame seen from a pose: position (NED, m) and attitude [w, x, y, z] body->NED."""
+        return self.render_matrix(position_ned, quat_wxyz_to_matrix(quat_wxyz))
+
+    def render_matrix(self, position_ned, R_ned_body: np.ndarray) -> np.ndarray:
+        """As `render`, with the attitude as a rotation matrix body -> NED."""
+        projections = project_discs(
+            self.camera, self._centres, self._radii, position_ned, R_ned_body,
+            names=self._names, tol_px=self.tol_px, cos_limit=self._cos_limit,
+        )
+        self.last_projections = projections
+        frame = self._floor.copy()
+        for proj, lit in zip(projections, self._lit_discs, strict=True):
+            if proj.visible:
+                self._paint_disc(frame, proj.visible_px, lit)
+        if self._noise_pos is not None:
+            offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
+            end = offset + self._frame_bytes
+            shape = frame.shape
+            cv2.add(frame, self._noise_pos[offset:end].reshape(shape), dst=frame)
+            cv2.subtract(frame, self._noise_neg[offset:end].reshape(shape), dst=frame)
+        return frame
+
+    def noise_free(self, position_ned, quat_wxyz) -> np.ndarray:
+        """The same frame without sensor noise (draws nothing from the generator)."""
+        saved, self._noise_pos = self._noise_pos, None
+        try:
+            return self.render(position_ned, quat_wxyz)
+        finally:
+            self._noise_pos = saved
+
+    # ----------------------------------------------------------------------------- painting
+
+    def _paint_disc(self, frame: np.ndarray, polygon: np.ndarray, lit: np.ndarray) -> None:
+        """Blend one disc into its bounding box with supersampled area coverage.
+
+        lit: the disc's colour under the lighting, a full frame (only its ROI is read).
+        """
+        lo = polygon.min(axis=0)
+        hi = polygon.max(axis=0)
+        # Pixel indices whose area the outline touches (pixel i spans [i - 0.5, i + 0.5]).
+        x0, y0 = max(int(lo[0] + 0.5), 0), max(int(lo[1] + 0.5), 0)
+        x1, y1 = min(int(hi[0] + 0.5) + 1, self.width), min(int(hi[1] + 0.5) + 1, self.height)
+        w, h = x1 - x0, y1 - y0
+        if w <= 0 or h <= 0:
+            return
+        s = self.supersample
+        if w * h * s * s > _MAX_SUPERSAMPLED_PX:
+            s = max(1, int(math.sqrt(_MAX_SUPERSAMPLED_PX / (w * h))))
+        # Sub-pixel i at factor s has its centre at x = (i + 0.5) / s - 0.5 in the ROI.
+        pts = (polygon - (x0 - 0.5, y0 - 0.5)) * s - 0.5
+        # cv2.fillPoly also fills the pixels its edges cross, which grows a filled disc of
+        # radius r (in sub-pixels) by about 0.45 + 0.9 / r of rim on average (measured):
+        # shrink the outline by that much about its centre first (keeps the centroid).
+        centre = pts.mean(axis=0)
+        radius = float((hi - lo).sum()) * s * 0.25
+        if radius > 2.0:
+            growth = _FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius
+            pts = centre + (pts - centre) * (1.0 - growth / radius)
+        mask = np.zeros((h * s, w * s), dtype=np.uint8)
+        cv2.fillPoly(mask, [(pts * _FIX_ONE).astype(np.int32)], 255, cv2.LINE_8, _FIX_SHIFT)
+        if s > 1:
+            mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)
+        alpha = mask.astype(np.float32)
+        alpha *= 1.0 / 255.0
+        roi = frame[y0:y1, x0:x1]
+        cv2.blendLinear(lit[y0:y1, x0:x1], roi, alpha, 1.0 - alpha, dst=roi)
