@@ -1,0 +1,185 @@
+"""Quaternion helpers and the attitude and rate loops, in plain floats (they run every step).
+
+Quaternions are (w, x, y, z), Hamilton, body(FRD) -> NED, as everywhere in the project.
+"""
+
+from __future__ import annotations
+
+import math
+
+Quat = tuple[float, float, float, float]
+Vec3 = tuple[float, float, float]
+
+
+def quat_mul(a: Quat, b: Quat) -> Quat:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def quat_conj(q: Quat) -> Quat:
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def quat_normalize(q: Quat) -> Quat:
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not n > 1e-9:
+        raise ValueError(f"quaternion {q!r} has no usable norm")
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def quat_from_axis_angle(axis: Vec3, angle: float) -> Quat:
+    s = math.sin(0.5 * angle)
+    return (math.cos(0.5 * angle), axis[0] * s, axis[1] * s, axis[2] * s)
+
+
+def quat_from_euler(roll: float, pitch: float, yaw: float) -> Quat:
+    """Body->NED quaternion from 3-2-1 (yaw, pitch, roll) Euler angles, radians."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def quat_to_euler(q: Quat) -> Vec3:
+    """(roll, pitch, yaw) of a body->NED quaternion, radians."""
+    w, x, y, z = q
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return (roll, pitch, yaw)
+
+
+def body_z_in_ned(q: Quat) -> Vec3:
+    """Third column of R(q): where the body z (thrust opposite) axis points in NED."""
+    w, x, y, z = q
+    return (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+
+
+def tilt_angle(q: Quat) -> float:
+    """Angle between body z and NED down."""
+    return math.acos(max(-1.0, min(1.0, body_z_in_ned(q)[2])))
+
+
+def limit_tilt(q: Quat, max_tilt_rad: float) -> Quat:
+    """Same heading, tilt clamped to `max_tilt_rad` (swing-twist split about body z)."""
+    w, x, y, z = q
+    tn = math.sqrt(w * w + z * z)
+    if tn < 1e-9:  # upside down by exactly 180 deg: no defined heading, keep yaw 0
+        twist: Quat = (1.0, 0.0, 0.0, 0.0)
+    else:
+        twist = (w / tn, 0.0, 0.0, z / tn)
+    swing = quat_mul(q, quat_conj(twist))  # rotation about a horizontal axis
+    sw, sx, sy, _ = swing
+    angle = 2.0 * math.atan2(math.sqrt(sx * sx + sy * sy), abs(sw))
+    if angle <= max_tilt_rad:
+        return q
+    n = math.sqrt(sx * sx + sy * sy)
+    sign = 1.0 if sw >= 0 else -1.0
+    axis = (sign * sx / n, sign * sy / n, 0.0)
+    return quat_mul(quat_from_axis_angle(axis, max_tilt_rad), twist)
+
+
+def attitude_from_thrust_dir(specific_thrust_ned: Vec3, yaw: float) -> Quat:
+    """Attitude whose body -z carries `specific_thrust_ned` (points up in hover), heading yaw.
+
+    PX4's bodyz-to-attitude construction: body y stays horizontal when possible.
+    """
+    fx, fy, fz = specific_thrust_ned
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
+    zb = (0.0, 0.0, 1.0) if n < 1e-6 else (-fx / n, -fy / n, -fz / n)
+    yc = (-math.sin(yaw), math.cos(yaw), 0.0)
+    # x_b = y_c x z_b
+    xb = (yc[1] * zb[2] - yc[2] * zb[1], yc[2] * zb[0] - yc[0] * zb[2],
+          yc[0] * zb[1] - yc[1] * zb[0])
+    xn = math.sqrt(xb[0] ** 2 + xb[1] ** 2 + xb[2] ** 2)
+    # Thrust horizontal along the heading's y axis: any x will do.
+    xb = (math.cos(yaw), math.sin(yaw), 0.0) if xn < 1e-6 else (xb[0] / xn, xb[1] / xn,
+                                                                 xb[2] / xn)
+    yb = (zb[1] * xb[2] - zb[2] * xb[1], zb[2] * xb[0] - zb[0] * xb[2],
+          zb[0] * xb[1] - zb[1] * xb[0])
+    return quat_from_matrix_columns(xb, yb, zb)
+
+
+def quat_from_matrix_columns(c0: Vec3, c1: Vec3, c2: Vec3) -> Quat:
+    """Quaternion of the rotation matrix with these columns (Shepperd's method)."""
+    m00, m10, m20 = c0
+    m01, m11, m21 = c1
+    m02, m12, m22 = c2
+    tr = m00 + m11 + m22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    if q[0] < 0:
+        q = (-q[0], -q[1], -q[2], -q[3])
+    return quat_normalize(q)
+
+
+def attitude_error_rates(q: Quat, q_sp: Quat, k_rp: float, k_yaw: float,
+                         max_rate_rp: float, max_rate_yaw: float) -> Vec3:
+    """Body rate setpoint from the attitude error (P on the error quaternion's vector part).
+
+    The error is the rotation from the current to the desired attitude in body axes; the
+    shorter way round is taken. Rates are clamped per axis.
+    """
+    e = quat_mul(quat_conj(q), q_sp)
+    s = 2.0 if e[0] >= 0 else -2.0
+    rx = k_rp * s * e[1]
+    ry = k_rp * s * e[2]
+    rz = k_yaw * s * e[3]
+    return (
+        max(-max_rate_rp, min(max_rate_rp, rx)),
+        max(-max_rate_rp, min(max_rate_rp, ry)),
+        max(-max_rate_yaw, min(max_rate_yaw, rz)),
+    )
+
+
+class RateController:
+    """PID on body rates, output angular acceleration (rad/s^2) per axis.
+
+    Derivative on the measured rate (no setpoint kick), integrator clamped and frozen while
+    the mixer saturates (anti-windup), reset while landed.
+    """
+
+    def __init__(self, kp: Vec3, ki: Vec3, kd: Vec3, i_limit: float, dt_s: float) -> None:
+        self.kp, self.ki, self.kd = kp, ki, kd
+        self.i_limit = i_limit
+        self.dt = dt_s
+        self.integral = [0.0, 0.0, 0.0]
+        self._prev: Vec3 | None = None
+
+    def reset(self) -> None:
+        self.integral = [0.0, 0.0, 0.0]
+        self._prev = None
+
+    def update(self, rate_sp: Vec3, rate: Vec3, integrate: bool = True) -> Vec3:
+        prev = self._prev if self._prev is not None else rate
+        self._prev = rate
+        out = [0.0, 0.0, 0.0]
+        lim = self.i_limit
+        for i in range(3):
+            err = rate_sp[i] - rate[i]
+            if integrate:
+                v = self.integral[i] + self.ki[i] * err * self.dt
+                self.integral[i] = -lim if v < -lim else (lim if v > lim else v)
+            out[i] = self.kp[i] * err + self.integral[i] - self.kd[i] * (rate[i] - prev[i]) / self.dt
+        return (out[0], out[1], out[2])

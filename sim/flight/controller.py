@@ -1,0 +1,293 @@
+"""The stand-in autopilot's flight controller: outer loops, attitude, rates, mixer.
+
+Cascade (as PX4's multicopter stack): position -> velocity -> acceleration/thrust vector ->
+attitude + collective (outer loops, at `outer_loop_hz`, from ground truth as if it had a
+perfect GPS/EKF) -> body rate setpoint (attitude P on the error quaternion, every step) ->
+angular acceleration (rate PID) -> torques (nominal inertia) -> motor commands (mixer).
+
+The autopilot's mode logic selects one setpoint kind per tick with the setter methods; the
+setpoint stays in force until replaced. `update(truth)` is called once per physics step and
+returns the four motor commands for that step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.config import LimitsConfig, VehicleConfig
+from sim.flight.attitude import (
+    RateController,
+    attitude_error_rates,
+    attitude_from_thrust_dir,
+    limit_tilt,
+    quat_normalize,
+    quat_to_euler,
+)
+from sim.flight.mixer import QuadXMixer
+from sim.physics.config import FlightControlConfig
+from sim.physics.multicopter import G_NOMINAL, inverse_thrust_curve, thrust_curve
+from sim.physics.state import TruthState
+
+MODES = ("idle", "attitude", "position", "velocity", "land")
+
+
+def _finite(values, n: int, what: str) -> tuple[float, ...]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} must be {n} finite numbers, got {values!r}")
+    return tuple(float(v) for v in arr)
+
+
+class FlightController:
+    """Inner + outer loops. The autopilot's mode logic picks one setpoint kind per tick."""
+
+    def __init__(self, vehicle: VehicleConfig, limits: LimitsConfig,
+                 gains: FlightControlConfig, dt_s: float) -> None:
+        if not dt_s > 0:
+            raise ValueError(f"dt_s must be positive, got {dt_s!r}")
+        self.vehicle, self.limits, self.gains = vehicle, limits, gains
+        self.dt_s = dt_s
+        self.hover_thrust = vehicle.hover_thrust
+        self.curve = gains.thrust_curve_factor
+        self._c_hover = thrust_curve(vehicle.hover_thrust, self.curve)
+        # The autopilot's model of its motors: 4 F_max c(T_h) = m g (nominal mass).
+        if vehicle.max_thrust_per_motor_n is not None:
+            f_max = vehicle.max_thrust_per_motor_n
+        else:
+            f_max = vehicle.mass_kg * G_NOMINAL / (4.0 * self._c_hover)
+        self.mixer = QuadXMixer(f_max, vehicle.arm_length_m, gains.yaw_moment_per_thrust_m,
+                                self.curve)
+        self.inertia = tuple(float(i) for i in vehicle.inertia_kg_m2)
+        g = gains
+        self.rates = RateController(
+            (g.rate_p_roll_pitch, g.rate_p_roll_pitch, g.rate_p_yaw),
+            (g.rate_i_roll_pitch, g.rate_i_roll_pitch, g.rate_i_yaw),
+            (g.rate_d_roll_pitch, g.rate_d_roll_pitch, 0.0),
+            g.rate_integrator_limit_rad_s2, dt_s)
+        self._max_rate_rp = math.radians(g.max_rate_roll_pitch_deg_s)
+        self._max_rate_yaw = math.radians(g.max_rate_yaw_deg_s)
+        self._tilt_clamp = math.radians(g.max_tilt_deg)
+        self._tilt_auto = math.radians(min(limits.max_tilt_deg, g.max_tilt_deg))
+        self._outer_every = max(1, round(1.0 / (g.outer_loop_hz * dt_s)))
+        self._outer_dt = self._outer_every * dt_s
+        self._tick = 0
+
+        self.mode = "idle"
+        self.landed = True
+        self._land_timer = 0.0
+        self._air_timer = 0.0
+        # Attitude-level targets (what ATTITUDE_TARGET would report).
+        self.q_target: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self.thrust_target = 0.0
+        self.rate_target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._rate_ff: tuple[float, float, float] | None = None
+        self._ignore_attitude = False
+        # Outer-loop targets.
+        self._pos_sp: tuple[float, float, float] | None = None
+        self._vel_sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._yaw_sp = 0.0
+        self._descent = 0.7
+        self._vel_int = [0.0, 0.0, 0.0]
+        self._vel_cmd: list[float] | None = None  # slew-limited velocity setpoint
+        self._hold_xy: tuple[float, float] | None = None
+
+    # ------------------------------------------------------------- setpoints
+
+    def attitude_setpoint(self, quat_wxyz, thrust_norm: float, body_rates=None,
+                          ignore_attitude: bool = False, ignore_rates: bool = True,
+                          ignore_thrust: bool = False) -> None:
+        """Offboard attitude target (SET_ATTITUDE_TARGET semantics, type_mask as flags).
+
+        Attitude given: attitude control, given body rates are a feed-forward. Attitude
+        ignored: the body rates are the rate setpoint (zero if also ignored). Thrust ignored:
+        the previous collective stays. Tilt is clamped to FlightControlConfig.max_tilt_deg.
+        """
+        if not ignore_attitude:
+            q = quat_normalize(_finite(quat_wxyz, 4, "attitude quaternion"))  # type: ignore[arg-type]
+            self.q_target = limit_tilt(q, self._tilt_clamp)
+        if not ignore_thrust:
+            t = float(thrust_norm)
+            if not math.isfinite(t):
+                raise ValueError(f"thrust must be a finite number, got {thrust_norm!r}")
+            self.thrust_target = min(1.0, max(0.0, t))
+        if ignore_rates or body_rates is None:
+            self._rate_ff = None if not ignore_attitude else (0.0, 0.0, 0.0)
+        else:
+            self._rate_ff = _finite(body_rates, 3, "body rates")  # type: ignore[assignment]
+        self._ignore_attitude = ignore_attitude
+        self.mode = "attitude"
+
+    def position_setpoint(self, position_ned, yaw_rad: float) -> None:
+        """Hold (or fly to) a NED position with a heading, e.g. takeoff to (x, y, -3)."""
+        self._pos_sp = _finite(position_ned, 3, "position setpoint")  # type: ignore[assignment]
+        self._yaw_sp = _finite([yaw_rad], 1, "yaw")[0]
+        self._enter_outer("position")
+
+    def velocity_setpoint(self, velocity_ned, yaw_rad: float) -> None:
+        """Fly a NED velocity (limited to the configured speeds) with a heading."""
+        self._vel_sp = _finite(velocity_ned, 3, "velocity setpoint")  # type: ignore[assignment]
+        self._yaw_sp = _finite([yaw_rad], 1, "yaw")[0]
+        self._enter_outer("velocity")
+
+    def land(self, descent_m_s: float = 0.7) -> None:
+        """Descend at `descent_m_s` holding the horizontal position; spool down when landed."""
+        d = _finite([descent_m_s], 1, "descent rate")[0]
+        if d <= 0:
+            raise ValueError(f"descent rate must be positive, got {descent_m_s!r}")
+        self._descent = d
+        if self.mode != "land":
+            self._hold_xy = None
+        self._enter_outer("land")
+
+    def idle(self) -> None:
+        """Disarmed / spool down: motors 0, integrators cleared."""
+        self.mode = "idle"
+        self.thrust_target = 0.0
+        self._reset_integrators()
+
+    def _enter_outer(self, mode: str) -> None:
+        if self.mode not in ("position", "velocity", "land"):
+            self._vel_cmd = None  # start the slew from the measured velocity
+            self._vel_int = [0.0, 0.0, 0.0]
+            self._tick = 0
+        self.mode = mode
+
+    def _reset_integrators(self) -> None:
+        self.rates.reset()
+        self._vel_int = [0.0, 0.0, 0.0]
+
+    # ------------------------------------------------------------- the loop
+
+    def update(self, truth: TruthState) -> np.ndarray:
+        """Motor commands (4,) in [0, 1] for this physics step."""
+        q = tuple(truth.quat_wxyz.tolist())
+        rates = tuple(truth.rates_body.tolist())
+        self._update_land_detector(truth)
+        if self.mode == "idle":
+            self._tick = 0
+            return np.zeros(4)
+        if self.mode in ("position", "velocity", "land"):
+            if self._tick % self._outer_every == 0:
+                self._outer_loop(truth, q)
+            self._tick += 1
+            if self.mode == "land" and self.landed:
+                # Landed: spool down to zero thrust and stop fighting the floor.
+                self.thrust_target = 0.0
+                self.rates.reset()
+                return np.zeros(4)
+        if self._ignore_attitude and self.mode == "attitude":
+            rate_sp = self._rate_ff or (0.0, 0.0, 0.0)
+        else:
+            rate_sp = attitude_error_rates(q, self.q_target, self.gains.attitude_p_roll_pitch,
+                                           self.gains.attitude_p_yaw, self._max_rate_rp,
+                                           self._max_rate_yaw)
+            if self._rate_ff is not None:
+                rate_sp = (rate_sp[0] + self._rate_ff[0], rate_sp[1] + self._rate_ff[1],
+                           rate_sp[2] + self._rate_ff[2])
+        self.rate_target = rate_sp
+        # On the floor with little thrust the integrators would wind up against the ground.
+        integrate = not self.landed and not self.mixer.saturated
+        if self.landed and self.thrust_target < 0.5 * self.hover_thrust:
+            self.rates.reset()
+            integrate = False
+        acc = self.rates.update(rate_sp, rates, integrate)
+        j = self.inertia
+        # Torque = J dw/dt + w x (J w): the gyroscopic term keeps axes decoupled.
+        p, qr, r = rates
+        torque = (
+            j[0] * acc[0] + (j[2] - j[1]) * qr * r,
+            j[1] * acc[1] + (j[0] - j[2]) * p * r,
+            j[2] * acc[2] + (j[1] - j[0]) * p * qr,
+        )
+        collective = thrust_curve(self.thrust_target, self.curve)
+        return np.array(self.mixer.mix(collective, torque))
+
+    def _update_land_detector(self, truth: TruthState) -> None:
+        dt = self.dt_s
+        speed = float(np.linalg.norm(truth.velocity_ned))
+        low_thrust = self.thrust_target < 0.9 * self.hover_thrust or self.mode == "idle"
+        if truth.on_ground and speed < self.gains.land_detect_speed_m_s and low_thrust:
+            self._land_timer += dt
+        else:
+            self._land_timer = 0.0
+        if not truth.on_ground:
+            self._air_timer += dt
+        else:
+            self._air_timer = 0.0
+        if self.landed and self._air_timer >= 0.1:
+            self.landed = False
+        elif not self.landed and self._land_timer >= self.gains.land_detect_time_s:
+            self.landed = True
+            self._reset_integrators()
+
+    def _outer_loop(self, truth: TruthState, q) -> None:
+        g = self.gains
+        dt = self._outer_dt
+        pos = truth.position_ned.tolist()
+        vel = truth.velocity_ned.tolist()
+        if self.mode == "position":
+            sp = self._pos_sp
+            assert sp is not None
+            want = [g.position_p * (sp[0] - pos[0]), g.position_p * (sp[1] - pos[1]),
+                    g.position_p_z * (sp[2] - pos[2])]
+        elif self.mode == "velocity":
+            want = list(self._vel_sp)
+        else:  # land: hold where the landing began, heading as it was
+            if self._hold_xy is None:
+                self._hold_xy = (pos[0], pos[1])
+                self._yaw_sp = quat_to_euler(q)[2]
+            hx, hy = self._hold_xy
+            want = [g.position_p * (hx - pos[0]), g.position_p * (hy - pos[1]), self._descent]
+        # Speed limits (horizontal norm, vertical up/down).
+        hs = math.hypot(want[0], want[1])
+        if hs > g.max_speed_xy_m_s:
+            want[0] *= g.max_speed_xy_m_s / hs
+            want[1] *= g.max_speed_xy_m_s / hs
+        want[2] = max(-g.max_speed_up_m_s, min(g.max_speed_down_m_s, want[2]))
+        # Slew the velocity setpoint (acceleration-limited) for smooth starts and stops.
+        if self._vel_cmd is None:
+            self._vel_cmd = list(vel)
+        cmd = self._vel_cmd
+        step_xy = g.max_accel_xy_m_s2 * dt
+        step_z = 0.5 * G_NOMINAL * dt
+        ff = [0.0, 0.0, 0.0]
+        for i in range(3):
+            lim = step_z if i == 2 else step_xy
+            dv = max(-lim, min(lim, want[i] - cmd[i]))
+            cmd[i] += dv
+            ff[i] = dv / dt
+        # Velocity PID -> acceleration setpoint (NED), D on measured acceleration.
+        acc = truth.accel_ned.tolist()
+        a_sp = [0.0, 0.0, 0.0]
+        for i in range(3):
+            kp = g.velocity_p_z if i == 2 else g.velocity_p
+            ki = g.velocity_i_z if i == 2 else g.velocity_i
+            kd = g.velocity_d_z if i == 2 else g.velocity_d
+            err = cmd[i] - vel[i]
+            if not self.landed:
+                lim = 0.5 * G_NOMINAL if i == 2 else 3.0
+                self._vel_int[i] = max(-lim, min(lim, self._vel_int[i] + ki * err * dt))
+            a_sp[i] = ff[i] + kp * err + self._vel_int[i] - kd * acc[i]
+        # Horizontal acceleration limit, then the tilt limit on the thrust vector.
+        ah = math.hypot(a_sp[0], a_sp[1])
+        if ah > g.max_accel_xy_m_s2:
+            a_sp[0] *= g.max_accel_xy_m_s2 / ah
+            a_sp[1] *= g.max_accel_xy_m_s2 / ah
+        fz = min(a_sp[2] - G_NOMINAL, -0.1 * G_NOMINAL)  # never ask for thrust downwards
+        fx, fy = a_sp[0], a_sp[1]
+        fh = math.hypot(fx, fy)
+        max_h = -fz * math.tan(self._tilt_auto)
+        if fh > max_h:
+            fx *= max_h / fh
+            fy *= max_h / fh
+        yaw = self._yaw_sp
+        self.q_target = attitude_from_thrust_dir((fx, fy, fz), yaw)
+        specific = math.sqrt(fx * fx + fy * fy + fz * fz)
+        # Normalized thrust with the hover semantics: c(T) = c(T_h) |f| / g.
+        rel = min(1.0, specific / G_NOMINAL * self._c_hover)
+        thrust = inverse_thrust_curve(rel, self.curve)
+        self.thrust_target = max(self.limits.min_thrust, min(self.limits.max_thrust, thrust))
+        self._rate_ff = None
+        self._ignore_attitude = False

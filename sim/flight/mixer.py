@@ -1,0 +1,98 @@
+"""Quad X motor mixer and the normalized-thrust semantics of MAVLINK.md 2.8.
+
+Normalized collective thrust T in [0, 1] means a total force m g c(T) / c(T_h) along body
+-z, with c(u) = f u^2 + (1 - f) u the motor curve and T_h the hover thrust parameter; each
+motor at command u makes F_max c(u) with 4 F_max c(T_h) = m g. The mixer works in relative
+thrust per motor (c(u), 0..1) and linearises with the inverse curve at the end.
+
+Saturation priority (like PX4 without airmode): roll/pitch first, then collective thrust,
+then yaw. Roll/pitch differential is shrunk only if it alone does not fit in [0, 1]; the
+collective is shifted down (never up above the request) to make room; yaw gets what is left.
+"""
+
+from __future__ import annotations
+
+import math
+
+from sim.physics.multicopter import MOTOR_DIRECTIONS, inverse_thrust_curve, thrust_curve
+
+
+def hover_relative_thrust(hover_thrust: float, curve_factor: float) -> float:
+    return thrust_curve(hover_thrust, curve_factor)
+
+
+def thrust_norm_to_force(thrust_norm: float, mass_kg: float, hover_thrust: float,
+                         curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
+    """Total force (N) the autopilot intends for a normalized thrust (MAVLINK.md 2.8)."""
+    t = min(1.0, max(0.0, thrust_norm))
+    return mass_kg * gravity * thrust_curve(t, curve_factor) / thrust_curve(hover_thrust,
+                                                                            curve_factor)
+
+
+def force_to_thrust_norm(force_n: float, mass_kg: float, hover_thrust: float,
+                         curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
+    """Inverse of `thrust_norm_to_force`, clipped to [0, 1]."""
+    rel = force_n / (mass_kg * gravity) * thrust_curve(hover_thrust, curve_factor)
+    return inverse_thrust_curve(min(1.0, max(0.0, rel)), curve_factor)
+
+
+class QuadXMixer:
+    """Collective + body torques -> four motor commands in [0, 1] (PX4 quad X order)."""
+
+    def __init__(self, max_thrust_per_motor_n: float, arm_length_m: float,
+                 yaw_moment_per_thrust_m: float, curve_factor: float) -> None:
+        if max_thrust_per_motor_n <= 0 or arm_length_m <= 0 or yaw_moment_per_thrust_m <= 0:
+            raise ValueError("mixer needs positive max thrust, arm length and yaw moment")
+        self.f_max = max_thrust_per_motor_n
+        self.curve = curve_factor
+        d = arm_length_m / math.sqrt(2.0)
+        # Inverse of the (square, symmetric) effectiveness matrix: per-motor relative thrust
+        # per N m of roll, pitch and yaw torque. Roll = -sum(y F), pitch = sum(x F),
+        # yaw = sum(spin k F).
+        self._roll = tuple(-sy / (4.0 * d * self.f_max) for sx, sy, _ in MOTOR_DIRECTIONS)
+        self._pitch = tuple(sx / (4.0 * d * self.f_max) for sx, sy, _ in MOTOR_DIRECTIONS)
+        self._yaw = tuple(s / (4.0 * yaw_moment_per_thrust_m * self.f_max)
+                          for _, _, s in MOTOR_DIRECTIONS)
+        self.saturated = False
+
+    def mix(self, collective_rel: float, torque: tuple[float, float, float]) -> list[float]:
+        """collective_rel: per-motor relative thrust c(T) wanted; torque: N m, body FRD."""
+        c = min(1.0, max(0.0, collective_rel))
+        tx, ty, tz = torque
+        rp = [tx * self._roll[i] + ty * self._pitch[i] for i in range(4)]
+        yw = [tz * self._yaw[i] for i in range(4)]
+        saturated = False
+        lo, hi = min(rp), max(rp)
+        if hi - lo > 1.0:
+            s = 1.0 / (hi - lo)
+            rp = [v * s for v in rp]
+            lo, hi = lo * s, hi * s
+            saturated = True
+        if c + hi > 1.0:
+            c = 1.0 - hi
+            saturated = True
+        if c + lo < 0.0:
+            # Not enough thrust for the differential: shrink roll/pitch (no thrust boost,
+            # which would climb when the pilot asked for little).
+            s = c / -lo if lo < 0 else 0.0
+            rp = [v * s for v in rp]
+            saturated = True
+        # Yaw: largest fraction of the request that keeps every motor in range.
+        k = 1.0
+        for i in range(4):
+            base = c + rp[i]
+            if yw[i] > 1e-12:
+                k = min(k, (1.0 - base) / yw[i])
+            elif yw[i] < -1e-12:
+                k = min(k, base / -yw[i])
+        if k < 1.0:
+            k = max(0.0, k)
+            saturated = True
+        self.saturated = saturated
+        curve = self.curve
+        out = []
+        for i in range(4):
+            r = c + rp[i] + k * yw[i]
+            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+            out.append(inverse_thrust_curve(r, curve))
+        return out

@@ -1,0 +1,443 @@
+"""The stand-in's quadcopter: JSBSim integrates the rigid body, this module makes the forces.
+
+Why external forces and not the bundled F450 or JSBSim propulsion: the F450 is a 1.4 kg
+airframe with its own flight control system and sensor files the package does not ship, and
+JSBSim's electric-motor/propeller models do not expose the quantities the stand-in must own
+(a first-order motor lag with a given time constant, a thrust curve normalised to the
+autopilot's hover thrust, rotor drag linear in airspeed, a trim bias). So the project ships a
+bare rigid body (`aircraft/ibvs_quad`, mass/inertia/gear rewritten from the config) and,
+every step, this module computes the four rotor thrusts, the rotor torques, rotor drag and
+the trim bias and hands JSBSim the net body force and moment as `external_reactions`
+properties. JSBSim then integrates the 6-DOF motion (on its rotating WGS84 Earth, with its
+gravity) and the spring-damper ground contact, one `run()` per fixed physics step.
+
+Thrust model (MAVLINK.md 2.8): motor i makes `F_max_i * c(u_i)` after a first-order lag,
+c(u) = f u^2 + (1 - f) u, where the nominal F_max follows from the configured mass and hover
+thrust (4 F_max c(T_h) = m g). The true F_max is scaled by `max_thrust_scale` (and a seeded
+per-run spread), and `mass_scale` changes only the true mass, so the true hover thrust
+differs from the configured one as on a real vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import VehicleConfig
+from sim.physics.config import PhysicsConfig
+from sim.physics.state import ImuSample, TruthState
+
+# JSBSim prints a banner and model notes on stdout unless told otherwise.
+os.environ.setdefault("JSBSIM_DEBUG", "0")
+import jsbsim  # noqa: E402
+
+FT = 0.3048  # m per ft
+LBF = 4.4482216152605  # N per lbf
+LBF_FT = LBF * FT  # N m per lbf ft
+SLUG = 14.59390294  # kg per slug
+G_NOMINAL = 9.80665
+AIRCRAFT_DIR = Path(__file__).resolve().parent / "aircraft"
+MODEL_NAME = "ibvs_quad"
+
+# WGS84 and Earth rotation (for the NED frame about home and the effective gravity).
+WGS84_A = 6378137.0
+WGS84_F = 1.0 / 298.257223563
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+EARTH_RATE = 7.292115e-5
+
+# Quad X geometry in body FRD (unit arm direction) and rotor spin (+1 = CCW seen from above,
+# whose reaction torque yaws the body clockwise, i.e. positive about body z down).
+MOTOR_DIRECTIONS = (
+    (1.0, 1.0, +1.0),  # 1 front-right, CCW
+    (-1.0, -1.0, +1.0),  # 2 rear-left, CCW
+    (1.0, -1.0, -1.0),  # 3 front-left, CW
+    (-1.0, 1.0, -1.0),  # 4 rear-right, CW
+)
+
+# Earth magnetic field at the default home (NED, gauss), for the magnetometer.
+EARTH_FIELD_NED_GAUSS = (0.2160, 0.0076, 0.4238)
+
+
+def thrust_curve(u: float, f: float) -> float:
+    """Relative thrust of a motor command u in [0, 1] (PX4 THR_MDL_FAC model)."""
+    return f * u * u + (1.0 - f) * u
+
+
+def inverse_thrust_curve(r: float, f: float) -> float:
+    """Motor command that gives relative thrust r in [0, 1]."""
+    if f <= 1e-9:
+        return r
+    # f u^2 + (1 - f) u - r = 0, positive root.
+    b = 1.0 - f
+    return (-b + math.sqrt(b * b + 4.0 * f * r)) / (2.0 * f)
+
+
+def geodetic_to_ecef(lat_rad: float, lon_rad: float, alt_m: float) -> np.ndarray:
+    s, c = math.sin(lat_rad), math.cos(lat_rad)
+    n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * s * s)
+    return np.array(
+        [
+            (n + alt_m) * c * math.cos(lon_rad),
+            (n + alt_m) * c * math.sin(lon_rad),
+            (n * (1.0 - WGS84_E2) + alt_m) * s,
+        ]
+    )
+
+
+def ecef_to_ned_matrix(lat_rad: float, lon_rad: float) -> np.ndarray:
+    sl, cl = math.sin(lat_rad), math.cos(lat_rad)
+    so, co = math.sin(lon_rad), math.cos(lon_rad)
+    return np.array(
+        [
+            [-sl * co, -sl * so, cl],
+            [-so, co, 0.0],
+            [-cl * co, -cl * so, -sl],
+        ]
+    )
+
+
+def effective_gravity(lat_rad: float, alt_m: float) -> float:
+    """Down component of gravity plus centrifugal acceleration at a place (WGS84 + J2).
+
+    Matches what JSBSim applies (checked against its at-rest gear force in the tests).
+    """
+    # Somigliana normal gravity with the free-air correction: already includes rotation.
+    s2 = math.sin(lat_rad) ** 2
+    g0 = 9.7803253359 * (1 + 0.00193185265241 * s2) / math.sqrt(1 - WGS84_E2 * s2)
+    return g0 - 3.086e-6 * alt_m
+
+
+def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """Body->NED quaternion (w, x, y, z) from 3-2-1 Euler angles."""
+    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def _write_aircraft(root: Path, vehicle: VehicleConfig, physics: PhysicsConfig, mass_kg: float,
+                    inertia: tuple[float, float, float]) -> None:
+    """Copy the project's aircraft with mass, inertia and gear taken from the config."""
+    tree = ET.parse(AIRCRAFT_DIR / MODEL_NAME / f"{MODEL_NAME}.xml")
+    mb = tree.getroot().find("mass_balance")
+    assert mb is not None
+    for tag, value in zip(("ixx", "iyy", "izz"), inertia, strict=True):
+        mb.find(tag).text = f"{value:.9g}"  # type: ignore[union-attr]
+    mb.find("emptywt").text = f"{mass_kg:.9g}"  # type: ignore[union-attr]
+    d = vehicle.arm_length_m / math.sqrt(2.0)
+    for contact in tree.getroot().iter("contact"):
+        loc = contact.find("location")
+        assert loc is not None
+        # Structural frame: x aft, y right. Keep each leg's quadrant, put it under its motor.
+        for axis in ("x", "y"):
+            el = loc.find(axis)
+            el.text = f"{math.copysign(d, float(el.text)):.6g}"  # type: ignore[union-attr,arg-type]
+        contact.find("spring_coeff").text = f"{physics.gear_spring_n_m:.6g}"  # type: ignore[union-attr]
+        contact.find("damping_coeff").text = f"{physics.gear_damping_n_s_m:.6g}"  # type: ignore[union-attr]
+    out = root / "aircraft" / MODEL_NAME
+    out.mkdir(parents=True)
+    tree.write(out / f"{MODEL_NAME}.xml")
+
+
+class Multicopter:
+    """A 1 kg-class quad X in JSBSim with motors, rotor drag, trim bias, wind and an IMU.
+
+    `step(u)` advances one fixed physics step (`dt_s`) with motor commands u (4,) in [0, 1]
+    (PX4 motor order, see TruthState). `truth()` and `imu()` read the state after the step.
+    All randomness comes from `rng` (child generators are split off at construction, so the
+    wind, the IMU and the run-to-run spread do not disturb each other's streams).
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleConfig,
+        physics: PhysicsConfig,
+        rng: np.random.Generator,
+        spawn_ned: tuple[float, float, float] = (2.0, 1.5, 0.0),
+        spawn_yaw_rad: float = 0.0,
+    ) -> None:
+        spawn = np.asarray(spawn_ned, dtype=float)
+        if spawn.shape != (3,) or not np.all(np.isfinite(spawn)):
+            raise ValueError(f"spawn_ned must be three finite numbers, got {spawn_ned!r}")
+        if spawn[2] > 0:
+            raise ValueError(f"spawn_ned z must be on or above the floor (z <= 0), got {spawn[2]}")
+        if not math.isfinite(spawn_yaw_rad):
+            raise ValueError(f"spawn_yaw_rad must be finite, got {spawn_yaw_rad!r}")
+        self.vehicle = vehicle
+        self.physics = physics
+        self.dt_s = 1.0 / physics.physics_hz
+        self._world_rng = np.random.default_rng(int(rng.integers(2**63)))
+        self._imu_rng = np.random.default_rng(int(rng.integers(2**63)))
+        run_rng = np.random.default_rng(int(rng.integers(2**63)))
+
+        # --- true vehicle
+        self.mass_kg = vehicle.mass_kg * physics.mass_scale
+        inertia = tuple(float(i) * physics.mass_scale for i in vehicle.inertia_kg_m2)
+        self.inertia_kg_m2 = np.array(inertia)
+        lat0 = math.radians(physics.home_lat_deg)
+        lon0 = math.radians(physics.home_lon_deg)
+        self.gravity_m_s2 = effective_gravity(lat0, physics.home_alt_m)
+        f_true = physics.thrust_curve_factor
+        nominal_total_max = vehicle.total_max_thrust_n(G_NOMINAL)
+        if vehicle.max_thrust_per_motor_n is None:
+            # F_max = m g / c(T_h) (MAVLINK.md 2.8) with the autopilot's nominal curve.
+            nominal_total_max = vehicle.mass_kg * G_NOMINAL / thrust_curve(
+                vehicle.hover_thrust, f_true)
+        spread = 1.0 + physics.max_thrust_run_std * float(run_rng.standard_normal())
+        self.max_thrust_per_motor_n = nominal_total_max / 4.0 * physics.max_thrust_scale * spread
+        self._alpha = 1.0 - math.exp(-self.dt_s / (vehicle.motor_time_constant_ms * 1e-3))
+        self._k_yaw = physics.yaw_moment_per_thrust_m
+        self._arm_xy = vehicle.arm_length_m / math.sqrt(2.0)
+        drag = vehicle.rotor_drag_per_s if physics.rotor_drag_per_s is None \
+            else physics.rotor_drag_per_s
+        # Drag coefficients per newton of thrust: at hover thrust (m g) they give
+        # a = -drag * v_air.
+        self._drag_xy = drag / self.gravity_m_s2
+        self._drag_z = physics.vertical_drag_per_s / self.gravity_m_s2
+        bx, by = (b / self.gravity_m_s2 for b in physics.trim_bias_m_s2)
+        norm = math.sqrt(1.0 + bx * bx + by * by)
+        self._thrust_dir = (bx / norm, by / norm, -1.0 / norm)
+
+        # --- JSBSim
+        with tempfile.TemporaryDirectory(prefix="ibvs_jsbsim_") as tmp:
+            _write_aircraft(Path(tmp), vehicle, physics, self.mass_kg, inertia)  # type: ignore[arg-type]
+            fdm = jsbsim.FGFDMExec(tmp, None)
+            fdm.set_debug_level(0)
+            fdm.set_aircraft_path("aircraft")
+            if not fdm.load_model(MODEL_NAME):
+                raise RuntimeError("JSBSim could not load the stand-in aircraft model")
+        fdm.set_dt(self.dt_s)
+        self._fdm = fdm
+        self._ecef_home = geodetic_to_ecef(lat0, lon0, physics.home_alt_m)
+        self._ecef_to_ned = ecef_to_ned_matrix(lat0, lon0)
+        # Spawn: a local offset from home, converted with the local radii.
+        s = math.sin(lat0)
+        r_n = WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * s * s) ** 1.5
+        r_e = WGS84_A / math.sqrt(1 - WGS84_E2 * s * s)
+        static_sink = self.mass_kg * self.gravity_m_s2 / (4.0 * physics.gear_spring_n_m)
+        height = -spawn[2] if spawn[2] < 0 else -static_sink
+        fdm["ic/lat-geod-rad"] = lat0 + spawn[0] / (r_n + physics.home_alt_m)
+        fdm["ic/long-gc-rad"] = lon0 + spawn[1] / ((r_e + physics.home_alt_m) * math.cos(lat0))
+        fdm["ic/terrain-elevation-ft"] = physics.home_alt_m / FT
+        fdm["ic/h-agl-ft"] = height / FT
+        fdm["ic/psi-true-rad"] = spawn_yaw_rad % (2 * math.pi)
+        fdm["ic/theta-rad"] = 0.0
+        fdm["ic/phi-rad"] = 0.0
+        for key in ("ic/u-fps", "ic/v-fps", "ic/w-fps", "ic/p-rad_sec", "ic/q-rad_sec",
+                    "ic/r-rad_sec"):
+            fdm[key] = 0.0
+        if not fdm.run_ic():
+            raise RuntimeError("JSBSim rejected the initial conditions")
+
+        pm = fdm.get_property_manager()
+
+        def node(name: str):
+            n = pm.get_node(name, False)
+            if n is None:
+                raise RuntimeError(f"JSBSim property {name} is missing")
+            return n
+
+        self._set_force = [node(f"external_reactions/body_f{a}/magnitude").set_double_value
+                           for a in "xyz"]
+        self._set_moment = [node(f"external_reactions/body_m{a}/magnitude-lbsft").set_double_value
+                            for a in "xyz"]
+        self._get = [node(n).get_double_value for n in (
+            "position/ecef-x-ft", "position/ecef-y-ft", "position/ecef-z-ft",
+            "velocities/v-north-fps", "velocities/v-east-fps", "velocities/v-down-fps",
+            "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
+            "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
+            "forces/fbx-total-lbs", "forces/fby-total-lbs", "forces/fbz-total-lbs",
+            "forces/fbz-gear-lbs",
+        )]
+
+        # --- state
+        self._t = 0.0
+        self._steps = 0
+        self._thrust = [0.0, 0.0, 0.0, 0.0]
+        self._command = [0.0, 0.0, 0.0, 0.0]
+        self._wind_steady = tuple(float(w) for w in physics.wind_ned_m_s)
+        self._gust = [0.0, 0.0, 0.0]
+        self._gust_a = math.exp(-self.dt_s / physics.gust_time_constant_s)
+        self._gust_b = physics.gust_std_m_s * math.sqrt(1.0 - self._gust_a**2)
+        self._gust_noise = np.zeros((0, 3))
+        self._gust_i = 0
+        self._init_imu(physics)
+        self._read_state()
+
+    # ---------------------------------------------------------------- stepping
+
+    def step(self, motor_commands: np.ndarray | list[float] | tuple[float, ...]) -> None:
+        """Advance one physics step with motor commands (4,) in [0, 1] (clipped; NaN -> 0)."""
+        if len(motor_commands) != 4:
+            raise ValueError(f"motor_commands must have 4 entries, got {len(motor_commands)}")
+        f_curve = self.physics.thrust_curve_factor
+        fmax = self.max_thrust_per_motor_n
+        alpha = self._alpha
+        thrust = self._thrust
+        cmd = self._command
+        for i in range(4):
+            u = float(motor_commands[i])
+            u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
+            cmd[i] = u
+            thrust[i] += alpha * (fmax * thrust_curve(u, f_curve) - thrust[i])
+        total = thrust[0] + thrust[1] + thrust[2] + thrust[3]
+        d = self._arm_xy
+        k = self._k_yaw
+        mx = my = mz = 0.0
+        for i, (sx, sy, spin) in enumerate(MOTOR_DIRECTIONS):
+            # r x F for a force -F e_z at (x, y, 0): (-y F, x F, 0); plus the reaction torque.
+            mx -= sy * d * thrust[i]
+            my += sx * d * thrust[i]
+            mz += spin * k * thrust[i]
+
+        # Air-relative velocity in body axes drives the rotor drag.
+        wn, we, wd = self._wind_now()
+        vn, ve, vd = self._vel[0] - wn, self._vel[1] - we, self._vel[2] - wd
+        r = self._rot
+        vbx = r[0] * vn + r[3] * ve + r[6] * vd
+        vby = r[1] * vn + r[4] * ve + r[7] * vd
+        vbz = r[2] * vn + r[5] * ve + r[8] * vd
+        tx, ty, tz = self._thrust_dir
+        fx = total * (tx - self._drag_xy * vbx)
+        fy = total * (ty - self._drag_xy * vby)
+        fz = total * (tz - self._drag_z * vbz)
+        sf, sm = self._set_force, self._set_moment
+        sf[0](fx / LBF)
+        sf[1](fy / LBF)
+        sf[2](fz / LBF)
+        sm[0](mx / LBF_FT)
+        sm[1](my / LBF_FT)
+        sm[2](mz / LBF_FT)
+        self._fdm.run()
+        self._steps += 1
+        self._t = self._steps * self.dt_s
+        self._read_state()
+
+    def _wind_now(self) -> tuple[float, float, float]:
+        w = self._wind_steady
+        if self._gust_b == 0.0:
+            return w
+        if self._gust_i >= len(self._gust_noise):
+            # Draw gust noise in blocks: one RNG call per 4096 steps keeps the step cheap.
+            self._gust_noise = self._world_rng.standard_normal((4096, 3))
+            self._gust_i = 0
+        n = self._gust_noise[self._gust_i]
+        self._gust_i += 1
+        g = self._gust
+        a, b = self._gust_a, self._gust_b
+        for i in range(3):
+            g[i] = a * g[i] + b * float(n[i])
+        return (w[0] + g[0], w[1] + g[1], w[2] + g[2])
+
+    def _read_state(self) -> None:
+        v = [get() for get in self._get]
+        ecef = np.array(v[0:3]) * FT - self._ecef_home
+        self._pos = self._ecef_to_ned @ ecef
+        self._vel = (v[3] * FT, v[4] * FT, v[5] * FT)
+        q = quat_from_euler(v[6], v[7], v[8])
+        if q[0] < 0:  # one sign for the same attitude (w >= 0), as PX4 reports it
+            q = (-q[0], -q[1], -q[2], -q[3])
+        self._quat = q
+        self._rot = _rotation_from_quat(q)
+        self._rates = (v[9], v[10], v[11])
+        m = self.mass_kg
+        self._sf = (v[12] * LBF / m, v[13] * LBF / m, v[14] * LBF / m)
+        self._on_ground = abs(v[15]) > 1e-9
+        self._truth: TruthState | None = None
+
+    # ---------------------------------------------------------------- outputs
+
+    @property
+    def t_s(self) -> float:
+        return self._t
+
+    def truth(self) -> TruthState:
+        """Ground truth after the last step (cached until the next step)."""
+        if self._truth is None:
+            r = self._rot
+            sx, sy, sz = self._sf
+            accel = (
+                r[0] * sx + r[1] * sy + r[2] * sz,
+                r[3] * sx + r[4] * sy + r[5] * sz,
+                r[6] * sx + r[7] * sy + r[8] * sz + self.gravity_m_s2,
+            )
+            self._truth = TruthState(
+                t_s=self._t,
+                position_ned=self._pos.copy(),
+                velocity_ned=np.array(self._vel),
+                quat_wxyz=np.array(self._quat),
+                rates_body=np.array(self._rates),
+                accel_ned=np.array(accel),
+                specific_force_body=np.array(self._sf),
+                motor_thrust_n=np.array(self._thrust),
+                on_ground=self._on_ground,
+                motor_command=np.array(self._command),
+                wind_ned=np.array(self._wind_steady) + np.array(self._gust),
+            )
+        return self._truth
+
+    def true_hover_thrust(self) -> float:
+        """Normalized collective (all motors equal) that holds the true mass in level hover."""
+        needed = self.mass_kg * self.gravity_m_s2 / -self._thrust_dir[2]
+        relative = needed / (4.0 * self.max_thrust_per_motor_n)
+        if relative >= 1.0:
+            return 1.0
+        return inverse_thrust_curve(relative, self.physics.thrust_curve_factor)
+
+    # ---------------------------------------------------------------- IMU
+
+    def _init_imu(self, p: PhysicsConfig) -> None:
+        rng = self._imu_rng
+        self._accel_bias = np.asarray(p.accel_bias_m_s2, dtype=float) + \
+            p.accel_turn_on_bias_std_m_s2 * rng.standard_normal(3)
+        self._gyro_bias = np.asarray(p.gyro_bias_rad_s, dtype=float) + \
+            p.gyro_turn_on_bias_std_rad_s * rng.standard_normal(3)
+        self._imu_last_t = 0.0
+        self._earth_field = np.array(EARTH_FIELD_NED_GAUSS)
+
+    def imu(self) -> ImuSample:
+        """A noisy, biased IMU sample of the current state (draws from the IMU's RNG)."""
+        p = self.physics
+        rng = self._imu_rng
+        dt = self._t - self._imu_last_t
+        self._imu_last_t = self._t
+        if dt > 0 and (p.accel_bias_walk_m_s2_sqrt_s > 0 or p.gyro_bias_walk_rad_s_sqrt_s > 0):
+            walk = rng.standard_normal(6) * math.sqrt(dt)
+            self._accel_bias = self._accel_bias + p.accel_bias_walk_m_s2_sqrt_s * walk[:3]
+            self._gyro_bias = self._gyro_bias + p.gyro_bias_walk_rad_s_sqrt_s * walk[3:]
+        noise = rng.standard_normal(10)
+        accel = np.array(self._sf) + self._accel_bias + p.accel_noise_std_m_s2 * noise[0:3]
+        gyro = np.array(self._rates) + self._gyro_bias + p.gyro_noise_std_rad_s * noise[3:6]
+        r = np.array(self._rot).reshape(3, 3)
+        mag = r.T @ self._earth_field + p.mag_noise_std_gauss * noise[6:9]
+        alt_msl = p.home_alt_m - float(self._pos[2]) + p.baro_noise_std_m * float(noise[9])
+        pressure = 1013.25 * (1.0 - 2.25577e-5 * alt_msl) ** 5.25588
+        return ImuSample(
+            t_s=self._t,
+            accel_body=accel,
+            gyro_body=gyro,
+            mag_body=mag,
+            abs_pressure_hpa=pressure,
+            pressure_alt_m=alt_msl,
+            temperature_c=p.imu_temperature_c,
+        )
+
+
+def _rotation_from_quat(q: tuple[float, float, float, float]) -> tuple[float, ...]:
+    """Row-major body->NED rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )
