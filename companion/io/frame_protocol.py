@@ -1,0 +1,232 @@
+"""Raw camera frames on a byte stream: a fixed, versioned little-endian header + the pixels.
+
+The stand-in sends its rendered frames to the companion with this framing on a loopback TCP
+stream (default 127.0.0.1:5610). Raw pixels, never a lossy re-encode: the control path must
+see exactly what was rendered. docs/FRAME_PROTOCOL.md is the reference; in short, every frame
+is a 44-byte header followed by `payload_len` bytes of pixels, rows top to bottom, no padding:
+
+    offset size type  field
+    0      4    bytes magic          b"IBVF"
+    4      2    u16   version        1
+    6      2    u16   header_size    44 (bytes from the magic to the first pixel)
+    8      8    u64   seq            frame sequence number, +1 per rendered frame
+    16     8    u64   exposure_us    exposure time, microseconds on the autopilot boot clock
+    24     4    u32   width          pixels
+    28     4    u32   height         pixels
+    32     2    u16   pixel_format   1 = BGR8 (3 bytes/pixel), 2 = GRAY8 (1 byte/pixel)
+    34     2    u16   flags          bit 0: sent by a lockstep stand-in; others 0
+    36     4    u32   payload_len    width * height * bytes per pixel
+    40     4    u32   header_crc32   zlib.crc32 of bytes 0..39
+
+The header CRC makes resynchronisation safe: after garbage the decoder scans for the next
+magic and accepts a header only if its CRC, version and sizes check out. Pure: no sockets.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MAGIC = b"IBVF"
+VERSION = 1
+_HEAD = struct.Struct("<4sHHQQIIHHI")  # everything the CRC covers: 40 bytes
+_CRC = struct.Struct("<I")
+HEADER_SIZE = _HEAD.size + _CRC.size  # 44
+
+PIXEL_BGR8 = 1
+PIXEL_GRAY8 = 2
+BYTES_PER_PIXEL = {PIXEL_BGR8: 3, PIXEL_GRAY8: 1}
+PIXEL_FORMAT_NAMES = {PIXEL_BGR8: "BGR8", PIXEL_GRAY8: "GRAY8"}
+
+FLAG_LOCKSTEP = 0x0001
+
+MAX_DIMENSION = 8192
+_MAX_HEADER_SIZE = 1024  # a future minor extension may lengthen the header up to this
+
+
+class FrameProtocolError(ValueError):
+    """A frame or header violates the framing; the message says which field and how."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera frame: what every frame source returns.
+
+    seq: the source's sequence number; exposure_us: exposure time on the autopilot clock
+    (microseconds since its boot); image: (H, W, 3) BGR or (H, W) grey, uint8.
+    arrival_us: when it reached the companion (local monotonic clock, microseconds), if known.
+    """
+
+    seq: int
+    exposure_us: int
+    image: np.ndarray = field(repr=False)
+    flags: int = 0
+    arrival_us: int | None = None
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+
+def pixel_format_of(image: np.ndarray) -> int:
+    """The pixel format code of an image array, or FrameProtocolError if it has none."""
+    if image.dtype != np.uint8:
+        raise FrameProtocolError(f"frames must be uint8, got {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 3:
+        return PIXEL_BGR8
+    if image.ndim == 2:
+        return PIXEL_GRAY8
+    raise FrameProtocolError(f"frames must be (H, W, 3) BGR or (H, W) grey, got {image.shape}")
+
+
+def pack_header(
+    seq: int, exposure_us: int, width: int, height: int, pixel_format: int, flags: int = 0
+) -> bytes:
+    """The 44-byte header of a frame (send the pixels right after it)."""
+    if pixel_format not in BYTES_PER_PIXEL:
+        raise FrameProtocolError(f"unknown pixel format code {pixel_format}")
+    if not (0 < width <= MAX_DIMENSION and 0 < height <= MAX_DIMENSION):
+        raise FrameProtocolError(f"frame size {width}x{height} outside 1..{MAX_DIMENSION}")
+    if not (0 <= seq < 1 << 64 and 0 <= exposure_us < 1 << 64):
+        raise FrameProtocolError(f"seq and exposure_us must fit u64, got {seq}, {exposure_us}")
+    if not 0 <= flags < 1 << 16:
+        raise FrameProtocolError(f"flags must fit u16, got {flags}")
+    payload_len = width * height * BYTES_PER_PIXEL[pixel_format]
+    head = _HEAD.pack(
+        MAGIC, VERSION, HEADER_SIZE, seq, exposure_us, width, height, pixel_format, flags,
+        payload_len,
+    )
+    return head + _CRC.pack(zlib.crc32(head))
+
+
+def pack_frame(seq: int, exposure_us: int, image: np.ndarray, flags: int = 0) -> bytes:
+    """Header + pixels as one bytes object (copies the pixels; servers send them separately)."""
+    fmt = pixel_format_of(image)
+    header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
+    return header + np.ascontiguousarray(image).tobytes()
+
+
+@dataclass(frozen=True)
+class FrameHeader:
+    seq: int
+    exposure_us: int
+    width: int
+    height: int
+    pixel_format: int
+    flags: int
+    payload_len: int
+    header_size: int
+
+
+def parse_header(data: bytes | bytearray | memoryview) -> FrameHeader:
+    """Validate and decode a header (at least HEADER_SIZE bytes); FrameProtocolError if bad."""
+    if len(data) < HEADER_SIZE:
+        raise FrameProtocolError(f"header needs {HEADER_SIZE} bytes, got {len(data)}")
+    head = bytes(data[: _HEAD.size])
+    (magic, version, header_size, seq, exposure_us, width, height, fmt, flags, payload_len) = (
+        _HEAD.unpack(head)
+    )
+    if magic != MAGIC:
+        raise FrameProtocolError(f"bad magic {magic!r} (expected {MAGIC!r}): not a frame stream")
+    (crc,) = _CRC.unpack_from(bytes(data[_HEAD.size:HEADER_SIZE]))
+    if crc != zlib.crc32(head):
+        raise FrameProtocolError("header checksum mismatch: corrupt header")
+    if version != VERSION:
+        raise FrameProtocolError(f"unsupported frame protocol version {version} (this reads 1)")
+    if not HEADER_SIZE <= header_size <= _MAX_HEADER_SIZE:
+        raise FrameProtocolError(f"bad header_size {header_size} (expected {HEADER_SIZE}..1024)")
+    if fmt not in BYTES_PER_PIXEL:
+        raise FrameProtocolError(f"unknown pixel format code {fmt}")
+    if not (0 < width <= MAX_DIMENSION and 0 < height <= MAX_DIMENSION):
+        raise FrameProtocolError(f"bad frame size {width}x{height} (1..{MAX_DIMENSION})")
+    expected = width * height * BYTES_PER_PIXEL[fmt]
+    if payload_len != expected:
+        raise FrameProtocolError(
+            f"payload_len {payload_len} does not match {width}x{height} "
+            f"{PIXEL_FORMAT_NAMES[fmt]} ({expected} bytes)"
+        )
+    return FrameHeader(seq, exposure_us, width, height, fmt, flags, payload_len, header_size)
+
+
+class FrameDecoder:
+    """Incremental decoder: feed it stream bytes, get complete frames back.
+
+    On a corrupt header it either raises FrameProtocolError (strict=True: the caller drops the
+    connection) or counts the error, skips to the next valid header and carries on
+    (strict=False, the default). `errors` counts the corrupt headers seen, `last_error` says
+    what the latest one was, `skipped_bytes` how much garbage was thrown away.
+    """
+
+    def __init__(self, *, strict: bool = False) -> None:
+        self.strict = strict
+        self._buf = bytearray()
+        self._header: FrameHeader | None = None
+        self.errors = 0
+        self.last_error: str | None = None
+        self.skipped_bytes = 0
+        self.frames = 0
+
+    @property
+    def buffered(self) -> int:
+        return len(self._buf)
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
+        self._buf += data
+        out: list[Frame] = []
+        while True:
+            if self._header is None and not self._take_header():
+                return out
+            header = self._header
+            assert header is not None
+            end = header.header_size + header.payload_len
+            if len(self._buf) < end:
+                return out
+            payload = bytes(self._buf[header.header_size:end])
+            del self._buf[:end]
+            self._header = None
+            shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 else (
+                header.height, header.width,
+            )
+            image = np.frombuffer(payload, dtype=np.uint8).reshape(shape)
+            self.frames += 1
+            out.append(Frame(header.seq, header.exposure_us, image, header.flags))
+
+    def _take_header(self) -> bool:
+        """Parse a header at the buffer's start, resynchronising past garbage. True if found."""
+        while True:
+            if len(self._buf) < len(MAGIC):
+                return False
+            if self._buf[: len(MAGIC)] != MAGIC:
+                self._fail(f"bad magic {bytes(self._buf[:4])!r} (expected {MAGIC!r})")
+                self._skip_to_magic(1)
+                continue
+            if len(self._buf) < HEADER_SIZE:
+                return False
+            try:
+                self._header = parse_header(self._buf)
+                return True
+            except FrameProtocolError as exc:
+                self._fail(str(exc))
+                self._skip_to_magic(1)
+
+    def _fail(self, message: str) -> None:
+        self.errors += 1
+        self.last_error = message
+        if self.strict:
+            raise FrameProtocolError(message)
+
+    def _skip_to_magic(self, start: int) -> None:
+        idx = self._buf.find(MAGIC, start)
+        if idx < 0:
+            # Keep a tail that may be the start of a magic split across reads.
+            idx = max(len(self._buf) - (len(MAGIC) - 1), start)
+            idx = min(idx, len(self._buf))
+        self.skipped_bytes += idx
+        del self._buf[:idx]

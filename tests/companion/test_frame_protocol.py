@@ -1,0 +1,107 @@
+"""The raw-frame protocol: roundtrips, validation of every header field, resynchronisation."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from companion.io.frame_protocol import (
+    FLAG_LOCKSTEP,
+    HEADER_SIZE,
+    MAGIC,
+    FrameDecoder,
+    FrameProtocolError,
+    pack_frame,
+    pack_header,
+    parse_header,
+)
+
+
+def _image(rng, shape=(48, 64, 3)):
+    return rng.integers(0, 256, size=shape, dtype=np.uint8)
+
+
+def _with_field(header: bytes, fmt: str, offset: int, value: int, fix_crc: bool = True) -> bytes:
+    raw = bytearray(header)
+    struct.pack_into(fmt, raw, offset, value)
+    if fix_crc:
+        struct.pack_into("<I", raw, 40, zlib.crc32(bytes(raw[:40])))
+    return bytes(raw)
+
+
+def test_header_is_44_bytes_little_endian():
+    h = pack_header(7, 123456789, 640, 480, 1, FLAG_LOCKSTEP)
+    assert len(h) == HEADER_SIZE == 44
+    assert h[:4] == MAGIC
+    assert struct.unpack_from("<HHQQIIHHI", h, 4) == (1, 44, 7, 123456789, 640, 480, 1, 1, 921600)
+
+
+def test_roundtrip_bgr_and_gray_in_any_chunking():
+    rng = np.random.default_rng(1)
+    imgs = [_image(rng), _image(rng, (30, 20)), _image(rng, (1, 1, 3))]
+    stream = b"".join(pack_frame(i, 1000 * i + 5, img) for i, img in enumerate(imgs))
+    for chunk in (1, 7, 44, 1000, len(stream)):
+        dec = FrameDecoder(strict=True)
+        frames = []
+        for k in range(0, len(stream), chunk):
+            frames += dec.feed(stream[k:k + chunk])
+        assert [f.seq for f in frames] == [0, 1, 2]
+        assert [f.exposure_us for f in frames] == [5, 1005, 2005]
+        for f, img in zip(frames, imgs, strict=True):
+            assert f.image.shape == img.shape and np.array_equal(f.image, img)
+        assert dec.errors == 0 and dec.buffered == 0
+
+
+@pytest.mark.parametrize(
+    "fmt, offset, value, message",
+    [
+        ("<H", 4, 2, "version 2"),
+        ("<H", 6, 12, "header_size"),
+        ("<I", 24, 0, "frame size"),
+        ("<I", 28, 9000, "frame size"),
+        ("<H", 32, 9, "pixel format"),
+        ("<I", 36, 5, "payload_len"),
+    ],
+)
+def test_invalid_fields_give_clear_errors(fmt, offset, value, message):
+    bad = _with_field(pack_header(1, 2, 64, 48, 1), fmt, offset, value)
+    with pytest.raises(FrameProtocolError, match=message):
+        parse_header(bad)
+    with pytest.raises(FrameProtocolError, match=message):
+        FrameDecoder(strict=True).feed(bad + bytes(64 * 48 * 3))
+
+
+def test_bad_magic_and_checksum():
+    with pytest.raises(FrameProtocolError, match="bad magic"):
+        FrameDecoder(strict=True).feed(b"GET / HTTP/1.1\r\n" + bytes(64))
+    flipped = _with_field(pack_header(1, 2, 64, 48, 1), "<Q", 8, 99, fix_crc=False)
+    with pytest.raises(FrameProtocolError, match="checksum"):
+        parse_header(flipped)
+
+
+def test_resynchronises_after_garbage_and_corrupt_headers():
+    rng = np.random.default_rng(2)
+    good = [pack_frame(i, i, _image(rng)) for i in range(3)]
+    corrupt = bytearray(good[1])
+    corrupt[20] ^= 0xFF  # inside the header: the CRC catches it
+    # A fake magic inside garbage must not fool the decoder either.
+    stream = rng.bytes(333) + MAGIC + rng.bytes(60) + good[0] + bytes(corrupt) + good[2]
+    dec = FrameDecoder()
+    frames = []
+    for k in range(0, len(stream), 4096):
+        frames += dec.feed(stream[k:k + 4096])
+    assert [f.seq for f in frames] == [0, 2]
+    assert dec.errors >= 2 and dec.last_error
+    assert np.array_equal(frames[1].image, np.frombuffer(good[2][44:], np.uint8).reshape(48, 64, 3))
+
+
+def test_pack_rejects_unframeable_images():
+    with pytest.raises(FrameProtocolError, match="uint8"):
+        pack_frame(0, 0, np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(FrameProtocolError, match="BGR"):
+        pack_frame(0, 0, np.zeros((4, 4, 4), np.uint8))
+    with pytest.raises(FrameProtocolError, match="u64"):
+        pack_header(-1, 0, 4, 4, 1)
