@@ -1,0 +1,96 @@
+"""Timing of the vision (detect + track) on realistic synthetic frames; prints nothing.
+
+`bench_vision()` returns the figures `ibvs bench` prints: median and p99 milliseconds per frame
+of `BlobTracker.update` at 640x480 and 1280x720, on one OpenCV thread, for a flight that
+descends from 3 m to 1 m over the default pattern while drifting sideways (blobs grow from
+~5 to ~15 px radius at 640x480, the large end being the costly one), with sensor noise, a
+textured floor and a lighting gradient; and the cost of a full-frame (re)acquisition.
+Timing only: never pass/fail.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import cv2
+import numpy as np
+
+from companion.config import TargetsConfig
+from companion.vision.config import VisionConfig
+from companion.vision.synthetic import pattern_blobs, render_frame, textured_floor
+from companion.vision.tracker import BlobTracker
+
+_DEFAULT_TARGETS = {
+    "blobs": [
+        {"name": "red", "x_m": 0.25, "y_m": 0.0, "radius_m": 0.06, "rgb": [220, 40, 40]},
+        {"name": "green", "x_m": 0.0, "y_m": 0.25, "radius_m": 0.06, "rgb": [40, 190, 60]},
+        {"name": "blue", "x_m": -0.25, "y_m": 0.0, "radius_m": 0.06, "rgb": [40, 70, 220]},
+        {"name": "yellow", "x_m": 0.0, "y_m": -0.25, "radius_m": 0.06, "rgb": [230, 210, 40]},
+    ]
+}
+
+
+def _frames(targets: TargetsConfig, width: int, height: int, n: int, seed: int):
+    """A descending, drifting flight: frames and their times (25 Hz)."""
+    fx = 250.0 * width / 640.0  # the default camera's field of view at this resolution
+    floor = textured_floor(width, height, seed=seed)
+    out = []
+    for k in range(n):
+        s = k / max(n - 1, 1)
+        depth = 3.0 - 2.0 * s
+        centre = (width / 2 + 0.12 * width * math.sin(4 * s), height / 2 + 0.1 * height * s)
+        blobs = pattern_blobs(targets, centre, fx / depth, yaw_deg=20.0 * s)
+        out.append(render_frame(width, height, blobs, seed=seed + k, noise_sigma=3.0,
+                                gradient=0.15, floor=floor))
+    return out
+
+
+def _stats(samples_s: list[float]) -> dict[str, float]:
+    ms = np.asarray(samples_s) * 1e3
+    return {"median_ms": round(float(np.median(ms)), 3),
+            "p99_ms": round(float(np.percentile(ms, 99)), 3)}
+
+
+def bench_vision(n_frames: int = 150, repeats: int = 2, seed: int = 1,
+                 targets: TargetsConfig | None = None, vision: VisionConfig | None = None
+                 ) -> dict[str, dict[str, float]]:
+    """{"640x480": {...}, "1280x720": {...}}, each with track_median_ms, track_p99_ms (steady
+    tracking, per frame), acquire_median_ms, acquire_p99_ms (full-frame search from scratch),
+    and frames (how many were timed)."""
+    targets = targets or TargetsConfig.model_validate(_DEFAULT_TARGETS)
+    vision = vision or VisionConfig()
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # the budget is for one core
+    results: dict[str, dict[str, float]] = {}
+    try:
+        for width, height in ((640, 480), (1280, 720)):
+            frames = _frames(targets, width, height, n_frames, seed)
+            tracker = BlobTracker(targets, vision, width, height)
+            track, acquire = [], []
+            for r in range(repeats):
+                tracker.reset()
+                tracker.update(frames[0], 0.0)
+                for k, frame in enumerate(frames[1:], start=1):
+                    t0 = time.perf_counter()
+                    tracker.update(frame, (r * n_frames + k) * 0.04)
+                    track.append(time.perf_counter() - t0)
+            for frame in frames[:: max(1, n_frames // 40)]:
+                tracker.reset()
+                t0 = time.perf_counter()
+                tracker.update(frame, 0.0)
+                acquire.append(time.perf_counter() - t0)
+            t, a = _stats(track), _stats(acquire)
+            results[f"{width}x{height}"] = {
+                "track_median_ms": t["median_ms"], "track_p99_ms": t["p99_ms"],
+                "acquire_median_ms": a["median_ms"], "acquire_p99_ms": a["p99_ms"],
+                "frames": len(track),
+            }
+    finally:
+        cv2.setNumThreads(threads)
+    return results
+
+
+if __name__ == "__main__":  # pragma: no cover - a manual run
+    for size, figures in bench_vision().items():
+        print(size, figures)
