@@ -1,0 +1,1 @@
+"""`ibvs` subcommands that talk to the autopilot or to the running companion."""

@@ -1,0 +1,187 @@
+"""What the `ibvs mode/arm/disarm/takeoff/status/engage/disengage/check` commands share.
+
+Routing (DESIGN.md, "Processes, ports and links"): when a companion runs (its control socket
+answers) a command goes through it, because the companion owns the link; a `--connect` that
+would bind a local port (udpin/tcpin) or open a serial port is then refused, since it would
+steal part of the companion's stream. Otherwise the command opens the link itself
+(`--connect`, default udpin:0.0.0.0:14540) and closes it on exit.
+
+Exit codes: 0 accepted and confirmed by the HEARTBEAT; 2 bad usage; 3 refused / denied;
+4 timed out (no answer, or no confirmation); 5 no link / no companion / companion error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import sys
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_REFUSED = 3
+EXIT_TIMEOUT = 4
+EXIT_LINK = 5
+
+DEFAULT_URL = "udpin:0.0.0.0:14540"
+
+
+def add_link_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("link")
+    g.add_argument("--connect", metavar="URL", default=None,
+                   help=f"autopilot link when no companion runs (default {DEFAULT_URL}); "
+                        "udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyAMA0 ...")
+    g.add_argument("--baud", type=int, default=None, help="serial baud rate (default 921600)")
+    g.add_argument("--sysid", type=int, default=0,
+                   help="autopilot system id to talk to (default: the first one heard)")
+    g.add_argument("--wait", type=float, default=10.0, metavar="S",
+                   help="how long to wait for the autopilot HEARTBEAT (default 10 s)")
+    g.add_argument("--socket", default=None, metavar="PATH",
+                   help="companion control socket (default: $XDG_RUNTIME_DIR/ibvs/...)")
+
+
+def say(text: str) -> None:
+    print(text, flush=True)
+
+
+def err(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def exit_code_for(result: Any) -> int:
+    """Exit code for a CommandResult: 0 only when accepted AND confirmed."""
+    if result.result is None:
+        return EXIT_TIMEOUT
+    if not result.accepted:
+        return EXIT_REFUSED
+    if result.confirmed is False:
+        return EXIT_TIMEOUT
+    return EXIT_OK
+
+
+def report(result: Any) -> int:
+    """Print what the autopilot reported and return the exit code."""
+    code = exit_code_for(result)
+    line = result.describe()
+    if code == EXIT_OK:
+        say(f"OK: {line}")
+    elif code == EXIT_REFUSED:
+        err(f"REFUSED: {line}")
+    else:
+        err(f"TIMED OUT: {line}")
+    return code
+
+
+async def companion_running(args: argparse.Namespace) -> bool:
+    from companion.link.control_socket import is_companion_running
+    return await is_companion_running(args.socket)
+
+
+def _direct_link_allowed(url: str) -> str | None:
+    """None when `url` can be used beside a running companion, else why not."""
+    from companion.link.urls import ConnectionUrlError, parse_connection_url
+    try:
+        parsed = parse_connection_url(url)
+    except ConnectionUrlError:
+        return None  # let the link report the bad URL
+    if parsed.binds_local_port or parsed.is_serial:
+        return (f"a companion is running and owns the autopilot link; {url} would share its "
+                "port. Drop --connect to go through the companion, or use a udpout:/tcp: "
+                "URL (e.g. udpout:127.0.0.1:14580 for the stand-in)")
+    return None
+
+
+async def with_link(args: argparse.Namespace,
+                    action: Callable[[Any], Awaitable[int]]) -> int:
+    """Open the link from --connect, wait for the autopilot, run `action(link)`, close."""
+    from companion.link.mavlink_link import LinkError, MavlinkLink
+    from companion.link.urls import ConnectionUrlError
+    url = args.connect or DEFAULT_URL
+    try:
+        link = MavlinkLink(url, baud=args.baud, autopilot_system=args.sysid)
+    except ConnectionUrlError as exc:
+        err(f"bad --connect: {exc}")
+        return EXIT_USAGE
+    try:
+        await link.open()
+        ident = await link.wait_autopilot(args.wait, progress=err)
+        say(f"autopilot: system {ident.system_id}, {ident.dialect}, on {url}")
+        return await action(link)
+    except LinkError as exc:
+        err(f"LINK: {exc}")
+        return EXIT_LINK
+    finally:
+        await link.close()
+
+
+async def route(args: argparse.Namespace, op: str, op_args: dict[str, Any],
+                direct: Callable[[Any], Awaitable[int]],
+                timeout_s: float = 30.0) -> int:
+    """Through the companion when one runs, else over our own link (see module doc)."""
+    if await companion_running(args):
+        if args.connect:
+            why = _direct_link_allowed(args.connect)
+            if why:
+                err(why)
+                return EXIT_LINK
+            return await with_link(args, direct)
+        return await via_companion(args, op, op_args, timeout_s)
+    return await with_link(args, direct)
+
+
+async def via_companion(args: argparse.Namespace, op: str, op_args: dict[str, Any],
+                        timeout_s: float = 30.0) -> int:
+    """Send a forwarded autopilot command through the companion and report its ack."""
+    from companion.link.control_socket import ControlClient, ControlError
+    from companion.link.mavlink_link import CommandResult
+    try:
+        async with ControlClient(args.socket) as client:
+            result = await client.request(op, op_args, timeout_s=timeout_s)
+    except ControlError as exc:
+        return _control_error(exc)
+    say("(through the running companion)")
+    return report(CommandResult.from_dict(result))
+
+
+def _control_error(exc: Any) -> int:
+    code = getattr(exc, "code", "error")
+    if code == "refused":
+        err(f"REFUSED by the companion: {exc}")
+        return EXIT_REFUSED
+    if code == "timeout":
+        err(f"TIMED OUT: {exc}")
+        return EXIT_TIMEOUT
+    if code == "bad_request":
+        err(f"bad request: {exc}")
+        return EXIT_USAGE
+    err(f"COMPANION: {exc}")
+    return EXIT_LINK
+
+
+async def companion_request(args: argparse.Namespace, op: str,
+                            op_args: dict[str, Any] | None = None,
+                            timeout_s: float = 10.0) -> tuple[int, dict[str, Any] | None]:
+    """A request only a running companion can answer (engage, disengage, its status)."""
+    from companion.link.control_socket import ControlClient, ControlError, default_socket_path
+    try:
+        async with ControlClient(args.socket) as client:
+            return EXIT_OK, await client.request(op, op_args or {}, timeout_s=timeout_s)
+    except ControlError as exc:
+        if exc.code == "no_companion":
+            path = args.socket or default_socket_path()
+            err(f"no companion is running (nothing answers on {path}); start one with "
+                "`ibvs run --config FILE`")
+            return EXIT_LINK, None
+        return _control_error(exc), None
+
+
+def run_async(coro: Awaitable[int]) -> int:
+    # The commands print the outcome themselves; keep the link's log lines out of the way.
+    logging.getLogger("companion.link").setLevel(logging.CRITICAL)
+    try:
+        return int(asyncio.run(coro))  # type: ignore[arg-type]
+    except KeyboardInterrupt:
+        err("interrupted")
+        return 130

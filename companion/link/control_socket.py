@@ -1,0 +1,317 @@
+"""The companion's local control socket: how `ibvs engage/disengage/status/mode/arm/...` reach
+a running companion, which owns the one link to the autopilot.
+
+Where: a Unix stream socket at `$IBVS_CONTROL_SOCKET` if set, else
+`$XDG_RUNTIME_DIR/ibvs/companion.sock`, else `/tmp/ibvs-$UID/companion.sock`. The directory is
+created 0700 and the socket chmod 0600, and the server also checks the peer's uid
+(SO_PEERCRED), so only the same user on the same machine can talk to it.
+
+Protocol: JSON lines, UTF-8, one request and one response per line, any number per
+connection, answered in order.
+
+Request:   {"id": 7, "op": "<op>", "args": {...}}
+Response:  {"id": 7, "ok": true,  "result": {...}}
+           {"id": 7, "ok": false, "code": "<code>", "error": "<words for a pilot>"}
+
+ops (the service registers the handlers it supports; `ping` and `ops` are built in):
+  ping                         -> {"pong": true, "pid": <companion pid>}
+  ops                          -> {"ops": [names]}
+  status                       -> {"companion": {...service state...}, "link": {...}}
+  engage / disengage           -> {"state": "...", "detail": "..."}  (refusal: code "refused")
+  mode     {"name": "hold"}    -> a CommandResult as a dict (see CommandResult.to_dict): the
+  arm      {"force": false}       autopilot's COMMAND_ACK result, its STATUSTEXTs, and whether
+  disarm   {"force": false}       the HEARTBEAT confirmed the change
+  takeoff  {"alt_m": 3.0}
+codes: "bad_request" (malformed JSON / missing op / bad args), "unknown_op", "refused" (the
+handler said no, with the reason), "error" (the handler failed), "timeout" (client side).
+
+Lines are limited to 64 KiB; a malformed line gets a "bad_request" answer and the connection
+stays open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import socket
+import struct
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("companion.control")
+
+MAX_LINE = 64 * 1024
+Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
+
+
+class ControlRefused(Exception):
+    """Raise from a handler to refuse a request; the message is shown to the user."""
+
+
+class ControlError(RuntimeError):
+    """Client side: no companion, a broken connection or an error answer."""
+
+    def __init__(self, message: str, code: str = "error") -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def default_socket_path() -> Path:
+    """Where the companion listens (see the module docstring)."""
+    env = os.environ.get("IBVS_CONTROL_SOCKET")
+    if env:
+        return Path(env)
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and os.path.isdir(runtime) and os.access(runtime, os.W_OK):
+        return Path(runtime) / "ibvs" / "companion.sock"
+    return Path(f"/tmp/ibvs-{os.getuid()}") / "companion.sock"
+
+
+def _prepare_dir(path: Path) -> None:
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = path.parent.stat()
+    if st.st_uid != os.getuid():
+        raise ControlError(f"{path.parent} belongs to another user; refusing to use it")
+    if st.st_mode & 0o077:
+        os.chmod(path.parent, 0o700)
+
+
+def _peer_uid(writer: asyncio.StreamWriter) -> int | None:
+    sock = writer.get_extra_info("socket")
+    if sock is None or not hasattr(socket, "SO_PEERCRED"):
+        return None
+    try:
+        creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+        _pid, uid, _gid = struct.unpack("3i", creds)
+        return uid
+    except OSError:
+        return None
+
+
+class ControlServer:
+    """The companion side: an asyncio Unix-socket server dispatching to registered handlers."""
+
+    def __init__(self, path: str | os.PathLike | None = None) -> None:
+        self.path = Path(path) if path is not None else default_socket_path()
+        self._handlers: dict[str, Handler] = {}
+        self._server: asyncio.AbstractServer | None = None
+        self.requests_served = 0
+        self.register("ping", self._ping)
+        self.register("ops", self._ops)
+
+    def register(self, op: str, handler: Handler) -> None:
+        """`handler(args) -> result dict` (async). Raise ControlRefused to say no."""
+        self._handlers[op] = handler
+
+    async def _ping(self, args: dict[str, Any]) -> dict[str, Any]:
+        return {"pong": True, "pid": os.getpid()}
+
+    async def _ops(self, args: dict[str, Any]) -> dict[str, Any]:
+        return {"ops": sorted(self._handlers)}
+
+    async def start(self) -> None:
+        """Listen. Raises ControlError if another companion already listens on the path."""
+        _prepare_dir(self.path)
+        if self.path.exists():
+            if await is_companion_running(self.path):
+                raise ControlError(f"another companion is already running (control socket "
+                                   f"{self.path} answers); stop it first")
+            self.path.unlink()  # stale socket of a companion that died
+        self._server = await asyncio.start_unix_server(self._serve, path=str(self.path),
+                                                       limit=MAX_LINE)
+        os.chmod(self.path, 0o600)
+        log.info("control socket listening on %s", self.path)
+
+    async def close(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(Exception):
+                await self._server.wait_closed()
+            self._server = None
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+    async def __aenter__(self) -> ControlServer:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        uid = _peer_uid(writer)
+        if uid is not None and uid != os.getuid():
+            log.warning("control socket: refused a connection from uid %d", uid)
+            writer.close()
+            return
+        try:
+            while True:
+                try:
+                    line = await reader.readline()
+                except (asyncio.LimitOverrunError, ValueError):
+                    await self._write(writer, {"id": None, "ok": False, "code": "bad_request",
+                                               "error": f"request longer than {MAX_LINE} bytes"})
+                    break
+                if not line:
+                    break
+                response = await self.handle_line(line)
+                await self._write(writer, response)
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+
+    @staticmethod
+    async def _write(writer: asyncio.StreamWriter, response: dict[str, Any]) -> None:
+        writer.write(json.dumps(response, default=str).encode() + b"\n")
+        await writer.drain()
+
+    async def handle_line(self, line: bytes) -> dict[str, Any]:
+        """One request line in, one response dict out (never raises)."""
+        try:
+            req = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            return {"id": None, "ok": False, "code": "bad_request",
+                    "error": f"not a JSON line: {exc}"}
+        if not isinstance(req, dict) or not isinstance(req.get("op"), str):
+            return {"id": None, "ok": False, "code": "bad_request",
+                    "error": 'a request is a JSON object with an "op" string'}
+        rid = req.get("id")
+        args = req.get("args", {})
+        if not isinstance(args, dict):
+            return {"id": rid, "ok": False, "code": "bad_request",
+                    "error": '"args" must be a JSON object'}
+        handler = self._handlers.get(req["op"])
+        if handler is None:
+            return {"id": rid, "ok": False, "code": "unknown_op",
+                    "error": f"this companion does not support {req['op']!r}; it supports: "
+                             f"{', '.join(sorted(self._handlers))}"}
+        self.requests_served += 1
+        try:
+            result = await handler(args)
+        except ControlRefused as exc:
+            return {"id": rid, "ok": False, "code": "refused", "error": str(exc)}
+        except (ValueError, TypeError, KeyError) as exc:
+            return {"id": rid, "ok": False, "code": "bad_request", "error": str(exc)}
+        except Exception as exc:
+            log.exception("control handler %s failed", req["op"])
+            return {"id": rid, "ok": False, "code": "error",
+                    "error": f"{type(exc).__name__}: {exc}"}
+        return {"id": rid, "ok": True, "result": result if result is not None else {}}
+
+
+def register_link_commands(server: ControlServer, link: Any) -> None:
+    """Forward mode / arm / disarm / takeoff requests to a `MavlinkLink` and report the ack.
+
+    The service may register its own handlers instead (for example to disengage first).
+    """
+
+    async def mode(args: dict[str, Any]) -> dict[str, Any]:
+        name = args.get("name")
+        if not isinstance(name, str) or not name:
+            raise ValueError('mode needs {"name": "<mode>"}')
+        from companion.link.modes import ModeError
+        try:
+            return (await link.set_mode(name)).to_dict()
+        except ModeError as exc:
+            raise ValueError(str(exc)) from None
+
+    async def arm(args: dict[str, Any]) -> dict[str, Any]:
+        return (await link.arm(force=bool(args.get("force", False)))).to_dict()
+
+    async def disarm(args: dict[str, Any]) -> dict[str, Any]:
+        return (await link.disarm(force=bool(args.get("force", False)))).to_dict()
+
+    async def takeoff(args: dict[str, Any]) -> dict[str, Any]:
+        alt = args.get("alt_m")
+        if not isinstance(alt, (int, float)):
+            raise ValueError('takeoff needs {"alt_m": <metres>}')
+        return (await link.takeoff(float(alt))).to_dict()
+
+    for op, fn in (("mode", mode), ("arm", arm), ("disarm", disarm), ("takeoff", takeoff)):
+        server.register(op, fn)
+
+
+# ------------------------------------------------------------------------------ client
+
+
+async def is_companion_running(path: str | os.PathLike | None = None,
+                               timeout_s: float = 1.0) -> bool:
+    """True when a companion answers on the control socket."""
+    p = Path(path) if path is not None else default_socket_path()
+    if not p.exists():
+        return False
+    try:
+        async with ControlClient(p) as client:
+            await client.request("ping", timeout_s=timeout_s)
+        return True
+    except ControlError:
+        return False
+
+
+class ControlClient:
+    """The CLI side. `async with ControlClient() as c: await c.request("status")`."""
+
+    def __init__(self, path: str | os.PathLike | None = None) -> None:
+        self.path = Path(path) if path is not None else default_socket_path()
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self._next_id = 1
+
+    async def connect(self, timeout_s: float = 1.0) -> None:
+        try:
+            self._reader, self._writer = await asyncio.wait_for(
+                asyncio.open_unix_connection(str(self.path), limit=MAX_LINE), timeout_s)
+        except (OSError, asyncio.TimeoutError) as exc:
+            raise ControlError(f"no companion is listening on {self.path} ({exc})",
+                               code="no_companion") from None
+
+    async def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            with contextlib.suppress(Exception):
+                await self._writer.wait_closed()
+            self._writer = None
+
+    async def __aenter__(self) -> ControlClient:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    async def request(self, op: str, args: dict[str, Any] | None = None,
+                      timeout_s: float = 20.0) -> dict[str, Any]:
+        """Send one request; return its `result`, or raise ControlError(code=...)."""
+        if self._writer is None or self._reader is None:
+            await self.connect()
+        assert self._writer is not None and self._reader is not None
+        rid = self._next_id
+        self._next_id += 1
+        line = json.dumps({"id": rid, "op": op, "args": args or {}}).encode() + b"\n"
+        try:
+            self._writer.write(line)
+            await self._writer.drain()
+            raw = await asyncio.wait_for(self._reader.readline(), timeout_s)
+        except asyncio.TimeoutError:
+            raise ControlError(f"the companion did not answer {op!r} within {timeout_s:g} s",
+                               code="timeout") from None
+        except (OSError, ValueError) as exc:
+            raise ControlError(f"control socket broke during {op!r}: {exc}") from None
+        if not raw:
+            raise ControlError(f"the companion closed the connection during {op!r}")
+        try:
+            resp = json.loads(raw)
+        except json.JSONDecodeError:
+            raise ControlError(f"the companion sent a malformed answer to {op!r}") from None
+        if not resp.get("ok"):
+            raise ControlError(str(resp.get("error", "unknown error")),
+                               code=str(resp.get("code", "error")))
+        result = resp.get("result", {})
+        return result if isinstance(result, dict) else {"value": result}

@@ -1,0 +1,265 @@
+"""A small scripted fake autopilot over UDP loopback, for the link and CLI tests.
+
+Not the stand-in (that is `sim/`): no physics, just enough MAVLink behaviour to exercise the
+companion's link: HEARTBEAT (PX4 or ArduPilot), COMMAND_ACKs with scripted refusals and
+silences, STATUSTEXT reasons, mode / arm state that the HEARTBEAT then reports, parameters in
+each dialect's encoding, SET_MESSAGE_INTERVAL streams, TIMESYNC replies, and optional extra
+traffic (a GCS heartbeat, garbage bytes) to test the filters. Runs in a background thread.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from companion.link import modes  # noqa: E402
+from companion.link.params import PARAM_INT32, PARAM_REAL32, decode_value, encode_value  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+PX4_PARAMS = {
+    "COM_OF_LOSS_T": (1.0, PARAM_REAL32), "COM_OBL_RC_ACT": (0, PARAM_INT32),
+    "MPC_THR_HOVER": (0.5, PARAM_REAL32), "MIS_TAKEOFF_ALT": (2.5, PARAM_REAL32),
+    "COM_DISARM_PRFLT": (10.0, PARAM_REAL32),
+}
+AP_PARAMS = {
+    "GUID_OPTIONS": (0, PARAM_INT32), "GUID_TIMEOUT": (3.0, PARAM_REAL32),
+    "ATC_ANGLE_BOOST": (1, 2), "MOT_THST_HOVER": (0.35, PARAM_REAL32),
+}
+
+
+@dataclass
+class Script:
+    """Knobs a test turns to make the fake misbehave."""
+
+    deny_arm_text: str | None = None  # refuse arming with this STATUSTEXT
+    silent_commands: set[int] = field(default_factory=set)  # never ACK these
+    ack_without_change: set[int] = field(default_factory=set)  # ACK ACCEPTED, change nothing
+    deny_modes_when_armed: set[str] = field(default_factory=set)
+    in_progress_first: set[int] = field(default_factory=set)  # IN_PROGRESS, then ACCEPTED
+    gcs_heartbeats: bool = False  # also emit a GCS heartbeat from 255/190
+    garbage: bool = False  # also emit junk bytes and a frame with a broken CRC
+
+
+class FakeAutopilot:
+    """A fake PX4 or ArduPilot that sends to `127.0.0.1:companion_port` (udpout)."""
+
+    def __init__(self, companion_port: int, dialect: str = "px4", system_id: int = 1,
+                 heartbeat_hz: float = 5.0, boot_offset_s: float = 100.0,
+                 script: Script | None = None) -> None:
+        self.dialect = modes.check_dialect(dialect)
+        self.system_id = system_id
+        self.heartbeat_hz = heartbeat_hz
+        self.script = script or Script()
+        self.conn = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{companion_port}", source_system=system_id, source_component=1)
+        self.gcs = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{companion_port}", source_system=255, source_component=190)
+        self.boot = time.monotonic() - boot_offset_s  # our "time since boot" is not theirs
+        self.mode = modes.resolve(self.dialect, "hold" if dialect == "px4" else "stabilize")
+        self.armed = False
+        table = PX4_PARAMS if dialect == "px4" else AP_PARAMS
+        self.params = {k: [v, t] for k, (v, t) in table.items()}
+        self.intervals: dict[int, float] = {}  # msg id -> period s
+        self._next_send: dict[int, float] = {}
+        self.received: list = []
+        self.setpoints: list = []
+        self.commands: list = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="fake-autopilot")
+        self._in_progress_sent: set[int] = set()
+
+    # ----------------------------------------------------------------------------- life
+    def start(self) -> FakeAutopilot:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.conn.close()
+        self.gcs.close()
+
+    def __enter__(self) -> FakeAutopilot:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def boot_ms(self) -> int:
+        return int((time.monotonic() - self.boot) * 1000)
+
+    # ----------------------------------------------------------------------------- loop
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                self._heartbeat()
+                next_hb = now + 1.0 / self.heartbeat_hz
+            for msg_id, period in list(self.intervals.items()):
+                if now >= self._next_send.get(msg_id, 0.0):
+                    self._stream(msg_id)
+                    self._next_send[msg_id] = max(self._next_send.get(msg_id, now) + period,
+                                                  now - period)
+            while True:
+                msg = self.conn.recv_msg()
+                if msg is None:
+                    break
+                self._handle(msg)
+            time.sleep(0.001)
+
+    def _heartbeat(self) -> None:
+        base = self.mode.base_mode(self.armed)
+        autopilot = (modes.MAV_AUTOPILOT_PX4 if self.dialect == "px4"
+                     else modes.MAV_AUTOPILOT_ARDUPILOTMEGA)
+        self.conn.mav.heartbeat_send(2, autopilot, base, self.mode.custom_mode,
+                                     4 if self.armed else 3)
+        if self.script.gcs_heartbeats:
+            self.gcs.mav.heartbeat_send(6, 8, 0, 0, 4)
+        if self.script.garbage:
+            self.conn.write(b"\x00\x13\x37 not mavlink at all \xfe\xfd")
+            buf = bytearray(mavlink.MAVLink_system_time_message(0, self.boot_ms()).pack(
+                self.conn.mav))
+            buf[-1] ^= 0xFF  # break the CRC
+            self.conn.write(bytes(buf))
+
+    def _stream(self, msg_id: int) -> None:
+        t = self.boot_ms()
+        if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+            self.conn.mav.attitude_send(t, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            self.conn.mav.attitude_quaternion_send(t, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_HIGHRES_IMU:
+            self.conn.mav.highres_imu_send(t * 1000, 0, 0, -9.81, 0, 0, 0, 0.2, 0, 0.4,
+                                           1013.0, 0, 0, 20.0, 0x3F)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self.conn.mav.extended_sys_state_send(0, 2 if self.armed else 1)
+        elif msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
+            self.conn.mav.system_time_send(int(time.time() * 1e6), t)
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.conn.mav.statustext_send(severity, text.encode()[:50])
+
+    def _ack(self, msg, result: int) -> None:
+        self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                       msg.get_srcComponent())
+
+    def _handle(self, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            return
+        self.received.append(msg)
+        if mtype == "SET_ATTITUDE_TARGET":
+            self.setpoints.append((time.monotonic(), msg))
+        elif mtype == "COMMAND_LONG":
+            self.commands.append(msg)
+            self._command(msg)
+        elif mtype == "PARAM_REQUEST_READ":
+            self._param_read(msg.param_id)
+        elif mtype == "PARAM_SET":
+            entry = self.params.get(msg.param_id)
+            if entry is None or entry[1] != msg.param_type:
+                return  # PX4: unknown name or wrong type -> no reply
+            entry[0] = decode_value(self.dialect, msg.param_value, msg.param_type)
+            self._param_read(msg.param_id)
+        elif mtype == "TIMESYNC" and msg.tc1 == 0:
+            self.conn.mav.timesync_send(self.boot_ms() * 1_000_000, msg.ts1)
+
+    def _param_read(self, name: str) -> None:
+        entry = self.params.get(name)
+        if entry is None:
+            return
+        value, ptype = entry
+        names = list(self.params)
+        self.conn.mav.param_value_send(name.encode(), encode_value(self.dialect, value, ptype),
+                                       ptype, len(names), names.index(name))
+
+    def _streaming_setpoints(self) -> bool:
+        recent = [t for t, _ in self.setpoints if time.monotonic() - t < 1.0]
+        return len(recent) >= 2
+
+    def _command(self, msg) -> None:
+        cmd = msg.command
+        s = self.script
+        if cmd in s.silent_commands:
+            return
+        if cmd in s.in_progress_first and cmd not in self._in_progress_sent:
+            self._in_progress_sent.add(cmd)
+            self._ack(msg, 5)
+            time.sleep(0.2)
+        if cmd in s.ack_without_change:
+            self._ack(msg, 0)
+            return
+        if cmd == 176:  # DO_SET_MODE
+            info = modes.from_set_mode_command(self.dialect, msg.param1, msg.param2,
+                                               msg.param3)
+            if info is None:
+                self._ack(msg, 3)
+                return
+            refuse = info.name in s.deny_modes_when_armed or (
+                info.name == "offboard" and not self._streaming_setpoints())
+            if self.armed and refuse:
+                self.statustext(2, f"Switching to {info.label} is currently not available")
+                self._ack(msg, 1 if self.dialect == "px4" else 4)
+                return
+            self.mode = info
+            self._ack(msg, 0)
+        elif cmd == 400:  # ARM_DISARM
+            if msg.param1 == 1:
+                if s.deny_arm_text and msg.param2 not in (21196, 2989):
+                    self.statustext(2, s.deny_arm_text)
+                    self._ack(msg, 1 if self.dialect == "px4" else 4)
+                    return
+                self.armed = True
+            else:
+                self.armed = False
+            self._ack(msg, 0)
+        elif cmd == 511:  # SET_MESSAGE_INTERVAL
+            msg_id, interval = int(msg.param1), msg.param2
+            supported = {30, 31, 105, 245, 2}
+            if msg_id not in supported:
+                self._ack(msg, 4)
+                return
+            if interval < 0:
+                self.intervals.pop(msg_id, None)
+            else:
+                self.intervals[msg_id] = max(interval, 1000.0) / 1e6
+            self._ack(msg, 0)
+        elif cmd == 22:  # NAV_TAKEOFF
+            if not self.armed:
+                self.statustext(2, "Takeoff denied: disarmed")
+                self._ack(msg, 1 if self.dialect == "px4" else 4)
+                return
+            if self.dialect == "px4":
+                self.mode = modes.resolve("px4", "takeoff")
+            self._ack(msg, 0)
+        elif cmd == 512:  # REQUEST_MESSAGE
+            if int(msg.param1) == 148:
+                self._ack(msg, 0)
+                self.conn.mav.autopilot_version_send(
+                    58575, 0x010F04FF, 0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+            else:
+                self._ack(msg, 2)
+        else:
+            self._ack(msg, 3)
+
+
+def bytewise(value: int) -> float:
+    """An int32 as PX4 puts it into a float field."""
+    return struct.unpack("<f", struct.pack("<i", value))[0]
