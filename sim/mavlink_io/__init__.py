@@ -1,0 +1,1 @@
+"""MAVLink transport of the stand-in: UDP/TCP links, peers, forwarding, wire faults."""

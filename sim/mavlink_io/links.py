@@ -1,0 +1,310 @@
+"""The stand-in's MAVLink links: UDP sockets laid out like PX4 SITL, an optional TCP listener.
+
+Per DESIGN.md "Processes, ports and links" and MAVLINK.md 1.1:
+
+- each UDP link binds its own port and *sends first* to a fixed remote port, and also to
+  every peer heard on its bound port within `peer_timeout_s` (10 s, wall clock);
+- one pymavlink parser per remote address (frames from two peers never interleave);
+- everything undecodable (random bytes, truncated or corrupted frames) is counted in
+  `counters` and ignored;
+- MAVLink-level faults: seeded packet loss in both directions and a delay of outgoing
+  packets in *simulated* time (so lockstep runs stay repeatable).
+
+Packing uses pymavlink's generated classes (`msg.pack(mav)`), one sequence counter per link.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import heapq
+import socket
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+MAX_PEERS = 32
+MAX_DATAGRAM = 65535
+
+
+@dataclass(frozen=True)
+class LinkFaults:
+    """MAVLink faults of one link: loss probability per packet, extra delay (ms)."""
+
+    loss: float = 0.0
+    delay_ms: float = 0.0
+    jitter_ms: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        return self.loss > 0 or self.delay_ms > 0 or self.jitter_ms > 0
+
+
+class _Parser:
+    """A robust pymavlink parser for one source; counts what it had to throw away."""
+
+    def __init__(self, counters: Counter):
+        self.mav = mavlink.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.counters = counters
+
+    def feed(self, data: bytes) -> list:
+        out = []
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except mavlink.MAVError:
+            self.counters["garbage_frames"] += 1
+            return out
+        except Exception:  # noqa: BLE001 - a parser bug must never stop the stand-in
+            self.counters["parser_errors"] += 1
+            self.mav = mavlink.MAVLink(None)
+            self.mav.robust_parsing = True
+            return out
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.counters["garbage_frames"] += 1
+                continue
+            out.append(msg)
+        return out
+
+
+class Link:
+    """Common part of the UDP and TCP links: packing, faults, counters."""
+
+    def __init__(self, link_id: int, name: str, profile: str, sysid: int, compid: int,
+                 faults: LinkFaults | None = None, seed: int = 0):
+        self.link_id = link_id
+        self.name = name
+        self.profile = profile
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.faults = faults or LinkFaults()
+        # Separate streams for the two directions, so traffic one way cannot shift the other.
+        self._rng_out = np.random.default_rng([seed, link_id, 1])
+        self._rng_in = np.random.default_rng([seed, link_id, 2])
+        self._delayed: list[tuple[float, int, bytes]] = []
+        self._delay_seq = 0
+        self.counters: Counter[str] = Counter()
+
+    def pack(self, msg) -> bytes:
+        buf = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        return buf
+
+    def send(self, msg, now_s: float) -> None:
+        """Pack with this link's sequence and send (subject to the faults)."""
+        self.send_raw(self.pack(msg), now_s)
+
+    def send_raw(self, buf: bytes, now_s: float) -> None:
+        self.counters["tx_messages"] += 1
+        if self.faults.active:
+            if self.faults.loss > 0 and self._rng_out.random() < self.faults.loss:
+                self.counters["tx_dropped_fault"] += 1
+                return
+            delay = self.faults.delay_ms
+            if self.faults.jitter_ms > 0:
+                delay += self.faults.jitter_ms * float(self._rng_out.random())
+            if delay > 0:
+                self._delay_seq += 1
+                heapq.heappush(self._delayed, (now_s + delay / 1000.0, self._delay_seq, buf))
+                return
+        self._transmit(buf)
+
+    def flush(self, now_s: float) -> None:
+        """Transmit delayed packets whose release time has come."""
+        while self._delayed and self._delayed[0][0] <= now_s:
+            _, _, buf = heapq.heappop(self._delayed)
+            self._transmit(buf)
+
+    def _drop_incoming(self) -> bool:
+        if self.faults.loss > 0 and self._rng_in.random() < self.faults.loss:
+            self.counters["rx_dropped_fault"] += 1
+            return True
+        return False
+
+    def _transmit(self, buf: bytes) -> None:
+        raise NotImplementedError
+
+    def poll(self) -> list:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class UdpLink(Link):
+    """A UDP link: bind `bind`, send to `remote` and to every recent peer."""
+
+    def __init__(self, link_id: int, name: str, profile: str, bind: tuple[str, int],
+                 remote: tuple[str, int] | None, sysid: int = 1, compid: int = 1,
+                 peer_timeout_s: float = 10.0, faults: LinkFaults | None = None, seed: int = 0):
+        super().__init__(link_id, name, profile, sysid, compid, faults, seed)
+        self.bind = bind
+        self.remote = remote
+        self.peer_timeout_s = peer_timeout_s
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(bind)
+        except OSError as exc:
+            self.sock.close()
+            raise OSError(exc.errno, f"cannot bind UDP {bind[0]}:{bind[1]} for the {name} "
+                                     f"link: {exc.strerror} (another stand-in running?)"
+                          ) from None
+        self.sock.setblocking(False)
+        self.bound_port = self.sock.getsockname()[1]
+        self.peers: dict[tuple[str, int], float] = {}
+        self._parsers: dict[tuple[str, int], _Parser] = {}
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def destinations(self) -> list[tuple[str, int]]:
+        now = time.monotonic()
+        stale = [a for a, t in self.peers.items() if now - t > self.peer_timeout_s]
+        for addr in stale:
+            self.peers.pop(addr, None)
+            self._parsers.pop(addr, None)
+        dests = list(self.peers)
+        if self.remote is not None and self.remote not in self.peers:
+            dests.append(self.remote)
+        return dests
+
+    def _transmit(self, buf: bytes) -> None:
+        for dest in self.destinations():
+            try:
+                self.sock.sendto(buf, dest)
+            except OSError as exc:
+                # nobody listening (ICMP refused), buffer full: a datagram is lost, as on UDP
+                self.counters[f"tx_error_{errno.errorcode.get(exc.errno, exc.errno)}"] += 1
+
+    def poll(self) -> list:
+        """Every message received since the last poll, as (msg, (host, port))."""
+        out = []
+        for _ in range(10_000):  # bounded: a flood cannot starve the physics forever
+            try:
+                data, addr = self.sock.recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:  # ECONNREFUSED from an earlier send, etc.
+                self.counters[f"rx_error_{errno.errorcode.get(exc.errno, exc.errno)}"] += 1
+                continue
+            self.counters["rx_datagrams"] += 1
+            if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+                oldest = min(self.peers, key=self.peers.get)
+                self.peers.pop(oldest)
+                self._parsers.pop(oldest, None)
+            self.peers[addr] = time.monotonic()
+            parser = self._parsers.get(addr)
+            if parser is None:
+                parser = self._parsers[addr] = _Parser(self.counters)
+            for msg in parser.feed(data):
+                if self._drop_incoming():
+                    continue
+                self.counters["rx_messages"] += 1
+                out.append((msg, addr))
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class TcpLink(Link):
+    """A TCP listener (ArduPilot SITL's 5760): every accepted client shares one link."""
+
+    def __init__(self, link_id: int, name: str, profile: str, bind: tuple[str, int],
+                 sysid: int = 1, compid: int = 1, faults: LinkFaults | None = None,
+                 seed: int = 0, max_clients: int = 8):
+        super().__init__(link_id, name, profile, sysid, compid, faults, seed)
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.server.bind(bind)
+        except OSError as exc:
+            self.server.close()
+            raise OSError(exc.errno, f"cannot listen on TCP {bind[0]}:{bind[1]}: "
+                                     f"{exc.strerror}") from None
+        self.server.listen(max_clients)
+        self.server.setblocking(False)
+        self.bound_port = self.server.getsockname()[1]
+        self.max_clients = max_clients
+        self.clients: dict[socket.socket, _Parser] = {}
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self.counters["accept_errors"] += 1
+                return
+            if len(self.clients) >= self.max_clients:
+                conn.close()
+                continue
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.clients[conn] = _Parser(self.counters)
+
+    def _drop(self, conn: socket.socket) -> None:
+        self.clients.pop(conn, None)
+        with contextlib.suppress(OSError):
+            conn.close()
+
+    def _transmit(self, buf: bytes) -> None:
+        for conn in list(self.clients):
+            try:
+                conn.send(buf)  # a slow client loses data rather than blocking physics
+            except (BlockingIOError, InterruptedError):
+                self.counters["tx_tcp_full"] += 1
+            except OSError:
+                self._drop(conn)
+
+    def poll(self) -> list:
+        self._accept()
+        out = []
+        for conn, parser in list(self.clients.items()):
+            for _ in range(1000):
+                try:
+                    data = conn.recv(65536)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    self._drop(conn)
+                    break
+                if not data:
+                    self._drop(conn)
+                    break
+                for msg in parser.feed(data):
+                    if self._drop_incoming():
+                        continue
+                    self.counters["rx_messages"] += 1
+                    out.append((msg, ("tcp", conn.fileno())))
+        return out
+
+    def close(self) -> None:
+        for conn in list(self.clients):
+            self._drop(conn)
+        self.server.close()
+
+
+def is_for(msg, sysid: int, compid: int) -> tuple[bool, bool]:
+    """(handle, forward) for a received message.
+
+    Messages addressed to this autopilot (or broadcast) are handled; messages addressed to
+    anyone else, and broadcasts, are forwarded to the other links (PX4 SITL forwarding).
+    """
+    ts = getattr(msg, "target_system", None)
+    tc = getattr(msg, "target_component", None)
+    if ts is None:
+        return True, True  # no target: broadcast
+    if ts == 0:
+        return True, True
+    if ts != sysid:
+        return False, True
+    if tc is None or tc == 0:
+        return True, True
+    if tc == compid:
+        return True, False
+    return False, True
