@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 
 class CoreError(ValueError):
     """Base of every error the pure control core raises on bad or degenerate input."""
@@ -28,8 +30,7 @@ class CameraModelError(CoreError):
 
 
 def require_finite(name: str, *arrays) -> None:
-    import numpy as np
-
+    """Raise NonFiniteInput unless every element of every array is finite."""
     for a in arrays:
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise NonFiniteInput(f"{name} is not finite: {a!r}")

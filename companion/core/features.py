@@ -19,10 +19,19 @@ from companion.core.errors import (
 
 E3 = np.array([0.0, 0.0, 1.0])
 
-# Smallest eigenvalue (relative to n) of the rays' Gram matrix, and of Q, below which the
-# geometry is degenerate: exactly 0 for collinear or coincident targets, while the paper's
-# pattern seen from 30 m still gives about 1e-5, far above this floor.
-MIN_RELATIVE_EIGENVALUE = 1e-9
+# det/(trace/3)^3 of the rays' Gram matrix and of Q below which the geometry is degenerate:
+# exactly 0 for collinear or coincident targets, while the paper's 0.25 m pattern seen from
+# 30 m still gives about 1e-4 (Q's depth eigenvalue ~ 4 n (r/d)^2), far above this floor.
+MIN_FLATNESS = 1e-10
+
+
+def _flatness(M: np.ndarray) -> float:
+    (a, b, c), (_, d, e), (_, _, f) = M.tolist()
+    trace = a + d + f
+    if not trace > 0.0:
+        return 0.0
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    return det / (trace / 3.0) ** 3
 
 
 @dataclass(frozen=True)
@@ -53,33 +62,36 @@ def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
     n = p.shape[0]
     if n < 3:
         raise DegenerateTargets(f"need at least 3 targets, got {n}")
-    norms = np.linalg.norm(p, axis=1)
-    if np.any(np.abs(norms - 1.0) > 1e-6):
+    norms = np.sqrt((p * p).sum(axis=1))
+    if np.abs(norms - 1.0).max() > 1e-6:
+        if norms.min() == 0.0:
+            raise NonFiniteInput("a target ray has zero length")
         p = p / norms[:, None]
-    eta_norm = np.linalg.norm(eta)
+    eta_norm = float(np.sqrt(eta @ eta))
     if abs(eta_norm - 1.0) > 1e-6:
         if eta_norm == 0.0:
             raise NonFiniteInput("floor normal eta is zero")
         eta = eta / eta_norm
     cos_alpha = p @ eta
-    if np.any(cos_alpha <= 0.0):
+    if cos_alpha.min() <= 0.0:
         bad = np.flatnonzero(cos_alpha <= 0.0).tolist()
         raise TargetAboveHorizon(
             f"target ray(s) {bad} on or above the horizon (cos(alpha) = "
             f"{np.round(cos_alpha[bad], 4).tolist()}), so they cannot be on the floor below"
         )
-    # Collinear targets put every ray in one plane through the camera: the ray matrix then
-    # has rank 2 (the paper needs >= 3 non-collinear targets for Q > 0 everywhere).
-    if np.linalg.eigvalsh(p.T @ p)[0] <= MIN_RELATIVE_EIGENVALUE * n:
-        raise DegenerateTargets(f"the {n} targets are collinear (or coincident) as seen: need 3 non-collinear")
     q = p.sum(axis=0)
     # sum_i c_i (I - p_i p_i^T) = (sum c_i) I - P^T diag(c) P
     Q = cos_alpha.sum() * np.eye(3) - (p * cos_alpha[:, None]).T @ p
-    eig_min = np.linalg.eigvalsh(Q)[0]
-    if eig_min <= MIN_RELATIVE_EIGENVALUE * n:
-        raise DegenerateTargets(
-            f"Q is singular for this view (smallest eigenvalue {eig_min:.3g})"
-        )
+    # Collinear targets put every ray in one plane through the camera, so the rays' Gram
+    # matrix loses rank (the paper needs >= 3 non-collinear targets for Q > 0 everywhere);
+    # Q itself must be positive definite. Both are symmetric positive semi-definite, so the
+    # scale-free det / (trace / 3)^3 (1 for a multiple of I, 0 when singular) tells, at a
+    # fraction of an eigen-decomposition's cost on this hot path.
+    if _flatness(p.T @ p) <= MIN_FLATNESS:
+        raise DegenerateTargets(f"the {n} targets are collinear (or coincident) as seen: need 3 non-collinear")
+    flat_Q = _flatness(Q)
+    if flat_Q <= MIN_FLATNESS:
+        raise DegenerateTargets(f"Q is singular for this view (det/(tr/3)^3 = {flat_Q:.3g})")
     return Features(q=q, Q=Q, cos_alpha=cos_alpha)
 
 

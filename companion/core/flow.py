@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput, require_finite
+from companion.core.law import cross3
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ def flow_body(
     else:
         q_use = 0.5 * (np.asarray(q_prev, float) + np.asarray(q_curr, float))
         Q_use = 0.5 * (np.asarray(Q_prev, float) + np.asarray(Q_curr, float))
-    W = -np.linalg.solve(Q_use, qdot + np.cross(omega_body, q_use))
+    W = -np.linalg.solve(Q_use, qdot + cross3(np.asarray(omega_body, float), q_use))
     R = np.eye(3) if R_ned_body is None else np.asarray(R_ned_body, float)
     return FlowEstimate(W_A=R @ W, W_body=W, t_s=t_curr - 0.5 * dt)
 
@@ -90,10 +91,11 @@ def flow_inertial(
     drops out and only the attitudes at the two exposure times matter.
     """
     _check_dt(dt)
-    require_finite("flow inputs", q_prev, R_prev, Q_prev, q_curr, R_curr, Q_curr)
     Rp, Rc = np.asarray(R_prev, float), np.asarray(R_curr, float)
     qA_dot = (Rc @ np.asarray(q_curr, float) - Rp @ np.asarray(q_prev, float)) / dt
     QA_mid = 0.5 * (Rp @ np.asarray(Q_prev, float) @ Rp.T + Rc @ np.asarray(Q_curr, float) @ Rc.T)
+    # Every input reaches QA_mid or qA_dot, so a NaN or infinity anywhere shows up here.
+    require_finite("flow inputs (features or attitudes)", QA_mid, qA_dot)
     W_A = -np.linalg.solve(QA_mid, qA_dot)
     return FlowEstimate(W_A=W_A, W_body=Rc.T @ W_A, t_s=t_curr - 0.5 * dt)
 

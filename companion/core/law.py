@@ -26,6 +26,13 @@ from companion.core.errors import CoreError, InvalidDepth, NonFiniteInput
 LAWS = ("modified", "theorem41")
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors; numpy's general np.cross costs ~15 us a call, this ~2 us."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """The matrix v_x with v_x u = v x u."""
     x, y, z = v
@@ -89,8 +96,6 @@ def compute_law(
     W = np.asarray(W, float)
     Q = np.asarray(Q, float)
     eta = np.asarray(eta_body, float)
-    if not (np.isfinite(delta).all() and np.isfinite(W).all() and np.isfinite(Q).all()):
-        raise NonFiniteInput(f"law inputs are not finite: delta={delta}, W={W}")
     WWeta = W * float(W @ eta)
     if gains.law == "theorem41":
         eps = W - gains.k * delta
@@ -101,11 +106,18 @@ def compute_law(
         Q0i = np.asarray(Q0_inv, float)
         Q0i_delta = Q0i @ delta
         eps = W - gains.k * Q0i_delta
-        U = gains.sigma * (Q @ delta) - WWeta - gains.k * (Q0i @ (Q @ W)) - gains.c * eps
+        # k Q0^-1 Q W + k [Q0^-1, Omega_x] delta, with the commutator expanded as
+        # Q0^-1 (Omega x delta) - Omega x (Q0^-1 delta), grouped to save a product
+        inner = Q @ W
         if omega_body is not None:
             om = np.asarray(omega_body, float)
-            # [Q0^-1, Omega_x] delta = Q0^-1 (Omega x delta) - Omega x (Q0^-1 delta)
-            U = U - gains.k * (Q0i @ np.cross(om, delta) - np.cross(om, Q0i_delta))
+            inner = inner + cross3(om, delta)
+            U = gains.sigma * (Q @ delta) - WWeta - gains.c * eps - gains.k * (Q0i @ inner - cross3(om, Q0i_delta))
+        else:
+            U = gains.sigma * (Q @ delta) - WWeta - gains.c * eps - gains.k * (Q0i @ inner)
+    # Every input enters U (0 * inf is NaN too), so checking the outputs catches any bad input.
+    if not (np.isfinite(U).all() and np.isfinite(eps).all()):
+        raise NonFiniteInput(f"law inputs are not finite: delta={delta}, W={W}, Q={Q.tolist()}")
     return LawTerms(U=U, eps=eps, delta=delta, W=W)
 
 
