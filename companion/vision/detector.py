@@ -257,10 +257,11 @@ class BlobDetector:
         coeff = np.append(d / dd, -float(floor @ d) / dd).astype(np.float32).reshape(1, 4)
         alpha = cv2.transform(crop.astype(np.float32), coeff)
         np.clip(alpha, *_ALPHA_CLIP, out=alpha)
-        return [self._measure_component(spec, c, alpha, (x0, y0), (W, H)) for c in contours]
+        return [self._measure_component(spec, c, mask, alpha, (x0, y0), (W, H))
+                for c in contours]
 
-    def _measure_component(self, spec: ColourSpec, contour: np.ndarray, alpha: np.ndarray,
-                           origin: tuple[int, int], image_size: tuple[int, int]) -> Blob:
+    def _measure_component(self, spec: ColourSpec, contour: np.ndarray, mask: np.ndarray,
+                           alpha: np.ndarray, origin: tuple[int, int], image_size: tuple[int, int]) -> Blob:
         cfg = self.vision
         bx, by, bw, bh = cv2.boundingRect(contour)
         ox, oy = origin
@@ -301,7 +302,11 @@ class BlobDetector:
             disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
             l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-9)
             aspect = math.sqrt(l1 / l2)
-            fill = count / (4.0 * math.pi * math.sqrt(max(det, 1e-12)))
+            # The fill counts the colour's own pixels inside the outline: a ring (or a disc
+            # with a bite out of it) fills its moment ellipse poorly; noise pin-holes do not.
+            own = cv2.countNonZero(cv2.bitwise_and(mask[sy0:sy1, sx0:sx1], mask[sy0:sy1, sx0:sx1],
+                                                   mask=comp))
+            fill = own / (4.0 * math.pi * math.sqrt(max(det, 1e-12)))
             perim = cv2.arcLength(contour, True)
             circ = 4.0 * math.pi * cv2.contourArea(contour) / perim**2 if perim > 0 else 0.0
         rejected = self._gate(area, circ, fill, aspect, bbox, image_size)
