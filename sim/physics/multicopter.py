@@ -290,6 +290,15 @@ class Multicopter:
             u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
             cmd[i] = u
             thrust[i] += alpha * (fmax * thrust_curve(u, f_curve) - thrust[i])
+        self._apply_forces()
+        self._fdm.run()
+        self._steps += 1
+        self._t = self._steps * self.dt_s
+        self._read_state()
+
+    def _apply_forces(self) -> None:
+        """Net body force and moment of the rotors (thrust, torques, drag, trim) to JSBSim."""
+        thrust = self._thrust
         total = thrust[0] + thrust[1] + thrust[2] + thrust[3]
         d = self._arm_xy
         k = self._k_yaw
@@ -318,10 +327,28 @@ class Multicopter:
         sm[0](mx / LBF_FT)
         sm[1](my / LBF_FT)
         sm[2](mz / LBF_FT)
-        self._fdm.run()
-        self._steps += 1
-        self._t = self._steps * self.dt_s
-        self._read_state()
+
+    def settle_motors(self, motor_commands: np.ndarray | list[float] | tuple[float, ...]) -> None:
+        """Put the motor lag at its steady state for these commands (for airborne spawns).
+
+        Without it, a vehicle spawned in the air starts with stopped rotors and drops while
+        they spool up.
+        """
+        if len(motor_commands) != 4:
+            raise ValueError(f"motor_commands must have 4 entries, got {len(motor_commands)}")
+        for i in range(4):
+            u = float(motor_commands[i])
+            u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)
+            self._command[i] = u
+            self._thrust[i] = self.max_thrust_per_motor_n * thrust_curve(
+                u, self.physics.thrust_curve_factor)
+        self._apply_forces()
+        if self._steps == 0:
+            # JSBSim's multistep integrators start from the derivatives run_ic computed:
+            # recompute them with the rotor forces in place.
+            self._fdm.run_ic()
+            self._read_state()
+        self._truth = None
 
     def _wind_now(self) -> tuple[float, float, float]:
         w = self._wind_steady

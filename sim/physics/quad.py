@@ -19,7 +19,11 @@ from sim.physics.state import ImuSample, TruthState
 
 
 class SimulatedQuad:
-    """One vehicle: true physics (Multicopter) flown by the autopilot's FlightController."""
+    """One vehicle: true physics (Multicopter) flown by the autopilot's FlightController.
+
+    Spawned on the floor (z = 0) it starts disarmed (controller idle); spawned in the air
+    (z < 0) it starts hovering there in position hold, rotors spun up.
+    """
 
     def __init__(
         self,
@@ -39,6 +43,11 @@ class SimulatedQuad:
                                    gains or FlightControlConfig(), self.body.dt_s)
         self.dt_s = self.body.dt_s
         self.last_motor_commands = np.zeros(4)
+        if spawn_ned[2] < 0:
+            # Spawned in the air: rotors already at hover and the autopilot holding there.
+            self.body.settle_motors([self.body.true_hover_thrust()] * 4)
+            self.fc.landed = False
+            self.fc.position_setpoint(spawn_ned, spawn_yaw_rad)
 
     @property
     def t_s(self) -> float:
