@@ -1,0 +1,309 @@
+"""Serves the stand-in's raw frames to the companion over loopback TCP (default 127.0.0.1:5610).
+
+Framing: `companion.io.frame_protocol` (docs/FRAME_PROTOCOL.md). Every connected client gets
+every frame it can keep up with; a slow client gets the newest frame and the ones it could not
+take are dropped, never queued: each client has one frame in flight and one "latest" slot,
+and a newer publish overwrites the slot.
+
+Threading: the stand-in's loop is synchronous, so `publish()` never blocks. It stores the frame
+in each client's slot and makes one non-blocking send attempt right away (on loopback a whole
+frame usually fits in the socket buffer, so it is delivered before publish returns); whatever
+does not fit is finished by a background thread that also accepts and drops clients.
+
+Lockstep: call `publish()` for the tick's frame, then `flush()` (bounded wait until every client
+has the frame in its kernel socket buffer) before sending that tick's telemetry and waiting for
+the companion's reply. The companion's reader thread then has frame N readable before it sees
+tick N's telemetry, so its reply to tick N can always use frame N: the outcome does not depend
+on thread scheduling. See docs/FRAME_PROTOCOL.md, "Lockstep".
+"""
+
+from __future__ import annotations
+
+import contextlib
+import selectors
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.io.frame_protocol import FLAG_LOCKSTEP, pack_header, pixel_format_of
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 5610
+
+
+class FrameServerError(RuntimeError):
+    """The frame server cannot start or was used wrongly; the message says why."""
+
+
+@dataclass
+class _Outgoing:
+    seq: int
+    parts: list[memoryview]
+    remaining: int
+
+
+@dataclass
+class _Client:
+    sock: socket.socket
+    address: tuple
+    current: _Outgoing | None = None  # partly sent
+    latest: _Outgoing | None = None  # waiting; a newer frame replaces it
+    sent: int = 0
+    dropped: int = 0
+    dead: bool = False  # a send failed; the I/O thread forgets it (it owns the selector)
+
+
+class FrameServer:
+    """TCP server sending each published frame to every client (newest-frame-wins).
+
+    host/port: where to listen (127.0.0.1 only, by design; port 0 picks a free one, see
+    `.port`). lockstep: mark frames with the lockstep flag.
+    """
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, lockstep: bool = False):
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            raise FrameServerError(f"the frame server listens on loopback only, not {host!r}")
+        self.host = host
+        self.port = int(port)
+        self.lockstep = lockstep
+        self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
+        self._clients: dict[int, _Client] = {}
+        self._listener: socket.socket | None = None
+        self._selector: selectors.BaseSelector | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._seq = 0
+        self.published = 0
+        self.dropped = 0
+        self.disconnects = 0
+
+    # ------------------------------------------------------------------------- lifecycle
+
+    def start(self) -> FrameServer:
+        if self._running:
+            return self
+        try:
+            listener = socket.create_server((self.host, self.port), reuse_port=False)
+        except OSError as exc:
+            raise FrameServerError(
+                f"cannot listen for camera clients on {self.host}:{self.port}: {exc.strerror} "
+                "(is another stand-in running? choose another port)"
+            ) from None
+        listener.setblocking(False)
+        self._listener = listener
+        self.port = listener.getsockname()[1]
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._selector = selectors.DefaultSelector()
+        self._selector.register(listener, selectors.EVENT_READ, "accept")
+        self._selector.register(self._wake_r, selectors.EVENT_READ, "wake")
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="frame-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        if not self._running:
+            return
+        self._running = False
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        with self._lock:
+            for client in list(self._clients.values()):
+                self._drop(client)
+            self._idle.notify_all()
+        for sock in (self._listener, self._wake_r, self._wake_w):
+            if sock is not None:
+                sock.close()
+        if self._selector is not None:
+            self._selector.close()
+
+    def __enter__(self) -> FrameServer:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def url(self) -> str:
+        return f"sim://{self.host}:{self.port}"
+
+    @property
+    def clients(self) -> int:
+        with self._lock:
+            return len(self._clients)
+
+    # -------------------------------------------------------------------------- publishing
+
+    def publish(self, image: np.ndarray, exposure_us: int, seq: int | None = None) -> int:
+        """Queue a frame for every client without blocking; returns its sequence number.
+
+        The image is sent from memory as it is (no copy): do not modify it afterwards (the
+        renderer returns a fresh array per frame).
+        """
+        if not self._running:
+            raise FrameServerError("publish() before start() or after close()")
+        image = np.ascontiguousarray(image)
+        fmt = pixel_format_of(image)
+        if seq is None:
+            seq = self._seq
+        self._seq = int(seq) + 1
+        flags = FLAG_LOCKSTEP if self.lockstep else 0
+        header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
+        payload = memoryview(image).cast("B")
+        with self._lock:
+            self.published += 1
+            for client in list(self._clients.values()):
+                if client.dead:
+                    continue
+                out = _Outgoing(int(seq), [memoryview(header), payload], len(header) + len(payload))
+                if client.current is None:
+                    client.current = out
+                    self._send_some(client)
+                else:
+                    if client.latest is not None:
+                        client.dropped += 1
+                        self.dropped += 1
+                    client.latest = out
+            busy = any(c.current is not None for c in self._clients.values())
+        if busy:
+            self._wake()
+        return int(seq)
+
+    def flush(self, timeout_s: float = 1.0) -> bool:
+        """Wait (bounded) until every client's frames are all in its socket buffer.
+
+        True if everything was handed over; False on timeout (a client too slow: its frame
+        stays queued and is superseded by the next publish).
+        """
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while any(
+                c.current is not None or c.latest is not None for c in self._clients.values()
+            ):
+                left = deadline - time.monotonic()
+                if left <= 0 or not self._running:
+                    return False
+                self._idle.wait(min(left, 0.05))
+            return True
+
+    def stats(self) -> dict:
+        with self._lock:
+            return {
+                "clients": len(self._clients),
+                "published": self.published,
+                "dropped": self.dropped,
+                "disconnects": self.disconnects,
+                "sent_per_client": [c.sent for c in self._clients.values()],
+            }
+
+    # --------------------------------------------------------------------- the I/O thread
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"x")  # type: ignore[union-attr]
+
+    def _run(self) -> None:
+        sel = self._selector
+        assert sel is not None
+        while self._running:
+            for key, events in sel.select(timeout=0.1):
+                if key.data == "accept":
+                    self._accept()
+                elif key.data == "wake":
+                    with contextlib.suppress(OSError):
+                        while self._wake_r.recv(4096):  # type: ignore[union-attr]
+                            pass
+                else:
+                    self._service(key.fileobj, events)  # type: ignore[arg-type]
+            self._update_interest()
+
+    def _accept(self) -> None:
+        try:
+            sock, address = self._listener.accept()  # type: ignore[union-attr]
+        except (BlockingIOError, OSError):
+            return
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with self._lock:
+            self._clients[sock.fileno()] = _Client(sock, address)
+        self._selector.register(sock, selectors.EVENT_READ, "client")  # type: ignore[union-attr]
+
+    def _service(self, sock: socket.socket, events: int) -> None:
+        with self._lock:
+            client = self._clients.get(sock.fileno())
+            if client is None:
+                return
+            if events & selectors.EVENT_READ:
+                try:
+                    data = sock.recv(4096)  # clients have nothing to say; EOF means gone
+                except BlockingIOError:
+                    data = b"?"
+                except OSError:
+                    data = b""
+                if not data:
+                    self._drop(client)
+                    return
+            if events & selectors.EVENT_WRITE:
+                self._send_some(client)
+
+    def _update_interest(self) -> None:
+        with self._lock:
+            for client in list(self._clients.values()):
+                if client.dead:
+                    self._drop(client)
+                    continue
+                want = selectors.EVENT_READ
+                if client.current is not None:
+                    want |= selectors.EVENT_WRITE
+                try:
+                    self._selector.modify(client.sock, want, "client")  # type: ignore[union-attr]
+                except (KeyError, ValueError, OSError):
+                    self._drop(client)
+
+    def _send_some(self, client: _Client) -> None:
+        """Non-blocking: send what the socket takes; move on to the latest frame when done."""
+        while client.current is not None:
+            out = client.current
+            try:
+                n = client.sock.sendmsg(out.parts)
+            except BlockingIOError:
+                return
+            except OSError:
+                client.dead = True
+                client.current = client.latest = None
+                self._idle.notify_all()
+                self._wake()
+                return
+            out.remaining -= n
+            while n and out.parts:
+                head = out.parts[0]
+                if n >= len(head):
+                    n -= len(head)
+                    out.parts.pop(0)
+                else:
+                    out.parts[0] = head[n:]
+                    n = 0
+            if out.remaining > 0:
+                return
+            client.sent += 1
+            client.current, client.latest = client.latest, None
+        self._idle.notify_all()
+
+    def _drop(self, client: _Client) -> None:
+        """Forget a client (with the lock held, from the I/O thread or close())."""
+        if self._clients.pop(client.sock.fileno(), None) is not None:
+            self.disconnects += 1
+        with contextlib.suppress(KeyError, ValueError, OSError):
+            self._selector.unregister(client.sock)  # type: ignore[union-attr]
+        with contextlib.suppress(OSError):
+            client.sock.close()
+        self._idle.notify_all()
