@@ -156,6 +156,7 @@ class Autopilot:
         self._supported = frozenset(self._builder_map)
         self._boot_wall = time.time()
         self.lockstep_clock = False  # True: SYSTEM_TIME reports no wall clock
+        self.imu_source = None  # callable -> ImuSample, sampled when HIGHRES_IMU is built
 
     # ------------------------------------------------------------------------ plumbing
 
@@ -962,7 +963,7 @@ class Autopilot:
         lat0 = math.radians(self.s.home_lat_deg)
         lat = self.s.home_lat_deg + math.degrees(float(ned[0]) / 6378137.0)
         lon = self.s.home_lon_deg + math.degrees(float(ned[1]) / (6378137.0 * math.cos(lat0)))
-        alt = self.s.home_alt_m - float(ned[2]) + float(self.home_ned[2])
+        alt = self.s.home_alt_m - float(ned[2])  # the NED origin is on the floor at home alt
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000))
 
     def _sys_status(self):
@@ -1002,7 +1003,7 @@ class Autopilot:
             self.time_boot_ms, q[0], q[1], q[2], q[3], *self._rates(), [0.0, 0.0, 0.0, 0.0])
 
     def _highres_imu(self):
-        imu = self.imu
+        imu = self.imu_source() if self.imu_source is not None else self.imu
         if imu is None:
             return None
         a, g, m = imu.accel_body, imu.gyro_body, imu.mag_body
@@ -1061,7 +1062,8 @@ class Autopilot:
     def _local_position(self):
         if self.truth is None:
             return None
-        p, v = self.truth.position_ned - self.home_ned, self.truth.velocity_ned
+        # Local frame = the pattern/NED frame of the ground truth (origin on the floor).
+        p, v = self.truth.position_ned, self.truth.velocity_ned
         return mavlink.MAVLink_local_position_ned_message(
             self.time_boot_ms, float(p[0]), float(p[1]), float(p[2]), float(v[0]),
             float(v[1]), float(v[2]))
@@ -1090,10 +1092,11 @@ class Autopilot:
     def _home_position(self):
         lat, lon, alt = self._geodetic(self.home_ned)
         return mavlink.MAVLink_home_position_message(
-            lat, lon, alt, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec)
+            lat, lon, alt, float(self.home_ned[0]), float(self.home_ned[1]),
+            float(self.home_ned[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.time_usec)
 
     def _gps_origin(self):
-        lat, lon, alt = self._geodetic(self.home_ned)
+        lat, lon, alt = self._geodetic((0.0, 0.0, 0.0))
         return mavlink.MAVLink_gps_global_origin_message(lat, lon, alt, self.time_usec)
 
 

@@ -89,6 +89,7 @@ class StreamTable:
         self._default_us = {m: _interval_us(hz) for m, hz in defaults_hz.items()}
         self.interval_us: dict[int, int] = dict(self._default_us)
         self._next_us: dict[int, int] = {m: 0 for m in self.interval_us}
+        self._earliest_us = 0  # no stream is due before this (cheap per-step check)
 
     def set_interval(self, msgid: int, interval_us: float, now_us: int) -> bool:
         """SET_MESSAGE_INTERVAL semantics: -1 stop, 0 default, >0 interval. False: unknown."""
@@ -97,6 +98,7 @@ class StreamTable:
         if interval_us < 0:
             self.interval_us.pop(msgid, None)
             return True
+        self._earliest_us = min(self._earliest_us, now_us)
         if interval_us == 0:
             if msgid in self._default_us:
                 self.interval_us[msgid] = self._default_us[msgid]
@@ -113,6 +115,7 @@ class StreamTable:
         else:
             self.interval_us[msgid] = _interval_us(min(hz, MAX_RATE_HZ))
             self._next_us[msgid] = now_us
+            self._earliest_us = min(self._earliest_us, now_us)
 
     def get_interval(self, msgid: int) -> int:
         """GET_MESSAGE_INTERVAL answer: interval us, -1 off, 0 not available."""
@@ -121,7 +124,10 @@ class StreamTable:
         return self.interval_us.get(msgid, -1)
 
     def due(self, now_us: int) -> list[int]:
+        if now_us < self._earliest_us:
+            return []
         out = []
+        earliest = now_us + 10**9
         for msgid, interval in self.interval_us.items():
             nxt = self._next_us.get(msgid, now_us)
             if now_us >= nxt:
@@ -130,6 +136,8 @@ class StreamTable:
                 if nxt <= now_us:  # fell behind: skip rather than burst
                     nxt = now_us + interval
                 self._next_us[msgid] = nxt
+            earliest = min(earliest, nxt)
+        self._earliest_us = earliest
         return out
 
 

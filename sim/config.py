@@ -1,0 +1,181 @@
+"""The stand-in's configuration: `SimConfig` assembles every table `ibvs sim` reads.
+
+Shared tables come from `companion.config` (targets, camera, vehicle, limits), the physics
+and flight-control tables from `sim.physics.config`; the tables defined here are the
+stand-in's own: `[autopilot]`, `[links]`, `[telemetry]`, `[faults]`, `[lockstep]`, `[log]`,
+`[scenario]`, `[frames]`. Defaults: `configs/sim_default.toml`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from companion.config import (
+    CONFIG_DIR,
+    CameraConfig,
+    FiniteFloat,
+    LimitsConfig,
+    NonNegFloat,
+    PositiveFloat,
+    Section,
+    TargetsConfig,
+    VehicleConfig,
+    Vec3,
+    load,
+)
+from companion.link.modes import DIALECTS
+from sim.physics.config import FlightControlConfig, PhysicsConfig
+
+Port = Annotated[int, Field(ge=0, le=65535)]
+Probability = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+DEFAULT_CONFIG = CONFIG_DIR / "sim_default.toml"
+
+
+class UdpLinkConfig(Section):
+    """One UDP link: the stand-in binds `bind_port` and sends to `remote_host:remote_port`."""
+
+    bind_port: Port
+    remote_port: Port
+    remote_host: str = "127.0.0.1"
+    # PX4 stream profile of the link: "onboard" (API, high rates) or "normal" (GCS).
+    profile: Literal["onboard", "normal"] = "onboard"
+    enabled: bool = True
+
+
+class LinksConfig(Section):
+    bind_host: str = "127.0.0.1"
+    api: UdpLinkConfig = Field(default_factory=lambda: UdpLinkConfig(
+        bind_port=14580, remote_port=14540, profile="onboard"))
+    gcs: UdpLinkConfig = Field(default_factory=lambda: UdpLinkConfig(
+        bind_port=18570, remote_port=14550, profile="normal"))
+    # ArduPilot SITL's SERIAL0 listener; 0 disables it. Only opened in the ArduPilot dialect.
+    tcp_port: Port = 5760
+    # A peer that has sent nothing for this long (wall clock) stops receiving traffic.
+    peer_timeout_s: PositiveFloat = 10.0
+    # Forward messages not addressed to the stand-in between links (as PX4 SITL does).
+    forwarding: bool = True
+
+    @field_validator("bind_host")
+    @classmethod
+    def _loopback(cls, host: str) -> str:
+        if host not in ("127.0.0.1", "localhost"):
+            raise ValueError("the stand-in binds to loopback only (127.0.0.1)")
+        return host
+
+
+class AutopilotConfig(Section):
+    dialect: Literal["px4", "ardupilot"] = "px4"
+    sysid: Annotated[int, Field(ge=1, le=250)] = 1
+    mav_type: Annotated[int, Field(ge=1, le=50)] = 2
+    # False: no position messages, position modes unavailable (a vehicle without GPS).
+    position_available: bool = True
+    # ArduPilot stream profile: "mavproxy" (every group at 4 Hz) or "bare" (none).
+    ap_streams: Literal["mavproxy", "bare"] = "mavproxy"
+    # Parameter overrides at start, by name (values in the parameter's own units).
+    params: dict[str, float] = Field(default_factory=dict)
+
+    @field_validator("dialect")
+    @classmethod
+    def _dialect(cls, d: str) -> str:
+        assert d in DIALECTS
+        return d
+
+
+class TelemetryConfig(Section):
+    """Per-profile rate overrides, message name -> Hz (0 disables), e.g. ATTITUDE = 250."""
+
+    onboard: dict[str, NonNegFloat] = Field(default_factory=dict)
+    normal: dict[str, NonNegFloat] = Field(default_factory=dict)
+
+
+class FaultsConfig(Section):
+    """Faults on demand; every one defaults to off."""
+
+    # MAVLink: probability that a packet is lost (each direction), and extra latency of
+    # outgoing packets (fixed + uniform jitter), simulated milliseconds.
+    mavlink_loss: Probability = 0.0
+    mavlink_delay_ms: NonNegFloat = 0.0
+    mavlink_jitter_ms: NonNegFloat = 0.0
+    # Camera: probability that a frame is dropped (never published).
+    frame_drop: Probability = 0.0
+    # Occlusion: blob names hidden from the camera during [start, end) s of simulated time.
+    occlude_blobs: list[str] = Field(default_factory=list)
+    occlude_start_s: NonNegFloat = 0.0
+    occlude_end_s: NonNegFloat = 0.0
+    # A pre-arm check that fails with this text (empty: none).
+    prearm_failure: str = ""
+
+    @model_validator(mode="after")
+    def _window(self) -> FaultsConfig:
+        if self.occlude_blobs and self.occlude_end_s <= self.occlude_start_s:
+            raise ValueError("faults.occlude_end_s must be after faults.occlude_start_s")
+        return self
+
+
+class LockstepConfig(Section):
+    tick_ms: Annotated[int, Field(ge=1, le=1000)] = 20
+    wait_for_peers: Annotated[int, Field(ge=0, le=16)] = 0
+    join_timeout_s: PositiveFloat = 30.0
+    peer_timeout_s: PositiveFloat = 5.0
+
+
+class LogConfig(Section):
+    dir: str = "out/sim"
+    # One ground-truth row every this many physics steps (1 = every step; 4 = 100 Hz).
+    truth_every_steps: Annotated[int, Field(ge=1, le=10000)] = 4
+    enabled: bool = True
+
+
+class ScenarioConfig(Section):
+    spawn_ned_m: Vec3 = Field(default_factory=lambda: [2.0, 1.5, 0.0])
+    spawn_yaw_deg: FiniteFloat = 0.0
+
+    @field_validator("spawn_ned_m")
+    @classmethod
+    def _on_or_above_floor(cls, v: list[float]) -> list[float]:
+        if v[2] > 0:
+            raise ValueError("scenario.spawn_ned_m z must be <= 0 (on or above the floor)")
+        return v
+
+
+class FramesConfig(Section):
+    """Where camera frames go: the raw-frame server and the MJPEG live view (0 disables)."""
+
+    port: Port = 5610
+    mjpeg_port: Port = 8090
+    noise_std: NonNegFloat = 2.0
+    enabled: bool = True
+
+
+class SimConfig(Section):
+    targets: TargetsConfig
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
+    limits: LimitsConfig = Field(default_factory=LimitsConfig)
+    physics: PhysicsConfig = Field(default_factory=PhysicsConfig)
+    flight_control: FlightControlConfig = Field(default_factory=FlightControlConfig)
+    autopilot: AutopilotConfig = Field(default_factory=AutopilotConfig)
+    links: LinksConfig = Field(default_factory=LinksConfig)
+    telemetry: TelemetryConfig = Field(default_factory=TelemetryConfig)
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
+    lockstep: LockstepConfig = Field(default_factory=LockstepConfig)
+    log: LogConfig = Field(default_factory=LogConfig)
+    scenario: ScenarioConfig = Field(default_factory=ScenarioConfig)
+    frames: FramesConfig = Field(default_factory=FramesConfig)
+
+
+def load_sim_config(path: str | Path | None = None) -> SimConfig:
+    """Load a stand-in config (default `configs/sim_default.toml`); raises ConfigError."""
+    return load(SimConfig, DEFAULT_CONFIG if path is None else path)
+
+
+def updated(cfg: SimConfig, **sections) -> SimConfig:
+    """A copy of `cfg` with some tables' keys replaced, e.g. updated(c, links={"tcp_port": 0})."""
+    data = cfg.model_dump(by_alias=True)
+    for name, changes in sections.items():
+        data[name] = {**data[name], **changes}
+    return SimConfig.model_validate(data)

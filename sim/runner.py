@@ -1,0 +1,512 @@
+"""The stand-in's main loop: physics at a fixed step, autopilot, telemetry, camera, log.
+
+One thread, one clock. Simulated time advances in physics steps (2.5 ms at 400 Hz); per
+step: apply received messages, autopilot mode logic, flight controller, physics, then
+telemetry due on each link, camera frames due, a ground-truth row. Two ways to pace it:
+
+- real time (`speed` = 1, or X times real time): the loop sleeps in `select()` on the link
+  sockets until the wall clock catches up, so messages are handled as they arrive;
+- lockstep (docs/LOCKSTEP.md): no wall clock at all; time advances in ticks and each tick
+  waits for every joined peer's acknowledgement (a silent peer is dropped after 5 s).
+
+Everything random is seeded from `seed` (physics, IMU, wind, camera noise, frame drops,
+MAVLink faults), so lockstep runs with the same seed and the same peers repeat exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from companion.link import modes
+from sim.autopilot.core import WARNING, Autopilot, AutopilotSettings
+from sim.config import SimConfig
+from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
+from sim.truth_log import TruthLog
+
+API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2
+# Lockstep control messages are between the stand-in and its peers: never forwarded.
+_LOCKSTEP_NAMES = ("LOCKSTEP", "TICK")
+
+
+@dataclass
+class Peer:
+    link: int
+    sysid: int
+    compid: int
+    acked_ms: int = -1
+    waiting_since_wall: float = 0.0
+
+
+@dataclass
+class RunSummary:
+    sim_time_s: float
+    wall_time_s: float
+    steps: int
+    frames: int
+    counters: dict = field(default_factory=dict)
+
+    @property
+    def speedup(self) -> float:
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else math.inf
+
+
+def _rate_overrides(cfg: SimConfig) -> dict[str, dict[int, float]]:
+    out: dict[str, dict[int, float]] = {}
+    for profile in ("onboard", "normal"):
+        table = getattr(cfg.telemetry, profile)
+        rates = {}
+        for name, hz in table.items():
+            msgid = getattr(mavlink, f"MAVLINK_MSG_ID_{name.upper()}", None)
+            if msgid is None:
+                raise ValueError(f"telemetry.{profile}: unknown MAVLink message {name!r}")
+            rates[int(msgid)] = float(hz)
+        out[profile] = rates
+    return out
+
+
+class Simulation:
+    """The stand-in: physics, autopilot, links, camera and ground-truth log in one loop."""
+
+    def __init__(self, cfg: SimConfig, *, seed: int = 0, lockstep: bool = False,
+                 speed: float = 1.0, log_dir: str | Path | None = None,
+                 camera: bool | None = None, open_links: bool = True) -> None:
+        from sim.flight import FlightController
+        from sim.physics import Multicopter
+
+        if not (speed > 0 and math.isfinite(speed)):
+            raise ValueError(f"speed must be a positive number, got {speed!r}")
+        self.cfg = cfg
+        self.seed = int(seed)
+        self.lockstep = bool(lockstep)
+        self.speed = float(speed)
+        seeds = np.random.SeedSequence(self.seed).spawn(4)
+        spawn = tuple(float(v) for v in cfg.scenario.spawn_ned_m)
+        self.mc = Multicopter(cfg.vehicle, cfg.physics, np.random.default_rng(seeds[0]),
+                              spawn_ned=spawn,
+                              spawn_yaw_rad=math.radians(cfg.scenario.spawn_yaw_deg))
+        self.dt_s = self.mc.dt_s
+        self.fc = FlightController(cfg.vehicle, cfg.limits, cfg.flight_control, self.dt_s)
+        ap_cfg = cfg.autopilot
+        settings = AutopilotSettings(
+            dialect=ap_cfg.dialect, sysid=ap_cfg.sysid,
+            position_available=ap_cfg.position_available,
+            hover_thrust=cfg.vehicle.hover_thrust, mav_type=ap_cfg.mav_type,
+            param_overrides=dict(ap_cfg.params), ap_streams=ap_cfg.ap_streams,
+            prearm_failure=cfg.faults.prearm_failure or None,
+            home_lat_deg=cfg.physics.home_lat_deg, home_lon_deg=cfg.physics.home_lon_deg,
+            home_alt_m=cfg.physics.home_alt_m, rate_overrides_hz=_rate_overrides(cfg))
+        self.ap = Autopilot(settings, self.fc, home_ned=spawn)
+        self.ap.imu_source = self.mc.imu
+        self.ap.lockstep_clock = self.lockstep
+        self.sysid = ap_cfg.sysid
+        self.truth = self.mc.truth()
+        self.ap.observe(0.0, self.truth, None)
+        self.step_index = 0
+        self.counters: Counter[str] = Counter()
+        self._steps_per_tick = self._tick_steps()
+        self._hb_every = max(1, round(1.0 / self.dt_s))
+        self._stop = False
+
+        # links
+        self.links: dict[int, UdpLink | TcpLink] = {}
+        if open_links:
+            self._open_links()
+        for link_id, link in self.links.items():
+            self.ap.add_link(link_id, link.profile)
+
+        # camera
+        self._frame_rng = np.random.default_rng(seeds[1])
+        self.renderer = None
+        self.occluded_renderer = None
+        self.frame_server = None
+        self.mjpeg = None
+        self.frames_published = 0
+        self._frame_seq = 0
+        self._frame_queue: list[tuple[float, int, int, np.ndarray]] = []
+        self._frame_period_us = int(round(1e6 / cfg.camera.rate_hz))
+        self._next_exposure_us = 0
+        want_camera = cfg.frames.enabled if camera is None else camera
+        if want_camera and cfg.camera.model != "sphere":
+            self._open_camera(seeds[2], serve=open_links)
+
+        # lockstep
+        self.peers: dict[tuple[int, int, int], Peer] = {}
+
+        # ground truth
+        self.truth_log = None
+        if log_dir is not None and cfg.log.enabled:
+            self.log_dir = Path(log_dir)
+            self.truth_log = TruthLog(self.log_dir / "truth.csv")
+        self._log_every = cfg.log.truth_every_steps
+
+    # ------------------------------------------------------------------ setting up
+
+    def _tick_steps(self) -> int:
+        steps = self.cfg.lockstep.tick_ms / 1000.0 / self.dt_s
+        if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+            raise ValueError(f"lockstep.tick_ms = {self.cfg.lockstep.tick_ms} is not a whole "
+                             f"number of physics steps of {self.dt_s * 1000:g} ms")
+        return int(round(steps))
+
+    def _open_links(self) -> None:
+        lc = self.cfg.links
+        f = self.cfg.faults
+        faults = LinkFaults(f.mavlink_loss, f.mavlink_delay_ms, f.mavlink_jitter_ms)
+        try:
+            for link_id, name, c in ((API_LINK, "api", lc.api), (GCS_LINK, "gcs", lc.gcs)):
+                if not c.enabled:
+                    continue
+                self.links[link_id] = UdpLink(
+                    link_id, name, c.profile, (lc.bind_host, c.bind_port),
+                    (c.remote_host, c.remote_port) if c.remote_port else None,
+                    sysid=self.sysid, compid=Autopilot.COMPID, peer_timeout_s=lc.peer_timeout_s,
+                    faults=faults, seed=self.seed)
+            if self.cfg.autopilot.dialect == "ardupilot" and lc.tcp_port:
+                self.links[TCP_LINK] = TcpLink(
+                    TCP_LINK, "tcp", "normal", (lc.bind_host, lc.tcp_port), sysid=self.sysid,
+                    compid=Autopilot.COMPID, faults=faults, seed=self.seed)
+        except OSError:
+            self.close()
+            raise
+
+    def _open_camera(self, seed_seq, serve: bool) -> None:
+        from sim.camera.renderer import CameraRenderer
+
+        cam_rng = np.random.default_rng(seed_seq)
+        noise = self.cfg.frames.noise_std
+        self.renderer = CameraRenderer(self.cfg.camera, self.cfg.targets, cam_rng, noise)
+        f = self.cfg.faults
+        if f.occlude_blobs:
+            unknown = set(f.occlude_blobs) - {b.name for b in self.cfg.targets.blobs}
+            if unknown:
+                raise ValueError(f"faults.occlude_blobs: no such blob(s) {sorted(unknown)}")
+            visible = [b for b in self.cfg.targets.blobs if b.name not in f.occlude_blobs]
+            if visible:
+                targets = self.cfg.targets.model_copy(update={"blobs": visible})
+                self.occluded_renderer = CameraRenderer(
+                    self.cfg.camera, targets, np.random.default_rng(seed_seq.spawn(1)[0]), noise)
+        if serve and self.cfg.frames.port:
+            from sim.camera.frame_server import FrameServer
+
+            self.frame_server = FrameServer("127.0.0.1", self.cfg.frames.port,
+                                            lockstep=self.lockstep).start()
+        if serve and self.cfg.frames.mjpeg_port:
+            self.mjpeg = _open_mjpeg(self.cfg.frames.mjpeg_port)
+
+    def close(self) -> None:
+        for link in self.links.values():
+            link.close()
+        self.links.clear()
+        if self.frame_server is not None:
+            self.frame_server.close()
+            self.frame_server = None
+        if self.mjpeg is not None:
+            _close(self.mjpeg)
+            self.mjpeg = None
+        if self.truth_log is not None:
+            self.truth_log.close()
+
+    def stop(self) -> None:
+        """Ask a running `run()` to return at the next step (thread-safe enough: a flag)."""
+        self._stop = True
+
+    # ------------------------------------------------------------------ messages
+
+    @property
+    def t_s(self) -> float:
+        return self.step_index * self.dt_s
+
+    def _poll_links(self) -> None:
+        for link_id, link in list(self.links.items()):
+            for msg, _addr in link.poll():
+                self._process(msg, link_id)
+        self._drain_outbox()
+
+    def _process(self, msg, link_id: int) -> None:
+        self.counters["rx"] += 1
+        mtype = msg.get_type()
+        if mtype == "NAMED_VALUE_INT" and _name(msg) in _LOCKSTEP_NAMES:
+            self._lockstep_control(msg, link_id)
+            return
+        if mtype == "SET_ATTITUDE_TARGET" and self.peers:
+            self._note_ack(msg, link_id)
+        handle, forward = is_for(msg, self.sysid, Autopilot.COMPID)
+        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == Autopilot.COMPID:
+            self.counters["spoofed_own_id"] += 1  # someone using our own ids: ignore
+            return
+        if forward and self.cfg.links.forwarding and len(self.links) > 1:
+            buf = msg.get_msgbuf()
+            for other_id, other in self.links.items():
+                if other_id != link_id:
+                    other.send_raw(bytes(buf), self.t_s)
+            self.counters["forwarded"] += 1
+        if handle:
+            self.ap.handle(msg, link_id)
+
+    def _drain_outbox(self) -> None:
+        for out in self.ap.take_outbox():
+            if out.link is None:
+                for link in self.links.values():
+                    link.send(out.msg, self.t_s)
+            elif out.link in self.links:
+                self.links[out.link].send(out.msg, self.t_s)
+
+    def _send_to_link(self, link_id: int, msg) -> None:
+        link = self.links.get(link_id)
+        if link is not None:
+            link.send(msg, self.t_s)
+
+    # ------------------------------------------------------------------ lockstep
+
+    def _lockstep_control(self, msg, link_id: int) -> None:
+        key = (link_id, msg.get_srcSystem(), msg.get_srcComponent())
+        name = _name(msg)
+        now_ms = self.ap.time_boot_ms
+        if name == "LOCKSTEP":
+            if msg.value and self.lockstep:
+                if key not in self.peers:
+                    self.peers[key] = Peer(*key, acked_ms=now_ms,
+                                           waiting_since_wall=time.monotonic())
+                    self.ap.statustext(6, f"Lockstep peer {key[1]}/{key[2]} joined")
+                answer = self.cfg.lockstep.tick_ms
+            else:
+                self.peers.pop(key, None)
+                answer = 0
+            self._send_to_link(link_id, mavlink.MAVLink_named_value_int_message(
+                now_ms, b"LOCKSTEP", answer))
+        elif name == "TICK":
+            self._note_ack(msg, link_id)
+
+    def _note_ack(self, msg, link_id: int) -> None:
+        peer = self.peers.get((link_id, msg.get_srcSystem(), msg.get_srcComponent()))
+        if peer is not None:
+            peer.acked_ms = max(peer.acked_ms, int(msg.time_boot_ms))
+
+    def _tick_barrier(self) -> None:
+        """End of a lockstep tick: markers out, then wait for every peer's acknowledgement."""
+        if self.frame_server is not None:
+            self.frame_server.flush(1.0)
+        now_ms = self.ap.time_boot_ms
+        marker = mavlink.MAVLink_named_value_int_message(now_ms, b"TICK",
+                                                          self._frame_seq - 1)
+        start = time.monotonic()
+        for peer in self.peers.values():
+            peer.waiting_since_wall = start
+            self._send_to_link(peer.link, marker)
+        fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
+        timeout = self.cfg.lockstep.peer_timeout_s
+        while True:
+            waiting = [p for p in self.peers.values() if p.acked_ms < now_ms]
+            if not waiting:
+                break
+            now = time.monotonic()
+            for p in waiting:
+                if now - p.waiting_since_wall > timeout:
+                    self._drop_peer(p)
+            if not [p for p in self.peers.values() if p.acked_ms < now_ms]:
+                break
+            readable, _, _ = select.select(fds, [], [], 0.05) if fds else ([], [], [])
+            if readable or any(isinstance(link, TcpLink) for link in self.links.values()):
+                self._poll_links()
+
+    def _drop_peer(self, peer: Peer) -> None:
+        self.peers.pop((peer.link, peer.sysid, peer.compid), None)
+        self.counters["lockstep_peers_dropped"] += 1
+        self.ap.statustext(WARNING, f"Lockstep peer {peer.sysid}/{peer.compid} dropped")
+        self._drain_outbox()
+
+    def _wait_for_peers(self) -> None:
+        want = self.cfg.lockstep.wait_for_peers
+        if not want:
+            return
+        deadline = time.monotonic() + self.cfg.lockstep.join_timeout_s
+        next_hb = 0.0
+        fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
+        while len(self.peers) < want and time.monotonic() < deadline and not self._stop:
+            if time.monotonic() >= next_hb:
+                self._send_heartbeats()
+                next_hb = time.monotonic() + 1.0
+            if fds:
+                select.select(fds, [], [], 0.05)
+            else:
+                time.sleep(0.05)
+            self._poll_links()
+        if len(self.peers) < want:
+            self.counters["lockstep_join_timeout"] += 1
+
+    # ------------------------------------------------------------------ one step
+
+    def _send_heartbeats(self) -> None:
+        hb = self.ap.heartbeat()
+        for link in self.links.values():
+            link.send(hb, self.t_s)
+
+    def step(self) -> None:
+        """Advance one physics step (messages must have been applied before)."""
+        t = self.t_s
+        ap = self.ap
+        ap.step(t, self.truth)
+        motors = self.fc.update(self.truth)
+        self.mc.step(motors)
+        self.step_index += 1
+        self.truth = self.mc.truth()
+        t = self.t_s
+        ap.observe(t, self.truth)
+        if self.step_index % self._hb_every == 0:
+            self._send_heartbeats()
+        for link_id, link in self.links.items():
+            for msg in ap.telemetry_due(link_id):
+                link.send(msg, t)
+            link.flush(t)
+        self._drain_outbox()
+        if self.renderer is not None:
+            self._camera(t)
+        if self.truth_log is not None and self.step_index % self._log_every == 0:
+            self.truth_log.write(t, self.truth, ap)
+
+    def _camera(self, t_s: float) -> None:
+        t_us = int(round(t_s * 1e6))
+        if t_us >= self._next_exposure_us:
+            self._next_exposure_us += self._frame_period_us
+            seq = self._frame_seq
+            self._frame_seq += 1
+            f = self.cfg.faults
+            if f.frame_drop > 0 and self._frame_rng.random() < f.frame_drop:
+                self.counters["frames_dropped_fault"] += 1
+            else:
+                renderer = self.renderer
+                if self.occluded_renderer is not None and (
+                        f.occlude_start_s <= t_s < f.occlude_end_s):
+                    renderer = self.occluded_renderer
+                image = renderer.render(self.truth.position_ned, self.truth.quat_wxyz)
+                release = t_s + self.cfg.camera.latency_ms / 1000.0
+                self._frame_queue.append((release, seq, t_us, image))
+        while self._frame_queue and self._frame_queue[0][0] <= t_s + 1e-9:
+            _, seq, exp_us, image = self._frame_queue.pop(0)
+            self.frames_published += 1
+            if self.frame_server is not None:
+                self.frame_server.publish(image, exp_us, seq)
+            if self.mjpeg is not None:
+                _mjpeg_push(self.mjpeg, image)
+            self.last_frame = (seq, exp_us, image)
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, duration_s: float | None = None) -> RunSummary:
+        """Run until `duration_s` of simulated time (None: until stop()/Ctrl-C)."""
+        wall0 = time.monotonic()
+        end_step = None if duration_s is None else self.step_index + int(
+            round(duration_s / self.dt_s))
+        self._stop = False
+        if self.lockstep:
+            self._wait_for_peers()
+        self._send_heartbeats()
+        pace_wall0, pace_step0 = time.monotonic(), self.step_index
+        fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
+        has_tcp = any(isinstance(link, TcpLink) for link in self.links.values())
+        while not self._stop and (end_step is None or self.step_index < end_step):
+            if self.lockstep:
+                if self.step_index % self._steps_per_tick == 0:
+                    if self.peers:
+                        self._tick_barrier()
+                    else:
+                        self._poll_links()
+            else:
+                # real time: wait (in select, so messages are served) until the wall clock
+                # reaches this step's time
+                target = pace_wall0 + (self.step_index - pace_step0) * self.dt_s / self.speed
+                while True:
+                    left = target - time.monotonic()
+                    if left <= 0:
+                        break
+                    if fds:
+                        ready, _, _ = select.select(fds, [], [], left)
+                        if ready:
+                            self._poll_links()
+                    else:
+                        time.sleep(left)
+                if -left > 0.5:  # far behind (host overloaded): re-anchor, do not sprint
+                    self.counters["pacing_resets"] += 1
+                    pace_wall0, pace_step0 = time.monotonic(), self.step_index
+                self._poll_links() if (has_tcp or not fds or self.step_index % 4 == 0) else None
+            self.step()
+        if self.truth_log is not None:
+            self.truth_log._fh.flush()
+        return self.summary(time.monotonic() - wall0)
+
+    def summary(self, wall_s: float) -> RunSummary:
+        counters = Counter(self.counters)
+        counters.update({f"ap_{k}": v for k, v in self.ap.counters.items()})
+        for link in self.links.values():
+            counters.update({f"{link.name}_{k}": v for k, v in link.counters.items()})
+        return RunSummary(self.t_s, wall_s, self.step_index, self.frames_published,
+                          dict(counters))
+
+    def connect_help(self) -> list[str]:
+        """Lines telling a person where to connect."""
+        lc = self.cfg.links
+        lines = [f"stand-in: {self.cfg.autopilot.dialect} dialect, sysid {self.sysid}, "
+                 f"{'lockstep' if self.lockstep else f'{self.speed:g}x real time'}, "
+                 f"seed {self.seed}"]
+        if API_LINK in self.links:
+            lines.append(f"  API link: sends to udp 127.0.0.1:{lc.api.remote_port}, listens on "
+                         f"{self.links[API_LINK].bound_port}   (companion/MAVSDK: "
+                         f"udpin://0.0.0.0:{lc.api.remote_port})")
+        if GCS_LINK in self.links:
+            lines.append(f"  GCS link: sends to udp 127.0.0.1:{lc.gcs.remote_port}, listens on "
+                         f"{self.links[GCS_LINK].bound_port}   (QGroundControl; mavproxy.py "
+                         f"--master=udpin:127.0.0.1:{lc.gcs.remote_port})")
+        if TCP_LINK in self.links:
+            lines.append(f"  TCP: tcp:127.0.0.1:{self.links[TCP_LINK].bound_port}")
+        if self.frame_server is not None:
+            lines.append(f"  camera frames: {self.frame_server.url}")
+        if self.mjpeg is not None:
+            lines.append(f"  live view: http://127.0.0.1:{self.cfg.frames.mjpeg_port}/")
+        if self.truth_log is not None:
+            lines.append(f"  ground truth: {self.truth_log.path}")
+        lines.append(f"  initial mode: {self.ap.mode.label} "
+                     f"({modes.ATTITUDE_CONTROL_MODE[self.ap.dialect]} for attitude control)")
+        return lines
+
+
+def _name(msg) -> str:
+    raw = msg.name
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return raw.split("\x00", 1)[0]
+
+
+# The MJPEG live view belongs to the camera engineer (sim/camera); used only if present.
+def _open_mjpeg(port: int):
+    try:
+        from sim.camera import mjpeg  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    server_cls = getattr(mjpeg, "MjpegServer", None)
+    if server_cls is None:
+        return None
+    server = server_cls("127.0.0.1", port)
+    start = getattr(server, "start", None)
+    return start() or server if start else server
+
+
+def _mjpeg_push(server, image) -> None:
+    for name in ("publish", "push", "update"):
+        fn = getattr(server, name, None)
+        if fn is not None:
+            fn(image)
+            return
+
+
+def _close(server) -> None:
+    fn = getattr(server, "close", None) or getattr(server, "stop", None)
+    if fn is not None:
+        fn()

@@ -1,0 +1,88 @@
+"""Ground-truth CSV log of a stand-in run (one row per logged physics step).
+
+Columns (NED pattern frame, body FRD, SI units; see docs/SIM.md "Ground truth"):
+
+| column | meaning |
+| --- | --- |
+| t_s | simulated time since boot, s (the autopilot clock: time_boot_ms / 1000) |
+| x_m, y_m, z_m | true position of the body origin, NED, m (floor z = 0, pattern at origin) |
+| qw, qx, qy, qz | true attitude, Hamilton quaternion body -> NED |
+| vx_m_s, vy_m_s, vz_m_s | true velocity, NED, m/s |
+| p_rad_s, q_rad_s, r_rad_s | true body rates, FRD, rad/s |
+| depth_m | height above the floor, -z, m |
+| m1..m4 | motor commands 0..1 (PX4 quad-X order) |
+| mode | autopilot mode (canonical name, e.g. offboard, hold, guided_nogps) |
+| armed | 1 armed, 0 disarmed |
+| on_ground | 1 resting on the floor (contact), 0 airborne |
+| landed_state | MAV_LANDED_STATE (1 ground, 2 air, 3 takeoff, 4 landing) |
+| failsafe | 1 while a failsafe is active |
+| sp_age_s | age of the last received SET_ATTITUDE_TARGET, s (empty: none yet) |
+| sp_type_mask | its type_mask |
+| sp_qw..sp_qz | its attitude quaternion |
+| sp_thrust | its thrust field (as received, clamped) |
+| sp_p, sp_q, sp_r | its body rates, rad/s |
+
+Numbers are written with fixed formats so that identical runs give identical bytes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+COLUMNS = [
+    "t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "vx_m_s", "vy_m_s", "vz_m_s",
+    "p_rad_s", "q_rad_s", "r_rad_s", "depth_m", "m1", "m2", "m3", "m4", "mode", "armed",
+    "on_ground", "landed_state", "failsafe", "sp_age_s", "sp_type_mask", "sp_qw", "sp_qx",
+    "sp_qy", "sp_qz", "sp_thrust", "sp_p", "sp_q", "sp_r",
+]
+
+
+def _f(v: float) -> str:
+    return f"{float(v):.6f}"
+
+
+def format_row(t_s: float, truth, autopilot) -> str:
+    """One CSV line (with newline) for the state after a physics step."""
+    p, q, v, w = truth.position_ned, truth.quat_wxyz, truth.velocity_ned, truth.rates_body
+    m = truth.motor_command
+    fields = [
+        f"{t_s:.4f}", _f(p[0]), _f(p[1]), _f(p[2]), _f(q[0]), _f(q[1]), _f(q[2]), _f(q[3]),
+        _f(v[0]), _f(v[1]), _f(v[2]), _f(w[0]), _f(w[1]), _f(w[2]), _f(-p[2]),
+        _f(m[0]), _f(m[1]), _f(m[2]), _f(m[3]), autopilot.mode.name,
+        "1" if autopilot.armed else "0", "1" if truth.on_ground else "0",
+        str(autopilot.landed_state), "1" if autopilot.failsafe else "0",
+    ]
+    sp = autopilot.setpoint
+    if sp is None:
+        fields += [""] * 10
+    else:
+        fields += [f"{t_s - sp.t_s:.4f}", str(sp.type_mask), _f(sp.q[0]), _f(sp.q[1]),
+                   _f(sp.q[2]), _f(sp.q[3]), _f(sp.thrust), _f(sp.rates[0]), _f(sp.rates[1]),
+                   _f(sp.rates[2])]
+    return ",".join(fields) + "\n"
+
+
+class TruthLog:
+    """Appends rows to `<dir>/truth.csv`; flushed about once per simulated second."""
+
+    def __init__(self, path: str | Path, flush_every_rows: int = 100):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "w", encoding="ascii", newline="")  # noqa: SIM115
+        self._fh.write(",".join(COLUMNS) + "\n")
+        self._rows = 0
+        self._flush_every = flush_every_rows
+
+    def write(self, t_s: float, truth, autopilot) -> None:
+        self._fh.write(format_row(t_s, truth, autopilot))
+        self._rows += 1
+        if self._rows % self._flush_every == 0:
+            self._fh.flush()
+
+    @property
+    def rows(self) -> int:
+        return self._rows
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
