@@ -22,8 +22,8 @@ from companion.config import (
     PositiveFloat,
     Section,
     TargetsConfig,
-    VehicleConfig,
     Vec3,
+    VehicleConfig,
     load,
 )
 from companion.link.modes import DIALECTS
