@@ -59,12 +59,13 @@ def bench_control_step(n_targets: int, repeats: int) -> dict:
     samples = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        f = rays_to_features(rays_curr, R.T @ E3)
+        eta = R.T @ E3
+        f = rays_to_features(rays_curr, eta)
         flow = flow_inertial(prev.q, R, prev.Q, f.q, R, f.Q, 0.04)
         delta = image_error(f.q, goal.q_star_A, R)
-        terms = compute_law(gains, delta, flow.W_body, f.Q, R.T @ E3, omega, goal.Q0_inv)
+        terms = compute_law(gains, delta, flow.W_body, f.Q, eta, omega, goal.Q0_inv)
         force(state, terms, 1.0)
-        integrate_adaptation(state, gains, flow.W_body, R.T @ E3, terms, 0.02)
+        integrate_adaptation(state, gains, flow.W_body, eta, terms, 0.02)
         samples.append(time.perf_counter() - t0)
     return percentiles_us(samples)
 

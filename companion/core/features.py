@@ -57,22 +57,18 @@ def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
     """
     p = np.asarray(rays_body, dtype=np.float64).reshape(-1, 3)
     eta = np.asarray(eta_body, dtype=np.float64).reshape(3)
-    require_finite("target rays", p)
-    require_finite("floor normal eta", eta)
     n = p.shape[0]
     if n < 3:
         raise DegenerateTargets(f"need at least 3 targets, got {n}")
-    norms = np.sqrt((p * p).sum(axis=1))
-    if np.abs(norms - 1.0).max() > 1e-6:
-        if norms.min() == 0.0:
-            raise NonFiniteInput("a target ray has zero length")
-        p = p / norms[:, None]
-    eta_norm = float(np.sqrt(eta @ eta))
-    if abs(eta_norm - 1.0) > 1e-6:
-        if eta_norm == 0.0:
-            raise NonFiniteInput("floor normal eta is zero")
-        eta = eta / eta_norm
-    cos_alpha = p @ eta
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        p = p / np.sqrt((p * p).sum(axis=1))[:, None]
+        eta = eta / np.sqrt(eta @ eta)
+        cos_alpha = p @ eta
+    # A NaN, an infinity or a zero-length vector anywhere makes cos_alpha non-finite.
+    if not np.isfinite(cos_alpha).all():
+        require_finite("target rays", rays_body)
+        require_finite("floor normal eta", eta_body)
+        raise NonFiniteInput("a target ray or the floor normal has zero length")
     if cos_alpha.min() <= 0.0:
         bad = np.flatnonzero(cos_alpha <= 0.0).tolist()
         raise TargetAboveHorizon(
