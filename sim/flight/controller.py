@@ -30,7 +30,7 @@ from sim.physics.config import FlightControlConfig
 from sim.physics.multicopter import G_NOMINAL, inverse_thrust_curve, thrust_curve
 from sim.physics.state import TruthState
 
-MODES = ("idle", "attitude", "position", "velocity", "land")
+MODES = ("idle", "armed_idle", "attitude", "position", "velocity", "land")
 
 
 def _finite(values, n: int, what: str) -> tuple[float, ...]:
@@ -147,6 +147,12 @@ class FlightController:
         self.thrust_target = 0.0
         self._reset_integrators()
 
+    def armed_idle(self) -> None:
+        """Armed with nothing to fly (e.g. on the ground before takeoff): motors at idle spin."""
+        self.mode = "armed_idle"
+        self.thrust_target = 0.0
+        self._reset_integrators()
+
     def _enter_outer(self, mode: str) -> None:
         if self.mode not in ("position", "velocity", "land"):
             self._vel_cmd = None  # start the slew from the measured velocity
@@ -168,6 +174,9 @@ class FlightController:
         if self.mode == "idle":
             self._tick = 0
             return np.zeros(4)
+        if self.mode == "armed_idle":
+            self._tick = 0
+            return np.full(4, self.gains.idle_motor_command)
         if self.mode in ("position", "velocity", "land"):
             if self._tick % self._outer_every == 0:
                 self._outer_loop(truth, q)
@@ -206,7 +215,8 @@ class FlightController:
 
     def _update_land_detector(self, truth: TruthState) -> None:
         dt = self.dt_s
-        speed = float(np.linalg.norm(truth.velocity_ned))
+        vn, ve, vd = truth.velocity_ned.tolist()
+        speed = math.sqrt(vn * vn + ve * ve + vd * vd)
         low_thrust = self.thrust_target < 0.9 * self.hover_thrust or self.mode == "idle"
         if truth.on_ground and speed < self.gains.land_detect_speed_m_s and low_thrust:
             self._land_timer += dt

@@ -57,10 +57,12 @@ class QuadXMixer:
 
     def mix(self, collective_rel: float, torque: tuple[float, float, float]) -> list[float]:
         """collective_rel: per-motor relative thrust c(T) wanted; torque: N m, body FRD."""
-        c = min(1.0, max(0.0, collective_rel))
+        c = 0.0 if not collective_rel > 0.0 else (1.0 if collective_rel > 1.0 else collective_rel)
         tx, ty, tz = torque
-        rp = [tx * self._roll[i] + ty * self._pitch[i] for i in range(4)]
-        yw = [tz * self._yaw[i] for i in range(4)]
+        ro, pi, ya = self._roll, self._pitch, self._yaw
+        rp = [tx * ro[0] + ty * pi[0], tx * ro[1] + ty * pi[1],
+              tx * ro[2] + ty * pi[2], tx * ro[3] + ty * pi[3]]
+        yw = [tz * ya[0], tz * ya[1], tz * ya[2], tz * ya[3]]
         saturated = False
         lo, hi = min(rp), max(rp)
         if hi - lo > 1.0:
@@ -80,19 +82,21 @@ class QuadXMixer:
         # Yaw: largest fraction of the request that keeps every motor in range.
         k = 1.0
         for i in range(4):
-            base = c + rp[i]
-            if yw[i] > 1e-12:
-                k = min(k, (1.0 - base) / yw[i])
-            elif yw[i] < -1e-12:
-                k = min(k, base / -yw[i])
+            y = yw[i]
+            if y > 1e-12:
+                room = (1.0 - c - rp[i]) / y
+            elif y < -1e-12:
+                room = (c + rp[i]) / -y
+            else:
+                continue
+            if room < k:
+                k = room
         if k < 1.0:
-            k = max(0.0, k)
+            k = k if k > 0.0 else 0.0
             saturated = True
         self.saturated = saturated
-        curve = self.curve
-        out = []
-        for i in range(4):
-            r = c + rp[i] + k * yw[i]
-            r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
-            out.append(inverse_thrust_curve(r, curve))
+        out = [c + rp[i] + k * yw[i] for i in range(4)]
+        out = [0.0 if r < 0.0 else (1.0 if r > 1.0 else r) for r in out]
+        if self.curve > 1e-9:
+            out = [inverse_thrust_curve(r, self.curve) for r in out]
         return out

@@ -2,6 +2,14 @@
 
 from sim.physics.config import FlightControlConfig, PhysicsConfig
 from sim.physics.multicopter import Multicopter
-from sim.physics.state import ImuSample, TruthState
+from sim.physics.state import TRUTH_COLUMNS, ImuSample, TruthState, truth_row
 
-__all__ = ["FlightControlConfig", "ImuSample", "Multicopter", "PhysicsConfig", "TruthState"]
+__all__ = [
+    "TRUTH_COLUMNS",
+    "FlightControlConfig",
+    "ImuSample",
+    "Multicopter",
+    "PhysicsConfig",
+    "TruthState",
+    "truth_row",
+]

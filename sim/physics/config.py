@@ -36,6 +36,9 @@ class PhysicsConfig(Section):
     # Run-to-run spread of the motor strength (battery, props): a relative std drawn once per
     # run from the seeded RNG (FLIGHT-NOTES: hover drifted 0.360-0.365 between runs).
     max_thrust_run_std: Annotated[float, Field(ge=0, le=0.1, allow_inf_nan=False)] = 0.004
+    # Battery sag: the true maximum thrust falls by this fraction per minute of flight time,
+    # so the true hover thrust creeps up during a run (0 = a perfect battery).
+    max_thrust_sag_per_min: Annotated[float, Field(ge=0, le=0.1, allow_inf_nan=False)] = 0.0
     # Motor curve factor f of the true motors: relative thrust = f u^2 + (1 - f) u.
     thrust_curve_factor: Fraction = 0.0
     # Rotor reaction torque per newton of thrust (m), sets yaw authority.
@@ -97,6 +100,8 @@ class FlightControlConfig(Section):
     # Motor curve factor the autopilot assumes (PX4 THR_MDL_FAC).
     thrust_curve_factor: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
     yaw_moment_per_thrust_m: PositiveFloat = 0.016
+    # Motor command while armed with nothing to fly (PX4's idle spin).
+    idle_motor_command: Annotated[float, Field(ge=0, le=0.2, allow_inf_nan=False)] = 0.05
     # Outer loops (position/velocity hold, takeoff, land), from ground truth.
     outer_loop_hz: PositiveFloat = 100.0
     position_p: PositiveFloat = 0.95

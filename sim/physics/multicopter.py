@@ -182,6 +182,7 @@ class Multicopter:
 
         # --- true vehicle
         self.mass_kg = vehicle.mass_kg * physics.mass_scale
+        self._base_mass_kg = self.mass_kg
         inertia = tuple(float(i) * physics.mass_scale for i in vehicle.inertia_kg_m2)
         self.inertia_kg_m2 = np.array(inertia)
         lat0 = math.radians(physics.home_lat_deg)
@@ -194,7 +195,8 @@ class Multicopter:
             nominal_total_max = vehicle.mass_kg * G_NOMINAL / thrust_curve(
                 vehicle.hover_thrust, f_true)
         spread = 1.0 + physics.max_thrust_run_std * float(run_rng.standard_normal())
-        self.max_thrust_per_motor_n = nominal_total_max / 4.0 * physics.max_thrust_scale * spread
+        self._fmax0 = nominal_total_max / 4.0 * physics.max_thrust_scale * spread
+        self._sag_per_s = physics.max_thrust_sag_per_min / 60.0
         self._alpha = 1.0 - math.exp(-self.dt_s / (vehicle.motor_time_constant_ms * 1e-3))
         self._k_yaw = physics.yaw_moment_per_thrust_m
         self._arm_xy = vehicle.arm_length_m / math.sqrt(2.0)
@@ -218,8 +220,8 @@ class Multicopter:
                 raise RuntimeError("JSBSim could not load the stand-in aircraft model")
         fdm.set_dt(self.dt_s)
         self._fdm = fdm
-        self._ecef_home = geodetic_to_ecef(lat0, lon0, physics.home_alt_m)
-        self._ecef_to_ned = ecef_to_ned_matrix(lat0, lon0)
+        self._ecef_home = tuple(geodetic_to_ecef(lat0, lon0, physics.home_alt_m).tolist())
+        self._ecef_to_ned = tuple(ecef_to_ned_matrix(lat0, lon0).reshape(-1).tolist())
         # Spawn: a local offset from home, converted with the local radii.
         s = math.sin(lat0)
         r_n = WGS84_A * (1 - WGS84_E2) / (1 - WGS84_E2 * s * s) ** 1.5
@@ -247,6 +249,7 @@ class Multicopter:
                 raise RuntimeError(f"JSBSim property {name} is missing")
             return n
 
+        self._set_payload = node("inertia/pointmass-weight-lbs[0]").set_double_value
         self._set_force = [node(f"external_reactions/body_f{a}/magnitude").set_double_value
                            for a in "xyz"]
         self._set_moment = [node(f"external_reactions/body_m{a}/magnitude-lbsft").set_double_value
@@ -281,7 +284,7 @@ class Multicopter:
         if len(motor_commands) != 4:
             raise ValueError(f"motor_commands must have 4 entries, got {len(motor_commands)}")
         f_curve = self.physics.thrust_curve_factor
-        fmax = self.max_thrust_per_motor_n
+        fmax = self.max_thrust_per_motor_n if self._sag_per_s else self._fmax0
         alpha = self._alpha
         thrust = self._thrust
         cmd = self._command
@@ -350,6 +353,38 @@ class Multicopter:
             self._read_state()
         self._truth = None
 
+    @property
+    def max_thrust_per_motor_n(self) -> float:
+        """True maximum thrust of one motor now (N), battery sag included."""
+        return self._fmax0 * max(0.05, 1.0 - self._sag_per_s * self._t)
+
+    # ---------------------------------------------------------------- faults at run time
+
+    def set_payload_kg(self, payload_kg: float) -> None:
+        """Add (or remove) mass at the CG in flight: the "heavier vehicle" fault at run time.
+
+        Only the true mass changes (the autopilot's hover parameter does not), like
+        `PhysicsConfig.mass_scale` at start-up.
+        """
+        kg = float(payload_kg)
+        if not math.isfinite(kg) or kg < 0 or kg > 10 * self._base_mass_kg:
+            raise ValueError(f"payload must be between 0 and 10x the vehicle mass, got {payload_kg!r}")
+        self._set_payload(kg / 0.45359237)
+        self.mass_kg = self._base_mass_kg + kg
+        self._truth = None
+
+    def set_wind(self, wind_ned_m_s, gust_std_m_s: float | None = None) -> None:
+        """Change the steady wind (NED, m/s) and optionally the gust strength in flight."""
+        w = np.asarray(wind_ned_m_s, dtype=float).reshape(-1)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"wind must be three finite numbers (NED m/s), got {wind_ned_m_s!r}")
+        self._wind_steady = tuple(float(v) for v in w)
+        if gust_std_m_s is not None:
+            g = float(gust_std_m_s)
+            if not math.isfinite(g) or g < 0:
+                raise ValueError(f"gust std must be >= 0, got {gust_std_m_s!r}")
+            self._gust_b = g * math.sqrt(1.0 - self._gust_a**2)
+
     def _wind_now(self) -> tuple[float, float, float]:
         w = self._wind_steady
         if self._gust_b == 0.0:
@@ -368,8 +403,13 @@ class Multicopter:
 
     def _read_state(self) -> None:
         v = [get() for get in self._get]
-        ecef = np.array(v[0:3]) * FT - self._ecef_home
-        self._pos = self._ecef_to_ned @ ecef
+        h, m_ = self._ecef_home, self._ecef_to_ned
+        ex, ey, ez = v[0] * FT - h[0], v[1] * FT - h[1], v[2] * FT - h[2]
+        self._pos = (
+            m_[0] * ex + m_[1] * ey + m_[2] * ez,
+            m_[3] * ex + m_[4] * ey + m_[5] * ez,
+            m_[6] * ex + m_[7] * ey + m_[8] * ez,
+        )
         self._vel = (v[3] * FT, v[4] * FT, v[5] * FT)
         q = quat_from_euler(v[6], v[7], v[8])
         if q[0] < 0:  # one sign for the same attitude (w >= 0), as PX4 reports it
@@ -400,7 +440,7 @@ class Multicopter:
             )
             self._truth = TruthState(
                 t_s=self._t,
-                position_ned=self._pos.copy(),
+                position_ned=np.array(self._pos),
                 velocity_ned=np.array(self._vel),
                 quat_wxyz=np.array(self._quat),
                 rates_body=np.array(self._rates),
@@ -447,7 +487,7 @@ class Multicopter:
         gyro = np.array(self._rates) + self._gyro_bias + p.gyro_noise_std_rad_s * noise[3:6]
         r = np.array(self._rot).reshape(3, 3)
         mag = r.T @ self._earth_field + p.mag_noise_std_gauss * noise[6:9]
-        alt_msl = p.home_alt_m - float(self._pos[2]) + p.baro_noise_std_m * float(noise[9])
+        alt_msl = p.home_alt_m - self._pos[2] + p.baro_noise_std_m * float(noise[9])
         pressure = 1013.25 * (1.0 - 2.25577e-5 * alt_msl) ** 5.25588
         return ImuSample(
             t_s=self._t,

@@ -51,3 +51,37 @@ class ImuSample:
     abs_pressure_hpa: float = 1013.25
     pressure_alt_m: float = 0.0
     temperature_c: float = 35.0
+
+
+# Ground-truth log columns (one row per physics or telemetry tick); the runner adds its own
+# (mode, armed, received setpoint) beside these. Units in the names, frames NED / FRD.
+TRUTH_COLUMNS: tuple[str, ...] = (
+    "t_s",
+    "x_m", "y_m", "z_m",
+    "vx_m_s", "vy_m_s", "vz_m_s",
+    "qw", "qx", "qy", "qz",
+    "p_rad_s", "q_rad_s", "r_rad_s",
+    "ax_m_s2", "ay_m_s2", "az_m_s2",
+    "depth_m",
+    "motor_cmd_1", "motor_cmd_2", "motor_cmd_3", "motor_cmd_4",
+    "thrust_1_n", "thrust_2_n", "thrust_3_n", "thrust_4_n",
+    "on_ground",
+    "wind_n_m_s", "wind_e_m_s", "wind_d_m_s",
+)
+
+
+def truth_row(truth: TruthState) -> list[float]:
+    """The values of TRUTH_COLUMNS for one state (on_ground as 0/1)."""
+    return [
+        truth.t_s,
+        *truth.position_ned.tolist(),
+        *truth.velocity_ned.tolist(),
+        *truth.quat_wxyz.tolist(),
+        *truth.rates_body.tolist(),
+        *truth.accel_ned.tolist(),
+        truth.depth_m,
+        *truth.motor_command.tolist(),
+        *truth.motor_thrust_n.tolist(),
+        1.0 if truth.on_ground else 0.0,
+        *truth.wind_ned.tolist(),
+    ]

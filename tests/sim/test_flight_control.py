@@ -201,3 +201,11 @@ def test_bad_setpoints_are_clear_errors():
         fc.land(-1.0)
     with pytest.raises(ValueError, match="dt_s"):
         FlightController(VehicleConfig(), LimitsConfig(), FlightControlConfig(), 0.0)
+
+
+def test_armed_idle_spins_motors_but_stays_on_the_floor():
+    quad = SimulatedQuad(rng=np.random.default_rng(4))
+    quad.fc.armed_idle()
+    truth = quad.run_for(1.0)
+    assert truth.on_ground and quad.fc.landed
+    np.testing.assert_allclose(quad.last_motor_commands, FlightControlConfig().idle_motor_command)

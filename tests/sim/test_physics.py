@@ -201,3 +201,51 @@ def test_bench_reports_timing(capsys):
     result = bench_physics(seconds_simulated=0.5)
     assert result["physics_step_us"] > 0
     assert "us/step" in capsys.readouterr().out
+
+
+def test_payload_added_in_flight_makes_the_vehicle_sink_until_the_autopilot_compensates():
+    quad = SimulatedQuad(physics=PhysicsConfig(**QUIET), rng=np.random.default_rng(9),
+                         spawn_ned=(0.0, 0.0, -3.0))
+    quad.run_for(4.0)
+    before = quad.fc.thrust_target
+    quad.body.set_payload_kg(0.25)
+    assert quad.body.mass_kg == pytest.approx(1.25)
+    quad.run_for(10.0)
+    assert quad.truth().position_ned[2] == pytest.approx(-3.0, abs=0.05)
+    assert quad.fc.thrust_target / before == pytest.approx(1.25, rel=0.01)
+    # The accelerometer reads thrust over the new mass: still ~ -g in steady hover.
+    assert quad.truth().specific_force_body[2] == pytest.approx(-9.807, abs=0.02)
+    with pytest.raises(ValueError, match="payload"):
+        quad.body.set_payload_kg(-1.0)
+
+
+def test_battery_sag_raises_the_true_hover_thrust_over_time():
+    body = make_body(spawn=(0.0, 0.0, -50.0), max_thrust_sag_per_min=0.02, max_thrust_run_std=0.0)
+    start = body.true_hover_thrust()
+    for _ in range(int(60 / body.dt_s)):
+        body.step(np.zeros(4))
+    assert body.true_hover_thrust() / start == pytest.approx(1 / 0.98, rel=1e-6)
+
+
+def test_set_wind_at_run_time():
+    quad = SimulatedQuad(physics=PhysicsConfig(**QUIET), rng=np.random.default_rng(10),
+                         spawn_ned=(0.0, 0.0, -3.0))
+    quad.fc.attitude_setpoint((1.0, 0.0, 0.0, 0.0), quad.true_hover_thrust())
+    quad.body.set_wind([0.0, 3.0, 0.0])
+    v = quad.run_for(2.0).velocity_ned
+    # Drag toward the wind speed: v = 3 (1 - exp(-0.25 t)).
+    assert v[1] == pytest.approx(3.0 * (1 - math.exp(-0.5)), rel=0.1)
+    with pytest.raises(ValueError, match="wind"):
+        quad.body.set_wind([1.0, 2.0])
+
+
+def test_truth_row_matches_columns():
+    from sim.physics import TRUTH_COLUMNS, truth_row
+
+    body = make_body()
+    body.step(np.zeros(4))
+    row = truth_row(body.truth())
+    assert len(row) == len(TRUTH_COLUMNS)
+    values = dict(zip(TRUTH_COLUMNS, row, strict=True))
+    assert values["on_ground"] == 1.0
+    assert values["depth_m"] == pytest.approx(-values["z_m"])

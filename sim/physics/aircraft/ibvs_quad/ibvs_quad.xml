@@ -27,6 +27,12 @@
     <izz unit="KG*M2">0.021</izz>
     <emptywt unit="KG">1.0</emptywt>
     <location name="CG" unit="M"><x>0</x><y>0</y><z>0</z></location>
+    <!-- A payload at the CG whose weight the stand-in can change in flight ("heavier
+         vehicle" fault at run time); inertia/pointmass-weight-lbs[0]. -->
+    <pointmass name="payload">
+      <weight unit="KG">0</weight>
+      <location unit="M"><x>0</x><y>0</y><z>0</z></location>
+    </pointmass>
   </mass_balance>
   <ground_reactions>
     <contact type="STRUCTURE" name="gear_front_right">
