@@ -64,6 +64,8 @@ class VisionConfig(Section):
     search_max_half_px: Annotated[int, Field(ge=8)] = 96
     search_radius_factor: Annotated[float, Field(ge=1.5, allow_inf_nan=False)] = 2.5
     search_motion_factor: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1.0
+    # A target missed for more than this many frames is no longer searched in a window.
+    coast_frames: Annotated[int, Field(ge=0, le=100)] = 3
     # Largest accepted gap (px) between a detection and its prediction, beyond the blob size.
     max_jump_px: PosFloat = 40.0
     # Largest accepted frame-to-frame area ratio (areas under `area_gate_min_px2` are exempt).

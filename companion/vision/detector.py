@@ -226,11 +226,13 @@ class BlobDetector:
     # ------------------------------------------------------------------ one window
 
     def measure_window(self, frame: np.ndarray, name: str, rect: Rect,
-                       expect_radius_px: float | None = None) -> list[Blob]:
+                       expect_radius_px: float | None = None, hsv: np.ndarray | None = None
+                       ) -> list[Blob]:
         """Every blob of target `name`'s colour inside `rect`, measured and gated.
 
-        `frame` must already be validated (validate_frame). Rejected blobs are returned too,
-        with `rejected` saying why, so callers can report them.
+        `frame` must already be validated (validate_frame); `hsv`, when given, is the whole
+        frame already converted (HSV_FULL), to save converting the window again. Rejected
+        blobs are returned too, with `rejected` saying why, so callers can report them.
         """
         spec = self.by_name[name]
         H, W = frame.shape[:2]
@@ -238,8 +240,8 @@ class BlobDetector:
         if x1 - x0 < 3 or y1 - y0 < 3:
             return []
         crop = frame[y0:y1, x0:x1]
-        hsv = cv2.cvtColor(crop, self._to_hsv)
-        mask = spec.mask(hsv)
+        hsv_crop = hsv[y0:y1, x0:x1] if hsv is not None else cv2.cvtColor(crop, self._to_hsv)
+        mask = spec.mask(hsv_crop)
         if (self._open_kernel is not None and expect_radius_px is not None
                 and expect_radius_px >= self.vision.morph_min_radius_px):
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._open_kernel)
@@ -255,25 +257,27 @@ class BlobDetector:
             return []
         # alpha = (P - floor) . d / |d|^2 as one affine colour transform.
         coeff = np.append(d / dd, -float(floor @ d) / dd).astype(np.float32).reshape(1, 4)
-        alpha = cv2.transform(crop.astype(np.float32), coeff)
-        np.clip(alpha, *_ALPHA_CLIP, out=alpha)
-        return [self._measure_component(spec, c, mask, alpha, (x0, y0), (W, H))
+        return [self._measure_component(spec, c, mask, crop, coeff, (x0, y0), (W, H))
                 for c in contours]
 
     def _measure_component(self, spec: ColourSpec, contour: np.ndarray, mask: np.ndarray,
-                           alpha: np.ndarray, origin: tuple[int, int], image_size: tuple[int, int]) -> Blob:
+                           crop: np.ndarray, coeff: np.ndarray, origin: tuple[int, int],
+                           image_size: tuple[int, int]) -> Blob:
         cfg = self.vision
         bx, by, bw, bh = cv2.boundingRect(contour)
         ox, oy = origin
         m = cfg.support_margin_px
         # Work in the component's bounding box grown by the support margin (clipped to crop).
-        hh, ww = alpha.shape[:2]
+        hh, ww = mask.shape[:2]
         sx0, sy0 = max(0, bx - m), max(0, by - m)
         sx1, sy1 = min(ww, bx + bw + m), min(hh, by + bh + m)
         comp = np.zeros((sy1 - sy0, sx1 - sx0), np.uint8)
         cv2.drawContours(comp, [contour], 0, 1, -1, offset=(-sx0, -sy0))
         support = cv2.dilate(comp, self._support_kernel)
-        a = alpha[sy0:sy1, sx0:sx1] * support
+        # The soft coverage, computed only where it is used (the support's box).
+        a = cv2.transform(crop[sy0:sy1, sx0:sx1].astype(np.float32), coeff)
+        np.clip(a, *_ALPHA_CLIP, out=a)
+        a *= support
         mom = cv2.moments(a)
         m00 = mom["m00"]
         bbox = (ox + bx, oy + by, ox + bx + bw, oy + by + bh)
@@ -332,11 +336,12 @@ class BlobDetector:
 
     # ------------------------------------------------------------------ whole frame
 
-    def candidate_regions(self, frame: np.ndarray) -> list[Rect]:
+    def candidate_regions(self, frame: np.ndarray, hsv: np.ndarray | None = None) -> list[Rect]:
         """Rectangles around every saturated region of the frame, largest first, with a margin
         wide enough for the floor estimate; at most vision.max_candidates of them."""
         H, W = frame.shape[:2]
-        hsv = cv2.cvtColor(frame, self._to_hsv)
+        if hsv is None:
+            hsv = cv2.cvtColor(frame, self._to_hsv)
         sat = cv2.inRange(hsv, (0, self._sat_min_any, self._val_min_any), (255, 255, 255))
         contours, _ = cv2.findContours(sat, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         rects = [cv2.boundingRect(c) for c in contours]
@@ -353,10 +358,15 @@ class BlobDetector:
         found: dict[str, list[Blob]] = {s.name: [] for s in wanted}
         if not wanted:
             return found
-        for rect in self.candidate_regions(frame):
+        hsv = cv2.cvtColor(frame, self._to_hsv)
+        for rect in self.candidate_regions(frame, hsv):
+            x0, y0, x1, y1 = rect
+            hsv_crop = hsv[y0:y1, x0:x1]
+            size = max(x1 - x0, y1 - y0) / 2.0
             for spec in wanted:
-                size = max(rect[2] - rect[0], rect[3] - rect[1]) / 2.0
-                for blob in self.measure_window(frame, spec.name, rect, expect_radius_px=size / 2):
+                if not cv2.countNonZero(spec.mask(hsv_crop)):
+                    continue  # no pixel of this colour here: skip the measurement
+                for blob in self.measure_window(frame, spec.name, rect, size / 2, hsv):
                     if not any(_same_blob(blob, b) for b in found[spec.name]):
                         found[spec.name].append(blob)
         return found

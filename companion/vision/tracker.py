@@ -17,9 +17,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.config import TargetsConfig
+from companion.config import ConfigError, TargetsConfig
 from companion.vision.config import VisionConfig
-from companion.vision.detector import Blob, BlobDetector, Rect, validate_frame, window_around
+from companion.vision.detector import (
+    Blob,
+    BlobDetector,
+    FrameError,
+    Rect,
+    VisionError,
+    validate_frame,
+    window_around,
+)
 
 
 @dataclass(frozen=True)
@@ -103,10 +111,6 @@ class _Track:
         return math.sqrt(max(self.area, 0.0) / math.pi)
 
 
-# After this many frames without a detection, a track is dropped (no more window search).
-_COAST_FRAMES = 3
-
-
 @dataclass
 class BlobTracker:
     """Stateful tracker: call `update(frame, t_s)` once per frame."""
@@ -122,8 +126,6 @@ class BlobTracker:
         n = len(self.names)
         req = self.vision.required_targets
         if req is not None and req > n:
-            from companion.config import ConfigError
-
             raise ConfigError(
                 f"vision.required_targets is {req} but only {n} targets are configured")
         self.required = req if req is not None else n
@@ -142,26 +144,34 @@ class BlobTracker:
 
     # ------------------------------------------------------------------ per frame
 
-    def update(self, frame: np.ndarray, t_s: float | None = None) -> Detections:
-        """Detect and track the targets in one frame (raises FrameError on a bad frame)."""
+    def update(self, frame: np.ndarray, t_s: float | None = None,
+               predicted_px: np.ndarray | None = None) -> Detections:
+        """Detect and track the targets in one frame (raises FrameError on a bad frame).
+
+        t_s: the frame's exposure time (any clock, seconds); without it frames count as time
+        units. predicted_px: optional (n, 2) predicted centroids in target order (e.g. the
+        last centroids moved by the gyro's rotation since the last frame); rows of NaN, or
+        None, fall back to the constant-velocity prediction.
+        """
         frame = validate_frame(frame, self.width_px, self.height_px)
         H, W = frame.shape[:2]
         self._frame_index += 1
         t = float(t_s) if t_s is not None else float(self._frame_index)
         if not math.isfinite(t):
-            from companion.vision.detector import FrameError
-
             raise FrameError(f"frame time is not finite: {t_s!r}")
+        external = self._check_prediction(predicted_px)
         results: dict[str, TargetDetection] = {}
         windows: dict[str, Rect] = {}
         reasons: dict[str, str] = {}
-        for name in self.names:
+        for i, name in enumerate(self.names):
             tr = self._tracks[name]
             if not tr.alive:
                 reasons[name] = "not tracked yet"
                 continue
             dt = t - tr.t
             px, py = tr.x + tr.vx * dt, tr.y + tr.vy * dt
+            if external is not None and np.all(np.isfinite(external[i])):
+                px, py = float(external[i, 0]), float(external[i, 1])
             if not (-tr.radius <= px < W + tr.radius and -tr.radius <= py < H + tr.radius):
                 reasons[name] = "left the image"
                 continue
@@ -195,15 +205,21 @@ class BlobTracker:
 
     # ------------------------------------------------------------------ helpers
 
+    def _check_prediction(self, predicted_px: np.ndarray | None) -> np.ndarray | None:
+        if predicted_px is None:
+            return None
+        pred = np.asarray(predicted_px, dtype=np.float64)
+        if pred.shape != (len(self.names), 2):
+            raise VisionError(f"predicted_px must have shape ({len(self.names)}, 2), "
+                              f"got {pred.shape}")
+        return pred
+
     def _window_half(self, tr: _Track, dt: float) -> float:
         cfg = self.vision
         motion = math.hypot(tr.vx, tr.vy) * abs(dt)
         half = cfg.search_radius_factor * max(tr.radius, 1.0) + cfg.search_motion_factor * motion
         half *= 1.0 + tr.misses  # a coasting track's prediction is less certain
         return min(max(half, cfg.search_min_half_px), cfg.search_max_half_px)
-
-    def _expected_radius(self, name: str, tr: _Track) -> float | None:
-        return tr.radius if tr.alive else None
 
     def _search_window(self, frame: np.ndarray, name: str, rect: Rect, tr: _Track,
                        pred: tuple[float, float]) -> tuple[Blob | None, str]:
@@ -326,6 +342,6 @@ class BlobTracker:
         tr = self._tracks[name]
         if tr.alive:
             tr.misses += 1
-            if tr.misses > _COAST_FRAMES:
+            if tr.misses > self.vision.coast_frames:
                 tr.alive = False
                 tr.vx = tr.vy = 0.0

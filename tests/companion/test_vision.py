@@ -32,6 +32,7 @@ from companion.vision import (
     BlobTracker,
     FrameError,
     VisionConfig,
+    VisionError,
     validate_frame,
 )
 from companion.vision.debug_view import DebugRecorder, draw_detections
@@ -415,6 +416,44 @@ def test_detects_the_stand_in_renderers_discs_at_their_area_centroids():
         assert np.all(np.abs(got - areas) <= 0.1 * areas + 0.5)
     print(f"stand-in renderer: worst centroid error {worst:.3f} px")
     assert worst < 0.15
+
+
+def test_tracks_the_stand_in_renderer_through_a_descent_from_12_m():
+    renderer_mod = pytest.importorskip("sim.camera.renderer")
+    from scipy.spatial.transform import Rotation
+
+    from companion.config import CameraConfig
+
+    camera = validate(CameraConfig, read_toml("configs/camera_default.toml")["camera"])
+    renderer = renderer_mod.CameraRenderer(camera, TARGETS, np.random.default_rng(1), 2.0)
+    tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+    n, worst, windowed = 80, 0.0, 0
+    for k in range(n):
+        s = k / (n - 1)
+        pos = (2.0 * (1 - s), 1.5 * (1 - s), -(12.0 * (1 - s) + s))  # 12 m down to 1 m
+        roll, pitch, yaw = 8 * math.sin(k / 5) * (1 - s), 6 * math.cos(k / 7) * (1 - s), 40 * s
+        x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_quat()
+        det = tracker.update(renderer.render(pos, [w, x, y, z]), 0.04 * k)
+        assert det.all_found, f"frame {k} at {pos}: {det.summary()}"
+        windowed += not det.full_frame_search
+        want = np.array([p.centroid_px for p in renderer.last_projections])
+        worst = max(worst, float(np.abs(det.centroids_px() - want).max()))
+    print(f"descent 12 m -> 1 m: worst centroid error {worst:.3f} px, "
+          f"{windowed}/{n} frames tracked in windows only")
+    assert worst < 0.2
+    assert windowed >= n - 2
+
+
+def test_external_prediction_steers_the_search_windows():
+    scene = Scene(TARGETS, depth_m=3.0, seed=17)
+    tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+    tracker.update(scene.render((200, 200), k=0)[0], 0.0)
+    frame, blobs = scene.render((260, 230), k=1)  # a jump a gyro would have predicted
+    det = tracker.update(frame, 0.04, predicted_px=truth(blobs) + 1.5)
+    assert det.all_found and not det.full_frame_search
+    assert np.abs(det.centroids_px() - truth(blobs)).max() < 0.3
+    with pytest.raises(VisionError, match="predicted_px"):
+        tracker.update(frame, 0.08, predicted_px=np.zeros((3, 2)))
 
 
 # ------------------------------------------------------------------------ debug view, bench
