@@ -54,7 +54,8 @@ class VisionConfig(Section):
     min_circularity: Fraction = 0.55  # 4 pi A / P^2 of the outer contour (disc ~0.9)
     min_fill_ratio: Fraction = 0.70  # A / area of the moment-equivalent ellipse (disc ~1)
     max_fill_ratio: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 1.15
-    max_aspect: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 3.0  # major/minor axis
+    # major/minor axis; a floor disc 65 deg off a fisheye's axis is ~3:1, at 73 deg ~4.5:1.
+    max_aspect: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 4.0
 
     # Sub-pixel refinement: the soft mask's support reaches this far beyond the hard mask.
     support_margin_px: Annotated[int, Field(ge=1, le=6)] = 2

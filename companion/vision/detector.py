@@ -51,8 +51,9 @@ class FrameError(VisionError):
 
 def validate_frame(frame: object, width_px: int | None = None, height_px: int | None = None
                    ) -> np.ndarray:
-    """Return `frame` if it is a usable 8-bit 3-channel image of the expected size, else raise
-    FrameError saying what is wrong (never a traceback from deep inside OpenCV)."""
+    """Return `frame` (made contiguous if it was a strided view) if it is a usable 8-bit
+    3-channel image of the expected size, else raise FrameError saying what is wrong (never a
+    traceback from deep inside OpenCV)."""
     if frame is None:
         raise FrameError("no frame (got None): the camera returned nothing")
     if not isinstance(frame, np.ndarray):
@@ -69,6 +70,8 @@ def validate_frame(frame: object, width_px: int | None = None, height_px: int | 
             f"frame is {w}x{h} but the camera is configured as {width_px}x{height_px}"
             " (check camera.width_px / camera.height_px or the calibration)"
         )
+    if not frame.flags.c_contiguous:  # e.g. a channel-reversed view: OpenCV needs rows
+        frame = np.ascontiguousarray(frame)
     return frame
 
 

@@ -137,6 +137,15 @@ class BlobTracker:
         self._spread_radii = max(spread / min(self._radius_m.values()), 2.0)
         self.reset()
 
+    @classmethod
+    def from_configs(cls, targets: TargetsConfig, camera, vision: VisionConfig | None = None
+                     ) -> BlobTracker:
+        """A tracker for frames of the configured camera (camera: a CameraConfig or a
+        CameraModel; only its image size is used)."""
+        width = getattr(camera, "width_px", None) or camera.width
+        height = getattr(camera, "height_px", None) or camera.height
+        return cls(targets, vision or VisionConfig(), int(width), int(height))
+
     def reset(self) -> None:
         self._tracks = {n: _Track() for n in self.names}
         self._frame_index = -1

@@ -251,7 +251,7 @@ def _scene_with(extras, hidden=frozenset(), seed=12):
 
 SPURIOUS = {
     # Same colour, wrong shape or size, all near the pattern (which spans ~ +-21 px here).
-    "stripe": SyntheticBlob(330, 300, RED, 14.0, 2.0, 20.0),
+    "stripe": SyntheticBlob(330, 300, RED, 18.0, 2.0, 20.0),
     "big_disc": SyntheticBlob(420, 340, RED, 40.0),
     "ring": SyntheticBlob(250, 300, RED, 9.0),  # with a floor-grey hole painted below
     "speck": SyntheticBlob(360, 260, RED, 0.5),
@@ -369,6 +369,16 @@ def test_grey_target_colour_is_an_error():
         BlobDetector(grey)
 
 
+def test_tracker_from_the_camera_config():
+    from companion.config import CameraConfig
+
+    camera = validate(CameraConfig, read_toml("configs/camera_default.toml")["camera"])
+    tracker = BlobTracker.from_configs(TARGETS, camera)
+    assert (tracker.width_px, tracker.height_px) == (camera.width_px, camera.height_px)
+    with pytest.raises(FrameError, match="configured"):
+        tracker.update(np.zeros((480, 639, 3), np.uint8))
+
+
 def test_required_targets_beyond_the_configured_is_an_error():
     with pytest.raises(ConfigError, match="required_targets"):
         BlobTracker(TARGETS, VisionConfig(required_targets=5))
@@ -377,9 +387,8 @@ def test_required_targets_beyond_the_configured_is_an_error():
 def test_rgb_channel_order():
     scene = Scene(TARGETS, depth_m=3.0, seed=15)
     frame, blobs = scene.render((320, 240))
-    det = BlobTracker(TARGETS, VisionConfig(channel_order="rgb"), W, H).update(
-        np.ascontiguousarray(frame[:, :, ::-1]))
-    assert det.all_found
+    det = BlobTracker(TARGETS, VisionConfig(channel_order="rgb"), W, H).update(frame[:, :, ::-1])
+    assert det.all_found  # a channel-reversed view (not contiguous) is accepted
     assert np.abs(det.centroids_px() - truth(blobs)).max() < 0.3
 
 
