@@ -150,6 +150,7 @@ class Autopilot:
         self._ap_climb_int = 0.0
         self._last_step_s = 0.0
         self._outbox: list[Outgoing] = []
+        self._text_id = 0
         self.battery = tel.BatteryModel()
         self.links: dict[int, tel.StreamTable] = {}
         self._builder_map = self._builders()
@@ -175,8 +176,19 @@ class Autopilot:
     def statustext(self, severity: int, text: str) -> None:
         """Queue a STATUSTEXT for every link (and count it)."""
         self.counters["statustext"] += 1
-        data = text.encode("ascii", "replace")[:MAX_STATUSTEXT]
-        self._outbox.append(Outgoing(mavlink.MAVLink_statustext_message(severity, data), None))
+        data = text.encode("ascii", "replace")[:4 * MAX_STATUSTEXT]
+        if len(data) <= MAX_STATUSTEXT:
+            self._outbox.append(Outgoing(mavlink.MAVLink_statustext_message(severity, data),
+                                         None))
+            return
+        # MAVLink 2 chunking: same id, chunk_seq 0.., the last chunk shorter than 50 bytes
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + MAX_STATUSTEXT] for i in range(0, len(data), MAX_STATUSTEXT)]
+        if len(chunks[-1]) == MAX_STATUSTEXT:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self._outbox.append(Outgoing(mavlink.MAVLink_statustext_message(
+                severity, chunk, self._text_id, seq), None))
 
     @property
     def time_boot_ms(self) -> int:

@@ -1,0 +1,93 @@
+"""`ibvs sim`: start the SITL stand-in (JSBSim physics + MAVLink autopilot + camera).
+
+With no options: PX4 dialect, real time, default configs, PX4 SITL instance-0 ports, so a
+ground station or a MAVSDK script pointed at the usual ports just works.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+from companion.config import ConfigError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="stand-in config (default: "
+                        "configs/sim_default.toml)")
+    parser.add_argument("--dialect", choices=("px4", "ardupilot"),
+                        help="autopilot personality (default from the config: px4)")
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, metavar="X", default=1.0,
+                      help="run X times faster than real time (default 1)")
+    pace.add_argument("--lockstep", action="store_true",
+                      help="deterministic, as fast as the lockstep peers allow "
+                           "(docs/LOCKSTEP.md)")
+    parser.add_argument("--lockstep-peers", type=int, metavar="N", default=None,
+                        help="with --lockstep: wait for N peers to join before time starts")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    parser.add_argument("--no-position", action="store_true",
+                        help="no position messages; position modes unavailable (no GPS)")
+    parser.add_argument("--log", metavar="DIR", help="ground-truth log directory "
+                        "(default from the config: out/sim/<time>)")
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="stop after S seconds of simulated time")
+    parser.add_argument("--no-camera", action="store_true", help="do not render frames")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim.config import load_sim_config, updated
+
+    try:
+        cfg = load_sim_config(args.config)
+        changes_ap = {}
+        if args.dialect:
+            changes_ap["dialect"] = args.dialect
+        if args.no_position:
+            changes_ap["position_available"] = False
+        if changes_ap:
+            cfg = updated(cfg, autopilot=changes_ap)
+        if args.lockstep_peers is not None:
+            cfg = updated(cfg, lockstep={"wait_for_peers": args.lockstep_peers})
+    except ConfigError as exc:
+        print(f"ibvs sim: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"ibvs sim: invalid option: {exc}", file=sys.stderr)
+        return 2
+    if not (args.speed > 0 and math.isfinite(args.speed)):
+        print(f"ibvs sim: --speed must be a positive number, got {args.speed}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        print("ibvs sim: --duration must be a positive number of seconds", file=sys.stderr)
+        return 2
+    log_dir = Path(args.log) if args.log else Path(cfg.log.dir) / time.strftime("%Y%m%d-%H%M%S")
+
+    from sim.runner import Simulation
+
+    try:
+        sim = Simulation(cfg, seed=args.seed, lockstep=args.lockstep, speed=args.speed,
+                         log_dir=log_dir, camera=False if args.no_camera else None)
+    except OSError as exc:
+        print(f"ibvs sim: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"ibvs sim: {exc}", file=sys.stderr)
+        return 2
+    for line in sim.connect_help():
+        print(line, flush=True)
+    try:
+        summary = sim.run(args.duration)
+    except KeyboardInterrupt:
+        summary = sim.summary(0.0)
+    finally:
+        sim.close()
+    print(f"stopped at t = {summary.sim_time_s:.2f} s sim, {summary.frames} frames", flush=True)
+    garbage = {k: v for k, v in summary.counters.items()
+               if "garbage" in k or "bad" in k or "invalid" in k}
+    if garbage:
+        print(f"ignored input: {garbage}")
+    return 0
