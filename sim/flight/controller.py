@@ -153,6 +153,18 @@ class FlightController:
         self.thrust_target = 0.0
         self._reset_integrators()
 
+    def set_hover_thrust(self, hover_thrust: float) -> None:
+        """The autopilot's hover parameter changed (MPC_THR_HOVER / MOT_THST_HOVER).
+
+        It scales the outer loops' thrust (position, velocity, takeoff, land). Offboard
+        normalized thrust goes to the motors unchanged, as on PX4.
+        """
+        h = float(hover_thrust)
+        if not (0.0 < h < 1.0):
+            raise ValueError(f"hover thrust must be between 0 and 1, got {hover_thrust!r}")
+        self.hover_thrust = h
+        self._c_hover = thrust_curve(h, self.curve)
+
     def _enter_outer(self, mode: str) -> None:
         if self.mode not in ("position", "velocity", "land"):
             self._vel_cmd = None  # start the slew from the measured velocity

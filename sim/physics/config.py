@@ -27,7 +27,8 @@ class PhysicsConfig(Section):
     home_lat_deg: Annotated[float, Field(ge=-85, le=85, allow_inf_nan=False)] = 47.397742
     home_lon_deg: Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)] = 8.545594
     home_alt_m: FiniteFloat = 488.0
-    # "Heavier vehicle" fault: scales only the true mass (and inertia with it).
+    # "Heavier vehicle" fault: scales only the true mass (the extra mass at the CG); the
+    # autopilot's hover parameter keeps the nominal value.
     mass_scale: Annotated[float, Field(gt=0.2, lt=5, allow_inf_nan=False)] = 1.0
     # True motor maximum thrust relative to what VehicleConfig's hover_thrust implies.
     # 1.014 makes the nominal-mass true hover thrust about 1.4 % below the configured one,

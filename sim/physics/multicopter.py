@@ -183,7 +183,8 @@ class Multicopter:
         # --- true vehicle
         self.mass_kg = vehicle.mass_kg * physics.mass_scale
         self._base_mass_kg = self.mass_kg
-        inertia = tuple(float(i) * physics.mass_scale for i in vehicle.inertia_kg_m2)
+        # The extra mass sits at the CG (a bigger battery, a payload): inertia unchanged.
+        inertia = tuple(float(i) for i in vehicle.inertia_kg_m2)
         self.inertia_kg_m2 = np.array(inertia)
         lat0 = math.radians(physics.home_lat_deg)
         lon0 = math.radians(physics.home_lon_deg)
@@ -288,11 +289,14 @@ class Multicopter:
         alpha = self._alpha
         thrust = self._thrust
         cmd = self._command
+        values = motor_commands.tolist() if isinstance(motor_commands, np.ndarray) \
+            else [float(v) for v in motor_commands]
         for i in range(4):
-            u = float(motor_commands[i])
+            u = values[i]
             u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
             cmd[i] = u
-            thrust[i] += alpha * (fmax * thrust_curve(u, f_curve) - thrust[i])
+            rel = u if f_curve == 0.0 else thrust_curve(u, f_curve)
+            thrust[i] += alpha * (fmax * rel - thrust[i])
         self._apply_forces()
         self._fdm.run()
         self._steps += 1
@@ -433,23 +437,20 @@ class Multicopter:
         if self._truth is None:
             r = self._rot
             sx, sy, sz = self._sf
-            accel = (
+            g = self._gust
+            w = self._wind_steady
+            # One array, sliced into views: much cheaper than eleven small arrays.
+            a = np.array((
+                *self._pos, *self._vel, *self._quat, *self._rates,
                 r[0] * sx + r[1] * sy + r[2] * sz,
                 r[3] * sx + r[4] * sy + r[5] * sz,
                 r[6] * sx + r[7] * sy + r[8] * sz + self.gravity_m_s2,
-            )
+                sx, sy, sz, *self._thrust, *self._command,
+                w[0] + g[0], w[1] + g[1], w[2] + g[2],
+            ))
             self._truth = TruthState(
-                t_s=self._t,
-                position_ned=np.array(self._pos),
-                velocity_ned=np.array(self._vel),
-                quat_wxyz=np.array(self._quat),
-                rates_body=np.array(self._rates),
-                accel_ned=np.array(accel),
-                specific_force_body=np.array(self._sf),
-                motor_thrust_n=np.array(self._thrust),
-                on_ground=self._on_ground,
-                motor_command=np.array(self._command),
-                wind_ned=np.array(self._wind_steady) + np.array(self._gust),
+                self._t, a[0:3], a[3:6], a[6:10], a[10:13], a[13:16], a[16:19], a[19:23],
+                self._on_ground, a[23:27], a[27:30],
             )
         return self._truth
 

@@ -209,3 +209,13 @@ def test_armed_idle_spins_motors_but_stays_on_the_floor():
     truth = quad.run_for(1.0)
     assert truth.on_ground and quad.fc.landed
     np.testing.assert_allclose(quad.last_motor_commands, FlightControlConfig().idle_motor_command)
+
+
+def test_hover_parameter_change_is_absorbed_by_the_outer_loop():
+    quad = airborne()
+    quad.run_for(2.0)
+    quad.fc.set_hover_thrust(0.6)  # a wrong MPC_THR_HOVER: hold still converges
+    quad.run_for(10.0)
+    assert quad.truth().position_ned[2] == pytest.approx(-3.0, abs=0.1)
+    with pytest.raises(ValueError, match="hover thrust"):
+        quad.fc.set_hover_thrust(1.5)
