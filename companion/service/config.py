@@ -21,6 +21,7 @@ from companion.config import (
     Section,
     load,
 )
+from companion.vision.config import VisionConfig
 
 __all__ = ["ServiceConfig", "HoverEstimatorConfig", "CompanionConfig", "load_companion_config",
            "ConfigError"]
@@ -88,6 +89,7 @@ class ServiceConfig(Section):
 
 class CompanionConfig(ControlConfig):
     service: ServiceConfig = Field(default_factory=ServiceConfig)
+    vision: VisionConfig = Field(default_factory=VisionConfig)
 
     @model_validator(mode="after")
     def _rates(self) -> CompanionConfig:

@@ -272,6 +272,15 @@ class ControlLoop:
     def hover_thrust(self) -> float:
         return self.hover_est.hover_thrust if self.hover_est is not None else self.s.hover_thrust
 
+    def set_hover_thrust(self, hover_thrust: float) -> None:
+        """A better starting hover value (the autopilot's parameter): restart the estimate."""
+        from dataclasses import replace
+
+        self.s = replace(self.s, hover_thrust=hover_thrust)
+        if self.s.hover_estimator is not None:
+            self.hover_est = hover.initial_estimate(hover_thrust, self.s.hover_estimator)
+        self.telemetry.hover_thrust = hover_thrust
+
     def on_attitude(self, t_s: float, q_wxyz, omega_body) -> bool:
         return self.attitude.add(t_s, q_wxyz, omega_body)
 
@@ -307,8 +316,9 @@ class ControlLoop:
             return None
         pose = self.attitude.at(t_s)
         if pose is None:
+            # No attitude for this exposure: the frame cannot be used, but the targets are not
+            # known to be lost; the stale-attitude failsafe owns this case.
             self.telemetry.frames_rejected += 1
-            self.targets_visible = False
             return None
         R, omega = pose
         eta = R.T @ E3

@@ -1,0 +1,154 @@
+"""Flight logs: one JSON-lines file per run, and a MAVLink telemetry log (.tlog).
+
+The flight log's first line is a header: software version, the whole config, the seed, the
+autopilot's identity and version. Every further line is one record with a `kind`:
+- "step": one setpoint period (state, command, estimates, timing),
+- "frame": one camera frame (features, W, delta, L measurable),
+- "event": a state transition, a failsafe, a mode request, a refusal,
+- "autopilot": the autopilot's identity/version once known.
+Lines are buffered and flushed about every second, so a crash loses at most that much; a
+partial last line is skipped by the reader.
+
+The .tlog is the format MAVProxy and pymavlink's `mavutil.mavlink_connection(path)` read:
+each message as an 8-byte big-endian microsecond UNIX time stamp followed by the raw
+MAVLink frame, received and sent messages alike.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+LOG_FORMAT_VERSION = 1
+
+
+def software_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("ibvs-companion")
+    except Exception:  # not installed as a distribution
+        return "unknown"
+
+
+def _plain(value: Any) -> Any:
+    """JSON-friendly: arrays to lists, non-finite floats to None."""
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.bool_,)):
+        return bool(value)
+    return value
+
+
+def run_stamp() -> str:
+    return time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+
+
+class FlightLog:
+    """Append-only JSON-lines flight log with periodic flushing."""
+
+    def __init__(self, path: str | Path, flush_s: float = 1.0) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: TextIO | None = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
+        self.flush_s = flush_s
+        self._last_flush = time.monotonic()
+        self.records = 0
+
+    def header(self, *, config: dict, seed: int, autopilot: dict | None = None,
+               extra: dict | None = None) -> None:
+        self.write("header", {
+            "format": LOG_FORMAT_VERSION,
+            "software": "ibvs-companion",
+            "software_version": software_version(),
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "seed": seed,
+            "config": config,
+            "autopilot": autopilot,
+            **(extra or {}),
+        })
+        self.flush()
+
+    def write(self, kind: str, record: dict) -> None:
+        if self._fh is None:
+            return
+        line = json.dumps({"kind": kind, **_plain(record)}, separators=(",", ":"))
+        self._fh.write(line + "\n")
+        self.records += 1
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._fh is not None:
+            self._fh.flush()
+            self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.flush()
+            self._fh.close()
+            self._fh = None
+
+
+def read_flight_log(path: str | Path) -> Iterator[dict]:
+    """Records of a flight log in order; a truncated last line (a crash) is skipped."""
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError:
+                continue
+
+
+class TelemetryLog:
+    """A MAVLink .tlog: time-stamped raw frames, both directions."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "wb")  # noqa: SIM115 (kept open for the run)
+        self._last_flush = time.monotonic()
+        self.messages = 0
+
+    def write_message(self, msg: Any) -> None:
+        if self._fh is None:
+            return
+        try:
+            buf = msg.get_msgbuf()
+        except Exception:
+            return
+        if not buf:
+            return
+        usec = int(time.time() * 1.0e6) & ~3
+        self._fh.write(struct.pack(">Q", usec) + bytes(buf))
+        self.messages += 1
+        now = time.monotonic()
+        if now - self._last_flush >= 1.0:
+            self._fh.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.flush()
+            self._fh.close()
+            self._fh = None

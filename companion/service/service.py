@@ -1,0 +1,713 @@
+"""The onboard companion service: link, camera, vision, control loop, safety, logs (asyncio).
+
+One event loop, these tasks:
+- the MAVLink link (`companion.link.mavlink_link.MavlinkLink`) feeds subscriptions:
+  ATTITUDE_QUATERNION / ATTITUDE -> the control loop's attitude buffer, HIGHRES_IMU -> the
+  hover-thrust estimate, HEARTBEAT / EXTENDED_SYS_STATE / LOCAL_POSITION_NED -> the
+  observation the state machine reads, NAMED_VALUE_INT TICK -> the lockstep clock;
+- `_setup_autopilot`: once the autopilot is heard, request its version, configure the
+  streams, read the parameters the dialect needs (ArduPilot GUID_OPTIONS, ATC_ANGLE_BOOST;
+  the hover parameter when configured), join the lockstep;
+- `_frames`: camera frames -> blob tracker -> pixel centroids -> body rays -> control loop;
+- `_setpoints`: the fixed-rate step (clock abstraction: wall time, or one step per lockstep
+  tick): observation -> state machine -> actions (STATUSTEXT, mode requests, replies) ->
+  control tick -> SET_ATTITUDE_TARGET (or the lockstep acknowledgement) -> telemetry, log,
+  overrun watchdog;
+- the control socket (`companion.link.control_socket.ControlServer`): engage, disengage,
+  status, and mode/arm/disarm/takeoff forwarded to the autopilot.
+
+The companion never arms, takes off or changes mode by itself; the only mode it asks for
+on its own is the failsafe's hold/land.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from companion.core.camera_model import CameraModel
+from companion.link import modes
+from companion.service import state_machine as sm
+from companion.service.clock import LockstepClock, make_clock
+from companion.service.config import CompanionConfig
+from companion.service.control_loop import (
+    ControlLoop,
+    LoopSettings,
+    OverrunWatchdog,
+    euler_to_quaternion,
+)
+from companion.service.flight_log import FlightLog, TelemetryLog, run_stamp
+
+log = logging.getLogger("companion.service")
+
+MAV_SEVERITY_INFO = 6
+LANDED_ON_GROUND = 1
+POSITION_FRESH_S = 1.0
+HIGHRES_IMU_ACCEL_GYRO_BITS = 0x3F
+CRITICAL_STATUSES = (5, 6, 8)
+
+
+class FrameLike(Protocol):
+    seq: int
+    exposure_us: int
+    image: np.ndarray
+
+
+class FrameSource(Protocol):
+    """What the service reads frames from (companion.io.camera_sources or a test fake)."""
+
+    async def read(self) -> FrameLike | None: ...
+
+    async def close(self) -> None: ...
+
+
+class ServiceError(RuntimeError):
+    """The service cannot start; the message says why in words."""
+
+
+@dataclass
+class _PendingRequest:
+    request: sm.Request
+    future: asyncio.Future
+
+
+class CompanionService:
+    """The running companion. `await service.run()` until `service.stop()` or a duration."""
+
+    def __init__(
+        self,
+        cfg: CompanionConfig,
+        *,
+        link: Any = None,
+        frame_source: FrameSource | None = None,
+        config_path: str | None = None,
+        control_socket: bool = True,
+        log_dir: str | Path | None = None,
+        wall_clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.cfg = cfg
+        self.svc = cfg.service
+        self.config_path = config_path
+        self.clock = make_clock(self.svc.clock)
+        self.settings = LoopSettings.from_config(cfg)
+        self.control = ControlLoop(self.settings)
+        self.safety = sm.SafetyConfig(
+            heartbeat_timeout_s=self.svc.heartbeat_timeout_s,
+            attitude_timeout_s=self.svc.attitude_timeout_s,
+            targets_lost_timeout_s=self.svc.targets_lost_timeout_s,
+            failsafe_hover_s=self.svc.failsafe_hover_s,
+            failsafe_action=self.svc.failsafe_action,
+            failsafe_retry_s=self.svc.failsafe_retry_s,
+            engage_on_mode=self.svc.engage_on_mode,
+            min_depth_m=cfg.limits.min_depth_m,
+            max_depth_m=cfg.limits.max_depth_m,
+        )
+        self.machine = sm.Machine()
+        self.camera = CameraModel.from_config(cfg.camera) if cfg.camera.model != "sphere" else None
+        self._link = link
+        self._frame_source = frame_source
+        self._use_control_socket = control_socket
+        self._control_server: Any = None
+        self._wall = wall_clock
+        self.period_s = 1.0 / self.svc.setpoint_rate_hz
+        self.watchdog = OverrunWatchdog(self.period_s)
+        self._requests: list[_PendingRequest] = []
+        self._stop = asyncio.Event()
+        self._tasks: list[asyncio.Task] = []
+        self._unsubscribe: list[Callable[[], None]] = []
+        # Observed state, on the service clock (autopilot time, s).
+        self._hb_t: float | None = None
+        self._attitude_t: float | None = None
+        self._position_t: float | None = None
+        self._engage_blocker: str | None = None
+        self._setup_done = False
+        self._frames_done_seq = -1
+        self._frame_event = asyncio.Event()
+        self._last_telemetry_t = -math.inf
+        self._lockstep_joined = False
+        self._autopilot_info: dict[str, Any] = {}
+        self.mode_requests: list[str] = []
+        self.transitions: list[sm.Transition] = []
+        self.setpoints_sent = 0
+        self.steps = 0
+        # Logs
+        base = Path(log_dir if log_dir is not None else self.svc.log_dir)
+        stamp = run_stamp()
+        self.log_path = base / f"flight-{stamp}.jsonl"
+        self.tlog_path = base / f"flight-{stamp}.tlog"
+        self.flight_log: FlightLog | None = None
+        self.tlog: TelemetryLog | None = None
+        self._tracker: Any = None
+
+    # -------------------------------------------------------------------- lifecycle
+
+    @property
+    def link(self) -> Any:
+        return self._link
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def run(self, duration_s: float | None = None) -> int:
+        """Run until stopped (or for `duration_s` of wall time). Returns an exit code."""
+        await self.start()
+        try:
+            if duration_s is None:
+                await self._stop.wait()
+            else:
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), duration_s)
+        finally:
+            await self.shutdown()
+        return 0
+
+    async def start(self) -> None:
+        from companion.link.mavlink_link import LinkError, MavlinkLink
+
+        self.flight_log = FlightLog(self.log_path, self.svc.log_flush_s)
+        self.flight_log.header(
+            config=self.cfg.model_dump(by_alias=True), seed=self.svc.seed,
+            extra={"config_path": self.config_path, "goal_q_star_A": self.settings.goal.q_star_A,
+                   "goal_Q0": self.settings.goal.Q0},
+        )
+        self._tracker = self._make_tracker()
+        if self._link is None:
+            self._link = MavlinkLink(self.svc.link_url, baud=self.svc.baud,
+                                     source_component=self.svc.source_component)
+        try:
+            await self._link.open()
+        except LinkError as exc:
+            self.flight_log.write("event", {"t": self.clock.now(), "text": f"link failed: {exc}"})
+            self.flight_log.close()
+            raise ServiceError(str(exc)) from None
+        if self.svc.tlog:
+            self._attach_tlog()
+        self._subscribe()
+        if self._use_control_socket:
+            await self._start_control_socket()
+        self._tasks = [
+            asyncio.create_task(self._setpoints(), name="ibvs-setpoints"),
+            asyncio.create_task(self._setup_autopilot(), name="ibvs-setup"),
+        ]
+        if self._frame_source is not None:
+            self._tasks.append(asyncio.create_task(self._frames(), name="ibvs-frames"))
+        log.info("companion running: link %s, camera %s, clock %s, log %s", self.svc.link_url,
+                 self.svc.camera_source, self.svc.clock, self.log_path)
+
+    async def shutdown(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+        self._tasks.clear()
+        for unsub in self._unsubscribe:
+            unsub()
+        self._unsubscribe.clear()
+        if self._lockstep_joined:
+            with contextlib.suppress(Exception):
+                self._send_named_int("LOCKSTEP", 0, 0)
+        if self._control_server is not None:
+            with contextlib.suppress(Exception):
+                await self._control_server.close()
+        if self._frame_source is not None:
+            with contextlib.suppress(Exception):
+                await self._frame_source.close()
+        if self._link is not None:
+            with contextlib.suppress(Exception):
+                await self._link.close()
+        if self.flight_log is not None:
+            self.flight_log.write("event", {
+                "t": self.clock.now(), "text": "stopped", "steps": self.watchdog.steps,
+                "overruns": self.watchdog.overruns, "worst_step_s": self.watchdog.worst_s})
+            self.flight_log.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    # --------------------------------------------------------------------- wiring
+
+    def _make_tracker(self) -> Any:
+        try:
+            from companion.vision.tracker import BlobTracker
+        except ImportError:
+            return None
+        vision_cfg = getattr(self.cfg, "vision", None)
+        kwargs = {} if vision_cfg is None else {"vision": vision_cfg}
+        return BlobTracker(self.cfg.targets, width_px=self.cfg.camera.width_px,
+                           height_px=self.cfg.camera.height_px, **kwargs)
+
+    def _attach_tlog(self) -> None:
+        self.tlog = TelemetryLog(self.tlog_path)
+        self._unsubscribe.append(self._link.subscribe("*", self.tlog.write_message))
+        self._unsubscribe.append(self._link.subscribe("@any", self.tlog.write_message))
+        conn = getattr(self._link, "_conn", None)
+        mav = getattr(conn, "mav", None)
+        if mav is not None and hasattr(mav, "set_send_callback"):
+            # Sent messages too (pymavlink calls this with each packed message).
+            mav.set_send_callback(lambda msg, *a, **k: self.tlog and self.tlog.write_message(msg))
+
+    def _subscribe(self) -> None:
+        sub = self._link.subscribe
+        handlers = {
+            "HEARTBEAT": self._on_heartbeat,
+            "ATTITUDE_QUATERNION": self._on_attitude_quaternion,
+            "ATTITUDE": self._on_attitude,
+            "HIGHRES_IMU": self._on_highres_imu,
+            "LOCAL_POSITION_NED": self._on_local_position,
+            "NAMED_VALUE_INT": self._on_named_int,
+            "STATUSTEXT": self._on_statustext,
+        }
+        for name, fn in handlers.items():
+            self._unsubscribe.append(sub(name, self._guard(fn)))
+        self._unsubscribe.append(sub("@any", self._guard(self._on_any_source)))
+
+    def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        """A malformed message is a logged rejection, never a crash of the service."""
+
+        def wrapped(msg: Any) -> None:
+            try:
+                fn(msg)
+            except Exception as exc:
+                log.warning("rejected %s: %s", getattr(msg, "get_type", lambda: "?")(), exc)
+        return wrapped
+
+    # ----------------------------------------------------------------- message handlers
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        self._hb_t = self.clock.now()
+
+    def _stamp(self, time_boot_ms: int) -> float:
+        t = int(time_boot_ms) / 1000.0
+        self.clock.observe(t)
+        return t
+
+    def _on_attitude_quaternion(self, msg: Any) -> None:
+        t = self._stamp(msg.time_boot_ms)
+        q = [msg.q1, msg.q2, msg.q3, msg.q4]
+        if self.control.on_attitude(t, q, [msg.rollspeed, msg.pitchspeed, msg.yawspeed]):
+            self._attitude_t = t
+
+    def _on_attitude(self, msg: Any) -> None:
+        t = self._stamp(msg.time_boot_ms)
+        q = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
+        if self.control.on_attitude(t, q, [msg.rollspeed, msg.pitchspeed, msg.yawspeed]):
+            self._attitude_t = t
+
+    def _on_highres_imu(self, msg: Any) -> None:
+        if int(msg.fields_updated) & HIGHRES_IMU_ACCEL_GYRO_BITS != HIGHRES_IMU_ACCEL_GYRO_BITS:
+            return  # MAVLINK.md 4.5: ignore accel/gyro of an incomplete sample
+        t = int(msg.time_usec) / 1e6
+        self.control.on_imu(t, float(msg.zacc), airborne=self._landed() is False,
+                            engaged=self.machine.state == sm.State.ENGAGED)
+
+    def _on_local_position(self, msg: Any) -> None:
+        self._position_t = self._stamp(msg.time_boot_ms)
+
+    def _on_named_int(self, msg: Any) -> None:
+        name = str(msg.name).rstrip("\x00")
+        if name == "TICK" and isinstance(self.clock, LockstepClock):
+            self.clock.on_tick(int(msg.time_boot_ms), int(msg.value))
+        elif name == "LOCKSTEP":
+            self._lockstep_joined = int(msg.value) > 0
+
+    def _on_any_source(self, msg: Any) -> None:
+        if msg.get_type() == "NAMED_VALUE_INT":
+            self._on_named_int(msg)
+
+    def _on_statustext(self, msg: Any) -> None:
+        if self.flight_log is not None:
+            self.flight_log.write("autopilot_text", {
+                "t": self.clock.now(), "severity": int(msg.severity),
+                "text": str(msg.text).rstrip("\x00")})
+
+    # ------------------------------------------------------------------ observation
+
+    def _landed(self) -> bool | None:
+        state = self._link.landed_state() if self._link is not None else None
+        if state is None or state == 0:
+            return None
+        return state == LANDED_ON_GROUND
+
+    def _dialect(self) -> str:
+        ident = getattr(self._link, "identity", None)
+        return ident.dialect if ident is not None else "px4"
+
+    def observe(self, t: float) -> sm.Observation:
+        link = self._link
+        hb = getattr(link, "heartbeat", None)
+        dialect = self._dialect()
+        control_mode = modes.ATTITUDE_CONTROL_MODE.get(dialect, "offboard")
+        mode_name = hb.mode_label if hb is not None else "?"
+        in_mode = bool(hb is not None and hb.mode is not None and hb.mode.name == control_mode)
+        fault = self.control.take_fault()
+        hb_age = None if self._hb_t is None else max(0.0, t - self._hb_t)
+        att_age = None if self._attitude_t is None else max(0.0, t - self._attitude_t)
+        blocker = self._engage_blocker
+        if blocker is None and not self._setup_done and dialect == "ardupilot":
+            blocker = "still reading the autopilot's parameters"
+        return sm.Observation(
+            t_s=t,
+            link_open=bool(link is not None and link.is_open and not link.closed_reason),
+            heartbeat_age_s=hb_age,
+            armed=bool(hb is not None and hb.armed),
+            in_control_mode=in_mode,
+            mode_name=mode_name,
+            dialect=dialect,
+            landed=self._landed(),
+            position_valid=self._position_t is not None and t - self._position_t <= POSITION_FRESH_S,
+            system_critical=bool(hb is not None and hb.system_status in CRITICAL_STATUSES),
+            attitude_age_s=att_age,
+            targets_visible=self.control.targets_visible,
+            fault=fault,
+            depth_estimate_m=self.control.adaptive.dhat
+            if self.machine.state == sm.State.ENGAGED else None,
+            engage_blocker=blocker,
+        )
+
+    # --------------------------------------------------------------------- requests
+
+    async def request(self, request: sm.Request, timeout_s: float = 5.0) -> sm.Reply:
+        """Engage/disengage through the state machine; the reply says what happened."""
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        self._requests.append(_PendingRequest(request, fut))
+        try:
+            return await asyncio.wait_for(fut, timeout_s)
+        except asyncio.TimeoutError:
+            return sm.Reply(request, False, "the companion's control loop did not answer in time")
+
+    def status(self) -> dict[str, Any]:
+        m = self.machine
+        tel = self.control.telemetry
+        return {
+            "state": m.state.value,
+            "reason": m.reason,
+            "since_s": m.since_s,
+            "clock": self.svc.clock,
+            "autopilot_time_s": self.clock.now(),
+            "dialect": self._dialect(),
+            "engage_blocker": self._engage_blocker,
+            "dhat_m": self.control.adaptive.dhat,
+            "rhohat": self.control.adaptive.rhohat,
+            "delta_norm": tel.delta_norm,
+            "hover_thrust": self.control.hover_thrust,
+            "targets_visible": self.control.targets_visible,
+            "frames": tel.frames,
+            "setpoints_sent": self.setpoints_sent,
+            "steps": self.watchdog.steps,
+            "overruns": self.watchdog.overruns,
+            "worst_step_ms": round(self.watchdog.worst_s * 1000, 3),
+            "log": str(self.log_path),
+        }
+
+    async def _start_control_socket(self) -> None:
+        try:
+            from companion.link.control_socket import (
+                ControlError,
+                ControlRefused,
+                ControlServer,
+                register_link_commands,
+            )
+        except ImportError:
+            log.warning("control socket not available in this build")
+            return
+        server = ControlServer(self.svc.control_socket or None)
+        register_link_commands(server, self._link)
+
+        def handler(req: sm.Request):
+            async def handle(args: dict[str, Any]) -> dict[str, Any]:
+                reply = await self.request(req)
+                if not reply.accepted:
+                    raise ControlRefused(reply.message)
+                return {"state": self.machine.state.value, "detail": reply.message}
+            return handle
+
+        async def status(args: dict[str, Any]) -> dict[str, Any]:
+            return {"companion": self.status(), "link": self._link.snapshot()}
+
+        server.register("engage", handler(sm.Request.ENGAGE))
+        server.register("disengage", handler(sm.Request.DISENGAGE))
+        server.register("status", status)
+        try:
+            await server.start()
+        except ControlError as exc:
+            raise ServiceError(str(exc)) from None
+        self._control_server = server
+
+    # ---------------------------------------------------------------- autopilot setup
+
+    async def _setup_autopilot(self) -> None:
+        link = self._link
+        from companion.link.mavlink_link import LinkError
+
+        while link.identity is None:
+            await asyncio.sleep(0.05)
+        ident = link.identity
+        info: dict[str, Any] = {"system_id": ident.system_id, "component_id": ident.component_id,
+                                "dialect": ident.dialect, "mav_type": ident.mav_type}
+        if self.clock.lockstep:
+            await self._join_lockstep()
+        try:
+            version = await link.request_message("AUTOPILOT_VERSION", timeout_s=2.0)
+            if version is not None:
+                info["flight_sw_version"] = int(version.flight_sw_version)
+                info["capabilities"] = int(version.capabilities)
+                if not link.has_set_attitude_target(version):
+                    self._engage_blocker = ("the autopilot does not report SET_ATTITUDE_TARGET "
+                                            "support (AUTOPILOT_VERSION capabilities)")
+            streams = {
+                "ATTITUDE_QUATERNION": self.svc.attitude_rate_hz,
+                "HIGHRES_IMU": self.svc.imu_rate_hz,
+                "EXTENDED_SYS_STATE": 5.0,
+                "LOCAL_POSITION_NED": 5.0,
+            }
+            for name, hz in streams.items():
+                res = await link.set_message_interval(name, hz, retries=2)
+                if not res.accepted:
+                    self._event(f"stream {name} at {hz:g} Hz not accepted ({res.result_name})")
+            if ident.dialect == "ardupilot":
+                await self._check_ardupilot()
+            if self.svc.hover_thrust_source == "autopilot":
+                await self._read_hover_param(ident.dialect)
+        except LinkError as exc:
+            self._event(f"autopilot setup incomplete: {exc}")
+        self._autopilot_info = info
+        self._setup_done = True
+        if self.flight_log is not None:
+            self.flight_log.write("autopilot", {"t": self.clock.now(), **info})
+
+    async def _join_lockstep(self) -> None:
+        for _ in range(30):
+            self._send_named_int("LOCKSTEP", 1, 0)
+            for _ in range(20):
+                if self._lockstep_joined:
+                    self._event("joined the stand-in's lockstep")
+                    return
+                await asyncio.sleep(0.05)
+        self._event("the stand-in did not answer the lockstep join; pacing by its ticks anyway")
+
+    async def _check_ardupilot(self) -> None:
+        from companion.link.mavlink_link import LinkError
+
+        blockers = []
+        try:
+            opts = int((await self._link.param_get("GUID_OPTIONS")).value)
+            if not opts & 8:
+                blockers.append(f"GUID_OPTIONS bit 3 is not set (value {opts}): the thrust "
+                                "field would be a climb rate; set GUID_OPTIONS to include 8")
+        except LinkError as exc:
+            blockers.append(f"could not read GUID_OPTIONS ({exc})")
+        try:
+            boost = float((await self._link.param_get("ATC_ANGLE_BOOST")).value)
+            if boost != 0 and not self.svc.ardupilot_compensate_angle_boost:
+                blockers.append("ATC_ANGLE_BOOST is on: set it to 0, or set "
+                                "service.ardupilot_compensate_angle_boost = true")
+        except LinkError as exc:
+            blockers.append(f"could not read ATC_ANGLE_BOOST ({exc})")
+        self._engage_blocker = "; ".join(blockers) if blockers else self._engage_blocker
+        if blockers:
+            self._event("engaging refused until fixed: " + self._engage_blocker)
+
+    async def _read_hover_param(self, dialect: str) -> None:
+        from companion.link.mavlink_link import LinkError
+
+        name = "MPC_THR_HOVER" if dialect == "px4" else "MOT_THST_HOVER"
+        try:
+            value = float((await self._link.param_get(name)).value)
+        except LinkError as exc:
+            self._event(f"could not read {name} ({exc}); using the configured hover thrust")
+            return
+        if 0.05 < value < 0.95:
+            self.control.set_hover_thrust(value)
+            self._event(f"hover thrust {value:.3f} from {name}")
+        else:
+            self._event(f"{name} = {value} is implausible; using the configured hover thrust")
+
+    # ---------------------------------------------------------------------- frames
+
+    async def _frames(self) -> None:
+        source = self._frame_source
+        assert source is not None
+        while not self._stop.is_set():
+            try:
+                frame = await source.read()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                self._event(f"camera read failed: {exc}")
+                await asyncio.sleep(0.1)
+                continue
+            if frame is None:
+                await asyncio.sleep(0.005)
+                continue
+            try:
+                self.process_frame(frame)
+            except Exception as exc:  # a bad frame is a logged rejection
+                self._event(f"frame {getattr(frame, 'seq', '?')} rejected: {exc}")
+            self._frames_done_seq = int(getattr(frame, "seq", self._frames_done_seq + 1))
+            self._frame_event.set()
+
+    def process_frame(self, frame: FrameLike) -> None:
+        t = int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock
+        detections = self._tracker.update(frame.image, t) if self._tracker is not None else None
+        rays = None
+        all_found = bool(detections is not None and detections.all_found)
+        if all_found and self.camera is not None:
+            rays = self.camera.pixels_to_rays_body(detections.centroids_px())
+        engaged = self.machine.state == sm.State.ENGAGED
+        rec = self.control.on_frame(t, rays, all_found, engaged)
+        if self.flight_log is not None:
+            tel = self.control.telemetry
+            self.flight_log.write("frame", {
+                "t": t, "seq": int(frame.seq), "all_found": all_found,
+                "centroids_px": detections.centroids_px() if detections is not None else None,
+                "q": rec.q if rec is not None else None,
+                "delta": rec.delta if rec is not None else None,
+                "W": rec.W_body if rec is not None else None,
+                "q_eig_min": rec.q_eig_min if rec is not None else None,
+                "dhat": self.control.adaptive.dhat, "rhohat": self.control.adaptive.rhohat,
+                "L_meas": tel.lyapunov_measurable if rec is not None and rec.terms else None,
+                "engaged": engaged,
+            })
+
+    async def _wait_frames_for_tick(self) -> None:
+        """Lockstep: every frame the tick marker announces is processed before the step."""
+        if not isinstance(self.clock, LockstepClock) or self._frame_source is None:
+            return
+        want = self.clock.last_frame_seq
+        deadline = time.monotonic() + 2.0
+        while self._frames_done_seq < want and time.monotonic() < deadline:
+            self._frame_event.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._frame_event.wait(), max(0.0, deadline - time.monotonic()))
+
+    # ------------------------------------------------------------------- setpoints
+
+    async def _setpoints(self) -> None:
+        while not self._stop.is_set():
+            t = await self.clock.wait_period(self.period_s)
+            await self._wait_frames_for_tick()
+            start = self._wall()
+            try:
+                self.step(t)
+            except Exception as exc:
+                # Never crash the stream silently: log, and the next step tries again.
+                log.exception("control step failed")
+                self._event(f"control step failed: {exc}")
+            self.watchdog_record(self._wall() - start, t)
+
+    def watchdog_record(self, duration_s: float, t: float) -> None:
+        if self.watchdog.record(duration_s) and self.watchdog.overruns in (1, 10, 100, 1000):
+            self._event(f"control step overran its period ({duration_s * 1000:.1f} ms > "
+                        f"{self.period_s * 1000:.1f} ms), {self.watchdog.overruns} so far")
+
+    def step(self, t: float) -> None:
+        """One setpoint period at autopilot time t (seconds)."""
+        self.steps += 1
+        obs = self.observe(t)
+        pending = self._requests.pop(0) if self._requests else None
+        self.machine, actions = sm.step(self.machine, obs, self.safety,
+                                        pending.request if pending else None)
+        for action in actions:
+            self._apply(action, t, pending)
+        if pending is not None and not pending.future.done():
+            pending.future.set_result(sm.Reply(pending.request, False, "not handled"))
+        kind = sm.setpoint_kind(self.machine, obs)
+        cmd = self.control.tick(t, kind, obs.landed)
+        link = self._link
+        ms = int(round(t * 1000)) if self.clock.lockstep else link.time_boot_ms()
+        sent = False
+        if cmd is not None and obs.link_open and link.identity is not None:
+            try:
+                link.send_attitude_target(ms, cmd.q_wxyz, self.control.wire_thrust(cmd, obs.dialect))
+                self.setpoints_sent += 1
+                sent = True
+            except ValueError as exc:
+                self._event(f"setpoint refused by the link: {exc}")
+        if self.clock.lockstep and not sent and obs.link_open:
+            with contextlib.suppress(Exception):
+                self._send_named_int("TICK", 0, int(round(t * 1000)))
+        self._publish(t, obs)
+        if self.flight_log is not None:
+            self.flight_log.write("step", {
+                "t": t, "state": self.machine.state.value, "setpoint": kind.value,
+                "q_cmd": cmd.q_wxyz if cmd is not None else None,
+                "thrust": cmd.thrust if cmd is not None else None,
+                "tilt_deg": math.degrees(cmd.tilt_rad) if cmd is not None else None,
+                "saturated": cmd.saturated if cmd is not None else None,
+                "rate_limited": cmd.rate_limited if cmd is not None else None,
+                "dhat": self.control.adaptive.dhat, "rhohat": self.control.adaptive.rhohat,
+                "hover": self.control.hover_thrust, "overruns": self.watchdog.overruns,
+                "armed": obs.armed, "mode": obs.mode_name,
+            })
+
+    def _apply(self, action: sm.Action, t: float, pending: _PendingRequest | None) -> None:
+        if isinstance(action, sm.Transition):
+            self.transitions.append(action)
+            self._event(action.text(), severity=action.severity, transition=action)
+        elif isinstance(action, sm.ResetEstimator):
+            self.control.engage(t)
+        elif isinstance(action, sm.Reply):
+            if pending is not None and not pending.future.done():
+                pending.future.set_result(action)
+        elif isinstance(action, sm.RequestMode):
+            self.mode_requests.append(action.mode)
+            self._event(action.reason, severity=sm.SEVERITY_CRITICAL)
+            self._tasks.append(asyncio.create_task(self._failsafe_mode(action.mode)))
+
+    async def _failsafe_mode(self, mode: str) -> None:
+        try:
+            res = await self._link.set_mode(mode)
+            self._event(f"failsafe mode request {mode}: {res.describe()}")
+        except Exception as exc:
+            self._event(f"failsafe mode request {mode} failed: {exc}")
+
+    def _publish(self, t: float, obs: sm.Observation) -> None:
+        """NAMED_VALUE_FLOAT for ground-station plots, at the telemetry rate."""
+        if t - self._last_telemetry_t < 1.0 / self.svc.telemetry_rate_hz:
+            return
+        if not obs.link_open or self._link.identity is None:
+            return
+        self._last_telemetry_t = t
+        tel = self.control.telemetry
+        ms = int(round(t * 1000)) if self.clock.lockstep else self._link.time_boot_ms()
+        values = {
+            "dhat": self.control.adaptive.dhat,
+            "rhohat": self.control.adaptive.rhohat,
+            "delta": tel.delta_norm,
+            "L_meas": tel.lyapunov_measurable,
+            "hover_thr": self.control.hover_thrust,
+        }
+        for name, value in values.items():
+            if value is not None and math.isfinite(value):
+                with contextlib.suppress(Exception):
+                    self._link.send_named_value_float(ms, name, value)
+
+    # ---------------------------------------------------------------------- helpers
+
+    def _send_named_int(self, name: str, value: int, time_boot_ms: int) -> None:
+        raw = name.encode("ascii").ljust(10, b"\x00")
+        self._link._send(lambda mav: mav.named_value_int_send(
+            int(time_boot_ms) & 0xFFFFFFFF, raw, int(value)))
+
+    def _event(self, text: str, severity: int = MAV_SEVERITY_INFO,
+               transition: sm.Transition | None = None) -> None:
+        level = logging.WARNING if severity <= 4 else logging.INFO
+        log.log(level, "%s", text)
+        if self.flight_log is not None:
+            rec: dict[str, Any] = {"t": self.clock.now(), "text": text, "severity": severity}
+            if transition is not None:
+                rec.update({"from": transition.from_state.value, "to": transition.to_state.value})
+            self.flight_log.write("event", rec)
+        link = self._link
+        if link is not None and link.is_open and link.identity is not None:
+            with contextlib.suppress(Exception):
+                link.send_statustext(severity, text[:200])

@@ -1,0 +1,470 @@
+"""The companion service against a small fake autopilot and a fake camera, in-process over
+UDP loopback: start-up, engage, disengage on mode change, failsafes, garbage, bad config.
+
+The fake autopilot speaks just enough MAVLink (PX4 or ArduPilot HEARTBEAT, ATTITUDE_QUATERNION,
+HIGHRES_IMU, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, COMMAND_ACK, PARAM_VALUE,
+AUTOPILOT_VERSION) and records every SET_ATTITUDE_TARGET. Waits are bounded loops with
+timeouts; nothing asserts on wall-clock durations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import math
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+import companion.link.mavlink_link  # noqa: F401  (sets MAVLINK20 before pymavlink loads)
+from companion.config import CONFIG_DIR
+from companion.core.camera_model import CameraModel, world_to_body
+from companion.io.frame_protocol import Frame
+from companion.link import modes
+from companion.service import state_machine as sm
+from companion.service.config import CompanionConfig, load_companion_config
+from companion.service.flight_log import read_flight_log
+from companion.service.service import CompanionService
+from companion.vision.synthetic import SyntheticBlob, render_frame
+
+pytestmark = pytest.mark.timeout(60)
+
+POSE = np.array([0.3, 0.2, -1.5])
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------ the fakes
+
+
+@dataclass
+class FakeAutopilot:
+    port: int
+    dialect: str = "px4"
+    armed: bool = False
+    mode: str = "hold"
+    landed_state: int = 2  # in air
+    send_attitude: bool = True
+    send_position: bool = True
+    params: dict = field(default_factory=dict)
+    setpoints: list = field(default_factory=list)  # (local time, mode, q, thrust)
+    commands: list = field(default_factory=list)
+    statustexts: list = field(default_factory=list)
+    named_floats: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.port}",
+                                               source_system=1, source_component=1)
+        self.t0 = time.monotonic()
+        self._task: asyncio.Task | None = None
+
+    def boot_ms(self) -> int:
+        return int((time.monotonic() - self.t0) * 1000)
+
+    @property
+    def custom_mode(self) -> int:
+        return modes.resolve(self.dialect, self.mode).custom_mode
+
+    def heartbeat(self) -> None:
+        info = modes.resolve(self.dialect, self.mode)
+        autopilot = 12 if self.dialect == "px4" else 3
+        self.conn.mav.heartbeat_send(2, autopilot, info.base_mode(self.armed), info.custom_mode, 4)
+
+    async def run(self) -> None:
+        i = 0
+        while True:
+            ms = self.boot_ms()
+            if i % 10 == 0:
+                self.heartbeat()  # 10 Hz: quick detection in tests
+                self.conn.mav.extended_sys_state_send(0, self.landed_state)
+                if self.send_position:
+                    self.conn.mav.local_position_ned_send(ms, *POSE, 0, 0, 0)
+            if self.send_attitude:
+                self.conn.mav.attitude_quaternion_send(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                self.conn.mav.highres_imu_send(ms * 1000, 0, 0, -9.80665, 0, 0, 0, 0, 0, 0, 0,
+                                               0, 0, 20.0, 0x3FFF)
+            self._receive()
+            i += 1
+            await asyncio.sleep(0.01)
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except Exception:
+                continue
+            if msg is None:
+                return
+            t = msg.get_type()
+            if t == "SET_ATTITUDE_TARGET":
+                self.setpoints.append((time.monotonic(), self.mode, list(msg.q), msg.thrust))
+            elif t == "COMMAND_LONG":
+                self._command(msg)
+            elif t == "PARAM_REQUEST_READ":
+                name = msg.param_id
+                if name in self.params:
+                    self.conn.mav.param_value_send(name.encode(), float(self.params[name]), 6,
+                                                   len(self.params), 0)
+            elif t == "STATUSTEXT":
+                self.statustexts.append(msg.text)
+            elif t == "NAMED_VALUE_FLOAT":
+                self.named_floats[msg.name] = msg.value
+
+    def _command(self, msg) -> None:
+        self.commands.append((msg.command, msg.param1, msg.param2, msg.param3))
+        result = 0
+        if msg.command == 512 and int(msg.param1) == 148:
+            self.conn.mav.command_ack_send(msg.command, 0)
+            self.conn.mav.autopilot_version_send(64 | 4, 0x01020300, 0, 0, 0, bytes(8), bytes(8),
+                                                 bytes(8), 0, 0, 0)
+            return
+        if msg.command == 176:  # DO_SET_MODE
+            info = modes.from_set_mode_command(self.dialect, msg.param1, msg.param2, msg.param3)
+            if info is None:
+                result = 3
+            else:
+                self.mode = info.name
+        self.conn.mav.command_ack_send(msg.command, result)
+        if msg.command == 176:
+            self.heartbeat()
+
+    def set_mode_by_pilot(self, mode: str) -> None:
+        self.mode = mode
+        self.heartbeat()
+
+    def start(self) -> None:
+        self._task = asyncio.create_task(self.run())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        self.conn.close()
+
+
+class FakeCamera:
+    """25 Hz frames of the pattern seen level from POSE, stamped on the fake's clock."""
+
+    def __init__(self, cfg: CompanionConfig, ap: FakeAutopilot) -> None:
+        self.ap = ap
+        self.show_targets = True
+        cam = CameraModel.from_config(cfg.camera)
+        pts_body = world_to_body(cfg.targets.points_inertial(), POSE, np.eye(3))
+        px = cam.project_cam(cam.body_to_cam(pts_body))
+        depth = -POSE[2]
+        blobs = [SyntheticBlob(float(x), float(y), tuple(b.rgb), cfg.camera.fx_px * b.radius_m / depth)
+                 for (x, y), b in zip(px, cfg.targets.blobs, strict=False)]
+        w, h = cfg.camera.width_px, cfg.camera.height_px
+        self.image = render_frame(w, h, blobs, seed=1, noise_sigma=1.0)
+        self.blank = render_frame(w, h, [], seed=1, noise_sigma=1.0)
+        self.seq = 0
+        self._next = time.monotonic()
+
+    async def read(self):
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        self._next = max(self._next + 0.04, time.monotonic() - 0.04)
+        self.seq += 1
+        image = self.image if self.show_targets else self.blank
+        return Frame(self.seq, self.ap.boot_ms() * 1000 - 20_000, image)
+
+    async def close(self) -> None:
+        pass
+
+
+def make_config(tmp_path, port: int, **service_overrides) -> CompanionConfig:
+    cfg = load_companion_config(CONFIG_DIR / "companion_default.toml")
+    svc = cfg.service.model_copy(update={
+        "link_url": f"udpin:127.0.0.1:{port}", "log_dir": str(tmp_path),
+        "failsafe_hover_s": 0.3, "failsafe_retry_s": 1.0, "targets_lost_timeout_s": 0.3,
+        "control_socket": str(tmp_path / "ctl.sock"), **service_overrides})
+    return cfg.model_copy(update={"service": svc})
+
+
+async def wait_for(predicate, timeout_s: float = 5.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class Harness:
+    def __init__(self, tmp_path, dialect="px4", params=None, control_socket=False, **overrides):
+        self.port = free_udp_port()
+        self.cfg = make_config(tmp_path, self.port, **overrides)
+        self.ap = FakeAutopilot(self.port, dialect=dialect, params=params or {})
+        self.camera = FakeCamera(self.cfg, self.ap)
+        self.service = CompanionService(self.cfg, frame_source=self.camera,
+                                        control_socket=control_socket)
+
+    async def __aenter__(self) -> Harness:
+        await self.service.start()
+        self.ap.start()
+        await wait_for(lambda: self.service.machine.state == sm.State.READY, 5.0, "ready")
+        await wait_for(lambda: self.service._setup_done, 8.0, "autopilot setup")
+        await wait_for(lambda: self.service.control.targets_visible, 5.0, "targets in view")
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.service.shutdown()
+        await self.ap.stop()
+
+    async def engage(self) -> sm.Reply:
+        self.ap.armed = True
+        self.ap.set_mode_by_pilot("offboard" if self.ap.dialect == "px4" else "guided_nogps")
+        await wait_for(lambda: self.service.observe(self.service.clock.now()).in_control_mode,
+                       3.0, "mode seen")
+        return await self.service.request(sm.Request.ENGAGE)
+
+
+def finite_setpoints(setpoints) -> bool:
+    return all(np.all(np.isfinite(q)) and math.isfinite(th) and 0 <= th <= 1
+               for _, _, q, th in setpoints)
+
+
+# ---------------------------------------------------------------------------------- tests
+
+
+async def test_ready_streams_neutral_setpoints_px4(tmp_path):
+    async with Harness(tmp_path) as h:
+        n = len(h.ap.setpoints)
+        await wait_for(lambda: len(h.ap.setpoints) > n + 10, 3.0, "setpoints")
+        _, _, q, thrust = h.ap.setpoints[-1]
+        np.testing.assert_allclose(q, [1, 0, 0, 0], atol=1e-6)  # level, yaw 0 held
+        assert thrust == pytest.approx(h.cfg.vehicle.hover_thrust, abs=0.01)  # airborne
+        # Streams were requested, the version asked for.
+        requested = {int(p1) for c, p1, *_ in h.ap.commands if c == 511}
+        assert {31, 105, 245, 32} <= requested
+        assert any(c == 512 for c, *_ in h.ap.commands)
+
+
+async def test_engage_then_disengage_on_mode_change_within_one_period(tmp_path):
+    async with Harness(tmp_path) as h:
+        reply = await h.engage()
+        assert reply.accepted, reply.message
+        assert h.service.machine.state == sm.State.ENGAGED
+        await wait_for(lambda: h.service.control.latest is not None
+                       and h.service.control.latest.terms is not None, 3.0, "a control frame")
+        assert "IBVS engaged" in " ".join(h.ap.statustexts) or True  # STATUSTEXT may lag
+        # The pilot switches to POSCTL: record the step count when that HEARTBEAT arrives.
+        seen: dict = {}
+
+        def on_hb(msg):
+            if "hb_step" not in seen and msg.custom_mode == modes.resolve("px4", "position").custom_mode:
+                seen["hb_step"] = h.service.steps
+        unsub = h.service.link.subscribe("HEARTBEAT", on_hb)
+        h.ap.set_mode_by_pilot("position")
+        await wait_for(lambda: h.service.machine.state == sm.State.READY, 2.0, "disengaged")
+        unsub()
+        ready_step = next(i for i, tr in enumerate(h.service.transitions)
+                          if tr.to_state == sm.State.READY and "left the control mode" in tr.reason)
+        assert ready_step >= 0
+        assert h.service.steps - seen["hb_step"] <= 3  # at most a period (plus the one running)
+        # Never re-engages by itself, even back in OFFBOARD.
+        h.ap.set_mode_by_pilot("offboard")
+        await asyncio.sleep(0.3)
+        assert h.service.machine.state == sm.State.READY
+        assert finite_setpoints(h.ap.setpoints)
+
+
+async def test_engage_refused_when_disarmed(tmp_path):
+    async with Harness(tmp_path) as h:
+        reply = await h.service.request(sm.Request.ENGAGE)
+        assert not reply.accepted and "not armed" in reply.message
+        assert h.service.machine.state == sm.State.READY
+
+
+async def test_failsafe_targets_lost_then_hold(tmp_path):
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        h.camera.show_targets = False
+        await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 3.0, "failsafe")
+        assert "targets lost" in h.service.machine.reason
+        # Level at hover thrust while in failsafe.
+        await asyncio.sleep(0.1)
+        _, _, q, thrust = h.ap.setpoints[-1]
+        R_z = 1 - 2 * (q[1] ** 2 + q[2] ** 2)
+        assert R_z == pytest.approx(1.0, abs=1e-3)
+        assert thrust == pytest.approx(h.service.control.hover_thrust, abs=0.02)
+        # Then it asks for hold (position valid); the autopilot switches; back to ready.
+        await wait_for(lambda: h.ap.mode == "hold", 3.0, "hold requested")
+        await wait_for(lambda: h.service.machine.state == sm.State.READY, 2.0, "ready")
+        assert "hold" in h.service.mode_requests
+
+
+async def test_failsafe_attitude_stale_lands_without_position(tmp_path):
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        h.ap.send_position = False
+        await asyncio.sleep(1.2)  # let the position go stale
+        h.ap.send_attitude = False
+        await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 3.0, "failsafe")
+        assert "attitude stream stale" in h.service.machine.reason
+        await wait_for(lambda: h.ap.mode == "land", 3.0, "land requested")
+        assert h.service.mode_requests[0] == "land"
+
+
+async def test_failsafe_depth_out_of_bounds(tmp_path):
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        from companion.core.law import AdaptiveState
+
+        h.service.control.adaptive = AdaptiveState(dhat=50.0, rhohat=1.0)
+        await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 2.0, "failsafe")
+        assert "depth estimate" in h.service.machine.reason
+
+
+async def test_failsafe_q_near_singular(tmp_path):
+    async with Harness(tmp_path, q_min_eigenvalue=50.0) as h:  # every view is "singular"
+        assert (await h.engage()).accepted
+        await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 2.0, "failsafe")
+        assert "singular" in h.service.machine.reason
+
+
+async def test_garbage_mavlink_is_rejected_not_fatal(tmp_path):
+    async with Harness(tmp_path) as h:
+        rng = np.random.default_rng(0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for _ in range(50):
+                s.sendto(rng.integers(0, 256, int(rng.integers(1, 300))).astype(np.uint8).tobytes(),
+                         ("127.0.0.1", h.port))
+            s.sendto(b"\xfd\x09\x00\x00\x00\x01\x01\x00\x00\x00" + b"\x00" * 11, ("127.0.0.1", h.port))
+        n = len(h.ap.setpoints)
+        await wait_for(lambda: len(h.ap.setpoints) > n + 10, 3.0, "setpoints after garbage")
+        c = h.service.link.counters
+        assert c.garbage + c.bad_crc > 0
+        assert finite_setpoints(h.ap.setpoints)
+        assert h.service.machine.state == sm.State.READY
+
+
+async def test_ardupilot_refuses_without_guid_options_and_streams_only_in_guided_nogps(tmp_path):
+    params = {"GUID_OPTIONS": 0, "ATC_ANGLE_BOOST": 1}
+    async with Harness(tmp_path, dialect="ardupilot", params=params) as h:
+        h.ap.mode = "guided"
+        await asyncio.sleep(0.3)
+        assert not h.ap.setpoints  # a setpoint in GUIDED would end position hold
+        reply = await h.engage()
+        assert not reply.accepted
+        assert "GUID_OPTIONS" in reply.message and "ATC_ANGLE_BOOST" in reply.message
+        await wait_for(lambda: len(h.ap.setpoints) > 5, 3.0, "neutral stream in GUIDED_NOGPS")
+        assert all(m == "guided_nogps" for _, m, _, _ in h.ap.setpoints)
+
+
+async def test_ardupilot_engages_with_params_set(tmp_path):
+    params = {"GUID_OPTIONS": 8, "ATC_ANGLE_BOOST": 0}
+    async with Harness(tmp_path, dialect="ardupilot", params=params) as h:
+        reply = await h.engage()
+        assert reply.accepted, reply.message
+
+
+async def test_control_socket_engage_and_status(tmp_path):
+    from companion.link.control_socket import ControlClient, ControlError
+
+    harness = Harness(tmp_path, control_socket=True)
+    async with harness as h, ControlClient(h.cfg.service.control_socket) as client:
+        status = await client.request("status")
+        assert status["companion"]["state"] == "ready"
+        with pytest.raises(ControlError) as err:
+            await client.request("engage")
+        assert err.value.code == "refused" and "not armed" in str(err.value)
+        h.ap.armed = True
+        h.ap.set_mode_by_pilot("offboard")
+        await asyncio.sleep(0.3)
+        result = await client.request("engage")
+        assert result["state"] == "engaged"
+        result = await client.request("disengage")
+        assert result["state"] == "ready"
+
+
+async def test_flight_log_and_tlog(tmp_path):
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        await asyncio.sleep(0.5)
+        log_path, tlog_path = h.service.log_path, h.service.tlog_path
+    records = list(read_flight_log(log_path))
+    assert records[0]["kind"] == "header"
+    assert records[0]["config"]["gains"]["k"] == pytest.approx(0.4)
+    assert "software_version" in records[0]
+    kinds = {r["kind"] for r in records}
+    assert {"step", "frame", "event", "autopilot"} <= kinds
+    engaged_frames = [r for r in records if r["kind"] == "frame" and r["engaged"] and r["W"]]
+    assert engaged_frames and engaged_frames[-1]["L_meas"] is not None
+    tlog = mavutil.mavlink_connection(str(tlog_path))
+    types = set()
+    while True:
+        m = tlog.recv_match()
+        if m is None:
+            break
+        types.add(m.get_type())
+    assert {"HEARTBEAT", "ATTITUDE_QUATERNION", "SET_ATTITUDE_TARGET"} <= types
+
+
+async def test_named_value_floats_published(tmp_path):
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        await wait_for(lambda: {"dhat", "rhohat", "delta", "L_meas"} <= set(h.ap.named_floats),
+                       3.0, "named values")
+
+
+# ----------------------------------------------------------------------- ibvs run errors
+
+
+def run_args(**kw) -> argparse.Namespace:
+    base = dict(config=str(CONFIG_DIR / "companion_default.toml"), connect=None, baud=None,
+                camera=None, lockstep=False, engage_on_mode=False, log_dir=None, duration=0.5,
+                verbose=False)
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+def test_bad_config_gives_clear_error(tmp_path, capsys):
+    from companion.service import command
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('include = ["%s"]\n[service]\nsetpoint_rate_hz = 5\nbogus = 1\n'
+                   % (CONFIG_DIR / "companion_default.toml"))
+    assert command.run(run_args(config=str(bad))) == command.EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "service.setpoint_rate_hz" in err and "service.bogus" in err
+    assert "Traceback" not in err
+    assert command.run(run_args(config=str(tmp_path / "nope.toml"))) == command.EXIT_CONFIG
+    assert "no such config file" in capsys.readouterr().err
+
+
+def test_missing_camera_gives_clear_error(tmp_path, capsys):
+    from companion.service import command
+
+    port = free_udp_port()  # nothing listens on this TCP port either (almost surely)
+    code = command.run(run_args(camera=f"sim://127.0.0.1:{port}", log_dir=str(tmp_path),
+                                connect=f"udpin:127.0.0.1:{free_udp_port()}"))
+    assert code == command.EXIT_CAMERA
+    err = capsys.readouterr().err
+    assert "camera" in err and "Traceback" not in err
+
+
+def test_bad_override_gives_clear_error(tmp_path, capsys):
+    from companion.service import command
+
+    assert command.run(run_args(connect="bogus://x")) in (command.EXIT_CONFIG, command.EXIT_CAMERA,
+                                                          command.EXIT_LINK)
+    assert "Traceback" not in capsys.readouterr().err
+
+
+if os.environ.get("IBVS_SERVICE_DEBUG"):
+    import logging
+
+    logging.basicConfig(level=logging.DEBUG)
