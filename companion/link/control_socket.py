@@ -22,6 +22,8 @@ ops (the service registers the handlers it supports; `ping` and `ops` are built 
   arm      {"force": false}       autopilot's COMMAND_ACK result, its STATUSTEXTs, and whether
   disarm   {"force": false}       the HEARTBEAT confirmed the change
   takeoff  {"alt_m": 3.0}
+  param_get {"name": "COM_OF_LOSS_T"} -> {"name", "value", "param_type"} (`ibvs check`)
+  link_status                  -> MavlinkLink.snapshot() plus recent autopilot STATUSTEXTs
 codes: "bad_request" (malformed JSON / missing op / bad args), "unknown_op", "refused" (the
 handler said no, with the reason), "error" (the handler failed), "timeout" (client side).
 
@@ -207,7 +209,7 @@ class ControlServer:
 
 
 def register_link_commands(server: ControlServer, link: Any) -> None:
-    """Forward mode / arm / disarm / takeoff requests to a `MavlinkLink` and report the ack.
+    """Forward mode / arm / disarm / takeoff / param_get / link_status to a `MavlinkLink`.
 
     The service may register its own handlers instead (for example to disengage first).
     """
@@ -234,7 +236,24 @@ def register_link_commands(server: ControlServer, link: Any) -> None:
             raise ValueError('takeoff needs {"alt_m": <metres>}')
         return (await link.takeoff(float(alt))).to_dict()
 
-    for op, fn in (("mode", mode), ("arm", arm), ("disarm", disarm), ("takeoff", takeoff)):
+    async def param_get(args: dict[str, Any]) -> dict[str, Any]:
+        name = args.get("name")
+        if not isinstance(name, str) or not name:
+            raise ValueError('param_get needs {"name": "<PARAM>"}')
+        from companion.link.mavlink_link import ParamTimeout
+        try:
+            p = await link.param_get(name)
+        except ParamTimeout as exc:
+            raise ControlRefused(str(exc)) from None
+        return {"name": p.name, "value": p.value, "param_type": p.param_type}
+
+    async def link_status(args: dict[str, Any]) -> dict[str, Any]:
+        snap = link.snapshot()
+        snap["statustexts"] = link.statustexts()[-10:]
+        return snap
+
+    for op, fn in (("mode", mode), ("arm", arm), ("disarm", disarm), ("takeoff", takeoff),
+                   ("param_get", param_get), ("link_status", link_status)):
         server.register(op, fn)
 
 

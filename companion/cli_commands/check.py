@@ -1,0 +1,264 @@
+"""`ibvs check`: the pre-flight check. Link, streams and their rates, the autopilot parameters
+the companion depends on, the camera, its calibration and the blobs; prints what is wrong in
+words a pilot understands (the judging rules are in companion/preflight.py).
+
+With a companion running (and no --connect) the link part goes through its control socket:
+its measured stream rates and parameter reads. The camera part always opens the camera
+itself, so stop the companion first on a device camera that only one process can open.
+
+Exit codes: 0 every check passed (warnings allowed), 3 a check failed (unsafe or broken),
+5 no autopilot link, 2 bad usage / config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import time
+from pathlib import Path
+from typing import Any
+
+from companion import preflight
+from companion.cli_commands._common import (
+    EXIT_LINK,
+    EXIT_OK,
+    EXIT_REFUSED,
+    EXIT_USAGE,
+    add_link_arguments,
+    companion_running,
+    err,
+    run_async,
+    say,
+)
+from companion.preflight import Finding, StreamSample
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "companion_default.toml"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=None,
+                        help=f"companion config (default {DEFAULT_CONFIG.name})")
+    parser.add_argument("--camera", default=None,
+                        help="camera source to test instead of service.camera_source")
+    parser.add_argument("--no-camera", action="store_true",
+                        help="skip the camera, calibration and blob checks")
+    parser.add_argument("--no-link", action="store_true",
+                        help="skip the autopilot link, stream and parameter checks")
+    parser.add_argument("--frames", type=int, default=10,
+                        help="camera frames to grab for the camera and blob checks (10)")
+    parser.add_argument("--measure", type=float, default=1.5, metavar="S",
+                        help="how long to measure the stream rates (1.5 s)")
+    add_link_arguments(parser)
+
+
+def _load_config(path: str | None):
+    from companion.config import ConfigError
+    from companion.service.config import load_companion_config
+    try:
+        return load_companion_config(path or DEFAULT_CONFIG), None
+    except ConfigError as exc:
+        return None, str(exc)
+    except OSError as exc:
+        return None, f"cannot read the config: {exc}"
+
+
+def required_streams(cfg: Any) -> dict[str, float]:
+    """The streams the companion requests, at the rates its config asks for."""
+    svc = cfg.service
+    return {"ATTITUDE": float(svc.attitude_rate_hz), "HIGHRES_IMU": float(svc.imu_rate_hz),
+            "EXTENDED_SYS_STATE": 2.0}
+
+
+# ------------------------------------------------------------------------------- link
+
+
+async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[Finding], int]:
+    from companion.link.mavlink_link import LinkError, MavlinkLink, ParamTimeout
+    from companion.link.urls import ConnectionUrlError
+    url = args.connect or cfg.service.link_url
+    try:
+        link = MavlinkLink(url, baud=args.baud or cfg.service.baud,
+                           autopilot_system=args.sysid)
+    except ConnectionUrlError as exc:
+        return [Finding("link", "fail", f"bad connection string: {exc}")], EXIT_USAGE
+    try:
+        await link.open()
+        ident = await link.wait_autopilot(args.wait, progress=err)
+        hb = link.heartbeat
+        findings = preflight.check_heartbeat(
+            ident.dialect, ident.system_id, hb.mode_label if hb else None,
+            hb.armed if hb else None, hb.system_status_name if hb else None,
+            link.heartbeat_age_s())
+        wanted = required_streams(cfg)
+        checks = await link.configure_streams(wanted, measure_s=args.measure)
+        findings += preflight.check_streams([
+            StreamSample(c.name, c.requested_hz, c.measured_hz,
+                         None if c.result is None else c.result == 0) for c in checks])
+        values: dict[str, Any] = {}
+        for name in preflight.params_for(ident.dialect):
+            try:
+                values[name] = (await link.param_get(name)).value
+            except ParamTimeout:
+                values[name] = None
+        findings += _param_findings(ident.dialect, values, cfg,
+                                    position=link.rate_hz("LOCAL_POSITION_NED") > 0)
+        findings += preflight.check_link_quality(link.counters.as_dict())
+        return findings, EXIT_OK
+    except LinkError as exc:
+        return [Finding("link", "fail", str(exc),
+                        "check the connection string, cable and baud rate")], EXIT_LINK
+    finally:
+        await link.close()
+
+
+async def _link_checks_companion(args: argparse.Namespace,
+                                 cfg: Any) -> tuple[list[Finding], int]:
+    from companion.link.control_socket import ControlClient, ControlError
+    try:
+        async with ControlClient(args.socket) as client:
+            snap = await client.request("link_status")
+            ap = snap.get("autopilot")
+            hb = snap.get("heartbeat") or {}
+            if ap is None:
+                return preflight.check_heartbeat(None, None, None, None, None,
+                                                 float("inf")), EXIT_LINK
+            findings = [Finding("link", "ok", "checked through the running companion")]
+            findings += preflight.check_heartbeat(
+                ap["dialect"], ap["system_id"], hb.get("mode_label"), hb.get("armed"),
+                hb.get("system_status"), float(hb.get("age_s", float("inf"))))
+            rates = snap.get("rates_hz") or {}
+            findings += preflight.check_streams([
+                StreamSample(name, hz, float(rates.get(name, 0.0)))
+                for name, hz in required_streams(cfg).items()])
+            values: dict[str, Any] = {}
+            for name in preflight.params_for(ap["dialect"]):
+                try:
+                    values[name] = (await client.request("param_get", {"name": name}))["value"]
+                except ControlError:
+                    values[name] = None
+            findings += _param_findings(ap["dialect"], values, cfg,
+                                        position=float(rates.get("LOCAL_POSITION_NED", 0)) > 0)
+            findings += preflight.check_link_quality(snap.get("counters") or {})
+            return findings, EXIT_OK
+    except ControlError as exc:
+        return [Finding("link", "fail", f"the companion did not answer: {exc}")], EXIT_LINK
+
+
+def _param_findings(dialect: str, values: dict[str, Any], cfg: Any,
+                    position: bool) -> list[Finding]:
+    return preflight.check_params(
+        dialect, values, config_hover=float(cfg.vehicle.hover_thrust),
+        position_available=position,
+        compensate_angle_boost=bool(cfg.service.ardupilot_compensate_angle_boost))
+
+
+# ----------------------------------------------------------------------------- camera
+
+
+def camera_checks(cfg: Any, config_path: str | None, source: str, frames_wanted: int
+                  ) -> list[Finding]:
+    """Calibration, then camera frames, then blobs (each only if the previous one worked)."""
+    findings: list[Finding] = []
+    camera = cfg.camera
+    try:
+        from companion.core.camera_model import CameraModel
+        from companion.io.calibration import resolve_camera
+        camera = resolve_camera(cfg.camera, config_path or DEFAULT_CONFIG)
+        CameraModel.from_config(camera)
+        desc = (f"{camera.model} {camera.width_px}x{camera.height_px}, "
+                f"fx {camera.fx_px:.1f} px"
+                + (f", from {camera.calibration_file}" if camera.calibration_file else ""))
+        findings += preflight.check_calibration(None, desc)
+    except ImportError as exc:
+        findings += preflight.check_calibration(f"calibration support missing ({exc})", "")
+        return findings
+    except Exception as exc:  # CalibrationError / CameraModelError carry pilot words
+        findings += preflight.check_calibration(str(exc), "")
+        return findings
+
+    try:
+        from companion.io.camera_sources import CameraSourceError, open_source
+    except ImportError as exc:
+        return findings + [Finding("camera", "fail", f"camera support missing ({exc})")]
+    expected = (camera.width_px, camera.height_px)
+    images = []
+    error = None
+    t0 = time.monotonic()
+    t_last = t0
+    try:
+        with open_source(source, expected_size=expected, latency_ms=camera.latency_ms,
+                         connect_timeout_s=3.0) as cam:
+            for _ in range(max(1, frames_wanted)):
+                frame = cam.read(timeout_s=2.0)
+                if not images:
+                    t0 = time.monotonic()
+                t_last = time.monotonic()
+                images.append(frame.image)
+    except CameraSourceError as exc:
+        error = str(exc)
+    except OSError as exc:
+        error = f"{type(exc).__name__}: {exc}"
+    if error is not None and images:
+        error = f"{error} (after {len(images)} frames)"
+    size = (int(images[-1].shape[1]), int(images[-1].shape[0])) if images else None
+    findings += preflight.check_camera(source, error, len(images), t_last - t0, size, expected,
+                                       camera.rate_hz)
+    if images:
+        findings += blob_checks(cfg, images, expected)
+    return findings
+
+
+def blob_checks(cfg: Any, images: list, size: tuple[int, int]) -> list[Finding]:
+    try:
+        from companion.vision.tracker import BlobTracker
+    except ImportError as exc:
+        return [Finding("blobs", "fail", f"vision support missing ({exc})")]
+    try:
+        tracker = BlobTracker(cfg.targets, cfg.vision, size[0], size[1])
+        best = None
+        for i, image in enumerate(images):
+            det = tracker.update(image, float(i))
+            if best is None or det.n_found > best.n_found:
+                best = det
+    except Exception as exc:  # VisionError / ConfigError name what is wrong
+        return [Finding("blobs", "fail", f"blob detection failed: {exc}")]
+    assert best is not None
+    return preflight.check_blobs(best.n_found, len(best.targets), best.required, best.summary())
+
+
+# ------------------------------------------------------------------------------- main
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg, problem = _load_config(args.config)
+    if cfg is None:
+        err(f"config: {problem}")
+        return EXIT_USAGE
+
+    async def go() -> int:
+        findings: list[Finding] = []
+        link_code = EXIT_OK
+        if not args.no_link:
+            if not args.connect and await companion_running(args):
+                part, link_code = await _link_checks_companion(args, cfg)
+            else:
+                part, link_code = await _link_checks_direct(args, cfg)
+            findings += part
+        if not args.no_camera:
+            source = args.camera or cfg.service.camera_source
+            findings += await asyncio.get_running_loop().run_in_executor(
+                None, camera_checks, cfg, args.config, source, args.frames)
+        for f in findings:
+            say(f.line())
+        if link_code != EXIT_OK:
+            say("PRE-FLIGHT CHECK FAILED: no usable autopilot link")
+            return link_code
+        if preflight.failed(findings):
+            n = sum(f.severity == "fail" for f in findings)
+            say(f"PRE-FLIGHT CHECK FAILED: {n} problem(s) above must be fixed before flight")
+            return EXIT_REFUSED
+        warns = sum(f.severity == "warn" for f in findings)
+        say("pre-flight check passed" + (f" with {warns} warning(s)" if warns else ""))
+        return EXIT_OK
+
+    return run_async(go())
