@@ -192,7 +192,8 @@ class Multicopter:
         f_true = physics.thrust_curve_factor
         nominal_total_max = vehicle.total_max_thrust_n(G_NOMINAL)
         if vehicle.max_thrust_per_motor_n is None:
-            # F_max = m g / c(T_h) (MAVLINK.md 2.8) with the autopilot's nominal curve.
+            # F_max = m g / c(T_h) (MAVLINK.md 2.8) with the motors' own curve, so the
+            # configured hover thrust is right up to max_thrust_scale and the run spread.
             nominal_total_max = vehicle.mass_kg * G_NOMINAL / thrust_curve(
                 vehicle.hover_thrust, f_true)
         spread = 1.0 + physics.max_thrust_run_std * float(run_rng.standard_normal())
@@ -453,6 +454,13 @@ class Multicopter:
                 self._on_ground, a[23:27], a[27:30],
             )
         return self._truth
+
+    def geodetic(self) -> tuple[float, float, float]:
+        """(latitude deg, longitude deg, altitude above mean sea level m) of the vehicle,
+        for GPS-like messages (GLOBAL_POSITION_INT, GPS_RAW_INT)."""
+        fdm = self._fdm
+        return (fdm["position/lat-geod-deg"], fdm["position/long-gc-deg"],
+                fdm["position/h-sl-meters"])
 
     def true_hover_thrust(self) -> float:
         """Normalized collective (all motors equal) that holds the true mass in level hover."""

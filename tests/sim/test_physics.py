@@ -249,3 +249,14 @@ def test_truth_row_matches_columns():
     values = dict(zip(TRUTH_COLUMNS, row, strict=True))
     assert values["on_ground"] == 1.0
     assert values["depth_m"] == pytest.approx(-values["z_m"])
+
+
+def test_geodetic_position_matches_ned_about_home():
+    body = make_body(spawn=(10.0, -5.0, -3.0))
+    lat, lon, alt = body.geodetic()
+    cfg = PhysicsConfig()
+    north = math.radians(lat - cfg.home_lat_deg) * 6_367_000
+    east = math.radians(lon - cfg.home_lon_deg) * 6_389_000 * math.cos(math.radians(lat))
+    assert north == pytest.approx(10.0, abs=0.05)
+    assert east == pytest.approx(-5.0, abs=0.05)
+    assert alt == pytest.approx(cfg.home_alt_m + 3.0, abs=0.01)
