@@ -1,0 +1,1 @@
+"""Plots from flight logs (matplotlib, Agg backend: no display needed)."""
