@@ -207,7 +207,7 @@ def check_px4_params(values: Mapping[str, float | int | None], *,
             out.append(Finding("params", "ok",
                                f"COM_OBL_RC_ACT = {a} ({name} on companion loss)"))
     hover = values.get("MPC_THR_HOVER")
-    out.extend(_missing("MPC_THR_HOVER") if hover is None else
+    out.extend([_missing("MPC_THR_HOVER")] if hover is None else
                _hover("MPC_THR_HOVER", float(hover), config_hover))
     return out
 
@@ -272,7 +272,7 @@ def check_ardupilot_params(values: Mapping[str, float | int | None], *,
         state = "off" if int(boost) == 0 else "on, compensated by the companion"
         out.append(Finding("params", "ok", f"ATC_ANGLE_BOOST {state}"))
     hover = values.get("MOT_THST_HOVER")
-    out.extend(_missing("MOT_THST_HOVER") if hover is None else
+    out.extend([_missing("MOT_THST_HOVER")] if hover is None else
                _hover("MOT_THST_HOVER", float(hover), config_hover))
     return out
 
