@@ -123,6 +123,19 @@ class CameraRenderer:
             self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
         self.last_projections: list[DiscProjection] = []
 
+    @property
+    def floor_image(self) -> np.ndarray:
+        """The empty, lit, noise-free floor (a read-only view)."""
+        view = self._floor.view()
+        view.flags.writeable = False
+        return view
+
+    def disc_colour_image(self, index: int) -> np.ndarray:
+        """Disc `index`'s colour under the lighting, as a full frame (read-only view)."""
+        view = self._lit_discs[index].view()
+        view.flags.writeable = False
+        return view
+
     def _lit(self, bgr: np.ndarray) -> np.ndarray:
         return np.clip(self._gain[..., None] * bgr + 0.5, 0, 255).astype(np.uint8)
 

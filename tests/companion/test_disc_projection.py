@@ -1,0 +1,124 @@
+"""disc_projection: projected outlines and area centroids of floor discs, against closed forms
+for a pinhole camera, dense sampling, and the visibility/clipping rules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from companion.config import CameraConfig, Target, TargetsConfig
+from companion.core.camera_model import CameraModel
+from companion.core.disc_projection import (
+    DiscNotVisible,
+    area_centroids_px,
+    clip_polygon_to_rect,
+    polygon_area_centroid,
+    project_disc,
+    project_targets,
+)
+from companion.core.errors import CameraModelError, NonFiniteInput
+
+PINHOLE = CameraModel.from_config(CameraConfig(model="pinhole", fx_px=400.0, fy_px=400.0))
+FISHEYE = CameraModel.from_config(CameraConfig())  # the default fisheye
+LEVEL = np.eye(3)
+
+
+def _ellipse_centre_pinhole(cam, center, radius, position):
+    """Closed form: a level pinhole sees a floor circle as a circle (fronto-parallel)."""
+    depth = center[2] - position[2]
+    f = cam.K[0, 0]
+    # Default mount: image x = body y (east), image y = -body x (north).
+    u = cam.K[0, 2] + f * (center[1] - position[1]) / depth
+    v = cam.K[1, 2] - f * (center[0] - position[0]) / depth
+    return np.array([u, v]), math.pi * (f * radius / depth) ** 2
+
+
+def test_level_pinhole_matches_the_closed_form():
+    center = np.array([0.3, -0.2, 0.0])
+    proj = project_disc(PINHOLE, center, 0.06, [0.0, 0.0, -1.5], LEVEL)
+    c, area = _ellipse_centre_pinhole(PINHOLE, center, 0.06, np.array([0.0, 0.0, -1.5]))
+    assert proj.fully_visible
+    assert np.allclose(proj.centroid_px, c, atol=1e-6)
+    assert abs(proj.area_px - area) < 0.001 * area  # chord error of the sampled rim
+
+
+def test_tilted_view_centroid_is_not_the_projected_centre():
+    """Perspective moves the centroid of an oblique disc towards the near side."""
+    R = Rotation.from_euler("x", -35, degrees=True).as_matrix()  # looks east, at the disc
+    center = np.array([0.0, 0.0, 0.0])
+    proj = project_disc(PINHOLE, center, 0.3, [0.0, -1.0, -1.0], R)
+    pts_cam = PINHOLE.body_to_cam((center - [0.0, -1.0, -1.0]) @ R)
+    centre_px = PINHOLE.project_cam(pts_cam)[0]
+    # Dense-sampled reference for the polygon centroid.
+    phi = np.linspace(0, 2 * np.pi, 20000, endpoint=False)
+    rim = center + 0.3 * np.column_stack([np.cos(phi), np.sin(phi), 0 * phi])
+    dense = PINHOLE.project_cam(PINHOLE.body_to_cam((rim - [0.0, -1.0, -1.0]) @ R))
+    _, ref = polygon_area_centroid(dense)
+    assert np.linalg.norm(proj.centroid_px - ref) < 0.01
+    assert np.linalg.norm(proj.centroid_px - centre_px) > 1.0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    x=st.floats(-1.5, 1.5), y=st.floats(-1.5, 1.5), z=st.floats(-4.0, -0.5),
+    roll=st.floats(-25, 25), pitch=st.floats(-25, 25), yaw=st.floats(-180, 180),
+)
+def test_adaptive_vertex_count_is_sub_pixel_accurate(x, y, z, roll, pitch, yaw):
+    R = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_matrix()
+    center = np.array([0.25, 0.0, 0.0])
+    proj = project_disc(FISHEYE, center, 0.06, [x, y, z], R)
+    if not proj.fully_visible:
+        return
+    phi = np.linspace(0, 2 * np.pi, 4000, endpoint=False)
+    rim = center + 0.06 * np.column_stack([np.cos(phi), np.sin(phi), 0 * phi])
+    dense = FISHEYE.project_cam(FISHEYE.body_to_cam((rim - [x, y, z]) @ R))
+    area, ref = polygon_area_centroid(dense)
+    assert np.linalg.norm(proj.centroid_px - ref) < 0.01
+    assert abs(proj.area_px - area) < 0.005 * area + 0.05
+
+
+def test_clipping_to_the_image():
+    square = np.array([[-10.0, 10.0], [10.0, 10.0], [10.0, 30.0], [-10.0, 30.0]])
+    clipped = clip_polygon_to_rect(square, -0.5, -0.5, 639.5, 479.5)
+    area, centroid = polygon_area_centroid(clipped)
+    assert area == pytest.approx(10.5 * 20)
+    assert np.allclose(centroid, [(10 - 0.5) / 2, 20.0])
+    # A disc half out of the image: area and centroid of the visible half.
+    proj = project_disc(PINHOLE, [0.0, 0.8, 0.0], 0.1, [0.0, 0.0, -1.0], LEVEL)
+    c, full = _ellipse_centre_pinhole(PINHOLE, np.array([0.0, 0.8, 0.0]), 0.1, np.zeros(3) - [0, 0, 1])
+    assert c[0] == pytest.approx(639.5)
+    assert proj.visible and not proj.fully_visible
+    assert proj.area_px == pytest.approx(full / 2, rel=0.002)
+    assert proj.centroid_px[0] == pytest.approx(639.5 - 4 * 40 / (3 * math.pi), abs=0.05)
+
+
+def test_behind_and_partly_behind_the_camera():
+    up = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+    assert not project_disc(FISHEYE, [0.0, 0.0, 0.0], 0.06, [0.0, 0.0, -1.0], up).visible
+    # Camera on the floor plane's level looking sideways: the disc straddles the field edge.
+    side = Rotation.from_euler("y", 90, degrees=True).as_matrix()
+    proj = project_disc(FISHEYE, [0.0, 0.0, 0.0], 0.5, [0.0, 0.0, -0.01], side)
+    assert not proj.fully_visible
+    assert np.all(np.isfinite(proj.outline_px))
+
+
+def test_area_centroids_px_and_errors():
+    targets = TargetsConfig(blobs=[
+        Target(name="a", x_m=0.25, y_m=0.0, rgb=[255, 0, 0]),
+        Target(name="b", x_m=-0.25, y_m=0.0, rgb=[0, 255, 0]),
+        Target(name="c", x_m=0.0, y_m=0.25, rgb=[0, 0, 255]),
+    ])
+    px = area_centroids_px(FISHEYE, targets, [0.0, 0.0, -1.0], LEVEL)
+    assert px.shape == (3, 2)
+    assert [p.name for p in project_targets(FISHEYE, targets, [0, 0, -1.0], LEVEL)] == ["a", "b", "c"]
+    with pytest.raises(DiscNotVisible, match="a"):
+        area_centroids_px(PINHOLE, targets, [-0.25, 0.0, -0.3], LEVEL)
+    with pytest.raises(NonFiniteInput):
+        project_disc(FISHEYE, [0.0, 0.0, 0.0], 0.06, [np.nan, 0.0, -1.0], LEVEL)
+    with pytest.raises(CameraModelError, match="radius"):
+        project_disc(FISHEYE, [0.0, 0.0, 0.0], -0.06, [0.0, 0.0, -1.0], LEVEL)
