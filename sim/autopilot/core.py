@@ -763,9 +763,12 @@ class Autopilot:
 
     def _command(self, msg, link: int, cmd: int, p: list[float]) -> None:
         self.counters["commands"] += 1
+        mark = len(self._outbox)
         result = self._run_command(msg, link, cmd, p)
         if result is not None:
+            # the ACK goes out before what the command produced (requested message, texts)
             self._ack(msg, link, cmd, result)
+            self._outbox.insert(mark, self._outbox.pop())
 
     def _run_command(self, msg, link: int, cmd: int, p: list[float]) -> int | None:
         if cmd == CMD_COMPONENT_ARM_DISARM:
