@@ -72,22 +72,22 @@ def tilt_angle(q: Quat) -> float:
 
 
 def limit_tilt(q: Quat, max_tilt_rad: float) -> Quat:
-    """Same heading, tilt clamped to `max_tilt_rad` (swing-twist split about body z)."""
-    w, x, y, z = q
-    tn = math.sqrt(w * w + z * z)
-    if tn < 1e-9:  # upside down by exactly 180 deg: no defined heading, keep yaw 0
-        twist: Quat = (1.0, 0.0, 0.0, 0.0)
-    else:
-        twist = (w / tn, 0.0, 0.0, z / tn)
-    swing = quat_mul(q, quat_conj(twist))  # rotation about a horizontal axis
-    sw, sx, sy, _ = swing
-    angle = 2.0 * math.atan2(math.sqrt(sx * sx + sy * sy), abs(sw))
-    if angle <= max_tilt_rad:
+    """Same heading (the body x axis seen from above), tilt clamped to `max_tilt_rad`.
+
+    The thrust axis is tipped back toward vertical in its own vertical plane, so the
+    direction of the tilt is kept and only its size shrinks.
+    """
+    zx, zy, zz = body_z_in_ned(q)
+    if math.acos(max(-1.0, min(1.0, zz))) <= max_tilt_rad:
         return q
-    n = math.sqrt(sx * sx + sy * sy)
-    sign = 1.0 if sw >= 0 else -1.0
-    axis = (sign * sx / n, sign * sy / n, 0.0)
-    return quat_mul(quat_from_axis_angle(axis, max_tilt_rad), twist)
+    h = math.hypot(zx, zy)
+    if h < 1e-12:  # upside down exactly: no tilt direction, pick north
+        zx, zy, h = 1.0, 0.0, 1.0
+    s, c = math.sin(max_tilt_rad), math.cos(max_tilt_rad)
+    z_new = (s * zx / h, s * zy / h, c)
+    w, x, y, z = q
+    heading = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+    return attitude_from_thrust_dir((-z_new[0], -z_new[1], -z_new[2]), heading)
 
 
 def attitude_from_thrust_dir(specific_thrust_ned: Vec3, yaw: float) -> Quat:

@@ -219,3 +219,68 @@ def test_hover_parameter_change_is_absorbed_by_the_outer_loop():
     assert quad.truth().position_ned[2] == pytest.approx(-3.0, abs=0.1)
     with pytest.raises(ValueError, match="hover thrust"):
         quad.fc.set_hover_thrust(1.5)
+
+
+# ------------------------------------------------------------------ properties of the pure parts
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from sim.flight.attitude import body_z_in_ned, quat_normalize  # noqa: E402
+from sim.physics.multicopter import MOTOR_DIRECTIONS  # noqa: E402
+
+finite = st.floats(-1.0, 1.0, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.0, 1.0), finite, finite, finite)
+def test_mixer_outputs_in_range_and_exact_when_unsaturated(collective, tx, ty, tz):
+    f_max, arm, k = 5.0, 0.225, 0.016
+    mixer = QuadXMixer(f_max, arm, k, 0.0)
+    torque = (0.5 * tx, 0.5 * ty, 0.05 * tz)
+    u = mixer.mix(collective, torque)
+    assert all(0.0 <= v <= 1.0 for v in u)
+    if not mixer.saturated:
+        d = arm / math.sqrt(2)
+        forces = [f_max * v for v in u]
+        roll = sum(-sy * d * f for (sx, sy, s), f in zip(MOTOR_DIRECTIONS, forces, strict=True))
+        pitch = sum(sx * d * f for (sx, sy, s), f in zip(MOTOR_DIRECTIONS, forces, strict=True))
+        yaw = sum(s * k * f for (sx, sy, s), f in zip(MOTOR_DIRECTIONS, forces, strict=True))
+        np.testing.assert_allclose((roll, pitch, yaw), torque, atol=1e-9)
+        assert sum(u) / 4 == pytest.approx(collective, abs=1e-9)
+
+
+quats = st.tuples(finite, finite, finite, finite).filter(
+    lambda q: sum(v * v for v in q) > 0.01).map(quat_normalize)
+
+
+@settings(max_examples=200, deadline=None)
+@given(quats, st.floats(0.05, 1.5))
+def test_limit_tilt_bounds_tilt_and_keeps_heading(q, max_tilt):
+    limited = limit_tilt(q, max_tilt)
+    assert tilt_angle(limited) <= max_tilt + 1e-9
+    if tilt_angle(q) <= max_tilt:
+        np.testing.assert_allclose(limited, q, atol=1e-12)
+    else:
+        # Heading = direction of the body x axis seen from above; kept unless x is vertical.
+        def heading(qq):
+            w, x, y, z = qq
+            return math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+        w, x, y, z = q
+        x_horizontal = math.hypot(1 - 2 * (y * y + z * z), 2 * (x * y + w * z))
+        diff = (heading(limited) - heading(q) + math.pi) % (2 * math.pi) - math.pi
+        assert abs(diff) < 1e-6 or x_horizontal < 0.05
+        # The tilt keeps its direction (body z seen from above).
+        zq, zl = body_z_in_ned(q), body_z_in_ned(limited)
+        if math.hypot(zq[0], zq[1]) > 0.05:
+            cross = zq[0] * zl[1] - zq[1] * zl[0]
+            assert abs(cross) < 1e-6 and zq[0] * zl[0] + zq[1] * zl[1] > 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-20, -0.5), st.floats(-3.1, 3.1))
+def test_attitude_from_thrust_dir_points_body_z_against_thrust(fx, fy, fz, yaw):
+    q = attitude_from_thrust_dir((fx, fy, fz), yaw)
+    n = math.sqrt(fx * fx + fy * fy + fz * fz)
+    np.testing.assert_allclose(body_z_in_ned(q), (-fx / n, -fy / n, -fz / n), atol=1e-9)
