@@ -32,17 +32,26 @@ _DEFAULT_TARGETS = {
 
 
 def _frames(targets: TargetsConfig, width: int, height: int, n: int, seed: int):
-    """A descending, drifting flight: frames and their times (25 Hz)."""
+    """A descending, drifting flight at 25 Hz. Sensor noise (3 grey levels) comes from one
+    seeded bank read at random offsets, added with saturating uint8 arithmetic (fast)."""
     fx = 250.0 * width / 640.0  # the default camera's field of view at this resolution
     floor = textured_floor(width, height, seed=seed)
+    rng = np.random.default_rng(seed)
+    size = width * height * 3
+    bank = np.rint(rng.normal(0.0, 3.0, size + 65536))
+    positive = np.clip(bank, 0, 255).astype(np.uint8)
+    negative = np.clip(-bank, 0, 255).astype(np.uint8)
     out = []
     for k in range(n):
         s = k / max(n - 1, 1)
         depth = 3.0 - 2.0 * s
         centre = (width / 2 + 0.12 * width * math.sin(4 * s), height / 2 + 0.1 * height * s)
         blobs = pattern_blobs(targets, centre, fx / depth, yaw_deg=20.0 * s)
-        out.append(render_frame(width, height, blobs, seed=seed + k, noise_sigma=3.0,
-                                gradient=0.15, floor=floor))
+        frame = render_frame(width, height, blobs, noise_sigma=0.0, gradient=0.15, floor=floor)
+        offset = int(rng.integers(0, 65536))
+        cv2.add(frame, positive[offset:offset + size].reshape(frame.shape), dst=frame)
+        cv2.subtract(frame, negative[offset:offset + size].reshape(frame.shape), dst=frame)
+        out.append(frame)
     return out
 
 
@@ -52,7 +61,7 @@ def _stats(samples_s: list[float]) -> dict[str, float]:
             "p99_ms": round(float(np.percentile(ms, 99)), 3)}
 
 
-def bench_vision(n_frames: int = 150, repeats: int = 2, seed: int = 1,
+def bench_vision(n_frames: int = 120, repeats: int = 2, seed: int = 1,
                  targets: TargetsConfig | None = None, vision: VisionConfig | None = None
                  ) -> dict[str, dict[str, float]]:
     """{"640x480": {...}, "1280x720": {...}}, each with track_median_ms, track_p99_ms (steady

@@ -70,7 +70,9 @@ class VisionConfig(Section):
     # Largest accepted gap (px) between a detection and its prediction, beyond the blob size.
     max_jump_px: PosFloat = 40.0
     # Largest accepted frame-to-frame area ratio (areas under `area_gate_min_px2` are exempt).
-    max_area_ratio: Annotated[float, Field(gt=1, allow_inf_nan=False)] = 2.5
+    # A 1 m/s descent at 1 m and 25 Hz changes the area by 8 % a frame; a look-alike merging
+    # with the target doubles it.
+    max_area_ratio: Annotated[float, Field(gt=1, allow_inf_nan=False)] = 1.5
     area_gate_min_px2: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 12.0
     # Full-frame acquisition: a candidate must be this consistent (area ratio) with the other
     # targets' (radius-normalized) areas, and at most this many pattern extents from them.

@@ -233,10 +233,10 @@ class BlobTracker:
     def _search_window(self, frame: np.ndarray, name: str, rect: Rect, tr: _Track,
                        pred: tuple[float, float]) -> tuple[Blob | None, str]:
         cfg = self.vision
-        H, W = frame.shape[:2]
         blobs = self.detector.measure_window(frame, name, rect, expect_radius_px=tr.radius)
         if not blobs:
             return None, "no blob of its colour in the search window"
+        blobs = [self._unclipped(frame, name, rect, b, tr) for b in blobs]
         best, best_d, why = None, math.inf, ""
         for b in blobs:
             if b.rejected is not None:
@@ -253,20 +253,27 @@ class BlobTracker:
                 best, best_d = b, d
         if best is None:
             return None, why or "no acceptable blob in the search window"
-        # A blob cut by the window's edge (not the image's) has a biased centroid: re-measure
-        # it in a window grown around it.
-        x0, y0, x1, y1 = rect
-        bx0, by0, bx1, by1 = best.bbox
-        m = cfg.support_margin_px
-        if ((bx0 - m < x0 and x0 > 0) or (by0 - m < y0 and y0 > 0)
-                or (bx1 + m > x1 and x1 < W) or (by1 + m > y1 and y1 < H)):
-            half = max(bx1 - bx0, by1 - by0) + m + 4
-            again = window_around(best.x_px, best.y_px, half, W, H)
-            regrown = [b for b in self.detector.measure_window(frame, name, again, tr.radius)
-                       if b.rejected is None]
-            if regrown:
-                best = min(regrown, key=lambda b: math.hypot(b.x_px - pred[0], b.y_px - pred[1]))
         return best, ""
+
+    def _unclipped(self, frame: np.ndarray, name: str, rect: Rect, blob: Blob, tr: _Track
+                   ) -> Blob:
+        """A blob cut by the window's edge (not the image's) has a biased centroid and a
+        short area: re-measure it in a window grown around it."""
+        H, W = frame.shape[:2]
+        x0, y0, x1, y1 = rect
+        bx0, by0, bx1, by1 = blob.bbox
+        m = self.vision.support_margin_px
+        if not ((bx0 - m < x0 and x0 > 0) or (by0 - m < y0 and y0 > 0)
+                or (bx1 + m > x1 and x1 < W) or (by1 + m > y1 and y1 < H)):
+            return blob
+        cx, cy = (bx0 + bx1) / 2.0, (by0 + by1) / 2.0
+        half = max(bx1 - bx0, by1 - by0) + m + 4
+        again = self.detector.measure_window(frame, name, window_around(cx, cy, half, W, H),
+                                             tr.radius)
+        # The re-measured blob is the one that contains the clipped one's box.
+        same = [b for b in again if b.bbox[0] <= bx0 and b.bbox[1] <= by0
+                and b.bbox[2] >= bx1 and b.bbox[3] >= by1]
+        return max(same, key=lambda b: b.pixel_count) if same else blob
 
     @staticmethod
     def _area_consistent(area: float, ref: float, ratio: float, slack_px2: float = 6.0) -> bool:
@@ -303,9 +310,15 @@ class BlobTracker:
         ref = float(np.median(ref_norm))
         for n in lost:
             scored = []
+            tr = self._tracks[n]
             for b in ok[n]:
                 r = norm_area(n, b.area_px2) / ref
                 if not 1.0 / cfg.acquire_area_ratio <= r <= cfg.acquire_area_ratio:
+                    continue
+                # A target tracked until moments ago keeps its size (e.g. not merged with a
+                # look-alike), wherever it jumped to.
+                if tr.alive and not self._area_consistent(
+                        b.area_px2, tr.area, cfg.max_area_ratio * (1 + tr.misses)):
                     continue
                 scored.append((abs(math.log(r)), b))
             if not scored:

@@ -276,6 +276,24 @@ def test_spurious_blob_is_not_taken_for_an_occluded_target(kind):
     assert det.by_name("red").reason
 
 
+def test_a_look_alike_inside_the_search_window_does_not_steal_the_track():
+    scene = Scene(TARGETS, depth_m=3.0, seed=18)
+    tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+    for k in range(3):
+        assert tracker.update(scene.render((320 + k, 240), k=k)[0], 0.04 * k).all_found
+    red = scene.blobs((323, 240))[0]
+    # A disc of the same colour and size 3 px beyond the target's rim, inside its window.
+    scene.extras = [SyntheticBlob(red.x_px + 11.0, red.y_px - 7.0, RED, red.radius_px)]
+    frame, blobs = scene.render((323, 240), k=3)
+    det = tracker.update(frame, 0.12)
+    assert det.all_found and not det.full_frame_search
+    assert np.abs(det.centroids_px() - truth(blobs)).max() < 0.3
+    # Touching the target, it merges with it: the merged blob is refused, not used biased.
+    scene.extras = [SyntheticBlob(red.x_px + 7.0, red.y_px - 4.0, RED, red.radius_px)]
+    det = tracker.update(scene.render((323, 240), k=4)[0], 0.16)
+    assert det.missing == ("red",), det.summary()
+
+
 def test_ring_and_far_away_disc_not_taken_for_an_occluded_tracked_target():
     ring = [SyntheticBlob(320, 330, RED, 12.0), SyntheticBlob(320, 330, (130, 128, 128), 7.5)]
     far = [SyntheticBlob(600, 40, RED, 5.0)]  # the right size, ~300 px from the pattern
