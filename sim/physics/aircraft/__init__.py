@@ -1,0 +1,1 @@
+"""JSBSim aircraft definitions owned by the project (data files, loaded by sim.physics)."""

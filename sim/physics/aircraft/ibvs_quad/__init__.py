@@ -1,0 +1,1 @@
+"""The stand-in quad: ibvs_quad.xml (JSBSim layout aircraft/<name>/<name>.xml)."""
