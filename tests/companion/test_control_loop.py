@@ -1,0 +1,156 @@
+"""The control loop alone: attitude interpolation, frames, held thrust vector, faults, and a
+closed loop on a point mass with attitude lag, motor lag and rotor drag (simulated time)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.config import CONFIG_DIR
+from companion.core.actuation import (
+    GRAVITY,
+    quaternion_to_rotation,
+    rotation_to_quaternion,
+    thrust_to_newtons,
+)
+from companion.core.features import true_rays_body
+from companion.service.config import load_companion_config
+from companion.service.control_loop import AttitudeBuffer, ControlLoop, LoopSettings
+from companion.service.state_machine import SetpointKind
+
+CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
+PTS = CFG.targets.points_inertial()
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+
+
+def test_attitude_buffer_interpolates_and_extrapolates_briefly():
+    buf = AttitudeBuffer()
+    assert buf.add(0.00, yaw_quat(0.0), [0, 0, 1.0])
+    assert buf.add(0.01, yaw_quat(0.01), [0, 0, 1.0])
+    assert not buf.add(0.01, yaw_quat(0.5), [0, 0, 0])  # not increasing: refused
+    assert not buf.add(0.02, [np.nan, 0, 0, 1], [0, 0, 0])  # not finite: refused
+    R, om = buf.at(0.005)
+    assert math.atan2(R[1, 0], R[0, 0]) == pytest.approx(0.005, abs=1e-9)
+    R, _ = buf.at(0.03)  # 20 ms past the newest: integrated with the body rate
+    assert math.atan2(R[1, 0], R[0, 0]) == pytest.approx(0.03, abs=1e-9)
+    assert buf.at(0.2) is None and buf.at(-1.0) is None
+
+
+def _loop(**changes) -> ControlLoop:
+    settings = replace(LoopSettings.from_config(CFG), **changes)
+    loop = ControlLoop(settings)
+    for i in range(50):
+        loop.on_attitude(i * 0.01, [1, 0, 0, 0], [0, 0, 0])
+    return loop
+
+
+def test_neutral_setpoints_on_ground_and_in_air():
+    loop = _loop()
+    cmd = loop.tick(0.1, SetpointKind.NEUTRAL, landed=True)
+    assert cmd.thrust == 0.0
+    loop = _loop()
+    cmd = loop.tick(0.1, SetpointKind.NEUTRAL, landed=False)
+    assert cmd.thrust == pytest.approx(loop.hover_thrust)
+    assert loop.tick(0.12, SetpointKind.NONE, landed=False) is None
+
+
+def test_between_frames_the_thrust_vector_is_held_and_dhat_integrates():
+    loop = _loop()
+    loop.engage(0.4)
+    p0 = np.array([0.5, 0.2, -2.0])
+    loop.on_frame(0.40, true_rays_body(PTS, p0, np.eye(3)), True, engaged=True)
+    # Second frame 40 ms later, moving down at 0.5 m/s: W has a depth component.
+    p1 = p0 + np.array([0, 0, 0.02])
+    loop.on_frame(0.44, true_rays_body(PTS, p1, np.eye(3)), True, engaged=True)
+    held = loop._held_thrust_ned.copy()
+    dhat0 = loop.adaptive.dhat
+    cmds = [loop.tick(0.44 + 0.02 * k, SetpointKind.CONTROL, landed=False) for k in range(1, 30)]
+    np.testing.assert_allclose(loop._held_thrust_ned, held)
+    np.testing.assert_allclose(cmds[-1].q_wxyz, cmds[-2].q_wxyz, atol=1e-12)  # settled on it
+    assert loop.adaptive.dhat != pytest.approx(dhat0, rel=1e-6)
+    # Moving down (towards the floor) shrinks the depth: dhat' = -dhat <eta, W> < 0.
+    assert loop.adaptive.dhat < dhat0
+
+
+def test_faults_become_words_not_nans():
+    loop = _loop()
+    loop.engage(0.4)
+    loop.on_frame(0.40, np.array([[np.nan, 0, 1]] * 4), True, engaged=True)
+    assert "non-finite" in loop.take_fault()
+    collinear = true_rays_body(np.array([[0, -0.25, 0], [0, 0, 0], [0, 0.25, 0], [0, 0.1, 0]]),
+                               np.array([0, 0, -2.0]), np.eye(3))
+    loop.on_frame(0.44, collinear, True, engaged=True)
+    assert "singular" in loop.take_fault()
+    far = _loop(q_min_eigenvalue=1e-2)
+    far.engage(0.4)
+    far.on_frame(0.40, true_rays_body(PTS, np.array([0, 0, -12.0]), np.eye(3)), True, engaged=True)
+    assert "singular" in far.take_fault()
+    ok = _loop()  # the default threshold admits the paper's ~12 m
+    ok.engage(0.4)
+    ok.on_frame(0.40, true_rays_body(PTS, np.array([0, 0, -12.0]), np.eye(3)), True, engaged=True)
+    assert ok.take_fault() is None
+    missing = _loop()
+    missing.on_frame(0.40, None, False, engaged=True)
+    assert not missing.targets_visible
+
+
+def fly(heavier: float, estimator: bool, seconds: float = 30.0):
+    """Point mass from the paper's start (2, 1.5, -3); the motors hover 1 kg at 0.5, the
+    vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
+    ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints."""
+    settings = LoopSettings.from_config(CFG)
+    if not estimator:
+        settings = replace(settings, hover_estimator=None)
+    loop = ControlLoop(settings)
+    p, v, q = np.array([2.0, 1.5, -3.0]), np.zeros(3), np.array([1.0, 0, 0, 0])
+    applied, dt = 0.5, 0.0025
+    loop.on_attitude(0.0, q, np.zeros(3))
+    loop.engage(0.0)
+    cmd = None
+    for i in range(int(seconds / dt)):
+        t = i * dt
+        R = quaternion_to_rotation(q)
+        if i % 4 == 0:
+            loop.on_attitude(t, q, np.zeros(3))
+        if i % 16 == 0:
+            loop.on_frame(t, true_rays_body(PTS, p, R), True, engaged=True)
+        if i % 8 == 0:
+            cmd = loop.tick(t, SetpointKind.CONTROL, landed=False)
+            assert loop.fault is None
+        qd = cmd.q_wxyz if cmd.q_wxyz @ q >= 0 else -cmd.q_wxyz
+        q = q + (qd - q) * (1 - math.exp(-dt / 0.05))  # first-order attitude response
+        q /= np.linalg.norm(q)
+        applied += (cmd.thrust - applied) * (1 - math.exp(-dt / 0.03))
+        specific = -thrust_to_newtons(applied, 1.0, 0.5) * R[:, 2] / heavier - 0.25 * v
+        v = v + (specific + GRAVITY * np.array([0, 0, 1.0])) * dt
+        p = p + v * dt
+        if i % 4 == 0:
+            loop.on_imu(t, float((R.T @ specific)[2]), airborne=True, engaged=True)
+    return p, loop
+
+
+def test_heavier_vehicle_converges_with_the_hover_estimate():
+    p, loop = fly(1.15, estimator=True)
+    assert np.linalg.norm(p - np.array([0, 0, -1.0])) < 0.05  # the "converged" criterion
+    assert loop.hover_thrust == pytest.approx(0.575, rel=0.01)
+
+
+def test_heavier_vehicle_sinks_without_the_hover_estimate():
+    # The paper's law has no integral action: a 15 % hover error is a constant force error.
+    p, _ = fly(1.15, estimator=False)
+    assert np.linalg.norm(p - np.array([0, 0, -1.0])) > 0.2
+
+
+def test_rotation_helpers_agree():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        q = rng.standard_normal(4)
+        q /= np.linalg.norm(q)
+        q2 = rotation_to_quaternion(quaternion_to_rotation(q))
+        assert abs(abs(q2 @ q) - 1.0) < 1e-12
