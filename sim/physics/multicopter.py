@@ -188,7 +188,7 @@ class Multicopter:
         self.inertia_kg_m2 = np.array(inertia)
         lat0 = math.radians(physics.home_lat_deg)
         lon0 = math.radians(physics.home_lon_deg)
-        self.gravity_m_s2 = effective_gravity(lat0, physics.home_alt_m)
+        self.gravity_m_s2 = effective_gravity(lat0, physics.home_alt_m)  # refined below
         f_true = physics.thrust_curve_factor
         nominal_total_max = vehicle.total_max_thrust_n(G_NOMINAL)
         if vehicle.max_thrust_per_motor_n is None:
@@ -242,6 +242,11 @@ class Multicopter:
             fdm[key] = 0.0
         if not fdm.run_ic():
             raise RuntimeError("JSBSim rejected the initial conditions")
+        # The gravity JSBSim applies here (its J2 field minus the centrifugal part of the
+        # Earth's rotation along the local vertical), for the hover thrust and accel_ned.
+        rho = math.hypot(fdm["position/ecef-x-ft"], fdm["position/ecef-y-ft"]) * FT
+        self.gravity_m_s2 = fdm["accelerations/gravity-ft_sec2"] * FT - \
+            EARTH_RATE**2 * rho * math.cos(lat0)
 
         pm = fdm.get_property_manager()
 
