@@ -1,6 +1,6 @@
 """Ground-truth CSV log of a stand-in run (one row per logged physics step).
 
-Columns (NED pattern frame, body FRD, SI units; see docs/SIM.md "Ground truth"):
+Columns (NED pattern frame, body FRD, SI units):
 
 | column | meaning |
 | --- | --- |
