@@ -284,3 +284,22 @@ def test_attitude_from_thrust_dir_points_body_z_against_thrust(fx, fy, fz, yaw):
     q = attitude_from_thrust_dir((fx, fy, fz), yaw)
     n = math.sqrt(fx * fx + fy * fy + fz * fz)
     np.testing.assert_allclose(body_z_in_ned(q), (-fx / n, -fy / n, -fz / n), atol=1e-9)
+
+
+def test_other_airframe_from_config_flies():
+    vehicle = VehicleConfig(mass_kg=2.0, inertia_kg_m2=[0.03, 0.03, 0.05], hover_thrust=0.4,
+                            arm_length_m=0.3, motor_time_constant_ms=45.0)
+    quad = SimulatedQuad(vehicle=vehicle, physics=QUIET, rng=np.random.default_rng(5))
+    assert quad.body.mass_kg == pytest.approx(2.0)
+    assert quad.true_hover_thrust() == pytest.approx(0.4, rel=0.02)
+    quad.fc.position_setpoint((2.0, 1.5, -2.0), 0.5)
+    truth = quad.run_for(10.0)
+    np.testing.assert_allclose(truth.position_ned, [2.0, 1.5, -2.0], atol=0.1)
+    assert quat_to_euler(tuple(truth.quat_wxyz))[2] == pytest.approx(0.5, abs=0.02)
+
+
+def test_attitude_has_priority_over_thrust_at_full_throttle():
+    quad = airborne()
+    quad.fc.attitude_setpoint(quat_from_euler(math.radians(20), 0, 0), 1.0)
+    trace = euler_trace(quad, 0.6)
+    assert trace[-1, 0] == pytest.approx(20.0, abs=1.0)  # roll tracked although saturated
