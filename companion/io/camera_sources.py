@@ -133,7 +133,7 @@ class _LatestSlot:
         self._cond = threading.Condition()
         self._frame: Frame | None = None
         self._error: CameraSourceError | None = None
-        self._last_returned = -1
+        self.stream_time_us = -1
         self.dropped = 0
 
     def put(self, frame: Frame) -> None:
@@ -143,6 +143,29 @@ class _LatestSlot:
             self._frame = frame
             self._error = None
             self._cond.notify_all()
+
+    def advance(self, time_us: int) -> None:
+        with self._cond:
+            self.stream_time_us = max(self.stream_time_us, int(time_us))
+            self._cond.notify_all()
+
+    def wait_tick(self, time_us: int, timeout_s: float, name: str, closed) -> Frame | None:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self.stream_time_us < time_us:
+                if self._error is not None:
+                    raise self._error
+                if closed():
+                    raise CameraSourceError(f"{name}: source is closed")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise SourceTimeout(
+                        f"{name}: no tick record for t = {time_us} us within {timeout_s:.2f} s "
+                        f"(stream time {self.stream_time_us} us): is the stand-in in lockstep?"
+                    )
+                self._cond.wait(left)
+            frame, self._frame = self._frame, None
+            return frame
 
     def fail(self, error: CameraSourceError) -> None:
         with self._cond:
@@ -249,6 +272,9 @@ class SimSource(FrameSource):
                 for frame in frames:
                     bad_in_a_row = 0
                     garbage_mark = decoder.skipped_bytes
+                    if frame.is_tick:
+                        self._slot.advance(frame.exposure_us)
+                        continue
                     frame = replace(frame, arrival_us=int(now * 1e6))
                     try:
                         self._check_size(frame.image)
@@ -283,6 +309,27 @@ class SimSource(FrameSource):
         frame = self._slot.take(timeout_s, self.name, lambda: self._closed)
         self.dropped = self._slot.dropped
         return frame
+
+    @property
+    def stream_time_us(self) -> int:
+        """The newest tick record's time: every frame published up to it has arrived."""
+        return self._slot.stream_time_us
+
+    def wait_stream_time(self, time_us: int, timeout_s: float = 5.0) -> Frame | None:
+        """Lockstep: wait until the stand-in's tick record for `time_us` (or later) arrived,
+        then return the newest frame not yet returned, or None if no new frame was due.
+
+        Deterministic: a lockstep stand-in sends tick T's frames and its tick record before
+        tick T's telemetry, so this returns the same frame however threads are scheduled.
+        """
+        frame = self._slot.wait_tick(time_us, timeout_s, self.name, lambda: self._closed)
+        self.dropped = self._slot.dropped
+        return frame
+
+    async def wait_stream_time_async(self, time_us: int, timeout_s: float = 5.0) -> Frame | None:
+        return await asyncio.get_running_loop().run_in_executor(
+            None, self.wait_stream_time, time_us, timeout_s
+        )
 
     def close(self) -> None:
         self._closed = True

@@ -13,10 +13,16 @@ is a 44-byte header followed by `payload_len` bytes of pixels, rows top to botto
     16     8    u64   exposure_us    exposure time, microseconds on the autopilot boot clock
     24     4    u32   width          pixels
     28     4    u32   height         pixels
-    32     2    u16   pixel_format   1 = BGR8 (3 bytes/pixel), 2 = GRAY8 (1 byte/pixel)
-    34     2    u16   flags          bit 0: sent by a lockstep stand-in; others 0
+    32     2    u16   pixel_format   1 = BGR8 (3 bytes/pixel), 2 = GRAY8 (1 byte/pixel),
+                                     0 = NONE (tick records only)
+    34     2    u16   flags          bit 0: sent by a lockstep stand-in; bit 1: tick record
     36     4    u32   payload_len    width * height * bytes per pixel
     40     4    u32   header_crc32   zlib.crc32 of bytes 0..39
+
+A tick record (flag bit 1, pixel_format 0, width = height = payload_len = 0) carries no image:
+it says "every frame published up to autopilot time `exposure_us` has been sent". A lockstep
+stand-in sends one per tick so the companion can wait for it and know it has every frame due
+(see docs/FRAME_PROTOCOL.md, "Lockstep").
 
 The header CRC makes resynchronisation safe: after garbage the decoder scans for the next
 magic and accepts a header only if its CRC, version and sizes check out. Pure: no sockets.
@@ -36,12 +42,14 @@ _HEAD = struct.Struct("<4sHHQQIIHHI")  # everything the CRC covers: 40 bytes
 _CRC = struct.Struct("<I")
 HEADER_SIZE = _HEAD.size + _CRC.size  # 44
 
+PIXEL_NONE = 0  # tick records
 PIXEL_BGR8 = 1
 PIXEL_GRAY8 = 2
 BYTES_PER_PIXEL = {PIXEL_BGR8: 3, PIXEL_GRAY8: 1}
 PIXEL_FORMAT_NAMES = {PIXEL_BGR8: "BGR8", PIXEL_GRAY8: "GRAY8"}
 
 FLAG_LOCKSTEP = 0x0001
+FLAG_TICK = 0x0002
 
 MAX_DIMENSION = 8192
 _MAX_HEADER_SIZE = 1024  # a future minor extension may lengthen the header up to this
@@ -65,6 +73,11 @@ class Frame:
     image: np.ndarray = field(repr=False)
     flags: int = 0
     arrival_us: int | None = None
+
+    @property
+    def is_tick(self) -> bool:
+        """A tick record: no image; exposure_us is the stream time it vouches for."""
+        return bool(self.flags & FLAG_TICK)
 
     @property
     def width(self) -> int:
@@ -106,6 +119,15 @@ def pack_header(
     return head + _CRC.pack(zlib.crc32(head))
 
 
+def pack_tick(seq: int, time_us: int, flags: int = 0) -> bytes:
+    """A tick record: every frame up to autopilot time `time_us` has been sent before it."""
+    if not (0 <= seq < 1 << 64 and 0 <= time_us < 1 << 64):
+        raise FrameProtocolError(f"seq and time_us must fit u64, got {seq}, {time_us}")
+    head = _HEAD.pack(MAGIC, VERSION, HEADER_SIZE, seq, time_us, 0, 0, PIXEL_NONE,
+                      (flags | FLAG_TICK) & 0xFFFF, 0)
+    return head + _CRC.pack(zlib.crc32(head))
+
+
 def pack_frame(seq: int, exposure_us: int, image: np.ndarray, flags: int = 0) -> bytes:
     """Header + pixels as one bytes object (copies the pixels; servers send them separately)."""
     fmt = pixel_format_of(image)
@@ -142,6 +164,10 @@ def parse_header(data: bytes | bytearray | memoryview) -> FrameHeader:
         raise FrameProtocolError(f"unsupported frame protocol version {version} (this reads 1)")
     if not HEADER_SIZE <= header_size <= _MAX_HEADER_SIZE:
         raise FrameProtocolError(f"bad header_size {header_size} (expected {HEADER_SIZE}..1024)")
+    if flags & FLAG_TICK:
+        if fmt != PIXEL_NONE or width or height or payload_len:
+            raise FrameProtocolError("a tick record must have no pixels (format 0, size 0x0)")
+        return FrameHeader(seq, exposure_us, 0, 0, PIXEL_NONE, flags, 0, header_size)
     if fmt not in BYTES_PER_PIXEL:
         raise FrameProtocolError(f"unknown pixel format code {fmt}")
     if not (0 < width <= MAX_DIMENSION and 0 < height <= MAX_DIMENSION):
@@ -155,10 +181,15 @@ def parse_header(data: bytes | bytearray | memoryview) -> FrameHeader:
     return FrameHeader(seq, exposure_us, width, height, fmt, flags, payload_len, header_size)
 
 
+_NO_IMAGE = np.zeros((0, 0), dtype=np.uint8)
+_NO_IMAGE.flags.writeable = False
+
+
 class FrameDecoder:
     """Incremental decoder: feed it stream bytes, get complete frames back.
 
-    On a corrupt header it either raises FrameProtocolError (strict=True: the caller drops the
+    Tick records come out as Frames with `is_tick` set and an empty image. On a corrupt
+    header it either raises FrameProtocolError (strict=True: the caller drops the
     connection) or counts the error, skips to the next valid header and carries on
     (strict=False, the default). `errors` counts the corrupt headers seen, `last_error` says
     what the latest one was, `skipped_bytes` how much garbage was thrown away.
@@ -191,6 +222,9 @@ class FrameDecoder:
             payload = bytes(self._buf[header.header_size:end])
             del self._buf[:end]
             self._header = None
+            if header.flags & FLAG_TICK:
+                out.append(Frame(header.seq, header.exposure_us, _NO_IMAGE, header.flags))
+                continue
             shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 else (
                 header.height, header.width,
             )

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.io.frame_protocol import FLAG_LOCKSTEP, pack_header, pixel_format_of
+from companion.io.frame_protocol import FLAG_LOCKSTEP, pack_header, pack_tick, pixel_format_of
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 5610
@@ -51,6 +51,7 @@ class _Client:
     address: tuple
     current: _Outgoing | None = None  # partly sent
     latest: _Outgoing | None = None  # waiting; a newer frame replaces it
+    tick: _Outgoing | None = None  # waiting tick record, sent after `latest`; newer replaces it
     sent: int = 0
     dropped: int = 0
     dead: bool = False  # a send failed; the I/O thread forgets it (it owns the selector)
@@ -178,6 +179,30 @@ class FrameServer:
             self._wake()
         return int(seq)
 
+    def publish_tick(self, time_us: int) -> None:
+        """Tell every client that all frames up to autopilot time `time_us` have been sent.
+
+        A lockstep stand-in calls this once per tick, after that tick's publish() (if any) and
+        before flush(): the companion waits for it (SimSource.wait_stream_time) and so knows,
+        without guessing about thread timing, that it holds every frame due at that tick.
+        """
+        if not self._running:
+            raise FrameServerError("publish_tick() before start() or after close()")
+        record = pack_tick(max(self._seq - 1, 0), int(time_us), FLAG_LOCKSTEP if self.lockstep else 0)
+        with self._lock:
+            for client in list(self._clients.values()):
+                if client.dead:
+                    continue
+                out = _Outgoing(-1, [memoryview(record)], len(record))
+                if client.current is None:
+                    client.current = out
+                    self._send_some(client)
+                else:
+                    client.tick = out
+            busy = any(c.current is not None for c in self._clients.values())
+        if busy:
+            self._wake()
+
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait (bounded) until every client's frames are all in its socket buffer.
 
@@ -187,7 +212,8 @@ class FrameServer:
         deadline = time.monotonic() + timeout_s
         with self._lock:
             while any(
-                c.current is not None or c.latest is not None for c in self._clients.values()
+                c.current is not None or c.latest is not None or c.tick is not None
+                for c in self._clients.values()
             ):
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._running:
@@ -279,7 +305,7 @@ class FrameServer:
                 return
             except OSError:
                 client.dead = True
-                client.current = client.latest = None
+                client.current = client.latest = client.tick = None
                 self._idle.notify_all()
                 self._wake()
                 return
@@ -294,8 +320,12 @@ class FrameServer:
                     n = 0
             if out.remaining > 0:
                 return
-            client.sent += 1
-            client.current, client.latest = client.latest, None
+            if out.seq >= 0:
+                client.sent += 1
+            if client.latest is not None:
+                client.current, client.latest = client.latest, None
+            else:
+                client.current, client.tick = client.tick, None
         self._idle.notify_all()
 
     def _drop(self, client: _Client) -> None:

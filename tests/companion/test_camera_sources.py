@@ -183,3 +183,26 @@ def _wait_for_clients(server: FrameServer, n: int) -> None:
     while server.clients < n:
         assert time.monotonic() < deadline, "client never connected"
         time.sleep(0.01)
+
+
+def test_lockstep_tick_records_make_frame_delivery_deterministic():
+    """A lockstep loop: 20 ms ticks, a frame every other tick. After each tick's publish,
+    publish_tick and flush, the companion's wait_stream_time(T) returns exactly that tick's
+    frame (or None on ticks without one), however the threads are scheduled."""
+    shape = (480, 640, 3)
+    server = FrameServer(port=0, lockstep=True)
+    with server, open_source(server.url, expected_size=(640, 480)) as src:
+        _wait_for_clients(server, 1)
+        got = []
+        for tick in range(30):
+            t_us = tick * 20_000
+            if tick % 2 == 0:
+                server.publish(np.full(shape, tick, np.uint8), exposure_us=t_us - 10_000 * (tick > 0))
+            server.publish_tick(t_us)
+            assert server.flush(timeout_s=5.0)
+            frame = src.wait_stream_time(t_us, timeout_s=5.0)
+            got.append(None if frame is None else (frame.seq, int(frame.image[0, 0, 0])))
+        assert src.stream_time_us == 29 * 20_000
+        with pytest.raises(SourceTimeout, match="no tick record"):
+            src.wait_stream_time(10**9, timeout_s=0.1)
+    assert got == [(t // 2, t) if t % 2 == 0 else None for t in range(30)]

@@ -16,6 +16,7 @@ from companion.io.frame_protocol import (
     FrameProtocolError,
     pack_frame,
     pack_header,
+    pack_tick,
     parse_header,
 )
 
@@ -105,3 +106,14 @@ def test_pack_rejects_unframeable_images():
         pack_frame(0, 0, np.zeros((4, 4, 4), np.uint8))
     with pytest.raises(FrameProtocolError, match="u64"):
         pack_header(-1, 0, 4, 4, 1)
+
+
+def test_tick_records_roundtrip_and_are_validated():
+    rng = np.random.default_rng(3)
+    stream = pack_frame(0, 10, _image(rng)) + pack_tick(0, 20_000, FLAG_LOCKSTEP)
+    frames = FrameDecoder(strict=True).feed(stream)
+    assert [f.is_tick for f in frames] == [False, True]
+    assert frames[1].exposure_us == 20_000 and frames[1].image.size == 0
+    bad = _with_field(pack_tick(0, 1), "<I", 24, 64)  # a tick that claims pixels
+    with pytest.raises(FrameProtocolError, match="tick record must have no pixels"):
+        parse_header(bad)
