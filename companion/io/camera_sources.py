@@ -134,6 +134,7 @@ class _LatestSlot:
         self._frame: Frame | None = None
         self._error: CameraSourceError | None = None
         self.stream_time_us = -1
+        self.newest_seq = -1
         self.dropped = 0
 
     def put(self, frame: Frame) -> None:
@@ -141,6 +142,7 @@ class _LatestSlot:
             if self._frame is not None:
                 self.dropped += 1
             self._frame = frame
+            self.newest_seq = max(self.newest_seq, frame.seq)
             self._error = None
             self._cond.notify_all()
 
@@ -150,19 +152,27 @@ class _LatestSlot:
             self._cond.notify_all()
 
     def wait_tick(self, time_us: int, timeout_s: float, name: str, closed) -> Frame | None:
+        return self._wait_until(lambda: self.stream_time_us >= time_us, timeout_s, name, closed,
+                                lambda: f"no tick record for t = {time_us} us within "
+                                f"{timeout_s:.2f} s (stream time {self.stream_time_us} us): "
+                                "is the stand-in in lockstep?")
+
+    def wait_seq(self, seq: int, timeout_s: float, name: str, closed) -> Frame | None:
+        return self._wait_until(lambda: self.newest_seq >= seq, timeout_s, name, closed,
+                                lambda: f"frame {seq} did not arrive within {timeout_s:.2f} s "
+                                f"(newest received: {self.newest_seq})")
+
+    def _wait_until(self, ready, timeout_s, name, closed, why) -> Frame | None:
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self.stream_time_us < time_us:
+            while not ready():
                 if self._error is not None:
                     raise self._error
                 if closed():
                     raise CameraSourceError(f"{name}: source is closed")
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise SourceTimeout(
-                        f"{name}: no tick record for t = {time_us} us within {timeout_s:.2f} s "
-                        f"(stream time {self.stream_time_us} us): is the stand-in in lockstep?"
-                    )
+                    raise SourceTimeout(f"{name}: {why()}")
                 self._cond.wait(left)
             frame, self._frame = self._frame, None
             return frame
@@ -325,6 +335,22 @@ class SimSource(FrameSource):
         frame = self._slot.wait_tick(time_us, timeout_s, self.name, lambda: self._closed)
         self.dropped = self._slot.dropped
         return frame
+
+    def wait_for_seq(self, seq: int, timeout_s: float = 5.0) -> Frame | None:
+        """Lockstep (docs/LOCKSTEP.md): the stand-in's TICK marker names the last frame it
+        published; wait until that frame (or a newer one) has arrived, then return the newest
+        frame not yet returned, or None if it was returned already. seq < 0: no frame yet.
+        """
+        if seq < 0:
+            return None
+        frame = self._slot.wait_seq(seq, timeout_s, self.name, lambda: self._closed)
+        self.dropped = self._slot.dropped
+        return frame
+
+    async def wait_for_seq_async(self, seq: int, timeout_s: float = 5.0) -> Frame | None:
+        return await asyncio.get_running_loop().run_in_executor(
+            None, self.wait_for_seq, seq, timeout_s
+        )
 
     async def wait_stream_time_async(self, time_us: int, timeout_s: float = 5.0) -> Frame | None:
         return await asyncio.get_running_loop().run_in_executor(

@@ -10,11 +10,12 @@ in each client's slot and makes one non-blocking send attempt right away (on loo
 frame usually fits in the socket buffer, so it is delivered before publish returns); whatever
 does not fit is finished by a background thread that also accepts and drops clients.
 
-Lockstep: call `publish()` for the tick's frame, then `flush()` (bounded wait until every client
-has the frame in its kernel socket buffer) before sending that tick's telemetry and waiting for
-the companion's reply. The companion's reader thread then has frame N readable before it sees
-tick N's telemetry, so its reply to tick N can always use frame N: the outcome does not depend
-on thread scheduling. See docs/FRAME_PROTOCOL.md, "Lockstep".
+Lockstep (docs/LOCKSTEP.md): call `publish()` for the tick's frame (it returns the seq the TICK
+marker names), optionally `publish_tick(t_us)`, then `flush()` (a bounded wait until every
+client has the bytes in its kernel socket buffer) before sending the tick's marker and
+waiting for the companion's reply. The companion waits for that seq (SimSource.wait_for_seq)
+or tick record (SimSource.wait_stream_time), so its reply to tick N always uses frame N,
+whatever the thread scheduling. See docs/FRAME_PROTOCOL.md, "Lockstep".
 """
 
 from __future__ import annotations

@@ -206,3 +206,22 @@ def test_lockstep_tick_records_make_frame_delivery_deterministic():
         with pytest.raises(SourceTimeout, match="no tick record"):
             src.wait_stream_time(10**9, timeout_s=0.1)
     assert got == [(t // 2, t) if t % 2 == 0 else None for t in range(30)]
+
+
+def test_lockstep_wait_for_the_frame_the_tick_marker_names():
+    """docs/LOCKSTEP.md: the MAVLink TICK marker carries the last published frame's seq;
+    wait_for_seq returns that frame once it is in, or None if no new frame was due."""
+    server = FrameServer(port=0, lockstep=True)
+    with server, open_source(server.url) as src:
+        _wait_for_clients(server, 1)
+        assert src.wait_for_seq(-1) is None  # nothing published yet
+        got = []
+        last_seq = -1
+        for tick in range(12):
+            if tick % 3 == 0:
+                last_seq = server.publish(np.full((48, 64, 3), tick, np.uint8), exposure_us=tick)
+            frame = src.wait_for_seq(last_seq, timeout_s=5.0)
+            got.append(None if frame is None else frame.seq)
+        with pytest.raises(SourceTimeout, match="frame 99 did not arrive"):
+            src.wait_for_seq(99, timeout_s=0.1)
+    assert got == [0, None, None, 1, None, None, 2, None, None, 3, None, None]
