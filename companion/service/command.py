@@ -15,7 +15,9 @@ import signal
 import sys
 from typing import Any
 
-from companion.config import CONFIG_DIR, ConfigError
+from pydantic import ValidationError
+
+from companion.config import CONFIG_DIR, ConfigError, format_validation_error
 
 EXIT_OK = 0
 EXIT_CONFIG = 2
@@ -64,8 +66,8 @@ def _with_overrides(cfg: Any, args: argparse.Namespace) -> Any:
     merged = {**cfg.service.model_dump(by_alias=True), **updates}
     try:
         service = ServiceConfig.model_validate(merged)
-    except Exception as exc:  # pydantic ValidationError
-        raise ConfigError(f"command-line override is invalid: {exc}") from None
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error("command line", exc)) from None
     return cfg.model_copy(update={"service": service})
 
 
@@ -86,25 +88,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _main(cfg: Any, args: argparse.Namespace) -> int:
-    from companion.service.camera import CameraError, open_camera
+    from companion.service.camera import CameraError
     from companion.service.service import CompanionService, ServiceError
 
-    try:
-        source = await open_camera(cfg.service.camera_source, cfg)
-    except CameraError as exc:
-        print(f"ibvs run: camera: {exc}", file=sys.stderr)
-        return EXIT_CAMERA
-    service = CompanionService(cfg, frame_source=source, config_path=args.config)
+    service = CompanionService(cfg, config_path=args.config)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, service.stop)
     try:
         code = await service.run(duration_s=args.duration)
+    except CameraError as exc:
+        print(f"ibvs run: camera: {exc}", file=sys.stderr)
+        return EXIT_CAMERA
     except ServiceError as exc:
         print(f"ibvs run: {exc}", file=sys.stderr)
-        with contextlib.suppress(Exception):
-            await source.close()
         return EXIT_LINK
     print(f"ibvs run: stopped; flight log {service.log_path}", file=sys.stderr)
     return code

@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from companion.config import (
     ConfigError,
@@ -47,6 +47,7 @@ class ServiceConfig(Section):
     # Camera: sim://HOST:PORT (the stand-in), a device index, a V4L2 path, an RTSP/HTTP URL or
     # a video file.
     camera_source: str = "sim://127.0.0.1:5610"
+    camera_open_timeout_s: PositiveFloat = 5.0
     debug_view_port: Annotated[int, Field(ge=0, le=65535)] = 0  # 0 = off, e.g. 8091
     # "realtime": the autopilot clock estimated from time stamps; "lockstep": paced by the
     # stand-in's tick markers (docs/LOCKSTEP.md).
@@ -85,6 +86,17 @@ class ServiceConfig(Section):
     seed: Annotated[int, Field(ge=0)] = 0
     # Control socket (Unix, owner-only); empty: $XDG_RUNTIME_DIR/ibvs/companion.sock.
     control_socket: str = ""
+
+    @field_validator("link_url")
+    @classmethod
+    def _known_url(cls, url: str) -> str:
+        from companion.link.urls import ConnectionUrlError, parse_connection_url
+
+        try:
+            parse_connection_url(url)
+        except (ConnectionUrlError, ValueError) as exc:
+            raise ValueError(str(exc)) from None
+        return url
 
 
 class CompanionConfig(ControlConfig):

@@ -89,6 +89,7 @@ class CompanionService:
         *,
         link: Any = None,
         frame_source: FrameSource | None = None,
+        open_camera: bool = True,
         config_path: str | None = None,
         control_socket: bool = True,
         log_dir: str | Path | None = None,
@@ -115,6 +116,7 @@ class CompanionService:
         self.camera = CameraModel.from_config(cfg.camera) if cfg.camera.model != "sphere" else None
         self._link = link
         self._frame_source = frame_source
+        self._open_camera = open_camera and frame_source is None
         self._use_control_socket = control_socket
         self._control_server: Any = None
         self._wall = wall_clock
@@ -130,8 +132,6 @@ class CompanionService:
         self._position_t: float | None = None
         self._engage_blocker: str | None = None
         self._setup_done = False
-        self._frames_done_seq = -1
-        self._frame_event = asyncio.Event()
         self._last_telemetry_t = -math.inf
         self._lockstep_joined = False
         self._autopilot_info: dict[str, Any] = {}
@@ -181,14 +181,32 @@ class CompanionService:
         )
         self._tracker = self._make_tracker()
         if self._link is None:
-            self._link = MavlinkLink(self.svc.link_url, baud=self.svc.baud,
-                                     source_component=self.svc.source_component)
+            try:
+                self._link = MavlinkLink(self.svc.link_url, baud=self.svc.baud,
+                                         source_component=self.svc.source_component)
+            except ValueError as exc:  # a malformed connection string
+                self.flight_log.close()
+                raise ServiceError(str(exc)) from None
         try:
             await self._link.open()
         except LinkError as exc:
             self.flight_log.write("event", {"t": self.clock.now(), "text": f"link failed: {exc}"})
             self.flight_log.close()
             raise ServiceError(str(exc)) from None
+        if self._open_camera:
+            from companion.service.camera import CameraError, open_camera
+
+            try:
+                self._frame_source = await open_camera(
+                    self.svc.camera_source, self.cfg,
+                    to_autopilot_s=self._link.autopilot_clock.to_autopilot_s,
+                    timeout_s=self.svc.camera_open_timeout_s)
+            except CameraError as exc:
+                self.flight_log.write("event", {"t": self.clock.now(),
+                                                "text": f"camera failed: {exc}"})
+                self.flight_log.close()
+                await self._link.close()
+                raise
         if self.svc.tlog:
             self._attach_tlog()
         self._subscribe()
@@ -198,7 +216,7 @@ class CompanionService:
             asyncio.create_task(self._setpoints(), name="ibvs-setpoints"),
             asyncio.create_task(self._setup_autopilot(), name="ibvs-setup"),
         ]
-        if self._frame_source is not None:
+        if self._frame_source is not None and not self._frames_by_tick():
             self._tasks.append(asyncio.create_task(self._frames(), name="ibvs-frames"))
         log.info("companion running: link %s, camera %s, clock %s, log %s", self.svc.link_url,
                  self.svc.camera_source, self.svc.clock, self.log_path)
@@ -552,8 +570,6 @@ class CompanionService:
                 self.process_frame(frame)
             except Exception as exc:  # a bad frame is a logged rejection
                 self._event(f"frame {getattr(frame, 'seq', '?')} rejected: {exc}")
-            self._frames_done_seq = int(getattr(frame, "seq", self._frames_done_seq + 1))
-            self._frame_event.set()
 
     def process_frame(self, frame: FrameLike) -> None:
         t = int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock
@@ -578,23 +594,31 @@ class CompanionService:
                 "engaged": engaged,
             })
 
-    async def _wait_frames_for_tick(self) -> None:
-        """Lockstep: every frame the tick marker announces is processed before the step."""
-        if not isinstance(self.clock, LockstepClock) or self._frame_source is None:
+    def _frames_by_tick(self) -> bool:
+        """Lockstep with a source that knows the stand-in's ticks: frames are taken per tick."""
+        return self.clock.lockstep and bool(getattr(self._frame_source, "supports_lockstep", False))
+
+    async def _frames_for_tick(self, t: float) -> None:
+        """Lockstep: every frame the stand-in published up to this tick, before the step."""
+        if self._frame_source is None or not self._frames_by_tick():
             return
-        want = self.clock.last_frame_seq
-        deadline = time.monotonic() + 2.0
-        while self._frames_done_seq < want and time.monotonic() < deadline:
-            self._frame_event.clear()
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._frame_event.wait(), max(0.0, deadline - time.monotonic()))
+        try:
+            frame = await self._frame_source.frame_at_tick(int(round(t * 1e6)))
+        except Exception as exc:
+            self._event(f"camera read failed: {exc}")
+            return
+        if frame is not None:
+            try:
+                self.process_frame(frame)
+            except Exception as exc:
+                self._event(f"frame {getattr(frame, 'seq', '?')} rejected: {exc}")
 
     # ------------------------------------------------------------------- setpoints
 
     async def _setpoints(self) -> None:
         while not self._stop.is_set():
             t = await self.clock.wait_period(self.period_s)
-            await self._wait_frames_for_tick()
+            await self._frames_for_tick(t)
             start = self._wall()
             try:
                 self.step(t)

@@ -448,20 +448,27 @@ def test_bad_config_gives_clear_error(tmp_path, capsys):
 def test_missing_camera_gives_clear_error(tmp_path, capsys):
     from companion.service import command
 
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('include = ["%s"]\n[service]\ncamera_open_timeout_s = 0.3\ntlog = false\n'
+                   % (CONFIG_DIR / "companion_default.toml"))
     port = free_udp_port()  # nothing listens on this TCP port either (almost surely)
-    code = command.run(run_args(camera=f"sim://127.0.0.1:{port}", log_dir=str(tmp_path),
-                                connect=f"udpin:127.0.0.1:{free_udp_port()}"))
+    code = command.run(run_args(config=str(cfg), camera=f"sim://127.0.0.1:{port}",
+                                log_dir=str(tmp_path), connect=f"udpin:127.0.0.1:{free_udp_port()}"))
     assert code == command.EXIT_CAMERA
     err = capsys.readouterr().err
-    assert "camera" in err and "Traceback" not in err
+    assert "camera" in err and "ibvs sim" in err and "Traceback" not in err
+    code = command.run(run_args(config=str(cfg), camera=str(tmp_path / "none.mp4"),
+                                log_dir=str(tmp_path), connect=f"udpin:127.0.0.1:{free_udp_port()}"))
+    assert code == command.EXIT_CAMERA
+    assert "no such video file" in capsys.readouterr().err
 
 
 def test_bad_override_gives_clear_error(tmp_path, capsys):
     from companion.service import command
 
-    assert command.run(run_args(connect="bogus://x")) in (command.EXIT_CONFIG, command.EXIT_CAMERA,
-                                                          command.EXIT_LINK)
-    assert "Traceback" not in capsys.readouterr().err
+    assert command.run(run_args(connect="bogus://x")) == command.EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "link_url" in err and "unknown connection string" in err and "Traceback" not in err
 
 
 if os.environ.get("IBVS_SERVICE_DEBUG"):
