@@ -114,6 +114,7 @@ class Simulation:
         self._steps_per_tick = self._tick_steps()
         self._hb_every = max(1, round(1.0 / self.dt_s))
         self._stop = False
+        self._in_barrier = False
 
         # links
         self.links: dict[int, UdpLink | TcpLink] = {}
@@ -273,7 +274,10 @@ class Simulation:
         if name == "LOCKSTEP":
             if msg.value and self.lockstep:
                 if key not in self.peers:
-                    self.peers[key] = Peer(*key, acked_ms=now_ms,
+                    # joined before time started: it owes the first tick (t = 0); joined
+                    # during a tick's wait: it starts with the next tick
+                    acked = -1 if self.step_index == 0 and not self._in_barrier else now_ms
+                    self.peers[key] = Peer(*key, acked_ms=acked,
                                            waiting_since_wall=time.monotonic())
                     self.ap.statustext(6, f"Lockstep peer {key[1]}/{key[2]} joined")
                 answer = self.cfg.lockstep.tick_ms
@@ -298,6 +302,7 @@ class Simulation:
         marker = mavlink.MAVLink_named_value_int_message(now_ms, b"TICK",
                                                           self._frame_seq - 1)
         start = time.monotonic()
+        self._in_barrier = True
         for peer in self.peers.values():
             peer.waiting_since_wall = start
             self._send_to_link(peer.link, marker)
@@ -316,6 +321,7 @@ class Simulation:
             readable, _, _ = select.select(fds, [], [], 0.05) if fds else ([], [], [])
             if readable or any(isinstance(link, TcpLink) for link in self.links.values()):
                 self._poll_links()
+        self._in_barrier = False
 
     def _drop_peer(self, peer: Peer) -> None:
         self.peers.pop((peer.link, peer.sysid, peer.compid), None)

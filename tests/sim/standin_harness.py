@@ -48,7 +48,9 @@ class RunningSim:
 
     def __init__(self, dialect: str = "px4", *, speed: float = 1.0, lockstep: bool = False,
                  seed: int = 0, log_dir: Path | None = None, max_sim_s: float = 120.0,
-                 **sections) -> None:
+                 tables: dict | None = None, **sections) -> None:
+        # `tables` is for config tables whose names clash with keyword args ("lockstep")
+        sections = {**sections, **(tables or {})}
         self.cfg, self.api_port, self.gcs_port = sim_config(dialect, **sections)
         self.sim = Simulation(self.cfg, seed=seed, speed=speed, lockstep=lockstep,
                               log_dir=log_dir)

@@ -1,0 +1,129 @@
+"""Lockstep (docs/LOCKSTEP.md): a scripted peer gates the ticks; same seed -> same bytes.
+
+The peer is a deterministic script over a raw UDP socket and pymavlink's parser: it joins,
+answers every TICK marker with a SET_ATTITUDE_TARGET stamped with the tick's time, switches
+to OFFBOARD and arms on fixed ticks, and finally goes silent, so the stand-in drops it and
+the offboard-loss failsafe fires in simulated time.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from standin_harness import RunningSim
+
+pytestmark = pytest.mark.timeout(120)
+
+SILENT_FROM_MS = 3000
+RUN_S = 4.5
+
+
+class ScriptedPeer:
+    def __init__(self, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+        self.parser = mavlink.MAVLink(None)
+        self.standin = None
+        self.ticks: list[int] = []
+        self.markers_seen = 0
+
+    def send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.standin)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def messages(self):
+        try:
+            data, addr = self.sock.recvfrom(65535)
+        except TimeoutError:
+            return []
+        self.standin = addr
+        return self.parser.parse_buffer(data) or []
+
+    def run(self, wall_limit_s: float = 60.0) -> None:
+        deadline = time.monotonic() + wall_limit_s
+        joined = False
+        while time.monotonic() < deadline:
+            for msg in self.messages():
+                mtype = msg.get_type()
+                if mtype == "HEARTBEAT" and not joined:
+                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", 1))
+                elif mtype == "NAMED_VALUE_INT" and msg.name == "LOCKSTEP":
+                    assert msg.value == 20  # tick_ms
+                    joined = True
+                elif mtype == "NAMED_VALUE_INT" and msg.name == "TICK":
+                    self.markers_seen += 1
+                    if not self.on_tick(msg.time_boot_ms):
+                        return
+
+    def on_tick(self, t_ms: int) -> bool:
+        """The deterministic flight script; False ends the peer (goes silent)."""
+        if t_ms >= SILENT_FROM_MS:
+            return False
+        self.ticks.append(t_ms)
+        if t_ms == 1200:
+            self.send(mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
+        if t_ms == 1300:
+            self.send(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+        thrust = 0.0 if t_ms < 1300 else (0.62 if t_ms < 2200 else 0.49)
+        # the acknowledgement comes last
+        self.send(mavlink.MAVLink_set_attitude_target_message(
+            t_ms, 1, 1, 7, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, thrust))
+        return True
+
+
+def _lockstep_run(tmp_path, name: str):
+    log_dir = tmp_path / name
+    rs = RunningSim("px4", lockstep=True, seed=42, log_dir=log_dir, max_sim_s=RUN_S,
+                    tables={"lockstep": {"wait_for_peers": 1, "join_timeout_s": 20.0,
+                                         "peer_timeout_s": 1.0}})
+    peer = ScriptedPeer(rs.api_port)
+    rs.start()
+    try:
+        peer.run()
+        rs._thread.join(timeout=60)
+        assert not rs.alive, "the lockstep run did not finish"
+    finally:
+        rs.stop()
+        peer.sock.close()
+    return rs, peer, (log_dir / "truth.csv").read_bytes()
+
+
+def test_lockstep_peer_gates_time_and_runs_repeat_byte_for_byte(tmp_path):
+    rs1, peer1, log1 = _lockstep_run(tmp_path, "a")
+    # every tick up to the silence was offered to the peer, in order, 20 ms apart
+    assert peer1.ticks == list(range(0, SILENT_FROM_MS, 20))
+    sim = rs1.sim
+    assert sim.counters["lockstep_peers_dropped"] == 1
+    assert sim.t_s == pytest.approx(RUN_S)
+    rows = log1.decode().splitlines()
+    header = rows[0].split(",")
+    mode_col, armed_col, fs_col = (header.index(c) for c in ("mode", "armed", "failsafe"))
+    z_col = header.index("z_m")
+    modes_seen = [r.split(",")[mode_col] for r in rows[1:]]
+    assert "offboard" in modes_seen
+    # the peer went silent at 3.0 s: after COM_OF_LOSS_T the failsafe holds
+    last = rows[-1].split(",")
+    assert last[mode_col] == "hold" and last[fs_col] == "1" and last[armed_col] == "1"
+    assert min(float(r.split(",")[z_col]) for r in rows[1:]) < -0.3  # it flew
+
+    rs2, peer2, log2 = _lockstep_run(tmp_path, "b")
+    assert peer2.ticks == peer1.ticks
+    assert log1 == log2, "two lockstep runs with the same seed differ"
+
+
+def test_lockstep_without_peers_runs_free_and_deterministic(tmp_path):
+    logs = []
+    for name in ("a", "b"):
+        rs = RunningSim("px4", lockstep=True, seed=7, log_dir=tmp_path / name, max_sim_s=2.0,
+                        frames={"enabled": True, "port": 0, "mjpeg_port": 0})
+        rs.start()
+        rs._thread.join(timeout=60)
+        rs.stop()
+        assert rs.sim.frames_published == 50  # 25 Hz camera for 2 s
+        logs.append((tmp_path / name / "truth.csv").read_bytes())
+    assert logs[0] == logs[1]
