@@ -92,6 +92,7 @@ class FlightController:
         self._vel_int = [0.0, 0.0, 0.0]
         self._vel_cmd: list[float] | None = None  # slew-limited velocity setpoint
         self._hold_xy: tuple[float, float] | None = None
+        self._outer_clamped = False
 
     # ------------------------------------------------------------- setpoints
 
@@ -288,7 +289,9 @@ class FlightController:
             ki = g.velocity_i_z if i == 2 else g.velocity_i
             kd = g.velocity_d_z if i == 2 else g.velocity_d
             err = cmd[i] - vel[i]
-            if not self.landed:
+            # Anti-windup: no integration on the floor, nor while the last output was
+            # clamped (tilt or thrust limit) in the direction that would grow it.
+            if not self.landed and not (self._outer_clamped and err * self._vel_int[i] > 0):
                 lim = 0.5 * G_NOMINAL if i == 2 else 3.0
                 self._vel_int[i] = max(-lim, min(lim, self._vel_int[i] + ki * err * dt))
             a_sp[i] = ff[i] + kp * err + self._vel_int[i] - kd * acc[i]
@@ -301,15 +304,19 @@ class FlightController:
         fx, fy = a_sp[0], a_sp[1]
         fh = math.hypot(fx, fy)
         max_h = -fz * math.tan(self._tilt_auto)
+        clamped = ah > g.max_accel_xy_m_s2
         if fh > max_h:
             fx *= max_h / fh
             fy *= max_h / fh
+            clamped = True
         yaw = self._yaw_sp
         self.q_target = attitude_from_thrust_dir((fx, fy, fz), yaw)
         specific = math.sqrt(fx * fx + fy * fy + fz * fz)
         # Normalized thrust with the hover semantics: c(T) = c(T_h) |f| / g.
         rel = min(1.0, specific / G_NOMINAL * self._c_hover)
         thrust = inverse_thrust_curve(rel, self.curve)
-        self.thrust_target = max(self.limits.min_thrust, min(self.limits.max_thrust, thrust))
+        limited = max(self.limits.min_thrust, min(self.limits.max_thrust, thrust))
+        self._outer_clamped = clamped or limited != thrust or rel >= 1.0
+        self.thrust_target = limited
         self._rate_ff = None
         self._ignore_attitude = False

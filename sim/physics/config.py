@@ -108,7 +108,7 @@ class FlightControlConfig(Section):
     position_p: PositiveFloat = 0.95
     position_p_z: PositiveFloat = 1.0
     velocity_p: PositiveFloat = 1.8
-    velocity_i: NonNegFloat = 0.4
+    velocity_i: NonNegFloat = 1.0
     velocity_d: NonNegFloat = 0.2
     velocity_p_z: PositiveFloat = 4.0
     velocity_i_z: NonNegFloat = 2.0
