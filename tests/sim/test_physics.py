@@ -260,3 +260,31 @@ def test_geodetic_position_matches_ned_about_home():
     assert north == pytest.approx(10.0, abs=0.05)
     assert east == pytest.approx(-5.0, abs=0.05)
     assert alt == pytest.approx(cfg.home_alt_m + 3.0, abs=0.01)
+
+
+@pytest.mark.parametrize("inertia", [[0.011, 0.011, 0.021], [0.02, 0.03, 0.05]])
+def test_jsbsim_uses_the_configured_inertia(inertia):
+    vehicle = VehicleConfig(inertia_kg_m2=inertia)
+    body = Multicopter(vehicle, PhysicsConfig(**QUIET), np.random.default_rng(0),
+                       spawn_ned=(0.0, 0.0, -20.0))
+    # Front-right and rear-right motors (1, 4) weaker by the same amount: pure roll torque
+    # -sum(y F) = +2 d dF (left side stronger rolls right, positive).
+    u = np.array([0.4, 0.5, 0.5, 0.4])
+    body.settle_motors(u)
+    body.step(u)
+    d = vehicle.arm_length_m / math.sqrt(2)
+    d_force = 0.1 * body.max_thrust_per_motor_n
+    torque = 2 * d * d_force
+    p_dot = body.truth().rates_body[0] / body.dt_s
+    assert p_dot == pytest.approx(torque / inertia[0], rel=0.02)
+
+
+def test_free_fall_with_motors_off():
+    body = make_body(spawn=(0.0, 0.0, -20.0))
+    n = int(round(1.0 / body.dt_s))
+    for _ in range(n):
+        body.step(np.zeros(4))
+    truth = body.truth()
+    assert truth.velocity_ned[2] == pytest.approx(9.807, rel=0.01)  # drag ~0 with rotors off
+    np.testing.assert_allclose(truth.specific_force_body, 0.0, atol=1e-6)
+    assert truth.accel_ned[2] == pytest.approx(body.gravity_m_s2, rel=1e-4)
