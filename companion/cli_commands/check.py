@@ -66,7 +66,7 @@ def required_streams(cfg: Any) -> dict[str, float]:
     """The streams the companion requests, at the rates its config asks for."""
     svc = cfg.service
     return {"ATTITUDE": float(svc.attitude_rate_hz), "HIGHRES_IMU": float(svc.imu_rate_hz),
-            "EXTENDED_SYS_STATE": 2.0}
+            "EXTENDED_SYS_STATE": 5.0}
 
 
 # ------------------------------------------------------------------------------- link

@@ -9,6 +9,7 @@ traffic (a GCS heartbeat, garbage bytes) to test the filters. Runs in a backgrou
 
 from __future__ import annotations
 
+import asyncio
 import os
 import socket
 import struct
@@ -21,6 +22,12 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from companion.link import modes  # noqa: E402
+from companion.link.control_socket import (  # noqa: E402
+    ControlRefused,
+    ControlServer,
+    register_link_commands,
+)
+from companion.link.mavlink_link import MavlinkLink  # noqa: E402
 from companion.link.params import PARAM_INT32, PARAM_REAL32, decode_value, encode_value  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -263,3 +270,64 @@ class FakeAutopilot:
 def bytewise(value: int) -> float:
     """An int32 as PX4 puts it into a float field."""
     return struct.unpack("<f", struct.pack("<i", value))[0]
+
+
+class CompanionThread:
+    """A minimal companion in a thread: a link (to the fake or the stand-in) plus a control
+    socket with engage/disengage/status handlers, for the CLI tests."""
+
+    def __init__(self, url: str, socket_path) -> None:
+        self.url = url
+        self.socket_path = socket_path
+        self.loop = asyncio.new_event_loop()
+        self.ready = threading.Event()
+        self.state = "ready"
+        self._stop: asyncio.Event | None = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self.loop)
+        try:
+            self.loop.run_until_complete(self._main())
+        except BaseException as exc:  # surfaced by __enter__
+            self.error = exc
+            self.ready.set()
+
+    async def _main(self) -> None:
+        self._stop = asyncio.Event()
+        link = MavlinkLink(self.url)
+        await link.connect(5.0)
+        server = ControlServer(self.socket_path)
+        register_link_commands(server, link)
+
+        async def engage(args):
+            if not (link.heartbeat and link.heartbeat.armed):
+                raise ControlRefused("the autopilot is not armed")
+            self.state = "engaged"
+            return {"state": self.state}
+
+        async def disengage(args):
+            self.state = "ready"
+            return {"state": self.state, "detail": "streaming a level setpoint"}
+
+        async def status(args):
+            return {"companion": {"state": self.state}, "link": link.snapshot()}
+
+        for op, fn in (("engage", engage), ("disengage", disengage), ("status", status)):
+            server.register(op, fn)
+        async with server:
+            self.ready.set()
+            await self._stop.wait()
+        await link.close()
+
+    def __enter__(self) -> CompanionThread:
+        self.thread.start()
+        self.ready.wait(10)
+        if self.error:
+            raise self.error
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.loop.call_soon_threadsafe(self._stop.set)
+        self.thread.join(5)

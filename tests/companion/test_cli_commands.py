@@ -4,9 +4,6 @@ control socket. (Against the stand-in: tests/companion/test_cli_sim.py.)"""
 
 from __future__ import annotations
 
-import asyncio
-import threading
-
 import pytest
 
 from companion.cli import main
@@ -17,13 +14,12 @@ from companion.cli_commands._common import (
     EXIT_TIMEOUT,
     EXIT_USAGE,
 )
-from companion.link.control_socket import ControlRefused, ControlServer, register_link_commands
-from companion.link.mavlink_link import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE, MavlinkLink
+from companion.link.mavlink_link import CMD_COMPONENT_ARM_DISARM, CMD_DO_SET_MODE
 
 try:
-    from tests.companion.fake_autopilot import FakeAutopilot, Script, free_udp_port
+    from tests.companion.fake_autopilot import CompanionThread, FakeAutopilot, Script, free_udp_port
 except ImportError:  # pragma: no cover
-    from fake_autopilot import FakeAutopilot, Script, free_udp_port
+    from fake_autopilot import CompanionThread, FakeAutopilot, Script, free_udp_port
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -136,66 +132,6 @@ def test_engage_without_companion(capsys):
     assert "no companion is running" in capsys.readouterr().err
 
 # ------------------------------------------------------------------ through a companion
-
-
-class CompanionThread:
-    """A minimal companion in a thread: a link to the fake plus a control socket."""
-
-    def __init__(self, url: str, socket_path) -> None:
-        self.url = url
-        self.socket_path = socket_path
-        self.loop = asyncio.new_event_loop()
-        self.ready = threading.Event()
-        self.state = "ready"
-        self._stop: asyncio.Event | None = None
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self.loop)
-        try:
-            self.loop.run_until_complete(self._main())
-        except BaseException as exc:  # surfaced by __enter__
-            self.error = exc
-            self.ready.set()
-
-    async def _main(self) -> None:
-        self._stop = asyncio.Event()
-        link = MavlinkLink(self.url)
-        await link.connect(5.0)
-        server = ControlServer(self.socket_path)
-        register_link_commands(server, link)
-
-        async def engage(args):
-            if not (link.heartbeat and link.heartbeat.armed):
-                raise ControlRefused("the autopilot is not armed")
-            self.state = "engaged"
-            return {"state": self.state}
-
-        async def disengage(args):
-            self.state = "ready"
-            return {"state": self.state, "detail": "streaming a level setpoint"}
-
-        async def status(args):
-            return {"companion": {"state": self.state}, "link": link.snapshot()}
-
-        for op, fn in (("engage", engage), ("disengage", disengage), ("status", status)):
-            server.register(op, fn)
-        async with server:
-            self.ready.set()
-            await self._stop.wait()
-        await link.close()
-
-    def __enter__(self) -> CompanionThread:
-        self.thread.start()
-        self.ready.wait(10)
-        if self.error:
-            raise self.error
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.loop.call_soon_threadsafe(self._stop.set)
-        self.thread.join(5)
 
 
 def test_commands_go_through_a_running_companion(no_companion, capsys):
