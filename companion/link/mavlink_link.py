@@ -855,6 +855,14 @@ class MavlinkLink:
         self._send(lambda mav: mav.named_value_float_send(
             int(time_boot_ms) & 0xFFFFFFFF, raw.ljust(10, b"\x00"), float(value)))
 
+    def send_named_value_int(self, time_boot_ms: int, name: str, value: int) -> None:
+        """NAMED_VALUE_INT (name up to 10 ASCII characters), e.g. a state or a counter."""
+        raw = name.encode("ascii", errors="replace")
+        if not 0 < len(raw) <= 10:
+            raise ValueError(f"NAMED_VALUE_INT name must be 1..10 characters, got {name!r}")
+        self._send(lambda mav: mav.named_value_int_send(
+            int(time_boot_ms) & 0xFFFFFFFF, raw.ljust(10, b"\x00"), int(value)))
+
     # ------------------------------------------------------------------------ commands
 
     def _on_ack(self, msg: Any) -> None:

@@ -358,6 +358,7 @@ async def test_statustext_and_named_value_reach_the_autopilot(px4):
     fake, link = px4
     assert link.send_statustext(4, "w" * 60) == 2
     link.send_named_value_float(5, "dhat", 1.25)
+    link.send_named_value_int(6, "state", 3)
     with pytest.raises(ValueError):
         link.send_named_value_float(5, "a_name_too_long", 1.0)
     await asyncio.sleep(0.2)
@@ -366,6 +367,8 @@ async def test_statustext_and_named_value_reach_the_autopilot(px4):
     assert texts[0].id == texts[1].id != 0
     nvf = [m for m in fake.received if m.get_type() == "NAMED_VALUE_FLOAT"][-1]
     assert (nvf.name, nvf.value) == ("dhat", 1.25)
+    nvi = [m for m in fake.received if m.get_type() == "NAMED_VALUE_INT"][-1]
+    assert (nvi.name, nvi.value, nvi.time_boot_ms) == ("state", 3, 6)
 
 
 async def test_subscriptions_callback_and_queue(px4):
