@@ -34,10 +34,25 @@ MODES = ("idle", "armed_idle", "attitude", "position", "velocity", "land")
 
 
 def _finite(values, n: int, what: str) -> tuple[float, ...]:
-    arr = np.asarray(values, dtype=float).reshape(-1)
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+    """Validate a small vector cheaply (setters run every physics step)."""
+    try:
+        seq = values.tolist() if isinstance(values, np.ndarray) else list(values)
+        out = tuple(float(v) for v in seq)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be {n} finite numbers, got {values!r}") from None
+    if len(out) != n or not all(math.isfinite(v) for v in out):
         raise ValueError(f"{what} must be {n} finite numbers, got {values!r}")
-    return tuple(float(v) for v in arr)
+    return out
+
+
+def _finite_scalar(value, what: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a finite number, got {value!r}") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+    return v
 
 
 class FlightController:
@@ -83,6 +98,7 @@ class FlightController:
         self.thrust_target = 0.0
         self.rate_target: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._rate_ff: tuple[float, float, float] | None = None
+        self._last_raw_q: tuple[float, ...] | None = None
         self._ignore_attitude = False
         # Outer-loop targets.
         self._pos_sp: tuple[float, float, float] | None = None
@@ -106,12 +122,12 @@ class FlightController:
         the previous collective stays. Tilt is clamped to FlightControlConfig.max_tilt_deg.
         """
         if not ignore_attitude:
-            q = quat_normalize(_finite(quat_wxyz, 4, "attitude quaternion"))  # type: ignore[arg-type]
-            self.q_target = limit_tilt(q, self._tilt_clamp)
+            raw = _finite(quat_wxyz, 4, "attitude quaternion")
+            if raw != self._last_raw_q:  # the same setpoint streams in every step
+                self.q_target = limit_tilt(quat_normalize(raw), self._tilt_clamp)  # type: ignore[arg-type]
+                self._last_raw_q = raw
         if not ignore_thrust:
-            t = float(thrust_norm)
-            if not math.isfinite(t):
-                raise ValueError(f"thrust must be a finite number, got {thrust_norm!r}")
+            t = _finite_scalar(thrust_norm, "thrust")
             self.thrust_target = min(1.0, max(0.0, t))
         if ignore_rates or body_rates is None:
             self._rate_ff = None if not ignore_attitude else (0.0, 0.0, 0.0)
@@ -123,18 +139,18 @@ class FlightController:
     def position_setpoint(self, position_ned, yaw_rad: float) -> None:
         """Hold (or fly to) a NED position with a heading, e.g. takeoff to (x, y, -3)."""
         self._pos_sp = _finite(position_ned, 3, "position setpoint")  # type: ignore[assignment]
-        self._yaw_sp = _finite([yaw_rad], 1, "yaw")[0]
+        self._yaw_sp = _finite_scalar(yaw_rad, "yaw")
         self._enter_outer("position")
 
     def velocity_setpoint(self, velocity_ned, yaw_rad: float) -> None:
         """Fly a NED velocity (limited to the configured speeds) with a heading."""
         self._vel_sp = _finite(velocity_ned, 3, "velocity setpoint")  # type: ignore[assignment]
-        self._yaw_sp = _finite([yaw_rad], 1, "yaw")[0]
+        self._yaw_sp = _finite_scalar(yaw_rad, "yaw")
         self._enter_outer("velocity")
 
     def land(self, descent_m_s: float = 0.7) -> None:
         """Descend at `descent_m_s` holding the horizontal position; spool down when landed."""
-        d = _finite([descent_m_s], 1, "descent rate")[0]
+        d = _finite_scalar(descent_m_s, "descent rate")
         if d <= 0:
             raise ValueError(f"descent rate must be positive, got {descent_m_s!r}")
         self._descent = d
@@ -311,6 +327,7 @@ class FlightController:
             clamped = True
         yaw = self._yaw_sp
         self.q_target = attitude_from_thrust_dir((fx, fy, fz), yaw)
+        self._last_raw_q = None  # an offboard setpoint must be applied afresh
         specific = math.sqrt(fx * fx + fy * fy + fz * fz)
         # Normalized thrust with the hover semantics: c(T) = c(T_h) |f| / g.
         rel = min(1.0, specific / G_NOMINAL * self._c_hover)

@@ -303,3 +303,15 @@ def test_attitude_has_priority_over_thrust_at_full_throttle():
     quad.fc.attitude_setpoint(quat_from_euler(math.radians(20), 0, 0), 1.0)
     trace = euler_trace(quad, 0.6)
     assert trace[-1, 0] == pytest.approx(20.0, abs=1.0)  # roll tracked although saturated
+
+
+def test_repeated_attitude_setpoint_reapplies_after_an_auto_mode():
+    quad = airborne()
+    q1 = quat_from_euler(math.radians(5), 0.0, 0.0)
+    quad.fc.attitude_setpoint(q1, 0.5)
+    np.testing.assert_allclose(quad.fc.q_target, q1)
+    quad.fc.position_setpoint((0.0, 0.0, -3.0), 1.0)
+    quad.run(4)  # the outer loop writes its own attitude target
+    assert not np.allclose(quad.fc.q_target, q1)
+    quad.fc.attitude_setpoint(q1, 0.5)
+    np.testing.assert_allclose(quad.fc.q_target, q1)
