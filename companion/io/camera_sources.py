@@ -28,8 +28,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import os
+import select
 import socket
+import termios
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -71,6 +74,15 @@ class EndOfStream(CameraSourceError):
 
 class SourceTimeout(CameraSourceError):
     """No new frame arrived within the timeout."""
+
+
+def _bytes_to_read(sock: socket.socket) -> int:
+    """Bytes waiting in a socket's receive queue (FIONREAD); 0 if the platform cannot tell."""
+    try:
+        buf = fcntl.ioctl(sock.fileno(), termios.FIONREAD, b"\0\0\0\0")
+        return int.from_bytes(buf, "little", signed=True)
+    except (OSError, ValueError):
+        return 0
 
 
 def local_now_s() -> float:
@@ -177,6 +189,19 @@ class _LatestSlot:
             frame, self._frame = self._frame, None
             return frame
 
+    def notify(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait_event(self, timeout_s: float) -> None:
+        with self._cond:
+            self._cond.wait(timeout_s)
+
+    def take_nowait(self) -> Frame | None:
+        with self._cond:
+            frame, self._frame = self._frame, None
+            return frame
+
     def fail(self, error: CameraSourceError) -> None:
         with self._cond:
             self._error = error
@@ -224,6 +249,9 @@ class SimSource(FrameSource):
         self._slot = _LatestSlot()
         self._closed = False
         self._sock: socket.socket | None = None
+        self._io_lock = threading.Lock()
+        self._decoder: FrameDecoder | None = None
+        self._errors_seen = 0
         self.reconnects = 0
         self._sock = self._connect(connect_timeout_s)
         self._thread = threading.Thread(target=self._run, name=f"camera {self.name}", daemon=True)
@@ -261,40 +289,35 @@ class SimSource(FrameSource):
                 except CameraOpenError:
                     continue
             decoder = FrameDecoder()
+            with self._io_lock:
+                self._decoder = decoder
             bad_in_a_row = 0
             garbage_mark = 0
             while not self._closed:
                 try:
-                    n = sock.recv_into(view)
-                except TimeoutError:
+                    readable, _, _ = select.select([sock], [], [], 0.2)
+                except (OSError, ValueError):
+                    break
+                if not readable:
                     continue
-                except OSError:
-                    n = 0
-                if n == 0:
-                    break  # the stand-in went away; reconnect
-                errors_before = decoder.errors
-                frames = decoder.feed(view[:n])
-                now = local_now_s()
-                if decoder.errors > errors_before:
-                    self.errors += decoder.errors - errors_before
-                    self.last_error = decoder.last_error
-                    bad_in_a_row += decoder.errors - errors_before
-                for frame in frames:
-                    bad_in_a_row = 0
-                    garbage_mark = decoder.skipped_bytes
-                    if frame.is_tick:
-                        self._slot.advance(frame.exposure_us)
-                        continue
-                    frame = replace(frame, arrival_us=int(now * 1e6))
+                # Receive and decode under the I/O lock, so wait_drained() sees either bytes
+                # still in the socket or frames already in the slot, never neither.
+                with self._io_lock:
                     try:
-                        self._check_size(frame.image)
-                    except CameraSourceError as exc:
-                        self.errors += 1
-                        self.last_error = str(exc)
-                        self._slot.fail(exc)
+                        n = sock.recv_into(view)
+                    except (BlockingIOError, TimeoutError):
                         continue
-                    self.received += 1
-                    self._slot.put(frame)
+                    except OSError:
+                        n = 0
+                    if n == 0:
+                        break  # the stand-in went away; reconnect
+                    if self._consume(decoder, view[:n]):
+                        bad_in_a_row = 0
+                        garbage_mark = decoder.skipped_bytes
+                    else:
+                        bad_in_a_row += decoder.errors - self._errors_seen
+                    self._errors_seen = decoder.errors
+                self._slot.notify()
                 never_good = decoder.frames == 0 and (
                     decoder.skipped_bytes >= self.NOT_A_STREAM_BYTES
                     or decoder.errors >= self.MAX_ERRORS_BEFORE_RECONNECT
@@ -309,14 +332,68 @@ class SimSource(FrameSource):
                         CorruptFrameError(f"{self.name}: {what} ({self.last_error}); reconnecting")
                     )
                     break
+            with self._io_lock:
+                self._decoder = None
+                self._errors_seen = 0
             with contextlib.suppress(OSError):
                 sock.close()
             self._sock = None
             if not self._closed:
                 time.sleep(0.1)
 
+    def _consume(self, decoder: FrameDecoder, data: memoryview) -> bool:
+        """Decode received bytes into the slot. True if a good record came out."""
+        errors_before = decoder.errors
+        records = decoder.feed(data)
+        now = local_now_s()
+        if decoder.errors > errors_before:
+            self.errors += decoder.errors - errors_before
+            self.last_error = decoder.last_error
+        for record in records:
+            if record.is_tick:
+                self._slot.advance(record.exposure_us)
+                continue
+            frame = replace(record, arrival_us=int(now * 1e6))
+            try:
+                self._check_size(frame.image)
+            except CameraSourceError as exc:
+                self.errors += 1
+                self.last_error = str(exc)
+                self._slot.fail(exc)
+                continue
+            self.received += 1
+            self._slot.put(frame)
+        return bool(records)
+
+    def _drained(self) -> bool:
+        """Every byte the kernel holds for us is decoded and no record is half-received."""
+        with self._io_lock:
+            sock, decoder = self._sock, self._decoder
+            if sock is None or decoder is None:
+                return False
+            return _bytes_to_read(sock) == 0 and decoder.buffered == 0
+
     def read(self, timeout_s: float = 1.0) -> Frame:
         frame = self._slot.take(timeout_s, self.name, lambda: self._closed)
+        self.dropped = self._slot.dropped
+        return frame
+
+    def wait_drained(self, timeout_s: float = 5.0) -> Frame | None:
+        """Lockstep without markers: wait until everything already sent to us is decoded,
+        then return the newest frame not yet returned, or None.
+
+        Deterministic when the stand-in called FrameServer.flush() (which waits until our
+        TCP has acknowledged every byte, i.e. it is in our receive queue) before telling us
+        the tick: then "drained" means "holds every frame published up to that tick".
+        """
+        deadline = time.monotonic() + timeout_s
+        while not self._drained():
+            if self._closed:
+                raise CameraSourceError(f"{self.name}: source is closed")
+            if time.monotonic() >= deadline:
+                raise SourceTimeout(f"{self.name}: frame stream not drained within {timeout_s} s")
+            self._slot.wait_event(0.001)
+        frame = self._slot.take_nowait()
         self.dropped = self._slot.dropped
         return frame
 
@@ -331,7 +408,11 @@ class SimSource(FrameSource):
 
         Deterministic: a lockstep stand-in sends tick T's frames and its tick record before
         tick T's telemetry, so this returns the same frame however threads are scheduled.
+        On a stream that has carried no tick record yet this is `wait_drained()` (equally
+        deterministic behind a stand-in that flush()es before announcing the tick).
         """
+        if self._slot.stream_time_us < 0:
+            return self.wait_drained(timeout_s)
         frame = self._slot.wait_tick(time_us, timeout_s, self.name, lambda: self._closed)
         self.dropped = self._slot.dropped
         return frame

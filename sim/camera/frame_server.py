@@ -21,8 +21,10 @@ whatever the thread scheduling. See docs/FRAME_PROTOCOL.md, "Lockstep".
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import selectors
 import socket
+import termios
 import threading
 import time
 from dataclasses import dataclass
@@ -58,6 +60,16 @@ class _Client:
     dead: bool = False  # a send failed; the I/O thread forgets it (it owns the selector)
 
 
+def _unacked_bytes(sock: socket.socket) -> int:
+    """Bytes in a TCP socket's send queue not yet acknowledged by the peer (Linux SIOCOUTQ);
+    0 where the platform cannot tell."""
+    try:
+        buf = fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+        return int.from_bytes(buf, "little", signed=True)
+    except (OSError, ValueError):
+        return 0
+
+
 class FrameServer:
     """TCP server sending each published frame to every client (newest-frame-wins).
 
@@ -84,6 +96,7 @@ class FrameServer:
         self.published = 0
         self.dropped = 0
         self.disconnects = 0
+        self.flush_timeouts = 0
 
     # ------------------------------------------------------------------------- lifecycle
 
@@ -205,22 +218,30 @@ class FrameServer:
             self._wake()
 
     def flush(self, timeout_s: float = 1.0) -> bool:
-        """Wait (bounded) until every client's frames are all in its socket buffer.
+        """Wait (bounded) until every keeping-up client has received everything published.
 
-        True if everything was handed over; False on timeout (a client too slow: its frame
-        stays queued and is superseded by the next publish).
+        "Received" means in the client's kernel receive queue: every byte handed to the
+        socket and acknowledged by the peer's TCP (the send queue is empty, SIOCOUTQ). A
+        client that is already behind (a frame of its was superseded, it has one waiting)
+        is not waited for: a stalled viewer must not slow a lockstep run to its timeout on
+        every tick. True if every waited-for client got everything; False on timeout.
         """
         deadline = time.monotonic() + timeout_s
         with self._lock:
-            while any(
-                c.current is not None or c.latest is not None or c.tick is not None
-                for c in self._clients.values()
-            ):
+            waited = [c for c in self._clients.values() if c.latest is None and not c.dead]
+            while True:
+                pending = [c for c in waited if c.sock.fileno() in self._clients and (
+                    c.current is not None or c.latest is not None or c.tick is not None
+                    or _unacked_bytes(c.sock) > 0)]
+                if not pending:
+                    return True
                 left = deadline - time.monotonic()
                 if left <= 0 or not self._running:
+                    self.flush_timeouts += 1
                     return False
-                self._idle.wait(min(left, 0.05))
-            return True
+                # Sends are event driven (notify); kernel acks are not: poll those briefly.
+                self._idle.wait(min(left, 0.0005 if all(c.current is None for c in pending)
+                                    else 0.05))
 
     def stats(self) -> dict:
         with self._lock:
@@ -229,6 +250,7 @@ class FrameServer:
                 "published": self.published,
                 "dropped": self.dropped,
                 "disconnects": self.disconnects,
+                "flush_timeouts": self.flush_timeouts,
                 "sent_per_client": [c.sent for c in self._clients.values()],
             }
 

@@ -225,3 +225,21 @@ def test_lockstep_wait_for_the_frame_the_tick_marker_names():
         with pytest.raises(SourceTimeout, match="frame 99 did not arrive"):
             src.wait_for_seq(99, timeout_s=0.1)
     assert got == [0, None, None, 1, None, None, 2, None, None, 3, None, None]
+
+
+def test_lockstep_without_markers_flush_then_drain_is_deterministic():
+    """The stand-in flush()es (every byte acknowledged by our TCP) before announcing a tick;
+    the companion's wait_stream_time on a stream without tick records then waits until the
+    stream is drained, and gets exactly the frames due."""
+    shape = (480, 640, 3)
+    server = FrameServer(port=0, lockstep=True)
+    with server, open_source(server.url) as src:
+        _wait_for_clients(server, 1)
+        got = []
+        for tick in range(30):
+            if tick % 2 == 0:
+                server.publish(np.full(shape, tick, np.uint8), exposure_us=tick * 20_000)
+            assert server.flush(timeout_s=5.0)
+            frame = src.wait_stream_time(tick * 20_000, timeout_s=5.0)
+            got.append(None if frame is None else int(frame.image[0, 0, 0]))
+    assert got == [t if t % 2 == 0 else None for t in range(30)]
