@@ -64,6 +64,10 @@ class PhysicsConfig(Section):
     # run, bias random walk per sqrt(s).
     accel_noise_std_m_s2: NonNegFloat = 0.05
     gyro_noise_std_rad_s: NonNegFloat = 0.003
+    # Extra in-flight noise from rotor vibration, at hover thrust (scales with thrust, so
+    # zero on the floor with the motors off).
+    accel_vibration_std_m_s2: NonNegFloat = 0.08
+    gyro_vibration_std_rad_s: NonNegFloat = 0.004
     accel_bias_m_s2: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     gyro_bias_rad_s: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
     accel_turn_on_bias_std_m_s2: NonNegFloat = 0.02

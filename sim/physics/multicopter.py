@@ -497,8 +497,12 @@ class Multicopter:
             self._accel_bias = self._accel_bias + p.accel_bias_walk_m_s2_sqrt_s * walk[:3]
             self._gyro_bias = self._gyro_bias + p.gyro_bias_walk_rad_s_sqrt_s * walk[3:]
         noise = rng.standard_normal(10)
-        accel = np.array(self._sf) + self._accel_bias + p.accel_noise_std_m_s2 * noise[0:3]
-        gyro = np.array(self._rates) + self._gyro_bias + p.gyro_noise_std_rad_s * noise[3:6]
+        # Vibration grows with rotor thrust (relative to hover); white noise adds in quadrature.
+        vib = sum(self._thrust) / (self.mass_kg * self.gravity_m_s2)
+        a_std = math.hypot(p.accel_noise_std_m_s2, p.accel_vibration_std_m_s2 * vib)
+        g_std = math.hypot(p.gyro_noise_std_rad_s, p.gyro_vibration_std_rad_s * vib)
+        accel = np.array(self._sf) + self._accel_bias + a_std * noise[0:3]
+        gyro = np.array(self._rates) + self._gyro_bias + g_std * noise[3:6]
         r = np.array(self._rot).reshape(3, 3)
         mag = r.T @ self._earth_field + p.mag_noise_std_gauss * noise[6:9]
         alt_msl = p.home_alt_m - self._pos[2] + p.baro_noise_std_m * float(noise[9])

@@ -288,3 +288,16 @@ def test_free_fall_with_motors_off():
     assert truth.velocity_ned[2] == pytest.approx(9.807, rel=0.01)  # drag ~0 with rotors off
     np.testing.assert_allclose(truth.specific_force_body, 0.0, atol=1e-6)
     assert truth.accel_ned[2] == pytest.approx(body.gravity_m_s2, rel=1e-4)
+
+
+def test_imu_noise_grows_with_rotor_vibration_in_flight():
+    cfg = {"accel_noise_std_m_s2": 0.05, "accel_vibration_std_m_s2": 0.2, **QUIET}
+    quad = SimulatedQuad(physics=PhysicsConfig(**cfg), rng=np.random.default_rng(12),
+                         spawn_ned=(0.0, 0.0, -3.0))
+    quad.run_for(2.0)
+    acc = []
+    for _ in range(2000):
+        quad.step()
+        acc.append(quad.imu().accel_body - quad.truth().specific_force_body)
+    expected = math.hypot(0.05, 0.2)  # at hover thrust the vibration factor is 1
+    np.testing.assert_allclose(np.std(acc, axis=0), expected, rtol=0.2)
