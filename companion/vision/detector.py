@@ -89,6 +89,7 @@ class ColourSpec:
     sat_min: int
     val_min: int
     radius_m: float
+    saturation: float = 255.0  # the target colour's own saturation (0-255)
 
     def hue_ranges(self) -> list[tuple[int, int]]:
         """Inclusive hue intervals (split in two when the range wraps past red)."""
@@ -148,7 +149,8 @@ def colour_specs(targets: TargetsConfig, vision: VisionConfig) -> tuple[ColourSp
             )
         r, g, b = (float(c) for c in blob.rgb)
         colour = (b, g, r) if vision.channel_order == "bgr" else (r, g, b)
-        specs.append(ColourSpec(blob.name, colour, hue, tol, sat_min, val_min, blob.radius_m))
+        specs.append(ColourSpec(blob.name, colour, hue, tol, sat_min, val_min, blob.radius_m,
+                                sat))
     for i, a in enumerate(specs):
         for b in specs[i + 1:]:
             gap = abs(a.hue - b.hue) % 256.0
@@ -225,17 +227,25 @@ class BlobDetector:
         self._support_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * m + 1, 2 * m + 1))
         self._sat_min_any = min(s.sat_min for s in self.specs)
         self._val_min_any = min(s.val_min for s in self.specs)
+        # Pixels at least this saturated are not floor (anti-aliased rims included, after
+        # dilation); and the full-frame proposals use it on a 3x3-smoothed frame.
+        self._sat_not_floor = max(8, self._sat_min_any // 2)
+        # A proposal must peak at 40 % of the palest target's saturation (a 1.25 px disc keeps
+        # about half after smoothing; smoothed noise of 15 grey levels peaks near 25 %).
+        self._proposal_peak = max(self._sat_not_floor + 8.0,
+                                  0.4 * min(s.saturation for s in self.specs))
+        self._not_floor_kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (5, 5))
 
     # ------------------------------------------------------------------ one window
 
     def measure_window(self, frame: np.ndarray, name: str, rect: Rect,
-                       expect_radius_px: float | None = None, hsv: np.ndarray | None = None
-                       ) -> list[Blob]:
+                       expect_radius_px: float | None = None,
+                       hsv_window: np.ndarray | None = None) -> list[Blob]:
         """Every blob of target `name`'s colour inside `rect`, measured and gated.
 
-        `frame` must already be validated (validate_frame); `hsv`, when given, is the whole
-        frame already converted (HSV_FULL), to save converting the window again. Rejected
-        blobs are returned too, with `rejected` saying why, so callers can report them.
+        `frame` must already be validated (validate_frame); `hsv_window`, when given, is the
+        window (clipped to the image) already converted to HSV_FULL. Rejected blobs are
+        returned too, with `rejected` saying why, so callers can report them.
         """
         spec = self.by_name[name]
         H, W = frame.shape[:2]
@@ -243,7 +253,7 @@ class BlobDetector:
         if x1 - x0 < 3 or y1 - y0 < 3:
             return []
         crop = frame[y0:y1, x0:x1]
-        hsv_crop = hsv[y0:y1, x0:x1] if hsv is not None else cv2.cvtColor(crop, self._to_hsv)
+        hsv_crop = hsv_window if hsv_window is not None else cv2.cvtColor(crop, self._to_hsv)
         mask = spec.mask(hsv_crop)
         if (self._open_kernel is not None and expect_radius_px is not None
                 and expect_radius_px >= self.vision.morph_min_radius_px):
@@ -253,22 +263,22 @@ class BlobDetector:
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         if not contours:
             return []
-        floor = _border_floor(crop)
+        floor = self._floor_colour(crop, hsv_crop)
         d = np.asarray(spec.colour, dtype=np.float64) - floor
         dd = float(d @ d)
         if dd < 100.0:  # the floor looks like the target: coverage is not measurable here
             return []
         # alpha = (P - floor) . d / |d|^2 as one affine colour transform.
         coeff = np.append(d / dd, -float(floor @ d) / dd).astype(np.float32).reshape(1, 4)
-        return [self._measure_component(spec, c, mask, crop, coeff, (x0, y0), (W, H))
+        return [self._measure_component(spec, c, mask, crop, coeff, (x0, y0, x1, y1), (W, H))
                 for c in contours]
 
     def _measure_component(self, spec: ColourSpec, contour: np.ndarray, mask: np.ndarray,
-                           crop: np.ndarray, coeff: np.ndarray, origin: tuple[int, int],
+                           crop: np.ndarray, coeff: np.ndarray, window: Rect,
                            image_size: tuple[int, int]) -> Blob:
         cfg = self.vision
         bx, by, bw, bh = cv2.boundingRect(contour)
-        ox, oy = origin
+        ox, oy = window[:2]
         m = cfg.support_margin_px
         # Work in the component's bounding box grown by the support margin (clipped to crop).
         hh, ww = mask.shape[:2]
@@ -316,15 +326,20 @@ class BlobDetector:
             fill = own / (4.0 * math.pi * math.sqrt(max(det, 1e-12)))
             perim = cv2.arcLength(contour, True)
             circ = 4.0 * math.pi * cv2.contourArea(contour) / perim**2 if perim > 0 else 0.0
-        rejected = self._gate(area, circ, fill, aspect, bbox, image_size)
+        rejected = self._gate(area, circ, fill, aspect, bbox, window, image_size)
         return Blob(spec.name, x, y, area, count, contrast, circ, fill, aspect, bbox, rejected)
 
     def _gate(self, area: float, circ: float | None, fill: float | None, aspect: float | None,
-              bbox: Rect, image_size: tuple[int, int]) -> str | None:
+              bbox: Rect, window: Rect, image_size: tuple[int, int]) -> str | None:
         cfg = self.vision
         W, H = image_size
         if bbox[0] <= 0 or bbox[1] <= 0 or bbox[2] >= W or bbox[3] >= H:
             return "touches the image border (truncated)"
+        m = cfg.support_margin_px
+        x0, y0, x1, y1 = window
+        if ((bbox[0] - m < x0 and x0 > 0) or (bbox[1] - m < y0 and y0 > 0)
+                or (bbox[2] + m > x1 and x1 < W) or (bbox[3] + m > y1 and y1 < H)):
+            return "cut by the search window"
         if area < cfg.min_area_px2:
             return f"too small ({area:.1f} px2 < vision.min_area_px2 {cfg.min_area_px2})"
         if area > cfg.max_area_px2:
@@ -337,20 +352,37 @@ class BlobDetector:
             return f"ragged outline (circularity {circ:.2f} < vision.min_circularity)"
         return None
 
+    def _floor_colour(self, crop: np.ndarray, hsv_crop: np.ndarray) -> np.ndarray:
+        """The window's floor colour: the mean of its unsaturated pixels away from any blob
+        (other targets inside the window would bias a plain border estimate)."""
+        colourful = cv2.inRange(hsv_crop, (0, self._sat_not_floor, 0), (255, 255, 255))
+        floor_mask = cv2.bitwise_not(cv2.dilate(colourful, self._not_floor_kernel))
+        if cv2.countNonZero(floor_mask) >= 16:
+            return np.array(cv2.mean(crop, mask=floor_mask)[:3], dtype=np.float64)
+        return _border_floor(crop)
+
     # ------------------------------------------------------------------ whole frame
 
-    def candidate_regions(self, frame: np.ndarray, hsv: np.ndarray | None = None) -> list[Rect]:
+    def candidate_regions(self, frame: np.ndarray) -> list[Rect]:
         """Rectangles around every saturated region of the frame, largest first, with a margin
         wide enough for the floor estimate; at most vision.max_candidates of them."""
         H, W = frame.shape[:2]
-        if hsv is None:
-            hsv = cv2.cvtColor(frame, self._to_hsv)
-        sat = cv2.inRange(hsv, (0, self._sat_min_any, self._val_min_any), (255, 255, 255))
+        # Proposals come from a 3x3-smoothed frame: pixel noise (which makes the grey floor
+        # look faintly coloured at random) drops threefold, while even a 1.25 px disc keeps
+        # half its saturation in the smoothed pixel over it.
+        smooth = cv2.cvtColor(cv2.blur(frame, (3, 3)), self._to_hsv)
+        sat = cv2.inRange(smooth, (0, self._sat_not_floor + 8, self._val_min_any), (255, 255, 255))
         contours, _ = cv2.findContours(sat, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        rects = [cv2.boundingRect(c) for c in contours]
-        rects.sort(key=lambda r: r[2] * r[3], reverse=True)
+        s_channel = smooth[:, :, 1]
+        scored = []
+        for c in contours:
+            x, y, w, h = cv2.boundingRect(c)
+            peak = float(s_channel[y:y + h, x:x + w].max())
+            if peak >= self._proposal_peak:
+                scored.append((peak * w * h, (x, y, w, h)))
+        scored.sort(key=lambda pr: pr[0], reverse=True)  # strongest, largest first
         out = []
-        for x, y, w, h in rects[: self.vision.max_candidates]:
+        for _, (x, y, w, h) in scored[: self.vision.max_candidates]:
             margin = max(4 + self.vision.support_margin_px, (max(w, h) + 1) // 2)
             out.append(clip_rect((x - margin, y - margin, x + w + margin, y + h + margin), W, H))
         return out
@@ -361,22 +393,33 @@ class BlobDetector:
         found: dict[str, list[Blob]] = {s.name: [] for s in wanted}
         if not wanted:
             return found
-        hsv = cv2.cvtColor(frame, self._to_hsv)
-        for rect in self.candidate_regions(frame, hsv):
+        for rect in self.candidate_regions(frame):  # already clipped to the image
             x0, y0, x1, y1 = rect
-            hsv_crop = hsv[y0:y1, x0:x1]
+            hsv_crop = cv2.cvtColor(frame[y0:y1, x0:x1], self._to_hsv)
             size = max(x1 - x0, y1 - y0) / 2.0
             for spec in wanted:
                 if not cv2.countNonZero(spec.mask(hsv_crop)):
                     continue  # no pixel of this colour here: skip the measurement
-                for blob in self.measure_window(frame, spec.name, rect, size / 2, hsv):
-                    if not any(_same_blob(blob, b) for b in found[spec.name]):
-                        found[spec.name].append(blob)
+                for blob in self.measure_window(frame, spec.name, rect, size / 2, hsv_crop):
+                    _add_unique(found[spec.name], blob)
         return found
 
 
-def _same_blob(a: Blob, b: Blob) -> bool:
-    return a.bbox == b.bbox or (abs(a.x_px - b.x_px) < 1.0 and abs(a.y_px - b.y_px) < 1.0)
+def _overlaps(a: Rect, b: Rect) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _add_unique(blobs: list[Blob], blob: Blob) -> None:
+    """Add `blob` unless it is one already listed (overlapping boxes: the same pixels seen
+    from two candidate windows); of the two, keep the accepted, then the more complete one."""
+    for i, other in enumerate(blobs):
+        if _overlaps(blob.bbox, other.bbox):
+            better = ((blob.rejected is None, blob.pixel_count)
+                      > (other.rejected is None, other.pixel_count))
+            if better:
+                blobs[i] = blob
+            return
+    blobs.append(blob)
 
 
 def _border_floor(crop: np.ndarray) -> np.ndarray:

@@ -117,14 +117,31 @@ def test_area_is_the_coverage_area():
 # ------------------------------------------------------------------------ colours
 
 
-def test_four_colours_separated_under_noise_and_lighting_gradient():
-    scene = Scene(TARGETS, depth_m=2.0, noise_sigma=8.0, gradient=0.4, seed=4)
+@pytest.mark.parametrize("depth_m", [1.0, 2.0, 8.0, 12.0])
+def test_four_colours_separated_under_noise_and_lighting_gradient(depth_m):
+    # From 8 m on, each target's window also holds its neighbours (11 px apart at 8 m).
+    scene = Scene(TARGETS, depth_m=depth_m, noise_sigma=8.0, gradient=0.4, seed=4)
     for k, centre in enumerate([(320, 240), (150, 120), (480, 330), (200, 380)]):
         frame, blobs = scene.render(centre, yaw_deg=37.0 * k, k=k)
-        det = BlobTracker(TARGETS, width_px=W, height_px=H).update(frame)
-        assert det.all_found, det.summary()
-        err = np.abs(det.centroids_px() - truth(blobs))
-        assert err.max() < 0.3, err  # each colour found where that colour was painted
+        tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+        for det in (tracker.update(frame), tracker.update(frame)):  # acquired, then tracked
+            assert det.all_found, det.summary()
+            err = np.abs(det.centroids_px() - truth(blobs))
+            # Each colour found where that colour was painted: within ~3.5 sigma of the
+            # precision above (noise 8 here; blobs of 1.9 px radius at 8 m, 1.25 px at 12 m).
+            assert err.max() < (0.5 if depth_m >= 8 else 0.3), err
+
+
+@pytest.mark.parametrize("noise", [12.0, 15.0])
+def test_heavy_noise_does_not_flood_the_full_frame_search(noise):
+    # Noise makes grey pixels look faintly coloured; proposals come from a smoothed frame.
+    scene = Scene(TARGETS, depth_m=12.0, noise_sigma=noise, seed=19)
+    frame, blobs = scene.render((300, 250))
+    tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+    assert len(tracker.detector.candidate_regions(frame)) <= 8
+    det = tracker.update(frame)
+    assert det.all_found, det.summary()
+    assert np.abs(det.centroids_px() - truth(blobs)).max() < 0.75
 
 
 def test_colour_ranges_come_from_the_targets_rgb():
