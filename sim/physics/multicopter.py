@@ -186,6 +186,14 @@ class Multicopter:
         # The extra mass sits at the CG (a bigger battery, a payload): inertia unchanged.
         inertia = tuple(float(i) for i in vehicle.inertia_kg_m2)
         self.inertia_kg_m2 = np.array(inertia)
+        # The gear springs must be resolved by the fixed step (JSBSim's multistep integrators
+        # go unstable past omega dt ~ 0.7 for an undamped oscillator).
+        omega_dt = math.sqrt(4.0 * physics.gear_spring_n_m / self.mass_kg) * self.dt_s
+        if omega_dt > 0.6:
+            raise ValueError(
+                f"physics.gear_spring_n_m = {physics.gear_spring_n_m:g} is too stiff for a "
+                f"{self.mass_kg:g} kg vehicle at physics_hz = {physics.physics_hz:g}: lower it "
+                f"or raise physics_hz (need 2 sqrt(k/m) / physics_hz <= 0.6)")
         lat0 = math.radians(physics.home_lat_deg)
         lon0 = math.radians(physics.home_lon_deg)
         self.gravity_m_s2 = effective_gravity(lat0, physics.home_alt_m)  # refined below

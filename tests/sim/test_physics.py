@@ -191,6 +191,8 @@ def test_bad_inputs_are_clear_errors():
         make_body(spawn=(0.0, 0.0, 1.0))
     with pytest.raises(ConfigError, match="physics_hz"):
         validate(PhysicsConfig, {"physics_hz": 100}, "test.toml")
+    with pytest.raises(ValueError, match="too stiff"):
+        make_body(gear_spring_n_m=50000.0)
     with pytest.raises(ConfigError, match="unknown key"):
         validate(PhysicsConfig, {"mass_scal": 1.2}, "test.toml")
 
