@@ -218,3 +218,23 @@ def test_check_bad_config(tmp_path, capsys):
 def test_preflight_param_lists():
     assert preflight.params_for("px4") == ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_THR_HOVER")
     assert "GUID_OPTIONS" in preflight.params_for("ardupilot")
+
+# ---------------------------------------------------------------------------- deploy/
+
+
+def test_deploy_example_config_is_valid():
+    from pathlib import Path
+
+    from companion.service.config import load_companion_config
+    path = Path(__file__).resolve().parents[2] / "deploy" / "companion.example.toml"
+    cfg = load_companion_config(path)
+    assert cfg.service.link_url.startswith("/dev/")  # a serial link on a real vehicle
+    assert cfg.service.setpoint_rate_hz >= max(20.0, cfg.camera.rate_hz)
+
+
+def test_deploy_unit_runs_check_then_the_service():
+    from pathlib import Path
+    unit = (Path(__file__).resolve().parents[2] / "deploy" / "ibvs-companion.service").read_text()
+    assert "ExecStartPre=/opt/ibvs/bin/ibvs check" in unit
+    assert "ExecStart=/opt/ibvs/bin/ibvs run --config /etc/ibvs/companion.toml" in unit
+    assert "User=ibvs" in unit and "RuntimeDirectoryMode=0700" in unit
