@@ -102,12 +102,14 @@ class FlightControlConfig(Section):
     rate_p_yaw: PositiveFloat = 8.0
     rate_i_yaw: NonNegFloat = 2.0
     rate_integrator_limit_rad_s2: PositiveFloat = 30.0
-    # Motor curve factor the autopilot assumes (PX4 THR_MDL_FAC).
+    # The autopilot's model of its motors (PX4 THR_MDL_FAC; rotor torque per thrust). The
+    # true values are PhysicsConfig's; a mismatch is a realistic modelling error.
     thrust_curve_factor: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
     yaw_moment_per_thrust_m: PositiveFloat = 0.016
     # Motor command while armed with nothing to fly (PX4's idle spin).
     idle_motor_command: Annotated[float, Field(ge=0, le=0.2, allow_inf_nan=False)] = 0.05
-    # Outer loops (position/velocity hold, takeoff, land), from ground truth.
+    # Outer loops (position/velocity hold, takeoff, land), from ground truth. Position P in
+    # 1/s (-> velocity setpoint), velocity P/I/D in 1/s, 1/s^2, - (-> acceleration setpoint).
     outer_loop_hz: PositiveFloat = 100.0
     position_p: PositiveFloat = 0.95
     position_p_z: PositiveFloat = 1.0
