@@ -419,3 +419,21 @@ def area_centroids_px(
         what = "wholly in view" if require_whole else "visible"
         raise DiscNotVisible(f"discs not {what} from {np.round(position_ned, 3).tolist()}: {missing}")
     return np.array([p.centroid_px for p in projections])
+
+
+def measured_rays_body(
+    camera: CameraModel,
+    targets,  # companion.config.TargetsConfig
+    position_ned: np.ndarray,
+    R_ned_body: np.ndarray,
+    *,
+    tol_px: float = 0.01,
+) -> np.ndarray:
+    """Unit rays (n, 3) in the body frame that the vision pipeline measures from a pose.
+
+    The rays of the discs' area centroids through the camera model (eq. 6 applied to what a
+    centroid detector sees), so a goal feature q* built from them carries the same
+    perspective/distortion bias as the features measured in flight. Raises DiscNotVisible.
+    """
+    pixels = area_centroids_px(camera, targets, position_ned, R_ned_body, tol_px=tol_px)
+    return camera.pixels_to_rays_body(pixels)

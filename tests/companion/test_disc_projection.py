@@ -122,3 +122,20 @@ def test_area_centroids_px_and_errors():
         project_disc(FISHEYE, [0.0, 0.0, 0.0], 0.06, [np.nan, 0.0, -1.0], LEVEL)
     with pytest.raises(CameraModelError, match="radius"):
         project_disc(FISHEYE, [0.0, 0.0, 0.0], -0.06, [0.0, 0.0, -1.0], LEVEL)
+
+
+def test_measured_rays_differ_from_centre_rays_by_the_centroid_bias():
+    from companion.core.disc_projection import measured_rays_body
+
+    targets = TargetsConfig(blobs=[
+        Target(name="a", x_m=0.25, y_m=0.0, rgb=[255, 0, 0]),
+        Target(name="b", x_m=0.0, y_m=0.25, rgb=[0, 255, 0]),
+    ])
+    position = np.array([2.0, 1.5, -3.0])
+    rays = measured_rays_body(FISHEYE, targets, position, LEVEL)
+    centres = targets.points_inertial() - position  # body = NED when level
+    centre_rays = centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    assert np.allclose(np.linalg.norm(rays, axis=1), 1.0)
+    angle = np.arccos(np.clip((rays * centre_rays).sum(axis=1), -1, 1))
+    # Small but not zero: ~0.03 px at ~4 mrad/px here, i.e. around 1e-4 rad.
+    assert np.all(angle < 1e-3) and np.all(angle > 1e-6)
