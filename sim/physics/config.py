@@ -31,9 +31,9 @@ class PhysicsConfig(Section):
     # autopilot's hover parameter keeps the nominal value.
     mass_scale: Annotated[float, Field(gt=0.2, lt=5, allow_inf_nan=False)] = 1.0
     # True motor maximum thrust relative to what VehicleConfig's hover_thrust implies.
-    # 1.014 makes the nominal-mass true hover thrust about 1.4 % below the configured one,
+    # 1.012 makes the nominal-mass true hover thrust about 1.2 % below the configured one,
     # as real vehicles differ from their MPC_THR_HOVER.
-    max_thrust_scale: Annotated[float, Field(gt=0.5, lt=2, allow_inf_nan=False)] = 1.014
+    max_thrust_scale: Annotated[float, Field(gt=0.5, lt=2, allow_inf_nan=False)] = 1.012
     # Run-to-run spread of the motor strength (battery, props): a relative std drawn once per
     # run from the seeded RNG (FLIGHT-NOTES: hover drifted 0.360-0.365 between runs).
     max_thrust_run_std: Annotated[float, Field(ge=0, le=0.1, allow_inf_nan=False)] = 0.004
