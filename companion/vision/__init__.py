@@ -1,7 +1,9 @@
 """The companion's vision: coloured blob detection, tracking and the debug view.
 
 Public API: `BlobTracker` (per-frame `update(frame, t_s) -> Detections`), `BlobDetector`,
-`VisionConfig` (the `[vision]` table), `validate_frame` / `FrameError`, `draw_detections`.
+`VisionConfig` (the `[vision]` table), `validate_frame` / `FrameError`; the debug view
+(`draw_detections`, `DebugView`, `DebugRecorder`) is in `companion.vision.debug_view` and the
+timing in `companion.vision.bench` (imported on demand: they are not on the control path).
 """
 
 from companion.vision.config import VisionConfig

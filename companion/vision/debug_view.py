@@ -1,9 +1,10 @@
 """The debug view: a frame with the vision's detections drawn on it, for people to watch.
 
 `draw_detections` is pure (it draws on a copy); `DebugRecorder` writes annotated frames to a
-video file with cv2.VideoWriter. The live view serves the annotated frames the same way the
-stand-in serves its camera (MJPEG over HTTP on 127.0.0.1:8091 by default); that server belongs
-to the service, which hands each annotated frame to it only while someone watches.
+video file with cv2.VideoWriter; `DebugView` combines the live view (the same MJPEG-over-HTTP
+server as the stand-in's camera view, `companion.io.mjpeg`, on 127.0.0.1:8091 by default) and
+an optional recording, and draws a frame only when someone watches, a recording runs, or the
+snapshot is due (about once a second), so an unwatched view costs nothing per frame.
 """
 
 from __future__ import annotations
@@ -98,6 +99,70 @@ class DebugRecorder:
 
     def __enter__(self) -> DebugRecorder:
         return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class DebugView:
+    """The companion's debug view: live MJPEG (loopback) and/or a recording.
+
+    live_port: None disables the live view; 0 picks a free port (see `url`).
+    record_path: a video file to record every frame to (None: no recording).
+    """
+
+    def __init__(self, *, live_port: int | None = None, record_path: str | Path | None = None,
+                 fps: float = 25.0, size: tuple[int, int] | None = None,
+                 channel_order: str = "bgr", snapshot_every: int = 25) -> None:
+        from companion.io.mjpeg import MjpegServer
+
+        self.channel_order = channel_order
+        self.snapshot_every = max(1, int(snapshot_every))
+        self._server = (MjpegServer(port=live_port, title="companion debug view")
+                        if live_port is not None else None)
+        self._record_path, self._fps, self._size = record_path, fps, size
+        self._recorder: DebugRecorder | None = None
+        self._count = 0
+        self.drawn = 0  # frames annotated so far
+
+    def start(self) -> DebugView:
+        if self._server is not None:
+            self._server.start()
+        return self
+
+    @property
+    def url(self) -> str | None:
+        return self._server.url if self._server is not None else None
+
+    def update(self, frame: np.ndarray, detections: Detections, status: str = "") -> bool:
+        """Offer one frame and its detections; returns whether it was drawn."""
+        self._count += 1
+        watched = self._server is not None and self._server.viewers > 0
+        recording = self._record_path is not None
+        snapshot = self._server is not None and self._count % self.snapshot_every == 1
+        if not (watched or recording or snapshot):
+            return False
+        shown = draw_detections(frame, detections, status=status,
+                                channel_order=self.channel_order)
+        self.drawn += 1
+        if self._server is not None:
+            self._server.publish(shown)
+        if recording:
+            if self._recorder is None:
+                size = self._size or (shown.shape[1], shown.shape[0])
+                self._recorder = DebugRecorder(self._record_path, self._fps, size)
+            self._recorder.write(shown)
+        return True
+
+    def close(self) -> None:
+        if self._recorder is not None:
+            self._recorder.close()
+            self._recorder = None
+        if self._server is not None:
+            self._server.close()
+
+    def __enter__(self) -> DebugView:
+        return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.close()

@@ -289,7 +289,8 @@ class BlobDetector:
         support = cv2.dilate(comp, self._support_kernel)
         # The soft coverage, computed only where it is used (the support's box).
         a = cv2.transform(crop[sy0:sy1, sx0:sx1].astype(np.float32), coeff)
-        np.clip(a, *_ALPHA_CLIP, out=a)
+        cv2.max(a, _ALPHA_CLIP[0], dst=a)
+        cv2.min(a, _ALPHA_CLIP[1], dst=a)
         a *= support
         mom = cv2.moments(a)
         m00 = mom["m00"]

@@ -9,12 +9,12 @@ Measured with seeds (the printed numbers are reproduced in the vision report):
 
   radius px  noise  bias (x, y) px    std (x, y) px   soft rms   hard-mask rms
   1.25       2      +0.012 +0.010     0.077 0.067     0.073      0.147
-  1.25       6      +0.001 +0.011     0.116 0.103     0.110      0.154
+  1.25       6      +0.002 +0.011     0.113 0.101     0.108      0.154
   1.25       10     -0.003 +0.024     0.178 0.147     0.164      0.319
-  2          6      +0.017 -0.000     0.072 0.068     0.071      0.100
+  2          6      +0.018 -0.000     0.071 0.067     0.070      0.100
   3          6      +0.011 +0.001     0.053 0.052     0.053      0.079
-  6          6      +0.004 +0.002     0.036 0.035     0.036      0.059
-  15         6      +0.002 +0.001     0.037 0.034     0.036      0.044
+  6          6      +0.004 +0.002     0.037 0.036     0.036      0.059
+  15         6      +0.002 +0.001     0.038 0.034     0.036      0.044
 """
 
 from __future__ import annotations
@@ -526,6 +526,32 @@ def test_debug_view_draws_on_a_copy_and_records(tmp_path):
     assert count == 5
     with pytest.raises(FrameError):
         DebugRecorder(tmp_path / "x.avi", 25.0, (W, H)).write(np.zeros((10, 10, 3), np.uint8))
+
+
+def test_debug_view_live_snapshot_and_recording(tmp_path):
+    import urllib.request
+
+    from companion.vision.debug_view import DebugView
+
+    scene = Scene(TARGETS, depth_m=3.0, seed=20)
+    tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+    path = tmp_path / "rec.avi"
+    with DebugView(live_port=0, record_path=path, snapshot_every=10) as view:
+        assert view.url.startswith("http://127.0.0.1:")
+        for k in range(3):
+            frame, _ = scene.render((320, 240), k=k)
+            assert view.update(frame, tracker.update(frame), status=f"frame {k}")
+        snapshot = view.url.replace("stream.mjpg", "snapshot.jpg")
+        with urllib.request.urlopen(snapshot, timeout=5) as reply:
+            jpeg = np.frombuffer(reply.read(), np.uint8)
+        assert cv2.imdecode(jpeg, cv2.IMREAD_COLOR).shape == (H, W, 3)
+    assert path.stat().st_size > 0
+    # Unwatched and not recording: only the periodic snapshot is drawn.
+    with DebugView(live_port=0, snapshot_every=10) as view:
+        frame, _ = scene.render((320, 240))
+        det = tracker.update(frame)
+        drawn = [view.update(frame, det) for _ in range(20)]
+        assert sum(drawn) == 2
 
 
 def test_bench_vision_reports_both_resolutions():
