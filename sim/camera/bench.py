@@ -95,6 +95,34 @@ def bench_render(n_poses: int = 200, repeats: int = 2, seed: int = 0) -> dict:
         cv2.setNumThreads(threads)
 
 
+def bench_frame_transport(n_frames: int = 100) -> dict:
+    """Raw-frame delivery over loopback at 640x480: publish() cost in the stand-in's loop and
+    publish-to-read latency in a companion SimSource (median / p99 ms)."""
+    from companion.io.camera_sources import open_source
+    from sim.camera.frame_server import FrameServer
+
+    images = [np.full((480, 640, 3), i % 256, np.uint8) for i in range(8)]
+    publish_ms, latency_ms = [], []
+    with FrameServer(port=0) as server, open_source(server.url) as source:
+        deadline = time.monotonic() + 5.0
+        while server.clients < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for i in range(n_frames):
+            t0 = time.perf_counter()
+            server.publish(images[i % len(images)], exposure_us=i)
+            t1 = time.perf_counter()
+            source.read(timeout_s=5.0)
+            t2 = time.perf_counter()
+            publish_ms.append((t1 - t0) * 1e3)
+            latency_ms.append((t2 - t0) * 1e3)
+    return {
+        "publish_640x480_median_ms": round(float(np.median(publish_ms)), 3),
+        "publish_640x480_p99_ms": round(float(np.percentile(publish_ms, 99)), 3),
+        "delivery_640x480_median_ms": round(float(np.median(latency_ms)), 3),
+        "delivery_640x480_p99_ms": round(float(np.percentile(latency_ms, 99)), 3),
+    }
+
+
 if __name__ == "__main__":  # pragma: no cover - manual use
-    for key, value in bench_render().items():
+    for key, value in {**bench_render(), **bench_frame_transport()}.items():
         print(f"{key}: {value}")

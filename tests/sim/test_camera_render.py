@@ -177,3 +177,14 @@ def test_bad_inputs_are_clear_errors(camera_cfg, targets):
         renderer.render(START, [0.0, 0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="not finite"):
         renderer.render([np.nan, 0.0, -1.0], [1.0, 0.0, 0.0, 0.0])
+
+
+def test_bench_functions_report_their_figures():
+    from sim.camera.bench import bench_frame_transport, bench_render
+
+    figures = bench_render(n_poses=5, repeats=1)
+    for case in ("fisheye_640x480", "fisheye_1280x720", "pinhole_640x480"):
+        assert figures[f"render_{case}_median_ms"] > 0
+        assert figures[f"render_{case}_p99_ms"] >= figures[f"render_{case}_median_ms"]
+    transport = bench_frame_transport(n_frames=5)
+    assert transport["delivery_640x480_median_ms"] >= transport["publish_640x480_median_ms"] > 0
