@@ -149,7 +149,6 @@ class BlobTracker:
     def reset(self) -> None:
         self._tracks = {n: _Track() for n in self.names}
         self._frame_index = -1
-        self._t_prev: float | None = None
 
     # ------------------------------------------------------------------ per frame
 
@@ -177,7 +176,7 @@ class BlobTracker:
             if not tr.alive:
                 reasons[name] = "not tracked yet"
                 continue
-            dt = t - tr.t
+            dt = max(t - tr.t, 0.0)  # a repeated or out-of-order time stamp predicts no motion
             px, py = tr.x + tr.vx * dt, tr.y + tr.vy * dt
             if external is not None and np.all(np.isfinite(external[i])):
                 px, py = float(external[i, 0]), float(external[i, 1])
@@ -201,14 +200,10 @@ class BlobTracker:
                 if name in picked:
                     results[name] = self._accept(name, picked[name], t, "full", windows.get(name))
                 else:
-                    reason = reasons.get(name, "")
-                    if reason in ("", "not tracked yet") or why_full.get(name, "").startswith(
-                            "rejected"):
-                        reason = why_full.get(name, reason)
-                    results[name] = TargetDetection(name, False, reason=reason or "not found",
+                    reason = _missing_reason(reasons.get(name, ""), why_full.get(name, ""))
+                    results[name] = TargetDetection(name, False, reason=reason,
                                                     window=windows.get(name))
                     self._miss(name)
-        self._t_prev = t
         return Detections(tuple(results[n] for n in self.names), self.required,
                           self._frame_index, t_s, full)
 
@@ -367,3 +362,13 @@ class BlobTracker:
             if tr.misses > self.vision.coast_frames:
                 tr.alive = False
                 tr.vx = tr.vy = 0.0
+
+
+def _missing_reason(window_reason: str, full_frame_reason: str) -> str:
+    """Why a target is missing: what the search window saw where it was expected, and why
+    nothing elsewhere in the frame qualified, when that adds something."""
+    if window_reason in ("", "not tracked yet"):
+        return full_frame_reason or "not found"
+    if full_frame_reason and full_frame_reason != window_reason:
+        return f"{window_reason}; elsewhere: {full_frame_reason}"
+    return window_reason
