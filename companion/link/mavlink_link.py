@@ -32,6 +32,7 @@ import contextlib
 import logging
 import math
 import os
+import socket
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -265,6 +266,7 @@ class LinkCounters:
     other_components: int = 0  # same system, not the autopilot (e.g. a camera, a gimbal)
     ignored_heartbeats: int = 0  # HEARTBEATs of GCS / onboard computers / other autopilots
     callback_errors: int = 0
+    send_dropped: int = 0  # sends after the link was lost
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -344,7 +346,6 @@ class MavlinkLink:
         self._non_autopilot_heartbeats: dict[tuple[int, int], int] = {}
         self._last_boot_ms: int | None = None
         self._bytes_seen = False
-        self._empty_reads = 0
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -495,7 +496,9 @@ class MavlinkLink:
         conn = self._conn
         if conn is None:
             return
-        got_any = False
+        if self.parsed.kind == "tcp" and self._peer_closed(conn):
+            self._link_lost("the TCP peer closed the connection")
+            return
         udp = self.parsed.kind in ("udpin", "udpout")
         for _ in range(500):  # bounded: never starve the loop under a flood
             try:
@@ -509,19 +512,25 @@ class MavlinkLink:
                 continue
             if not msgs or msgs[0] is None:
                 break
-            got_any = True
             for msg in msgs:
                 self._handle(msg)
         else:
             if self._loop is not None:
                 self._loop.call_soon(self._on_readable)  # more may be buffered
-        if got_any:
-            self._empty_reads = 0
-        elif self.parsed.kind in ("tcp", "tcpin") and self._reader_fd is not None:
-            # A readable TCP socket that yields nothing is a closed peer.
-            self._empty_reads += 1
-            if self._empty_reads > 20:
-                self._link_lost("the TCP peer closed the connection")
+
+    @staticmethod
+    def _peer_closed(conn: Any) -> bool:
+        """A readable TCP socket with nothing to peek at is a closed peer (checked before
+        pymavlink's recv, which would print and retry on every EOF)."""
+        sock = getattr(conn, "port", None)
+        if sock is None:
+            return True
+        try:
+            return sock.recv(1, socket.MSG_PEEK) == b""
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError:
+            return True
 
     def _read_datagram(self, conn: Any) -> list[Any]:
         """Parse one UDP datagram completely (what mavudp.recv_msg does one frame at a time).
@@ -774,6 +783,9 @@ class MavlinkLink:
     def _send(self, fn: Callable[[Any], None]) -> None:
         if self._conn is None:
             raise LinkError("the link is not open")
+        if self.closed_reason is not None:
+            self.counters.send_dropped += 1  # the port is gone; `closed_reason` says why
+            return
         fn(self._conn.mav)
         self.counters.sent += 1
 

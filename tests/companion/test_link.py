@@ -406,3 +406,41 @@ async def test_open_reports_missing_serial_port():
     with pytest.raises(LinkError) as info:
         await link.open()
     assert "pyserial" in str(info.value) or "does not exist" in str(info.value)
+
+
+async def test_tcp_link_and_peer_close():
+    import socket
+    import threading
+
+    from pymavlink.dialects.v20 import ardupilotmega as mav2
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+
+    def serve() -> None:
+        conn, _ = srv.accept()
+        enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+        for _ in range(3):
+            conn.sendall(mav2.MAVLink_heartbeat_message(2, 3, 81, 5, 3, 3).pack(enc))
+        threading.Event().wait(0.3)
+        conn.close()
+        srv.close()
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    link = MavlinkLink(f"tcp:127.0.0.1:{port}")
+    try:
+        ident = await link.connect(timeout_s=3.0)
+        assert ident.dialect == "ardupilot" and link.heartbeat.mode_name == "loiter"
+        for _ in range(100):
+            if link.closed_reason:
+                break
+            await asyncio.sleep(0.05)
+        assert link.closed_reason == "the TCP peer closed the connection"
+        link.send_statustext(6, "after the end")  # dropped and counted, never raises
+        assert link.counters.send_dropped >= 1
+    finally:
+        await link.close()
+        t.join(2)
