@@ -32,6 +32,7 @@ import fcntl
 import os
 import select
 import socket
+import sys
 import termios
 import threading
 import time
@@ -611,6 +612,11 @@ def open_source(
         index = int(source)
         if index < 0:
             raise CameraOpenError(f"camera index must be >= 0, got {index}")
+        device = f"/dev/video{index}"
+        if sys.platform.startswith("linux") and not os.path.exists(device):
+            raise CameraOpenError(
+                f"camera {index}: no such device ({device} does not exist; is it plugged in?)"
+            )
         return CaptureSource(
             index, is_file=False, expected_size=expected_size, to_autopilot_s=to_autopilot_s,
             latency_ms=latency_ms, open_timeout_s=connect_timeout_s,

@@ -4,6 +4,7 @@ cv2.VideoWriter/VideoCapture, clock mapping, and clear errors for bad cameras.""
 from __future__ import annotations
 
 import socket
+import threading
 import time
 
 import cv2
@@ -158,6 +159,7 @@ def test_video_file_before_clock_sync_is_flagged(tmp_path):
         ("ftp://example/x", "unknown camera source scheme"),
         ("", "empty"),
         (-1, "index must be >= 0"),
+        (7, "no such device"),
     ],
 )
 def test_unreadable_cameras_give_clear_errors(source, message):
@@ -243,3 +245,25 @@ def test_lockstep_without_markers_flush_then_drain_is_deterministic():
             frame = src.wait_stream_time(tick * 20_000, timeout_s=5.0)
             got.append(None if frame is None else int(frame.image[0, 0, 0]))
     assert got == [t if t % 2 == 0 else None for t in range(30)]
+
+
+def test_http_mjpeg_stream_through_open_source():
+    from companion.io.mjpeg import MjpegServer
+
+    with MjpegServer(port=0, max_fps=50) as view:
+        stop = threading.Event()
+
+        def publish() -> None:
+            while not stop.is_set():
+                view.publish(np.full((48, 64, 3), 128, np.uint8))
+                time.sleep(0.02)
+
+        thread = threading.Thread(target=publish, daemon=True)
+        thread.start()
+        try:
+            with open_source(view.url, expected_size=(64, 48), connect_timeout_s=10) as src:
+                frame = src.read(timeout_s=10.0)
+            assert frame.image.shape == (48, 64, 3) and abs(float(frame.image.mean()) - 128) < 5
+        finally:
+            stop.set()
+            thread.join(timeout=5)

@@ -7,6 +7,8 @@ import zlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.io.frame_protocol import (
     FLAG_LOCKSTEP,
@@ -117,3 +119,19 @@ def test_tick_records_roundtrip_and_are_validated():
     bad = _with_field(pack_tick(0, 1), "<I", 24, 64)  # a tick that claims pixels
     with pytest.raises(FrameProtocolError, match="tick record must have no pixels"):
         parse_header(bad)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    garbage=st.lists(st.binary(max_size=300), min_size=4, max_size=4),
+    chunk=st.integers(1, 5000),
+)
+def test_any_garbage_between_frames_is_skipped(garbage, chunk):
+    rng = np.random.default_rng(0)
+    frames = [pack_frame(i, i, _image(rng, (8, 8, 3))) for i in range(3)]
+    stream = garbage[0] + frames[0] + garbage[1] + frames[1] + garbage[2] + frames[2] + garbage[3]
+    dec = FrameDecoder()
+    out = []
+    for k in range(0, len(stream), chunk):
+        out += dec.feed(stream[k:k + chunk])
+    assert [f.seq for f in out] == [0, 1, 2]
