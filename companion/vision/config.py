@@ -63,7 +63,7 @@ class VisionConfig(Section):
     # Tracking: a search window of half-size max(min, factor * radius + motion), capped.
     search_min_half_px: Annotated[int, Field(ge=4)] = 12
     search_max_half_px: Annotated[int, Field(ge=8)] = 96
-    search_radius_factor: Annotated[float, Field(ge=1.5, allow_inf_nan=False)] = 2.5
+    search_radius_factor: Annotated[float, Field(ge=1.5, allow_inf_nan=False)] = 2.0
     search_motion_factor: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1.0
     # A target missed for more than this many frames is no longer searched in a window.
     coast_frames: Annotated[int, Field(ge=0, le=100)] = 3

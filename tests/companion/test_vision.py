@@ -187,6 +187,17 @@ def test_tracking_without_timestamps_uses_frame_counts():
         assert k == 0 or not det.full_frame_search
 
 
+def test_repeated_or_backward_time_stamps_do_not_derail_tracking():
+    scene = Scene(TARGETS, depth_m=3.0, seed=21)
+    tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
+    stamps = [0.0, 0.04, 0.08, 0.08, 0.06, 0.12, 0.16]  # a duplicate and a step back
+    for k, t in enumerate(stamps):
+        frame, blobs = scene.render((250 + 5.0 * k, 240), k=k)
+        det = tracker.update(frame, t)
+        assert det.all_found, f"frame {k}: {det.summary()}"
+        assert np.abs(det.centroids_px() - truth(blobs)).max() < 0.3
+
+
 def test_a_fast_jump_falls_back_to_the_full_frame():
     scene = Scene(TARGETS, depth_m=3.0, seed=7)
     tracker = BlobTracker(TARGETS, width_px=W, height_px=H)
