@@ -47,6 +47,8 @@ def draw_detections(frame: np.ndarray, detections: Detections, *, status: str = 
         if show_windows and t.window is not None:
             x0, y0, x1, y1 = t.window
             cv2.rectangle(img, (x0, y0), (x1 - 1, y1 - 1), window_c if t.found else missing_c, 1)
+            if not t.found:
+                _label(img, f"{t.name}?", (x0, max(y0 - 3, 26)), missing_c)
         if t.found:
             # Sub-pixel marker: 4 fractional bits of position.
             cx, cy = int(round(t.x_px * 16)), int(round(t.y_px * 16))
