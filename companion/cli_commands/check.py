@@ -63,10 +63,10 @@ def _load_config(path: str | None):
 
 
 def required_streams(cfg: Any) -> dict[str, float]:
-    """The streams the companion requests, at the rates its config asks for."""
+    """The streams the companion requests (as companion.service does), at its config's rates."""
     svc = cfg.service
-    return {"ATTITUDE": float(svc.attitude_rate_hz), "HIGHRES_IMU": float(svc.imu_rate_hz),
-            "EXTENDED_SYS_STATE": 5.0}
+    return {"ATTITUDE_QUATERNION": float(svc.attitude_rate_hz),
+            "HIGHRES_IMU": float(svc.imu_rate_hz), "EXTENDED_SYS_STATE": 5.0}
 
 
 # ------------------------------------------------------------------------------- link

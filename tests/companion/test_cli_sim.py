@@ -149,7 +149,7 @@ def test_px4_timed_out_when_the_autopilot_stops_answering(px4_sim):
 def test_px4_check_passes(px4_sim, capsys):
     assert _ibvs("check", "--no-camera", "--measure", "1.0", url=px4_sim.url) == EXIT_OK
     out = capsys.readouterr().out
-    assert "COM_OF_LOSS_T = 1 s" in out and "ATTITUDE at" in out
+    assert "COM_OF_LOSS_T = 1 s" in out and "ATTITUDE_QUATERNION at" in out
 
 
 def test_px4_through_a_running_companion(px4_sim, no_companion, capsys):

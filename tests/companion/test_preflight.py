@@ -181,7 +181,7 @@ def test_check_px4_fake_passes_with_safe_params(capsys):
                    "--connect", f"udpin:127.0.0.1:{port}"])
     out = capsys.readouterr().out
     assert rc == 0, out
-    assert "ATTITUDE at" in out and "COM_OBL_RC_ACT = 4 (Land" in out
+    assert "ATTITUDE_QUATERNION at" in out and "COM_OBL_RC_ACT = 4 (Land" in out
     assert "pre-flight check passed" in out
 
 
