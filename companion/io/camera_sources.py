@@ -190,6 +190,12 @@ class _LatestSlot:
             frame, self._frame = self._frame, None
             return frame
 
+    def new_stream(self) -> None:
+        """A new connection (the stand-in restarted): its clock and numbering start afresh."""
+        with self._cond:
+            self.stream_time_us = -1
+            self.newest_seq = -1
+
     def notify(self) -> None:
         with self._cond:
             self._cond.notify_all()
@@ -290,6 +296,7 @@ class SimSource(FrameSource):
                 except CameraOpenError:
                     continue
             decoder = FrameDecoder()
+            self._slot.new_stream()
             with self._io_lock:
                 self._decoder = decoder
             bad_in_a_row = 0

@@ -267,3 +267,23 @@ def test_http_mjpeg_stream_through_open_source():
         finally:
             stop.set()
             thread.join(timeout=5)
+
+
+def test_sim_source_reconnects_when_the_stand_in_restarts():
+    server = FrameServer(port=0)
+    server.start()
+    port = server.port
+    src = open_source(server.url)
+    try:
+        _wait_for_clients(server, 1)
+        server.publish(_img(1), exposure_us=5_000_000)
+        assert src.read(timeout_s=5.0).exposure_us == 5_000_000
+        server.close()
+        server = FrameServer(port=port).start()  # a new stand-in, time starts again
+        _wait_for_clients(server, 1)
+        server.publish(_img(2), exposure_us=40_000)
+        frame = src.read(timeout_s=5.0)
+        assert frame.seq == 0 and frame.exposure_us == 40_000 and src.reconnects >= 1
+    finally:
+        src.close()
+        server.close()
