@@ -511,6 +511,44 @@ def test_external_prediction_steers_the_search_windows():
         tracker.update(frame, 0.08, predicted_px=np.zeros((3, 2)))
 
 
+def test_gyro_prediction_keeps_windows_through_a_fast_rotation():
+    renderer_mod = pytest.importorskip("sim.camera.renderer")
+    from scipy.spatial.transform import Rotation
+
+    from companion.config import CameraConfig
+    from companion.core.camera_model import CameraModel
+    from companion.vision.prediction import rotate_centroids_px
+
+    camera_cfg = validate(CameraConfig, read_toml("configs/camera_default.toml")["camera"])
+    camera = CameraModel.from_config(camera_cfg)
+    renderer = renderer_mod.CameraRenderer(camera_cfg, TARGETS, np.random.default_rng(2), 2.0)
+    pos = (0.3, -0.2, -10.0)
+
+    def attitude(roll_deg: float) -> np.ndarray:
+        return Rotation.from_euler("ZYX", [10.0, 2.0, roll_deg], degrees=True).as_matrix()
+
+    def frame_at(R: np.ndarray) -> np.ndarray:
+        w_x_y_z = np.roll(Rotation.from_matrix(R).as_quat(), 1)
+        return renderer.render(pos, w_x_y_z)
+
+    plain = BlobTracker(TARGETS, width_px=W, height_px=H)
+    aided = BlobTracker(TARGETS, width_px=W, height_px=H)
+    R0, R1 = attitude(0.0), attitude(6.0)  # 6 degrees in one frame (150 deg/s)
+    first = frame_at(R0)
+    start = plain.update(first, 0.0)
+    aided.update(first, 0.0)
+    frame = frame_at(R1)
+    want = np.array([p.centroid_px for p in renderer.last_projections])
+    predicted = rotate_centroids_px(camera, start.centroids_px(), R0, R1)
+    assert np.abs(predicted - want).max() < 1.0  # rotation explains the motion
+    assert plain.update(frame, 0.04).full_frame_search  # ~25 px jump: windows missed
+    det = aided.update(frame, 0.04, predicted_px=predicted)
+    assert det.all_found and not det.full_frame_search
+    assert np.abs(det.centroids_px() - want).max() < 0.3
+    nan_rows = rotate_centroids_px(camera, np.full((4, 2), np.nan), R0, R1)
+    assert np.isnan(nan_rows).all()
+
+
 # ------------------------------------------------------------------------ debug view, bench
 
 
