@@ -151,6 +151,8 @@ class Autopilot:
         self._last_step_s = 0.0
         self._outbox: list[Outgoing] = []
         self._text_id = 0
+        self._battery_dt = 0.0
+        self._t_cached, self._t_us = 0.0, 0
         self.battery = tel.BatteryModel()
         self.links: dict[int, tel.StreamTable] = {}
         self._builder_map = self._builders()
@@ -196,7 +198,10 @@ class Autopilot:
 
     @property
     def time_usec(self) -> int:
-        return int(round(self.t_s * 1e6))
+        if self._t_cached != self.t_s:  # once per step, not once per message
+            self._t_cached = self.t_s
+            self._t_us = int(round(self.t_s * 1e6))
+        return self._t_us
 
     def observe(self, t_s: float, truth, imu=None) -> None:
         """Latest simulated time, ground truth and IMU sample."""
@@ -217,6 +222,13 @@ class Autopilot:
                                         and self._rtl_phase == 2):
             return LANDING_STATE
         return IN_AIR
+
+    def _motor_mean(self) -> float:
+        cmd = getattr(self.truth, "motor_command", None) if self.truth is not None else None
+        if cmd is None or len(cmd) == 0:
+            return 0.0
+        return float(sum(cmd.tolist()) / len(cmd)) if hasattr(cmd, "tolist") else float(
+            sum(cmd) / len(cmd))
 
     def _climbing_out(self) -> bool:
         return self._takeoff is not None
@@ -423,7 +435,10 @@ class Autopilot:
         self.t_s = t_s
         self.truth = truth
         self._update_land_state(truth)
-        self.battery.update(dt, float(np.mean(getattr(truth, "motor_command", [0.0]))))
+        self._battery_dt += dt
+        if self._battery_dt >= 0.1:  # 10 Hz is plenty for a battery
+            self.battery.update(self._battery_dt, self._motor_mean())
+            self._battery_dt = 0.0
         if self.armed:
             self._failsafe_checks()
             self._auto_disarm()
@@ -987,8 +1002,7 @@ class Autopilot:
         health = present
         if self._arming_refusal() is not None and not self.armed:
             health &= ~_SENSOR_PREARM
-        thrust = float(np.mean(getattr(self.truth, "motor_command", [0.0]))) if (
-            self.truth is not None) else 0.0
+        thrust = self._motor_mean()
         current_ca = int(self.battery.current_a(thrust if self.armed else 0.0) * 100)
         return mavlink.MAVLink_sys_status_message(
             present, present, health, 250, int(self.battery.voltage_v(thrust) * 1000),
@@ -1032,8 +1046,7 @@ class Autopilot:
         return mavlink.MAVLink_extended_sys_state_message(0, self.landed_state)
 
     def _battery_status(self):
-        thrust = float(np.mean(getattr(self.truth, "motor_command", [0.0]))) if (
-            self.truth is not None) else 0.0
+        thrust = self._motor_mean()
         cell_mv = int(self.battery.voltage_v(thrust) * 1000 / self.battery.cells)
         voltages = [cell_mv] * self.battery.cells + [65535] * (10 - self.battery.cells)
         return mavlink.MAVLink_battery_status_message(
@@ -1045,7 +1058,7 @@ class Autopilot:
             return None
         v = self.truth.velocity_ned
         heading = int(math.degrees(yaw_from_quat(self._quat()))) % 360
-        throttle = int(100 * float(np.mean(getattr(self.truth, "motor_command", [0.0]))))
+        throttle = int(100 * self._motor_mean())
         alt = self.s.home_alt_m - float(self.truth.position_ned[2])
         return mavlink.MAVLink_vfr_hud_message(
             float(np.hypot(v[0], v[1])), float(np.hypot(v[0], v[1])), heading,

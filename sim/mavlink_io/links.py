@@ -156,12 +156,17 @@ class UdpLink(Link):
         self.bound_port = self.sock.getsockname()[1]
         self.peers: dict[tuple[str, int], float] = {}
         self._parsers: dict[tuple[str, int], _Parser] = {}
+        self._dests: list[tuple[str, int]] | None = None
+        self._dest_checked = 0.0
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
     def destinations(self) -> list[tuple[str, int]]:
         now = time.monotonic()
+        if now - self._dest_checked < 0.05 and self._dests is not None:
+            return self._dests  # recomputed at most 20 times a second (wall)
+        self._dest_checked = now
         stale = [a for a, t in self.peers.items() if now - t > self.peer_timeout_s]
         for addr in stale:
             self.peers.pop(addr, None)
@@ -169,6 +174,7 @@ class UdpLink(Link):
         dests = list(self.peers)
         if self.remote is not None and self.remote not in self.peers:
             dests.append(self.remote)
+        self._dests = dests
         return dests
 
     def _transmit(self, buf: bytes) -> None:
@@ -191,6 +197,8 @@ class UdpLink(Link):
                 self.counters[f"rx_error_{errno.errorcode.get(exc.errno, exc.errno)}"] += 1
                 continue
             self.counters["rx_datagrams"] += 1
+            if addr not in self.peers:
+                self._dests = None  # a new peer gets traffic at once
             if addr not in self.peers and len(self.peers) >= MAX_PEERS:
                 oldest = min(self.peers, key=self.peers.get)
                 self.peers.pop(oldest)
