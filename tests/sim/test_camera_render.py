@@ -188,3 +188,23 @@ def test_bench_functions_report_their_figures():
         assert figures[f"render_{case}_p99_ms"] >= figures[f"render_{case}_median_ms"]
     transport = bench_frame_transport(n_frames=5)
     assert transport["delivery_640x480_median_ms"] >= transport["publish_640x480_median_ms"] > 0
+
+
+def test_mount_extrinsics_move_the_image(targets):
+    """A camera mounted with 90 degrees of yaw sees the pattern turned by 90 degrees; an offset
+    mount sees it shifted."""
+    base = CameraConfig(model="pinhole", fx_px=300.0, fy_px=300.0)
+    turned = base.model_copy(update={"mount": base.mount.model_copy(update={"yaw_deg": 90.0})})
+    shifted = base.model_copy(update={"mount": base.mount.model_copy(
+        update={"offset_m": [0.1, 0.0, 0.0]})})
+    centre = np.array([319.5, 239.5])
+    seen = {}
+    for name, cfg in (("base", base), ("turned", turned), ("shifted", shifted)):
+        r = CameraRenderer(cfg, targets, np.random.default_rng(0), noise_std=0.0)
+        r.render(GOAL, [1.0, 0.0, 0.0, 0.0])
+        seen[name] = np.array([p.centroid_px for p in r.last_projections]) - centre
+    # Red (north) is straight up in the default image; the yawed camera sees it sideways.
+    assert seen["base"][0][0] == pytest.approx(0.0, abs=1e-6) and seen["base"][0][1] < -50
+    assert np.allclose(np.abs(seen["turned"][0]), np.abs(seen["base"][0][::-1]), atol=1e-6)
+    # 0.1 m forward at 1 m height: the pattern moves about 30 px down the image.
+    assert np.allclose(seen["shifted"][:, 1] - seen["base"][:, 1], 30.0, atol=1.0)
