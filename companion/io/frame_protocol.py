@@ -219,7 +219,7 @@ class FrameDecoder:
             end = header.header_size + header.payload_len
             if len(self._buf) < end:
                 return out
-            payload = bytes(self._buf[header.header_size:end])
+            payload = self._buf[header.header_size:end]  # a copy: a writable image
             del self._buf[:end]
             self._header = None
             if header.flags & FLAG_TICK:
