@@ -24,6 +24,8 @@ import math
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from vision_frames import RED, Scene, circular_path, default_targets, truth
 
 from companion.config import ConfigError, TargetsConfig, read_toml, validate
@@ -95,6 +97,28 @@ def test_centroid_is_subpixel_and_unbiased(radius, noise, max_std):
     assert np.all(std < max_std)
     # The soft coverage mask is what buys the precision: it beats a hard mask's centroid.
     assert rms_soft < rms_hard
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(
+    x=st.floats(40.0, 60.0), y=st.floats(40.0, 60.0), radius=st.floats(1.5, 15.0),
+    squash=st.floats(0.5, 1.0), angle=st.floats(0.0, 180.0), noise=st.floats(0.0, 6.0),
+    colour=st.sampled_from(range(4)),
+)
+def test_any_disc_or_ellipse_of_any_target_colour_is_found_at_its_centre(
+        x, y, radius, squash, angle, noise, colour):
+    target = TARGETS.blobs[colour]
+    blob = SyntheticBlob(x, y, tuple(target.rgb), radius, max(radius * squash, 1.2), angle)
+    frame = render_frame(100, 100, [blob], seed=int(x * 1000) % 997, noise_sigma=noise)
+    det = BlobDetector(TARGETS)
+    found = [b for b in det.measure_window(frame, target.name, (0, 0, 100, 100), radius)
+             if b.rejected is None]
+    assert len(found) == 1
+    # 4 sigma of the precision measured above for the smallest blobs.
+    assert math.hypot(found[0].x_px - x, found[0].y_px - y) < 0.5
+    for other in TARGETS.blobs:  # and no other colour sees it
+        if other.name != target.name:
+            assert not det.measure_window(frame, other.name, (0, 0, 100, 100), radius)
 
 
 def test_centroid_of_an_ellipse_is_its_area_centroid():
