@@ -365,8 +365,9 @@ class BlobDetector:
     # ------------------------------------------------------------------ whole frame
 
     def candidate_regions(self, frame: np.ndarray) -> list[Rect]:
-        """Rectangles around every saturated region of the frame, largest first, with a margin
-        wide enough for the floor estimate; at most vision.max_candidates of them."""
+        """Rectangles around every saturated region of the frame, the most saturated and
+        largest first, with a margin about the region's own size (room for the floor
+        estimate); at most vision.max_candidates of them."""
         H, W = frame.shape[:2]
         # Proposals come from a 3x3-smoothed frame: pixel noise (which makes the grey floor
         # look faintly coloured at random) drops threefold, while even a 1.25 px disc keeps
@@ -397,11 +398,11 @@ class BlobDetector:
         for rect in self.candidate_regions(frame):  # already clipped to the image
             x0, y0, x1, y1 = rect
             hsv_crop = cv2.cvtColor(frame[y0:y1, x0:x1], self._to_hsv)
-            size = max(x1 - x0, y1 - y0) / 2.0
+            radius_guess = max(x1 - x0, y1 - y0) / 4.0  # the rect is ~twice the region's size
             for spec in wanted:
                 if not cv2.countNonZero(spec.mask(hsv_crop)):
                     continue  # no pixel of this colour here: skip the measurement
-                for blob in self.measure_window(frame, spec.name, rect, size / 2, hsv_crop):
+                for blob in self.measure_window(frame, spec.name, rect, radius_guess, hsv_crop):
                     _add_unique(found[spec.name], blob)
         return found
 
