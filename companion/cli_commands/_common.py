@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import logging
+import socket
 import sys
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -93,6 +95,22 @@ def _direct_link_allowed(url: str) -> str | None:
     return None
 
 
+def udp_port_taken(host: str, port: int) -> bool:
+    """True when another process has bound this UDP port (a companion, MAVSDK, MAVProxy).
+
+    pymavlink binds udpin ports with SO_REUSEADDR, so a second pymavlink would bind too and
+    silently take part of the stream; a probe *without* SO_REUSEADDR fails instead.
+    """
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, port))
+        return False
+    except OSError as exc:
+        return exc.errno == errno.EADDRINUSE
+    finally:
+        probe.close()
+
+
 async def with_link(args: argparse.Namespace,
                     action: Callable[[Any], Awaitable[int]]) -> int:
     """Open the link from --connect, wait for the autopilot, run `action(link)`, close."""
@@ -104,6 +122,13 @@ async def with_link(args: argparse.Namespace,
     except ConnectionUrlError as exc:
         err(f"bad --connect: {exc}")
         return EXIT_USAGE
+    p = link.parsed
+    if p.kind == "udpin" and p.host is not None and p.port is not None and udp_port_taken(
+            p.host, p.port):
+        err(f"UDP port {p.port} is already in use by another process (a companion of another "
+            "user, MAVSDK, MAVProxy?). Binding it too would split its stream. Go through the "
+            "companion, or talk to the autopilot with --connect udpout:127.0.0.1:14580")
+        return EXIT_LINK
     try:
         await link.open()
         ident = await link.wait_autopilot(args.wait, progress=err)

@@ -345,7 +345,6 @@ class MavlinkLink:
         self._timesync_sent: deque[int] = deque(maxlen=16)
         self._non_autopilot_heartbeats: dict[tuple[int, int], int] = {}
         self._last_boot_ms: int | None = None
-        self._bytes_seen = False
 
     # ------------------------------------------------------------------------ lifecycle
 

@@ -151,3 +151,16 @@ def test_commands_go_through_a_running_companion(no_companion, capsys):
     assert "through the running companion" in out
     assert "companion: engaged" in out and "mode AUTO.LAND" in out
     assert "no GPS" in err and "not armed" in err and "owns the autopilot link" in err
+
+
+def test_never_shares_a_udp_port_another_process_has_bound(capsys):
+    import socket
+    port = free_udp_port()
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # as pymavlink's udpin binds
+    holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    holder.bind(("127.0.0.1", port))
+    try:
+        assert main(["status", "--connect", f"udpin:127.0.0.1:{port}"]) == EXIT_LINK
+    finally:
+        holder.close()
+    assert "already in use by another process" in capsys.readouterr().err
