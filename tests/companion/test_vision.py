@@ -535,6 +535,34 @@ def test_external_prediction_steers_the_search_windows():
         tracker.update(frame, 0.08, predicted_px=np.zeros((3, 2)))
 
 
+def test_random_poses_of_the_stand_in_camera_every_whole_disc_found_no_partial_one():
+    renderer_mod = pytest.importorskip("sim.camera.renderer")
+    from scipy.spatial.transform import Rotation
+
+    from companion.config import CameraConfig
+
+    camera = validate(CameraConfig, read_toml("configs/camera_default.toml")["camera"])
+    renderer = renderer_mod.CameraRenderer(camera, TARGETS, np.random.default_rng(3), 2.0)
+    rng = np.random.default_rng(5)
+    whole, worst = 0, 0.0
+    for _ in range(100):  # 0.8-12 m high, up to 3 m off the pattern, tilted up to 30 deg
+        pos = (rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(0.8, 12.0))
+        roll, pitch, yaw = rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(-180, 180)
+        x, y, z, w = Rotation.from_euler("ZYX", [yaw, pitch, roll], degrees=True).as_quat()
+        det = BlobTracker(TARGETS, width_px=W, height_px=H).update(
+            renderer.render(pos, [w, x, y, z]))
+        for proj, t in zip(renderer.last_projections, det.targets, strict=True):
+            if proj.fully_visible:
+                whole += 1
+                assert t.found, f"{proj.name} at {pos}: {t.reason}"
+                worst = max(worst, float(np.abs(np.array(t.centroid_px) - proj.centroid_px).max()))
+            else:  # cut by the image border or out of view: never a (biased) detection
+                assert not t.found, f"{proj.name} at {pos} is only partly in view"
+    print(f"random poses: {whole} whole discs, worst centroid error {worst:.3f} px")
+    assert whole > 250
+    assert worst < 0.2
+
+
 def test_gyro_prediction_keeps_windows_through_a_fast_rotation():
     renderer_mod = pytest.importorskip("sim.camera.renderer")
     from scipy.spatial.transform import Rotation
