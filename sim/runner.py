@@ -115,6 +115,8 @@ class Simulation:
         self._hb_every = max(1, round(1.0 / self.dt_s))
         self._stop = False
         self._in_barrier = False
+        self.keep_outbox = not open_links  # scripted runs keep what the autopilot sent
+        self._outbox_log: list = []
 
         # links
         self.links: dict[int, UdpLink | TcpLink] = {}
@@ -190,10 +192,13 @@ class Simulation:
             if unknown:
                 raise ValueError(f"faults.occlude_blobs: no such blob(s) {sorted(unknown)}")
             visible = [b for b in self.cfg.targets.blobs if b.name not in f.occlude_blobs]
-            if visible:
-                targets = self.cfg.targets.model_copy(update={"blobs": visible})
-                self.occluded_renderer = CameraRenderer(
-                    self.cfg.camera, targets, np.random.default_rng(seed_seq.spawn(1)[0]), noise)
+            if not visible:
+                # every blob hidden: a layout needs one disc, so put it far out of any view
+                far = self.cfg.targets.blobs[0].model_copy(update={"x_m": 1e5, "y_m": 1e5})
+                visible = [far]
+            targets = self.cfg.targets.model_copy(update={"blobs": visible})
+            self.occluded_renderer = CameraRenderer(
+                self.cfg.camera, targets, np.random.default_rng(seed_seq.spawn(1)[0]), noise)
         if serve and self.cfg.frames.port:
             from sim.camera.frame_server import FrameServer
 
@@ -252,13 +257,37 @@ class Simulation:
         if handle:
             self.ap.handle(msg, link_id)
 
+    def inject(self, msg, link: int = API_LINK, src: tuple[int, int] = (255, 190)) -> list:
+        """Hand the autopilot a message as if it had arrived on `link` from `src`.
+
+        For scripted scenarios and tests without sockets; returns what the autopilot
+        answered (COMMAND_ACK, PARAM_VALUE, STATUSTEXT...).
+        """
+        msg._header = mavlink.MAVLink_header(msg.id, srcSystem=src[0], srcComponent=src[1])
+        self.ap.handle(msg, link)
+        out = self.ap.take_outbox()
+        self._outbox_log.extend(out)
+        for o in out:
+            targets = self.links.values() if o.link is None else (
+                [self.links[o.link]] if o.link in self.links else [])
+            for lk in targets:
+                lk.send(o.msg, self.t_s)
+        return [o.msg for o in out]
+
     def _drain_outbox(self) -> None:
-        for out in self.ap.take_outbox():
+        outbox = self.ap.take_outbox()
+        if self.keep_outbox:
+            self._outbox_log.extend(outbox)
+        for out in outbox:
             if out.link is None:
                 for link in self.links.values():
                     link.send(out.msg, self.t_s)
             elif out.link in self.links:
                 self.links[out.link].send(out.msg, self.t_s)
+
+    def sent_texts(self) -> list[str]:
+        """STATUSTEXTs the autopilot produced (scripted runs without links)."""
+        return [o.msg.text for o in self._outbox_log if o.msg.get_type() == "STATUSTEXT"]
 
     def _send_to_link(self, link_id: int, msg) -> None:
         link = self.links.get(link_id)
@@ -392,6 +421,7 @@ class Simulation:
                 if self.occluded_renderer is not None and (
                         f.occlude_start_s <= t_s < f.occlude_end_s):
                     renderer = self.occluded_renderer
+                    self.counters["frames_occluded_fault"] += 1
                 image = renderer.render(self.truth.position_ned, self.truth.quat_wxyz)
                 release = t_s + self.cfg.camera.latency_ms / 1000.0
                 self._frame_queue.append((release, seq, t_us, image))
