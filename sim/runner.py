@@ -132,6 +132,7 @@ class Simulation:
         self.frame_server = None
         self.mjpeg = None
         self.frames_published = 0
+        self.last_published_seq = -1  # what the lockstep TICK marker names
         self._frame_seq = 0
         self._frame_queue: list[tuple[float, int, int, np.ndarray]] = []
         self._frame_period_us = int(round(1e6 / cfg.camera.rate_hz))
@@ -325,11 +326,13 @@ class Simulation:
 
     def _tick_barrier(self) -> None:
         """End of a lockstep tick: markers out, then wait for every peer's acknowledgement."""
-        if self.frame_server is not None:
-            self.frame_server.flush(1.0)
         now_ms = self.ap.time_boot_ms
+        if self.frame_server is not None:
+            # in-stream tick record, then a bounded wait until clients hold every byte
+            self.frame_server.publish_tick(self.ap.time_usec)
+            self.frame_server.flush(1.0)
         marker = mavlink.MAVLink_named_value_int_message(now_ms, b"TICK",
-                                                          self._frame_seq - 1)
+                                                          self.last_published_seq)
         start = time.monotonic()
         self._in_barrier = True
         for peer in self.peers.values():
@@ -428,6 +431,7 @@ class Simulation:
         while self._frame_queue and self._frame_queue[0][0] <= t_s + 1e-9:
             _, seq, exp_us, image = self._frame_queue.pop(0)
             self.frames_published += 1
+            self.last_published_seq = seq
             if self.frame_server is not None:
                 self.frame_server.publish(image, exp_us, seq)
             if self.mjpeg is not None:
@@ -520,29 +524,16 @@ def _name(msg) -> str:
     return raw.split("\x00", 1)[0]
 
 
-# The MJPEG live view belongs to the camera engineer (sim/camera); used only if present.
 def _open_mjpeg(port: int):
-    try:
-        from sim.camera import mjpeg  # type: ignore[attr-defined]
-    except ImportError:
-        return None
-    server_cls = getattr(mjpeg, "MjpegServer", None)
-    if server_cls is None:
-        return None
-    server = server_cls("127.0.0.1", port)
-    start = getattr(server, "start", None)
-    return start() or server if start else server
+    """The stand-in camera's live view for people (companion.io.mjpeg, shared code)."""
+    from companion.io.mjpeg import MjpegServer
+
+    return MjpegServer("127.0.0.1", port, title="stand-in camera").start()
 
 
 def _mjpeg_push(server, image) -> None:
-    for name in ("publish", "push", "update"):
-        fn = getattr(server, name, None)
-        if fn is not None:
-            fn(image)
-            return
+    server.publish(image)
 
 
 def _close(server) -> None:
-    fn = getattr(server, "close", None) or getattr(server, "stop", None)
-    if fn is not None:
-        fn()
+    server.close()
