@@ -127,3 +127,62 @@ def test_lockstep_without_peers_runs_free_and_deterministic(tmp_path):
         assert rs.sim.frames_published == 50  # 25 Hz camera for 2 s
         logs.append((tmp_path / name / "truth.csv").read_bytes())
     assert logs[0] == logs[1]
+
+
+class FramePeer(ScriptedPeer):
+    """A peer that also reads the camera: on each marker, the frame the marker names."""
+
+    def __init__(self, port: int, frame_port: int):
+        super().__init__(port)
+        from companion.io.camera_sources import SimSource
+
+        self.source = SimSource("127.0.0.1", frame_port)
+        self.frames: list[tuple[int, int, int]] = []  # (tick ms, seq, exposure us)
+
+    def run(self, wall_limit_s: float = 60.0) -> None:
+        deadline = time.monotonic() + wall_limit_s
+        joined = False
+        while time.monotonic() < deadline:
+            for msg in self.messages():
+                mtype = msg.get_type()
+                if mtype == "HEARTBEAT" and not joined:
+                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", 1))
+                elif mtype == "NAMED_VALUE_INT" and msg.name == "LOCKSTEP":
+                    joined = True
+                elif mtype == "NAMED_VALUE_INT" and msg.name == "TICK":
+                    t_ms = msg.time_boot_ms
+                    if t_ms >= 1000:
+                        self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", 0))
+                        return
+                    frame = self.source.wait_for_seq(msg.value, timeout_s=5.0)
+                    if frame is not None:
+                        self.frames.append((t_ms, frame.seq, frame.exposure_us))
+                    self.send(mavlink.MAVLink_named_value_int_message(t_ms, b"TICK", 0))
+
+
+def test_lockstep_frames_reach_the_peer_stamped_and_in_order():
+    from standin_harness import free_port
+
+    frame_port = free_port(socket.SOCK_STREAM)
+    rs = RunningSim("px4", lockstep=True, seed=5, max_sim_s=1.2,
+                    frames={"enabled": True, "port": frame_port, "mjpeg_port": 0},
+                    tables={"lockstep": {"wait_for_peers": 1, "join_timeout_s": 20.0,
+                                         "peer_timeout_s": 2.0}})
+    peer = FramePeer(rs.api_port, frame_port)
+    rs.start()
+    try:
+        peer.run()
+        rs._thread.join(timeout=60)
+    finally:
+        rs.stop()
+        peer.source.close()
+        peer.sock.close()
+    latency_us = int(rs.cfg.camera.latency_ms * 1000)
+    assert len(peer.frames) >= 20  # 25 Hz for about 1 s, each seen exactly once
+    seqs = [s for _, s, _ in peer.frames]
+    assert seqs == sorted(set(seqs)) and seqs[0] == 0
+    for t_ms, _seq, exposure_us in peer.frames:
+        # a frame is delivered after its latency, on the tick that publishes it
+        assert t_ms * 1000 - exposure_us >= latency_us - 1
+        assert t_ms * 1000 - exposure_us < latency_us + 20_000 + 2500
+    assert rs.sim.counters["lockstep_peers_dropped"] == 0  # it left cleanly
