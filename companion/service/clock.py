@@ -72,15 +72,25 @@ class RealTimeClock:
 
 
 class LockstepClock:
-    """Simulated time from the stand-in's tick markers; one step per tick."""
+    """Simulated time from the stand-in's tick markers; one step per tick.
+
+    If the stand-in falls silent (killed, hung) for `stall_s` of wall time, time advances in
+    wall time instead, so the heartbeat timeout and the failsafes still fire: a dead
+    stand-in is never a deadlock on this side either.
+    """
 
     lockstep = True
 
-    def __init__(self) -> None:
+    def __init__(self, stall_s: float = 1.0, monotonic=time.monotonic) -> None:
         self._now = 0.0
         self._ticks: asyncio.Queue[float] = asyncio.Queue()
         self.last_tick_ms: int | None = None
         self.last_frame_seq: int = -1
+        self.stall_s = stall_s
+        self.stalls = 0
+        self.stalled = False  # the last wait_period ended without a tick
+        self._monotonic = monotonic
+        self._last_advance_wall = monotonic()
 
     def now(self) -> float:
         return self._now
@@ -90,17 +100,29 @@ class LockstepClock:
         # forward between ticks (before the first marker), never backwards.
         if math.isfinite(autopilot_s) and autopilot_s > self._now:
             self._now = autopilot_s
+            self._last_advance_wall = self._monotonic()
 
     def on_tick(self, time_boot_ms: int, frame_seq: int = -1) -> None:
         """A TICK marker arrived: time is now t_k; wake the periodic loop."""
         self.last_tick_ms = int(time_boot_ms)
         self.last_frame_seq = int(frame_seq)
         self._now = max(self._now, time_boot_ms / 1000.0)
+        self._last_advance_wall = self._monotonic()
         self._ticks.put_nowait(time_boot_ms / 1000.0)
 
     async def wait_period(self, period_s: float) -> float:
         """Wait for the next tick (every tick is acknowledged, whatever the period)."""
-        t = await self._ticks.get()
+        try:
+            t = await asyncio.wait_for(self._ticks.get(), self.stall_s)
+        except asyncio.TimeoutError:
+            # No tick: let time run in wall time so the timeouts notice the silence.
+            self.stalls += 1
+            self.stalled = True
+            wall = self._monotonic()
+            self._now += max(0.0, wall - self._last_advance_wall)
+            self._last_advance_wall = wall
+            return self._now
+        self.stalled = False
         # Ticks queued while a step ran are collapsed to the newest: acknowledge the latest.
         while not self._ticks.empty():
             t = self._ticks.get_nowait()

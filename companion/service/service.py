@@ -137,6 +137,7 @@ class CompanionService:
         self._autopilot_info: dict[str, Any] = {}
         self.mode_requests: list[str] = []
         self.transitions: list[sm.Transition] = []
+        self.transition_steps: list[int] = []  # the step number of each transition
         self.setpoints_sent = 0
         self.steps = 0
         # Logs
@@ -395,6 +396,11 @@ class CompanionService:
 
     async def request(self, request: sm.Request, timeout_s: float = 5.0) -> sm.Reply:
         """Engage/disengage through the state machine; the reply says what happened."""
+        if (request == sm.Request.ENGAGE and self._dialect() == "ardupilot"
+                and self._setup_done and self._engage_blocker):
+            # The pilot may have fixed GUID_OPTIONS / ATC_ANGLE_BOOST since start-up: re-read.
+            self._engage_blocker = None
+            await self._check_ardupilot()
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._requests.append(_PendingRequest(request, fut))
         try:
@@ -602,8 +608,10 @@ class CompanionService:
         """Lockstep: every frame the stand-in published up to this tick, before the step."""
         if self._frame_source is None or not self._frames_by_tick():
             return
+        if getattr(self.clock, "stalled", False):
+            return  # no tick: the stand-in is silent, there is no tick record to wait for
         try:
-            frame = await self._frame_source.frame_at_tick(int(round(t * 1e6)))
+            frame = await self._frame_source.frame_at_tick(int(round(t * 1e6)), timeout_s=2.0)
         except Exception as exc:
             self._event(f"camera read failed: {exc}")
             return
@@ -676,6 +684,7 @@ class CompanionService:
     def _apply(self, action: sm.Action, t: float, pending: _PendingRequest | None) -> None:
         if isinstance(action, sm.Transition):
             self.transitions.append(action)
+            self.transition_steps.append(self.steps)
             self._event(action.text(), severity=action.severity, transition=action)
         elif isinstance(action, sm.ResetEstimator):
             self.control.engage(t)

@@ -270,10 +270,10 @@ async def test_engage_then_disengage_on_mode_change_within_one_period(tmp_path):
         h.ap.set_mode_by_pilot("position")
         await wait_for(lambda: h.service.machine.state == sm.State.READY, 2.0, "disengaged")
         unsub()
-        ready_step = next(i for i, tr in enumerate(h.service.transitions)
-                          if tr.to_state == sm.State.READY and "left the control mode" in tr.reason)
-        assert ready_step >= 0
-        assert h.service.steps - seen["hb_step"] <= 3  # at most a period (plus the one running)
+        i = next(i for i, tr in enumerate(h.service.transitions)
+                 if tr.to_state == sm.State.READY and "left the control mode" in tr.reason)
+        # The first step after the HEARTBEAT arrived disengaged: within one setpoint period.
+        assert h.service.transition_steps[i] == seen["hb_step"] + 1
         # Never re-engages by itself, even back in OFFBOARD.
         h.ap.set_mode_by_pilot("offboard")
         await asyncio.sleep(0.3)
@@ -475,3 +475,131 @@ if os.environ.get("IBVS_SERVICE_DEBUG"):
     import logging
 
     logging.basicConfig(level=logging.DEBUG)
+
+
+# ------------------------------------------------------------- against the real stand-in
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class StandIn:
+    """`ibvs sim --lockstep` as a subprocess on free loopback ports (ended by its pid)."""
+
+    def __init__(self, tmp_path, dialect: str = "px4", faults: str = "") -> None:
+        import subprocess
+        import sys
+
+        self.api_port, self.companion_port = free_udp_port(), free_udp_port()
+        self.frames_port = free_tcp_port()
+        self.config = tmp_path / "both.toml"
+        self.config.write_text(f"""
+include = ["{CONFIG_DIR / 'sim_default.toml'}", "{CONFIG_DIR / 'companion_default.toml'}"]
+[links]
+tcp_port = 0
+[links.api]
+bind_port = {self.api_port}
+remote_port = {self.companion_port}
+[links.gcs]
+bind_port = {free_udp_port()}
+remote_port = {free_udp_port()}
+enabled = false
+[frames]
+port = {self.frames_port}
+mjpeg_port = 0
+[log]
+dir = "{tmp_path / 'sim'}"
+[faults]
+{faults}
+[service]
+link_url = "udpin:127.0.0.1:{self.companion_port}"
+camera_source = "sim://127.0.0.1:{self.frames_port}"
+clock = "lockstep"
+log_dir = "{tmp_path}"
+failsafe_hover_s = 0.5
+""")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "sim", "--config", str(self.config),
+             "--lockstep", "--lockstep-peers", "1", "--dialect", dialect, "--duration", "300"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def close(self) -> None:
+        import subprocess
+
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+async def wait_sim_time(service: CompanionService, t_s: float, wall_s: float = 60.0) -> None:
+    await wait_for(lambda: service.clock.now() >= t_s, wall_s, f"autopilot time {t_s} s")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+async def test_against_the_stand_in_engage_disengage_and_targets_lost(tmp_path):
+    sim = StandIn(tmp_path, faults='occlude_blobs = ["red"]\nocclude_start_s = 45.0\n'
+                                   'occlude_end_s = 60.0')
+    try:
+        cfg = load_companion_config(sim.config)
+        service = CompanionService(cfg, control_socket=False)
+        # The stand-in needs a moment to bind its frame server.
+        for _ in range(50):
+            try:
+                await service.start()
+                break
+            except Exception:
+                await asyncio.sleep(0.2)
+                service = CompanionService(cfg, control_socket=False)
+        else:
+            pytest.fail("could not start the companion against the stand-in: "
+                        + sim.proc.stderr.read(2000).decode(errors="replace"))
+        try:
+            link = service.link
+            await wait_for(lambda: service.machine.state == sm.State.READY, 20.0, "ready")
+            await wait_for(lambda: service._setup_done, 20.0, "setup")
+            assert (await link.arm()).ok
+            assert (await link.takeoff(3.0)).ok
+            await wait_sim_time(service, service.clock.now() + 15.0)
+            assert (await link.set_mode("offboard")).ok  # our neutral stream made it possible
+            await wait_for(lambda: service.control.targets_visible, 10.0, "targets in view")
+            reply = await service.request(sm.Request.ENGAGE)
+            assert reply.accepted, reply.message
+            delta0 = service.control.telemetry.delta_norm
+            await wait_sim_time(service, service.clock.now() + 8.0)
+            assert service.machine.state == sm.State.ENGAGED
+            assert service.control.telemetry.delta_norm < 0.3 * delta0  # converging
+            # The pilot takes over (HOLD): disengaged at once, within a setpoint period.
+            seen: dict = {}
+            hold = modes.resolve("px4", "hold").custom_mode
+
+            def on_hb(msg):
+                if msg.custom_mode == hold and "step" not in seen:
+                    seen["step"] = service.steps
+            unsub = link.subscribe("HEARTBEAT", on_hb)
+            assert (await link.set_mode("hold")).ok
+            await wait_for(lambda: service.machine.state == sm.State.READY, 10.0, "ready")
+            unsub()
+            i = next(i for i, tr in enumerate(service.transitions)
+                     if tr.to_state == sm.State.READY and "left the control mode" in tr.reason)
+            assert service.transition_steps[i] == seen["step"] + 1
+            # Back in OFFBOARD (the pilot again), engaged again; then the red disc is hidden.
+            assert (await link.set_mode("offboard")).ok
+            assert (await service.request(sm.Request.ENGAGE)).accepted
+            await wait_for(lambda: service.machine.state == sm.State.FAILSAFE, 60.0, "failsafe")
+            assert "targets lost" in service.machine.reason
+            await wait_for(lambda: service.machine.state == sm.State.READY, 20.0, "hold taken")
+            assert service.mode_requests and service.mode_requests[0] == "hold"
+            assert link.heartbeat.mode.name == "hold"
+            assert service.watchdog.steps > 100
+        finally:
+            await service.shutdown()
+    finally:
+        sim.close()
