@@ -60,7 +60,8 @@ from companion.link.urls import ParsedUrl, parse_connection_url  # noqa: E402
 log = logging.getLogger("companion.link")
 
 if os.environ.get("MAVLINK20") != "1" or mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
-    mavutil.set_dialect("ardupilotmega")  # pymavlink was imported before us without MAVLINK20
+    # pymavlink was imported before us without MAVLINK20: reload its dialect in v2 framing
+    mavutil.set_dialect(getattr(mavutil, "current_dialect", "ardupilotmega"))
 mavlink = mavutil.mavlink
 
 MAV_COMP_ID_AUTOPILOT1 = 1

@@ -260,7 +260,7 @@ class FakeAutopilot:
             if int(msg.param1) == 148:
                 self._ack(msg, 0)
                 self.conn.mav.autopilot_version_send(
-                    58575, 0x010F04FF, 0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0)
+                    58575, 0x010F04FF, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0, [0] * 18)
             else:
                 self._ack(msg, 2)
         else:

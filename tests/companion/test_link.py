@@ -444,3 +444,42 @@ async def test_tcp_link_and_peer_close():
     finally:
         await link.close()
         t.join(2)
+
+
+async def test_request_message_autopilot_version(px4):
+    fake, link = px4
+    version = await link.request_message("AUTOPILOT_VERSION")
+    assert version is not None and version.capabilities == 58575
+    assert link.has_set_attitude_target(version)
+    assert await link.request_message("HOME_POSITION", timeout_s=0.5) is None  # DENIED
+
+
+async def test_random_bytes_never_break_the_link():
+    import random
+    import socket
+
+    rng = random.Random(1234)
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}")
+    await link.open()
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    fake = FakeAutopilot(port, "px4")
+    try:
+        for _ in range(300):
+            size = rng.randint(1, 300)
+            data = bytes(rng.getrandbits(8) for _ in range(size))
+            if rng.random() < 0.3:
+                data = bytes([rng.choice([0xFD, 0xFE])]) + data  # fake frame starts
+            junk.sendto(data, ("127.0.0.1", port))
+            if rng.random() < 0.1:
+                await asyncio.sleep(0)
+        fake.start()
+        ident = await link.wait_autopilot(5.0)  # still finds the autopilot afterwards
+        assert ident.dialect == "px4"
+        c = link.counters
+        assert c.garbage + c.bad_crc + c.unknown_messages >= 100
+        assert (await link.set_mode("land")).ok
+    finally:
+        junk.close()
+        await link.close()
+        fake.stop()
