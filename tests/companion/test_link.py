@@ -483,3 +483,17 @@ async def test_random_bytes_never_break_the_link():
         junk.close()
         await link.close()
         fake.stop()
+
+
+def test_mavlink2_even_if_pymavlink_was_imported_first_without_mavlink20():
+    import os
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
+    code = ("from pymavlink import mavutil; assert mavutil.mavlink.WIRE_PROTOCOL_VERSION == '1.0';"
+            "import companion.link.mavlink_link as m; print(m.mavlink.WIRE_PROTOCOL_VERSION,"
+            " mavutil.mavlink.WIRE_PROTOCOL_VERSION)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["2.0", "2.0"]
