@@ -30,7 +30,7 @@ __all__ = ["ServiceConfig", "HoverEstimatorConfig", "CompanionConfig", "load_com
 class HoverEstimatorConfig(Section):
     """Online hover-thrust estimate from HIGHRES_IMU (an extension beyond the paper)."""
 
-    enabled: bool = True
+    enabled: bool = False  # on in the flight configs (companion_default.toml), off for the paper
     accel_noise_m_s2: PositiveFloat = 1.0
     process_noise_per_s: NonNegFloat = 1e-5
     initial_std: PositiveFloat = 0.1

@@ -148,6 +148,7 @@ class CompanionService:
         self.flight_log: FlightLog | None = None
         self.tlog: TelemetryLog | None = None
         self._tracker: Any = None
+        self.debug_view: Any = None  # the MJPEG live view of the detections (debug_view_port)
 
     # -------------------------------------------------------------------- lifecycle
 
@@ -213,6 +214,8 @@ class CompanionService:
         self._subscribe()
         if self._use_control_socket:
             await self._start_control_socket()
+        if self.svc.debug_view_port:
+            self._start_debug_view()
         self._tasks = [
             asyncio.create_task(self._setpoints(), name="ibvs-setpoints"),
             asyncio.create_task(self._setup_autopilot(), name="ibvs-setup"),
@@ -238,6 +241,9 @@ class CompanionService:
         if self._control_server is not None:
             with contextlib.suppress(Exception):
                 await self._control_server.close()
+        if self.debug_view is not None:
+            with contextlib.suppress(Exception):
+                self.debug_view.close()
         if self._frame_source is not None:
             with contextlib.suppress(Exception):
                 await self._frame_source.close()
@@ -263,6 +269,29 @@ class CompanionService:
         kwargs = {} if vision_cfg is None else {"vision": vision_cfg}
         return BlobTracker(self.cfg.targets, width_px=self.cfg.camera.width_px,
                            height_px=self.cfg.camera.height_px, **kwargs)
+
+    def _start_debug_view(self) -> None:
+        try:
+            from companion.io.mjpeg import MjpegServer, MjpegServerError
+        except ImportError:
+            self._event("debug view not available in this build")
+            return
+        try:
+            self.debug_view = MjpegServer(port=self.svc.debug_view_port, title="companion").start()
+            self._event(f"debug view on {self.debug_view.url}")
+        except MjpegServerError as exc:
+            self._event(f"debug view not started: {exc}")
+
+    def _publish_debug_view(self, image: Any, detections: Any) -> None:
+        """Draw the detections only while someone watches (the drawing costs time)."""
+        if self.debug_view is None or detections is None or self.debug_view.viewers == 0:
+            return
+        from companion.vision.debug_view import draw_detections
+
+        tel = self.control.telemetry
+        status = (f"{self.machine.state.value} dhat {self.control.adaptive.dhat:.2f} "
+                  f"rho {self.control.adaptive.rhohat:.2f} |delta| {tel.delta_norm:.3f}")
+        self.debug_view.publish(draw_detections(image, detections, status=status))
 
     def _attach_tlog(self) -> None:
         self.tlog = TelemetryLog(self.tlog_path)
@@ -586,6 +615,7 @@ class CompanionService:
             rays = self.camera.pixels_to_rays_body(detections.centroids_px())
         engaged = self.machine.state == sm.State.ENGAGED
         rec = self.control.on_frame(t, rays, all_found, engaged)
+        self._publish_debug_view(frame.image, detections)
         if self.flight_log is not None:
             tel = self.control.telemetry
             self.flight_log.write("frame", {

@@ -603,3 +603,16 @@ async def test_against_the_stand_in_engage_disengage_and_targets_lost(tmp_path):
             await service.shutdown()
     finally:
         sim.close()
+
+
+async def test_debug_view_serves_annotated_frames_while_watched(tmp_path):
+    import urllib.request
+
+    async with Harness(tmp_path, debug_view_port=free_tcp_port()) as h:
+        url = h.service.debug_view.url
+
+        def fetch() -> bytes:
+            with urllib.request.urlopen(url, timeout=5) as resp:
+                return resp.read(30000)
+        data = await asyncio.get_running_loop().run_in_executor(None, fetch)
+        assert b"\xff\xd8" in data  # a JPEG in the multipart stream
