@@ -131,6 +131,8 @@ class CompanionService:
         self._attitude_t: float | None = None
         self._position_t: float | None = None
         self._engage_blocker: str | None = None
+        # ArduPilot with GUID_OPTIONS bit 3 clear reads `thrust` as a climb rate (0.5 = hold).
+        self._ap_thrust_is_climb_rate = False
         self._setup_done = False
         self._last_telemetry_t = -math.inf
         self._lockstep_joined = False
@@ -553,6 +555,7 @@ class CompanionService:
         blockers = []
         try:
             opts = int((await self._link.param_get("GUID_OPTIONS")).value)
+            self._ap_thrust_is_climb_rate = not opts & 8
             if not opts & 8:
                 blockers.append(f"GUID_OPTIONS bit 3 is not set (value {opts}): the thrust "
                                 "field would be a climb rate; set GUID_OPTIONS to include 8")
@@ -689,7 +692,10 @@ class CompanionService:
         sent = False
         if cmd is not None and obs.link_open and link.identity is not None:
             try:
-                link.send_attitude_target(ms, cmd.q_wxyz, self.control.wire_thrust(cmd, obs.dialect))
+                thrust = self.control.wire_thrust(cmd, obs.dialect)
+                if obs.dialect == "ardupilot" and self._ap_thrust_is_climb_rate:
+                    thrust = 0.5  # neutral as a climb rate: hold altitude (never engaged so)
+                link.send_attitude_target(ms, cmd.q_wxyz, thrust)
                 self.setpoints_sent += 1
                 sent = True
             except ValueError as exc:

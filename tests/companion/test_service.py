@@ -616,3 +616,45 @@ async def test_debug_view_serves_annotated_frames_while_watched(tmp_path):
                 return resp.read(30000)
         data = await asyncio.get_running_loop().run_in_executor(None, fetch)
         assert b"\xff\xd8" in data  # a JPEG in the multipart stream
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+async def test_against_the_ardupilot_stand_in(tmp_path):
+    sim = StandIn(tmp_path, dialect="ardupilot")
+    try:
+        cfg = load_companion_config(sim.config)
+        for _ in range(50):
+            service = CompanionService(cfg, control_socket=False)
+            try:
+                await service.start()
+                break
+            except Exception:
+                await asyncio.sleep(0.2)
+        else:
+            pytest.fail("could not start the companion against the ArduPilot stand-in")
+        try:
+            link = service.link
+            await wait_for(lambda: service._setup_done, 20.0, "setup")
+            assert (await link.set_mode("guided")).ok
+            assert (await link.arm()).ok
+            assert (await link.takeoff(3.0)).ok
+            await wait_sim_time(service, service.clock.now() + 12.0)
+            assert service.setpoints_sent == 0  # a setpoint in GUIDED would end position hold
+            assert (await link.set_mode("guided_nogps")).ok
+            await wait_for(lambda: service.control.targets_visible, 10.0, "targets in view")
+            reply = await service.request(sm.Request.ENGAGE)
+            if "GUID_OPTIONS" in reply.message or "ATC_ANGLE_BOOST" in reply.message:
+                assert not reply.accepted
+                await link.param_set("GUID_OPTIONS", 8)
+                await link.param_set("ATC_ANGLE_BOOST", 0)
+                reply = await service.request(sm.Request.ENGAGE)
+            assert reply.accepted, reply.message
+            delta0 = service.control.telemetry.delta_norm
+            await wait_sim_time(service, service.clock.now() + 10.0)
+            assert service.machine.state == sm.State.ENGAGED
+            assert service.control.telemetry.delta_norm < 0.3 * delta0
+        finally:
+            await service.shutdown()
+    finally:
+        sim.close()
