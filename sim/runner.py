@@ -257,6 +257,8 @@ class Simulation:
             self.counters["forwarded"] += 1
         if handle:
             self.ap.handle(msg, link_id)
+        else:
+            self.counters["not_addressed_to_us"] += 1  # another system's: forwarded only
 
     def inject(self, msg, link: int = API_LINK, src: tuple[int, int] = (255, 190)) -> list:
         """Hand the autopilot a message as if it had arrived on `link` from `src`.

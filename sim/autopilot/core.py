@@ -315,7 +315,7 @@ class Autopilot:
         self._ap_angle_mode = False
         self._ap_climb_int = 0.0
         self._capture_hold()
-        if info.name == "land":
+        if info.name == "land" and self.px4:  # (ArduPilot prints nothing here)
             self.statustext(INFO, "Landing at current position")
 
     def _capture_hold(self) -> None:
@@ -451,11 +451,12 @@ class Autopilot:
             landed = landed and truth.on_ground  # give the climb-out a moment
         if landed and not self.landed:
             self.landed_since_s = self.t_s
-            if self.armed:
+            if self.armed and self.px4:
                 self.statustext(INFO, "Landing detected")
         if not landed and self.landed and self.armed:
             self.airborne_since_arming = True
-            self.statustext(INFO, "Takeoff detected")
+            if self.px4:
+                self.statustext(INFO, "Takeoff detected")
         self.landed = landed
 
     def _auto_disarm(self) -> None:

@@ -22,6 +22,7 @@ from standin_harness import RunningSim
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 MAVPROXY_VERSION = "1.8.75"
+SPEED = 2.0  # the stand-in at twice real time: MAVProxy's own timeouts are generous
 PACKAGES = [f"mavproxy=={MAVPROXY_VERSION}", "pymavlink==2.4.50", "pyserial", "pynmeagps",
             "defusedxml", "future", "lxml"]
 _NETWORK_HINTS = ("No matching distribution", "Could not find a version", "connection",
@@ -102,7 +103,7 @@ def _until(predicate, timeout_s: float = 5.0) -> bool:
 
 def test_mavproxy_mode_params_arm_takeoff_land_disarm():
     exe = _mavproxy()
-    with RunningSim("px4") as rs:
+    with RunningSim("px4", speed=SPEED) as rs:
         console = Console(exe, rs.gcs_port)
         try:
             console.expect("Detected vehicle 1:1", 15)
@@ -133,5 +134,31 @@ def test_mavproxy_mode_params_arm_takeoff_land_disarm():
             console.expect("DISARMED", 20)  # auto-disarm after touchdown
             console.send("disarm")
             console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
+        finally:
+            console.close()
+
+
+def test_mavproxy_ardupilot_modes_arm_takeoff_land():
+    exe = _mavproxy()
+    with RunningSim("ardupilot", speed=SPEED) as rs:
+        console = Console(exe, rs.gcs_port)
+        try:
+            console.expect("online system 1", 15)
+            console.expect(f"Received {len(rs.sim.ap.params)} parameters", 20)
+            console.send("mode GUIDED_NOGPS")
+            console.expect("Mode GUIDED_NOGPS")
+            console.send("mode GUIDED")
+            console.expect("Mode GUIDED")
+            console.send("arm throttle")
+            console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
+            console.expect("ARMED")
+            console.send("takeoff 2")
+            console.expect("NAV_TAKEOFF: ACCEPTED")
+            assert _until(lambda: rs.sim.truth.position_ned[2] < -1.8, 8)
+            console.send("param set GUID_OPTIONS 8")
+            assert _until(lambda: rs.sim.ap.params.get("GUID_OPTIONS") == 8)
+            console.send("mode LAND")
+            console.expect("Mode LAND")
+            console.expect("DISARMED", 20)
         finally:
             console.close()
