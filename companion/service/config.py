@@ -55,6 +55,8 @@ class ServiceConfig(Section):
     setpoint_rate_hz: Annotated[float, Field(ge=20, le=500, allow_inf_nan=False)] = 50.0
     attitude_rate_hz: Annotated[float, Field(ge=20, le=1000, allow_inf_nan=False)] = 100.0
     imu_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 100.0
+    # Send each new frame's command at once (real time), besides the fixed-rate stream.
+    setpoint_on_frame: bool = True
     telemetry_rate_hz: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 10.0
     # Safety (issue 4, section 5).
     engage_on_mode: bool = False

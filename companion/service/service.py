@@ -141,6 +141,7 @@ class CompanionService:
         self.transitions: list[sm.Transition] = []
         self.transition_steps: list[int] = []  # the step number of each transition
         self.setpoints_sent = 0
+        self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
         self.steps = 0
         # Logs
         base = Path(log_dir if log_dir is not None else self.svc.log_dir)
@@ -460,6 +461,8 @@ class CompanionService:
             "steps": self.watchdog.steps,
             "overruns": self.watchdog.overruns,
             "worst_step_ms": round(self.watchdog.worst_s * 1000, 3),
+            "frame_to_setpoint_ms_median": float(np.median(self.frame_to_setpoint_ms))
+            if self.frame_to_setpoint_ms else None,
             "log": str(self.log_path),
         }
 
@@ -604,10 +607,29 @@ class CompanionService:
             if frame is None:
                 await asyncio.sleep(0.005)
                 continue
+            received = time.perf_counter()
             try:
                 self.process_frame(frame)
+                if self.svc.setpoint_on_frame and self.machine.state == sm.State.ENGAGED:
+                    self._send_control_now(received)
             except Exception as exc:  # a bad frame is a logged rejection
                 self._event(f"frame {getattr(frame, 'seq', '?')} rejected: {exc}")
+
+    def _send_control_now(self, received: float) -> None:
+        """Send the new frame's command at once instead of at the next tick (latency)."""
+        link = self._link
+        if link is None or link.identity is None or not link.is_open:
+            return
+        t = self.clock.now()
+        cmd = self.control.tick(t, sm.SetpointKind.CONTROL, self._landed())
+        if cmd is None:
+            return
+        link.send_attitude_target(link.time_boot_ms(), cmd.q_wxyz,
+                                  self.control.wire_thrust(cmd, self._dialect()))
+        self.setpoints_sent += 1
+        # Frame handed to the service -> its setpoint on the wire (vision + control + send).
+        self.frame_to_setpoint_ms.append((time.perf_counter() - received) * 1000.0)
+        del self.frame_to_setpoint_ms[:-1000]
 
     def process_frame(self, frame: FrameLike) -> None:
         t = int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock

@@ -658,3 +658,30 @@ async def test_against_the_ardupilot_stand_in(tmp_path):
             await service.shutdown()
     finally:
         sim.close()
+
+
+async def test_frame_to_setpoint_latency_is_reported(tmp_path):
+    """A benchmark, not a pass/fail on time: prints the service's frame -> setpoint figures."""
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        await wait_for(lambda: len(h.service.frame_to_setpoint_ms) >= 20, 5.0, "frames")
+        lat = np.array(h.service.frame_to_setpoint_ms)
+        print(f"frame->setpoint 640x480 (fake camera): median {np.median(lat):.2f} ms, "
+              f"p99 {np.percentile(lat, 99):.2f} ms over {len(lat)} frames")
+        assert h.service.status()["frame_to_setpoint_ms_median"] is not None
+
+
+async def test_heartbeat_lost_stops_commanding(tmp_path):
+    async with Harness(tmp_path, heartbeat_timeout_s=0.5) as h:
+        assert (await h.engage()).accepted
+        task = h.ap._task
+        task.cancel()  # the autopilot falls silent (the fake's task stops, its socket stays)
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        h.ap._task = None
+        await wait_for(lambda: h.service.machine.state == sm.State.WAITING_FOR_AUTOPILOT, 3.0,
+                       "heartbeat lost")
+        assert "heartbeat lost" in h.service.machine.reason
+        sent = h.service.setpoints_sent
+        await asyncio.sleep(0.2)
+        assert h.service.setpoints_sent == sent  # nothing is streamed blind
