@@ -25,7 +25,8 @@ ops (the service registers the handlers it supports; `ping` and `ops` are built 
   param_get {"name": "COM_OF_LOSS_T"} -> {"name", "value", "param_type"} (`ibvs check`)
   link_status                  -> MavlinkLink.snapshot() plus recent autopilot STATUSTEXTs
 codes: "bad_request" (malformed JSON / missing op / bad args), "unknown_op", "refused" (the
-handler said no, with the reason), "error" (the handler failed), "timeout" (client side).
+handler said no, with the reason), "unavailable" (it cannot act yet, e.g. the companion has no
+autopilot on its link), "error" (the handler failed), "timeout" (client side).
 
 Lines are limited to 64 KiB; a malformed line gets a "bad_request" answer and the connection
 stays open.
@@ -52,6 +53,10 @@ Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
 class ControlRefused(Exception):
     """Raise from a handler to refuse a request; the message is shown to the user."""
+
+
+class ControlUnavailable(Exception):
+    """Raise from a handler when it cannot act yet (e.g. no autopilot on the link)."""
 
 
 class ControlError(RuntimeError):
@@ -199,6 +204,8 @@ class ControlServer:
             result = await handler(args)
         except ControlRefused as exc:
             return {"id": rid, "ok": False, "code": "refused", "error": str(exc)}
+        except ControlUnavailable as exc:
+            return {"id": rid, "ok": False, "code": "unavailable", "error": str(exc)}
         except (ValueError, TypeError, KeyError) as exc:
             return {"id": rid, "ok": False, "code": "bad_request", "error": str(exc)}
         except Exception as exc:
@@ -208,13 +215,26 @@ class ControlServer:
         return {"id": rid, "ok": True, "result": result if result is not None else {}}
 
 
-def register_link_commands(server: ControlServer, link: Any) -> None:
+def register_link_commands(server: ControlServer, link: Any,
+                           autopilot_wait_s: float = 5.0) -> None:
     """Forward mode / arm / disarm / takeoff / param_get / link_status to a `MavlinkLink`.
 
     The service may register its own handlers instead (for example to disengage first).
     """
 
+    async def ready() -> None:
+        """Commands need the autopilot: wait briefly for it (the companion may be starting)."""
+        if link.identity is not None:
+            return
+        from companion.link.mavlink_link import LinkError
+        try:
+            await link.wait_autopilot(autopilot_wait_s)
+        except LinkError as exc:
+            raise ControlUnavailable(f"the companion has no autopilot on its link: {exc}"
+                                     ) from None
+
     async def mode(args: dict[str, Any]) -> dict[str, Any]:
+        await ready()
         name = args.get("name")
         if not isinstance(name, str) or not name:
             raise ValueError('mode needs {"name": "<mode>"}')
@@ -225,12 +245,15 @@ def register_link_commands(server: ControlServer, link: Any) -> None:
             raise ValueError(str(exc)) from None
 
     async def arm(args: dict[str, Any]) -> dict[str, Any]:
+        await ready()
         return (await link.arm(force=bool(args.get("force", False)))).to_dict()
 
     async def disarm(args: dict[str, Any]) -> dict[str, Any]:
+        await ready()
         return (await link.disarm(force=bool(args.get("force", False)))).to_dict()
 
     async def takeoff(args: dict[str, Any]) -> dict[str, Any]:
+        await ready()
         alt = args.get("alt_m")
         if not isinstance(alt, (int, float)):
             raise ValueError('takeoff needs {"alt_m": <metres>}')
@@ -240,6 +263,7 @@ def register_link_commands(server: ControlServer, link: Any) -> None:
         name = args.get("name")
         if not isinstance(name, str) or not name:
             raise ValueError('param_get needs {"name": "<PARAM>"}')
+        await ready()
         from companion.link.mavlink_link import ParamTimeout
         try:
             p = await link.param_get(name)

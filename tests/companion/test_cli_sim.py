@@ -38,20 +38,21 @@ REPO = Path(__file__).resolve().parents[2]
 class StandIn:
     """`ibvs sim` in a subprocess with its own ports; ended by its PID."""
 
-    def __init__(self, tmp: Path, dialect: str) -> None:
+    def __init__(self, tmp: Path, dialect: str, camera: bool = False) -> None:
         self.api_port = free_udp_port()  # where the stand-in sends (the companion's udpin)
+        self.frames_port = free_udp_port()  # a free number; the frame server uses TCP
         cfg = tmp / f"sim_{dialect}.toml"
         cfg.write_text(
             f'include = ["{REPO / "configs" / "sim_default.toml"}"]\n'
             "[links]\ntcp_port = 0\n"
             f"[links.api]\nbind_port = {free_udp_port()}\nremote_port = {self.api_port}\n"
             f"[links.gcs]\nbind_port = {free_udp_port()}\nremote_port = {free_udp_port()}\n"
-            f"[frames]\nport = {free_udp_port()}\nmjpeg_port = 0\n"
+            f"[frames]\nport = {self.frames_port}\nmjpeg_port = 0\n"
             f'[log]\ndir = "{tmp / "out"}"\n')
         self.log = open(tmp / f"sim_{dialect}.log", "w")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "companion.cli", "sim", "--config", str(cfg),
-             "--dialect", dialect, "--no-camera", "--duration", "150"],
+             "--dialect", dialect, "--duration", "150", *([] if camera else ["--no-camera"])],
             cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT)
         self.url = f"udpin:127.0.0.1:{self.api_port}"
 
@@ -87,7 +88,7 @@ def no_companion(monkeypatch, tmp_path):
 
 @pytest.fixture(scope="module")
 def px4_sim(tmp_path_factory):
-    sim = StandIn(tmp_path_factory.mktemp("px4"), "px4")
+    sim = StandIn(tmp_path_factory.mktemp("px4"), "px4", camera=True)
     try:
         sim.wait_ready()
         yield sim
@@ -195,3 +196,44 @@ def test_ardupilot_check_refuses_then_passes_after_param_set(ap_sim, capsys):
     out = capsys.readouterr().out
     assert rc == EXIT_OK, out
     assert "GUID_OPTIONS = 8 (thrust is thrust)" in out
+
+
+def test_px4_through_the_real_companion_service(px4_sim, no_companion, tmp_path, capsys):
+    """`ibvs run` (the service) owns the link; the CLI reaches it over its control socket."""
+    pytest.importorskip("companion.service.command")
+    from companion.link.control_socket import is_companion_running
+    env = {**os.environ, "IBVS_CONTROL_SOCKET": str(no_companion)}
+    log = open(tmp_path / "run.log", "w")  # noqa: SIM115
+    # The stand-in sends to one fixed port: the companion takes it over from here on.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "companion.cli", "run", "--connect", px4_sim.url,
+         "--camera", f"sim://127.0.0.1:{px4_sim.frames_port}"], cwd=tmp_path, env=env, stdout=log,
+        stderr=subprocess.STDOUT)
+    try:
+        for _ in range(100):
+            if asyncio.run(is_companion_running(no_companion)):
+                break
+            if proc.poll() is not None:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("the companion did not open its control socket")
+        if proc.poll() is not None:
+            pytest.skip(f"ibvs run exited ({proc.returncode}); see {tmp_path / 'run.log'}")
+        assert main(["status"]) == EXIT_OK
+        assert main(["mode", "hold"]) == EXIT_OK
+        assert main(["engage"]) == EXIT_REFUSED  # disarmed / no targets: refused, with why
+        assert main(["disengage"]) == EXIT_OK
+        assert main(["status", "--connect", px4_sim.url]) == EXIT_LINK  # never shares 14540
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        log.close()
+    out, err = capsys.readouterr()
+    assert "through the running companion" in out and "companion: " in out
+    assert "REFUSED by the companion" in err

@@ -160,3 +160,17 @@ async def test_forwarded_commands_report_the_autopilot_ack(sock_path):
     finally:
         await link.close()
         fake.stop()
+
+
+async def test_forwarded_command_without_autopilot_is_unavailable(sock_path):
+    link = MavlinkLink(f"udpin:127.0.0.1:{free_udp_port()}")
+    await link.open()
+    try:
+        server = ControlServer(sock_path)
+        register_link_commands(server, link, autopilot_wait_s=0.3)
+        async with server, ControlClient(sock_path) as client:
+            with pytest.raises(ControlError) as info:
+                await client.request("arm", {})
+            assert info.value.code == "unavailable" and "no autopilot" in str(info.value)
+    finally:
+        await link.close()
