@@ -238,6 +238,13 @@ class Simulation:
         self._drain_outbox()
 
     def _process(self, msg, link_id: int) -> None:
+        try:
+            self._process_one(msg, link_id)
+        except Exception as exc:  # noqa: BLE001 - bad input must never stop the stand-in
+            self.counters["handler_errors"] += 1
+            self.counters[f"handler_error_{type(exc).__name__}"] += 1
+
+    def _process_one(self, msg, link_id: int) -> None:
         self.counters["rx"] += 1
         mtype = msg.get_type()
         if mtype == "NAMED_VALUE_INT" and _name(msg) in _LOCKSTEP_NAMES:

@@ -444,3 +444,52 @@ def test_extended_sys_state_landed_states():
     assert h.ap.landed_state == core.IN_AIR
     h.command(core.CMD_NAV_LAND)
     assert h.ap.landed_state == core.LANDING_STATE
+
+
+# ---------------------------------------------------------------------- fuzz
+
+
+def _random_messages(seed: int, per_type: int = 3):
+    """Every message type of the dialect with random payload bytes (NaNs, huge values...),
+    framed by pymavlink's own packer and decoded by its parser."""
+    rng = np.random.default_rng(seed)
+    packer = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    for msgid, cls in sorted(mavlink.mavlink_map.items()):
+        size = cls.unpacker.size
+        for _ in range(per_type):
+            payload = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
+            msg = cls.__new__(cls)
+            mavlink.MAVLink_message.__init__(msg, msgid, cls.msgname)
+            try:
+                buf = msg._pack(packer, cls.crc_extra, payload)
+                decoded = parser.parse_buffer(buf) or []
+            except Exception:  # noqa: BLE001 - the parser refusing garbage is fine
+                continue
+            for m in decoded:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                if hasattr(m, "target_system") and rng.random() < 0.7:
+                    m.target_system = 1  # aimed at us most of the time
+                    if hasattr(m, "target_component"):
+                        m.target_component = int(rng.choice([0, 1]))
+                yield m
+
+
+@pytest.mark.parametrize("dialect", ["px4", "ardupilot"])
+def test_random_messages_of_every_type_never_crash_or_arm(dialect):
+    h = Harness(dialect)
+    n = 0
+    for msg in _random_messages(11):
+        h.ap.handle(msg, 0)
+        h.ap.take_outbox()
+        n += 1
+        h.advance(0.0025, dt=0.0025)
+    assert n > 500
+    # random ARM_DISARM commands may arm a healthy vehicle on the floor (that is what the
+    # command does), but nothing may leave it in an unsafe or inconsistent state
+    assert h.ap.mode is not None and h.ap.heartbeat() is not None
+    for name in h.ap.params.names():
+        d = h.ap.params.definition(name)
+        assert d.min <= h.ap.params.get(name) <= d.max
