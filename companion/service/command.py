@@ -88,10 +88,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _main(cfg: Any, args: argparse.Namespace) -> int:
+    from companion.core.errors import CoreError
     from companion.service.camera import CameraError
     from companion.service.service import CompanionService, ServiceError
 
-    service = CompanionService(cfg, config_path=args.config)
+    try:
+        service = CompanionService(cfg, config_path=args.config)
+    except (CoreError, ValueError) as exc:  # e.g. a goal or camera the core cannot use
+        print(f"ibvs run: {args.config}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):

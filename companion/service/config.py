@@ -42,7 +42,7 @@ class ServiceConfig(Section):
     # or a serial device (/dev/ttyAMA0) with `baud`.
     link_url: str = "udpin:0.0.0.0:14540"
     baud: Annotated[int, Field(gt=0)] = 921600
-    source_system: Annotated[int, Field(ge=1, le=255)] = 1
+    source_system: Annotated[int, Field(ge=0, le=255)] = 0  # 0: the autopilot's system id
     source_component: Annotated[int, Field(ge=1, le=255)] = 191
     # Camera: sim://HOST:PORT (the stand-in), a device index, a V4L2 path, an RTSP/HTTP URL or
     # a video file.
@@ -116,5 +116,14 @@ class CompanionConfig(ControlConfig):
 
 
 def load_companion_config(path: str | Path) -> CompanionConfig:
-    """Load and validate a companion config; raises ConfigError naming file and key."""
-    return load(CompanionConfig, path)
+    """Load and validate a companion config; raises ConfigError naming file and key.
+
+    A `camera.calibration_file` (OpenCV FileStorage YAML, ROS camera_info, TOML; relative to
+    the config file) replaces the intrinsics given inline.
+    """
+    cfg = load(CompanionConfig, path)
+    if cfg.camera.calibration_file:
+        from companion.io.calibration import resolve_camera
+
+        cfg = cfg.model_copy(update={"camera": resolve_camera(cfg.camera, path)})
+    return cfg

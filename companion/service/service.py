@@ -188,6 +188,7 @@ class CompanionService:
         if self._link is None:
             try:
                 self._link = MavlinkLink(self.svc.link_url, baud=self.svc.baud,
+                                         source_system=self.svc.source_system,
                                          source_component=self.svc.source_component)
             except ValueError as exc:  # a malformed connection string
                 self.flight_log.close()

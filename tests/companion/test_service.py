@@ -685,3 +685,22 @@ async def test_heartbeat_lost_stops_commanding(tmp_path):
         sent = h.service.setpoints_sent
         await asyncio.sleep(0.2)
         assert h.service.setpoints_sent == sent  # nothing is streamed blind
+
+
+def test_calibration_file_is_applied_and_checked(tmp_path, capsys):
+    from companion.service import command
+
+    calib = tmp_path / "cam.toml"
+    calib.write_text("[camera]\nmodel = 'pinhole'\nwidth_px = 640\nheight_px = 480\n"
+                     "fx_px = 300.0\nfy_px = 300.0\ncx_px = 320.0\ncy_px = 240.0\n"
+                     "distortion = [0.0, 0.0, 0.0, 0.0, 0.0]\n")
+    cfg_file = tmp_path / "c.toml"
+    cfg_file.write_text('include = ["%s"]\n[camera]\ncalibration_file = "cam.toml"\n'
+                        % (CONFIG_DIR / "companion_default.toml"))
+    cfg = load_companion_config(cfg_file)
+    assert cfg.camera.fx_px == pytest.approx(300.0) and cfg.camera.model == "pinhole"
+    cfg_file.write_text('include = ["%s"]\n[camera]\ncalibration_file = "missing.yaml"\n'
+                        % (CONFIG_DIR / "companion_default.toml"))
+    assert command.run(run_args(config=str(cfg_file))) == command.EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "missing.yaml" in err and "Traceback" not in err
