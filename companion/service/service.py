@@ -143,6 +143,7 @@ class CompanionService:
         self.setpoints_sent = 0
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
         self.steps = 0
+        self._last_step_s = 0.0
         # Logs
         base = Path(log_dir if log_dir is not None else self.svc.log_dir)
         stamp = run_stamp()
@@ -654,6 +655,8 @@ class CompanionService:
                 "dhat": self.control.adaptive.dhat, "rhohat": self.control.adaptive.rhohat,
                 "L_meas": tel.lyapunov_measurable if rec is not None and rec.terms else None,
                 "engaged": engaged,
+                # how old the exposure was when processed (camera + transport latency)
+                "age_ms": (self.clock.now() - t) * 1000.0,
             })
 
     def _frames_by_tick(self) -> bool:
@@ -693,6 +696,7 @@ class CompanionService:
             self.watchdog_record(self._wall() - start, t)
 
     def watchdog_record(self, duration_s: float, t: float) -> None:
+        self._last_step_s = duration_s
         if self.watchdog.record(duration_s) and self.watchdog.overruns in (1, 10, 100, 1000):
             self._event(f"control step overran its period ({duration_s * 1000:.1f} ms > "
                         f"{self.period_s * 1000:.1f} ms), {self.watchdog.overruns} so far")
@@ -738,6 +742,7 @@ class CompanionService:
                 "dhat": self.control.adaptive.dhat, "rhohat": self.control.adaptive.rhohat,
                 "hover": self.control.hover_thrust, "overruns": self.watchdog.overruns,
                 "armed": obs.armed, "mode": obs.mode_name,
+                "prev_step_ms": self._last_step_s * 1000.0,
             })
 
     def _apply(self, action: sm.Action, t: float, pending: _PendingRequest | None) -> None:
