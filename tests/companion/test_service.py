@@ -704,3 +704,23 @@ def test_calibration_file_is_applied_and_checked(tmp_path, capsys):
     assert command.run(run_args(config=str(cfg_file))) == command.EXIT_CONFIG
     err = capsys.readouterr().err
     assert "missing.yaml" in err and "Traceback" not in err
+
+
+async def test_engage_on_mode_fires_once(tmp_path):
+    async with Harness(tmp_path, engage_on_mode=True) as h:
+        h.ap.armed = True
+        h.ap.set_mode_by_pilot("offboard")
+        await wait_for(lambda: h.service.machine.state == sm.State.ENGAGED, 3.0, "auto engage")
+        h.ap.set_mode_by_pilot("hold")
+        await wait_for(lambda: h.service.machine.state == sm.State.READY, 3.0, "disengaged")
+        h.ap.set_mode_by_pilot("offboard")
+        await asyncio.sleep(0.4)
+        assert h.service.machine.state == sm.State.READY  # never re-engages by itself
+
+
+def test_ibvs_run_is_registered():
+    from companion.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--help"])
+    assert exc.value.code == 0
