@@ -82,7 +82,7 @@ class ServiceConfig(Section):
     # multiplies its thrust by cos(tilt) so the boost cancels (otherwise boost must be off).
     ardupilot_compensate_angle_boost: bool = False
     # Logs: a flight log and a .tlog per run under this directory (relative to the cwd).
-    log_dir: str = "logs"
+    log_dir: str = "out/companion"
     tlog: bool = True
     log_flush_s: PositiveFloat = 1.0
     seed: Annotated[int, Field(ge=0)] = 0
