@@ -113,7 +113,9 @@ class FakeAutopilot:
             elif t == "PARAM_REQUEST_READ":
                 name = msg.param_id
                 if name in self.params:
-                    self.conn.mav.param_value_send(name.encode(), float(self.params[name]), 6,
+                    value = self.params[name]
+                    ptype = 9 if isinstance(value, float) else 6  # REAL32 / INT32 (C cast)
+                    self.conn.mav.param_value_send(name.encode(), float(value), ptype,
                                                    len(self.params), 0)
             elif t == "STATUSTEXT":
                 self.statustexts.append(msg.text)
@@ -724,3 +726,12 @@ def test_ibvs_run_is_registered():
     with pytest.raises(SystemExit) as exc:
         main(["run", "--help"])
     assert exc.value.code == 0
+
+
+async def test_hover_thrust_from_the_autopilot_parameter(tmp_path):
+    async with Harness(tmp_path, params={"MPC_THR_HOVER": 0.42},
+                       hover_thrust_source="autopilot") as h:
+        assert h.service.control.hover_thrust == pytest.approx(0.42)
+        n = len(h.ap.setpoints)
+        await wait_for(lambda: len(h.ap.setpoints) > n + 5, 3.0, "setpoints")
+        assert h.ap.setpoints[-1][3] == pytest.approx(0.42, abs=0.01)  # neutral in the air
