@@ -151,6 +151,41 @@ class FramesConfig(Section):
     enabled: bool = True
 
 
+class SigningConfig(Section):
+    """MAVLink 2 signing (MAVLINK.md 5): off unless a key is given here or by SETUP_SIGNING.
+
+    Give the 32-byte key as 64 hex digits, or a passphrase (key = SHA-256 of it, as MAVProxy's
+    `signing key <passphrase>`). Whether unsigned frames are still accepted is PX4's
+    MAV_SIGN_CFG parameter (0 accept, 1/2 require); ArduPilot requires them once keyed.
+    """
+
+    key_hex: str = ""
+    passphrase: str = ""
+
+    @model_validator(mode="after")
+    def _one_key(self) -> SigningConfig:
+        if self.key_hex and self.passphrase:
+            raise ValueError("give signing.key_hex or signing.passphrase, not both")
+        if self.key_hex:
+            try:
+                key = bytes.fromhex(self.key_hex)
+            except ValueError:
+                raise ValueError("signing.key_hex must be hexadecimal digits") from None
+            if len(key) != 32:
+                raise ValueError(f"signing.key_hex must be 64 hex digits (32 bytes), got "
+                                 f"{len(self.key_hex)}")
+        return self
+
+    def key(self) -> bytes | None:
+        if self.key_hex:
+            return bytes.fromhex(self.key_hex)
+        if self.passphrase:
+            import hashlib
+
+            return hashlib.sha256(self.passphrase.encode()).digest()
+        return None
+
+
 class SimConfig(Section):
     targets: TargetsConfig
     camera: CameraConfig = Field(default_factory=CameraConfig)
@@ -166,6 +201,7 @@ class SimConfig(Section):
     log: LogConfig = Field(default_factory=LogConfig)
     scenario: ScenarioConfig = Field(default_factory=ScenarioConfig)
     frames: FramesConfig = Field(default_factory=FramesConfig)
+    signing: SigningConfig = Field(default_factory=SigningConfig)
 
 
 def load_sim_config(path: str | Path | None = None) -> SimConfig:

@@ -28,12 +28,16 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.link import modes
 from sim.autopilot.core import WARNING, Autopilot, AutopilotSettings
 from sim.config import SimConfig
-from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
+from sim.mavlink_io.links import LinkFaults, Signing, TcpLink, UdpLink, is_for
 from sim.truth_log import TruthLog
 
 API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2
 # Lockstep control messages are between the stand-in and its peers: never forwarded.
 _LOCKSTEP_NAMES = ("LOCKSTEP", "TICK")
+# Unsigned frames still accepted while signatures are required (MAVLINK.md 5.3):
+# PX4: RADIO_STATUS, ADSB_VEHICLE, COLLISION; ArduPilot: RADIO_STATUS, RADIO.
+_PX4_UNSIGNED_OK = frozenset({109, 246, 247})
+_AP_UNSIGNED_OK = frozenset({109, 166})
 
 
 @dataclass
@@ -124,6 +128,8 @@ class Simulation:
             self._open_links()
         for link_id, link in self.links.items():
             self.ap.add_link(link_id, link.profile)
+        self.signing_key: bytes | None = None
+        self.set_signing_key(cfg.signing.key())
 
         # camera
         self._frame_rng = np.random.default_rng(seeds[1])
@@ -247,6 +253,15 @@ class Simulation:
     def _process_one(self, msg, link_id: int) -> None:
         self.counters["rx"] += 1
         mtype = msg.get_type()
+        if self._unsigned_refused(msg):
+            self.counters["rejected_unsigned"] += 1
+            return
+        if mtype == "SETUP_SIGNING":
+            if msg.target_system in (0, self.sysid) and msg.target_component in (0, 1):
+                key = bytes(msg.secret_key)
+                self.set_signing_key(None if not any(key) else key)
+                self.counters["setup_signing"] += 1
+            return
         if mtype == "NAMED_VALUE_INT" and _name(msg) in _LOCKSTEP_NAMES:
             self._lockstep_control(msg, link_id)
             return
@@ -294,6 +309,31 @@ class Simulation:
                     link.send(out.msg, self.t_s)
             elif out.link in self.links:
                 self.links[out.link].send(out.msg, self.t_s)
+
+    # ------------------------------------------------------------------ signing
+
+    def set_signing_key(self, key: bytes | None) -> None:
+        """Start (32-byte key) or stop (None) signing on every link (MAVLINK.md 5.3)."""
+        if key is not None and len(key) != 32:
+            raise ValueError("a MAVLink signing key has 32 bytes")
+        self.signing_key = key
+        signing = Signing(key, self._accepts_unsigned) if key is not None else None
+        for link_id, link in self.links.items():
+            link.set_signing(signing)
+            del link_id
+
+    def _accepts_unsigned(self, msg_id: int) -> bool:
+        if self.ap.px4:
+            return int(self.ap.params.get("MAV_SIGN_CFG")) == 0 or msg_id in _PX4_UNSIGNED_OK
+        return msg_id in _AP_UNSIGNED_OK
+
+    def _unsigned_refused(self, msg) -> bool:
+        """PX4: MAV_SIGN_CFG set but no key: nothing unsigned is accepted on UDP."""
+        if self.signing_key is not None or not self.ap.px4:
+            return False
+        if int(self.ap.params.get("MAV_SIGN_CFG")) == 0:
+            return False
+        return msg.get_msgId() not in _PX4_UNSIGNED_OK
 
     def sent_texts(self) -> list[str]:
         """STATUSTEXTs the autopilot produced (scripted runs without links)."""

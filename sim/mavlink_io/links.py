@@ -43,13 +43,48 @@ class LinkFaults:
         return self.loss > 0 or self.delay_ms > 0 or self.jitter_ms > 0
 
 
+@dataclass
+class Signing:
+    """MAVLink 2 signing of one stand-in (MAVLINK.md 5.3).
+
+    key: 32-byte secret, None = signing off (accept everything, sign nothing).
+    accept_unsigned(msg_id) -> bool: whether an unsigned (or badly signed) frame of that id
+    is still accepted while a key is set (PX4 MAV_SIGN_CFG, ArduPilot's allow-list).
+    """
+
+    key: bytes | None = None
+    accept_unsigned: object = None  # Callable[[int], bool]
+
+
+def signing_timestamp_now() -> int:
+    """Signing timestamp: units of 10 us since 2015-01-01 00:00:00 UTC (wall clock)."""
+    return int((time.time() - 1420070400.0) * 1e5)
+
+
 class _Parser:
     """A robust pymavlink parser for one source; counts what it had to throw away."""
 
-    def __init__(self, counters: Counter):
+    def __init__(self, counters: Counter, signing: Signing | None = None):
+        self.counters = counters
+        self._new_mav(signing)
+
+    def _new_mav(self, signing: Signing | None) -> None:
         self.mav = mavlink.MAVLink(None)
         self.mav.robust_parsing = True
-        self.counters = counters
+        self.apply_signing(signing)
+
+    def apply_signing(self, signing: Signing | None) -> None:
+        self._signing = signing
+        sg = self.mav.signing
+        if signing is None or signing.key is None:
+            sg.secret_key = None
+            sg.allow_unsigned_callback = None
+            return
+        sg.secret_key = signing.key
+        sg.timestamp = signing_timestamp_now()
+        accept = signing.accept_unsigned
+        sg.allow_unsigned_callback = (lambda _mav, msg_id: bool(accept(msg_id))) if accept \
+            else None
 
     def feed(self, data: bytes) -> list:
         out = []
@@ -60,12 +95,15 @@ class _Parser:
             return out
         except Exception:  # noqa: BLE001 - a parser bug must never stop the stand-in
             self.counters["parser_errors"] += 1
-            self.mav = mavlink.MAVLink(None)
-            self.mav.robust_parsing = True
+            self._new_mav(self._signing)
             return out
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
-                self.counters["garbage_frames"] += 1
+                reason = str(getattr(msg, "reason", ""))
+                if "signature" in reason:
+                    self.counters["rejected_signature"] += 1  # dropped silently, no ACK
+                else:
+                    self.counters["garbage_frames"] += 1
                 continue
             out.append(msg)
         return out
@@ -87,6 +125,25 @@ class Link:
         self._delayed: list[tuple[float, int, bytes]] = []
         self._delay_seq = 0
         self.counters: Counter[str] = Counter()
+        self.signing: Signing | None = None
+
+    def set_signing(self, signing: Signing | None) -> None:
+        """Sign every outgoing frame with `signing.key` (link_id = this link's id) and check
+        incoming ones; None or a None key turns signing off."""
+        self.signing = signing if signing is not None and signing.key is not None else None
+        sg = self.mav.signing
+        if self.signing is None:
+            sg.secret_key, sg.sign_outgoing = None, False
+        else:
+            sg.secret_key = self.signing.key
+            sg.link_id = self.link_id & 0xFF
+            sg.timestamp = max(sg.timestamp, signing_timestamp_now())
+            sg.sign_outgoing = True
+        for parser in self._all_parsers():
+            parser.apply_signing(self.signing)
+
+    def _all_parsers(self) -> list:
+        return []
 
     def pack(self, msg) -> bytes:
         buf = msg.pack(self.mav)
@@ -162,6 +219,9 @@ class UdpLink(Link):
     def fileno(self) -> int:
         return self.sock.fileno()
 
+    def _all_parsers(self) -> list:
+        return list(self._parsers.values())
+
     def destinations(self) -> list[tuple[str, int]]:
         now = time.monotonic()
         if now - self._dest_checked < 0.05 and self._dests is not None:
@@ -206,7 +266,7 @@ class UdpLink(Link):
             self.peers[addr] = time.monotonic()
             parser = self._parsers.get(addr)
             if parser is None:
-                parser = self._parsers[addr] = _Parser(self.counters)
+                parser = self._parsers[addr] = _Parser(self.counters, self.signing)
             for msg in parser.feed(data):
                 if self._drop_incoming():
                     continue
@@ -239,6 +299,9 @@ class TcpLink(Link):
         self.max_clients = max_clients
         self.clients: dict[socket.socket, _Parser] = {}
 
+    def _all_parsers(self) -> list:
+        return list(self.clients.values())
+
     def _accept(self) -> None:
         while True:
             try:
@@ -253,7 +316,7 @@ class TcpLink(Link):
                 continue
             conn.setblocking(False)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self.clients[conn] = _Parser(self.counters)
+            self.clients[conn] = _Parser(self.counters, self.signing)
 
     def _drop(self, conn: socket.socket) -> None:
         self.clients.pop(conn, None)

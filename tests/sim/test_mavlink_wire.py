@@ -268,3 +268,27 @@ def test_no_position_sends_no_position_messages():
                            "HOME_POSITION"}
         assert command(api, 22, *[math.nan] * 7).result == TEMPORARILY_REJECTED
         api.close()
+
+
+def test_signing_required_signs_everything_and_drops_unsigned_commands():
+    key = bytes(range(32))
+    with RunningSim("px4", signing={"key_hex": key.hex()},
+                    autopilot={"params": {"MAV_SIGN_CFG": 1}}) as rs:
+        signed = connect(rs.api_port)
+        signed.setup_signing(key, sign_outgoing=True)
+        hb = wait_for(signed, "HEARTBEAT", 5, lambda m: m.get_srcComponent() == 1)
+        assert hb is not None and hb.get_signed()
+        assert command(signed, 512, 148).result == ACCEPTED
+        plain = connect(rs.gcs_port)  # no key: reads signed frames, its commands are dropped
+        assert wait_for(plain, "HEARTBEAT", 5) is not None
+        assert command(plain, 400, 1, timeout=1.5) is None
+        assert not rs.sim.ap.armed
+        assert rs.sim.summary(1.0).counters.get("gcs_rejected_signature", 0) >= 1
+        # SETUP_SIGNING with an all-zero key turns signing off again
+        signed.mav.setup_signing_send(1, 1, [0] * 32, 0)
+        deadline = time.monotonic() + 3
+        while rs.sim.signing_key is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert rs.sim.signing_key is None
+        signed.close()
+        plain.close()
