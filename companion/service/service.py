@@ -529,10 +529,13 @@ class CompanionService:
                 "EXTENDED_SYS_STATE": 5.0,
                 "LOCAL_POSITION_NED": 5.0,
             }
-            for name, hz in streams.items():
-                res = await link.set_message_interval(name, hz, retries=2)
-                if not res.accepted:
-                    self._event(f"stream {name} at {hz:g} Hz not accepted ({res.result_name})")
+            # Request each stream, then measure what arrives (MAVLINK.md 4.1 step 6).
+            for check in await link.configure_streams(streams, measure_s=1.0):
+                info.setdefault("streams_hz", {})[check.name] = round(check.measured_hz, 1)
+                if not check.ok:
+                    self._event(f"stream {check.name}: asked {check.requested_hz:g} Hz, "
+                                f"got {check.measured_hz:.1f} Hz (result {check.result})",
+                                severity=4)
             if ident.dialect == "ardupilot":
                 await self._check_ardupilot()
             if self.svc.hover_thrust_source == "autopilot":
