@@ -108,11 +108,49 @@ class FaultsConfig(Section):
     occlude_end_s: NonNegFloat = 0.0
     # A pre-arm check that fails with this text (empty: none).
     prearm_failure: str = ""
+    # Wire-protocol faults for testing clients (MAVLINK.md 6.4):
+    # commands (MAV_CMD ids) executed but never acknowledged;
+    no_ack_commands: list[Annotated[int, Field(ge=0, le=65535)]] = Field(default_factory=list)
+    # commands not executed, answered with this MAV_RESULT instead ("400" = 4: FAILED);
+    forced_results: dict[str, Annotated[int, Field(ge=0, le=9)]] = Field(default_factory=dict)
+    # every COMMAND_ACK addressed to 99/99 instead of the requester (clients must ignore it);
+    ack_wrong_target: bool = False
+    # how long the setpoint stream must exist before OFFBOARD is accepted (PX4: 1 s);
+    offboard_min_stream_s: NonNegFloat = 1.0
+    # no HEARTBEAT during [start, end) s of simulated time (clients declare the link lost);
+    heartbeat_gap_start_s: NonNegFloat = 0.0
+    heartbeat_gap_end_s: NonNegFloat = 0.0
+    # message names never sent (e.g. ["HOME_POSITION"]), and MAVLink 1 framing only
+    # (messages with ids > 255 then cannot be sent at all);
+    suppress_messages: list[str] = Field(default_factory=list)
+    mavlink1_only: bool = False
+    # no answer at all to MAVLink-FTP (MAVProxy then waits ~11 s before PARAM_REQUEST_LIST).
+    silent_ftp: bool = False
+
+    @field_validator("forced_results")
+    @classmethod
+    def _command_ids(cls, v: dict[str, int]) -> dict[str, int]:
+        for key in v:
+            if not key.isdigit() or int(key) > 65535:
+                raise ValueError(f"faults.forced_results keys are MAV_CMD ids, got {key!r}")
+        return v
+
+    @field_validator("suppress_messages")
+    @classmethod
+    def _message_names(cls, v: list[str]) -> list[str]:
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        for name in v:
+            if getattr(mavlink, f"MAVLINK_MSG_ID_{name.upper()}", None) is None:
+                raise ValueError(f"faults.suppress_messages: unknown MAVLink message {name!r}")
+        return [n.upper() for n in v]
 
     @model_validator(mode="after")
     def _window(self) -> FaultsConfig:
         if self.occlude_blobs and self.occlude_end_s <= self.occlude_start_s:
             raise ValueError("faults.occlude_end_s must be after faults.occlude_start_s")
+        if self.heartbeat_gap_end_s < self.heartbeat_gap_start_s:
+            raise ValueError("faults.heartbeat_gap_end_s must not be before its start")
         return self
 
 

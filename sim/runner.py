@@ -106,7 +106,12 @@ class Simulation:
             param_overrides=dict(ap_cfg.params), ap_streams=ap_cfg.ap_streams,
             prearm_failure=cfg.faults.prearm_failure or None,
             home_lat_deg=cfg.physics.home_lat_deg, home_lon_deg=cfg.physics.home_lon_deg,
-            home_alt_m=cfg.physics.home_alt_m, rate_overrides_hz=_rate_overrides(cfg))
+            home_alt_m=cfg.physics.home_alt_m, rate_overrides_hz=_rate_overrides(cfg),
+            no_ack_commands=frozenset(cfg.faults.no_ack_commands),
+            forced_results={int(k): v for k, v in cfg.faults.forced_results.items()},
+            ack_wrong_target=cfg.faults.ack_wrong_target,
+            offboard_min_stream_s=cfg.faults.offboard_min_stream_s,
+            silent_ftp=cfg.faults.silent_ftp)
         self.ap = Autopilot(settings, self.fc, home_ned=spawn)
         self.ap.imu_source = self.mc.imu
         self.ap.lockstep_clock = self.lockstep
@@ -179,10 +184,12 @@ class Simulation:
                     (c.remote_host, c.remote_port) if c.remote_port else None,
                     sysid=self.sysid, compid=Autopilot.COMPID, peer_timeout_s=lc.peer_timeout_s,
                     faults=faults, seed=self.seed)
+                self.links[link_id].configure_output(f.suppress_messages, f.mavlink1_only)
             if self.cfg.autopilot.dialect == "ardupilot" and lc.tcp_port:
                 self.links[TCP_LINK] = TcpLink(
                     TCP_LINK, "tcp", "normal", (lc.bind_host, lc.tcp_port), sysid=self.sysid,
                     compid=Autopilot.COMPID, faults=faults, seed=self.seed)
+                self.links[TCP_LINK].configure_output(f.suppress_messages, f.mavlink1_only)
         except OSError:
             self.close()
             raise
@@ -432,6 +439,10 @@ class Simulation:
     # ------------------------------------------------------------------ one step
 
     def _send_heartbeats(self) -> None:
+        f = self.cfg.faults
+        if f.heartbeat_gap_start_s <= self.t_s < f.heartbeat_gap_end_s:
+            self.counters["heartbeats_suppressed_fault"] += 1
+            return
         hb = self.ap.heartbeat()
         for link in self.links.values():
             link.send(hb, self.t_s)

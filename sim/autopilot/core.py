@@ -109,6 +109,12 @@ class AutopilotSettings:
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
     rate_overrides_hz: dict[str, dict[int, float]] = field(default_factory=dict)
+    # wire faults for client tests (MAVLINK.md 6.4)
+    no_ack_commands: frozenset[int] = frozenset()
+    forced_results: dict[int, int] = field(default_factory=dict)
+    ack_wrong_target: bool = False
+    offboard_min_stream_s: float = 1.0
+    silent_ftp: bool = False
 
 
 class Autopilot:
@@ -255,7 +261,8 @@ class Autopilot:
         if self._stream_start_s is None:
             return False
         age = self.t_s - self._last_sp_s
-        return age <= min(0.5, self._of_loss_t()) and self.t_s - self._stream_start_s >= 1.0
+        return age <= min(0.5, self._of_loss_t()) and (
+            self.t_s - self._stream_start_s >= self.s.offboard_min_stream_s)
 
     def _of_loss_t(self) -> float:
         return self.params.get("COM_OF_LOSS_T") if self.px4 else self.params.get("GUID_TIMEOUT")
@@ -694,8 +701,9 @@ class Autopilot:
 
     def _ack(self, msg, link: int, command: int, result: int) -> None:
         self.counters[f"ack_{result}"] += 1
-        ack = mavlink.MAVLink_command_ack_message(
-            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        target = (99, 99) if self.s.ack_wrong_target else (msg.get_srcSystem(),
+                                                            msg.get_srcComponent())
+        ack = mavlink.MAVLink_command_ack_message(command, result, 0, 0, *target)
         self._reply(msg, link, ack)
 
     def _on_heartbeat(self, msg, link: int) -> None:
@@ -780,7 +788,11 @@ class Autopilot:
     def _command(self, msg, link: int, cmd: int, p: list[float]) -> None:
         self.counters["commands"] += 1
         mark = len(self._outbox)
-        result = self._run_command(msg, link, cmd, p)
+        forced = self.s.forced_results.get(cmd)
+        result = forced if forced is not None else self._run_command(msg, link, cmd, p)
+        if cmd in self.s.no_ack_commands:
+            self.counters["ack_suppressed_fault"] += 1
+            return
         if result is not None:
             # the ACK goes out before what the command produced (requested message, texts)
             self._ack(msg, link, cmd, result)
@@ -930,7 +942,7 @@ class Autopilot:
 
     def _on_ftp(self, msg, link: int) -> None:
         """No MAVLink-FTP: NAK every request at once (FileNotFound) so MAVProxy falls back."""
-        if msg.target_system not in (0, self.sysid):
+        if msg.target_system not in (0, self.sysid) or self.s.silent_ftp:
             return
         req = list(msg.payload)
         seq = req[0] | (req[1] << 8)

@@ -126,6 +126,8 @@ class Link:
         self._delay_seq = 0
         self.counters: Counter[str] = Counter()
         self.signing: Signing | None = None
+        self._suppress: frozenset[str] = frozenset()
+        self._v1 = False
 
     def set_signing(self, signing: Signing | None) -> None:
         """Sign every outgoing frame with `signing.key` (link_id = this link's id) and check
@@ -145,13 +147,25 @@ class Link:
     def _all_parsers(self) -> list:
         return []
 
+    def configure_output(self, suppress: list[str] | None = None,
+                         mavlink1_only: bool = False) -> None:
+        """Faults: message names never sent; MAVLink 1 framing only (ids > 255 unsendable)."""
+        self._suppress = frozenset(n.upper() for n in (suppress or ()))
+        self._v1 = bool(mavlink1_only)
+
     def pack(self, msg) -> bytes:
-        buf = msg.pack(self.mav)
+        buf = msg.pack(self.mav, force_mavlink1=self._v1)
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
 
     def send(self, msg, now_s: float) -> None:
         """Pack with this link's sequence and send (subject to the faults)."""
+        if self._suppress and msg.get_type() in self._suppress:
+            self.counters["tx_suppressed_fault"] += 1
+            return
+        if self._v1 and msg.get_msgId() > 255:
+            self.counters["tx_not_in_mavlink1"] += 1
+            return
         self.send_raw(self.pack(msg), now_s)
 
     def send_raw(self, buf: bytes, now_s: float) -> None:

@@ -189,3 +189,34 @@ def test_mavlink_loss_and_delay_faults_are_seeded():
     assert link.wire == []
     link.flush(0.0601)
     assert len(link.wire) == 1
+
+
+def test_wire_faults_for_client_tests():
+    sim = make_sim(faults={"no_ack_commands": [400], "forced_results": {"176": 4},
+                           "ack_wrong_target": True, "offboard_min_stream_s": 3.0})
+    out = sim.inject(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert sim.ap.armed and not [m for m in out if m.get_type() == "COMMAND_ACK"]
+    sim.inject(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0))
+    out = sim.inject(mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 4, 6, 0, 0, 0, 0))
+    (ack,) = [m for m in out if m.get_type() == "COMMAND_ACK"]
+    assert ack.result == 4 and (ack.target_system, ack.target_component) == (99, 99)
+    assert sim.ap.mode.name == "hold"  # forced result: not executed
+    stream(sim, 1.5, LEVEL, 0.0)
+    assert not sim.ap.stream_fresh()  # needs 3 s of stream with this fault
+    stream(sim, 1.6, LEVEL, 0.0)
+    assert sim.ap.stream_fresh()
+
+
+def test_heartbeat_gap_suppressed_messages_and_mavlink1_only():
+    sim = make_sim(faults={"heartbeat_gap_start_s": 1.0, "heartbeat_gap_end_s": 4.0})
+    sim.run(5.0)
+    assert sim.counters["heartbeats_suppressed_fault"] == 3  # t = 1, 2, 3 s
+    link = _Recorder(LinkFaults())
+    link.configure_output(["HOME_POSITION"], mavlink1_only=True)
+    link.send(mavlink.MAVLink_home_position_message(0, 0, 0, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
+              0.0)
+    link.send(mavlink.MAVLink_heartbeat_message(2, 12, 29, 0, 3, 3), 0.0)
+    link.send(mavlink.MAVLink_setup_signing_message(1, 1, [0] * 32, 0), 0.0)  # id 256
+    assert len(link.wire) == 1 and link.wire[0][1][0] == 0xFE  # v1 magic
+    assert link.counters["tx_suppressed_fault"] == 1
+    assert link.counters["tx_not_in_mavlink1"] == 1
