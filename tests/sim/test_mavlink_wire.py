@@ -141,6 +141,13 @@ def test_forwarding_between_links(px4):
     comp.mav.statustext_send(6, b"companion says hi")
     got = wait_for(gcs, "STATUSTEXT", 3, lambda m: m.text == "companion says hi")
     assert got is not None and got.get_srcComponent() == 191
+    # a udpout client is answered: it gets the stand-in's traffic once it has spoken
+    assert wait_for(comp, "HEARTBEAT", 3, lambda m: m.get_srcComponent() == 1) is not None
+    # a command for the companion (1/191) from the GCS is forwarded, not executed
+    gcs.mav.command_long_send(1, 191, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    fwd = wait_for(comp, "COMMAND_LONG", 3, lambda m: m.target_component == 191)
+    assert fwd is not None and fwd.command == 400
+    assert not rs.sim.ap.armed
     comp.close()
 
 

@@ -220,3 +220,16 @@ def test_heartbeat_gap_suppressed_messages_and_mavlink1_only():
     assert len(link.wire) == 1 and link.wire[0][1][0] == 0xFE  # v1 magic
     assert link.counters["tx_suppressed_fault"] == 1
     assert link.counters["tx_not_in_mavlink1"] == 1
+
+
+def test_return_to_launch_climbs_flies_home_and_lands():
+    sim = make_sim(autopilot={"dialect": "px4", "params": {"RTL_RETURN_ALT": 4.0}})
+    assert cmd(sim, 400, 1) == 0
+    assert cmd(sim, 22, *[math.nan] * 7) == 0
+    assert run_until(sim, lambda: sim.ap.mode.name == "hold", 8.0)
+    sim.ap.home_ned = np.array([0.5, 0.5, 0.0])  # pretend home is elsewhere
+    assert cmd(sim, 20) == 0
+    assert run_until(sim, lambda: sim.truth.position_ned[2] < -3.7, 8.0)  # climb first
+    assert run_until(sim, lambda: not sim.ap.armed, 40.0)
+    p = sim.truth.position_ned
+    assert np.hypot(p[0] - 0.5, p[1] - 0.5) < 0.35 and sim.truth.on_ground
