@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         sim = Simulation(cfg, seed=args.seed, lockstep=args.lockstep, speed=args.speed,
                          log_dir=log_dir, camera=False if args.no_camera else None)
-    except OSError as exc:
+    except (OSError, RuntimeError) as exc:  # a port in use, a server that cannot start
         print(f"ibvs sim: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:

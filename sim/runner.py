@@ -150,7 +150,11 @@ class Simulation:
         self._next_exposure_us = 0
         want_camera = cfg.frames.enabled if camera is None else camera
         if want_camera and cfg.camera.model != "sphere":
-            self._open_camera(seeds[2], serve=open_links)
+            try:
+                self._open_camera(seeds[2], serve=open_links)
+            except Exception:
+                self.close()  # release the links' ports before reporting
+                raise
 
         # lockstep
         self.peers: dict[tuple[int, int, int], Peer] = {}
@@ -222,16 +226,18 @@ class Simulation:
             self.mjpeg = _open_mjpeg(self.cfg.frames.mjpeg_port)
 
     def close(self) -> None:
-        for link in self.links.values():
+        """Release every socket, server and file (safe on a half-built Simulation)."""
+        for link in getattr(self, "links", {}).values():
             link.close()
-        self.links.clear()
-        if self.frame_server is not None:
+        if getattr(self, "links", None):
+            self.links.clear()
+        if getattr(self, "frame_server", None) is not None:
             self.frame_server.close()
             self.frame_server = None
-        if self.mjpeg is not None:
+        if getattr(self, "mjpeg", None) is not None:
             _close(self.mjpeg)
             self.mjpeg = None
-        if self.truth_log is not None:
+        if getattr(self, "truth_log", None) is not None:
             self.truth_log.close()
 
     def stop(self) -> None:

@@ -151,6 +151,7 @@ class Autopilot:
         self._hold_pos = self.home_ned.copy()
         self._hold_yaw = 0.0
         self._takeoff: dict | None = None
+        self._takeoff_height: float | None = None
         self._rtl_phase = 0
         self._ap_angle_mode = False  # GUIDED: an attitude target ended position hold
         self._ap_climb_int = 0.0
@@ -322,6 +323,13 @@ class Autopilot:
         self._ap_angle_mode = False
         self._ap_climb_int = 0.0
         self._capture_hold()
+        if info.name != "takeoff":
+            self._takeoff_height = None
+        elif self.armed and self._takeoff is None:
+            if self.landed:  # AUTO.TAKEOFF selected while armed on the floor: climb
+                self._start_takeoff(self.params.get("MIS_TAKEOFF_ALT"))
+            else:  # already flying: nothing to take off from, loiter here
+                self.mode = modes.resolve("px4", "hold")
         if info.name == "land" and self.px4:  # (ArduPilot prints nothing here)
             self.statustext(INFO, "Landing at current position")
 
@@ -350,7 +358,8 @@ class Autopilot:
         self.failsafe = None
         self._capture_hold()
         if self.mode.name == "takeoff":
-            self._start_takeoff(self.params.get("MIS_TAKEOFF_ALT"))
+            height = self._takeoff_height or self.params.get("MIS_TAKEOFF_ALT")
+            self._start_takeoff(height)
         self.statustext(INFO, "Armed by external command" if self.px4 else "Arming motors")
         return ACCEPTED
 
@@ -421,7 +430,7 @@ class Autopilot:
             if self.armed:
                 self._start_takeoff(height)
             else:
-                self.params.set_local("MIS_TAKEOFF_ALT", height)
+                self._takeoff_height = height  # used when it arms in this mode
             return ACCEPTED
         # ArduPilot: armed, in GUIDED, on the ground; p7 = altitude above home in m
         if not self.armed or self.mode.name != "guided" or not self.landed:

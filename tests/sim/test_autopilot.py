@@ -493,3 +493,20 @@ def test_random_messages_of_every_type_never_crash_or_arm(dialect):
     for name in h.ap.params.names():
         d = h.ap.params.definition(name)
         assert d.min <= h.ap.params.get(name) <= d.max
+
+
+def test_takeoff_mode_selected_while_armed_on_the_floor_climbs():
+    h = Harness()
+    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.command(core.CMD_DO_SET_MODE, 1, 4, 2) == core.ACCEPTED  # AUTO.TAKEOFF
+    assert h.ap.landed_state == core.TAKEOFF_STATE
+    h.advance(0.5)
+    assert h.fc.last[0] == "position" and h.fc.last[1][2] < -0.5
+
+
+def test_takeoff_altitude_from_the_command_does_not_touch_the_parameter():
+    h = Harness()
+    assert h.command(core.CMD_NAV_TAKEOFF, *[math.nan] * 6, 488.0 + 4.0) == core.ACCEPTED
+    assert h.ap.params.get("MIS_TAKEOFF_ALT") == 2.5
+    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.ap._takeoff["target_z"] == pytest.approx(-4.0)
