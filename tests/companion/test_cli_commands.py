@@ -164,3 +164,20 @@ def test_never_shares_a_udp_port_another_process_has_bound(capsys):
     finally:
         holder.close()
     assert "already in use by another process" in capsys.readouterr().err
+
+
+def test_status_json_and_forced_disarm(capsys):
+    import json
+    fake, url = _fake()
+    with fake:
+        assert main(["arm", "--force", "--connect", url]) == EXIT_OK
+        capsys.readouterr()
+        assert main(["status", "--json", "--listen", "0.3", "--connect", url]) == EXIT_OK
+        out = capsys.readouterr().out
+        snap = json.loads(out[out.index("{"):])
+        assert snap["companion"] is None
+        assert snap["link"]["heartbeat"]["armed"] is True
+        assert snap["link"]["autopilot"]["dialect"] == "px4"
+        assert main(["disarm", "--force", "--connect", url]) == EXIT_OK
+        kill = [m for m in fake.commands if m.command == CMD_COMPONENT_ARM_DISARM][-1]
+        assert (kill.param1, kill.param2) == (0.0, 21196.0)
