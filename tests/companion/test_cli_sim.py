@@ -153,6 +153,15 @@ def test_px4_check_passes(px4_sim, capsys):
     assert "COM_OF_LOSS_T = 1 s" in out and "ATTITUDE_QUATERNION at" in out
 
 
+def test_px4_check_with_the_stand_in_camera(px4_sim, capsys):
+    rc = main(["check", "--no-link", "--frames", "5",
+               "--camera", f"sim://127.0.0.1:{px4_sim.frames_port}"])
+    out = capsys.readouterr().out
+    assert "OK   calibration" in out and "OK   camera" in out, out
+    assert " blobs " in out  # whether the pattern is in view depends on where the vehicle is
+    assert rc in (EXIT_OK, EXIT_REFUSED)
+
+
 def test_px4_through_a_running_companion(px4_sim, no_companion, capsys):
     with CompanionThread(px4_sim.url, no_companion):
         assert main(["mode", "hold"]) == EXIT_OK
