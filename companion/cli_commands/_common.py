@@ -81,7 +81,7 @@ async def companion_running(args: argparse.Namespace) -> bool:
     return await is_companion_running(args.socket)
 
 
-def _direct_link_allowed(url: str) -> str | None:
+def direct_link_allowed(url: str) -> str | None:
     """None when `url` can be used beside a running companion, else why not."""
     from companion.link.urls import ConnectionUrlError, parse_connection_url
     try:
@@ -111,6 +111,17 @@ def udp_port_taken(host: str, port: int) -> bool:
         probe.close()
 
 
+def port_taken_message(p: Any) -> str | None:
+    """Why we must not bind this link's port (another process holds it), else None."""
+    if p.kind == "udpin" and p.host is not None and p.port is not None and udp_port_taken(
+            p.host, p.port):
+        return (f"UDP port {p.port} is already in use by another process (a companion of "
+                "another user, MAVSDK, MAVProxy?). Binding it too would split its stream. Go "
+                "through the companion, or talk to the autopilot with --connect "
+                "udpout:127.0.0.1:14580")
+    return None
+
+
 async def with_link(args: argparse.Namespace,
                     action: Callable[[Any], Awaitable[int]]) -> int:
     """Open the link from --connect, wait for the autopilot, run `action(link)`, close."""
@@ -122,12 +133,9 @@ async def with_link(args: argparse.Namespace,
     except ConnectionUrlError as exc:
         err(f"bad --connect: {exc}")
         return EXIT_USAGE
-    p = link.parsed
-    if p.kind == "udpin" and p.host is not None and p.port is not None and udp_port_taken(
-            p.host, p.port):
-        err(f"UDP port {p.port} is already in use by another process (a companion of another "
-            "user, MAVSDK, MAVProxy?). Binding it too would split its stream. Go through the "
-            "companion, or talk to the autopilot with --connect udpout:127.0.0.1:14580")
+    taken = port_taken_message(link.parsed)
+    if taken:
+        err(taken)
         return EXIT_LINK
     try:
         await link.open()
@@ -147,7 +155,7 @@ async def route(args: argparse.Namespace, op: str, op_args: dict[str, Any],
     """Through the companion when one runs, else over our own link (see module doc)."""
     if await companion_running(args):
         if args.connect:
-            why = _direct_link_allowed(args.connect)
+            why = direct_link_allowed(args.connect)
             if why:
                 err(why)
                 return EXIT_LINK

@@ -26,7 +26,9 @@ from companion.cli_commands._common import (
     EXIT_USAGE,
     add_link_arguments,
     companion_running,
+    direct_link_allowed,
     err,
+    port_taken_message,
     run_async,
     say,
 )
@@ -81,6 +83,9 @@ async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[
                            autopilot_system=args.sysid)
     except ConnectionUrlError as exc:
         return [Finding("link", "fail", f"bad connection string: {exc}")], EXIT_USAGE
+    taken = port_taken_message(link.parsed)
+    if taken:
+        return [Finding("link", "fail", taken)], EXIT_LINK
     try:
         await link.open()
         ident = await link.wait_autopilot(args.wait, progress=err)
@@ -239,7 +244,11 @@ def run(args: argparse.Namespace) -> int:
         findings: list[Finding] = []
         link_code = EXIT_OK
         if not args.no_link:
-            if not args.connect and await companion_running(args):
+            running = await companion_running(args)
+            why = direct_link_allowed(args.connect) if running and args.connect else None
+            if why:
+                part, link_code = [Finding("link", "fail", why)], EXIT_LINK
+            elif running and not args.connect:
                 part, link_code = await _link_checks_companion(args, cfg)
             else:
                 part, link_code = await _link_checks_direct(args, cfg)

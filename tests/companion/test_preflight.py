@@ -238,3 +238,16 @@ def test_deploy_unit_runs_check_then_the_service():
     assert "ExecStartPre=/opt/ibvs/bin/ibvs check" in unit
     assert "ExecStart=/opt/ibvs/bin/ibvs run --config /etc/ibvs/companion.toml" in unit
     assert "User=ibvs" in unit and "RuntimeDirectoryMode=0700" in unit
+
+
+def test_check_never_shares_a_bound_udp_port(capsys):
+    import socket
+    port = free_udp_port()
+    holder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    holder.bind(("127.0.0.1", port))
+    try:
+        assert main(["check", "--no-camera", "--connect", f"udpin:127.0.0.1:{port}"]) == 5
+    finally:
+        holder.close()
+    assert "already in use by another process" in capsys.readouterr().out
