@@ -664,20 +664,20 @@ class MavlinkLink:
 
     def _dispatch(self, mtype: str, msg: Any) -> None:
         for key in (mtype, "*"):
-            for cb in self._callbacks.get(key, ()):
+            for cb in tuple(self._callbacks.get(key, ())):  # a callback may unsubscribe
                 try:
                     cb(msg)
                 except Exception:
                     self.counters.callback_errors += 1
                     log.exception("subscriber of %s raised", mtype)
-            for q in self._queues.get(key, ()):
+            for q in tuple(self._queues.get(key, ())):
                 if q.full():
                     with contextlib.suppress(asyncio.QueueEmpty):
                         q.get_nowait()  # keep the newest: an old sample is worth less
                 q.put_nowait(msg)
 
     def _dispatch_any_source(self, mtype: str, msg: Any) -> None:
-        for cb in self._callbacks.get("@any", ()):
+        for cb in tuple(self._callbacks.get("@any", ())):
             try:
                 cb(msg)
             except Exception:
