@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +55,7 @@ LANDED_ON_GROUND = 1
 POSITION_FRESH_S = 1.0
 HIGHRES_IMU_ACCEL_GYRO_BITS = 0x3F
 CRITICAL_STATUSES = (5, 6, 8)
+EVENT_REPEAT_S = 5.0  # the same event text is sent at most this often
 
 
 class FrameLike(Protocol):
@@ -144,6 +146,8 @@ class CompanionService:
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
         self.steps = 0
         self._last_step_s = 0.0
+        self._event_last: dict[str, float] = {}
+        self.events_suppressed = 0
         # Logs
         base = Path(log_dir if log_dir is not None else self.svc.log_dir)
         stamp = run_stamp()
@@ -800,6 +804,15 @@ class CompanionService:
 
     def _event(self, text: str, severity: int = MAV_SEVERITY_INFO,
                transition: sm.Transition | None = None) -> None:
+        if transition is None:
+            # A repeating problem (a bad frame every frame) is reported once per few seconds.
+            key = re.sub(r"[0-9.]+", "#", text)[:64]  # numbers (frame seq, times) aside
+            now = time.monotonic()
+            last = self._event_last.get(key)
+            if last is not None and now - last < EVENT_REPEAT_S:
+                self.events_suppressed += 1
+                return
+            self._event_last[key] = now
         level = logging.WARNING if severity <= 4 else logging.INFO
         log.log(level, "%s", text)
         if self.flight_log is not None:

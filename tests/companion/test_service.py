@@ -735,3 +735,12 @@ async def test_hover_thrust_from_the_autopilot_parameter(tmp_path):
         n = len(h.ap.setpoints)
         await wait_for(lambda: len(h.ap.setpoints) > n + 5, 3.0, "setpoints")
         assert h.ap.setpoints[-1][3] == pytest.approx(0.42, abs=0.01)  # neutral in the air
+
+
+async def test_bad_frames_are_logged_rejections_not_spam(tmp_path):
+    async with Harness(tmp_path) as h:
+        h.camera.image = np.zeros((10, 10, 3), np.uint8)  # wrong size for the configured camera
+        await asyncio.sleep(0.5)
+        assert h.service.events_suppressed > 3
+        assert not h.service.control.targets_visible or h.service.machine.state == sm.State.READY
+        assert finite_setpoints(h.ap.setpoints)
