@@ -26,6 +26,7 @@ import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput, require_finite
 from companion.core.law import cross3
+from companion.core.linalg3 import solve3
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ def flow_body(
     else:
         q_use = 0.5 * (np.asarray(q_prev, float) + np.asarray(q_curr, float))
         Q_use = 0.5 * (np.asarray(Q_prev, float) + np.asarray(Q_curr, float))
-    W = -np.linalg.solve(Q_use, qdot + cross3(np.asarray(omega_body, float), q_use))
+    W = -solve3(Q_use, qdot + cross3(np.asarray(omega_body, float), q_use))
     R = np.eye(3) if R_ned_body is None else np.asarray(R_ned_body, float)
     return FlowEstimate(W_A=R @ W, W_body=W, t_s=t_curr - 0.5 * dt)
 
@@ -92,11 +93,11 @@ def flow_inertial(
     """
     _check_dt(dt)
     Rp, Rc = np.asarray(R_prev, float), np.asarray(R_curr, float)
-    qA_dot = (Rc @ np.asarray(q_curr, float) - Rp @ np.asarray(q_prev, float)) / dt
-    QA_mid = 0.5 * (Rp @ np.asarray(Q_prev, float) @ Rp.T + Rc @ np.asarray(Q_curr, float) @ Rc.T)
-    # Every input reaches QA_mid or qA_dot, so a NaN or infinity anywhere shows up here.
-    require_finite("flow inputs (features or attitudes)", QA_mid, qA_dot)
-    W_A = -np.linalg.solve(QA_mid, qA_dot)
+    # W_A = -QA_mid^-1 (qA_k - qA_k-1)/dt with QA_mid = (QA_k-1 + QA_k)/2; the scalar factors
+    # are folded into one. solve3 rejects a NaN or infinity from any input.
+    qA_diff = Rc @ np.asarray(q_curr, float) - Rp @ np.asarray(q_prev, float)
+    QA_sum = Rp @ np.asarray(Q_prev, float) @ Rp.T + Rc @ np.asarray(Q_curr, float) @ Rc.T
+    W_A = solve3(QA_sum, qA_diff) * (-2.0 / dt)
     return FlowEstimate(W_A=W_A, W_body=Rc.T @ W_A, t_s=t_curr - 0.5 * dt)
 
 
