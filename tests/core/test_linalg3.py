@@ -25,7 +25,9 @@ def test_matches_numpy_on_well_conditioned_systems(m, b):
 def test_singular_and_non_finite_are_typed_errors():
     with pytest.raises(CoreError, match="singular"):
         solve3(np.ones((3, 3)), np.ones(3))
+    M = np.eye(3)
+    M[1, 2] = np.inf
     with pytest.raises(NonFiniteInput):
-        solve3(np.eye(3) * np.inf, np.ones(3))
+        solve3(M, np.ones(3))
     with pytest.raises(NonFiniteInput):
         solve3(np.eye(3), np.array([1.0, np.nan, 0.0]))
