@@ -41,11 +41,12 @@ class StandIn:
     def __init__(self, tmp: Path, dialect: str, camera: bool = False) -> None:
         self.api_port = free_udp_port()  # where the stand-in sends (the companion's udpin)
         self.frames_port = free_udp_port()  # a free number; the frame server uses TCP
+        self.bind_port = free_udp_port()  # where the stand-in listens (udpout clients)
         cfg = tmp / f"sim_{dialect}.toml"
         cfg.write_text(
             f'include = ["{REPO / "configs" / "sim_default.toml"}"]\n'
             "[links]\ntcp_port = 0\n"
-            f"[links.api]\nbind_port = {free_udp_port()}\nremote_port = {self.api_port}\n"
+            f"[links.api]\nbind_port = {self.bind_port}\nremote_port = {self.api_port}\n"
             f"[links.gcs]\nbind_port = {free_udp_port()}\nremote_port = {free_udp_port()}\n"
             f"[frames]\nport = {self.frames_port}\nmjpeg_port = 0\n"
             f'[log]\ndir = "{tmp / "out"}"\n')
@@ -168,6 +169,9 @@ def test_px4_through_a_running_companion(px4_sim, no_companion, capsys):
         assert main(["status"]) == EXIT_OK
         assert main(["engage"]) in (EXIT_OK, EXIT_REFUSED)  # depends on the armed state
         assert main(["mode", "hold", "--connect", px4_sim.url]) == EXIT_LINK  # would share
+        # a udpout client beside the companion is fine: the stand-in answers every sender
+        assert main(["status", "--listen", "0.3",
+                     "--connect", f"udpout:127.0.0.1:{px4_sim.bind_port}"]) == EXIT_OK
     out = capsys.readouterr().out
     assert "through the running companion" in out and "companion: " in out
 
