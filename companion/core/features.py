@@ -111,6 +111,20 @@ def goal_feature(points_ned: np.ndarray, goal_ned: np.ndarray) -> GoalFeature:
     )
 
 
+def goal_from_rays(rays_body_at_goal: np.ndarray, goal_ned: np.ndarray) -> GoalFeature:
+    """q*_A and Q0 from the rays measured at the goal with the body level (R = I).
+
+    Use the rays of what the vision measures (the area centroids of the projected discs,
+    `companion.core.disc_projection.measured_rays_body`) so that q* carries the same bias as
+    the features in flight: the centroid of a projected disc is not the projection of its
+    centre (about 0.2 px, 3 mm of height, at the default goal).
+    """
+    f = rays_to_features(rays_body_at_goal, E3)
+    return GoalFeature(
+        q_star_A=f.q, Q0=f.Q, Q0_inv=np.linalg.inv(f.Q), position_ned=np.asarray(goal_ned, float)
+    )
+
+
 def goal_from_q_star(q_star_A: np.ndarray, points_ned: np.ndarray) -> GoalFeature:
     """A goal given as q*_A: Q0 at the position over the pattern centre that yields |q*|.
 

@@ -100,3 +100,18 @@ def test_delta_rotates_with_the_body_and_vanishes_only_at_the_goal(x, y, z, quat
     np.testing.assert_allclose(R @ d_rot, d_level, atol=1e-9)
     at_goal = image_error(features_at(POINTS, goal.position_ned, R).q, goal.q_star_A, R)
     np.testing.assert_allclose(at_goal, 0.0, atol=1e-12)
+
+
+def test_goal_from_measured_disc_centroids_differs_from_point_targets_by_millimetres():
+    from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
+    from companion.core.camera_model import CameraModel
+    from companion.core.disc_projection import measured_rays_body
+    from companion.core.features import goal_from_rays
+
+    cam = CameraModel.from_config(validate(CameraConfig, read_toml(CONFIG_DIR / "camera_default.toml")["camera"]))
+    targets = validate(TargetsConfig, read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
+    goal_pos = np.array([0.0, 0.0, -1.0])
+    measured = goal_from_rays(measured_rays_body(cam, targets, goal_pos, np.eye(3)), goal_pos)
+    point = goal_feature(targets.points_inertial(), goal_pos)
+    gap = np.linalg.norm(measured.q_star_A - point.q_star_A)
+    assert 0 < gap < 5e-3  # |dq/dz| ~ 0.23 per m at the goal: a few mm of height
