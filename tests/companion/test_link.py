@@ -485,6 +485,7 @@ async def test_random_bytes_never_break_the_link():
         fake.stop()
 
 
+@pytest.mark.slow
 def test_mavlink2_even_if_pymavlink_was_imported_first_without_mavlink20():
     import os
     import subprocess
