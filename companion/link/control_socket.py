@@ -40,6 +40,7 @@ import json
 import logging
 import os
 import socket
+import stat
 import struct
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -127,6 +128,9 @@ class ControlServer:
             if await is_companion_running(self.path):
                 raise ControlError(f"another companion is already running (control socket "
                                    f"{self.path} answers); stop it first")
+            if not stat.S_ISSOCK(self.path.lstat().st_mode):
+                raise ControlError(f"{self.path} exists and is not a socket; refusing to "
+                                   "replace it (choose another control_socket path)")
             self.path.unlink()  # stale socket of a companion that died
         self._server = await asyncio.start_unix_server(self._serve, path=str(self.path),
                                                        limit=MAX_LINE)

@@ -174,3 +174,10 @@ async def test_forwarded_command_without_autopilot_is_unavailable(sock_path):
             assert info.value.code == "unavailable" and "no autopilot" in str(info.value)
     finally:
         await link.close()
+
+
+async def test_never_replaces_a_file_that_is_not_a_socket(sock_path):
+    sock_path.write_text("precious")
+    with pytest.raises(ControlError, match="not a socket"):
+        await ControlServer(sock_path).start()
+    assert sock_path.read_text() == "precious"
