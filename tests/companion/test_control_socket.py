@@ -104,8 +104,11 @@ async def test_running_detection_and_stale_socket(sock_path):
     assert not await is_companion_running(sock_path)
     async with ControlServer(sock_path):
         assert await is_companion_running(sock_path)
+        second = ControlServer(sock_path)
         with pytest.raises(ControlError, match="already running"):
-            await ControlServer(sock_path).start()
+            await second.start()
+        await second.close()  # must not remove the first companion's socket
+        assert await is_companion_running(sock_path)
     # a socket file left by a crashed companion is replaced
     import socket as _socket
     s = _socket.socket(_socket.AF_UNIX)
