@@ -20,6 +20,7 @@ from companion.core.errors import CoreError, NonFiniteInput
 from companion.core.features import E3, features_at, image_error
 from companion.core.flow import flow_body
 from companion.core.law import AdaptiveState, Gains, LawTerms, compute_law, lyapunov
+from sim.scoring import overshoot_percent, settling_time
 
 FLOWS = ("sampled", "literal", "exact")
 
@@ -184,23 +185,6 @@ def _finish(sc, ts, xs, vs, dhs, rhs_, stop_reason: str | None = None) -> PaperR
 
 
 # ------------------------------------------------------------------------------ scoring
-
-
-def settling_time(t: np.ndarray, err: np.ndarray, band: float) -> float | None:
-    """Earliest time after which |err| <= band * |err(0)| for the rest of the run."""
-    limit = band * abs(err[0])
-    outside = np.flatnonzero(np.abs(err) > limit)
-    if len(outside) == 0:
-        return float(t[0])
-    last = outside[-1]
-    return None if last == len(t) - 1 else float(t[last + 1])
-
-
-def overshoot_percent(err: np.ndarray) -> float:
-    """max over t of max(0, -sign(e(0)) e(t)) / |e(0)|, in percent (DESIGN.md)."""
-    if err[0] == 0:
-        return 0.0
-    return float(max(0.0, np.max(-np.sign(err[0]) * err)) / abs(err[0]) * 100.0)
 
 
 def summarize(run: PaperRun, goal_ned: np.ndarray) -> dict:
