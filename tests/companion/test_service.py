@@ -756,3 +756,19 @@ async def test_bad_frames_are_logged_rejections_not_spam(tmp_path):
         assert h.service.events_suppressed > 3
         assert not h.service.control.targets_visible or h.service.machine.state == sm.State.READY
         assert finite_setpoints(h.ap.setpoints)
+
+
+async def test_failsafe_non_finite_numbers(tmp_path, monkeypatch):
+    from companion.core import law
+
+    async with Harness(tmp_path) as h:
+        assert (await h.engage()).accepted
+        real = law.compute_law
+
+        def poisoned(*args, **kwargs):
+            terms = real(*args, **kwargs)
+            return law.LawTerms(U=terms.U * np.nan, eps=terms.eps, delta=terms.delta, W=terms.W)
+        monkeypatch.setattr(law, "compute_law", poisoned)
+        await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 2.0, "failsafe")
+        assert "non-finite" in h.service.machine.reason
+        assert finite_setpoints(h.ap.setpoints)  # the NaN never reached the wire
