@@ -269,7 +269,8 @@ async def test_engage_then_disengage_on_mode_change_within_one_period(tmp_path):
         assert h.service.machine.state == sm.State.ENGAGED
         await wait_for(lambda: h.service.control.latest is not None
                        and h.service.control.latest.terms is not None, 3.0, "a control frame")
-        assert "IBVS engaged" in " ".join(h.ap.statustexts) or True  # STATUSTEXT may lag
+        await wait_for(lambda: any(t.startswith("IBVS engaged") for t in h.ap.statustexts),
+                       2.0, "the transition's STATUSTEXT at the autopilot")
         # The pilot switches to POSCTL: record the step count when that HEARTBEAT arrives.
         seen: dict = {}
 
