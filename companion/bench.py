@@ -25,7 +25,10 @@ EXTRA_BENCHES = [
     ("vision detect+track", "companion.vision.bench", "bench_vision", ""),
     ("frame to setpoint (companion)", "companion.service.bench", "bench_frame_to_setpoint",
      "<= 2 ms median, <= 5 ms p99 at 640x480"),
+    ("MAVLink link (companion)", "companion.link.bench", "bench_link", ""),
+    ("frame transport (stand-in -> companion)", "sim.camera.bench", "bench_frame_transport", ""),
     ("stand-in real-time factor", "sim.bench", "bench_standin", ">= 30x alone"),
+    ("closed loop real-time factor", "sim.demo.bench", "bench_closed_loop", ">= 10x"),
 ]
 
 
