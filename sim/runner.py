@@ -276,10 +276,13 @@ class Simulation:
                 self.counters["setup_signing"] += 1
             return
         if mtype == "NAMED_VALUE_INT" and _name(msg) in _LOCKSTEP_NAMES:
-            self._lockstep_control(msg, link_id)
+            self._lockstep_control(msg, link_id)  # never subject to the loss fault
             return
         if mtype == "SET_ATTITUDE_TARGET" and self.peers:
-            self._note_ack(msg, link_id)
+            self._note_ack(msg, link_id)  # a setpoint lost below still acknowledges
+        link = self.links.get(link_id)
+        if link is not None and link.incoming_lost():
+            return
         handle, forward = is_for(msg, self.sysid, Autopilot.COMPID)
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == Autopilot.COMPID:
             self.counters["spoofed_own_id"] += 1  # someone using our own ids: ignore
@@ -352,10 +355,10 @@ class Simulation:
         """STATUSTEXTs the autopilot produced (scripted runs without links)."""
         return [o.msg.text for o in self._outbox_log if o.msg.get_type() == "STATUSTEXT"]
 
-    def _send_to_link(self, link_id: int, msg) -> None:
+    def _send_to_link(self, link_id: int, msg, exempt: bool = False) -> None:
         link = self.links.get(link_id)
         if link is not None:
-            link.send(msg, self.t_s)
+            link.send(msg, self.t_s, exempt=exempt)
 
     # ------------------------------------------------------------------ lockstep
 
@@ -377,7 +380,7 @@ class Simulation:
                 self.peers.pop(key, None)
                 answer = 0
             self._send_to_link(link_id, mavlink.MAVLink_named_value_int_message(
-                now_ms, b"LOCKSTEP", answer))
+                now_ms, b"LOCKSTEP", answer), exempt=True)
         elif name == "TICK":
             self._note_ack(msg, link_id)
 
@@ -399,7 +402,7 @@ class Simulation:
         self._in_barrier = True
         for peer in self.peers.values():
             peer.waiting_since_wall = start
-            self._send_to_link(peer.link, marker)
+            self._send_to_link(peer.link, marker, exempt=True)
         fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
         timeout = self.cfg.lockstep.peer_timeout_s
         while True:

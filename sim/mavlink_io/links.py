@@ -158,13 +158,17 @@ class Link:
         self.mav.seq = (self.mav.seq + 1) % 256
         return buf
 
-    def send(self, msg, now_s: float) -> None:
-        """Pack with this link's sequence and send (subject to the faults)."""
+    def send(self, msg, now_s: float, exempt: bool = False) -> None:
+        """Pack with this link's sequence and send (subject to the faults unless exempt)."""
         if self._suppress and msg.get_type() in self._suppress:
             self.counters["tx_suppressed_fault"] += 1
             return
         if self._v1 and msg.get_msgId() > 255:
             self.counters["tx_not_in_mavlink1"] += 1
+            return
+        if exempt:
+            self.counters["tx_messages"] += 1
+            self._transmit(self.pack(msg))
             return
         self.send_raw(self.pack(msg), now_s)
 
@@ -189,7 +193,9 @@ class Link:
             _, _, buf = heapq.heappop(self._delayed)
             self._transmit(buf)
 
-    def _drop_incoming(self) -> bool:
+    def incoming_lost(self) -> bool:
+        """The loss fault's verdict on one received message (seeded; the caller decides
+        which messages it applies to, so the lockstep protocol itself is never lost)."""
         if self.faults.loss > 0 and self._rng_in.random() < self.faults.loss:
             self.counters["rx_dropped_fault"] += 1
             return True
@@ -282,8 +288,6 @@ class UdpLink(Link):
             if parser is None:
                 parser = self._parsers[addr] = _Parser(self.counters, self.signing)
             for msg in parser.feed(data):
-                if self._drop_incoming():
-                    continue
                 self.counters["rx_messages"] += 1
                 out.append((msg, addr))
         return out
@@ -362,8 +366,6 @@ class TcpLink(Link):
                     self._drop(conn)
                     break
                 for msg in parser.feed(data):
-                    if self._drop_incoming():
-                        continue
                     self.counters["rx_messages"] += 1
                     out.append((msg, ("tcp", conn.fileno())))
         return out

@@ -105,6 +105,9 @@ def wait_for(conn, mtype: str | list[str], timeout: float = 5.0, condition=None)
 def command(conn, cmd: int, *params: float, target=(1, 1), timeout: float = 3.0):
     """Send COMMAND_LONG and return the matching COMMAND_ACK (or None)."""
     p = list(params) + [0.0] * (7 - len(params))
+    # Empty the socket first: a client that has not read for a while has a full receive
+    # buffer (hundreds of telemetry datagrams), and the kernel would drop the ACK.
+    drain(conn)
     conn.mav.command_long_send(target[0], target[1], cmd, 0, *p)
     return wait_for(conn, "COMMAND_ACK", timeout, lambda m: m.command == cmd)
 
