@@ -435,7 +435,7 @@ class Simulation:
         fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
         while len(self.peers) < want and time.monotonic() < deadline and not self._stop:
             if time.monotonic() >= next_hb:
-                self._send_heartbeats()
+                self._send_heartbeats(exempt=True)
                 next_hb = time.monotonic() + 1.0
             if fds:
                 select.select(fds, [], [], 0.05)
@@ -447,14 +447,16 @@ class Simulation:
 
     # ------------------------------------------------------------------ one step
 
-    def _send_heartbeats(self) -> None:
+    def _send_heartbeats(self, exempt: bool = False) -> None:
+        """HEARTBEAT on every link; `exempt` (peer discovery before time starts) bypasses
+        the MAVLink faults, whose delays could not elapse while time stands still."""
         f = self.cfg.faults
         if f.heartbeat_gap_start_s <= self.t_s < f.heartbeat_gap_end_s:
             self.counters["heartbeats_suppressed_fault"] += 1
             return
         hb = self.ap.heartbeat()
         for link in self.links.values():
-            link.send(hb, self.t_s)
+            link.send(hb, self.t_s, exempt=exempt)
 
     def step(self) -> None:
         """Advance one physics step (messages must have been applied before)."""

@@ -76,11 +76,11 @@ class ScriptedPeer:
         return True
 
 
-def _lockstep_run(tmp_path, name: str):
+def _lockstep_run(tmp_path, name: str, faults: dict | None = None):
     log_dir = tmp_path / name
     rs = RunningSim("px4", lockstep=True, seed=42, log_dir=log_dir, max_sim_s=RUN_S,
                     tables={"lockstep": {"wait_for_peers": 1, "join_timeout_s": 20.0,
-                                         "peer_timeout_s": 1.0}})
+                                         "peer_timeout_s": 1.0}, "faults": faults or {}})
     peer = ScriptedPeer(rs.api_port)
     rs.start()
     try:
@@ -186,3 +186,14 @@ def test_lockstep_frames_reach_the_peer_stamped_and_in_order():
         assert t_ms * 1000 - exposure_us >= latency_us - 1
         assert t_ms * 1000 - exposure_us < latency_us + 20_000 + 2500
     assert rs.sim.counters["lockstep_peers_dropped"] == 0  # it left cleanly
+
+
+def test_lockstep_with_mavlink_loss_and_delay_still_repeats(tmp_path):
+    faults = {"mavlink_loss": 0.1, "mavlink_delay_ms": 15.0, "mavlink_jitter_ms": 10.0}
+    rs1, peer1, log1 = _lockstep_run(tmp_path, "a", faults)
+    assert peer1.ticks == list(range(0, SILENT_FROM_MS, 20))  # no tick lost to the fault
+    assert rs1.sim.counters["lockstep_peers_dropped"] == 1  # only the final silence
+    # 10 % of the 150 setpoints were lost on the way in (and still acknowledged their tick)
+    assert 110 < rs1.sim.ap.counters["setpoints"] < 145
+    rs2, peer2, log2 = _lockstep_run(tmp_path, "b", faults)
+    assert log1 == log2
