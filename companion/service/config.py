@@ -35,6 +35,9 @@ class HoverEstimatorConfig(Section):
     process_noise_per_s: NonNegFloat = 1e-5
     initial_std: PositiveFloat = 0.1
     min_thrust_for_update: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.15
+    # Measure the accelerometer's z bias while resting on the ground disarmed (before
+    # takeoff) and remove it from the flight samples.
+    accel_bias_calibration: bool = True
 
 
 class ServiceConfig(Section):

@@ -170,6 +170,7 @@ class LoopSettings:
     yaw_rad: float = 0.0
     hover_estimator: hover.HoverEstimatorParams | None = None
     compensate_angle_boost: bool = False
+    accel_bias_calibration: bool = True
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -208,6 +209,7 @@ class LoopSettings:
             yaw_rad=math.radians(svc.yaw_deg),
             hover_estimator=params,
             compensate_angle_boost=svc.ardupilot_compensate_angle_boost,
+            accel_bias_calibration=he.accel_bias_calibration,
         )
 
 
@@ -265,6 +267,8 @@ class ControlLoop:
             else None
         )
         self.telemetry = LoopTelemetry(hover_thrust=settings.hover_thrust)
+        self.accel_bias_z = 0.0  # accelerometer z bias measured on the ground, m/s^2
+        self.accel_bias_samples = 0
 
     # ------------------------------------------------------------------------- inputs
 
@@ -284,13 +288,32 @@ class ControlLoop:
     def on_attitude(self, t_s: float, q_wxyz, omega_body) -> bool:
         return self.attitude.add(t_s, q_wxyz, omega_body)
 
-    def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool) -> None:
-        """A HIGHRES_IMU sample: refine the hover thrust while flying the servo."""
-        if self.hover_est is None or self.last_command is None:
+    def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool,
+               on_ground_idle: bool = False) -> None:
+        """A HIGHRES_IMU sample: refine the hover thrust while flying the servo.
+
+        Resting on the ground with the motors off, the specific force is exactly -g R22 along
+        body z, so those samples measure the accelerometer's z bias; it is removed from the
+        flight samples. Otherwise a 0.02 m/s^2 bias (a typical turn-on bias) would bias the
+        hover estimate by 0.2 %, a constant force error the law cannot reject.
+        """
+        if self.hover_est is None:
+            return
+        if on_ground_idle:
+            if self.s.accel_bias_calibration and math.isfinite(specific_force_z):
+                latest = self.attitude.latest()
+                if latest is not None:
+                    sample = specific_force_z + hover.GRAVITY * float(latest[0][2, 2])
+                    if abs(sample) < 1.0:  # a bump or a hand on the vehicle is no bias
+                        self.accel_bias_samples += 1
+                        n = min(self.accel_bias_samples, 1000)  # running mean, then slow EMA
+                        self.accel_bias_z += (sample - self.accel_bias_z) / n
+            return
+        if self.last_command is None:
             return
         self.hover_est = hover.update(
             self.hover_est, self.s.hover_estimator, t_s, self.last_command.thrust,
-            specific_force_z, airborne=airborne and engaged,
+            specific_force_z - self.accel_bias_z, airborne=airborne and engaged,
         )
         self.telemetry.hover_thrust = self.hover_est.hover_thrust
 

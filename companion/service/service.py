@@ -363,8 +363,12 @@ class CompanionService:
         if int(msg.fields_updated) & HIGHRES_IMU_ACCEL_GYRO_BITS != HIGHRES_IMU_ACCEL_GYRO_BITS:
             return  # MAVLINK.md 4.5: ignore accel/gyro of an incomplete sample
         t = int(msg.time_usec) / 1e6
-        self.control.on_imu(t, float(msg.zacc), airborne=self._landed() is False,
-                            engaged=self.machine.state == sm.State.ENGAGED)
+        landed = self._landed()
+        hb = self._link.heartbeat
+        disarmed = hb is not None and not hb.armed
+        self.control.on_imu(t, float(msg.zacc), airborne=landed is False,
+                            engaged=self.machine.state == sm.State.ENGAGED,
+                            on_ground_idle=landed is True and disarmed)
 
     def _on_local_position(self, msg: Any) -> None:
         self._position_t = self._stamp(msg.time_boot_ms)

@@ -100,7 +100,8 @@ def test_faults_become_words_not_nans():
     assert not missing.targets_visible
 
 
-def fly(heavier: float, estimator: bool, seconds: float = 30.0):
+def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: float = 0.0,
+        ground_s: float = 0.0):
     """Point mass from the paper's start (2, 1.5, -3); the motors hover 1 kg at 0.5, the
     vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
     ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints."""
@@ -111,6 +112,9 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0):
     p, v, q = np.array([2.0, 1.5, -3.0]), np.zeros(3), np.array([1.0, 0, 0, 0])
     applied, dt = 0.5, 0.0025
     loop.on_attitude(0.0, q, np.zeros(3))
+    for k in range(int(ground_s * 100)):  # resting on the floor, disarmed: -g along body z
+        loop.on_imu(-ground_s + 0.01 * k, -GRAVITY + accel_bias, airborne=False, engaged=False,
+                    on_ground_idle=True)
     loop.engage(0.0)
     cmd = None
     for i in range(int(seconds / dt)):
@@ -131,7 +135,7 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0):
         v = v + (specific + GRAVITY * np.array([0, 0, 1.0])) * dt
         p = p + v * dt
         if i % 4 == 0:
-            loop.on_imu(t, float((R.T @ specific)[2]), airborne=True, engaged=True)
+            loop.on_imu(t, float((R.T @ specific)[2]) + accel_bias, airborne=True, engaged=True)
     return p, loop
 
 
@@ -154,3 +158,14 @@ def test_rotation_helpers_agree():
         q /= np.linalg.norm(q)
         q2 = rotation_to_quaternion(quaternion_to_rotation(q))
         assert abs(abs(q2 @ q) - 1.0) < 1e-12
+
+
+def test_accelerometer_bias_is_calibrated_on_the_ground():
+    # A 0.05 m/s^2 z bias would shift the hover estimate by 0.5 % (bias / g).
+    _, biased = fly(1.0, estimator=True, seconds=30.0, accel_bias=0.05)
+    p, loop = fly(1.0, estimator=True, seconds=30.0, accel_bias=0.05, ground_s=1.0)
+    assert loop.accel_bias_z == pytest.approx(0.05, abs=1e-9)
+    print(f"hover estimate with a 0.05 m/s^2 bias: {biased.hover_thrust:.5f} uncalibrated, "
+          f"{loop.hover_thrust:.5f} calibrated (true 0.5)")
+    assert biased.hover_thrust > 0.5 * (1 + 0.02 / GRAVITY)  # visibly biased without it
+    assert loop.hover_thrust == pytest.approx(0.5, rel=5e-4)
