@@ -128,8 +128,11 @@ class Autopilot:
         self.px4 = self.dialect == "px4"
         self.sysid = int(settings.sysid)
         self.fc = flight_controller
+        overrides = dict(settings.param_overrides)
+        if self.px4 and "MAV_TYPE" not in overrides:
+            overrides["MAV_TYPE"] = settings.mav_type  # the configured airframe type
         self.params = ParamStore.for_dialect(
-            self.dialect, settings.hover_thrust, self.sysid, settings.param_overrides)
+            self.dialect, settings.hover_thrust, self.sysid, overrides)
         self.home_ned = np.array(home_ned, dtype=float)
         self.counters: Counter[str] = Counter()
         self.t_s = 0.0
@@ -1000,7 +1003,8 @@ class Autopilot:
             tel.HIGHRES_IMU: self._highres_imu, tel.EXTENDED_SYS_STATE: self._extended_sys_state,
             tel.BATTERY_STATUS: self._battery_status, tel.VFR_HUD: self._vfr_hud,
             tel.ATTITUDE_TARGET: self._attitude_target, tel.SERVO_OUTPUT_RAW: self._servo_output,
-            tel.AUTOPILOT_VERSION: self._autopilot_version,
+            tel.AUTOPILOT_VERSION: self._autopilot_version, tel.RAW_IMU: self._raw_imu,
+            tel.SCALED_PRESSURE: self._scaled_pressure,
         }
         if self.s.position_available:
             b.update({
@@ -1053,8 +1057,14 @@ class Autopilot:
         return mavlink.MAVLink_attitude_quaternion_message(
             self.time_boot_ms, q[0], q[1], q[2], q[3], *self._rates(), [0.0, 0.0, 0.0, 0.0])
 
+    def _sample_imu(self):
+        """A fresh IMU sample (kept for the baro/temperature messages that follow)."""
+        if self.imu_source is not None:
+            self.imu = self.imu_source()
+        return self.imu
+
     def _highres_imu(self):
-        imu = self.imu_source() if self.imu_source is not None else self.imu
+        imu = self._sample_imu()
         if imu is None:
             return None
         a, g, m = imu.accel_body, imu.gyro_body, imu.mag_body
@@ -1063,6 +1073,28 @@ class Autopilot:
             float(g[0]), float(g[1]), float(g[2]), float(m[0]), float(m[1]), float(m[2]),
             float(imu.abs_pressure_hpa), 0.0, float(imu.pressure_alt_m),
             float(imu.temperature_c), 0x1BFF, 0)
+
+    def _raw_imu(self):
+        """RAW_IMU as ArduPilot fills it: mg, mrad/s, mgauss (int16), temperature cdegC."""
+        imu = self._sample_imu()
+        if imu is None:
+            return None
+
+        def i16(v: float) -> int:
+            return int(max(-32768, min(32767, round(v))))
+
+        a = [i16(v / 9.80665 * 1000.0) for v in imu.accel_body]
+        g = [i16(v * 1000.0) for v in imu.gyro_body]
+        m = [i16(v * 1000.0) for v in imu.mag_body]
+        return mavlink.MAVLink_raw_imu_message(self.time_usec, *a, *g, *m, 0,
+                                               i16(imu.temperature_c * 100))
+
+    def _scaled_pressure(self):
+        imu = self.imu
+        pressure = imu.abs_pressure_hpa if imu is not None else 1013.25
+        temp = imu.temperature_c if imu is not None else 25.0
+        return mavlink.MAVLink_scaled_pressure_message(self.time_boot_ms, float(pressure), 0.0,
+                                                       int(round(temp * 100)))
 
     def _extended_sys_state(self):
         return mavlink.MAVLink_extended_sys_state_message(0, self.landed_state)

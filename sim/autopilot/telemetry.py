@@ -35,6 +35,8 @@ AUTOPILOT_VERSION = 148
 HOME_POSITION = 242
 EXTENDED_SYS_STATE = 245
 GPS_GLOBAL_ORIGIN = 49
+RAW_IMU = 27
+SCALED_PRESSURE = 29
 
 # Messages whose content is a position (none of them with --no-position).
 POSITION_MESSAGES = frozenset(
@@ -57,7 +59,7 @@ PX4_RATES_HZ: dict[str, dict[int, float]] = {
 
 # ArduPilot stream groups (REQUEST_DATA_STREAM ids) and the messages the stand-in has of them.
 AP_GROUPS: dict[int, tuple[int, ...]] = {
-    1: (HIGHRES_IMU,),  # RAW_SENSORS (RAW_IMU on a real Copter; HIGHRES_IMU is what we have)
+    1: (RAW_IMU, SCALED_PRESSURE),  # RAW_SENSORS
     2: (SYS_STATUS, GPS_RAW_INT),  # EXTENDED_STATUS
     3: (SERVO_OUTPUT_RAW,),  # RC_CHANNELS
     6: (GLOBAL_POSITION_INT, LOCAL_POSITION_NED),  # POSITION
