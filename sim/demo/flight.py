@@ -1,0 +1,749 @@
+"""One closed-loop flight: `ibvs sim` and `ibvs run` as separate processes, real MAVLink.
+
+The flight plan (PX4: arm, take off 3 m, wait for the position hold to settle at the paper's
+start (2, 1.5, -3), `ibvs mode offboard`, `ibvs engage`, servo to the goal (0, 0, -1), hold,
+`ibvs mode land`, disarm; ArduPilot: GUIDED first, then GUIDED_NOGPS) is issued through the
+same code path as the `ibvs` commands (companion/cli.py -> the companion's control socket).
+
+Time: by default the stand-in runs in lockstep (docs/LOCKSTEP.md) and this orchestrator joins
+it as a second peer on the stand-in's GCS link. Each plan action happens while the stand-in
+waits for our acknowledgement of a tick, so it takes effect at that tick whatever the host's
+load: the same seed gives the same flight. With `realtime` the stand-in runs at wall-clock
+speed (live camera views on :8090 and :8091) and the plan follows the telemetry.
+
+Every failure (a process exits, the stand-in falls silent, a step of the plan is refused, the
+time limits) ends both processes by their PIDs and is reported in `FlightResult.failure`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from companion.config import CONFIG_DIR  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+START_NED_M = (2.0, 1.5, -3.0)
+GOAL_NED_M = (0.0, 0.0, -1.0)
+GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
+ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
+
+
+# ------------------------------------------------------------------------------ ports
+
+
+@dataclass(frozen=True)
+class Ports:
+    api_bind: int = 14580  # the stand-in's API link binds this ...
+    companion: int = 14540  # ... and sends here (`ibvs run` binds it)
+    gcs_bind: int = 18570  # the stand-in's GCS link binds this ...
+    gcs: int = 14550  # ... and sends here (this orchestrator listens)
+    frames: int = 5610  # raw frames, TCP
+    mjpeg: int = 8090  # the stand-in's camera live view (realtime only)
+    debug_view: int = 8091  # the companion's debug view (realtime only)
+
+    def describe(self) -> str:
+        return (f"MAVLink API {self.api_bind}->{self.companion}, GCS {self.gcs_bind}->{self.gcs}, "
+                f"frames tcp {self.frames}, views :{self.mjpeg} :{self.debug_view}")
+
+
+def _port_free(port: int, kind: int) -> bool:
+    with socket.socket(socket.AF_INET, kind) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def _free_port(kind: int, taken: set[int]) -> int:
+    while True:
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in taken:
+            taken.add(port)
+            return port
+
+
+def choose_ports(prefer_defaults: bool = True) -> tuple[Ports, bool]:
+    """The default ports when all are free, else fresh free ones; (ports, defaults used)."""
+    default = Ports()
+    udp = (default.api_bind, default.companion, default.gcs_bind, default.gcs)
+    tcp = (default.frames, default.mjpeg, default.debug_view)
+    if prefer_defaults and all(_port_free(p, socket.SOCK_DGRAM) for p in udp) and all(
+            _port_free(p, socket.SOCK_STREAM) for p in tcp):
+        return default, True
+    taken: set[int] = set()
+    u = [_free_port(socket.SOCK_DGRAM, taken) for _ in udp]
+    t = [_free_port(socket.SOCK_STREAM, taken) for _ in tcp]
+    return Ports(*u, *t), False
+
+
+# ------------------------------------------------------------------------------ the spec
+
+
+@dataclass(frozen=True)
+class PlanEvent:
+    """A scripted disturbance, `after_s` seconds of simulated time after engagement.
+
+    action: "pilot_mode" (the pilot switches the autopilot to mode `arg` from the ground
+    station link, not through the companion) or "kill_companion" (SIGKILL to `ibvs run`).
+    """
+
+    after_s: float
+    action: str
+    arg: str = ""
+
+
+@dataclass
+class FlightSpec:
+    dialect: str = "px4"
+    gains: str = "tuned"  # "tuned", "paper" or a TOML file with a [gains] table
+    seed: int = 0
+    realtime: bool = False
+    out_dir: Path = Path("out/demo")
+    # Extra TOML tables for the generated config, merged over the defaults, e.g.
+    # {"faults": {"frame_drop": 0.1}, "physics": {"rotor_drag_per_s": 0.0}}.
+    tables: dict[str, dict] = field(default_factory=dict)
+    takeoff_alt_m: float = 3.0
+    start_tolerance_m: float = 0.15
+    hold_s: float = 10.0  # hold after settling (5 % band) before landing
+    servo_s: float | None = None  # fly exactly this long after engagement instead
+    max_servo_s: float = 60.0  # give up on settling after this long
+    events: list[PlanEvent] = field(default_factory=list)
+    observe_after_event_s: float = 15.0  # after a kill: watch the autopilot this long
+    land: bool = True
+    sim_limit_s: float = 240.0
+    wall_limit_s: float = 600.0
+    prefer_default_ports: bool = True
+    say: Callable[[str], None] | None = None  # progress lines (None: silent)
+
+
+@dataclass
+class FlightResult:
+    ok: bool
+    failure: str | None
+    summary: dict | None
+    out_dir: Path
+    truth_csv: Path | None
+    flight_log: Path | None
+    ports: Ports
+    lockstep: bool
+    wall_s: float
+    sim_s: float
+    plan_times: dict[str, float]  # simulated time of each plan step
+    statustexts: list[tuple[float, str]]
+    commands: list[tuple[float, str, int]]  # (t, argv, exit code)
+
+    def rtf(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+# ------------------------------------------------------------------------------ config
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{json.dumps(str(k))} = {_toml_value(x)}"
+                                for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def gains_file(gains: str) -> Path:
+    path = GAINS_FILES.get(gains, Path(gains))
+    if not path.is_file():
+        raise ValueError(f"--gains: {gains!r} is neither 'tuned', 'paper' nor a TOML file")
+    return path.resolve()
+
+
+def flight_config(spec: FlightSpec, ports: Ports, out_dir: Path, control_socket: Path) -> str:
+    """The one TOML both processes read: default configs, gains, ports, logs, overrides."""
+    tables: dict[str, dict] = {
+        "links": {"tcp_port": 0},
+        "links.api": {"bind_port": ports.api_bind, "remote_port": ports.companion},
+        "links.gcs": {"bind_port": ports.gcs_bind, "remote_port": ports.gcs},
+        "frames": {"port": ports.frames, "mjpeg_port": ports.mjpeg if spec.realtime else 0},
+        "log": {"dir": str(out_dir / "truth")},
+        # the plan follows the position on the GCS link: 1 Hz there by default
+        "telemetry": {"normal": {"LOCAL_POSITION_NED": 10.0, "HEARTBEAT": 1.0}},
+        "autopilot": {"dialect": spec.dialect},
+        "service": {
+            "link_url": f"udpin:127.0.0.1:{ports.companion}",
+            "camera_source": f"sim://127.0.0.1:{ports.frames}",
+            "clock": "realtime" if spec.realtime else "lockstep",
+            "log_dir": str(out_dir / "companion"),
+            "control_socket": str(control_socket),
+            "debug_view_port": ports.debug_view if spec.realtime else 0,
+            "seed": spec.seed,
+        },
+    }
+    if spec.dialect == "ardupilot":
+        # Set once on a vehicle used with the companion (FLIGHT-NOTES, ArduPilot specifics):
+        # the thrust field is a thrust, and no angle boost on top of the companion's thrust.
+        tables["autopilot"]["params"] = {"GUID_OPTIONS": 8, "ATC_ANGLE_BOOST": 0}
+    for name, values in spec.tables.items():
+        base = tables.setdefault(name, {})
+        for key, value in values.items():
+            if isinstance(value, dict) and isinstance(base.get(key), dict):
+                base[key] = {**base[key], **value}
+            else:
+                base[key] = value
+    includes = [CONFIG_DIR / "sim_default.toml", CONFIG_DIR / "companion_default.toml",
+                gains_file(spec.gains)]
+    lines = ["# Written by `ibvs demo`: both processes read this file.",
+             "include = [" + ", ".join(json.dumps(str(p)) for p in includes) + "]", ""]
+    for name, values in tables.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ processes
+
+
+class Process:
+    """A child process (`python -m companion.cli ...`) with its output in a file."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+        self.name = name
+        self.log_path = log_path
+        self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen([sys.executable, "-m", "companion.cli", *argv], cwd=REPO,
+                                     stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.pid = self.proc.pid
+
+    def exited(self) -> int | None:
+        return self.proc.poll()
+
+    def tail(self, n: int = 6) -> str:
+        self._log.flush()
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+    def kill_hard(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        """SIGINT (both programs flush their logs on it), then SIGKILL; by our own PID only."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGINT)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        self._log.close()
+
+
+class CliCall(threading.Thread):
+    """One `ibvs` command (the user's code path), run beside the lockstep loop."""
+
+    def __init__(self, argv: list[str], t_sim: float) -> None:
+        super().__init__(daemon=True)
+        self.argv = argv
+        self.t_sim = t_sim
+        self.rc: int | None = None
+        self.output = ""
+
+    def run(self) -> None:
+        from companion.cli import main
+
+        out = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
+                self.rc = main(self.argv)
+        except SystemExit as exc:
+            self.rc = int(exc.code or 0) if not isinstance(exc.code, str) else 2
+        except Exception as exc:  # noqa: BLE001 - reported as a failed step
+            out.write(f"{type(exc).__name__}: {exc}")
+            self.rc = 1
+        self.output = out.getvalue().strip()
+
+
+class FlightFailed(Exception):
+    pass
+
+
+# ------------------------------------------------------------------------------ the plan
+
+
+class Plan:
+    """The flight plan as a small state machine advanced on every tick of simulated time."""
+
+    def __init__(self, spec: FlightSpec, socket_path: Path, orchestrator: Orchestrator) -> None:
+        self.spec = spec
+        self.sock = str(socket_path)
+        self.o = orchestrator
+        self.phase = "boot"
+        self.phase_t = 0.0
+        self.call: CliCall | None = None
+        self.retries = 0
+        self.times: dict[str, float] = {}
+        self.engaged_at: float | None = None
+        self.e0 = 0.0
+        self.inside_since: float | None = None
+        self.pending_events = sorted(spec.events, key=lambda e: e.after_s)
+        self.converged_online = False
+        self.done = False
+        self.outcome: str | None = None  # a non-fatal verdict ("did not settle ...")
+        self.companion_killed = False
+
+    # --- helpers
+    def _enter(self, phase: str, t: float) -> None:
+        self.phase, self.phase_t, self.retries = phase, t, 0
+        self.times.setdefault(phase, t)
+        self.o.say(f"t = {t:6.2f} s  {phase}")
+
+    def _start(self, t: float, *argv: str) -> None:
+        self.call = CliCall([*argv, "--socket", self.sock], t)
+        self.call.start()
+        self.o.command_started()
+
+    def _result(self, t: float) -> int | None:
+        """Exit code of the running command once it finished (None while it runs)."""
+        if self.call is None or self.call.is_alive():
+            return None
+        call, self.call = self.call, None
+        self.o.commands.append((t, " ".join(call.argv[:-2]), call.rc if call.rc is not None
+                                else -1))
+        if call.output:
+            self.o.say("    " + call.output.replace("\n", "\n    "))
+        return call.rc
+
+    def _retry_or_fail(self, t: float, what: str, rc: int, tries: int, every_s: float) -> None:
+        self.retries += 1
+        if self.retries >= tries:
+            raise FlightFailed(f"{what} failed (exit code {rc}) after {tries} tries")
+        self.phase_t = t + every_s  # try again then
+
+    def _step_cmd(self, t: float, argv: tuple[str, ...], next_phase: str, what: str,
+                  tries: int = 5, every_s: float = 1.0) -> None:
+        """Issue `argv` once its time has come; on success enter `next_phase`."""
+        if self.call is None and t >= self.phase_t:
+            self._start(t, *argv)
+            return
+        rc = self._result(t)
+        if rc is None:
+            return
+        if rc == 0:
+            self._enter(next_phase, t)
+        else:
+            self._retry_or_fail(t, what, rc, tries, every_s)
+
+    # --- the plan
+    def on_tick(self, t: float) -> None:
+        o, spec = self.o, self.spec
+        if self.phase == "boot":
+            if t >= 2.0:
+                self._enter("guided" if spec.dialect == "ardupilot" else "arm", t)
+        elif self.phase == "guided":
+            self._step_cmd(t, ("mode", "guided"), "arm", "ibvs mode guided")
+        elif self.phase == "arm":
+            self._step_cmd(t, ("arm",), "takeoff", "ibvs arm", tries=10)
+        elif self.phase == "takeoff":
+            self._step_cmd(t, ("takeoff", "--alt", f"{spec.takeoff_alt_m:g}"), "climb",
+                           "ibvs takeoff")
+        elif self.phase == "climb":
+            if o.position is None:
+                return
+            err = float(np.linalg.norm(o.position - np.array(START_NED_M)))
+            if err < spec.start_tolerance_m and o.speed() < 0.05 and t - self.phase_t > 3.0:
+                self._enter("offboard", t)
+            elif t - self.phase_t > 45.0:
+                raise FlightFailed(f"the vehicle did not reach the start {START_NED_M} within "
+                                   f"45 s of the takeoff (at {np.round(o.position, 2).tolist()})")
+        elif self.phase == "offboard":
+            self._step_cmd(t, ("mode", "offboard"), "engage", "ibvs mode offboard", tries=3)
+        elif self.phase == "engage":
+            self._step_cmd(t, ("engage",), "servo", "ibvs engage", tries=20, every_s=0.5)
+            if self.phase == "servo":
+                self.engaged_at = t
+                self.e0 = o.goal_error()
+        elif self.phase == "servo":
+            self._servo(t)
+        elif self.phase == "observe":
+            if t - self.phase_t >= spec.observe_after_event_s:
+                self._finish(t)
+        elif self.phase == "land":
+            self._step_cmd(t, ("mode", "land"), "landing", "ibvs mode land", tries=3)
+        elif self.phase == "landing":
+            if not o.armed:
+                self._finish(t)
+            elif o.landed and t - self.phase_t > 3.0 and self.call is None:
+                self._start(t, "disarm")
+            elif self.call is not None:
+                self._result(t)
+            if t - self.phase_t > 40.0:
+                raise FlightFailed("the vehicle did not land and disarm within 40 s")
+
+    def _servo(self, t: float) -> None:
+        o, spec = self.o, self.spec
+        assert self.engaged_at is not None
+        since = t - self.engaged_at
+        while self.pending_events and since >= self.pending_events[0].after_s:
+            ev = self.pending_events.pop(0)
+            o.say(f"t = {t:6.2f} s  event: {ev.action} {ev.arg}".rstrip())
+            self.times.setdefault(f"event_{ev.action}", t)
+            if ev.action == "pilot_mode":
+                o.pilot_mode(ev.arg)
+            elif ev.action == "kill_companion":
+                o.kill_companion()
+                self.companion_killed = True
+                self._enter("observe", t)
+                return
+            else:
+                raise FlightFailed(f"unknown plan event {ev.action!r}")
+        scripted = bool(spec.events)
+        if not scripted and o.mode not in ("offboard", "guided_nogps"):
+            raise FlightFailed(f"the autopilot left offboard control (mode {o.mode}) at "
+                               f"t = {t:.2f} s")
+        err = o.goal_error()
+        if err <= 0.05 * self.e0:
+            if self.inside_since is None:
+                self.inside_since = t
+        else:
+            self.inside_since = None
+        if spec.servo_s is not None:
+            if since >= spec.servo_s:
+                self._end_servo(t)
+        elif self.inside_since is not None and t - self.inside_since >= spec.hold_s:
+            self.converged_online = True
+            self._end_servo(t)
+        elif since >= spec.max_servo_s:
+            self.outcome = f"not settled within {spec.max_servo_s:g} s of engagement"
+            self._end_servo(t)
+        elif not scripted and since > 2 and o.mode_changed_since(self.engaged_at):
+            raise FlightFailed("the autopilot changed mode while the companion flew")
+
+    def _end_servo(self, t: float) -> None:
+        self.times["servo_end"] = t
+        if self.spec.land and not self.companion_killed:
+            self._enter("land", t)
+        else:
+            self._finish(t)
+
+    def _finish(self, t: float) -> None:
+        self.times["done"] = t
+        self.done = True
+
+
+# ------------------------------------------------------------------------------ orchestrator
+
+
+class Orchestrator:
+    """Joins the stand-in on its GCS link, follows the telemetry, runs the plan, ticks."""
+
+    def __init__(self, spec: FlightSpec, ports: Ports, say: Callable[[str], None]) -> None:
+        from pymavlink import mavutil
+
+        self.spec = spec
+        self.say = say
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{ports.gcs}", source_system=ORCHESTRATOR_IDS[0],
+            source_component=ORCHESTRATOR_IDS[1])
+        self.lockstep = False
+        self.t = 0.0
+        self.position: np.ndarray | None = None
+        self.history: list[tuple[float, np.ndarray]] = []
+        self.mode = ""
+        self.mode_log: list[tuple[float, str]] = []
+        self.armed = False
+        self.landed = True
+        self.statustexts: list[tuple[float, str]] = []
+        self.commands: list[tuple[float, str, int]] = []
+        self._command_started = False
+        self.companion: Process | None = None
+        self.last_rx_wall = time.monotonic()
+
+    # --- telemetry
+    def speed(self) -> float:
+        if len(self.history) < 2:
+            return float("inf")
+        t1, p1 = self.history[-1]
+        for t0, p0 in reversed(self.history):
+            if t1 - t0 >= 1.0:
+                return float(np.linalg.norm(p1 - p0) / (t1 - t0))
+        return float("inf")
+
+    def goal_error(self) -> float:
+        return float(np.linalg.norm(self.position - np.array(GOAL_NED_M)))
+
+    def mode_changed_since(self, t: float) -> bool:
+        return any(tm > t + 0.5 for tm, _ in self.mode_log)
+
+    def _handle(self, msg) -> float | None:
+        """Absorb one message; the tick time when it is a lockstep TICK marker."""
+        from companion.link import modes
+
+        mtype = msg.get_type()
+        if mtype == "NAMED_VALUE_INT":
+            name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name
+            if name == "TICK":
+                return msg.time_boot_ms / 1000.0
+            if name == "LOCKSTEP":
+                self._lockstep_answer = int(msg.value)
+            return None
+        if msg.get_srcSystem() != 1 or msg.get_srcComponent() != 1:
+            return None
+        if mtype == "HEARTBEAT":
+            info = modes.from_heartbeat(msg.autopilot, msg.custom_mode)
+            name = info.name if info is not None else f"custom {msg.custom_mode}"
+            if name != self.mode:
+                self.mode_log.append((self.t, name))
+                if self.mode:
+                    self.say(f"t = {self.t:6.2f} s  autopilot mode {name}")
+            self.mode = name
+            self.armed = bool(msg.base_mode & 128)
+        elif mtype == "LOCAL_POSITION_NED":
+            self.t = max(self.t, msg.time_boot_ms / 1000.0)
+            self.position = np.array([msg.x, msg.y, msg.z])
+            self.history.append((self.t, self.position))
+            del self.history[:-100]
+        elif mtype == "EXTENDED_SYS_STATE":
+            self.landed = msg.landed_state == 1
+        elif mtype == "STATUSTEXT":
+            text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
+            self.statustexts.append((self.t, text))
+            self.say(f"t = {self.t:6.2f} s  autopilot: {text}")
+        return None
+
+    # --- lockstep
+    def join(self, timeout_s: float, alive: Callable[[], None]) -> bool:
+        """Join the stand-in's lockstep; False when it runs in real time."""
+        self._lockstep_answer: int | None = None
+        deadline = time.monotonic() + timeout_s
+        next_join = 0.0
+        while time.monotonic() < deadline:
+            alive()
+            if self.conn.clients and time.monotonic() >= next_join:
+                self.conn.mav.named_value_int_send(0, b"LOCKSTEP", 1)
+                next_join = time.monotonic() + 0.5
+            msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            if msg is not None:
+                self.last_rx_wall = time.monotonic()
+                self._handle(msg)
+            if self._lockstep_answer is not None:
+                self.lockstep = self._lockstep_answer > 0
+                return self.lockstep
+        raise FlightFailed("the stand-in did not answer on its GCS link within "
+                           f"{timeout_s:g} s")
+
+    def leave(self) -> None:
+        with contextlib.suppress(Exception):
+            if self.lockstep:
+                self.conn.mav.named_value_int_send(0, b"LOCKSTEP", 0)
+
+    def ack(self, t: float) -> None:
+        if self._command_started:
+            # The companion forwards a command within milliseconds; hold the tick meanwhile
+            # so that the command lands at this tick (determinism), not at a later one.
+            time.sleep(0.15)
+            self._command_started = False
+        self.conn.mav.named_value_int_send(int(round(t * 1000)), b"TICK", 0)
+
+    def command_started(self) -> None:
+        self._command_started = True
+
+    # --- disturbances
+    def pilot_mode(self, name: str) -> None:
+        """The pilot's mode switch from the ground station (not through the companion)."""
+        from companion.link import modes
+
+        dialect = self.spec.dialect
+        base, custom = modes.to_wire(dialect, name, armed=True)
+        p1, p2, p3 = modes.resolve(dialect, name).set_mode_params()
+        self.conn.mav.command_long_send(1, 1, 176, 0, p1, p2, p3, 0, 0, 0, 0)
+        self.command_started()
+        del base, custom
+
+    def kill_companion(self) -> None:
+        if self.companion is not None:
+            self.companion.kill_hard()
+
+    def close(self) -> None:
+        self.leave()
+        with contextlib.suppress(Exception):
+            self.conn.close()
+
+
+# ------------------------------------------------------------------------------ run
+
+
+def run_flight(spec: FlightSpec) -> FlightResult:
+    """Fly `spec`: start both processes, run the plan, stop both, score. Never raises for a
+    failed flight (FlightResult.failure says what happened); raises ValueError for bad specs."""
+    say = spec.say or (lambda _text: None)
+    out_dir = Path(spec.out_dir)
+    if spec.dialect not in ("px4", "ardupilot"):
+        raise ValueError(f"dialect must be px4 or ardupilot, got {spec.dialect!r}")
+    gains_file(spec.gains)  # a clear error before anything starts
+    for sub in ("truth", "companion"):
+        shutil.rmtree(out_dir / sub, ignore_errors=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ports, defaults = choose_ports(spec.prefer_default_ports)
+    if not defaults:
+        say(f"default ports busy (a SITL or ground station?): using {ports.describe()}")
+    sock_dir = Path(tempfile.mkdtemp(prefix="ibvs-demo-"))
+    socket_path = sock_dir / "companion.sock"
+    cfg_path = out_dir / "flight.toml"
+    cfg_path.write_text(flight_config(spec, ports, out_dir.resolve(), socket_path))
+    env = {**os.environ, "IBVS_CONTROL_SOCKET": str(socket_path), "MAVLINK20": "1"}
+    wall0 = time.monotonic()
+    orch = Orchestrator(spec, ports, say)
+    plan = Plan(spec, socket_path, orch)
+    sim = companion = None
+    failure: str | None = None
+    sim_argv = ["sim", "--config", str(cfg_path), "--seed", str(spec.seed), "--log",
+                str(out_dir / "truth"), "--duration", f"{spec.sim_limit_s:g}"]
+    if not spec.realtime:
+        sim_argv += ["--lockstep", "--lockstep-peers", "2"]
+    try:
+        sim = Process("stand-in", sim_argv, out_dir / "standin.out", env)
+        say(f"stand-in (pid {sim.pid}): ibvs sim --dialect {spec.dialect} "
+            f"{'--lockstep' if not spec.realtime else '(real time)'} --seed {spec.seed}")
+        _wait_for_tcp(ports.frames, sim, 60.0)
+        companion = Process("companion", ["run", "--config", str(cfg_path)],
+                            out_dir / "companion.out", env)
+        orch.companion = companion
+        say(f"companion (pid {companion.pid}): ibvs run, gains {spec.gains}")
+        say(f"ports: {ports.describe()}")
+        if spec.realtime:
+            say(f"live views: http://127.0.0.1:{ports.mjpeg}/ (camera), "
+                f"http://127.0.0.1:{ports.debug_view}/ (companion)")
+
+        def alive() -> None:
+            for p in (sim, companion):
+                if p.exited() is not None and not (p is companion and plan.companion_killed):
+                    raise FlightFailed(f"the {p.name} exited (code {p.exited()}):\n{p.tail()}")
+            if time.monotonic() - wall0 > spec.wall_limit_s:
+                raise FlightFailed(f"wall-time limit of {spec.wall_limit_s:g} s reached in "
+                                   f"phase {plan.phase}")
+
+        lockstep = orch.join(60.0, alive)
+        if lockstep == spec.realtime:
+            raise FlightFailed("the stand-in's pacing is not the one asked for")
+        say("joined the stand-in's lockstep" if lockstep else "stand-in runs in real time")
+        _loop(orch, plan, spec, alive)
+    except FlightFailed as exc:
+        failure = str(exc)
+    except KeyboardInterrupt:
+        failure = "interrupted"
+    finally:
+        orch.close()
+        for p in (companion, sim):
+            if p is not None:
+                p.stop()
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    wall_s = time.monotonic() - wall0
+    truth_csv = out_dir / "truth" / "truth.csv"
+    logs = sorted((out_dir / "companion").glob("flight-*.jsonl"))
+    flight_log = logs[-1] if logs else None
+    summary = None
+    if failure is None or plan.engaged_at is not None:
+        try:
+            summary = _score(truth_csv, flight_log, plan)
+        except (ValueError, OSError) as exc:
+            failure = failure or f"cannot score the flight: {exc}"
+    if summary is not None:
+        summary.update({"dialect": spec.dialect, "gains": spec.gains, "seed": spec.seed,
+                        "lockstep": orch.lockstep, "wall_s": round(wall_s, 2),
+                        "sim_s": round(orch.t, 2),
+                        "real_time_factor": round(orch.t / wall_s, 2) if wall_s else None,
+                        "plan_times_s": plan.times, "failure": failure,
+                        "outcome": plan.outcome})
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if failure is None and plan.outcome is not None:
+        failure = plan.outcome
+    return FlightResult(ok=failure is None, failure=failure, summary=summary, out_dir=out_dir,
+                        truth_csv=truth_csv if truth_csv.exists() else None,
+                        flight_log=flight_log, ports=ports, lockstep=orch.lockstep,
+                        wall_s=wall_s, sim_s=orch.t, plan_times=plan.times,
+                        statustexts=orch.statustexts, commands=orch.commands)
+
+
+def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], None]) -> None:
+    silent_limit_s = 12.0  # the stand-in waits 5 s for a dead peer; more than that is a drop
+    last_plan_t = -1.0
+    while not plan.done:
+        alive()
+        msg = orch.conn.recv_match(blocking=True, timeout=0.2)
+        now = time.monotonic()
+        if msg is None:
+            if now - orch.last_rx_wall > silent_limit_s:
+                raise FlightFailed(f"the link to the stand-in dropped: nothing for "
+                                   f"{silent_limit_s:g} s (phase {plan.phase})")
+            continue
+        orch.last_rx_wall = now
+        tick = orch._handle(msg)
+        if orch.lockstep:
+            if tick is None:
+                continue
+            orch.t = max(orch.t, tick)
+            plan.on_tick(tick)
+            orch.ack(tick)
+        elif orch.t > last_plan_t:
+            last_plan_t = orch.t
+            plan.on_tick(orch.t)
+        if orch.t > spec.sim_limit_s - 1.0:
+            raise FlightFailed(f"simulated-time limit of {spec.sim_limit_s:g} s reached in "
+                               f"phase {plan.phase}")
+
+
+def _score(truth_csv: Path, flight_log: Path | None, plan: Plan) -> dict:
+    from sim.demo.analysis import read_companion_log, read_truth, summarize
+
+    if flight_log is None:
+        raise ValueError("no companion flight log")
+    truth = read_truth(truth_csv)
+    log = read_companion_log(flight_log)
+    t_end = plan.times.get("servo_end") or plan.times.get("done")
+    return summarize(truth, log, t_end=t_end)
+
+
+def _wait_for_tcp(port: int, proc: Process, timeout_s: float) -> None:
+    """Until the stand-in's frame server accepts connections (it is then fully up)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.exited() is not None:
+            raise FlightFailed(f"the stand-in exited at start (code {proc.exited()}):\n"
+                               f"{proc.tail()}")
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise FlightFailed(f"the stand-in's frame server did not open port {port} in "
+                       f"{timeout_s:g} s")
