@@ -510,3 +510,26 @@ def test_takeoff_altitude_from_the_command_does_not_touch_the_parameter():
     assert h.ap.params.get("MIS_TAKEOFF_ALT") == 2.5
     h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
     assert h.ap._takeoff["target_z"] == pytest.approx(-4.0)
+
+
+def test_set_mode_message_as_qgc_sends_it():
+    h = Harness()
+    offboard = modes.PX4_MODES["offboard"].custom_mode
+    msgs = h.send(mavlink.MAVLink_set_mode_message(1, 1 | 128, offboard))
+    (ack,) = [m for m in msgs if m.get_type() == "COMMAND_ACK"]
+    assert ack.command == 176 and ack.result == core.ACCEPTED  # disarmed: always accepted
+    assert h.ap.mode.name == "offboard"
+    h2 = Harness("ardupilot")
+    (ack,) = [m for m in h2.send(mavlink.MAVLink_set_mode_message(1, 1, 20))
+              if m.get_type() == "COMMAND_ACK"]
+    assert ack.command == 11 and h2.ap.mode.name == "guided_nogps"
+
+
+def test_command_int_and_get_message_interval():
+    h = Harness()
+    msgs = h.send(mavlink.MAVLink_command_int_message(1, 1, 0, 176, 0, 0, 1, 4, 6, 0, 0, 0, 0))
+    (ack,) = [m for m in msgs if m.get_type() == "COMMAND_ACK"]
+    assert ack.result == core.ACCEPTED and h.ap.mode.name == "land"
+    msgs = h.send(mavlink.MAVLink_command_long_message(1, 1, 510, 0, 30, 0, 0, 0, 0, 0, 0))
+    (interval,) = [m for m in msgs if m.get_type() == "MESSAGE_INTERVAL"]
+    assert interval.message_id == 30 and interval.interval_us == 10000  # 100 Hz on onboard
