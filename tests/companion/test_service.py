@@ -613,7 +613,21 @@ async def test_against_the_stand_in_engage_disengage_and_targets_lost(tmp_path):
             await wait_for(lambda: service.machine.state == sm.State.READY, 20.0, "hold taken")
             assert service.mode_requests and service.mode_requests[0] == "hold"
             assert link.heartbeat.mode.name == "hold"
+            # The disc is back after 60 s: engage again, then the attitude streams stop.
+            await wait_sim_time(service, 61.0)
+            await wait_for(lambda: service.control.targets_visible, 10.0, "targets back")
+            assert (await link.set_mode("offboard")).ok
+            assert (await service.request(sm.Request.ENGAGE)).accepted
+            for name in ("ATTITUDE_QUATERNION", "ATTITUDE"):
+                await link.set_message_interval(name, 0)
+            await wait_for(lambda: service.machine.state == sm.State.FAILSAFE, 30.0, "failsafe")
+            assert "attitude stream stale" in service.machine.reason
+            await wait_for(lambda: service.machine.state == sm.State.READY, 20.0, "hold taken")
             assert service.watchdog.steps > 100
+            # The stand-in dies: its ticks stop, time runs on in wall time, heartbeat lost.
+            sim.close()
+            await wait_for(lambda: service.machine.state == sm.State.WAITING_FOR_AUTOPILOT,
+                           15.0, "heartbeat lost")
         finally:
             await service.shutdown()
     finally:
