@@ -233,3 +233,12 @@ def test_return_to_launch_climbs_flies_home_and_lands():
     assert run_until(sim, lambda: not sim.ap.armed, 40.0)
     p = sim.truth.position_ned
     assert np.hypot(p[0] - 0.5, p[1] - 0.5) < 0.35 and sim.truth.on_ground
+
+
+def test_bench_standin_reports_its_figures():
+    from sim.bench import bench_standin
+
+    figures = bench_standin(sim_seconds=1.0)
+    assert figures["frames"] == 25  # the camera really rendered at 25 Hz
+    assert figures["realtime_factor_with_camera_25hz"] > 0
+    assert figures["realtime_factor_without_camera"] > 0
