@@ -547,10 +547,11 @@ class Simulation:
                 if -left > 0.5:  # far behind (host overloaded): re-anchor, do not sprint
                     self.counters["pacing_resets"] += 1
                     pace_wall0, pace_step0 = time.monotonic(), self.step_index
-                self._poll_links() if (has_tcp or not fds or self.step_index % 4 == 0) else None
+                if has_tcp or not fds or self.step_index % 4 == 0:
+                    self._poll_links()  # TCP has no select() here; UDP is also polled
             self.step()
         if self.truth_log is not None:
-            self.truth_log._fh.flush()
+            self.truth_log.flush()
         return self.summary(time.monotonic() - wall0)
 
     def summary(self, wall_s: float) -> RunSummary:

@@ -79,6 +79,10 @@ class TruthLog:
         if self._rows % self._flush_every == 0:
             self._fh.flush()
 
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+
     @property
     def rows(self) -> int:
         return self._rows

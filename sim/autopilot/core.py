@@ -611,9 +611,11 @@ class Autopilot:
 
     def _drive_px4_offboard(self) -> None:
         sp = self.setpoint
-        if sp is None:
-            self.fc.idle() if self.landed else self.fc.position_setpoint(
-                self._hold_pos, self._hold_yaw)
+        if sp is None:  # selected while disarmed, before any setpoint: stay put
+            if self.landed:
+                self.fc.idle()
+            else:
+                self.fc.position_setpoint(self._hold_pos, self._hold_yaw)
             return
         mask = sp.type_mask
         rates = sp.rates.copy()
