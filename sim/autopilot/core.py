@@ -18,6 +18,7 @@ with `position_available=False` (`--no-position`) the modes that need a position
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -769,6 +770,11 @@ class Autopilot:
         if np.any(np.abs(rates) > 20.0):
             self.counters["bad_setpoint"] += 1
             return
+        if self.px4 and mask & THRUST_BODY_SET:
+            thrust = self._thrust_body_z(msg)
+            if thrust is None:
+                self.counters["bad_setpoint"] += 1
+                return
         if self.px4:
             thrust = min(max(thrust, 0.0), 1.0)
         if not self.px4 and self.mode.name not in ("guided", "guided_nogps"):
@@ -784,6 +790,20 @@ class Autopilot:
         self.counters["setpoints"] += 1
         if not self.px4 and self.mode.name == "guided":
             self._ap_angle_mode = True  # a setpoint in GUIDED ends position hold
+
+    @staticmethod
+    def _thrust_body_z(msg) -> float | None:
+        """Collective thrust from the `thrust_body` extension (bit 32, PX4 multicopter: the
+        thrust vector's -z). pymavlink 2.4.50's SET_ATTITUDE_TARGET lacks the extension
+        (MAVLINK.md 6.6), so its three floats are read from the received payload bytes
+        39..51 (absent or truncated bytes are zero, as MAVLink 2 receivers must assume)."""
+        buf = bytes(msg.get_msgbuf() or b"")
+        if len(buf) < 10 or buf[0] != 0xFD:
+            return 0.0  # MAVLink 1 frame: no extensions, thrust_body is all zero
+        payload = buf[10:10 + buf[1]]  # v2: 10-byte header, then `len` payload bytes
+        ext = (payload[39:51] + bytes(12))[:12]
+        _, _, z = struct.unpack("<3f", ext)
+        return -z if math.isfinite(z) else None
 
     def _on_command_long(self, msg, link: int) -> None:
         if not self.addressed_to_me(msg):

@@ -533,3 +533,21 @@ def test_command_int_and_get_message_interval():
     msgs = h.send(mavlink.MAVLink_command_long_message(1, 1, 510, 0, 30, 0, 0, 0, 0, 0, 0))
     (interval,) = [m for m in msgs if m.get_type() == "MESSAGE_INTERVAL"]
     assert interval.message_id == 30 and interval.interval_us == 10000  # 100 Hz on onboard
+
+
+def test_thrust_body_extension_bit32():
+    """SET_ATTITUDE_TARGET with the thrust_body extension (newer MAVLink than pymavlink's)."""
+    packer = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    base = mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 7 | 32, [1, 0, 0, 0], 0, 0,
+                                                       0, 0.9)
+    payload = base.pack(packer)[10:-2]  # pymavlink's own 39-byte wire payload
+    assert len(payload) == 39
+    frame = mavlink.MAVLink_set_attitude_target_message.__new__(
+        mavlink.MAVLink_set_attitude_target_message)
+    mavlink.MAVLink_message.__init__(frame, 82, "SET_ATTITUDE_TARGET")
+    extended = payload + struct.pack("<3f", 0.0, 0.0, -0.42)  # thrust_body, z up = -0.42
+    buf = frame._pack(packer, mavlink.MAVLink_set_attitude_target_message.crc_extra, extended)
+    (decoded,) = mavlink.MAVLink(None).parse_buffer(buf)
+    h = Harness()
+    h.send(decoded, src=(1, 191))
+    assert h.ap.setpoint.thrust == pytest.approx(0.42)  # from thrust_body, not `thrust`
