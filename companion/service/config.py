@@ -60,6 +60,8 @@ class ServiceConfig(Section):
     imu_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 100.0
     # Send each new frame's command at once (real time), besides the fixed-rate stream.
     setpoint_on_frame: bool = True
+    # After requesting the streams, measure their rates this long and warn below 80 %.
+    stream_check_s: Annotated[float, Field(ge=0.1, le=10, allow_inf_nan=False)] = 1.0
     telemetry_rate_hz: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 10.0
     # Safety (issue 4, section 5).
     engage_on_mode: bool = False

@@ -538,7 +538,7 @@ class CompanionService:
                 "LOCAL_POSITION_NED": 5.0,
             }
             # Request each stream, then measure what arrives (MAVLINK.md 4.1 step 6).
-            for check in await link.configure_streams(streams, measure_s=1.0):
+            for check in await link.configure_streams(streams, measure_s=self.svc.stream_check_s):
                 info.setdefault("streams_hz", {})[check.name] = round(check.measured_hz, 1)
                 if not check.ok:
                     self._event(f"stream {check.name}: asked {check.requested_hz:g} Hz, "

@@ -199,7 +199,8 @@ def make_config(tmp_path, port: int, **service_overrides) -> CompanionConfig:
     svc = cfg.service.model_copy(update={
         "link_url": f"udpin:127.0.0.1:{port}", "log_dir": str(tmp_path),
         "failsafe_hover_s": 0.3, "failsafe_retry_s": 1.0, "targets_lost_timeout_s": 0.3,
-        "control_socket": str(tmp_path / "ctl.sock"), **service_overrides})
+        "control_socket": str(tmp_path / "ctl.sock"), "stream_check_s": 0.2,
+        **service_overrides})
     return cfg.model_copy(update={"service": svc})
 
 
