@@ -133,6 +133,8 @@ class Simulation:
             self._open_links()
         for link_id, link in self.links.items():
             self.ap.add_link(link_id, link.profile)
+        self._apply_proto_ver()
+        self.ap.params.listeners.append(self._on_param_change)
         self.signing_key: bytes | None = None
         self.set_signing_key(cfg.signing.key())
 
@@ -266,6 +268,7 @@ class Simulation:
     def _process_one(self, msg, link_id: int) -> None:
         self.counters["rx"] += 1
         mtype = msg.get_type()
+        self._note_protocol(msg, link_id)
         if self._unsigned_refused(msg):
             self.counters["rejected_unsigned"] += 1
             return
@@ -325,6 +328,31 @@ class Simulation:
                     link.send(out.msg, self.t_s)
             elif out.link in self.links:
                 self.links[out.link].send(out.msg, self.t_s)
+
+    # ------------------------------------------------------------ protocol version
+
+    def _proto_ver(self) -> int:
+        """PX4 MAV_PROTO_VER: 0 v1 until a v2 frame arrives, 1 v1 only, 2 v2 (ArduPilot)."""
+        return int(self.ap.params.get("MAV_PROTO_VER")) if self.ap.px4 else 2
+
+    def _apply_proto_ver(self) -> None:
+        proto = self._proto_ver()
+        for link in self.links.values():
+            link.set_mavlink1(self.cfg.faults.mavlink1_only or proto in (0, 1))
+
+    def _on_param_change(self, name: str, _value: float) -> None:
+        if name == "MAV_PROTO_VER":
+            self._apply_proto_ver()
+
+    def _note_protocol(self, msg, link_id: int) -> None:
+        """MAV_PROTO_VER 0: a link switches to MAVLink 2 at the first v2 frame it receives."""
+        link = self.links.get(link_id)
+        if link is None or not link.mavlink1 or self.cfg.faults.mavlink1_only:
+            return
+        buf = msg.get_msgbuf()
+        if self._proto_ver() == 0 and buf and buf[0] == 0xFD:
+            link.set_mavlink1(False)
+            self.counters[f"{link.name}_switched_to_mavlink2"] += 1
 
     # ------------------------------------------------------------------ signing
 

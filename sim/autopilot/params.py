@@ -43,7 +43,7 @@ def px4_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
     return [
         ParamDef("MAV_SYS_ID", INT32, sysid, 1, 250, "system id (needs a restart)"),
         ParamDef("MAV_TYPE", INT32, 2, 0, 50, "HEARTBEAT.type"),
-        ParamDef("MAV_PROTO_VER", INT32, 2, 0, 2, "v2 always (other values not simulated)"),
+        ParamDef("MAV_PROTO_VER", INT32, 2, 0, 2, "0 v1 until v2 heard, 1 v1 only, 2 v2"),
         ParamDef("MAV_SIGN_CFG", INT32, 0, 0, 2, "signing: 0 accept unsigned, 1/2 require"),
         ParamDef("SYS_AUTOSTART", INT32, 4001, 0, 10**7, "airframe id (x500)"),
         ParamDef("COM_OF_LOSS_T", REAL32, 1.0, 0.0, 60.0, "offboard loss timeout, s"),

@@ -153,6 +153,14 @@ class Link:
         self._suppress = frozenset(n.upper() for n in (suppress or ()))
         self._v1 = bool(mavlink1_only)
 
+    @property
+    def mavlink1(self) -> bool:
+        """True while this link frames its output as MAVLink 1."""
+        return self._v1
+
+    def set_mavlink1(self, v1: bool) -> None:
+        self._v1 = bool(v1)
+
     def pack(self, msg) -> bytes:
         buf = msg.pack(self.mav, force_mavlink1=self._v1)
         self.mav.seq = (self.mav.seq + 1) % 256

@@ -299,3 +299,23 @@ def test_signing_required_signs_everything_and_drops_unsigned_commands():
         assert rs.sim.signing_key is None
         signed.close()
         plain.close()
+
+
+def test_mav_proto_ver_0_starts_in_mavlink1_and_switches_on_the_first_v2_frame():
+    with RunningSim("px4", autopilot={"params": {"MAV_PROTO_VER": 0}}) as rs:
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.bind(("127.0.0.1", rs.api_port))
+        raw.settimeout(2.0)
+        data, addr = raw.recvfrom(65535)
+        assert data[0] == 0xFE  # MAVLink 1 framing first
+        from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+        packer = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        raw.sendto(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(packer), addr)
+        deadline = time.monotonic() + 3
+        seen_v2 = False
+        while time.monotonic() < deadline and not seen_v2:
+            data, _ = raw.recvfrom(65535)
+            seen_v2 = data[0] == 0xFD
+        raw.close()
+        assert seen_v2
