@@ -612,6 +612,11 @@ class Simulation:
             lines.append(f"  live view: http://127.0.0.1:{self.cfg.frames.mjpeg_port}/")
         if self.truth_log is not None:
             lines.append(f"  ground truth: {self.truth_log.path}")
+        if self.lockstep:
+            want = self.cfg.lockstep.wait_for_peers
+            lines.append(f"  lockstep: ticks of {self.cfg.lockstep.tick_ms} ms; " + (
+                f"time starts when {want} peer(s) joined (docs/LOCKSTEP.md)" if want else
+                "time runs at full speed until a peer joins (--lockstep-peers N to wait)"))
         lines.append(f"  initial mode: {self.ap.mode.label} "
                      f"({modes.ATTITUDE_CONTROL_MODE[self.ap.dialect]} for attitude control)")
         return lines
