@@ -149,12 +149,15 @@ class FlightResult:
     lockstep: bool
     wall_s: float
     sim_s: float
+    loop_wall_s: float  # wall time of the flight itself (without process start-up)
+    loop_sim_s: float
     plan_times: dict[str, float]  # simulated time of each plan step
     statustexts: list[tuple[float, str]]
     commands: list[tuple[float, str, int]]  # (t, argv, exit code)
 
     def rtf(self) -> float:
-        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+        """Real-time factor of the flight itself (simulated s per wall s, no start-up)."""
+        return self.loop_sim_s / self.loop_wall_s if self.loop_wall_s > 0 else 0.0
 
 
 # ------------------------------------------------------------------------------ config
@@ -282,15 +285,54 @@ class CliCall(threading.Thread):
         from companion.cli import main
 
         out = io.StringIO()
+        _ThreadOutput.install()
+        _ThreadOutput.local.buffer = out
         try:
-            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
-                self.rc = main(self.argv)
+            self.rc = main(self.argv)
         except SystemExit as exc:
             self.rc = int(exc.code or 0) if not isinstance(exc.code, str) else 2
         except Exception as exc:  # noqa: BLE001 - reported as a failed step
             out.write(f"{type(exc).__name__}: {exc}")
             self.rc = 1
+        finally:
+            _ThreadOutput.local.buffer = None
         self.output = out.getvalue().strip()
+
+
+class _ThreadOutput(io.TextIOBase):
+    """sys.stdout/stderr that sends a CliCall thread's prints to that call's buffer.
+
+    contextlib.redirect_stdout swaps the process-wide stream, which breaks as soon as two
+    threads (two flights, or a flight and the progress display) print at once."""
+
+    local = threading.local()
+    _lock = threading.Lock()
+
+    def __init__(self, original) -> None:
+        super().__init__()
+        self.original = original
+
+    @classmethod
+    def install(cls) -> None:
+        with cls._lock:
+            if not isinstance(sys.stdout, cls):
+                sys.stdout = cls(sys.stdout)
+            if not isinstance(sys.stderr, cls):
+                sys.stderr = cls(sys.stderr)
+
+    def write(self, text: str) -> int:
+        buf = getattr(self.local, "buffer", None)
+        return (buf if buf is not None else self.original).write(text)
+
+    def flush(self) -> None:
+        buf = getattr(self.local, "buffer", None)
+        (buf if buf is not None else self.original).flush()
+
+    def isatty(self) -> bool:
+        return self.original.isatty()
+
+    def fileno(self) -> int:
+        return self.original.fileno()
 
 
 class FlightFailed(Exception):
@@ -626,6 +668,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     plan = Plan(spec, socket_path, orch)
     sim = companion = None
     failure: str | None = None
+    loop_wall = loop_sim = 0.0
     sim_argv = ["sim", "--config", str(cfg_path), "--seed", str(spec.seed), "--log",
                 str(out_dir / "truth"), "--duration", f"{spec.sim_limit_s:g}"]
     if not spec.realtime:
@@ -656,7 +699,12 @@ def run_flight(spec: FlightSpec) -> FlightResult:
         if lockstep == spec.realtime:
             raise FlightFailed("the stand-in's pacing is not the one asked for")
         say("joined the stand-in's lockstep" if lockstep else "stand-in runs in real time")
-        _loop(orch, plan, spec, alive)
+        loop_wall0, loop_sim0 = time.monotonic(), orch.t
+        try:
+            _loop(orch, plan, spec, alive)
+        finally:
+            loop_wall = time.monotonic() - loop_wall0
+            loop_sim = orch.t - loop_sim0
     except FlightFailed as exc:
         failure = str(exc)
     except KeyboardInterrupt:
@@ -681,7 +729,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
         summary.update({"dialect": spec.dialect, "gains": spec.gains, "seed": spec.seed,
                         "lockstep": orch.lockstep, "wall_s": round(wall_s, 2),
                         "sim_s": round(orch.t, 2),
-                        "real_time_factor": round(orch.t / wall_s, 2) if wall_s else None,
+                        "real_time_factor": round(loop_sim / loop_wall, 2) if loop_wall else None,
                         "plan_times_s": plan.times, "failure": failure,
                         "outcome": plan.outcome})
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -690,7 +738,8 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     return FlightResult(ok=failure is None, failure=failure, summary=summary, out_dir=out_dir,
                         truth_csv=truth_csv if truth_csv.exists() else None,
                         flight_log=flight_log, ports=ports, lockstep=orch.lockstep,
-                        wall_s=wall_s, sim_s=orch.t, plan_times=plan.times,
+                        wall_s=wall_s, sim_s=orch.t, loop_wall_s=loop_wall,
+                        loop_sim_s=loop_sim, plan_times=plan.times,
                         statustexts=orch.statustexts, commands=orch.commands)
 
 

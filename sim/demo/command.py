@@ -1,0 +1,130 @@
+"""`ibvs demo`: the one-command closed-loop demonstration (README "Quick start").
+
+Starts the stand-in (`ibvs sim`, PX4 dialect unless `--dialect ardupilot`) and the companion
+(`ibvs run`) as separate processes talking MAVLink over loopback, flies the paper's scenario
+(arm, take off to (2, 1.5, -3), offboard, engage, servo to (0, 0, -1), hold 10 s, land,
+disarm) and writes to `--out` (default out/demo): the companion's flight log and .tlog, the
+stand-in's ground truth, the paper's four figures of this flight, the 3-D trajectory and
+summary.json. Lockstep (deterministic, faster than real time) unless `--realtime`.
+
+Exit codes: 0 flown and converged; 1 the flight failed or did not converge (the message says
+what happened; both processes are stopped); 2 bad options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+SUMMARY_ROWS = [
+    ("final_position_error_m", "final position error", "{:.3f} m"),
+    ("settling_time_s", "settling time (5 %)", "{:.2f} s"),
+    ("overshoot_xy_percent", "overshoot x-y", "{:.1f} %"),
+    ("max_tilt_deg", "max tilt", "{:.1f} deg"),
+    ("min_depth_m", "min depth", "{:.2f} m"),
+    ("max_depth_m", "max depth", "{:.2f} m"),
+    ("rhohat_final", "rhohat (final)", "{:.3f}"),
+    ("dhat_over_d_initial", "dhat/d at engagement", "{:.3f}"),
+    ("dhat_over_d_final", "dhat/d (final)", "{:.3f}"),
+    ("failsafes", "failsafes", "{}"),
+    ("converged", "converged", "{}"),
+    ("real_time_factor", "real-time factor", "{:.1f}x"),
+]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dialect", choices=("px4", "ardupilot"), default="px4",
+                        help="the stand-in's autopilot personality (default px4)")
+    parser.add_argument("--gains", default="tuned",
+                        help="tuned (configs/gains_tuned.toml, default), paper "
+                             "(configs/gains_paper.toml) or a TOML file with a [gains] table")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    parser.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="real time, for watching: camera views on :8090 and :8091")
+    parser.add_argument("--sim-limit", type=float, default=240.0, metavar="S",
+                        help="simulated-time limit of the whole flight (default 240 s)")
+    parser.add_argument("--wall-limit", type=float, default=900.0, metavar="S",
+                        help="wall-time limit of the whole flight (default 900 s)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from sim.demo.flight import FlightSpec, gains_file, run_flight
+
+    console = Console(highlight=False)
+    for name in ("sim_limit", "wall_limit"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):
+            console.print(f"ibvs demo: --{name.replace('_', '-')} must be a positive number")
+            return EXIT_USAGE
+    if args.seed < 0:
+        console.print("ibvs demo: --seed must be >= 0")
+        return EXIT_USAGE
+    try:
+        gains_file(args.gains)
+    except ValueError as exc:
+        console.print(f"ibvs demo: {exc}")
+        return EXIT_USAGE
+    out = Path(args.out)
+    spec = FlightSpec(dialect=args.dialect, gains=args.gains, seed=args.seed,
+                      realtime=args.realtime, out_dir=out, sim_limit_s=args.sim_limit,
+                      wall_limit_s=args.wall_limit,
+                      say=lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
+                                                     soft_wrap=True))
+    console.rule(f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}")
+    result = run_flight(spec)
+    if result.summary is not None and not args.no_figures and result.flight_log is not None:
+        try:
+            _figures(result, out)
+        except Exception as exc:  # noqa: BLE001 - the flight's verdict stands without them
+            console.print(f"[yellow]figures not drawn: {exc}[/yellow]")
+    if result.summary is not None:
+        console.print(_table(result.summary))
+    console.print(f"outputs in {out}/: summary.json, flight.toml, truth/truth.csv, "
+                  "companion/flight-*.jsonl (+ .tlog), fig1..fig5 .png, standin.out, "
+                  "companion.out")
+    if result.ok:
+        console.print(f"[green]converged[/green] in {result.sim_s:.1f} s of simulated time "
+                      f"({result.wall_s:.1f} s wall, {result.rtf():.1f}x real time)")
+        return EXIT_OK
+    console.print(f"[red]FAILED[/red]: {result.failure}")
+    return EXIT_FAILED
+
+
+def _figures(result, out: Path) -> None:
+    from sim.demo.analysis import read_truth
+    from sim.demo.figures import draw_all
+
+    s = result.summary
+    draw_all(result.flight_log, result.truth_csv, read_truth(result.truth_csv), out,
+             s["engaged_at_s"], s["scored_until_s"])
+
+
+def _table(summary: dict):
+    from rich.table import Table
+
+    table = Table(title="summary.json", show_header=True)
+    table.add_column("score")
+    table.add_column("value", justify="right")
+    for key, label, fmt in SUMMARY_ROWS:
+        value = summary.get(key)
+        if value is None:
+            text = "-"
+        elif isinstance(value, list):
+            text = "none" if not value else json.dumps(value)
+        else:
+            try:
+                text = fmt.format(value)
+            except (TypeError, ValueError):
+                text = str(value)
+        table.add_row(label, text)
+    return table
