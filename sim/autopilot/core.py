@@ -156,6 +156,8 @@ class Autopilot:
         self._hold_yaw = 0.0
         self._takeoff: dict | None = None
         self._takeoff_height: float | None = None
+        self._last_gcs_s: float | None = None
+        self._gcs_lost = False
         self._rtl_phase = 0
         self._ap_angle_mode = False  # GUIDED: an attitude target ended position hold
         self._ap_climb_int = 0.0
@@ -505,6 +507,31 @@ class Autopilot:
             action = self._pending_failsafe[1]
             self._pending_failsafe = None
             self._failsafe_action(action)
+        self._gcs_link_check()
+
+    def _gcs_link_check(self) -> None:
+        """Ground-station link loss (PX4 NAV_DLL_ACT after COM_DL_LOSS_T, ArduPilot
+        FS_GCS_ENABLE after 5 s): only once a GCS has been heard, only while flying."""
+        if self._last_gcs_s is None or self._gcs_lost or self.landed:
+            return
+        if self.px4:
+            timeout, act = self.params.get("COM_DL_LOSS_T"), int(self.params.get("NAV_DLL_ACT"))
+            action = {1: "hold", 2: "rtl", 3: "land", 5: "terminate"}.get(act)
+        else:
+            timeout, act = 5.0, int(self.params.get("FS_GCS_ENABLE"))
+            action = {1: "rtl", 2: "rtl", 3: "rtl", 4: "land", 5: "land", 6: "rtl",
+                      7: "land"}.get(act)
+        if self.t_s - self._last_gcs_s <= timeout:
+            return
+        self._gcs_lost = True
+        self.counters["gcs_link_loss"] += 1
+        if action is None:
+            self.statustext(WARNING, "Data link lost" if self.px4 else "GCS Failsafe: off")
+            return
+        if action in ("hold", "rtl") and not self.s.position_available:
+            action = "land"
+        self.statustext(CRITICAL, "Data link lost" if self.px4 else "GCS Failsafe")
+        self._failsafe_action(action, "gcs")
 
     def _offboard_lost(self) -> None:
         self.counters["offboard_loss"] += 1
@@ -521,22 +548,24 @@ class Autopilot:
         else:
             self._failsafe_action(action)
 
-    def _failsafe_action(self, action: str) -> None:
+    def _failsafe_action(self, action: str, reason: str = "offboard") -> None:
         if action == "terminate":
             self.terminated = True
             self.armed = False
-            self.failsafe = "offboard"
+            self.failsafe = reason
             self.statustext(EMERGENCY, "Failsafe: flight termination")
         elif action == "disarm":
             self._do_disarm("Failsafe: disarming")
         else:
             label = {"hold": "Hold", "rtl": "Return", "land": "Land"}[action]
-            self._switch_failsafe(action, f"Failsafe activated: switching to {label}")
+            self._switch_failsafe(action, f"Failsafe activated: switching to {label}",
+                                  reason)
 
-    def _switch_failsafe(self, name: str, text: str) -> None:
+    def _switch_failsafe(self, name: str, text: str, reason: str = "offboard") -> None:
         self._enter(modes.resolve(self.dialect, name))
-        self.failsafe = "offboard"
-        self.statustext(CRITICAL, text)
+        self.failsafe = reason
+        if self.px4:  # ArduPilot has already said "GCS Failsafe"
+            self.statustext(CRITICAL, text)
 
     # ------------------------------------------------------------ flight controller
 
@@ -723,6 +752,11 @@ class Autopilot:
 
     def _on_heartbeat(self, msg, link: int) -> None:
         self.counters["peer_heartbeats"] += 1
+        if msg.type == 6:  # MAV_TYPE_GCS: data-link liveness (COM_DL_LOSS_T / FS_GCS)
+            self._last_gcs_s = self.t_s
+            if self._gcs_lost:
+                self._gcs_lost = False
+                self.statustext(INFO, "Data link regained" if self.px4 else "GCS OK")
 
     def _on_set_mode(self, msg, link: int) -> None:
         if msg.target_system not in (0, self.sysid):

@@ -551,3 +551,30 @@ def test_thrust_body_extension_bit32():
     h = Harness()
     h.send(decoded, src=(1, 191))
     assert h.ap.setpoint.thrust == pytest.approx(0.42)  # from thrust_body, not `thrust`
+
+
+def _gcs_heartbeat():
+    return mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+
+
+@pytest.mark.parametrize("dialect, params, expected", [
+    ("px4", {"NAV_DLL_ACT": 3, "COM_DL_LOSS_T": 5}, "land"),
+    ("px4", {"COM_DL_LOSS_T": 5}, "hold"),  # NAV_DLL_ACT 0: a warning, no action
+    ("ardupilot", {"FS_GCS_ENABLE": 1}, "rtl"),
+])
+def test_gcs_link_loss_failsafe(dialect, params, expected):
+    h = Harness(dialect, param_overrides=params)
+    if dialect == "ardupilot":
+        h.command(core.CMD_DO_SET_MODE, 1, 5)  # LOITER
+    h.send(_gcs_heartbeat())
+    h.command(core.CMD_COMPONENT_ARM_DISARM, 1, 21196 if dialect == "px4" else 2989)
+    h.fly()
+    h.advance(4.0)
+    assert h.ap.failsafe is None
+    h.advance(2.0)  # > COM_DL_LOSS_T (5 s) / ArduPilot's 5 s without a GCS heartbeat
+    assert h.ap.counters["gcs_link_loss"] == 1
+    assert h.ap.mode.name == (expected if dialect == "px4" else "rtl")
+    if "NAV_DLL_ACT" in params or "FS_GCS_ENABLE" in params:
+        assert h.ap.failsafe == "gcs"
+    h.send(_gcs_heartbeat())
+    assert any("regained" in t or "GCS OK" in t for t in h.texts())
