@@ -57,6 +57,7 @@ CMD_REQUEST_MESSAGE = 512
 CMD_REQUEST_PROTOCOL_VERSION = 519
 CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 
+PROTOCOL_VERSION_ID = 300  # not in pymavlink 2.4.50: sim.mavlink_io.extra_dialect
 PX4_FORCE = 21196
 AP_FORCE_ARM = 2989
 
@@ -917,7 +918,7 @@ class Autopilot:
         if cmd == CMD_GET_HOME_POSITION:
             return self._request_message(link, tel.HOME_POSITION)
         if cmd == CMD_REQUEST_PROTOCOL_VERSION:
-            return DENIED  # pymavlink 2.4.50 has no PROTOCOL_VERSION class (MAVLINK.md 6.6)
+            return self._request_message(link, PROTOCOL_VERSION_ID)
         if cmd == CMD_SET_MESSAGE_INTERVAL:
             table = self.links.get(link)
             if table is None or not math.isfinite(p[0]) or not math.isfinite(p[1]):
@@ -944,6 +945,10 @@ class Autopilot:
         msgid = int(msgid_f)
         if msgid == tel.HEARTBEAT:
             built = self.heartbeat()
+        elif msgid == PROTOCOL_VERSION_ID:
+            from sim.mavlink_io.extra_dialect import protocol_version_message
+
+            built = protocol_version_message()  # None (DENIED) if it cannot be generated
         else:
             builder = self._builder_map.get(msgid)
             built = builder() if builder is not None else None

@@ -319,3 +319,18 @@ def test_mav_proto_ver_0_starts_in_mavlink1_and_switches_on_the_first_v2_frame()
             seen_v2 = data[0] == 0xFD
         raw.close()
         assert seen_v2
+
+
+def test_protocol_version_for_qgc(px4):
+    """QGC 4.x asks for PROTOCOL_VERSION (300) and must get it in a v2 frame."""
+    rs, api, gcs = px4
+    ack = command(gcs, 512, 300)
+    assert ack is not None and ack.result == ACCEPTED
+    # pymavlink 2.4.50 cannot decode id 300: look for the raw v2 frame instead
+    deadline = time.monotonic() + 3
+    found = False
+    while time.monotonic() < deadline and not found:
+        m = gcs.recv_match(blocking=True, timeout=0.3)
+        found = m is not None and m.get_type() == "UNKNOWN_300"
+    assert found
+    assert command(gcs, 519, 1).result == ACCEPTED  # legacy REQUEST_PROTOCOL_VERSION
