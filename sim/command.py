@@ -36,6 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds of simulated time")
     parser.add_argument("--no-camera", action="store_true", help="do not render frames")
+    parser.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                        help="override one config value, e.g. faults.mavlink_loss=0.1, "
+                             "physics.mass_scale=1.3, faults.occlude_blobs='[\"red\"]' "
+                             "(VALUE is a TOML value; repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
             cfg = updated(cfg, autopilot=changes_ap)
         if args.lockstep_peers is not None:
             cfg = updated(cfg, lockstep={"wait_for_peers": args.lockstep_peers})
+        if args.set:
+            cfg = apply_overrides(cfg, args.set)
     except ConfigError as exc:
         print(f"ibvs sim: {exc}", file=sys.stderr)
         return 2
@@ -91,3 +97,35 @@ def run(args: argparse.Namespace) -> int:
     if garbage:
         print(f"ignored input: {garbage}")
     return 0
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """`table.key=value` -> (["table", "key"], value), the value read as TOML."""
+    from companion.config import tomllib  # tomllib, or tomli before Python 3.11
+
+    path, sep, raw = text.partition("=")
+    keys = [k.strip() for k in path.split(".") if k.strip()]
+    if not sep or len(keys) < 2:
+        raise ValueError(f"--set {text!r}: expected TABLE.KEY=VALUE, e.g. faults.frame_drop=0.1")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word is a string: --set autopilot.dialect=ardupilot
+    return keys, value
+
+
+def apply_overrides(cfg, overrides: list[str]):
+    """A copy of `cfg` with every `--set` applied and validated (ConfigError naming it)."""
+    from companion.config import validate
+    from sim.config import SimConfig
+
+    data = cfg.model_dump(by_alias=True)
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for key in keys[:-1]:
+            if not isinstance(node.get(key), dict):
+                raise ValueError(f"--set {text!r}: no config table {key!r}")
+            node = node[key]
+        node[keys[-1]] = value
+    return validate(SimConfig, data, "--set")

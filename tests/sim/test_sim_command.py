@@ -60,3 +60,20 @@ def test_ibvs_sim_bad_input_is_a_clear_error(args, message):
     proc = _ibvs("sim", *args)
     assert proc.returncode == 2
     assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_set_overrides_any_config_value_with_validation():
+    from companion.config import ConfigError
+    from sim.command import apply_overrides
+    from sim.config import load_sim_config
+
+    cfg = apply_overrides(load_sim_config(), [
+        "faults.mavlink_loss=0.25", "physics.mass_scale=1.3", 'faults.occlude_blobs=["red"]',
+        "faults.occlude_end_s=2", "autopilot.dialect=ardupilot", "links.api.bind_port=0"])
+    assert cfg.faults.mavlink_loss == 0.25 and cfg.physics.mass_scale == 1.3
+    assert cfg.faults.occlude_blobs == ["red"] and cfg.autopilot.dialect == "ardupilot"
+    assert cfg.links.api.bind_port == 0
+    with pytest.raises(ConfigError, match="faults.mavlink_loss"):
+        apply_overrides(cfg, ["faults.mavlink_loss=3"])
+    with pytest.raises(ValueError, match="TABLE.KEY=VALUE"):
+        apply_overrides(cfg, ["mavlink_loss"])
