@@ -82,7 +82,8 @@ class LockstepClock:
     lockstep = True
 
     def __init__(self, stall_s: float = 1.0, monotonic=time.monotonic) -> None:
-        self._now = 0.0
+        self._now = 0.0  # the stand-in's time: last tick (or telemetry stamp)
+        self._stall_s = 0.0  # wall time run on since the stand-in fell silent
         self._ticks: asyncio.Queue[float] = asyncio.Queue()
         self.last_tick_ms: int | None = None
         self.last_frame_seq: int = -1
@@ -93,7 +94,7 @@ class LockstepClock:
         self._last_advance_wall = monotonic()
 
     def now(self) -> float:
-        return self._now
+        return self._now + self._stall_s
 
     def observe(self, autopilot_s: float) -> None:
         # Telemetry stamps never run ahead of the tick they belong to; they may move time
@@ -107,6 +108,7 @@ class LockstepClock:
         self.last_tick_ms = int(time_boot_ms)
         self.last_frame_seq = int(frame_seq)
         self._now = max(self._now, time_boot_ms / 1000.0)
+        self._stall_s = 0.0  # the stand-in's ticks are the truth again
         self._last_advance_wall = self._monotonic()
         self._ticks.put_nowait(time_boot_ms / 1000.0)
 
@@ -119,9 +121,9 @@ class LockstepClock:
             self.stalls += 1
             self.stalled = True
             wall = self._monotonic()
-            self._now += max(0.0, wall - self._last_advance_wall)
+            self._stall_s += max(0.0, wall - self._last_advance_wall)
             self._last_advance_wall = wall
-            return self._now
+            return self.now()
         self.stalled = False
         # Ticks queued while a step ran are collapsed to the newest: acknowledge the latest.
         while not self._ticks.empty():

@@ -521,8 +521,6 @@ class CompanionService:
         ident = link.identity
         info: dict[str, Any] = {"system_id": ident.system_id, "component_id": ident.component_id,
                                 "dialect": ident.dialect, "mav_type": ident.mav_type}
-        if self.clock.lockstep:
-            await self._join_lockstep()
         try:
             version = await link.request_message("AUTOPILOT_VERSION", timeout_s=2.0)
             if version is not None:
@@ -537,19 +535,30 @@ class CompanionService:
                 "EXTENDED_SYS_STATE": 5.0,
                 "LOCAL_POSITION_NED": 5.0,
             }
-            # Request each stream, then measure what arrives (MAVLINK.md 4.1 step 6).
-            for check in await link.configure_streams(streams, measure_s=self.svc.stream_check_s):
-                info.setdefault("streams_hz", {})[check.name] = round(check.measured_hz, 1)
-                if not check.ok:
-                    self._event(f"stream {check.name}: asked {check.requested_hz:g} Hz, "
-                                f"got {check.measured_hz:.1f} Hz (result {check.result})",
-                                severity=4)
+            if self.clock.lockstep:
+                # A lockstep stand-in waiting for its peers answers at frozen time 0: set
+                # everything up there, then join, so the run is the same every time.
+                for name, hz in streams.items():
+                    res = await link.set_message_interval(name, hz, retries=2)
+                    if not res.accepted:
+                        self._event(f"stream {name} at {hz:g} Hz: {res.result_name}", severity=4)
+            else:
+                # Request each stream, then measure what arrives (MAVLINK.md 4.1 step 6).
+                checks = await link.configure_streams(streams, measure_s=self.svc.stream_check_s)
+                for check in checks:
+                    info.setdefault("streams_hz", {})[check.name] = round(check.measured_hz, 1)
+                    if not check.ok:
+                        self._event(f"stream {check.name}: asked {check.requested_hz:g} Hz, "
+                                    f"got {check.measured_hz:.1f} Hz (result {check.result})",
+                                    severity=4)
             if ident.dialect == "ardupilot":
                 await self._check_ardupilot()
             if self.svc.hover_thrust_source == "autopilot":
                 await self._read_hover_param(ident.dialect)
         except LinkError as exc:
             self._event(f"autopilot setup incomplete: {exc}")
+        if self.clock.lockstep:
+            await self._join_lockstep()
         self._autopilot_info = info
         self._setup_done = True
         if self.flight_log is not None:
