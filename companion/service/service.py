@@ -145,6 +145,7 @@ class CompanionService:
         self.setpoints_sent = 0
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
         self.steps = 0
+        self.tick_hooks: list[Callable[[float], Any]] = []  # scripted runs (sim time)
         self._last_step_s = 0.0
         self._event_last: dict[str, float] = {}
         self.events_suppressed = 0
@@ -706,6 +707,8 @@ class CompanionService:
         while not self._stop.is_set():
             t = await self.clock.wait_period(self.period_s)
             await self._frames_for_tick(t)
+            if self.tick_hooks:
+                await self._run_tick_hooks(t)
             start = self._wall()
             try:
                 self.step(t)
@@ -714,6 +717,20 @@ class CompanionService:
                 log.exception("control step failed")
                 self._event(f"control step failed: {exc}")
             self.watchdog_record(self._wall() - start, t)
+
+    async def _run_tick_hooks(self, t: float) -> None:
+        """Scripted scenarios: hooks run at each tick, before its setpoint/acknowledgement.
+
+        A hook may start coroutines (link commands); one scheduling pass lets them put their
+        messages on the wire before this tick is acknowledged, so in lockstep the stand-in
+        applies them at this tick, every run alike.
+        """
+        for hook in list(self.tick_hooks):
+            try:
+                hook(t)
+            except Exception as exc:
+                self._event(f"tick hook failed: {exc}")
+        await asyncio.sleep(0)
 
     def watchdog_record(self, duration_s: float, t: float) -> None:
         self._last_step_s = duration_s

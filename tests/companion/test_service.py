@@ -788,3 +788,63 @@ async def test_failsafe_non_finite_numbers(tmp_path, monkeypatch):
         await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 2.0, "failsafe")
         assert "non-finite" in h.service.machine.reason
         assert finite_setpoints(h.ap.setpoints)  # the NaN never reached the wire
+
+
+async def _scripted_lockstep_run(tmp_path) -> list[str]:
+    """Arm, take off, OFFBOARD, engage at fixed simulated times; the truth rows up to 20 s."""
+    sim = StandIn(tmp_path)
+    try:
+        cfg = load_companion_config(sim.config)
+        for _ in range(50):
+            service = CompanionService(cfg, control_socket=False)
+            try:
+                await service.start()
+                break
+            except Exception:
+                await asyncio.sleep(0.2)
+        else:
+            pytest.fail("could not start the companion against the stand-in")
+        done: set[str] = set()
+        tasks: list[asyncio.Task] = []
+
+        def script(t: float) -> None:
+            link = service.link
+            # One message per action (link.takeoff sets a parameter first: two round trips).
+            nan = float("nan")
+            plan = [(1.0, "arm", link.arm),
+                    (1.5, "takeoff", lambda: link.command_long(22, [nan] * 7)),
+                    (12.0, "offboard", lambda: link.set_mode("offboard")),
+                    (13.0, "engage", lambda: service.request(sm.Request.ENGAGE))]
+            for at, name, action in plan:
+                if t >= at and name not in done:
+                    done.add(name)
+                    tasks.append(asyncio.ensure_future(action()))
+            if t >= 20.0:
+                service.stop()
+        service.tick_hooks.append(script)
+        try:
+            await wait_for(lambda: service._stop.is_set(), 60.0, "the scripted run")
+            results = [task.result() for task in tasks]
+            assert results[-1].accepted, results[-1].message
+        finally:
+            await service.shutdown()
+    finally:
+        sim.close()
+    (truth,) = (tmp_path / "sim").glob("*/truth.csv")
+    return [row for row in truth.read_text().splitlines()[1:] if float(row.split(",")[0]) <= 20.0]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+async def test_lockstep_runs_are_repeatable(tmp_path):
+    """Same seed, same script in simulated time: the same flight, row for row."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    first = await _scripted_lockstep_run(tmp_path / "a")
+    second = await _scripted_lockstep_run(tmp_path / "b")
+    assert len(first) > 1900  # 20 s at 100 Hz
+    engaged = [r for r in first if float(r.split(",")[0]) > 14.0]
+    assert engaged and all(",offboard," in r for r in engaged)
+    diff = next((i for i, (a, b) in enumerate(zip(first, second, strict=False)) if a != b), None)
+    assert diff is None, f"runs differ from row {diff}:\n{first[diff]}\n{second[diff]}"
+    assert len(first) == len(second)
