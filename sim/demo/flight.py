@@ -129,6 +129,8 @@ class FlightSpec:
     servo_s: float | None = None  # fly exactly this long after engagement instead
     max_servo_s: float = 60.0  # give up on settling after this long
     events: list[PlanEvent] = field(default_factory=list)
+    # A mode change while the companion flies is a failure unless expected (a failsafe test)
+    allow_mode_change: bool = False
     observe_after_event_s: float = 15.0  # after a kill: watch the autopilot this long
     land: bool = True
     sim_limit_s: float = 240.0
@@ -153,6 +155,7 @@ class FlightResult:
     loop_sim_s: float
     plan_times: dict[str, float]  # simulated time of each plan step
     statustexts: list[tuple[float, str]]
+    mode_log: list[tuple[float, str]]  # (simulated time the HEARTBEAT showed it, mode)
     commands: list[tuple[float, str, int]]  # (t, argv, exit code)
 
     def rtf(self) -> float:
@@ -468,7 +471,7 @@ class Plan:
                 return
             else:
                 raise FlightFailed(f"unknown plan event {ev.action!r}")
-        scripted = bool(spec.events)
+        scripted = bool(spec.events) or spec.allow_mode_change
         if not scripted and o.mode not in ("offboard", "guided_nogps"):
             raise FlightFailed(f"the autopilot left offboard control (mode {o.mode}) at "
                                f"t = {t:.2f} s")
@@ -625,11 +628,9 @@ class Orchestrator:
         from companion.link import modes
 
         dialect = self.spec.dialect
-        base, custom = modes.to_wire(dialect, name, armed=True)
         p1, p2, p3 = modes.resolve(dialect, name).set_mode_params()
-        self.conn.mav.command_long_send(1, 1, 176, 0, p1, p2, p3, 0, 0, 0, 0)
+        self.conn.mav.command_long_send(1, 1, 176, 0, p1, p2, p3, 0, 0, 0, 0)  # DO_SET_MODE
         self.command_started()
-        del base, custom
 
     def kill_companion(self) -> None:
         if self.companion is not None:
@@ -740,7 +741,8 @@ def run_flight(spec: FlightSpec) -> FlightResult:
                         flight_log=flight_log, ports=ports, lockstep=orch.lockstep,
                         wall_s=wall_s, sim_s=orch.t, loop_wall_s=loop_wall,
                         loop_sim_s=loop_sim, plan_times=plan.times,
-                        statustexts=orch.statustexts, commands=orch.commands)
+                        statustexts=orch.statustexts, mode_log=orch.mode_log,
+                        commands=orch.commands)
 
 
 def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], None]) -> None:
