@@ -395,9 +395,17 @@ class Plan:
         self.phase_t = t + every_s  # try again then
 
     def _step_cmd(self, t: float, argv: tuple[str, ...], next_phase: str, what: str,
-                  tries: int = 5, every_s: float = 1.0) -> None:
-        """Issue `argv` once its time has come; on success enter `next_phase`."""
+                  tries: int = 5, every_s: float = 1.0,
+                  done: Callable[[], bool] | None = None) -> None:
+        """Issue `argv` once its time has come; on success enter `next_phase`.
+
+        `done` tells from the telemetry whether the step took effect anyway: on a lossy link
+        the command may be executed while its COMMAND_ACK is lost (and a repeat refused)."""
         if self.call is None and t >= self.phase_t:
+            if self.retries and done is not None and done():
+                self.o.say(f"t = {t:6.2f} s  ({what}: done, as the telemetry shows)")
+                self._enter(next_phase, t)
+                return
             self._start(t, *argv)
             return
         rc = self._result(t)
@@ -415,12 +423,13 @@ class Plan:
             if t >= 2.0:
                 self._enter("guided" if spec.dialect == "ardupilot" else "arm", t)
         elif self.phase == "guided":
-            self._step_cmd(t, ("mode", "guided"), "arm", "ibvs mode guided")
+            self._step_cmd(t, ("mode", "guided"), "arm", "ibvs mode guided",
+                           done=lambda: o.mode == "guided")
         elif self.phase == "arm":
-            self._step_cmd(t, ("arm",), "takeoff", "ibvs arm", tries=10)
+            self._step_cmd(t, ("arm",), "takeoff", "ibvs arm", tries=10, done=lambda: o.armed)
         elif self.phase == "takeoff":
             self._step_cmd(t, ("takeoff", "--alt", f"{spec.takeoff_alt_m:g}"), "climb",
-                           "ibvs takeoff")
+                           "ibvs takeoff", done=lambda: o.airborne())
         elif self.phase == "climb":
             if o.position is None:
                 return
@@ -431,7 +440,8 @@ class Plan:
                 raise FlightFailed(f"the vehicle did not reach the start {START_NED_M} within "
                                    f"45 s of the takeoff (at {np.round(o.position, 2).tolist()})")
         elif self.phase == "offboard":
-            self._step_cmd(t, ("mode", "offboard"), "engage", "ibvs mode offboard", tries=3)
+            self._step_cmd(t, ("mode", "offboard"), "engage", "ibvs mode offboard", tries=5,
+                           done=lambda: o.mode in ("offboard", "guided_nogps"))
         elif self.phase == "engage":
             self._step_cmd(t, ("engage",), "servo", "ibvs engage", tries=20, every_s=0.5)
             if self.phase == "servo":
@@ -443,7 +453,8 @@ class Plan:
             if t - self.phase_t >= spec.observe_after_event_s:
                 self._finish(t)
         elif self.phase == "land":
-            self._step_cmd(t, ("mode", "land"), "landing", "ibvs mode land", tries=3)
+            self._step_cmd(t, ("mode", "land"), "landing", "ibvs mode land", tries=5,
+                           done=lambda: o.mode == "land")
         elif self.phase == "landing":
             if not o.armed:
                 self._finish(t)
@@ -542,6 +553,9 @@ class Orchestrator:
             if t1 - t0 >= 1.0:
                 return float(np.linalg.norm(p1 - p0) / (t1 - t0))
         return float("inf")
+
+    def airborne(self) -> bool:
+        return self.position is not None and self.position[2] < -0.5
 
     def goal_error(self) -> float:
         return float(np.linalg.norm(self.position - np.array(GOAL_NED_M)))
