@@ -18,7 +18,12 @@ mavsdk = pytest.importorskip("mavsdk")
 
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.action import Action, ActionError  # noqa: E402
-from mavsdk.plugins.offboard import Attitude, Offboard, OffboardError  # noqa: E402
+from mavsdk.plugins.offboard import (  # noqa: E402
+    Attitude,
+    AttitudeRate,
+    Offboard,
+    OffboardError,
+)
 from mavsdk.plugins.param import Param, ParamError  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
 
@@ -94,6 +99,8 @@ def test_arm_takeoff_hold_offboard_land_disarm(vehicle):
 
     hover = float(param.get_param_float("MPC_THR_HOVER"))
     offboard.set_attitude(Attitude(0.0, 0.0, 0.0, hover))
+    with pytest.raises(OffboardError):
+        offboard.start()  # M19: the stream is younger than 1 s (of autopilot time)
     time.sleep(1.5)  # the stream must be older than 1 s before the switch
     offboard.start()
     assert until(lambda: telemetry.flight_mode() == FlightMode.OFFBOARD, 3)
@@ -104,6 +111,9 @@ def test_arm_takeoff_hold_offboard_land_disarm(vehicle):
     assert -6.0 < rs.sim.truth.position_ned[2] < -1.0
     euler = telemetry.attitude_euler()
     assert abs(euler.roll_deg) < 3 and abs(euler.pitch_deg) < 3
+    offboard.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, hover))  # M17: type_mask 128
+    time.sleep(1.0)
+    assert rs.sim.ap.setpoint.type_mask & 128 and rs.sim.ap.mode.name == "offboard"
     offboard.stop()
     assert until(lambda: telemetry.flight_mode() == FlightMode.HOLD, 3)
 
