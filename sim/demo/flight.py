@@ -44,6 +44,9 @@ START_NED_M = (2.0, 1.5, -3.0)
 GOAL_NED_M = (0.0, 0.0, -1.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
 ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
+# Simulated time from sending one plan command to the next (a confirmed command takes ~1 s:
+# the HEARTBEAT that shows its effect comes at 1 Hz).
+STEP_SPACING_S = 2.0
 
 
 # ------------------------------------------------------------------------------ ports
@@ -358,6 +361,7 @@ class Plan:
         self.retries = 0
         self.times: dict[str, float] = {}
         self.engaged_at: float | None = None
+        self.last_started = 0.0
         self.e0 = 0.0
         self.inside_since: float | None = None
         self.pending_events = sorted(spec.events, key=lambda e: e.after_s)
@@ -408,11 +412,17 @@ class Plan:
                 return
             self._start(t, *argv)
             return
+        started = self.call.t_sim if self.call is not None else t
         rc = self._result(t)
         if rc is None:
             return
         if rc == 0:
             self._enter(next_phase, t)
+            # When a command returns depends on the wall clock (its confirmation is a
+            # HEARTBEAT the CLI thread reads); the next step starts at a fixed simulated time
+            # after the command was sent, so that lockstep flights repeat exactly.
+            self.phase_t = max(t, started + STEP_SPACING_S)
+            self.last_started = started
         else:
             self._retry_or_fail(t, what, rc, tries, every_s)
 
@@ -445,10 +455,12 @@ class Plan:
         elif self.phase == "engage":
             self._step_cmd(t, ("engage",), "servo", "ibvs engage", tries=20, every_s=0.5)
             if self.phase == "servo":
-                self.engaged_at = t
-                self.e0 = o.goal_error()
+                # the companion engages at its next step, the tick after the request
+                self.engaged_at = self.last_started + 0.02
+                self.e0 = o.goal_error_at(self.engaged_at)
         elif self.phase == "servo":
-            self._servo(t)
+            if t >= self.phase_t:
+                self._servo(t)
         elif self.phase == "observe":
             if t - self.phase_t >= spec.observe_after_event_s:
                 self._finish(t)
@@ -559,6 +571,12 @@ class Orchestrator:
 
     def goal_error(self) -> float:
         return float(np.linalg.norm(self.position - np.array(GOAL_NED_M)))
+
+    def goal_error_at(self, t: float) -> float:
+        """|position - goal| from the last position report at or before `t`."""
+        earlier = [p for tp, p in self.history if tp <= t + 1e-9]
+        p = earlier[-1] if earlier else self.position
+        return float(np.linalg.norm(p - np.array(GOAL_NED_M)))
 
     def mode_changed_since(self, t: float) -> bool:
         return any(tm > t + 0.5 for tm, _ in self.mode_log)
