@@ -98,6 +98,16 @@ class Setpoint:
 
 
 @dataclass
+class LocalSetpoint:
+    """The latest accepted SET_POSITION_TARGET_LOCAL_NED (position or velocity, NED)."""
+
+    t_s: float
+    kind: str  # "position" or "velocity"
+    vector: np.ndarray
+    yaw: float | None  # None: keep the current heading
+
+
+@dataclass
 class AutopilotSettings:
     dialect: str = "px4"
     sysid: int = 1
@@ -151,6 +161,7 @@ class Autopilot:
         initial = "hold" if self.px4 else "stabilize"
         self.mode: modes.ModeInfo = modes.resolve(self.dialect, initial)
         self.setpoint: Setpoint | None = None
+        self.local_setpoint: LocalSetpoint | None = None
         self._stream_start_s: float | None = None
         self._last_sp_s = -math.inf
         self._hold_pos = self.home_ned.copy()
@@ -641,6 +652,9 @@ class Autopilot:
             self.fc.land(self._land_speed())
 
     def _drive_px4_offboard(self) -> None:
+        if self.local_setpoint is not None:
+            self._drive_local_setpoint()
+            return
         sp = self.setpoint
         if sp is None:  # selected while disarmed, before any setpoint: stay put
             if self.landed:
@@ -688,6 +702,9 @@ class Autopilot:
         self.fc.attitude_setpoint(q, throttle)
 
     def _drive_ap_attitude(self, dt: float) -> None:
+        if self.local_setpoint is not None and self.mode.name == "guided":
+            self._drive_local_setpoint()
+            return
         sp = self.setpoint
         timed_out = sp is None or self.t_s - sp.t_s > self.params.get("GUID_TIMEOUT")
         if timed_out or (sp.type_mask & THROTTLE_IGNORE):
@@ -815,16 +832,66 @@ class Autopilot:
         if not self.px4 and self.mode.name not in ("guided", "guided_nogps"):
             self.counters["setpoint_ignored_mode"] += 1  # ArduPilot drops them silently
             return
-        # proof of life (PX4) and stream age bookkeeping
-        if self._stream_start_s is None or self.t_s - self._last_sp_s > 0.5:
-            self._stream_start_s = self.t_s
-        self._last_sp_s = self.t_s
+        self._proof_of_life()
         if mask & THROTTLE_IGNORE and self.setpoint is not None and self.px4:
             thrust = self.setpoint.thrust
         self.setpoint = Setpoint(self.t_s, mask, q, rates, thrust)
+        self.local_setpoint = None  # the newest kind of setpoint is the one flown
         self.counters["setpoints"] += 1
         if not self.px4 and self.mode.name == "guided":
             self._ap_angle_mode = True  # a setpoint in GUIDED ends position hold
+
+    def _proof_of_life(self) -> None:
+        """Offboard stream bookkeeping: a gap over 0.5 s (< 2 Hz) restarts the stream age."""
+        if self._stream_start_s is None or self.t_s - self._last_sp_s > 0.5:
+            self._stream_start_s = self.t_s
+        self._last_sp_s = self.t_s
+
+    def _on_set_position_target_local_ned(self, msg, link: int) -> None:
+        """Position or velocity offboard (MAVSDK set_position_ned / set_velocity_ned).
+
+        Only MAV_FRAME_LOCAL_NED (1); position if its bits are clear, else velocity if its
+        bits are clear; yaw unless bit 1024. Needs a position estimate (ignored without)."""
+        if not self.addressed_to_me(msg):
+            return
+        if msg.coordinate_frame != 1 or not self.s.position_available:
+            self.counters["position_target_ignored"] += 1
+            return
+        mask = int(msg.type_mask)
+        pos = np.array([msg.x, msg.y, msg.z], dtype=float)
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        if not mask & 0b111 and np.all(np.isfinite(pos)) and np.all(np.abs(pos) < 1e4):
+            kind, vector = "position", pos
+        elif not mask & 0b111000 and np.all(np.isfinite(vel)) and np.all(np.abs(vel) < 50):
+            kind, vector = "velocity", vel
+        else:
+            self.counters["bad_setpoint"] += 1
+            return
+        yaw = float(msg.yaw) if not mask & 1024 and math.isfinite(msg.yaw) else None
+        if not self.px4 and self.mode.name != "guided":
+            self.counters["setpoint_ignored_mode"] += 1
+            return
+        self._proof_of_life()
+        self.local_setpoint = LocalSetpoint(self.t_s, kind, vector, yaw)
+        self.setpoint = None
+        self.counters["position_targets"] += 1
+        if not self.px4:
+            self._ap_angle_mode = True  # GUIDED now follows the target, not its hold
+
+    def _drive_local_setpoint(self) -> None:
+        lsp = self.local_setpoint
+        yaw = lsp.yaw if lsp.yaw is not None else (
+            yaw_from_quat(self.truth.quat_wxyz) if self.truth is not None else 0.0)
+        if lsp.kind == "position":
+            self.fc.position_setpoint(lsp.vector, yaw)
+        elif not self.px4 and self.t_s - lsp.t_s > self.params.get("GUID_TIMEOUT"):
+            # ArduPilot: a velocity target times out into holding where it stopped
+            self._capture_hold()
+            self.local_setpoint = LocalSetpoint(self.t_s, "position", self._hold_pos.copy(),
+                                                self._hold_yaw)
+            self.fc.position_setpoint(self._hold_pos, self._hold_yaw)
+        else:
+            self.fc.velocity_setpoint(lsp.vector, yaw)
 
     @staticmethod
     def _thrust_body_z(msg) -> float | None:
@@ -1260,6 +1327,7 @@ _HANDLERS = {
     "HEARTBEAT": Autopilot._on_heartbeat,
     "SET_MODE": Autopilot._on_set_mode,
     "SET_ATTITUDE_TARGET": Autopilot._on_set_attitude_target,
+    "SET_POSITION_TARGET_LOCAL_NED": Autopilot._on_set_position_target_local_ned,
     "COMMAND_LONG": Autopilot._on_command_long,
     "COMMAND_INT": Autopilot._on_command_int,
     "PARAM_REQUEST_LIST": Autopilot._on_param_request_list,

@@ -23,6 +23,7 @@ from mavsdk.plugins.offboard import (  # noqa: E402
     AttitudeRate,
     Offboard,
     OffboardError,
+    VelocityNedYaw,
 )
 from mavsdk.plugins.param import Param, ParamError  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, Telemetry  # noqa: E402
@@ -114,6 +115,9 @@ def test_arm_takeoff_hold_offboard_land_disarm(vehicle):
     offboard.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, hover))  # M17: type_mask 128
     time.sleep(1.0)
     assert rs.sim.ap.setpoint.type_mask & 128 and rs.sim.ap.mode.name == "offboard"
+    offboard.set_velocity_ned(VelocityNedYaw(0.6, 0.0, 0.0, 0.0))  # SET_POSITION_TARGET_LOCAL_NED
+    assert until(lambda: rs.sim.truth.velocity_ned[0] > 0.4, 4)
+    assert rs.sim.ap.mode.name == "offboard"
     offboard.stop()
     assert until(lambda: telemetry.flight_mode() == FlightMode.HOLD, 3)
 

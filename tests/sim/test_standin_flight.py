@@ -242,3 +242,29 @@ def test_bench_standin_reports_its_figures():
     assert figures["frames"] == 25  # the camera really rendered at 25 Hz
     assert figures["realtime_factor_with_camera_25hz"] > 0
     assert figures["realtime_factor_without_camera"] > 0
+
+
+def test_px4_offboard_velocity_and_position_targets():
+    sim = make_sim()
+
+    def target(mask: int, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0)):
+        return mavlink.MAVLink_set_position_target_local_ned_message(
+            sim.ap.time_boot_ms, 1, 1, 1, mask, *pos, *vel, 0, 0, 0, 0.0, 0.0)
+
+    assert cmd(sim, 400, 1) == 0
+    assert cmd(sim, 22, *[math.nan] * 7) == 0
+    assert run_until(sim, lambda: sim.ap.mode.name == "hold", 8.0)
+    velocity_only = 0b111 | 0b111000000 | 2048  # ignore position, acceleration, yaw rate
+    for _ in range(60):  # 1.2 s of velocity targets at 50 Hz, then switch
+        sim.inject(target(velocity_only, vel=(0.5, 0.0, 0.0)), src=(1, 191))
+        sim.run(0.02)
+    assert cmd(sim, 176, 1, 6, 0) == 0
+    for _ in range(100):
+        sim.inject(target(velocity_only, vel=(0.5, 0.0, 0.0)), src=(1, 191))
+        sim.run(0.02)
+    assert sim.truth.velocity_ned[0] == pytest.approx(0.5, abs=0.15)
+    position_only = 0b111000 | 0b111000000 | 2048
+    for _ in range(300):
+        sim.inject(target(position_only, pos=(1.0, 1.0, -2.0)), src=(1, 191))
+        sim.run(0.02)
+    assert np.allclose(sim.truth.position_ned, [1.0, 1.0, -2.0], atol=0.15)
