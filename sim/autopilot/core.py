@@ -11,6 +11,10 @@ needs a setpoint stream older than 1 s at >= 2 Hz once armed, COM_OF_LOSS_T loss
 COM_OBL_RC_ACT failsafe with STATUSTEXT, auto-disarm). The ArduPilot personality follows
 MAVLINK.md 3.3-3.4 (FAILED results, GUIDED_NOGPS thrust semantics, GUID_TIMEOUT).
 
+Offboard setpoints: SET_ATTITUDE_TARGET (the companion's; type_mask honoured, bit 32 read
+from the thrust_body extension) and SET_POSITION_TARGET_LOCAL_NED (position or velocity, for
+MAVSDK-style scripts).
+
 The autopilot may use ground truth for its own position hold and takeoff (as if it had GPS);
 with `position_available=False` (`--no-position`) the modes that need a position refuse.
 """
