@@ -44,9 +44,8 @@ START_NED_M = (2.0, 1.5, -3.0)
 GOAL_NED_M = (0.0, 0.0, -1.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
 ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
-# Simulated time from sending one plan command to the next (a confirmed command takes ~1 s:
-# the HEARTBEAT that shows its effect comes at 1 Hz).
-STEP_SPACING_S = 2.0
+# Wall time we wait for a command's CLI thread once the telemetry shows its effect.
+CONFIRM_WAIT_S = 3.0
 
 
 # ------------------------------------------------------------------------------ ports
@@ -413,15 +412,17 @@ class Plan:
             self._start(t, *argv)
             return
         started = self.call.t_sim if self.call is not None else t
+        if self.call is not None and self.call.is_alive() and done is not None and done():
+            # The telemetry already shows the effect (the HEARTBEAT of this tick): the CLI
+            # thread needs no further tick to return, so wait for it before acknowledging
+            # this tick. The plan then moves on at a tick fixed by simulated time, not by the
+            # wall clock, and lockstep flights repeat exactly.
+            self.call.join(CONFIRM_WAIT_S)
         rc = self._result(t)
         if rc is None:
             return
         if rc == 0:
             self._enter(next_phase, t)
-            # When a command returns depends on the wall clock (its confirmation is a
-            # HEARTBEAT the CLI thread reads); the next step starts at a fixed simulated time
-            # after the command was sent, so that lockstep flights repeat exactly.
-            self.phase_t = max(t, started + STEP_SPACING_S)
             self.last_started = started
         else:
             self._retry_or_fail(t, what, rc, tries, every_s)
@@ -459,8 +460,7 @@ class Plan:
                 self.engaged_at = self.last_started + 0.02
                 self.e0 = o.goal_error_at(self.engaged_at)
         elif self.phase == "servo":
-            if t >= self.phase_t:
-                self._servo(t)
+            self._servo(t)
         elif self.phase == "observe":
             if t - self.phase_t >= spec.observe_after_event_s:
                 self._finish(t)
