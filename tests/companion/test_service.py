@@ -537,10 +537,32 @@ clock = "lockstep"
 log_dir = "{tmp_path}"
 failsafe_hover_s = 0.5
 """)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "sim", "--config", str(self.config),
-             "--lockstep", "--lockstep-peers", "1", "--dialect", dialect, "--duration", "300"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # Output to a file, never a pipe nobody reads (a full pipe would block the stand-in).
+        self.output = tmp_path / "sim-output.txt"
+        with open(self.output, "wb") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "companion.cli", "sim", "--config", str(self.config),
+                 "--lockstep", "--lockstep-peers", "1", "--dialect", dialect,
+                 "--duration", "300"],
+                stdout=out, stderr=subprocess.STDOUT)
+
+    def tail(self) -> str:
+        return self.output.read_text(errors="replace")[-2000:]
+
+    async def start_companion(self) -> CompanionService:
+        """A companion started against this stand-in (its frame server may still be binding)."""
+        cfg = load_companion_config(self.config)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                pytest.fail(f"the stand-in exited ({self.proc.returncode}):\n{self.tail()}")
+            service = CompanionService(cfg, control_socket=False)
+            try:
+                await service.start()
+                return service
+            except Exception:
+                await asyncio.sleep(0.2)
+        pytest.fail(f"could not start the companion against the stand-in:\n{self.tail()}")
 
     def close(self) -> None:
         import subprocess
@@ -564,19 +586,7 @@ async def test_against_the_stand_in_engage_disengage_and_targets_lost(tmp_path):
     sim = StandIn(tmp_path, faults='occlude_blobs = ["red"]\nocclude_start_s = 45.0\n'
                                    'occlude_end_s = 60.0')
     try:
-        cfg = load_companion_config(sim.config)
-        service = CompanionService(cfg, control_socket=False)
-        # The stand-in needs a moment to bind its frame server.
-        for _ in range(50):
-            try:
-                await service.start()
-                break
-            except Exception:
-                await asyncio.sleep(0.2)
-                service = CompanionService(cfg, control_socket=False)
-        else:
-            pytest.fail("could not start the companion against the stand-in: "
-                        + sim.proc.stderr.read(2000).decode(errors="replace"))
+        service = await sim.start_companion()
         try:
             link = service.link
             await wait_for(lambda: service.machine.state == sm.State.READY, 20.0, "ready")
@@ -653,16 +663,7 @@ async def test_debug_view_serves_annotated_frames_while_watched(tmp_path):
 async def test_against_the_ardupilot_stand_in(tmp_path):
     sim = StandIn(tmp_path, dialect="ardupilot")
     try:
-        cfg = load_companion_config(sim.config)
-        for _ in range(50):
-            service = CompanionService(cfg, control_socket=False)
-            try:
-                await service.start()
-                break
-            except Exception:
-                await asyncio.sleep(0.2)
-        else:
-            pytest.fail("could not start the companion against the ArduPilot stand-in")
+        service = await sim.start_companion()
         try:
             link = service.link
             await wait_for(lambda: service._setup_done, 20.0, "setup")
@@ -794,16 +795,7 @@ async def _scripted_lockstep_run(tmp_path) -> list[str]:
     """Arm, take off, OFFBOARD, engage at fixed simulated times; the truth rows up to 20 s."""
     sim = StandIn(tmp_path)
     try:
-        cfg = load_companion_config(sim.config)
-        for _ in range(50):
-            service = CompanionService(cfg, control_socket=False)
-            try:
-                await service.start()
-                break
-            except Exception:
-                await asyncio.sleep(0.2)
-        else:
-            pytest.fail("could not start the companion against the stand-in")
+        service = await sim.start_companion()
         done: set[str] = set()
         tasks: list[asyncio.Task] = []
 
