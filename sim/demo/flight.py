@@ -107,7 +107,8 @@ class PlanEvent:
     """A scripted disturbance, `after_s` seconds of simulated time after engagement.
 
     action: "pilot_mode" (the pilot switches the autopilot to mode `arg` from the ground
-    station link, not through the companion) or "kill_companion" (SIGKILL to `ibvs run`).
+    station link, not through the companion), "kill_companion" (SIGKILL to `ibvs run`) or
+    "kill_standin" (SIGKILL to `ibvs sim`: the flight fails).
     """
 
     after_s: float
@@ -158,6 +159,7 @@ class FlightResult:
     plan_times: dict[str, float]  # simulated time of each plan step
     statustexts: list[tuple[float, str]]
     mode_log: list[tuple[float, str]]  # (simulated time the HEARTBEAT showed it, mode)
+    exit_codes: dict[str, int | None]  # of both processes after the flight
     commands: list[tuple[float, str, int]]  # (t, argv, exit code)
 
     def rtf(self) -> float:
@@ -487,6 +489,8 @@ class Plan:
             self.times.setdefault(f"event_{ev.action}", t)
             if ev.action == "pilot_mode":
                 o.pilot_mode(ev.arg)
+            elif ev.action == "kill_standin":  # a crash of the stand-in: the flight fails
+                o.kill_standin()
             elif ev.action == "kill_companion":
                 o.kill_companion()
                 self.companion_killed = True
@@ -554,6 +558,7 @@ class Orchestrator:
         self.commands: list[tuple[float, str, int]] = []
         self._command_started = False
         self.companion: Process | None = None
+        self.standin: Process | None = None
         self.last_rx_wall = time.monotonic()
 
     # --- telemetry
@@ -668,6 +673,10 @@ class Orchestrator:
         if self.companion is not None:
             self.companion.kill_hard()
 
+    def kill_standin(self) -> None:
+        if self.standin is not None:
+            self.standin.kill_hard()
+
     def close(self) -> None:
         self.leave()
         with contextlib.suppress(Exception):
@@ -710,6 +719,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
         sim = Process("stand-in", sim_argv, out_dir / "standin.out", env)
         say(f"stand-in (pid {sim.pid}): ibvs sim --dialect {spec.dialect} "
             f"{'--lockstep' if not spec.realtime else '(real time)'} --seed {spec.seed}")
+        orch.standin = sim
         _wait_for_tcp(ports.frames, sim, 60.0)
         companion = Process("companion", ["run", "--config", str(cfg_path)],
                             out_dir / "companion.out", env)
@@ -774,6 +784,8 @@ def run_flight(spec: FlightSpec) -> FlightResult:
                         wall_s=wall_s, sim_s=orch.t, loop_wall_s=loop_wall,
                         loop_sim_s=loop_sim, plan_times=plan.times,
                         statustexts=orch.statustexts, mode_log=orch.mode_log,
+                        exit_codes={p.name: p.exited() for p in (sim, companion)
+                                    if p is not None},
                         commands=orch.commands)
 
 

@@ -228,6 +228,15 @@ def test_killed_companion_hands_over_to_the_offboard_loss_failsafe(companion_kil
     assert vz[truth.on_ground[moving]].max(initial=0.0) < 1.0
 
 
+def test_a_crashed_stand_in_fails_the_flight_and_stops_the_companion(tmp_path_factory):
+    r = fly(tmp_path_factory, "standin_crash", events=[PlanEvent(1.0, "kill_standin")],
+            sim_limit_s=60.0)
+    assert not r.ok
+    assert "stand-in exited" in r.failure
+    assert r.exit_codes["stand-in"] == -9  # our SIGKILL
+    assert r.exit_codes["companion"] is not None  # stopped by the demo, not left running
+
+
 # ------------------------------------------------------------------ faults from the stand-in
 
 
