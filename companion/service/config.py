@@ -83,6 +83,12 @@ class ServiceConfig(Section):
     hover_thrust_source: Literal["config", "autopilot"] = "config"
     motor_curve_factor: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
     hover_estimator: HoverEstimatorConfig = Field(default_factory=HoverEstimatorConfig)
+    # Trim compensation (an extension beyond the paper): the tilt of the thrust axis against
+    # body z (motor mounting, CG offset), read from HIGHRES_IMU's sideways specific force in
+    # steady flight, is cancelled in the command. The law alone leaves it as a position error.
+    trim_compensation: bool = False
+    trim_time_constant_s: PositiveFloat = 5.0
+    trim_max_m_s2: PositiveFloat = 0.3
     # ArduPilot: ATC_ANGLE_BOOST divides the thrust by cos(tilt); with this on the companion
     # multiplies its thrust by cos(tilt) so the boost cancels (otherwise boost must be off).
     ardupilot_compensate_angle_boost: bool = False

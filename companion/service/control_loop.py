@@ -171,6 +171,12 @@ class LoopSettings:
     hover_estimator: hover.HoverEstimatorParams | None = None
     compensate_angle_boost: bool = False
     accel_bias_calibration: bool = True
+    # Trim compensation (an extension beyond the paper): the thrust axis's tilt against the
+    # body z axis (motor mounting, CG offset) read from the accelerometer in steady flight.
+    trim_compensation: bool = False
+    trim_time_constant_s: float = 5.0
+    trim_max_m_s2: float = 0.3
+    trim_max_flow_per_s: float = 0.05
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -210,6 +216,9 @@ class LoopSettings:
             hover_estimator=params,
             compensate_angle_boost=svc.ardupilot_compensate_angle_boost,
             accel_bias_calibration=he.accel_bias_calibration,
+            trim_compensation=svc.trim_compensation,
+            trim_time_constant_s=svc.trim_time_constant_s,
+            trim_max_m_s2=svc.trim_max_m_s2,
         )
 
 
@@ -268,7 +277,10 @@ class ControlLoop:
         )
         self.telemetry = LoopTelemetry(hover_thrust=settings.hover_thrust)
         self.accel_bias_z = 0.0  # accelerometer z bias measured on the ground, m/s^2
+        self.accel_bias_xy = np.zeros(2)
         self.accel_bias_samples = 0
+        self.trim_xy = np.zeros(2)  # body-frame horizontal specific force of the thrust axis
+        self._trim_t: float | None = None
 
     # ------------------------------------------------------------------------- inputs
 
@@ -289,33 +301,69 @@ class ControlLoop:
         return self.attitude.add(t_s, q_wxyz, omega_body)
 
     def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool,
-               on_ground_idle: bool = False) -> None:
-        """A HIGHRES_IMU sample: refine the hover thrust while flying the servo.
+               on_ground_idle: bool = False,
+               specific_force_xy: tuple[float, float] | None = None) -> None:
+        """A HIGHRES_IMU sample: refine the hover thrust (and the trim) while flying the servo.
 
-        Resting on the ground with the motors off, the specific force is exactly -g R22 along
-        body z, so those samples measure the accelerometer's z bias; it is removed from the
-        flight samples. Otherwise a 0.02 m/s^2 bias (a typical turn-on bias) would bias the
-        hover estimate by 0.2 %, a constant force error the law cannot reject.
+        Resting on the ground with the motors off, the specific force is exactly -g R^T e3,
+        so those samples measure the accelerometer's bias; it is removed from the flight
+        samples. Otherwise a 0.02 m/s^2 z bias (a typical turn-on bias) would bias the hover
+        estimate by 0.2 %, a constant force error the law cannot reject.
         """
-        if self.hover_est is None:
-            return
+        fxy = None if specific_force_xy is None else np.asarray(specific_force_xy, float)
         if on_ground_idle:
-            if self.s.accel_bias_calibration and math.isfinite(specific_force_z):
-                latest = self.attitude.latest()
-                if latest is not None:
-                    sample = specific_force_z + hover.GRAVITY * float(latest[0][2, 2])
-                    if abs(sample) < 1.0:  # a bump or a hand on the vehicle is no bias
-                        self.accel_bias_samples += 1
-                        n = min(self.accel_bias_samples, 1000)  # running mean, then slow EMA
-                        self.accel_bias_z += (sample - self.accel_bias_z) / n
+            self._calibrate_on_ground(specific_force_z, fxy)
             return
         if self.last_command is None:
             return
-        self.hover_est = hover.update(
-            self.hover_est, self.s.hover_estimator, t_s, self.last_command.thrust,
-            specific_force_z - self.accel_bias_z, airborne=airborne and engaged,
-        )
-        self.telemetry.hover_thrust = self.hover_est.hover_thrust
+        flying = airborne and engaged
+        if self.hover_est is not None:
+            self.hover_est = hover.update(
+                self.hover_est, self.s.hover_estimator, t_s, self.last_command.thrust,
+                specific_force_z - self.accel_bias_z, airborne=flying,
+            )
+            self.telemetry.hover_thrust = self.hover_est.hover_thrust
+        if self.s.trim_compensation and fxy is not None and flying:
+            self._update_trim(t_s, fxy - self.accel_bias_xy)
+
+    def _calibrate_on_ground(self, f_z: float, f_xy: np.ndarray | None) -> None:
+        if not self.s.accel_bias_calibration or not math.isfinite(f_z):
+            return
+        latest = self.attitude.latest()
+        if latest is None:
+            return
+        down_body = latest[0][2, :]  # R^T e3: gravity's direction in the body frame
+        sample_z = f_z + hover.GRAVITY * float(down_body[2])
+        if abs(sample_z) >= 1.0:  # a bump or a hand on the vehicle is no bias
+            return
+        self.accel_bias_samples += 1
+        n = min(self.accel_bias_samples, 1000)  # running mean, then a slow average
+        self.accel_bias_z += (sample_z - self.accel_bias_z) / n
+        if f_xy is not None and np.all(np.isfinite(f_xy)):
+            sample_xy = f_xy + hover.GRAVITY * down_body[:2]
+            self.accel_bias_xy = self.accel_bias_xy + (sample_xy - self.accel_bias_xy) / n
+
+    def _update_trim(self, t_s: float, f_xy: np.ndarray) -> None:
+        """Low-pass the body-frame horizontal specific force in steady flight: it is the trim.
+
+        In steady flight the rotor drag vanishes, so what the accelerometer measures sideways
+        in the body frame is the tilt of the thrust axis against body z (whatever attitude
+        the law holds); samples while the image shows motion are skipped.
+        """
+        prev_t, self._trim_t = self._trim_t, t_s
+        rec = self.latest
+        if prev_t is None or not 0.0 < t_s - prev_t < 0.5 or rec is None or rec.W_body is None:
+            return
+        if float(np.linalg.norm(rec.W_body)) > self.s.trim_max_flow_per_s:
+            return
+        if not np.all(np.isfinite(f_xy)):
+            return
+        alpha = 1.0 - math.exp(-(t_s - prev_t) / self.s.trim_time_constant_s)
+        trim = self.trim_xy + alpha * (f_xy - self.trim_xy)
+        norm = float(np.linalg.norm(trim))
+        if norm > self.s.trim_max_m_s2:
+            trim *= self.s.trim_max_m_s2 / norm
+        self.trim_xy = trim
 
     def engage(self, t_s: float) -> None:
         """Start the servo: dhat from its initial value, rhohat from 1 (its configured start)."""
@@ -400,6 +448,9 @@ class ControlLoop:
         terms = law.compute_law(self.s.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
                                 self.s.goal.Q0_inv)
         F = law.force(self.adaptive, terms, self.s.mass_kg)
+        if self.s.trim_compensation:
+            # Cancel the thrust axis's tilt: the actual force is the commanded one plus m trim.
+            F = F - self.s.mass_kg * np.array([self.trim_xy[0], self.trim_xy[1], 0.0])
         cmd = force_to_attitude(F, rec.R, self.yaw_ref, self.s.mass_kg, self.hover_thrust,
                                 self.s.limits)
         rec.W_body, rec.terms, rec.command = W, terms, cmd

@@ -369,7 +369,8 @@ class CompanionService:
         disarmed = hb is not None and not hb.armed
         self.control.on_imu(t, float(msg.zacc), airborne=landed is False,
                             engaged=self.machine.state == sm.State.ENGAGED,
-                            on_ground_idle=landed is True and disarmed)
+                            on_ground_idle=landed is True and disarmed,
+                            specific_force_xy=(float(msg.xacc), float(msg.yacc)))
 
     def _on_local_position(self, msg: Any) -> None:
         self._position_t = self._stamp(msg.time_boot_ms)

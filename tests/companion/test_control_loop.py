@@ -101,14 +101,16 @@ def test_faults_become_words_not_nans():
 
 
 def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: float = 0.0,
-        ground_s: float = 0.0):
+        ground_s: float = 0.0, trim=(0.0, 0.0), trim_compensation: bool = False):
     """Point mass from the paper's start (2, 1.5, -3); the motors hover 1 kg at 0.5, the
     vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
     ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints."""
     settings = LoopSettings.from_config(CFG)
     if not estimator:
         settings = replace(settings, hover_estimator=None)
+    settings = replace(settings, trim_compensation=trim_compensation)
     loop = ControlLoop(settings)
+    trim_body = np.array([trim[0], trim[1], 0.0])
     p, v, q = np.array([2.0, 1.5, -3.0]), np.zeros(3), np.array([1.0, 0, 0, 0])
     applied, dt = 0.5, 0.0025
     loop.on_attitude(0.0, q, np.zeros(3))
@@ -131,11 +133,15 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: floa
         q = q + (qd - q) * (1 - math.exp(-dt / 0.05))  # first-order attitude response
         q /= np.linalg.norm(q)
         applied += (cmd.thrust - applied) * (1 - math.exp(-dt / 0.03))
-        specific = -thrust_to_newtons(applied, 1.0, 0.5) * R[:, 2] / heavier - 0.25 * v
+        thrust_acc = thrust_to_newtons(applied, 1.0, 0.5) / heavier
+        # the thrust axis tilted against body z by the trim (scales with thrust)
+        specific = -thrust_acc * R[:, 2] + R @ trim_body * (thrust_acc / GRAVITY) - 0.25 * v
         v = v + (specific + GRAVITY * np.array([0, 0, 1.0])) * dt
         p = p + v * dt
         if i % 4 == 0:
-            loop.on_imu(t, float((R.T @ specific)[2]) + accel_bias, airborne=True, engaged=True)
+            f_body = R.T @ specific
+            loop.on_imu(t, float(f_body[2]) + accel_bias, airborne=True, engaged=True,
+                        specific_force_xy=(float(f_body[0]), float(f_body[1])))
     return p, loop
 
 
@@ -169,3 +175,16 @@ def test_accelerometer_bias_is_calibrated_on_the_ground():
           f"{loop.hover_thrust:.5f} calibrated (true 0.5)")
     assert biased.hover_thrust > 0.5 * (1 + 0.02 / GRAVITY)  # visibly biased without it
     assert loop.hover_thrust == pytest.approx(0.5, rel=5e-4)
+
+
+def test_trim_compensation_removes_the_trim_offset():
+    # The stand-in's default trim: 0.015 / -0.012 m/s^2 of sideways thrust in level hover.
+    trim = (0.015, -0.012)
+    p_off, _ = fly(1.0, estimator=True, seconds=40.0, trim=trim)
+    p_on, loop = fly(1.0, estimator=True, seconds=40.0, trim=trim, trim_compensation=True)
+    goal = np.array([0, 0, -1.0])
+    off, on = np.linalg.norm(p_off - goal), np.linalg.norm(p_on - goal)
+    print(f"final error with a trim bias: {off * 100:.2f} cm without, {on * 100:.2f} cm with "
+          f"compensation (trim estimate {np.round(loop.trim_xy, 4).tolist()})")
+    np.testing.assert_allclose(loop.trim_xy, trim, atol=2e-3)
+    assert on < 0.3 * off
