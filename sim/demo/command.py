@@ -75,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"ibvs demo: {exc}")
         return EXIT_USAGE
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        console.print(f"ibvs demo: --out {out} exists and is not a folder")
+        return EXIT_USAGE
     spec = FlightSpec(dialect=args.dialect, gains=args.gains, seed=args.seed,
                       realtime=args.realtime, out_dir=out, sim_limit_s=args.sim_limit,
                       wall_limit_s=args.wall_limit,

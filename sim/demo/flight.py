@@ -44,6 +44,8 @@ START_NED_M = (2.0, 1.5, -3.0)
 GOAL_NED_M = (0.0, 0.0, -1.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
 ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
+# Wall time given to the companion to finish a tick before a command is sent in it.
+COMPANION_SETTLE_S = 0.05
 # Wall time we wait for a command's CLI thread once the telemetry shows its effect.
 CONFIRM_WAIT_S = 3.0
 
@@ -378,6 +380,10 @@ class Plan:
         self.o.say(f"t = {t:6.2f} s  {phase}")
 
     def _start(self, t: float, *argv: str) -> None:
+        if self.o.lockstep:
+            # Let the companion finish its own work for this tick first, so that a request it
+            # handles itself (engage) always lands at its next step, never at this one.
+            time.sleep(COMPANION_SETTLE_S)
         self.call = CliCall([*argv, "--socket", self.sock], t)
         self.call.start()
         self.o.command_started()
