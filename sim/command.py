@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
 
     from sim.runner import Simulation
 
+    _single_threaded_opencv()
     try:
         sim = Simulation(cfg, seed=args.seed, lockstep=args.lockstep, speed=args.speed,
                          log_dir=log_dir, camera=False if args.no_camera else None)
@@ -97,6 +98,14 @@ def run(args: argparse.Namespace) -> int:
     if garbage:
         print(f"ignored input: {garbage}")
     return 0
+
+
+def _single_threaded_opencv() -> None:
+    """The renderer's full-frame passes gain nothing from OpenCV's thread pool on a busy
+    2-core machine (same wall time, ~25 % more CPU): the stand-in process uses one thread."""
+    import cv2
+
+    cv2.setNumThreads(1)
 
 
 def parse_override(text: str) -> tuple[list[str], object]:

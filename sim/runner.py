@@ -254,6 +254,9 @@ class Simulation:
 
     def _poll_links(self) -> None:
         for link_id, link in list(self.links.items()):
+            # an idle UDP socket: one select() instead of a recvfrom() raising EAGAIN
+            if isinstance(link, UdpLink) and not link.readable():
+                continue
             for msg, _addr in link.poll():
                 self._process(msg, link_id)
         self._drain_outbox()
@@ -499,11 +502,16 @@ class Simulation:
         ap.observe(t, self.truth)
         if self.step_index % self._hb_every == 0:
             self._send_heartbeats()
+        now_us = ap.time_usec
+        tables = ap.links
         for link_id, link in self.links.items():
-            for msg in ap.telemetry_due(link_id):
-                link.send(msg, t)
+            # most steps have no stream due on a link: skip building the (empty) list
+            if now_us >= tables[link_id].earliest_us:
+                for msg in ap.telemetry_due(link_id):
+                    link.send(msg, t)
             link.flush(t)
-        self._drain_outbox()
+        if ap.has_outbox:
+            self._drain_outbox()
         if self.renderer is not None:
             self._camera(t)
         if self.truth_log is not None and self.step_index % self._log_every == 0:

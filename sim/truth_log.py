@@ -37,29 +37,28 @@ COLUMNS = [
 ]
 
 
-def _f(v: float) -> str:
-    return f"{float(v):.6f}"
+# One %-format per row (the same digits as formatting each field alone, several times
+# faster: the log writes 100 rows per simulated second).
+_STATE_FORMAT = "%.4f," + "%.6f," * 18 + "%s,%s,%s,%s,%s"
+_SETPOINT_FORMAT = ",%.4f,%s" + ",%.6f" * 8 + "\n"
+_NO_SETPOINT = "," * 10 + "\n"
 
 
 def format_row(t_s: float, truth, autopilot) -> str:
     """One CSV line (with newline) for the state after a physics step."""
     p, q, v, w = truth.position_ned, truth.quat_wxyz, truth.velocity_ned, truth.rates_body
     m = truth.motor_command
-    fields = [
-        f"{t_s:.4f}", _f(p[0]), _f(p[1]), _f(p[2]), _f(q[0]), _f(q[1]), _f(q[2]), _f(q[3]),
-        _f(v[0]), _f(v[1]), _f(v[2]), _f(w[0]), _f(w[1]), _f(w[2]), _f(-p[2]),
-        _f(m[0]), _f(m[1]), _f(m[2]), _f(m[3]), autopilot.mode.name,
+    line = _STATE_FORMAT % (
+        t_s, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v[0], v[1], v[2], w[0], w[1], w[2],
+        -p[2], m[0], m[1], m[2], m[3], autopilot.mode.name,
         "1" if autopilot.armed else "0", "1" if truth.on_ground else "0",
-        str(autopilot.landed_state), "1" if autopilot.failsafe else "0",
-    ]
+        autopilot.landed_state, "1" if autopilot.failsafe else "0")
     sp = autopilot.setpoint
     if sp is None:
-        fields += [""] * 10
-    else:
-        fields += [f"{t_s - sp.t_s:.4f}", str(sp.type_mask), _f(sp.q[0]), _f(sp.q[1]),
-                   _f(sp.q[2]), _f(sp.q[3]), _f(sp.thrust), _f(sp.rates[0]), _f(sp.rates[1]),
-                   _f(sp.rates[2])]
-    return ",".join(fields) + "\n"
+        return line + _NO_SETPOINT
+    return line + _SETPOINT_FORMAT % (
+        t_s - sp.t_s, sp.type_mask, sp.q[0], sp.q[1], sp.q[2], sp.q[3], sp.thrust,
+        sp.rates[0], sp.rates[1], sp.rates[2])
 
 
 class TruthLog:

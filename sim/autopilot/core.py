@@ -200,6 +200,11 @@ class Autopilot:
             defaults = {m: r for m, r in defaults.items() if m not in tel.POSITION_MESSAGES}
         self.links[link_id] = tel.StreamTable(defaults, self._supported)
 
+    @property
+    def has_outbox(self) -> bool:
+        """Whether anything waits in the outbox (checked every physics step)."""
+        return bool(self._outbox)
+
     def take_outbox(self) -> list[Outgoing]:
         out, self._outbox = self._outbox, []
         return out

@@ -119,6 +119,11 @@ class StreamTable:
             self._next_us[msgid] = now_us
             self._earliest_us = min(self._earliest_us, now_us)
 
+    @property
+    def earliest_us(self) -> int:
+        """No stream of this table is due before this time (us): callers may skip `due()`."""
+        return self._earliest_us
+
     def get_interval(self, msgid: int) -> int:
         """GET_MESSAGE_INTERVAL answer: interval us, -1 off, 0 not available."""
         if msgid not in self.supported:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import heapq
+import select
 import socket
 import time
 from collections import Counter
@@ -174,15 +175,28 @@ class Link:
         if self._v1 and msg.get_msgId() > 255:
             self.counters["tx_not_in_mavlink1"] += 1
             return
-        if exempt:
+        # pack() inlined: this runs for every telemetry message (hundreds per second)
+        mav = self.mav
+        buf = msg.pack(mav, force_mavlink1=self._v1)
+        mav.seq = (mav.seq + 1) % 256
+        if exempt or not self._faults_active:
             self.counters["tx_messages"] += 1
-            self._transmit(self.pack(msg))
+            self._transmit(buf)
             return
-        self.send_raw(self.pack(msg), now_s)
+        self.send_raw(buf, now_s)
+
+    @property
+    def faults(self) -> LinkFaults:
+        return self._faults
+
+    @faults.setter
+    def faults(self, faults: LinkFaults) -> None:
+        self._faults = faults
+        self._faults_active = faults.active  # read per message: a plain attribute
 
     def send_raw(self, buf: bytes, now_s: float) -> None:
         self.counters["tx_messages"] += 1
-        if self.faults.active:
+        if self._faults_active:
             if self.faults.loss > 0 and self._rng_out.random() < self.faults.loss:
                 self.counters["tx_dropped_fault"] += 1
                 return
@@ -249,6 +263,10 @@ class UdpLink(Link):
 
     def _all_parsers(self) -> list:
         return list(self._parsers.values())
+
+    def readable(self) -> bool:
+        """Whether a datagram is waiting (a cheap check before `poll()`)."""
+        return bool(select.select((self.sock,), (), (), 0)[0])
 
     def destinations(self) -> list[tuple[str, int]]:
         now = time.monotonic()
