@@ -183,7 +183,7 @@ class LoopSettings:
         """From a `companion.service.config.CompanionConfig`."""
         points = cfg.targets.points_inertial()
         if cfg.goal.position_m is not None:
-            goal = feat.goal_feature(points, np.array(cfg.goal.position_m))
+            goal = _goal_as_measured(cfg, np.array(cfg.goal.position_m))
         else:
             goal = feat.goal_from_q_star(np.array(cfg.goal.q_star), points)
         svc = cfg.service
@@ -220,6 +220,23 @@ class LoopSettings:
             trim_time_constant_s=svc.trim_time_constant_s,
             trim_max_m_s2=svc.trim_max_m_s2,
         )
+
+
+def _goal_as_measured(cfg, goal_ned: np.ndarray) -> feat.GoalFeature:
+    """q*_A and Q0 from what the vision will measure at the goal (the area centroids of the
+    projected discs, not their centres), so q* carries the same bias as the flight features;
+    the ideal point features for the spherical camera or a goal where a disc is cut off."""
+    if cfg.camera.model == "sphere":
+        return feat.goal_feature(cfg.targets.points_inertial(), goal_ned)
+    from companion.core.camera_model import CameraModel
+    from companion.core.disc_projection import DiscNotVisible, measured_rays_body
+
+    try:
+        rays = measured_rays_body(CameraModel.from_config(cfg.camera), cfg.targets, goal_ned,
+                                  np.eye(3))
+    except DiscNotVisible:
+        return feat.goal_feature(cfg.targets.points_inertial(), goal_ned)
+    return feat.goal_from_rays(rays, goal_ned)
 
 
 @dataclass
