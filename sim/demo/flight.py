@@ -696,7 +696,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     """Fly `spec`: start both processes, run the plan, stop both, score. Never raises for a
     failed flight (FlightResult.failure says what happened); raises ValueError for bad specs."""
     say = spec.say or (lambda _text: None)
-    out_dir = Path(spec.out_dir)
+    out_dir = Path(spec.out_dir).resolve()  # the processes run in the repository folder
     if spec.dialect not in ("px4", "ardupilot"):
         raise ValueError(f"dialect must be px4 or ardupilot, got {spec.dialect!r}")
     gains_file(spec.gains)  # a clear error before anything starts
