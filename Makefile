@@ -1,5 +1,5 @@
 # Two entry points on a fresh machine with only Python and make:
-#   make demo   - create .venv if needed, install, run the main job
+#   make demo   - create .venv if needed, install, fly the closed-loop demo against the stand-in
 #   make test   - create .venv if needed, install with test extras, run ruff and the test suite
 PYTHON ?= python3
 VENV   ?= .venv
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ibvs paper --out out/paper
+	$(BIN)/ibvs demo --out out/demo
 
 paper: $(STAMP)
 	$(BIN)/ibvs paper --out out/paper
