@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput
+from companion.core.quaternion import matrix_to_quat, quat_to_matrix
 
 GRAVITY = 9.80665
 E3 = np.array([0.0, 0.0, 1.0])
@@ -131,37 +132,9 @@ def attitude_from_z_and_yaw(b3_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
     return np.column_stack([b1, b2, b3])
 
 
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion [w, x, y, z] of a rotation matrix, w >= 0."""
-    R = np.asarray(R, float)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def quaternion_to_rotation(q_wxyz: np.ndarray) -> np.ndarray:
-    """Rotation matrix (body->NED) of a quaternion [w, x, y, z] (normalized first)."""
-    w, x, y, z = np.asarray(q_wxyz, float) / np.linalg.norm(q_wxyz)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+# One implementation of the quaternion algebra for the whole project.
+rotation_to_quaternion = matrix_to_quat
+quaternion_to_rotation = quat_to_matrix
 
 
 def yaw_of(R_ned_body: np.ndarray) -> float:

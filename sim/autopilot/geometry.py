@@ -2,30 +2,16 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from companion.core import quaternion
 
-def euler_from_quat(q) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) in rad, Z-Y-X intrinsic, yaw in (-pi, pi]."""
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
+euler_from_quat = quaternion.quat_to_euler
 
 
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ])
+    """Body->NED quaternion [w, x, y, z] as an array, for MAVLink fields."""
+    return np.array(quaternion.quat_from_euler(roll, pitch, yaw))
 
 
 def yaw_from_quat(q) -> float:

@@ -29,6 +29,7 @@ import numpy as np
 from companion.config import CameraConfig, TargetsConfig
 from companion.core.camera_model import CameraModel
 from companion.core.disc_projection import DiscProjection, field_limit_cos, project_discs
+from companion.core.quaternion import quat_to_matrix
 
 # Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
 # large in pixels, so their centroid needs less help).
@@ -44,20 +45,7 @@ _FILL_GROWTH_PX2 = 0.9
 _NOISE_BANK_EXTRA = 1 << 20
 
 
-def quat_wxyz_to_matrix(quat_wxyz) -> np.ndarray:
-    """Rotation matrix (body -> NED) of a Hamilton quaternion [w, x, y, z]; normalizes it."""
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if not (n > 1e-9 and math.isfinite(n)):
-        raise ValueError(f"attitude quaternion is zero or not finite: {list(quat_wxyz)}")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+quat_wxyz_to_matrix = quat_to_matrix  # the renderer's historical name
 
 
 def _lighting_gain(width: int, height: int, vignette: float, gradient: float) -> np.ndarray:

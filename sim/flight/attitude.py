@@ -1,63 +1,25 @@
-"""Quaternion helpers and the attitude and rate loops, in plain floats (they run every step).
+"""The attitude and rate loops' geometry, in plain floats (they run every step).
 
-Quaternions are (w, x, y, z), Hamilton, body(FRD) -> NED, as everywhere in the project.
+Quaternions are (w, x, y, z), Hamilton, body(FRD) -> NED, as everywhere in the project; the
+quaternion algebra itself is the project's one implementation in companion.core.quaternion
+(re-exported here for the flight code).
 """
 
 from __future__ import annotations
 
 import math
 
-Quat = tuple[float, float, float, float]
-Vec3 = tuple[float, float, float]
-
-
-def quat_mul(a: Quat, b: Quat) -> Quat:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def quat_conj(q: Quat) -> Quat:
-    return (q[0], -q[1], -q[2], -q[3])
-
-
-def quat_normalize(q: Quat) -> Quat:
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if not n > 1e-9:
-        raise ValueError(f"quaternion {q!r} has no usable norm")
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def quat_from_axis_angle(axis: Vec3, angle: float) -> Quat:
-    s = math.sin(0.5 * angle)
-    return (math.cos(0.5 * angle), axis[0] * s, axis[1] * s, axis[2] * s)
-
-
-def quat_from_euler(roll: float, pitch: float, yaw: float) -> Quat:
-    """Body->NED quaternion from 3-2-1 (yaw, pitch, roll) Euler angles, radians."""
-    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
-    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
-    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
-
-
-def quat_to_euler(q: Quat) -> Vec3:
-    """(roll, pitch, yaw) of a body->NED quaternion, radians."""
-    w, x, y, z = q
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return (roll, pitch, yaw)
+from companion.core.quaternion import (  # noqa: F401  (re-exported for sim.flight)
+    Quat,
+    Vec3,
+    quat_conj,
+    quat_from_axis_angle,
+    quat_from_euler,
+    quat_from_matrix_columns,
+    quat_mul,
+    quat_normalize,
+    quat_to_euler,
+)
 
 
 def body_z_in_ned(q: Quat) -> Vec3:
@@ -110,28 +72,6 @@ def attitude_from_thrust_dir(specific_thrust_ned: Vec3, yaw: float) -> Quat:
           zb[0] * xb[1] - zb[1] * xb[0])
     return quat_from_matrix_columns(xb, yb, zb)
 
-
-def quat_from_matrix_columns(c0: Vec3, c1: Vec3, c2: Vec3) -> Quat:
-    """Quaternion of the rotation matrix with these columns (Shepperd's method)."""
-    m00, m10, m20 = c0
-    m01, m11, m21 = c1
-    m02, m12, m22 = c2
-    tr = m00 + m11 + m22
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
-    elif m00 > m11 and m00 > m22:
-        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
-        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
-    elif m11 > m22:
-        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
-        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
-        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
-    if q[0] < 0:
-        q = (-q[0], -q[1], -q[2], -q[3])
-    return quat_normalize(q)
 
 
 def attitude_error_rates(q: Quat, q_sp: Quat, k_rp: float, k_yaw: float,

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import VehicleConfig
+from companion.core.quaternion import quat_from_euler
 from sim.physics.config import PhysicsConfig
 from sim.physics.state import ImuSample, TruthState
 
@@ -111,18 +112,6 @@ def effective_gravity(lat_rad: float, alt_m: float) -> float:
     g0 = 9.7803253359 * (1 + 0.00193185265241 * s2) / math.sqrt(1 - WGS84_E2 * s2)
     return g0 - 3.086e-6 * alt_m
 
-
-def quat_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
-    """Body->NED quaternion (w, x, y, z) from 3-2-1 Euler angles."""
-    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
-    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
-    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
 
 
 def _write_aircraft(root: Path, vehicle: VehicleConfig, physics: PhysicsConfig, mass_kg: float,
