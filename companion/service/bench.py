@@ -1,0 +1,169 @@
+"""Timing of the companion's frame-to-setpoint path (issue 4 section 3); prints nothing.
+
+`bench_frame_to_setpoint()` drives the service's own code on realistic frames from the
+stand-in's renderer (`sim.camera.renderer.CameraRenderer`: lit floor, discs, sensor noise)
+for 640x480 and 1280x720: the frame-protocol bytes as they arrive on the socket ->
+`FrameDecoder` -> `CompanionService.process_frame` (tracker, pixel -> body rays, features,
+flow, law, actuation, the flight-log record) -> `_send_control_now` (tick, then
+SET_ATTITUDE_TARGET packed by the real `MavlinkLink` into a null writer). The service is
+engaged, with a time-stamped attitude stream around each exposure, on one OpenCV thread.
+The flight descends from 3 m to 1.2 m over the default pattern while drifting sideways.
+Timing only: never pass/fail.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+
+from companion.config import CONFIG_DIR
+from companion.io.frame_protocol import FrameDecoder, pack_frame
+
+FRAME_PERIOD_US = 40_000  # 25 Hz camera
+ATTITUDE_PERIOD_US = 10_000  # 100 Hz attitude stream
+
+
+class _NullWriter:
+    """Where the packed MAVLink bytes go: counted, then dropped."""
+
+    def __init__(self) -> None:
+        self.bytes = 0
+
+    def write(self, data: bytes) -> None:
+        self.bytes += len(data)
+
+
+class _NullConnection:
+    """The part of a pymavlink connection `MavlinkLink._send` uses: `.mav` (the real packer)."""
+
+    def __init__(self) -> None:
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.writer = _NullWriter()
+        self.mav = mavlink.MAVLink(self.writer, srcSystem=1, srcComponent=191)
+
+    def close(self) -> None:
+        pass
+
+
+def _null_link() -> Any:
+    """A real `MavlinkLink`, identified as a PX4 autopilot, writing into a null writer."""
+    from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink
+
+    link = MavlinkLink("udpout:127.0.0.1:9")  # never opened: the connection is the null one
+    link._conn = _NullConnection()
+    link.identity = AutopilotIdentity(1, 1, "px4", 2, 12)
+    return link
+
+
+def _config(width: int, height: int, log_dir: str) -> Any:
+    """The default companion config with the camera scaled to width x height (same field of
+    view), the control socket and the telemetry log off."""
+    from companion.service.config import load_companion_config
+
+    cfg = load_companion_config(CONFIG_DIR / "companion_default.toml")
+    scale = width / cfg.camera.width_px
+    camera = cfg.camera.model_copy(update={
+        "width_px": width, "height_px": height,
+        "fx_px": cfg.camera.fx_px * scale, "fy_px": cfg.camera.fy_px * scale,
+        "cx_px": (width - 1) / 2.0, "cy_px": (height - 1) / 2.0})
+    service = cfg.service.model_copy(update={"tlog": False, "log_dir": log_dir})
+    return cfg.model_copy(update={"camera": camera, "service": service})
+
+
+def _poses(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(position NED, quaternion wxyz) along a descending, drifting, gently rocking flight."""
+    out = []
+    for k in range(n):
+        s = k / max(n - 1, 1)
+        pos = np.array([0.3 * math.sin(3 * s), 0.2 * s, -(3.0 - 1.8 * s)])
+        roll, pitch, yaw = 0.03 * math.sin(7 * s), 0.02 * math.cos(5 * s), 0.2 * s
+        from companion.service.control_loop import euler_to_quaternion
+
+        out.append((pos, euler_to_quaternion(roll, pitch, yaw)))
+    return out
+
+
+def _stats(samples_s: list[float]) -> dict[str, float]:
+    ms = np.asarray(samples_s) * 1e3
+    return {"median_ms": round(float(np.median(ms)), 3),
+            "p99_ms": round(float(np.percentile(ms, 99)), 3)}
+
+
+def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repeats: int = 4,
+                             seed: int = 1) -> dict[str, Any]:
+    """Frame bytes -> setpoint sent, per frame, for one resolution (see the module doc)."""
+    from companion.service import state_machine as sm
+    from companion.service.flight_log import FlightLog
+    from companion.service.service import CompanionService
+    from sim.camera.renderer import CameraRenderer
+
+    with tempfile.TemporaryDirectory(prefix="ibvs-bench-") as log_dir:
+        cfg = _config(width, height, log_dir)
+        renderer = CameraRenderer(cfg.camera, cfg.targets, np.random.default_rng(seed),
+                                  noise_std=2.0)
+        poses = _poses(n_frames)
+        packets = [pack_frame(k, (k + 1) * FRAME_PERIOD_US, renderer.render(p, q))
+                   for k, (p, q) in enumerate(poses)]
+        link = _null_link()
+        service = CompanionService(cfg, link=link, open_camera=False, control_socket=False,
+                                   log_dir=log_dir)
+        service.flight_log = FlightLog(service.log_path, service.svc.log_flush_s)
+        service._tracker = service._make_tracker()
+        service.machine = sm.Machine(state=sm.State.ENGAGED, reason="bench")
+        service.control.engage(0.0)
+        samples: list[float] = []
+        all_found = 0
+        try:
+            for r in range(repeats):
+                decoder = FrameDecoder()
+                base_us = r * (n_frames + 2) * FRAME_PERIOD_US
+                service._tracker.reset()
+                service.control.engage(base_us / 1e6)
+                service.control.attitude.clear()
+                for k, packet in enumerate(packets):
+                    exposure_us = (k + 1) * FRAME_PERIOD_US
+                    q = poses[k][1]
+                    # The attitude stream around the exposure (the frame arrives ~latency later).
+                    for dt in range(-FRAME_PERIOD_US + ATTITUDE_PERIOD_US, ATTITUDE_PERIOD_US + 1,
+                                    ATTITUDE_PERIOD_US):
+                        service.control.on_attitude((base_us + exposure_us + dt) / 1e6, q,
+                                                    [0.0, 0.0, 0.0])
+                    if r:  # stamps move on with the repetition
+                        packet = pack_frame(k, base_us + exposure_us,
+                                            np.frombuffer(packet, np.uint8, offset=44)
+                                            .reshape(height, width, 3))
+                    t0 = time.perf_counter()
+                    (frame,) = decoder.feed(packet)
+                    service.process_frame(frame)
+                    service._send_control_now(t0)
+                    samples.append(time.perf_counter() - t0)
+                    all_found += bool(service.control.targets_visible)
+        finally:
+            service.flight_log.close()
+        stats = _stats(samples)
+        return {"median_ms": stats["median_ms"], "p99_ms": stats["p99_ms"],
+                "frames": len(samples), "all_targets_found": all_found,
+                "setpoints_sent": service.setpoints_sent, "wire_bytes": link._conn.writer.bytes}
+
+
+def bench_frame_to_setpoint(n_frames: int = 150, repeats: int = 4) -> dict[str, Any]:
+    """{"640x480": {...}, "1280x720": {...}}: median_ms, p99_ms (frame bytes received ->
+    SET_ATTITUDE_TARGET packed), frames timed, how many showed all targets, setpoints sent."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # the budget is for one core
+    try:
+        return {f"{w}x{h}": time_frames_to_setpoints(w, h, n_frames, repeats)
+                for w, h in ((640, 480), (1280, 720))}
+    finally:
+        cv2.setNumThreads(threads)
+
+
+if __name__ == "__main__":  # pragma: no cover - a manual run
+    for size, figures in bench_frame_to_setpoint().items():
+        print(size, figures)
