@@ -26,8 +26,12 @@ import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput
 from companion.core.quaternion import matrix_to_quat, quat_to_matrix
+from companion.core.thrust_model import (  # noqa: F401  (part of this module's API)
+    GRAVITY,
+    newtons_to_thrust,
+    thrust_to_newtons,
+)
 
-GRAVITY = 9.80665
 E3 = np.array([0.0, 0.0, 1.0])
 # The smallest upward thrust (fraction of m g) used to define a direction when the limits
 # allow zero thrust: the attitude is then level.
@@ -88,31 +92,6 @@ class AttitudeCommand:
     def limited(self) -> bool:
         """Any limit acted: what the adaptation's anti-wind-up should look at."""
         return self.saturated or self.rate_limited
-
-
-# ------------------------------------------------------------------------- thrust model
-
-
-def _curve(u: float, f: float) -> float:
-    return f * u * u + (1.0 - f) * u
-
-
-def _curve_inverse(c: float, f: float) -> float:
-    if f <= 1e-12:
-        return c
-    # f u^2 + (1 - f) u - c = 0, the positive root
-    b = 1.0 - f
-    return (-b + math.sqrt(b * b + 4.0 * f * c)) / (2.0 * f)
-
-
-def thrust_to_newtons(u: float, mass_kg: float, hover_thrust: float, f: float = 0.0) -> float:
-    """Force of normalized thrust u for a vehicle whose hover thrust is `hover_thrust`."""
-    return mass_kg * GRAVITY * _curve(u, f) / _curve(hover_thrust, f)
-
-
-def newtons_to_thrust(force_n: float, mass_kg: float, hover_thrust: float, f: float = 0.0) -> float:
-    """Normalized thrust u that produces `force_n` (the inverse of `thrust_to_newtons`)."""
-    return _curve_inverse(force_n / (mass_kg * GRAVITY) * _curve(hover_thrust, f), f)
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass, replace
 
 from companion.core.errors import CoreError
+from companion.core.thrust_model import thrust_curve
 
 GRAVITY = 9.80665
 
@@ -76,16 +77,12 @@ class HoverThrustEstimate:
         return math.sqrt(self.variance) * dc_dtheta * du_dc
 
 
-def _curve(u: float, f: float) -> float:
-    return f * u * u + (1.0 - f) * u
-
-
 def initial_estimate(hover_thrust: float, params: HoverEstimatorParams) -> HoverThrustEstimate:
     """Start from the configured (or the autopilot's) hover thrust."""
     if not 0.0 < hover_thrust < 1.0:
         raise CoreError(f"hover thrust must be in (0, 1), got {hover_thrust}")
     f = params.motor_curve_factor
-    c = _curve(hover_thrust, f)
+    c = thrust_curve(hover_thrust, f)
     theta = 1.0 / c
     # d theta / d u = -(2 f u + 1 - f) / c^2
     dtheta_du = (2.0 * f * hover_thrust + 1.0 - f) / (c * c)
@@ -129,7 +126,7 @@ def update(
     )
     if not usable:
         return est
-    H = GRAVITY * _curve(applied, params.motor_curve_factor)
+    H = GRAVITY * thrust_curve(applied, params.motor_curve_factor)
     z = -specific_force_z_m_s2
     innovation = z - H * est.theta
     R = params.accel_noise_m_s2**2
@@ -141,7 +138,7 @@ def update(
     variance = (1.0 - K * H) * variance
     lo, hi = params.hover_bounds
     f = params.motor_curve_factor
-    theta = min(max(theta, 1.0 / _curve(hi, f)), 1.0 / _curve(lo, f))
+    theta = min(max(theta, 1.0 / thrust_curve(hi, f)), 1.0 / thrust_curve(lo, f))
     return replace(
         est, theta=theta, variance=variance, updates=est.updates + 1, last_innovation_m_s2=innovation
     )

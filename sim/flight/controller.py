@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from companion.config import LimitsConfig, VehicleConfig
+from companion.core.thrust_model import inverse_thrust_curve, thrust_curve
 from sim.flight.attitude import (
     RateController,
     attitude_error_rates,
@@ -27,7 +28,7 @@ from sim.flight.attitude import (
 )
 from sim.flight.mixer import QuadXMixer
 from sim.physics.config import FlightControlConfig
-from sim.physics.multicopter import G_NOMINAL, inverse_thrust_curve, thrust_curve
+from sim.physics.multicopter import G_NOMINAL
 from sim.physics.state import TruthState
 
 MODES = ("idle", "armed_idle", "attitude", "position", "velocity", "land")

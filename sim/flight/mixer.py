@@ -14,7 +14,13 @@ from __future__ import annotations
 
 import math
 
-from sim.physics.multicopter import MOTOR_DIRECTIONS, inverse_thrust_curve, thrust_curve
+from companion.core.thrust_model import (
+    inverse_thrust_curve,
+    newtons_to_thrust,
+    thrust_curve,
+    thrust_to_newtons,
+)
+from sim.physics.multicopter import MOTOR_DIRECTIONS
 
 
 def hover_relative_thrust(hover_thrust: float, curve_factor: float) -> float:
@@ -24,16 +30,15 @@ def hover_relative_thrust(hover_thrust: float, curve_factor: float) -> float:
 def thrust_norm_to_force(thrust_norm: float, mass_kg: float, hover_thrust: float,
                          curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
     """Total force (N) the autopilot intends for a normalized thrust (MAVLINK.md 2.8)."""
-    t = min(1.0, max(0.0, thrust_norm))
-    return mass_kg * gravity * thrust_curve(t, curve_factor) / thrust_curve(hover_thrust,
-                                                                            curve_factor)
+    return thrust_to_newtons(min(1.0, max(0.0, thrust_norm)), mass_kg, hover_thrust, curve_factor,
+                             gravity)
 
 
 def force_to_thrust_norm(force_n: float, mass_kg: float, hover_thrust: float,
                          curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
     """Inverse of `thrust_norm_to_force`, clipped to [0, 1]."""
-    rel = force_n / (mass_kg * gravity) * thrust_curve(hover_thrust, curve_factor)
-    return inverse_thrust_curve(min(1.0, max(0.0, rel)), curve_factor)
+    return min(1.0, max(0.0, newtons_to_thrust(max(0.0, force_n), mass_kg, hover_thrust,
+                                                curve_factor, gravity)))
 
 
 class QuadXMixer:

@@ -30,6 +30,7 @@ import numpy as np
 
 from companion.config import VehicleConfig
 from companion.core.quaternion import quat_from_euler
+from companion.core.thrust_model import inverse_thrust_curve, thrust_curve
 from sim.physics.config import PhysicsConfig
 from sim.physics.state import ImuSample, TruthState
 
@@ -62,20 +63,6 @@ MOTOR_DIRECTIONS = (
 
 # Earth magnetic field at the default home (NED, gauss), for the magnetometer.
 EARTH_FIELD_NED_GAUSS = (0.2160, 0.0076, 0.4238)
-
-
-def thrust_curve(u: float, f: float) -> float:
-    """Relative thrust of a motor command u in [0, 1] (PX4 THR_MDL_FAC model)."""
-    return f * u * u + (1.0 - f) * u
-
-
-def inverse_thrust_curve(r: float, f: float) -> float:
-    """Motor command that gives relative thrust r in [0, 1]."""
-    if f <= 1e-9:
-        return r
-    # f u^2 + (1 - f) u - r = 0, positive root.
-    b = 1.0 - f
-    return (-b + math.sqrt(b * b + 4.0 * f * r)) / (2.0 * f)
 
 
 def geodetic_to_ecef(lat_rad: float, lon_rad: float, alt_m: float) -> np.ndarray:
