@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds of simulated time")
     parser.add_argument("--no-camera", action="store_true", help="do not render frames")
+    parser.add_argument("--follow", metavar="URL",
+                        help="no physics or autopilot: render the camera from the pose of "
+                             "another MAVLink vehicle (e.g. udpin:0.0.0.0:14550 or "
+                             "tcp:127.0.0.1:5760; its LOCAL_POSITION_NED and attitude "
+                             "streams); --duration is then in wall seconds")
     parser.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                         help="override one config value, e.g. faults.mavlink_loss=0.1, "
                              "physics.mass_scale=1.3, faults.occlude_blobs='[\"red\"]' "
@@ -70,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         print("ibvs sim: --duration must be a positive number of seconds", file=sys.stderr)
         return 2
+    if args.follow is not None:
+        return _follow(args, cfg)
     log_dir = Path(args.log) if args.log else Path(cfg.log.dir) / time.strftime("%Y%m%d-%H%M%S")
 
     from sim.runner import Simulation
@@ -98,6 +105,28 @@ def run(args: argparse.Namespace) -> int:
     if garbage:
         print(f"ignored input: {garbage}")
     return 0
+
+
+def _follow(args: argparse.Namespace, cfg) -> int:
+    """`--follow URL`: the camera only, on another vehicle's pose (sim/follow.py)."""
+    unused = [name for name, given in (
+        ("--lockstep", args.lockstep), ("--speed", args.speed != 1.0),
+        ("--lockstep-peers", args.lockstep_peers is not None), ("--dialect", args.dialect),
+        ("--no-position", args.no_position), ("--log", args.log),
+        ("--no-camera", args.no_camera)) if given]
+    if unused:
+        print(f"ibvs sim: {', '.join(unused)} cannot be used with --follow (the followed "
+              "vehicle has its own clock, autopilot and log; --follow only renders its "
+              "camera)", file=sys.stderr)
+        return 2
+    if not args.follow.strip():
+        print("ibvs sim: --follow needs a MAVLink connection URL, e.g. udpin:0.0.0.0:14550",
+              file=sys.stderr)
+        return 2
+    from sim.follow import run_follow
+
+    _single_threaded_opencv()
+    return run_follow(args.follow.strip(), cfg, seed=args.seed, duration_s=args.duration)
 
 
 def _single_threaded_opencv() -> None:
