@@ -22,6 +22,7 @@ clock, stream requests, rendering, serving).
 from __future__ import annotations
 
 import bisect
+import contextlib
 import math
 import os
 import time
@@ -273,6 +274,8 @@ class Follower:
         self._last_rx_wall = {LOCAL_POSITION_NED: None, ATTITUDE: None}
         self._stale_said: set[int] = set()
         self._gap_said = False  # one line per run of frames that could not be made
+        self._link_down = False
+        self._second_request = False
         self._ardupilot = False
         self._next_request_wall = 0.0
         self._next_heartbeat_wall = 0.0
@@ -284,7 +287,10 @@ class Follower:
                                                    source_component=MAV_COMP_ID_CAMERA,
                                                    autoreconnect=True)
         except Exception as exc:  # noqa: BLE001 - pymavlink raises many kinds
-            raise FollowError(f"--follow {url!r}: cannot open the connection: {exc}") from None
+            raise FollowError(f"--follow {url!r}: cannot open the connection: {exc} "
+                              "(expected a pymavlink connection string such as "
+                              "udpin:0.0.0.0:14550, udpout:127.0.0.1:14550 or "
+                              "tcp:127.0.0.1:5760)") from None
         try:
             if serve and cfg.frames.port:
                 from sim.camera.frame_server import FrameServer
@@ -310,7 +316,8 @@ class Follower:
             self.mjpeg = None
         conn = getattr(self, "conn", None)
         if conn is not None:
-            conn.close()
+            with contextlib.suppress(Exception):  # pymavlink's tcp close after a lost link
+                conn.close()
             self.conn = None
 
     def stop(self) -> None:
@@ -340,14 +347,28 @@ class Follower:
             now = time.monotonic()
             if duration_s is not None and now - wall0 >= duration_s:
                 break
-            msg = self.conn.recv_match(blocking=True, timeout=0.02)
-            now = time.monotonic()
-            while msg is not None:
-                self._on_message(msg, now)
-                msg = self.conn.recv_match(blocking=False)
-            self._housekeeping(now)
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.02)
+                now = time.monotonic()
+                while msg is not None:
+                    self._on_message(msg, now)
+                    msg = self.conn.recv_match(blocking=False)
+                self._housekeeping(now)
+            except OSError as exc:  # a TCP vehicle went away: pymavlink reconnects on recv
+                self._count("connection_errors")
+                if not self._link_down:
+                    self.log(f"connection to {self.url} lost ({exc}); retrying")
+                    self._link_down = True
+                time.sleep(0.5)
+                continue
+            if self._link_down and msg is None and self._last_rx_wall_any() > now - 1.0:
+                self._link_down = False
             self._render_due()
         return FollowSummary(self.frames, time.monotonic() - wall0, dict(self.counters))
+
+    def _last_rx_wall_any(self) -> float:
+        times = [t for t in self._last_rx_wall.values() if t is not None]
+        return max(times) if times else -math.inf
 
     def _on_message(self, msg, now: float) -> None:
         mtype = msg.get_type()
@@ -361,7 +382,9 @@ class Follower:
                 self.target = src
                 self._ardupilot = msg.autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA
                 self.log(f"following system {src[0]} component {src[1]}")
-                self._next_request_wall = 0.0
+                self._request_streams()  # once now, once more shortly (a command may be lost)
+                self._next_request_wall = now + 2.0
+                self._second_request = True
             return
         if self.target is None or src != self.target:
             return
@@ -413,7 +436,8 @@ class Follower:
                     self._stale_said.add(stream)
                     self.log(f"no {name} from the vehicle for {now - last:.1f} s: no frames "
                              "until it returns")
-        if missing and now >= self._next_request_wall:
+        if (missing or self._second_request) and now >= self._next_request_wall:
+            self._second_request = False
             self._request_streams()
             self._next_request_wall = now + 2.0
 
