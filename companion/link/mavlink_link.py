@@ -23,6 +23,13 @@ What it does (MAVLINK.md 1, 4.1, 4.3, 4.6):
 - Clock estimate (TIMESYNC round trips, else one-way time stamps: `companion.link.clock`).
 - Latest-state cache, per-type rate estimates, subscriptions (callbacks or asyncio queues),
   counters for garbage, bad CRC and traffic from other systems.
+- Robustness: a TCP/serial link that closed (peer gone, read error, USB unplugged) is
+  reopened in the background with exponential backoff (`reopen=True`); meanwhile sends are
+  dropped and counted and `closed_reason` says why, so the service's state machine sees the
+  link closed and commands nothing. An autopilot reboot (a message type's time_boot_ms going
+  back by more than a second) or an autopilot heard again after a HEARTBEAT gap (or after a
+  reopen) re-requests every stream set with `set_message_interval`: an autopilot forgets
+  them when it reboots. `on_autopilot_restart(callback)` tells the service why.
 """
 
 from __future__ import annotations
@@ -99,6 +106,9 @@ SYSTEM_STATUS_NAMES = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4
                        5: "CRITICAL", 6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
 
 AUTOPILOT_VERSION_CAP_SET_ATTITUDE_TARGET = 64
+REBOOT_TIME_STEP_MS = 1000  # time_boot_ms going back by more than this is a reboot
+HEARTBEAT_GAP_S = 3.0  # the autopilot heard again after this much silence: re-request streams
+REOPEN_BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)  # waits between reopen attempts (last repeats)
 
 
 class LinkError(RuntimeError):
@@ -268,6 +278,10 @@ class LinkCounters:
     ignored_heartbeats: int = 0  # HEARTBEATs of GCS / onboard computers / other autopilots
     callback_errors: int = 0
     send_dropped: int = 0  # sends after the link was lost
+    reopen_attempts: int = 0  # tries to reopen a lost link
+    reopens: int = 0  # lost links reopened
+    reboots: int = 0  # autopilot reboots seen (time_boot_ms went back)
+    stream_restores: int = 0  # times the requested streams were asked for again
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -309,9 +323,11 @@ class MavlinkLink:
         clock: Callable[[], float] = time.monotonic,
         heartbeat_period_s: float = 1.0,
         timesync_period_s: float = 1.0,
+        reopen: bool = True,
+        heartbeat_gap_s: float = HEARTBEAT_GAP_S,
     ) -> None:
         """`source_system` 0 = adopt the autopilot's system id (MAVLINK.md 4.1);
-        `autopilot_system` 0 = the first autopilot heard."""
+        `autopilot_system` 0 = the first autopilot heard; `reopen`: reopen a lost link."""
         self.parsed: ParsedUrl = parse_connection_url(url, baud)
         self.url = url
         self._configured_source_system = source_system
@@ -346,6 +362,15 @@ class MavlinkLink:
         self._timesync_sent: deque[int] = deque(maxlen=16)
         self._non_autopilot_heartbeats: dict[tuple[int, int], int] = {}
         self._last_boot_ms: int | None = None
+        self.reopen = reopen
+        self.heartbeat_gap_s = heartbeat_gap_s
+        self._boot_ms_by_type: dict[str, int] = {}
+        self._streams: dict[int, float] = {}  # msg id -> rate asked for (Hz), for restores
+        self._restart_callbacks: list[Callable[[str], None]] = []
+        self._restore_task: asyncio.Task | None = None
+        self._reopen_task: asyncio.Task | None = None
+        self._restore_on_heartbeat = False
+        self._closing = False
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -383,9 +408,24 @@ class MavlinkLink:
                 raise LinkError(f"serial port {p.device} does not exist (is the flight "
                                 "controller plugged in / the UART enabled?)")
 
-        def _connect():
+        self._closing = False
+        self._conn = await self._connect()
+        self._attach_reader()
+        self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name="mavlink-hb"))
+        log.info("link open on %s (sending as %d/%d)", self.url, self.source_system,
+                 self.source_component)
+
+    async def _connect(self) -> Any:
+        """A new pymavlink connection for our URL (blocking work in a thread); LinkError."""
+        p = self.parsed
+        if p.is_serial and not os.path.exists(p.device):
+            raise LinkError(f"serial port {p.device} does not exist (is the flight "
+                            "controller plugged in / the UART enabled?)")
+        src_system = self.source_system
+
+        def connect():
             kwargs: dict[str, Any] = dict(
-                source_system=self.source_system, source_component=self.source_component,
+                source_system=src_system, source_component=self.source_component,
                 autoreconnect=False, robust_parsing=True)
             if p.is_serial:
                 kwargs["baud"] = p.baud
@@ -393,24 +433,61 @@ class MavlinkLink:
                 kwargs["retries"] = 1
             return mavutil.mavlink_connection(p.device, **kwargs)
 
+        assert self._loop is not None
         try:
-            self._conn = await self._loop.run_in_executor(None, _connect)
+            return await self._loop.run_in_executor(None, connect)
         except (OSError, ValueError) as exc:
             raise LinkError(f"cannot open {self.url}: {exc}") from None
         except Exception as exc:  # pymavlink/pyserial raise their own types
             raise LinkError(f"cannot open {self.url}: {type(exc).__name__}: {exc}") from None
+
+    def _attach_reader(self) -> None:
+        assert self._loop is not None
         fd = getattr(self._conn, "fd", None)
         if isinstance(fd, int) and fd >= 0:
             self._reader_fd = fd
             self._loop.add_reader(fd, self._on_readable)
         else:
             self._tasks.append(asyncio.create_task(self._poll_loop(), name="mavlink-poll"))
-        self._tasks.append(asyncio.create_task(self._heartbeat_loop(), name="mavlink-hb"))
-        log.info("link open on %s (sending as %d/%d)", self.url, self.source_system,
-                 self.source_component)
+
+    async def _reopen_loop(self) -> None:
+        """Reopen a lost link with backoff until it works or the link is closed by us."""
+        attempt = 0
+        while not self._closing:
+            await asyncio.sleep(REOPEN_BACKOFF_S[min(attempt, len(REOPEN_BACKOFF_S) - 1)])
+            attempt += 1
+            self.counters.reopen_attempts += 1
+            try:
+                conn = await self._connect()
+            except LinkError as exc:
+                if attempt in (1, 10) or attempt % 60 == 0:
+                    log.warning("link %s: reopen attempt %d failed: %s", self.url, attempt, exc)
+                continue
+            if self._closing:
+                with contextlib.suppress(Exception):
+                    conn.close()
+                return
+            old, self._conn = self._conn, conn
+            with contextlib.suppress(Exception):
+                old.close()
+            if self.identity is not None and not self._configured_source_system:
+                conn.mav.srcSystem = self.identity.system_id
+            self._attach_reader()
+            self.closed_reason = None
+            self.counters.reopens += 1
+            self._restore_on_heartbeat = True  # the peer may be a rebooted autopilot
+            log.warning("link %s reopened after %d attempt(s)", self.url, attempt)
+            return
 
     async def close(self) -> None:
         """Stop the HEARTBEAT and the reader, close the port. Safe to call twice."""
+        self._closing = True
+        for task in (self._reopen_task, self._restore_task):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+        self._reopen_task = self._restore_task = None
         for task in self._tasks:
             task.cancel()
         for task in self._tasks:
@@ -564,6 +641,13 @@ class MavlinkLink:
             with contextlib.suppress(Exception):
                 self._loop.remove_reader(self._reader_fd)
             self._reader_fd = None
+        if (self.reopen and not self._closing and self._loop is not None
+                and self.parsed.kind not in ("udpin", "udpout")
+                and (self._reopen_task is None or self._reopen_task.done())):
+            # UDP has no connection to lose; TCP and serial are reopened.
+            with contextlib.suppress(Exception):
+                self._conn.close()  # a closed socket stays quiet (closed_reason drops sends)
+            self._reopen_task = self._loop.create_task(self._reopen_loop(), name="mavlink-reopen")
 
     def _handle(self, msg: Any) -> None:
         now = self.now()
@@ -617,7 +701,18 @@ class MavlinkLink:
     def _from_autopilot(self, mtype: str, msg: Any, now: float) -> None:
         ident = self.identity
         assert ident is not None
+        boot_ms = getattr(msg, "time_boot_ms", None)
+        if boot_ms is not None:
+            self._check_reboot(mtype, int(boot_ms))
         if mtype == "HEARTBEAT":
+            previous = self.heartbeat
+            if self._restore_on_heartbeat:
+                self._restore_on_heartbeat = False
+                self._autopilot_restarted("the link was reopened")
+            elif previous is not None and now - previous.received_s > self.heartbeat_gap_s:
+                self._autopilot_restarted(
+                    f"the autopilot is heard again after {now - previous.received_s:.1f} s "
+                    "without a HEARTBEAT")
             self.heartbeat = HeartbeatState(
                 custom_mode=int(msg.custom_mode), base_mode=int(msg.base_mode),
                 system_status=int(msg.system_status),
@@ -648,12 +743,68 @@ class MavlinkLink:
         self._dispatch(mtype, msg)
 
     def _on_time_boot(self, boot_ms: int, now: float) -> None:
-        if self._last_boot_ms is not None and boot_ms + 1000 < self._last_boot_ms:
-            log.warning("autopilot time went backwards (%d -> %d ms): it rebooted",
-                        self._last_boot_ms, boot_ms)
-            self.autopilot_clock.reset()
+        if self._last_boot_ms is not None and boot_ms + REBOOT_TIME_STEP_MS < self._last_boot_ms:
+            self.autopilot_clock.reset()  # normally done by _check_reboot already
         self._last_boot_ms = boot_ms
         self.autopilot_clock.add_one_way(boot_ms / 1000.0, now)
+
+    # ------------------------------------------------------------------ reboots, restores
+
+    def _check_reboot(self, mtype: str, boot_ms: int) -> None:
+        """time_boot_ms of one message type going back by more than a second: a reboot.
+        (Compared per type: out-of-order UDP and types stamped at different moments never
+        look like one.)"""
+        last = self._boot_ms_by_type.get(mtype)
+        self._boot_ms_by_type[mtype] = boot_ms
+        if last is None or boot_ms + REBOOT_TIME_STEP_MS >= last:
+            return
+        log.warning("autopilot time went backwards (%s %d -> %d ms): it rebooted", mtype,
+                    last, boot_ms)
+        self.counters.reboots += 1
+        self.autopilot_clock.reset()
+        self._last_boot_ms = None
+        self._boot_ms_by_type = {mtype: boot_ms}
+        self._autopilot_restarted(f"the autopilot rebooted ({mtype} time went from "
+                                  f"{last} to {boot_ms} ms)")
+
+    def on_autopilot_restart(self, callback: Callable[[str], None]) -> Callable[[], None]:
+        """Call `callback(reason)` when the autopilot rebooted or is heard again after a
+        HEARTBEAT gap or a reopen (its streams are being re-requested). Returns an
+        unsubscribe function."""
+        self._restart_callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            with contextlib.suppress(ValueError):
+                self._restart_callbacks.remove(callback)
+        return unsubscribe
+
+    def _autopilot_restarted(self, reason: str) -> None:
+        for cb in tuple(self._restart_callbacks):
+            try:
+                cb(reason)
+            except Exception:
+                self.counters.callback_errors += 1
+                log.exception("autopilot-restart subscriber raised")
+        if not self._streams or self._loop is None or self._closing:
+            return
+        if self._restore_task is not None and not self._restore_task.done():
+            return  # a restore is already under way
+        self._restore_task = self._loop.create_task(self._restore_streams(reason),
+                                                    name="mavlink-restore-streams")
+
+    async def _restore_streams(self, reason: str) -> None:
+        """Ask again for every stream set before (an autopilot forgets them on reboot)."""
+        log.warning("%s: re-requesting %d stream(s)", reason, len(self._streams))
+        self.counters.stream_restores += 1
+        for msg_id, rate_hz in list(self._streams.items()):
+            try:
+                res = await self.set_message_interval(msg_id, rate_hz, retries=2)
+            except LinkError as exc:
+                log.warning("stream %s not restored: %s", message_name(msg_id), exc)
+                return
+            if not res.accepted:
+                log.warning("stream %s at %g Hz: %s", message_name(msg_id), rate_hz,
+                            res.result_name)
 
     def _on_timesync(self, msg: Any, now: float) -> None:
         if msg.tc1 == 0:  # a request: answer with our time (MAVLINK.md 2.4 TIMESYNC)
@@ -776,6 +927,7 @@ class MavlinkLink:
             "clock_offset_s": None if self.autopilot_clock.estimate() is None
             else round(self.autopilot_clock.estimate().offset_s, 6),
             "link_lost": self.closed_reason,
+            "streams_requested_hz": {message_name(i): r for i, r in self._streams.items()},
         }
 
     # ------------------------------------------------------------------------- sending
@@ -1145,8 +1297,14 @@ class MavlinkLink:
                                    **command_kwargs: Any) -> CommandResult:
         """SET_MESSAGE_INTERVAL: `rate_hz` > 0 sets the rate, 0 stops the stream."""
         interval_us = -1.0 if rate_hz <= 0 else 1e6 / float(rate_hz)
+        msg_id = message_id(msg)
+        # Remembered whatever the answer, so a reboot or a reopen asks for it again.
+        if rate_hz > 0:
+            self._streams[msg_id] = float(rate_hz)
+        else:
+            self._streams.pop(msg_id, None)
         return await self.command_long(
-            CMD_SET_MESSAGE_INTERVAL, [float(message_id(msg)), interval_us], **command_kwargs)
+            CMD_SET_MESSAGE_INTERVAL, [float(msg_id), interval_us], **command_kwargs)
 
     async def measure_rates(self, names: Iterable[str], duration_s: float = 1.0
                             ) -> dict[str, float]:

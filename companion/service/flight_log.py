@@ -1,7 +1,11 @@
 """Flight logs: one JSON-lines file per run, and a MAVLink telemetry log (.tlog).
 
 The flight log's first line is a header: software version, the whole config, the seed, the
-autopilot's identity and version. Every further line is one record with a `kind`:
+autopilot's identity and version. The autopilot is known only seconds after start (its
+HEARTBEAT, then AUTOPILOT_VERSION answered or timed out), while records must be written from
+the start (a crash loses at most a second): so the header line is written at once with room
+reserved (trailing spaces, which JSON readers ignore) and rewritten in place, same length,
+when the autopilot is identified (`FlightLog.set_autopilot`). Every further line is one record with a `kind`:
 - "step": one setpoint period (state, command, estimates, timing),
 - "frame": one camera frame (features, W, delta, L measurable),
 - "event": a state transition, a failsafe, a mode request, a refusal,
@@ -27,6 +31,7 @@ from typing import Any, TextIO
 import numpy as np
 
 LOG_FORMAT_VERSION = 1
+HEADER_RESERVE_BYTES = 4096  # room in the header line for the autopilot's identity/version
 
 
 def software_version() -> str:
@@ -70,10 +75,16 @@ class FlightLog:
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
         self.records = 0
+        self._header: dict | None = None
+        self._header_len = 0  # characters of the header line, padding included (ASCII)
 
     def header(self, *, config: dict, seed: int, autopilot: dict | None = None,
                extra: dict | None = None) -> None:
-        self.write("header", {
+        """The first line; `autopilot` None until `set_autopilot` rewrites it in place."""
+        if self._fh is None or self.records:
+            raise RuntimeError("the flight log header must be its first record")
+        self._header = _plain({
+            "kind": "header",
             "format": LOG_FORMAT_VERSION,
             "software": "ibvs-companion",
             "software_version": software_version(),
@@ -83,7 +94,29 @@ class FlightLog:
             "autopilot": autopilot,
             **(extra or {}),
         })
+        line = json.dumps(self._header, separators=(",", ":"))  # ASCII: chars == bytes
+        self._header_len = len(line) + HEADER_RESERVE_BYTES
+        self._fh.write(line.ljust(self._header_len) + "\n")
+        self.records += 1
         self.flush()
+
+    def set_autopilot(self, autopilot: dict) -> bool:
+        """Put the autopilot's identity and version into the header (rewritten in place).
+        False when there is no header or the reserved room is too small (then the caller's
+        separate "autopilot" record is the only place it is logged)."""
+        if self._fh is None or self._header is None:
+            return False
+        header = {**self._header, "autopilot": _plain(autopilot)}
+        line = json.dumps(header, separators=(",", ":"))
+        if len(line) > self._header_len:
+            return False
+        self._header = header
+        self._fh.flush()
+        self._fh.seek(0)
+        self._fh.write(line.ljust(self._header_len))
+        self._fh.seek(0, 2)  # back to the end for the next records
+        self.flush()
+        return True
 
     def write(self, kind: str, record: dict) -> None:
         if self._fh is None:

@@ -72,6 +72,28 @@ class FrameSource(Protocol):
     async def close(self) -> None: ...
 
 
+def autopilot_version_info(version: Any) -> dict[str, Any]:
+    """What the flight log keeps of an AUTOPILOT_VERSION answer (None: it timed out).
+
+    flight_sw_version packs major, minor, patch and the release type into its four bytes
+    (PX4 and ArduPilot alike); flight_custom_version is the first 8 bytes of the git hash.
+    """
+    if version is None:
+        return {"flight_sw_version": None, "version_status": "AUTOPILOT_VERSION not answered"}
+    sw = int(version.flight_sw_version)
+    release = {0: "dev", 64: "alpha", 128: "beta", 192: "rc", 255: "official"}.get(
+        sw & 0xFF, f"type {sw & 0xFF}")
+    custom = bytes(int(b) & 0xFF for b in getattr(version, "flight_custom_version", b""))
+    return {
+        "flight_sw_version": sw,
+        "flight_sw_version_text": f"{sw >> 24 & 0xFF}.{sw >> 16 & 0xFF}.{sw >> 8 & 0xFF} {release}",
+        "flight_custom_version": custom.hex() or None,
+        "board_version": int(getattr(version, "board_version", 0)),
+        "capabilities": int(version.capabilities),
+        "version_status": "answered",
+    }
+
+
 class ServiceError(RuntimeError):
     """The service cannot start; the message says why in words."""
 
@@ -139,6 +161,7 @@ class CompanionService:
         self._last_telemetry_t = -math.inf
         self._lockstep_joined = False
         self._autopilot_info: dict[str, Any] = {}
+        self._header_has_autopilot = False
         self.mode_requests: list[str] = []
         self.transitions: list[sm.Transition] = []
         self.transition_steps: list[int] = []  # the step number of each transition
@@ -327,6 +350,11 @@ class CompanionService:
         for name, fn in handlers.items():
             self._unsubscribe.append(sub(name, self._guard(fn)))
         self._unsubscribe.append(sub("@any", self._guard(self._on_any_source)))
+        on_restart = getattr(self._link, "on_autopilot_restart", None)
+        if on_restart is not None:  # a reboot / reopen: the link re-requests the streams
+            self._unsubscribe.append(on_restart(
+                lambda reason: self._event(f"{reason}; re-requesting the streams",
+                                           severity=4)))
 
     def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         """A malformed message is a logged rejection, never a crash of the service."""
@@ -525,12 +553,11 @@ class CompanionService:
                                 "dialect": ident.dialect, "mav_type": ident.mav_type}
         try:
             version = await link.request_message("AUTOPILOT_VERSION", timeout_s=2.0)
-            if version is not None:
-                info["flight_sw_version"] = int(version.flight_sw_version)
-                info["capabilities"] = int(version.capabilities)
-                if not link.has_set_attitude_target(version):
-                    self._engage_blocker = ("the autopilot does not report SET_ATTITUDE_TARGET "
-                                            "support (AUTOPILOT_VERSION capabilities)")
+            info.update(autopilot_version_info(version))
+            if version is not None and not link.has_set_attitude_target(version):
+                self._engage_blocker = ("the autopilot does not report SET_ATTITUDE_TARGET "
+                                        "support (AUTOPILOT_VERSION capabilities)")
+            self._log_autopilot_in_header(info)
             streams = {
                 "ATTITUDE_QUATERNION": self.svc.attitude_rate_hz,
                 "HIGHRES_IMU": self.svc.imu_rate_hz,
@@ -559,12 +586,19 @@ class CompanionService:
                 await self._read_hover_param(ident.dialect)
         except LinkError as exc:
             self._event(f"autopilot setup incomplete: {exc}")
+        self._log_autopilot_in_header(info)
         if self.clock.lockstep:
             await self._join_lockstep()
         self._autopilot_info = info
         self._setup_done = True
         if self.flight_log is not None:
             self.flight_log.write("autopilot", {"t": self.clock.now(), **info})
+
+    def _log_autopilot_in_header(self, info: dict[str, Any]) -> None:
+        """The flight log's header carries the first autopilot identified (issue 4 section 7)."""
+        if self.flight_log is None or self._header_has_autopilot:
+            return
+        self._header_has_autopilot = self.flight_log.set_autopilot(dict(info))
 
     async def _join_lockstep(self) -> None:
         for _ in range(30):
