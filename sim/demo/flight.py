@@ -47,7 +47,7 @@ ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
 # Wall time given to the companion to finish a tick before a command is sent in it.
 COMPANION_SETTLE_S = 0.05
 # Wall time we wait for a command's CLI thread once the telemetry shows its effect.
-CONFIRM_WAIT_S = 3.0
+CONFIRM_WAIT_S = 0.5  # below the companion's 1 s lockstep stall fallback
 
 
 # ------------------------------------------------------------------------------ ports
