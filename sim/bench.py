@@ -13,6 +13,7 @@ and the factor by the process's CPU time (what the loop itself costs, whatever t
 
 from __future__ import annotations
 
+import math
 import socket
 import statistics
 import tempfile
@@ -27,6 +28,15 @@ def _unused_port(kind: int = socket.SOCK_DGRAM) -> int:
 
 def _unused_udp_port() -> int:
     return _unused_port(socket.SOCK_DGRAM)
+
+
+def _take_off(sim, height_m: float) -> None:
+    """Arm, take off and settle at `height_m` (PX4 commands, as a ground station sends)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    sim.inject(mavlink.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    sim.inject(mavlink.MAVLink_command_long_message(1, 1, 22, 0, *[math.nan] * 6, height_m))
+    sim.run(8.0)
 
 
 def bench_standin(sim_seconds: float = 10.0, seed: int = 0, repeats: int = 3) -> dict:
@@ -46,26 +56,33 @@ def bench_standin(sim_seconds: float = 10.0, seed: int = 0, repeats: int = 3) ->
         frames={"port": _unused_port(socket.SOCK_STREAM),
                 "mjpeg_port": _unused_port(socket.SOCK_STREAM)},
     )
-    walls: dict[str, list[float]] = {"with_camera_25hz": [], "without_camera": []}
-    cpus: dict[str, list[float]] = {"with_camera_25hz": [], "without_camera": []}
+    # (label, camera, hovering): on the floor as it starts (no disc in view), and hovering at
+    # 3 m (flight controller working, the four discs in view: the renderer's full cost)
+    cases = (("with_camera_25hz", True, False), ("without_camera", False, False),
+             ("hovering_with_camera_25hz", True, True))
+    walls: dict[str, list[float]] = {label: [] for label, _, _ in cases}
+    cpus: dict[str, list[float]] = {label: [] for label, _, _ in cases}
     frames = 0
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # as `ibvs sim` runs it
     try:
         with tempfile.TemporaryDirectory() as tmp:
             for i in range(max(1, int(repeats))):
-                for label, camera in (("with_camera_25hz", True), ("without_camera", False)):
+                for label, camera, hovering in cases:
                     sim = Simulation(cfg, seed=seed, lockstep=True,
                                      log_dir=f"{tmp}/{label}-{i}", camera=camera)
                     try:
+                        if hovering:
+                            _take_off(sim, 3.0)
+                        frames0 = sim.frames_published
                         cpu0 = time.process_time()
                         summary = sim.run(sim_seconds)
                         cpus[label].append(time.process_time() - cpu0)
                     finally:
                         sim.close()
                     walls[label].append(summary.wall_time_s)
-                    if camera:
-                        frames = summary.frames
+                    if camera and not hovering:
+                        frames = summary.frames - frames0
     finally:
         cv2.setNumThreads(threads)
     out: dict = {}
