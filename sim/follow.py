@@ -361,20 +361,17 @@ class Follower:
                     self._link_down = True
                 time.sleep(0.5)
                 continue
-            if self._link_down and msg is None and self._last_rx_wall_any() > now - 1.0:
-                self._link_down = False
             self._render_due()
         return FollowSummary(self.frames, time.monotonic() - wall0, dict(self.counters))
-
-    def _last_rx_wall_any(self) -> float:
-        times = [t for t in self._last_rx_wall.values() if t is not None]
-        return max(times) if times else -math.inf
 
     def _on_message(self, msg, now: float) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             self._count("bad_data")
             return
+        if self._link_down:
+            self._link_down = False
+            self.log(f"connection to {self.url} is back")
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mtype == "HEARTBEAT":
             if self.target is None and msg.type != MAV_TYPE_GCS and \
