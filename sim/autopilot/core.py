@@ -1178,8 +1178,7 @@ class Autopilot:
     def _rates(self) -> tuple[float, float, float]:
         if self.truth is None:
             return 0.0, 0.0, 0.0
-        r = self.truth.rates_body
-        return float(r[0]), float(r[1]), float(r[2])
+        return tuple(self.truth.rates_body.tolist())  # Python floats, one call
 
     def _quat(self):
         return self.truth.quat_wxyz if self.truth is not None else np.array([1.0, 0, 0, 0])
@@ -1190,7 +1189,7 @@ class Autopilot:
                                                 *self._rates())
 
     def _attitude_quaternion(self):
-        q = [float(v) for v in self._quat()]
+        q = self._quat().tolist()
         return mavlink.MAVLink_attitude_quaternion_message(
             self.time_boot_ms, q[0], q[1], q[2], q[3], *self._rates(), [0.0, 0.0, 0.0, 0.0])
 
@@ -1204,10 +1203,9 @@ class Autopilot:
         imu = self._sample_imu()
         if imu is None:
             return None
-        a, g, m = imu.accel_body, imu.gyro_body, imu.mag_body
+        a, g, m = imu.accel_body.tolist(), imu.gyro_body.tolist(), imu.mag_body.tolist()
         return mavlink.MAVLink_highres_imu_message(
-            int(round(imu.t_s * 1e6)), float(a[0]), float(a[1]), float(a[2]),
-            float(g[0]), float(g[1]), float(g[2]), float(m[0]), float(m[1]), float(m[2]),
+            int(round(imu.t_s * 1e6)), a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
             float(imu.abs_pressure_hpa), 0.0, float(imu.pressure_alt_m),
             float(imu.temperature_c), 0x1BFF, 0)
 
@@ -1282,10 +1280,9 @@ class Autopilot:
         if self.truth is None:
             return None
         # Local frame = the pattern/NED frame of the ground truth (origin on the floor).
-        p, v = self.truth.position_ned, self.truth.velocity_ned
+        p, v = self.truth.position_ned.tolist(), self.truth.velocity_ned.tolist()
         return mavlink.MAVLink_local_position_ned_message(
-            self.time_boot_ms, float(p[0]), float(p[1]), float(p[2]), float(v[0]),
-            float(v[1]), float(v[2]))
+            self.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
 
     def _global_position(self):
         if self.truth is None:
