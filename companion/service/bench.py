@@ -3,9 +3,11 @@
 `bench_frame_to_setpoint()` drives the service's own code on realistic frames from the
 stand-in's renderer (`sim.camera.renderer.CameraRenderer`: lit floor, discs, sensor noise)
 for 640x480 and 1280x720: the frame-protocol bytes as they arrive on the socket ->
-`FrameDecoder` -> `CompanionService.process_frame` (tracker, pixel -> body rays, features,
-flow, law, actuation, the flight-log record) -> `_send_control_now` (tick, then
-SET_ATTITUDE_TARGET packed by the real `MavlinkLink` into a null writer). The service is
+`FrameDecoder` -> `CompanionService._servo_frame` (tracker, pixel -> body rays, features,
+flow, law, actuation) -> `_send_control_now` (tick, then SET_ATTITUDE_TARGET packed by the
+real `MavlinkLink` into a null writer): that is the latency (median_ms, p99_ms). The frame's
+flight-log record follows the setpoint, as in the service; with_log_* include it (the CPU
+cost per frame). The service is
 engaged, with a time-stamped attitude stream around each exposure, on one OpenCV thread.
 The flight descends from 3 m to 1.2 m over the default pattern while drifting sideways.
 Timing only: never pass/fail.
@@ -100,7 +102,7 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
     """Frame bytes -> setpoint sent, per frame, for one resolution (see the module doc)."""
     from companion.service import state_machine as sm
     from companion.service.flight_log import FlightLog
-    from companion.service.service import CompanionService
+    from companion.service.service import CompanionService, settle_heap
     from sim.camera.renderer import CameraRenderer
 
     with tempfile.TemporaryDirectory(prefix="ibvs-bench-") as log_dir:
@@ -117,7 +119,9 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
         service._tracker = service._make_tracker()
         service.machine = sm.Machine(state=sm.State.ENGAGED, reason="bench")
         service.control.engage(0.0)
-        samples: list[float] = []
+        settle_heap()  # as the service does once started
+        samples: list[float] = []  # frame bytes -> setpoint packed (the latency)
+        per_frame: list[float] = []  # the same plus the frame's log record (the CPU cost)
         all_found = 0
         try:
             for r in range(repeats):
@@ -138,23 +142,29 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
                         packet = pack_frame(k, base_us + exposure_us,
                                             np.frombuffer(packet, np.uint8, offset=44)
                                             .reshape(height, width, 3))
+                    # The order of the service's frame task: servo, send, then log/debug view.
                     t0 = time.perf_counter()
                     (frame,) = decoder.feed(packet)
-                    service.process_frame(frame)
+                    result = service._servo_frame(frame)
                     service._send_control_now(t0)
-                    samples.append(time.perf_counter() - t0)
+                    t1 = time.perf_counter()
+                    service._record_frame(frame, result)
+                    samples.append(t1 - t0)
+                    per_frame.append(time.perf_counter() - t0)
                     all_found += bool(service.control.targets_visible)
         finally:
             service.flight_log.close()
-        stats = _stats(samples)
+        stats, cpu = _stats(samples), _stats(per_frame)
         return {"median_ms": stats["median_ms"], "p99_ms": stats["p99_ms"],
+                "with_log_median_ms": cpu["median_ms"], "with_log_p99_ms": cpu["p99_ms"],
                 "frames": len(samples), "all_targets_found": all_found,
                 "setpoints_sent": service.setpoints_sent, "wire_bytes": link._conn.writer.bytes}
 
 
 def bench_frame_to_setpoint(n_frames: int = 150, repeats: int = 4) -> dict[str, Any]:
     """{"640x480": {...}, "1280x720": {...}}: median_ms, p99_ms (frame bytes received ->
-    SET_ATTITUDE_TARGET packed), frames timed, how many showed all targets, setpoints sent."""
+    SET_ATTITUDE_TARGET packed), with_log_median_ms, with_log_p99_ms (plus the frame's log
+    record), frames timed, how many showed all targets, setpoints sent."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # the budget is for one core
     try:

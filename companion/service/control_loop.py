@@ -88,6 +88,7 @@ class AttitudeBuffer:
         self._t: list[float] = []
         self._q: list[np.ndarray] = []
         self._w: list[np.ndarray] = []
+        self._R_latest: np.ndarray | None = None  # the newest sample's rotation, once needed
 
     def add(self, t_s: float, q_wxyz, omega_body) -> bool:
         """Add a sample; refuse (False) non-finite or non-increasing ones."""
@@ -106,6 +107,7 @@ class AttitudeBuffer:
         self._t.append(t_s)
         self._q.append(q / n)
         self._w.append(w)
+        self._R_latest = None
         if len(self._t) > self.capacity:
             del self._t[0], self._q[0], self._w[0]
         return True
@@ -114,6 +116,7 @@ class AttitudeBuffer:
         self._t.clear()
         self._q.clear()
         self._w.clear()
+        self._R_latest = None
 
     @property
     def latest_time(self) -> float | None:
@@ -122,7 +125,9 @@ class AttitudeBuffer:
     def latest(self) -> tuple[np.ndarray, np.ndarray] | None:
         if not self._t:
             return None
-        return quaternion_to_rotation(self._q[-1]), self._w[-1]
+        if self._R_latest is None:  # every tick asks (yaw); the stream adds at ~100 Hz
+            self._R_latest = quaternion_to_rotation(self._q[-1])
+        return self._R_latest, self._w[-1]
 
     def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(R body->NED, Omega body) at t, or None when t is outside what the buffer covers."""
@@ -282,6 +287,7 @@ class ControlLoop:
         self.latest: FrameRecord | None = None
         self._t_integrated: float | None = None
         self._held_thrust_ned: np.ndarray | None = None
+        self._frame_hover_u = math.nan  # the hover thrust the frame's command was derived with
         self.last_command: AttitudeCommand | None = None
         self._last_tick_t: float | None = None
         self.yaw_ref: float = 0.0
@@ -472,6 +478,7 @@ class ControlLoop:
                                 self.s.limits)
         rec.W_body, rec.terms, rec.command = W, terms, cmd
         self._held_thrust_ned = cmd.thrust_ned
+        self._frame_hover_u = self.hover_thrust
         self.telemetry.W = W.tolist()
         self.telemetry.lyapunov_measurable = law.lyapunov_measurable(self.s.gains, terms)
 
@@ -497,6 +504,23 @@ class ControlLoop:
             freeze_rhohat=freeze, rhohat_bounds=self.s.rhohat_bounds,
         )
 
+    def _held_command(self, hover_u: float) -> AttitudeCommand:
+        """The held thrust vector's command at the current yaw reference and hover thrust.
+
+        The tick right after a frame (setpoint_on_frame) would re-derive exactly the frame's
+        own command: same vector, yaw and hover thrust, and a vector within the limits is
+        left as it is by limiting it again. That command is reused then (it is on the
+        frame-to-setpoint path); a saturated one is re-derived, as its flag would differ.
+        """
+        rec = self.latest
+        frame_cmd = rec.command if rec is not None else None
+        if (frame_cmd is not None and frame_cmd.thrust_ned is self._held_thrust_ned
+                and not frame_cmd.saturated and frame_cmd.yaw_rad == self.yaw_ref
+                and self._frame_hover_u == hover_u):
+            return frame_cmd
+        return thrust_vector_to_attitude(self._held_thrust_ned, self.yaw_ref, self.s.mass_kg,
+                                         hover_u, self.s.limits)
+
     def tick(self, t_s: float, kind: SetpointKind, landed: bool | None) -> AttitudeCommand | None:
         """One setpoint period: the command to send now (None: send nothing)."""
         dt = 0.0 if self._last_tick_t is None else max(0.0, t_s - self._last_tick_t)
@@ -515,8 +539,7 @@ class ControlLoop:
             if self._held_thrust_ned is None:
                 desired = level_command(self.yaw_ref, hover_u)  # no frame yet since engaging
             else:
-                desired = thrust_vector_to_attitude(self._held_thrust_ned, self.yaw_ref,
-                                                    self.s.mass_kg, hover_u, self.s.limits)
+                desired = self._held_command(hover_u)
         elif kind == SetpointKind.FAILSAFE_LEVEL:
             desired = level_command(self.yaw_ref, hover_u)
         else:  # neutral: level, the current yaw, 0 on the ground and hover in the air

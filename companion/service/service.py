@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import re
@@ -70,6 +71,15 @@ class FrameSource(Protocol):
     async def read(self) -> FrameLike | None: ...
 
     async def close(self) -> None: ...
+
+
+def settle_heap() -> None:
+    """Collect, then freeze what survives (modules, pymavlink's message classes, the config):
+    the cyclic garbage collector's full passes then scan only what the run allocates, not
+    the whole heap, which otherwise shows as millisecond spikes in the frame-to-setpoint
+    latency's tail."""
+    gc.collect()
+    gc.freeze()
 
 
 def autopilot_version_info(version: Any) -> dict[str, Any]:
@@ -255,6 +265,7 @@ class CompanionService:
         ]
         if self._frame_source is not None and not self._frames_by_tick():
             self._tasks.append(asyncio.create_task(self._frames(), name="ibvs-frames"))
+        settle_heap()
         log.info("companion running: link %s, camera %s, clock %s, log %s", self.svc.link_url,
                  self.svc.camera_source, self.svc.clock, self.log_path)
 
@@ -667,9 +678,12 @@ class CompanionService:
                 continue
             received = time.perf_counter()
             try:
-                self.process_frame(frame)
+                result = self._servo_frame(frame)
                 if self.svc.setpoint_on_frame and self.machine.state == sm.State.ENGAGED:
                     self._send_control_now(received)
+                # The log record and the debug view after the setpoint: they are not on the
+                # frame-to-setpoint path (issue 4 section 3's latency budget).
+                self._record_frame(frame, result)
             except Exception as exc:  # a bad frame is a logged rejection
                 self._event(f"frame {getattr(frame, 'seq', '?')} rejected: {exc}")
 
@@ -687,9 +701,16 @@ class CompanionService:
         self.setpoints_sent += 1
         # Frame handed to the service -> its setpoint on the wire (vision + control + send).
         self.frame_to_setpoint_ms.append((time.perf_counter() - received) * 1000.0)
-        del self.frame_to_setpoint_ms[:-1000]
+        if len(self.frame_to_setpoint_ms) > 2000:
+            del self.frame_to_setpoint_ms[:-1000]  # trimmed in batches, not per frame
 
     def process_frame(self, frame: FrameLike) -> None:
+        """One frame: vision, rays, control (`_servo_frame`), then its log record."""
+        self._record_frame(frame, self._servo_frame(frame))
+
+    def _servo_frame(self, frame: FrameLike) -> tuple[float, Any, bool, bool, Any]:
+        """Tracker -> pixel centroids -> body rays -> the control loop. Returns what the log
+        record needs: (exposure time, detections, all found, engaged, frame record)."""
         t = int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock
         detections = self._tracker.update(frame.image, t) if self._tracker is not None else None
         rays = None
@@ -698,6 +719,10 @@ class CompanionService:
             rays = self.camera.pixels_to_rays_body(detections.centroids_px())
         engaged = self.machine.state == sm.State.ENGAGED
         rec = self.control.on_frame(t, rays, all_found, engaged)
+        return t, detections, all_found, engaged, rec
+
+    def _record_frame(self, frame: FrameLike, result: tuple[float, Any, bool, bool, Any]) -> None:
+        t, detections, all_found, engaged, rec = result
         self._publish_debug_view(frame.image, detections)
         if self.flight_log is not None:
             tel = self.control.telemetry
