@@ -182,7 +182,9 @@ def test_trim_compensation_removes_the_trim_offset():
     trim = (0.015, -0.012)
     p_off, _ = fly(1.0, estimator=True, seconds=40.0, trim=trim)
     p_on, loop = fly(1.0, estimator=True, seconds=40.0, trim=trim, trim_compensation=True)
-    goal = np.array([0, 0, -1.0])
+    # The trim's own effect, measured against the same flight without trim (what is left at
+    # 40 s without any trim is not the compensation's business).
+    goal, _ = fly(1.0, estimator=True, seconds=40.0, trim_compensation=True)
     off, on = np.linalg.norm(p_off - goal), np.linalg.norm(p_on - goal)
     print(f"final error with a trim bias: {off * 100:.2f} cm without, {on * 100:.2f} cm with "
           f"compensation (trim estimate {np.round(loop.trim_xy, 4).tolist()})")

@@ -409,7 +409,7 @@ async def test_flight_log_and_tlog(tmp_path):
         log_path, tlog_path = h.service.log_path, h.service.tlog_path
     records = list(read_flight_log(log_path))
     assert records[0]["kind"] == "header"
-    assert records[0]["config"]["gains"]["k"] == pytest.approx(0.4)
+    assert records[0]["config"]["gains"]["k"] == pytest.approx(h.service.cfg.gains.k)
     assert "software_version" in records[0]
     kinds = {r["kind"] for r in records}
     assert {"step", "frame", "event", "autopilot"} <= kinds
