@@ -272,3 +272,31 @@ def _open_frames(port: int, process: subprocess.Popen):
             if process.poll() is not None or time.monotonic() > deadline:
                 raise
             time.sleep(0.2)
+
+
+def _ibvs_sim(*argv: str) -> int:
+    import argparse
+
+    from sim import command
+
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    return command.run(parser.parse_args(list(argv)))
+
+
+def test_follow_refuses_options_of_the_simulation_and_bad_urls(capsys):
+    port = free_port()
+    assert _ibvs_sim("--follow", f"udpin:127.0.0.1:{port}", "--lockstep") == 2
+    assert "--lockstep cannot be used with --follow" in capsys.readouterr().err
+    assert _ibvs_sim("--follow", f"udpin:127.0.0.1:{port}", "--dialect", "ardupilot") == 2
+    assert "--dialect cannot be used with --follow" in capsys.readouterr().err
+    assert _ibvs_sim("--follow", "  ") == 2
+    assert "needs a MAVLink connection URL" in capsys.readouterr().err
+    assert _ibvs_sim("--follow", "udpin:127.0.0.1:notaport", "--set", "frames.port=0",
+                     "--set", "frames.mjpeg_port=0") == 2
+    err = capsys.readouterr().err
+    assert "cannot open the connection" in err and "udpin:0.0.0.0:14550" in err
+    # nobody there: it waits for the given time and says so
+    assert _ibvs_sim("--follow", f"udpin:127.0.0.1:{port}", "--duration", "0.3",
+                     "--set", "frames.port=0", "--set", "frames.mjpeg_port=0") == 1
+    assert "no MAVLink vehicle heard" in capsys.readouterr().err
