@@ -30,7 +30,7 @@ import math
 import re
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -172,6 +172,7 @@ class CompanionService:
         self._lockstep_joined = False
         self._autopilot_info: dict[str, Any] = {}
         self._header_has_autopilot = False
+        self._last_stamp_s: float | None = None  # the newest autopilot time stamp seen
         self.mode_requests: list[str] = []
         self.transitions: list[sm.Transition] = []
         self.transition_steps: list[int] = []  # the step number of each transition
@@ -384,8 +385,23 @@ class CompanionService:
 
     def _stamp(self, time_boot_ms: int) -> float:
         t = int(time_boot_ms) / 1000.0
+        last = self._last_stamp_s
+        if last is not None and t < last - 1.0:
+            self._autopilot_clock_restarted(last, t)
+        self._last_stamp_s = t
         self.clock.observe(t)
         return t
+
+    def _autopilot_clock_restarted(self, last_s: float, now_s: float) -> None:
+        """The autopilot rebooted (its time went back): every time kept on its old clock is
+        void. Forgetting them makes the heartbeat count as lost until the next one (ready or
+        engaged -> waiting for the autopilot: it disengages and never re-engages by itself),
+        and no timer is left waiting for a time the new clock only reaches much later."""
+        self._hb_t = self._attitude_t = self._position_t = None
+        self._last_telemetry_t = -math.inf
+        self.machine = replace(self.machine, targets_lost_since_s=None, failsafe_request_s=None)
+        self._event(f"the autopilot's clock went back from {last_s:.1f} s to {now_s:.1f} s: "
+                    "it rebooted", severity=4)
 
     def _on_attitude_quaternion(self, msg: Any) -> None:
         t = self._stamp(msg.time_boot_ms)

@@ -314,6 +314,41 @@ async def test_service_commands_nothing_while_the_link_is_down_then_is_ready(tmp
     assert any("re-requesting the streams" in text for text in events)
 
 
+async def test_service_after_an_autopilot_reboot_is_ready_on_the_new_clock(tmp_path):
+    port = free_udp_port()
+    cfg = load_companion_config(CONFIG_DIR / "companion_default.toml")
+    svc = cfg.service.model_copy(update={
+        "link_url": f"udpin:127.0.0.1:{port}", "log_dir": str(tmp_path),
+        "stream_check_s": 0.2, "tlog": False})
+    cfg = cfg.model_copy(update={"service": svc})
+    with FakeAutopilot(port, heartbeat_hz=10.0) as fake:
+        service = CompanionService(cfg, open_camera=False, control_socket=False)
+        await service.start()
+        try:
+            await wait_for(lambda: service._setup_done, 8.0, "autopilot setup")
+            await wait_for(lambda: service.machine.state == sm.State.READY, 5.0, "ready")
+            await wait_for(lambda: service._attitude_t is not None and service._attitude_t > 50,
+                           5.0, "attitude on the old clock (the fake booted 100 s ago)")
+            fake.intervals[SYSTEM_TIME] = 0.05
+            await wait_for(lambda: service.link.last("SYSTEM_TIME") is not None, 5.0,
+                           "SYSTEM_TIME")
+            await asyncio.get_running_loop().run_in_executor(
+                None, reboot, fake, {SYSTEM_TIME: 0.05})
+            await wait_for(lambda: ATT_Q in fake.intervals, 5.0, "attitude stream re-requested")
+            await wait_for(lambda: service._attitude_t is not None and service._attitude_t < 50,
+                           5.0, "attitude on the new clock")
+            await wait_for(lambda: service._hb_t is not None and service._hb_t < 50, 5.0,
+                           "the HEARTBEAT timer on the new clock")
+            steps = service.steps
+            await wait_for(lambda: service.steps >= steps + 3, 5.0, "steps on the new clock")
+            assert service.machine.state == sm.State.READY
+            assert not any(t.to_state == sm.State.ENGAGED for t in service.transitions)
+        finally:
+            await service.shutdown()
+    events = [r["text"] for r in read_flight_log(service.log_path) if r["kind"] == "event"]
+    assert any("it rebooted" in text for text in events)
+
+
 # --------------------------------------------------------------------- flight log header
 
 
