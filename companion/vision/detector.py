@@ -41,6 +41,8 @@ Rect = tuple[int, int, int, int]
 _ALPHA_CLIP = (-0.5, 1.5)  # symmetric about 0.5: noise is never clipped, outliers are
 
 
+_HSV_VECTOR_WIDTH = 64  # OpenCV's BGR->HSV is vectorised from this row width on
+
 class VisionError(ValueError):
     """Base of the vision errors: the message says what is wrong."""
 
@@ -253,7 +255,7 @@ class BlobDetector:
         if x1 - x0 < 3 or y1 - y0 < 3:
             return []
         crop = frame[y0:y1, x0:x1]
-        hsv_crop = hsv_window if hsv_window is not None else cv2.cvtColor(crop, self._to_hsv)
+        hsv_crop = hsv_window if hsv_window is not None else self._hsv_of(frame, x0, y0, x1, y1)
         mask = spec.mask(hsv_crop)
         if (self._open_kernel is not None and expect_radius_px is not None
                 and expect_radius_px >= self.vision.morph_min_radius_px):
@@ -272,6 +274,21 @@ class BlobDetector:
         coeff = np.append(d / dd, -float(floor @ d) / dd).astype(np.float32).reshape(1, 4)
         return [self._measure_component(spec, c, mask, crop, coeff, (x0, y0, x1, y1), (W, H))
                 for c in contours]
+
+    def _hsv_of(self, frame: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """HSV_FULL of frame[y0:y1, x0:x1] (a view).
+
+        Speed only: OpenCV converts rows narrower than 64 pixels one pixel at a time (about
+        7 ns per pixel here) and wider rows vectorised (about 1 ns), so a narrow window is
+        converted with its rows widened to 64 pixels inside the image and cut back. The
+        conversion is per pixel: the values are the same.
+        """
+        W = frame.shape[1]
+        if x1 - x0 >= _HSV_VECTOR_WIDTH or W < _HSV_VECTOR_WIDTH:
+            return cv2.cvtColor(frame[y0:y1, x0:x1], self._to_hsv)
+        wx0 = max(0, min(x0 - (_HSV_VECTOR_WIDTH - (x1 - x0)) // 2, W - _HSV_VECTOR_WIDTH))
+        wide = cv2.cvtColor(frame[y0:y1, wx0:wx0 + _HSV_VECTOR_WIDTH], self._to_hsv)
+        return wide[:, x0 - wx0:x1 - wx0]
 
     def _measure_component(self, spec: ColourSpec, contour: np.ndarray, mask: np.ndarray,
                            crop: np.ndarray, coeff: np.ndarray, window: Rect,
@@ -397,7 +414,7 @@ class BlobDetector:
             return found
         for rect in self.candidate_regions(frame):  # already clipped to the image
             x0, y0, x1, y1 = rect
-            hsv_crop = cv2.cvtColor(frame[y0:y1, x0:x1], self._to_hsv)
+            hsv_crop = self._hsv_of(frame, x0, y0, x1, y1)
             radius_guess = max(x1 - x0, y1 - y0) / 4.0  # the rect is ~twice the region's size
             for spec in wanted:
                 if not cv2.countNonZero(spec.mask(hsv_crop)):
