@@ -88,7 +88,8 @@ class StreamTable:
 
     def __init__(self, defaults_hz: dict[int, float], supported: frozenset[int]):
         self.supported = supported
-        self._default_us = {m: _interval_us(hz) for m, hz in defaults_hz.items()}
+        # A rate of 0 (a config override) disables that stream by default.
+        self._default_us = {m: _interval_us(hz) for m, hz in defaults_hz.items() if hz > 0}
         self.interval_us: dict[int, int] = dict(self._default_us)
         self._next_us: dict[int, int] = {m: 0 for m in self.interval_us}
         self._earliest_us = 0  # no stream is due before this (cheap per-step check)

@@ -578,3 +578,11 @@ def test_gcs_link_loss_failsafe(dialect, params, expected):
         assert h.ap.failsafe == "gcs"
     h.send(_gcs_heartbeat())
     assert any("regained" in t or "GCS OK" in t for t in h.texts())
+
+
+def test_a_zero_rate_override_disables_the_stream_instead_of_crashing():
+    from sim.autopilot.telemetry import StreamTable
+
+    table = StreamTable({30: 0.0, 31: 50.0}, frozenset({30, 31}))
+    assert 30 not in table.interval_us and table.interval_us[31] == 20_000
+    assert table.due(0) == [31]
