@@ -415,8 +415,9 @@ class MavlinkLink:
         log.info("link open on %s (sending as %d/%d)", self.url, self.source_system,
                  self.source_component)
 
-    async def _connect(self) -> Any:
-        """A new pymavlink connection for our URL (blocking work in a thread); LinkError."""
+    async def _connect(self, tcp_retries: int = 1) -> Any:
+        """A new pymavlink connection for our URL (blocking work in a thread); LinkError.
+        `tcp_retries`: pymavlink's own retries (1 s apart) of a refused TCP connection."""
         p = self.parsed
         if p.is_serial and not os.path.exists(p.device):
             raise LinkError(f"serial port {p.device} does not exist (is the flight "
@@ -430,7 +431,7 @@ class MavlinkLink:
             if p.is_serial:
                 kwargs["baud"] = p.baud
             if p.kind == "tcp":
-                kwargs["retries"] = 1
+                kwargs["retries"] = tcp_retries
             return mavutil.mavlink_connection(p.device, **kwargs)
 
         assert self._loop is not None
@@ -458,7 +459,7 @@ class MavlinkLink:
             attempt += 1
             self.counters.reopen_attempts += 1
             try:
-                conn = await self._connect()
+                conn = await self._connect(tcp_retries=0)  # the backoff paces the attempts
             except LinkError as exc:
                 if attempt in (1, 10) or attempt % 60 == 0:
                     log.warning("link %s: reopen attempt %d failed: %s", self.url, attempt, exc)
