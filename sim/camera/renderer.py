@@ -12,8 +12,14 @@ whole frame with anything expensive:
 - Lighting (a mild vignette and a gradient) is a precomputed gain map; the floor image is
   precomputed with it, discs are shaded with the same map.
 - Sensor noise comes from a precomputed bank of Gaussian noise split into positive and
-  negative parts (uint8). Each frame reads the bank at a fresh random offset (seeded), and
-  applies it with two saturating adds, the only full-frame passes besides one copy.
+  negative parts (uint8). Each frame reads the bank at a fresh random offset (seeded). The lit
+  floor plus noise never saturates (checked at start-up), so the whole frame is made in ONE
+  pass, a saturating add of a floor lowered by k and a bank of noise + k (k = the largest
+  negative sample): exactly floor + noise. Only the discs' bounding boxes then get the
+  general treatment (paint on a clean floor, then the two saturating noise adds), so the
+  frame is identical, byte for byte, to copy + paint + add + subtract over the whole frame.
+- Frames in which every disc is certainly outside the lens's field (e.g. sitting on the
+  floor) skip the outline projection: a bounding-sphere test on the disc centres.
 
 Output: (H, W, 3) uint8 BGR, a new array every frame (callers may keep it, e.g. a frame
 server sending it in the background).
@@ -105,11 +111,27 @@ class CameraRenderer:
         self._lit_discs = [self._lit(np.asarray(b.rgb[::-1], np.float32)) for b in targets.blobs]
         self._frame_bytes = self.width * self.height * 3
         self._noise_pos = self._noise_neg = None
+        # One-pass noise (see the module docstring): floor - k and noise + k, when floor + noise
+        # cannot saturate; None otherwise (a very dark or bright floor: two full passes).
+        self._floor_low: np.ndarray | None = None
+        self._noise_shifted: np.ndarray | None = None
         if self.noise_std > 0:
             noise = np.rint(rng.normal(0.0, self.noise_std, self._frame_bytes + _NOISE_BANK_EXTRA))
             self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
             self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+            k = int(self._noise_neg.max())
+            top = int(self._noise_pos.max())
+            if int(self._floor.min()) >= k and int(self._floor.max()) + top <= 255 and k + top <= 255:
+                self._floor_low = self._floor - np.uint8(k)
+                self._noise_shifted = (noise + k).astype(np.uint8)
+        # A clean floor to paint discs on (restored after each frame, never handed out).
+        self._canvas = self._floor.copy()
+        self._empty_projections = [
+            DiscProjection(name, np.zeros((0, 2)), np.zeros((0, 2)), None, 0.0, 0.0, False)
+            for name in self._names
+        ]
         self.last_projections: list[DiscProjection] = []
+        self._saw_nothing = True
 
     @property
     def floor_image(self) -> np.ndarray:
@@ -135,22 +157,83 @@ class CameraRenderer:
 
     def render_matrix(self, position_ned, R_ned_body: np.ndarray) -> np.ndarray:
         """As `render`, with the attitude as a rotation matrix body -> NED."""
-        projections = project_discs(
-            self.camera, self._centres, self._radii, position_ned, R_ned_body,
-            names=self._names, tol_px=self.tol_px, cos_limit=self._cos_limit,
-        )
+        # The cull test only pays on the floor: skip it while the last frame saw an outline.
+        if self._saw_nothing and self._all_outside_field(position_ned, R_ned_body):
+            projections = self._empty_projections
+        else:
+            projections = project_discs(
+                self.camera, self._centres, self._radii, position_ned, R_ned_body,
+                names=self._names, tol_px=self.tol_px, cos_limit=self._cos_limit,
+            )
         self.last_projections = projections
-        frame = self._floor.copy()
-        for proj, lit in zip(projections, self._lit_discs, strict=True):
-            if proj.visible:
-                self._paint_disc(frame, proj.visible_px, lit)
-        if self._noise_pos is not None:
-            offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
-            end = offset + self._frame_bytes
-            shape = frame.shape
-            cv2.add(frame, self._noise_pos[offset:end].reshape(shape), dst=frame)
-            cv2.subtract(frame, self._noise_neg[offset:end].reshape(shape), dst=frame)
+        self._saw_nothing = not any(len(proj.outline_px) for proj in projections)
+        painted = [(proj.visible_px, lit) for proj, lit in zip(projections, self._lit_discs,
+                                                                strict=True) if proj.visible]
+        if self._noise_pos is None:
+            frame = self._floor.copy()
+            for polygon, lit in painted:
+                box = self._disc_box(polygon)
+                if box is not None:
+                    self._paint_disc(frame, polygon, lit, box)
+            return frame
+        offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
+        end = offset + self._frame_bytes
+        shape = self._floor.shape
+        pos = self._noise_pos[offset:end].reshape(shape)
+        neg = self._noise_neg[offset:end].reshape(shape)  # type: ignore[index]
+        if self._floor_low is None:  # the general path: every pass over the whole frame
+            frame = self._floor.copy()
+            for polygon, lit in painted:
+                box = self._disc_box(polygon)
+                if box is not None:
+                    self._paint_disc(frame, polygon, lit, box)
+            cv2.add(frame, pos, dst=frame)
+            cv2.subtract(frame, neg, dst=frame)
+            return frame
+        # floor + noise in one pass (a new array: callers may keep it) ...
+        frame = cv2.add(self._floor_low, self._noise_shifted[offset:end].reshape(shape))  # type: ignore[index]
+        if not painted:
+            return frame
+        # ... then each disc's box again, painted on the clean floor and noised with the
+        # saturating adds (a disc colour may saturate). Boxes may overlap: paint them all
+        # first, then noise each box from the canvas (idempotent), then clean the canvas.
+        canvas = self._canvas
+        boxes = []
+        for polygon, lit in painted:
+            box = self._disc_box(polygon)
+            if box is not None:
+                self._paint_disc(canvas, polygon, lit, box)
+                boxes.append(box)
+        for x0, y0, x1, y1, _ in boxes:
+            out = frame[y0:y1, x0:x1]
+            cv2.add(canvas[y0:y1, x0:x1], pos[y0:y1, x0:x1], dst=out)
+            cv2.subtract(out, neg[y0:y1, x0:x1], dst=out)
+        for x0, y0, x1, y1, _ in boxes:
+            canvas[y0:y1, x0:x1] = self._floor[y0:y1, x0:x1]
         return frame
+
+    def _all_outside_field(self, position_ned, R_ned_body: np.ndarray) -> bool:
+        """True when every disc is certainly outside the field cone (nothing to project).
+
+        A rim point p = c + r (cos t e_n + sin t e_e) of a horizontal disc (centre c, radius
+        r) has, in the optical frame, depth p_z <= c_z + r |(A_nz, A_ez)| and range |p| >=
+        |c| - r; when the first bound is below cos_limit times the second, every rim sample
+        fails project_discs' cone test, which then reports the disc empty. Sitting on the
+        floor (discs edge-on) is the case this catches. Non-finite input answers False, so
+        project_discs reports it.
+        """
+        cam = self.camera
+        position = np.asarray(position_ned, dtype=np.float64).reshape(-1)
+        R = np.asarray(R_ned_body, dtype=np.float64)
+        if position.shape != (3,) or R.shape != (3, 3) or not self._cos_limit > 0:
+            return False
+        A = R @ cam.R_body_cam  # p_cam = (p_ned - position) @ A - t_body_cam @ R_body_cam
+        rel = (self._centres - position) @ A - cam.t_body_cam @ cam.R_body_cam
+        rng = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        radii = self._radii
+        depth_max = rel[:, 2] + radii * math.hypot(A[0, 2], A[1, 2])
+        # 1 um of margin for the rounding in project_discs' own samples
+        return bool(np.all(depth_max + 1e-6 < self._cos_limit * (rng - radii)))
 
     def noise_free(self, position_ned, quat_wxyz) -> np.ndarray:
         """The same frame without sensor noise (draws nothing from the generator)."""
@@ -162,19 +245,26 @@ class CameraRenderer:
 
     # ----------------------------------------------------------------------------- painting
 
-    def _paint_disc(self, frame: np.ndarray, polygon: np.ndarray, lit: np.ndarray) -> None:
+    def _disc_box(self, polygon: np.ndarray) -> tuple[int, int, int, int, float] | None:
+        """Pixel box (x0, y0, x1, y1), ends exclusive, whose area the outline touches, and the
+        outline's width + height (px)."""
+        lo = polygon.min(axis=0)
+        hi = polygon.max(axis=0)
+        # Pixel i spans [i - 0.5, i + 0.5].
+        x0, y0 = max(int(lo[0] + 0.5), 0), max(int(lo[1] + 0.5), 0)
+        x1, y1 = min(int(hi[0] + 0.5) + 1, self.width), min(int(hi[1] + 0.5) + 1, self.height)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return x0, y0, x1, y1, float((hi - lo).sum())
+
+    def _paint_disc(self, frame: np.ndarray, polygon: np.ndarray, lit: np.ndarray,
+                    box: tuple[int, int, int, int, float]) -> None:
         """Blend one disc into its bounding box with supersampled area coverage.
 
         lit: the disc's colour under the lighting, a full frame (only its ROI is read).
         """
-        lo = polygon.min(axis=0)
-        hi = polygon.max(axis=0)
-        # Pixel indices whose area the outline touches (pixel i spans [i - 0.5, i + 0.5]).
-        x0, y0 = max(int(lo[0] + 0.5), 0), max(int(lo[1] + 0.5), 0)
-        x1, y1 = min(int(hi[0] + 0.5) + 1, self.width), min(int(hi[1] + 0.5) + 1, self.height)
+        x0, y0, x1, y1, span_px = box
         w, h = x1 - x0, y1 - y0
-        if w <= 0 or h <= 0:
-            return
         s = self.supersample
         if w * h * s * s > _MAX_SUPERSAMPLED_PX:
             s = max(1, int(math.sqrt(_MAX_SUPERSAMPLED_PX / (w * h))))
@@ -183,8 +273,8 @@ class CameraRenderer:
         # cv2.fillPoly also fills the pixels its edges cross, which grows a filled disc of
         # radius r (in sub-pixels) by about 0.45 + 0.9 / r of rim on average (measured):
         # shrink the outline by that much about its centre first (keeps the centroid).
-        centre = pts.mean(axis=0)
-        radius = float((hi - lo).sum()) * s * 0.25
+        centre = pts.sum(axis=0) / len(pts)  # = pts.mean(axis=0), bit for bit, cheaper
+        radius = span_px * s * 0.25
         if radius > 2.0:
             growth = _FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius
             pts = centre + (pts - centre) * (1.0 - growth / radius)

@@ -1,0 +1,113 @@
+"""The stand-in's speed work keeps its output: the renderer's one-pass noise, disc-box
+repaint and floor cull give the very frames of the plain algorithm (floor copy, paint every
+disc, two saturating noise adds over the whole frame), and the flight code's float paths give
+the same numbers as the straightforward formulas."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
+from companion.core.disc_projection import project_discs
+from companion.core.quaternion import quat_to_matrix
+from sim.camera.renderer import _NOISE_BANK_EXTRA, CameraRenderer
+
+
+@pytest.fixture(scope="module")
+def camera_cfg() -> CameraConfig:
+    return validate(CameraConfig, read_toml(CONFIG_DIR / "camera_default.toml")["camera"])
+
+
+@pytest.fixture(scope="module")
+def targets() -> TargetsConfig:
+    return validate(TargetsConfig, read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
+
+
+def _reference_frame(r: CameraRenderer, rng: np.random.Generator, position, quat) -> np.ndarray:
+    """The plain algorithm, every pass over the whole frame (what the renderer must equal)."""
+    R = quat_to_matrix(quat)
+    projections = project_discs(r.camera, r._centres, r._radii, position, R, names=r._names,
+                                tol_px=r.tol_px, cos_limit=r._cos_limit)
+    frame = r.floor_image.copy()
+    for i, proj in enumerate(projections):
+        if proj.visible:
+            box = r._disc_box(proj.visible_px)
+            if box is not None:
+                r._paint_disc(frame, proj.visible_px, r.disc_colour_image(i), box)
+    if r._noise_pos is not None:
+        offset = int(rng.integers(0, _NOISE_BANK_EXTRA))
+        end = offset + frame.size
+        cv2.add(frame, r._noise_pos[offset:end].reshape(frame.shape), dst=frame)
+        cv2.subtract(frame, r._noise_neg[offset:end].reshape(frame.shape), dst=frame)
+    return frame, projections
+
+
+def _poses(n: int, seed: int = 7):
+    g = np.random.default_rng(seed)
+    yield np.array([2.0, 1.5, 0.001]), np.array([1.0, 0.0, 0.0, 0.0])  # on the floor
+    yield np.array([2.0, 1.5, -3.0]), np.array([1.0, 0.0, 0.0, 0.0])  # hovering
+    for _ in range(n):
+        position = np.array([g.uniform(-2, 2), g.uniform(-2, 2), -g.uniform(0.02, 4.0)])
+        x, y, z, w = Rotation.from_rotvec(g.normal(0.0, 0.4, 3)).as_quat()
+        yield position, np.array([w, x, y, z])
+        yield np.array([position[0], position[1], 0.001]), np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _check_equal(renderer: CameraRenderer, seed: int, n: int = 30) -> int:
+    ref_rng = np.random.default_rng(seed)
+    renderer.rng = np.random.default_rng(seed)
+    seen = 0
+    for position, quat in _poses(n):
+        frame = renderer.render(position, quat)
+        want, projections = _reference_frame(renderer, ref_rng, position, quat)
+        assert np.array_equal(frame, want), (position, quat)
+        for got, ref in zip(renderer.last_projections, projections, strict=True):
+            assert got.visible == ref.visible and np.array_equal(got.visible_px, ref.visible_px)
+            assert np.array_equal(got.outline_px, ref.outline_px)
+        seen += sum(p.visible for p in projections)
+    return seen
+
+
+@pytest.mark.parametrize("noise_std", [2.0, 0.0, 6.0])
+def test_frames_equal_the_plain_algorithm(camera_cfg, targets, noise_std):
+    renderer = CameraRenderer(camera_cfg, targets, np.random.default_rng(1), noise_std)
+    assert (renderer._floor_low is not None) == (noise_std > 0)  # the one-pass path is tested
+    assert _check_equal(renderer, seed=3) > 40
+
+
+def test_saturating_colours_and_overlapping_discs_equal_the_plain_algorithm(camera_cfg):
+    """White and black discs saturate under noise; two discs overlapping share a box."""
+    blobs = [
+        {"name": "white", "x_m": 0.0, "y_m": 0.0, "radius_m": 0.08, "rgb": [255, 255, 255]},
+        {"name": "black", "x_m": 0.1, "y_m": 0.0, "radius_m": 0.08, "rgb": [0, 0, 0]},
+        {"name": "red", "x_m": 0.05, "y_m": 0.09, "radius_m": 0.06, "rgb": [255, 0, 0]},
+    ]
+    targets = validate(TargetsConfig, {"pattern_yaw_deg": 0.0, "blobs": blobs})
+    renderer = CameraRenderer(camera_cfg, targets, np.random.default_rng(2), 4.0)
+    assert _check_equal(renderer, seed=5) > 20
+
+
+def test_bright_floor_takes_the_general_path_and_still_matches(camera_cfg, targets):
+    renderer = CameraRenderer(camera_cfg, targets, np.random.default_rng(4), 3.0,
+                              floor_bgr=(250, 250, 250))
+    assert renderer._floor_low is None  # floor + noise would saturate: two full passes
+    assert _check_equal(renderer, seed=6, n=10) > 10
+
+
+def test_floor_cull_reports_what_project_discs_reports(camera_cfg, targets):
+    renderer = CameraRenderer(camera_cfg, targets, np.random.default_rng(0), 0.0)
+    culled = 0
+    for position, quat in _poses(40, seed=11):
+        R = quat_to_matrix(quat)
+        if renderer._all_outside_field(position, R):
+            culled += 1
+            for proj in project_discs(renderer.camera, renderer._centres, renderer._radii,
+                                      position, R, cos_limit=renderer._cos_limit):
+                assert len(proj.outline_px) == 0 and not proj.visible
+    assert culled >= 30  # every pose on the floor is culled
+    assert not renderer._all_outside_field([math.nan, 0.0, -1.0], np.eye(3))
