@@ -198,9 +198,10 @@ class FlightController:
 
     def update(self, truth: TruthState) -> np.ndarray:
         """Motor commands (4,) in [0, 1] for this physics step."""
-        q = tuple(truth.quat_wxyz.tolist())
-        rates = tuple(truth.rates_body.tolist())
-        self._update_land_detector(truth)
+        v = truth.floats  # plain floats: no numpy on this path (it runs at 400 Hz)
+        q = v[6:10]
+        rates = v[10:13]
+        self._update_land_detector(truth, v)
         if self.mode == "idle":
             self._tick = 0
             return np.zeros(4)
@@ -209,7 +210,7 @@ class FlightController:
             return np.full(4, self.gains.idle_motor_command)
         if self.mode in ("position", "velocity", "land"):
             if self._tick % self._outer_every == 0:
-                self._outer_loop(truth, q)
+                self._outer_loop(v, q)
             self._tick += 1
             if self.mode == "land" and self.landed:
                 # Landed: spool down to zero thrust and stop fighting the floor.
@@ -243,9 +244,9 @@ class FlightController:
         collective = thrust_curve(self.thrust_target, self.curve)
         return np.array(self.mixer.mix(collective, torque))
 
-    def _update_land_detector(self, truth: TruthState) -> None:
+    def _update_land_detector(self, truth: TruthState, v: tuple[float, ...]) -> None:
         dt = self.dt_s
-        vn, ve, vd = truth.velocity_ned.tolist()
+        vn, ve, vd = v[3:6]
         speed = math.sqrt(vn * vn + ve * ve + vd * vd)
         low_thrust = self.thrust_target < 0.9 * self.hover_thrust or self.mode == "idle"
         if truth.on_ground and speed < self.gains.land_detect_speed_m_s and low_thrust:
@@ -262,11 +263,12 @@ class FlightController:
             self.landed = True
             self._reset_integrators()
 
-    def _outer_loop(self, truth: TruthState, q) -> None:
+    def _outer_loop(self, v: tuple[float, ...], q) -> None:
+        """Position/velocity loops; v: the truth's floats (TruthState layout)."""
         g = self.gains
         dt = self._outer_dt
-        pos = truth.position_ned.tolist()
-        vel = truth.velocity_ned.tolist()
+        pos = v[0:3]
+        vel = v[3:6]
         if self.mode == "position":
             sp = self._pos_sp
             assert sp is not None
@@ -299,7 +301,7 @@ class FlightController:
             cmd[i] += dv
             ff[i] = dv / dt
         # Velocity PID -> acceleration setpoint (NED), D on measured acceleration.
-        acc = truth.accel_ned.tolist()
+        acc = v[13:16]
         a_sp = [0.0, 0.0, 0.0]
         for i in range(3):
             kp = g.velocity_p_z if i == 2 else g.velocity_p

@@ -429,19 +429,15 @@ class Multicopter:
             sx, sy, sz = self._sf
             g = self._gust
             w = self._wind_steady
-            # One array, sliced into views: much cheaper than eleven small arrays.
-            a = np.array((
+            # One flat tuple of floats; the arrays are made only if someone asks (TruthState).
+            self._truth = TruthState.from_floats(self._t, (
                 *self._pos, *self._vel, *self._quat, *self._rates,
                 r[0] * sx + r[1] * sy + r[2] * sz,
                 r[3] * sx + r[4] * sy + r[5] * sz,
                 r[6] * sx + r[7] * sy + r[8] * sz + self.gravity_m_s2,
                 sx, sy, sz, *self._thrust, *self._command,
                 w[0] + g[0], w[1] + g[1], w[2] + g[2],
-            ))
-            self._truth = TruthState(
-                self._t, a[0:3], a[3:6], a[6:10], a[10:13], a[13:16], a[16:19], a[19:23],
-                self._on_ground, a[23:27], a[27:30],
-            )
+            ), self._on_ground)
         return self._truth
 
     def geodetic(self) -> tuple[float, float, float]:
