@@ -49,6 +49,13 @@ _FILL_GROWTH_PX = 0.45
 _FILL_GROWTH_PX2 = 0.9
 # Extra bank length beyond one frame: the number of distinct noise offsets.
 _NOISE_BANK_EXTRA = 1 << 20
+# Pixels a shared box around all discs may add beyond twice their own boxes (each box costs
+# a few calls; a pixel costs a few nanoseconds).
+_UNION_SLACK_PX = 20_000
+# Coverage (0..255) -> blend weights, float32 as `mask.astype(float32) * (1 / 255)` gives them.
+_ALPHA = np.arange(256, dtype=np.float32)
+_ALPHA *= 1.0 / 255.0
+_BETA = 1.0 - _ALPHA
 
 
 quat_wxyz_to_matrix = quat_to_matrix  # the renderer's historical name
@@ -171,10 +178,7 @@ class CameraRenderer:
                                                                 strict=True) if proj.visible]
         if self._noise_pos is None:
             frame = self._floor.copy()
-            for polygon, lit in painted:
-                box = self._disc_box(polygon)
-                if box is not None:
-                    self._paint_disc(frame, polygon, lit, box)
+            self._paint_discs(frame, painted)
             return frame
         offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
         end = offset + self._frame_bytes
@@ -183,10 +187,7 @@ class CameraRenderer:
         neg = self._noise_neg[offset:end].reshape(shape)  # type: ignore[index]
         if self._floor_low is None:  # the general path: every pass over the whole frame
             frame = self._floor.copy()
-            for polygon, lit in painted:
-                box = self._disc_box(polygon)
-                if box is not None:
-                    self._paint_disc(frame, polygon, lit, box)
+            self._paint_discs(frame, painted)
             cv2.add(frame, pos, dst=frame)
             cv2.subtract(frame, neg, dst=frame)
             return frame
@@ -198,18 +199,24 @@ class CameraRenderer:
         # saturating adds (a disc colour may saturate). Boxes may overlap: paint them all
         # first, then noise each box from the canvas (idempotent), then clean the canvas.
         canvas = self._canvas
-        boxes = []
-        for polygon, lit in painted:
-            box = self._disc_box(polygon)
-            if box is not None:
-                self._paint_disc(canvas, polygon, lit, box)
-                boxes.append(box)
+        boxes = self._paint_discs(canvas, painted)
+        if not boxes:
+            return frame
+        # Outside the disc boxes the canvas is the floor, whose noised value the one-pass add
+        # already gave exactly: so one box around them all is as right as each box alone,
+        # and far fewer calls when the discs are close together (as from a few metres up).
+        area = sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1, _ in boxes)
+        ux0, uy0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+        ux1, uy1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+        if len(boxes) > 1 and (ux1 - ux0) * (uy1 - uy0) <= 2 * area + _UNION_SLACK_PX:
+            boxes = [(ux0, uy0, ux1, uy1, 0.0)]
+        floor = self._floor
         for x0, y0, x1, y1, _ in boxes:
             out = frame[y0:y1, x0:x1]
             cv2.add(canvas[y0:y1, x0:x1], pos[y0:y1, x0:x1], dst=out)
             cv2.subtract(out, neg[y0:y1, x0:x1], dst=out)
-        for x0, y0, x1, y1, _ in boxes:
-            canvas[y0:y1, x0:x1] = self._floor[y0:y1, x0:x1]
+        for x0, y0, x1, y1, _ in boxes:  # only once every box is noised (boxes may overlap)
+            canvas[y0:y1, x0:x1] = floor[y0:y1, x0:x1]
         return frame
 
     def _all_outside_field(self, position_ned, R_ned_body: np.ndarray) -> bool:
@@ -250,12 +257,80 @@ class CameraRenderer:
         outline's width + height (px)."""
         lo = polygon.min(axis=0)
         hi = polygon.max(axis=0)
+        return self._box_from_extent(lo[0], lo[1], hi[0], hi[1], float((hi - lo).sum()))
+
+    def _box_from_extent(self, lox, loy, hix, hiy, span_px: float):
         # Pixel i spans [i - 0.5, i + 0.5].
-        x0, y0 = max(int(lo[0] + 0.5), 0), max(int(lo[1] + 0.5), 0)
-        x1, y1 = min(int(hi[0] + 0.5) + 1, self.width), min(int(hi[1] + 0.5) + 1, self.height)
+        x0, y0 = max(int(lox + 0.5), 0), max(int(loy + 0.5), 0)
+        x1, y1 = min(int(hix + 0.5) + 1, self.width), min(int(hiy + 0.5) + 1, self.height)
         if x1 <= x0 or y1 <= y0:
             return None
-        return x0, y0, x1, y1, float((hi - lo).sum())
+        return x0, y0, x1, y1, span_px
+
+    def _paint_discs(self, frame: np.ndarray, painted) -> list:
+        """Paint every (polygon, lit) in `painted` into `frame`; returns the boxes painted.
+
+        Outlines of one length (the common case: project_discs gives every fully visible
+        disc the same vertex count) are prepared together, the same operations on a stacked
+        array; the rest one by one.
+        """
+        boxes = []
+        if len(painted) > 1 and len({len(poly) for poly, _ in painted}) == 1:
+            polys = np.stack([poly for poly, _ in painted])
+            lo = polys.min(axis=1)
+            hi = polys.max(axis=1)
+            spans = (hi - lo).sum(axis=1).tolist()
+            fixed = self._fixed_outlines(polys, lo.tolist(), hi.tolist(), spans)
+            for (box, s, pts), (_, lit) in zip(fixed, painted, strict=True):
+                if box is not None:
+                    self._fill_and_blend(frame, pts, s, lit, box)
+                    boxes.append(box)
+            return boxes
+        for polygon, lit in painted:
+            box = self._disc_box(polygon)
+            if box is not None:
+                self._paint_disc(frame, polygon, lit, box)
+                boxes.append(box)
+        return boxes
+
+    def _factor(self, w: int, h: int) -> int:
+        s = self.supersample
+        if w * h * s * s > _MAX_SUPERSAMPLED_PX:
+            s = max(1, int(math.sqrt(_MAX_SUPERSAMPLED_PX / (w * h))))
+        return s
+
+    def _fixed_outlines(self, polys: np.ndarray, lo, hi, spans) -> list:
+        """(box, factor, fixed-point sub-pixel outline) per stacked outline (k, n, 2); the
+        same arithmetic as `_paint_disc`, element for element."""
+        k = len(polys)
+        boxes = [self._box_from_extent(lo[i][0], lo[i][1], hi[i][0], hi[i][1], spans[i])
+                 for i in range(k)]
+        offsets, ss, scale, shrink = [], [], [], []
+        for box in boxes:
+            if box is None:  # nothing to paint: any harmless numbers
+                offsets.append((0.0, 0.0))
+                ss.append(1)
+                scale.append(1.0)
+                shrink.append(False)
+                continue
+            x0, y0, x1, y1, span_px = box
+            s = self._factor(x1 - x0, y1 - y0)
+            offsets.append((x0 - 0.5, y0 - 0.5))
+            ss.append(s)
+            radius = span_px * s * 0.25
+            big = radius > 2.0
+            shrink.append(big)
+            scale.append(1.0 - (_FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius) / radius
+                         if big else 1.0)
+        offsets = np.array(offsets).reshape(k, 1, 2)
+        factors = np.array(ss, dtype=np.float64).reshape(k, 1, 1)
+        scale = np.array(scale).reshape(k, 1, 1)
+        shrink = np.array(shrink).reshape(k, 1, 1)
+        pts = (polys - offsets) * factors - 0.5
+        centre = pts.sum(axis=1, keepdims=True) / polys.shape[1]
+        pts = np.where(shrink, centre + (pts - centre) * scale, pts)
+        fixed = (pts * _FIX_ONE).astype(np.int32)
+        return [(boxes[i], ss[i], fixed[i]) for i in range(k)]
 
     def _paint_disc(self, frame: np.ndarray, polygon: np.ndarray, lit: np.ndarray,
                     box: tuple[int, int, int, int, float]) -> None:
@@ -264,10 +339,7 @@ class CameraRenderer:
         lit: the disc's colour under the lighting, a full frame (only its ROI is read).
         """
         x0, y0, x1, y1, span_px = box
-        w, h = x1 - x0, y1 - y0
-        s = self.supersample
-        if w * h * s * s > _MAX_SUPERSAMPLED_PX:
-            s = max(1, int(math.sqrt(_MAX_SUPERSAMPLED_PX / (w * h))))
+        s = self._factor(x1 - x0, y1 - y0)
         # Sub-pixel i at factor s has its centre at x = (i + 0.5) / s - 0.5 in the ROI.
         pts = (polygon - (x0 - 0.5, y0 - 0.5)) * s - 0.5
         # cv2.fillPoly also fills the pixels its edges cross, which grows a filled disc of
@@ -278,11 +350,18 @@ class CameraRenderer:
         if radius > 2.0:
             growth = _FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius
             pts = centre + (pts - centre) * (1.0 - growth / radius)
+        self._fill_and_blend(frame, (pts * _FIX_ONE).astype(np.int32), s, lit, box)
+
+    def _fill_and_blend(self, frame: np.ndarray, fixed_pts: np.ndarray, s: int,
+                        lit: np.ndarray, box) -> None:
+        """Fill the fixed-point sub-pixel outline at factor s, box-filter it down to area
+        coverage and blend the lit colour into the frame's box by it."""
+        x0, y0, x1, y1, _ = box
+        w, h = x1 - x0, y1 - y0
         mask = np.zeros((h * s, w * s), dtype=np.uint8)
-        cv2.fillPoly(mask, [(pts * _FIX_ONE).astype(np.int32)], 255, cv2.LINE_8, _FIX_SHIFT)
+        cv2.fillPoly(mask, [fixed_pts], 255, cv2.LINE_8, _FIX_SHIFT)
         if s > 1:
             mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)
-        alpha = mask.astype(np.float32)
-        alpha *= 1.0 / 255.0
+        # coverage / 255 and its complement, by table (the same float32 values as computing)
         roi = frame[y0:y1, x0:x1]
-        cv2.blendLinear(lit[y0:y1, x0:x1], roi, alpha, 1.0 - alpha, dst=roi)
+        cv2.blendLinear(lit[y0:y1, x0:x1], roi, _ALPHA[mask], _BETA[mask], dst=roi)

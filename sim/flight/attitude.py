@@ -81,11 +81,14 @@ def attitude_error_rates(q: Quat, q_sp: Quat, k_rp: float, k_yaw: float,
     The error is the rotation from the current to the desired attitude in body axes; the
     shorter way round is taken. Rates are clamped per axis.
     """
-    e = quat_mul(quat_conj(q), q_sp)
-    s = 2.0 if e[0] >= 0 else -2.0
-    rx = k_rp * s * e[1]
-    ry = k_rp * s * e[2]
-    rz = k_yaw * s * e[3]
+    # quat_mul(quat_conj(q), q_sp) written out (the same operations, without the calls)
+    aw, ax, ay, az = q[0], -q[1], -q[2], -q[3]
+    bw, bx, by, bz = q_sp
+    e0 = aw * bw - ax * bx - ay * by - az * bz
+    s = 2.0 if e0 >= 0 else -2.0
+    rx = k_rp * s * (aw * bx + ax * bw + ay * bz - az * by)
+    ry = k_rp * s * (aw * by - ax * bz + ay * bw + az * bx)
+    rz = k_yaw * s * (aw * bz + ax * by - ay * bx + az * bw)
     return (
         max(-max_rate_rp, min(max_rate_rp, rx)),
         max(-max_rate_rp, min(max_rate_rp, ry)),
@@ -114,12 +117,17 @@ class RateController:
     def update(self, rate_sp: Vec3, rate: Vec3, integrate: bool = True) -> Vec3:
         prev = self._prev if self._prev is not None else rate
         self._prev = rate
-        out = [0.0, 0.0, 0.0]
-        lim = self.i_limit
-        for i in range(3):
-            err = rate_sp[i] - rate[i]
-            if integrate:
-                v = self.integral[i] + self.ki[i] * err * self.dt
-                self.integral[i] = -lim if v < -lim else (lim if v > lim else v)
-            out[i] = self.kp[i] * err + self.integral[i] - self.kd[i] * (rate[i] - prev[i]) / self.dt
-        return (out[0], out[1], out[2])
+        kp, ki, kd, dt = self.kp, self.ki, self.kd, self.dt
+        integral = self.integral
+        e0, e1, e2 = rate_sp[0] - rate[0], rate_sp[1] - rate[1], rate_sp[2] - rate[2]
+        if integrate:  # the three axes written out: this runs every physics step
+            lim = self.i_limit
+            v = integral[0] + ki[0] * e0 * dt
+            integral[0] = -lim if v < -lim else (lim if v > lim else v)
+            v = integral[1] + ki[1] * e1 * dt
+            integral[1] = -lim if v < -lim else (lim if v > lim else v)
+            v = integral[2] + ki[2] * e2 * dt
+            integral[2] = -lim if v < -lim else (lim if v > lim else v)
+        return (kp[0] * e0 + integral[0] - kd[0] * (rate[0] - prev[0]) / dt,
+                kp[1] * e1 + integral[1] - kd[1] * (rate[1] - prev[1]) / dt,
+                kp[2] * e2 + integral[2] - kd[2] * (rate[2] - prev[2]) / dt)

@@ -37,11 +37,11 @@ MODES = ("idle", "armed_idle", "attitude", "position", "velocity", "land")
 def _finite(values, n: int, what: str) -> tuple[float, ...]:
     """Validate a small vector cheaply (setters run every physics step)."""
     try:
-        seq = values.tolist() if isinstance(values, np.ndarray) else list(values)
-        out = tuple(float(v) for v in seq)
+        seq = values.tolist() if isinstance(values, np.ndarray) else values
+        out = tuple(map(float, seq))
     except (TypeError, ValueError):
         raise ValueError(f"{what} must be {n} finite numbers, got {values!r}") from None
-    if len(out) != n or not all(math.isfinite(v) for v in out):
+    if len(out) != n or not all(map(math.isfinite, out)):  # map: no generator frames
         raise ValueError(f"{what} must be {n} finite numbers, got {values!r}")
     return out
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 from companion.core.thrust_model import (
-    inverse_thrust_curve,
     newtons_to_thrust,
     thrust_curve,
     thrust_to_newtons,
@@ -100,8 +99,13 @@ class QuadXMixer:
             k = k if k > 0.0 else 0.0
             saturated = True
         self.saturated = saturated
-        out = [c + rp[i] + k * yw[i] for i in range(4)]
+        out = [c + rp[0] + k * yw[0], c + rp[1] + k * yw[1], c + rp[2] + k * yw[2],
+               c + rp[3] + k * yw[3]]
         out = [0.0 if r < 0.0 else (1.0 if r > 1.0 else r) for r in out]
-        if self.curve > 1e-9:
-            out = [inverse_thrust_curve(r, self.curve) for r in out]
+        f = self.curve
+        if f > 1e-9:
+            # inverse_thrust_curve written out (f > 1e-12 here): the same operations
+            b = 1.0 - f
+            bb, f4, f2 = b * b, 4.0 * f, 2.0 * f
+            out = [(-b + math.sqrt(bb + f4 * r)) / f2 for r in out]
         return out

@@ -281,11 +281,13 @@ class Multicopter:
         cmd = self._command
         values = motor_commands.tolist() if isinstance(motor_commands, np.ndarray) \
             else [float(v) for v in motor_commands]
+        b = 1.0 - f_curve
         for i in range(4):
             u = values[i]
             u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
             cmd[i] = u
-            rel = u if f_curve == 0.0 else thrust_curve(u, f_curve)
+            # thrust_curve(u, f) written out (the same operations, without the call)
+            rel = u if f_curve == 0.0 else f_curve * u * u + b * u
             thrust[i] += alpha * (fmax * rel - thrust[i])
         self._apply_forces()
         self._fdm.run()
