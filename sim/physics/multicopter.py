@@ -461,12 +461,15 @@ class Multicopter:
 
     def _init_imu(self, p: PhysicsConfig) -> None:
         rng = self._imu_rng
-        self._accel_bias = np.asarray(p.accel_bias_m_s2, dtype=float) + \
+        accel = np.asarray(p.accel_bias_m_s2, dtype=float) + \
             p.accel_turn_on_bias_std_m_s2 * rng.standard_normal(3)
-        self._gyro_bias = np.asarray(p.gyro_bias_rad_s, dtype=float) + \
+        gyro = np.asarray(p.gyro_bias_rad_s, dtype=float) + \
             p.gyro_turn_on_bias_std_rad_s * rng.standard_normal(3)
+        # Plain floats from here on: imu() runs at the HIGHRES_IMU rate.
+        self._accel_bias = tuple(accel.tolist())
+        self._gyro_bias = tuple(gyro.tolist())
         self._imu_last_t = 0.0
-        self._earth_field = np.array(EARTH_FIELD_NED_GAUSS)
+        self._earth_field = EARTH_FIELD_NED_GAUSS
 
     def imu(self) -> ImuSample:
         """A noisy, biased IMU sample of the current state (draws from the IMU's RNG)."""
@@ -474,26 +477,36 @@ class Multicopter:
         rng = self._imu_rng
         dt = self._t - self._imu_last_t
         self._imu_last_t = self._t
+        ab, gb = self._accel_bias, self._gyro_bias
         if dt > 0 and (p.accel_bias_walk_m_s2_sqrt_s > 0 or p.gyro_bias_walk_rad_s_sqrt_s > 0):
-            walk = rng.standard_normal(6) * math.sqrt(dt)
-            self._accel_bias = self._accel_bias + p.accel_bias_walk_m_s2_sqrt_s * walk[:3]
-            self._gyro_bias = self._gyro_bias + p.gyro_bias_walk_rad_s_sqrt_s * walk[3:]
-        noise = rng.standard_normal(10)
+            walk = (rng.standard_normal(6) * math.sqrt(dt)).tolist()
+            ka, kg = p.accel_bias_walk_m_s2_sqrt_s, p.gyro_bias_walk_rad_s_sqrt_s
+            ab = self._accel_bias = (ab[0] + ka * walk[0], ab[1] + ka * walk[1],
+                                     ab[2] + ka * walk[2])
+            gb = self._gyro_bias = (gb[0] + kg * walk[3], gb[1] + kg * walk[4],
+                                    gb[2] + kg * walk[5])
+        n = rng.standard_normal(10).tolist()
         # Vibration grows with rotor thrust (relative to hover); white noise adds in quadrature.
-        vib = sum(self._thrust) / (self.mass_kg * self.gravity_m_s2)
+        th = self._thrust
+        vib = (th[0] + th[1] + th[2] + th[3]) / (self.mass_kg * self.gravity_m_s2)
         a_std = math.hypot(p.accel_noise_std_m_s2, p.accel_vibration_std_m_s2 * vib)
         g_std = math.hypot(p.gyro_noise_std_rad_s, p.gyro_vibration_std_rad_s * vib)
-        accel = np.array(self._sf) + self._accel_bias + a_std * noise[0:3]
-        gyro = np.array(self._rates) + self._gyro_bias + g_std * noise[3:6]
-        r = np.array(self._rot).reshape(3, 3)
-        mag = r.T @ self._earth_field + p.mag_noise_std_gauss * noise[6:9]
-        alt_msl = p.home_alt_m - self._pos[2] + p.baro_noise_std_m * float(noise[9])
+        sf, w = self._sf, self._rates
+        r, e = self._rot, self._earth_field
+        m_std = p.mag_noise_std_gauss
+        alt_msl = p.home_alt_m - self._pos[2] + p.baro_noise_std_m * n[9]
         pressure = 1013.25 * (1.0 - 2.25577e-5 * alt_msl) ** 5.25588
         return ImuSample(
             t_s=self._t,
-            accel_body=accel,
-            gyro_body=gyro,
-            mag_body=mag,
+            accel_body=np.array((sf[0] + ab[0] + a_std * n[0], sf[1] + ab[1] + a_std * n[1],
+                                 sf[2] + ab[2] + a_std * n[2])),
+            gyro_body=np.array((w[0] + gb[0] + g_std * n[3], w[1] + gb[1] + g_std * n[4],
+                                w[2] + gb[2] + g_std * n[5])),
+            # R^T (NED -> body) applied to the Earth field (r is row-major body -> NED)
+            mag_body=np.array((
+                r[0] * e[0] + r[3] * e[1] + r[6] * e[2] + m_std * n[6],
+                r[1] * e[0] + r[4] * e[1] + r[7] * e[2] + m_std * n[7],
+                r[2] * e[0] + r[5] * e[1] + r[8] * e[2] + m_std * n[8])),
             abs_pressure_hpa=pressure,
             pressure_alt_m=alt_msl,
             temperature_c=p.imu_temperature_c,
