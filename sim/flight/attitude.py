@@ -89,11 +89,13 @@ def attitude_error_rates(q: Quat, q_sp: Quat, k_rp: float, k_yaw: float,
     rx = k_rp * s * (aw * bx + ax * bw + ay * bz - az * by)
     ry = k_rp * s * (aw * by - ax * bz + ay * bw + az * bx)
     rz = k_yaw * s * (aw * bz + ax * by - ay * bx + az * bw)
-    return (
-        max(-max_rate_rp, min(max_rate_rp, rx)),
-        max(-max_rate_rp, min(max_rate_rp, ry)),
-        max(-max_rate_yaw, min(max_rate_yaw, rz)),
-    )
+    # max(-m, min(m, r)) as comparisons (no builtin calls), NaN -> +m as before
+    rx = rx if rx < max_rate_rp else max_rate_rp
+    ry = ry if ry < max_rate_rp else max_rate_rp
+    rz = rz if rz < max_rate_yaw else max_rate_yaw
+    return (rx if rx > -max_rate_rp else -max_rate_rp,
+            ry if ry > -max_rate_rp else -max_rate_rp,
+            rz if rz > -max_rate_yaw else -max_rate_yaw)
 
 
 class RateController:

@@ -111,3 +111,87 @@ def test_floor_cull_reports_what_project_discs_reports(camera_cfg, targets):
                 assert len(proj.outline_px) == 0 and not proj.visible
     assert culled >= 30  # every pose on the floor is culled
     assert not renderer._all_outside_field([math.nan, 0.0, -1.0], np.eye(3))
+
+
+# ------------------------------------------------------------------ flight and physics floats
+
+
+def test_attitude_error_rates_equal_the_quaternion_formula():
+    from companion.core.quaternion import quat_conj, quat_mul
+    from sim.flight.attitude import attitude_error_rates
+
+    def reference(q, q_sp, k_rp, k_yaw, m_rp, m_yaw):
+        e = quat_mul(quat_conj(q), q_sp)
+        s = 2.0 if e[0] >= 0 else -2.0
+        return (max(-m_rp, min(m_rp, k_rp * s * e[1])), max(-m_rp, min(m_rp, k_rp * s * e[2])),
+                max(-m_yaw, min(m_yaw, k_yaw * s * e[3])))
+
+    g = np.random.default_rng(0)
+    for _ in range(2000):
+        args = (tuple(g.normal(size=4).tolist()), tuple(g.normal(size=4).tolist()),
+                float(g.uniform(0, 10)), float(g.uniform(0, 5)), float(g.uniform(0.1, 3)),
+                float(g.uniform(0.1, 2)))
+        assert attitude_error_rates(*args) == reference(*args)
+    nan_q = (math.nan, 0.0, 0.0, 0.0)
+    assert attitude_error_rates(nan_q, (1.0, 0, 0, 0), 1, 1, 1, 1) == reference(
+        nan_q, (1.0, 0, 0, 0), 1, 1, 1, 1)
+
+
+def test_rate_controller_equals_the_per_axis_loop():
+    from sim.flight.attitude import RateController
+
+    kp, ki, kd, lim, dt = (0.15, 0.15, 0.2), (0.2, 0.2, 0.1), (0.003, 0.003, 0.0), 0.3, 0.0025
+    ctl = RateController(kp, ki, kd, lim, dt)
+    integral, prev = [0.0, 0.0, 0.0], None
+    g = np.random.default_rng(1)
+    for step in range(500):
+        sp, rate = tuple(g.normal(size=3).tolist()), tuple(g.normal(size=3).tolist())
+        integrate = step % 7 != 0
+        p = prev if prev is not None else rate
+        prev = rate
+        want = []
+        for i in range(3):
+            err = sp[i] - rate[i]
+            if integrate:
+                integral[i] = min(lim, max(-lim, integral[i] + ki[i] * err * dt))
+            want.append(kp[i] * err + integral[i] - kd[i] * (rate[i] - p[i]) / dt)
+        assert ctl.update(sp, rate, integrate) == tuple(want)
+
+
+def test_mixer_inverse_curve_equals_thrust_model():
+    from companion.core.thrust_model import inverse_thrust_curve, thrust_curve
+    from sim.flight.mixer import QuadXMixer
+
+    curved = QuadXMixer(4.0, 0.17, 0.016, 0.4)
+    linear = QuadXMixer(4.0, 0.17, 0.016, 0.0)
+    g = np.random.default_rng(2)
+    for _ in range(500):
+        c = float(g.uniform(0, 1))
+        torque = tuple(g.normal(0, 0.05, 3).tolist())
+        rel = linear.mix(c, torque)
+        assert curved.mix(c, torque) == [inverse_thrust_curve(r, 0.4) for r in rel]
+        for u, r in zip(curved.mix(c, torque), rel, strict=True):
+            assert thrust_curve(u, 0.4) == pytest.approx(r, abs=1e-12)
+
+
+def test_truth_state_fast_and_plain_constructors_agree():
+    from sim.physics.state import TRUTH_COLUMNS, TruthState, truth_row
+
+    values = tuple(float(v) for v in range(1, 31))
+    fast = TruthState.from_floats(1.5, values, True)
+    plain = TruthState(1.5, values[0:3], values[3:6], values[6:10], values[10:13],
+                       values[13:16], values[16:19], values[19:23], True,
+                       motor_command=values[23:27], wind_ned=values[27:30])
+    assert fast == plain and fast.floats == values
+    assert fast.position_ned.tolist() == [1.0, 2.0, 3.0] and fast.depth_m == -3.0
+    assert fast.quat_wxyz.tolist() == [7.0, 8.0, 9.0, 10.0]
+    assert fast.wind_ned.tolist() == [28.0, 29.0, 30.0] and fast.on_ground is True
+    row = truth_row(fast)
+    assert len(row) == len(TRUTH_COLUMNS)
+    assert dict(zip(TRUTH_COLUMNS, row, strict=True))["motor_cmd_1"] == 24.0
+    assert dict(zip(TRUTH_COLUMNS, row, strict=True))["thrust_4_n"] == 23.0
+    with pytest.raises(AttributeError):
+        fast.t_s = 2.0  # type: ignore[misc]
+    with pytest.raises(ValueError, match="numbers"):
+        TruthState(0.0, (0, 0), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0),
+                   (0, 0, 0, 0), False)
