@@ -233,6 +233,11 @@ class CompanionService:
             except ValueError as exc:  # a malformed connection string
                 self.flight_log.close()
                 raise ServiceError(str(exc)) from None
+        if self.clock.lockstep and hasattr(self._link, "heartbeat_gap_s"):
+            # A lockstep stand-in pauses in wall time at will (its peers, a plan step): a
+            # HEARTBEAT gap is no restart there, and re-requesting streams mid-run could
+            # shift their phase and break the run's repeatability. Its time never goes back.
+            self._link.heartbeat_gap_s = math.inf
         try:
             await self._link.open()
         except LinkError as exc:
