@@ -364,6 +364,7 @@ class MavlinkLink:
         self._last_boot_ms: int | None = None
         self.reopen = reopen
         self.heartbeat_gap_s = heartbeat_gap_s
+        self.detect_reboots = True  # off for a lockstep simulation (its time is the tick's)
         self._boot_ms_by_type: dict[str, int] = {}
         self._streams: dict[int, float] = {}  # msg id -> rate asked for (Hz), for restores
         self._restart_callbacks: list[Callable[[str], None]] = []
@@ -755,6 +756,8 @@ class MavlinkLink:
         """time_boot_ms of one message type going back by more than a second: a reboot.
         (Compared per type: out-of-order UDP and types stamped at different moments never
         look like one.)"""
+        if not self.detect_reboots:
+            return
         last = self._boot_ms_by_type.get(mtype)
         self._boot_ms_by_type[mtype] = boot_ms
         if last is None or boot_ms + REBOOT_TIME_STEP_MS >= last:

@@ -234,10 +234,12 @@ class CompanionService:
                 self.flight_log.close()
                 raise ServiceError(str(exc)) from None
         if self.clock.lockstep and hasattr(self._link, "heartbeat_gap_s"):
-            # A lockstep stand-in pauses in wall time at will (its peers, a plan step): a
-            # HEARTBEAT gap is no restart there, and re-requesting streams mid-run could
-            # shift their phase and break the run's repeatability. Its time never goes back.
+            # A lockstep simulation is restarted, not rebooted: it pauses in wall time at will
+            # (its peers, a plan step), and a previous run's stand-in may still be heard
+            # at its own time for a moment. Neither is an autopilot reboot, and re-requesting
+            # streams mid-run could shift their phase and break the run's repeatability.
             self._link.heartbeat_gap_s = math.inf
+            self._link.detect_reboots = False
         try:
             await self._link.open()
         except LinkError as exc:
@@ -391,7 +393,7 @@ class CompanionService:
     def _stamp(self, time_boot_ms: int) -> float:
         t = int(time_boot_ms) / 1000.0
         last = self._last_stamp_s
-        if last is not None and t < last - 1.0:
+        if last is not None and t < last - 1.0 and not self.clock.lockstep:
             self._autopilot_clock_restarted(last, t)
         self._last_stamp_s = t
         self.clock.observe(t)
