@@ -76,12 +76,15 @@ class LockstepClock:
 
     If the stand-in falls silent (killed, hung) for `stall_s` of wall time, time advances in
     wall time instead, so the heartbeat timeout and the failsafes still fire: a dead
-    stand-in is never a deadlock on this side either.
+    stand-in is never a deadlock on this side either. `stall_s` stays below the stand-in's
+    own 5 s wait for a silent peer but well above a loaded host's pauses: at 1 s, a stand-in
+    briefly waiting on another lockstep peer made the attitude look stale and tripped a
+    spurious failsafe (seen in the e2e packet-loss flight on a busy machine).
     """
 
     lockstep = True
 
-    def __init__(self, stall_s: float = 1.0, monotonic=time.monotonic) -> None:
+    def __init__(self, stall_s: float = 3.0, monotonic=time.monotonic) -> None:
         self._now = 0.0  # the stand-in's time: last tick (or telemetry stamp)
         self._stall_s = 0.0  # wall time run on since the stand-in fell silent
         self._ticks: asyncio.Queue[float] = asyncio.Queue()
