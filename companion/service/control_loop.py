@@ -42,6 +42,7 @@ from companion.core.actuation import (
     yaw_of,
 )
 from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, TargetAboveHorizon
+from companion.core.quaternion import quat_from_euler, slerp
 from companion.service.state_machine import SetpointKind
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -52,32 +53,9 @@ MAX_ATTITUDE_EXTRAPOLATION_S = 0.05
 # -------------------------------------------------------------------------- attitude buffer
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
-    dot = float(q0 @ q1)
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + s * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = math.acos(dot)
-    sin_t = math.sin(theta)
-    q = (math.sin((1 - s) * theta) * q0 + math.sin(s * theta) * q1) / sin_t
-    return q / np.linalg.norm(q)
-
-
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """ZYX Euler angles (ATTITUDE message) to [w, x, y, z] body->NED."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
+    return np.array(quat_from_euler(roll, pitch, yaw))
 
 
 class AttitudeBuffer:
@@ -149,7 +127,7 @@ class AttitudeBuffer:
         i = bisect.bisect_right(self._t, t_s)
         t0, t1 = self._t[i - 1], self._t[i]
         s = (t_s - t0) / (t1 - t0)
-        q = _slerp(self._q[i - 1], self._q[i], s)
+        q = slerp(self._q[i - 1], self._q[i], s)
         w = (1 - s) * self._w[i - 1] + s * self._w[i]
         return quaternion_to_rotation(q), w
 
