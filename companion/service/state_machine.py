@@ -220,7 +220,11 @@ def step(
         if state != State.WAITING_FOR_AUTOPILOT:
             severity = SEVERITY_CRITICAL if state in (State.ENGAGED, State.FAILSAFE) else SEVERITY_WARNING
             s.go(State.WAITING_FOR_AUTOPILOT, "autopilot heartbeat lost", severity)
-        _reply_refused(s, request, "no autopilot heartbeat")
+        if request == Request.DISENGAGE:
+            # Nothing is engaged without an autopilot: a disengage is already satisfied.
+            s.actions.append(Reply(request, True, "not engaged (no autopilot heartbeat)"))
+        else:
+            _reply_refused(s, request, "no autopilot heartbeat")
         return s.machine, s.actions
     if state == State.WAITING_FOR_AUTOPILOT:
         s.go(State.READY, f"autopilot found ({obs.dialect}, {obs.mode_name})")

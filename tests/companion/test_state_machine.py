@@ -290,3 +290,14 @@ def test_transition_text_for_statustext():
     t = [a for a in actions if isinstance(a, Transition)][0]
     assert t.text().startswith("IBVS engaged")
     assert len(t.text()) <= 200
+
+
+
+def test_disengage_without_a_heartbeat_is_already_satisfied():
+    """Nothing can be engaged without an autopilot, so a disengage is answered OK, not refused."""
+    m = engaged_machine()
+    m2, actions = run(m, replace(GOOD, t_s=5.0, heartbeat_age_s=3.5), request=Request.DISENGAGE)
+    assert m2.state == State.WAITING_FOR_AUTOPILOT
+    assert [r.accepted for r in replies(actions)] == [True]
+    _, actions = run(m2, replace(GOOD, t_s=6.0, heartbeat_age_s=4.5), request=Request.ENGAGE)
+    assert [r.accepted for r in replies(actions)] == [False]
