@@ -472,11 +472,12 @@ class ControlLoop:
         if rec is None or rec.terms is None or dt <= 0.0:
             return
         dt = min(dt, MAX_FRAME_GAP_S)
-        freeze = (
-            self.s.freeze_adaptation_when_saturated
-            and self.last_command is not None
-            and self.last_command.limited
-        )
+        # The tick re-derives its command from the frame's thrust vector, which the frame
+        # already clipped: that re-derived command never reads as saturated again, so the
+        # frame's own command says whether the law's demand sat on a limit.
+        frame_saturated = rec.command is not None and rec.command.saturated
+        tick_limited = self.last_command is not None and self.last_command.limited
+        freeze = self.s.freeze_adaptation_when_saturated and (frame_saturated or tick_limited)
         self.adaptive = law.integrate_adaptation(
             self.adaptive, self.s.gains, rec.W_body, rec.eta_body, rec.terms, dt,
             freeze_rhohat=freeze, rhohat_bounds=self.s.rhohat_bounds,

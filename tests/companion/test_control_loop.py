@@ -190,3 +190,29 @@ def test_trim_compensation_removes_the_trim_offset():
           f"compensation (trim estimate {np.round(loop.trim_xy, 4).tolist()})")
     np.testing.assert_allclose(loop.trim_xy, trim, atol=2e-3)
     assert on < 0.3 * off
+
+
+def _saturating_flight(freeze: bool) -> ControlLoop:
+    """Far off-axis and close: the law demands a climb beyond the thrust limit, held for
+    many ticks (the ticks between frames re-derive the command from the clipped vector)."""
+    loop = _loop(freeze_adaptation_when_saturated=freeze)
+    loop.engage(0.4)
+    p0 = np.array([2.0, 1.5, -3.0])
+    loop.on_frame(0.40, true_rays_body(PTS, p0, np.eye(3)), True, engaged=True)
+    loop.on_frame(0.44, true_rays_body(PTS, p0 + [0.0, 0.0, 0.02], np.eye(3)), True,
+                  engaged=True)
+    assert loop.latest.command.saturated  # the premise: the demand is beyond the limits
+    for k in range(1, 40):
+        cmd = loop.tick(0.44 + 0.02 * k, SetpointKind.CONTROL, landed=False)
+    assert not cmd.rate_limited  # settled on the held vector: only the frame says saturated
+    return loop
+
+
+def test_rhohat_is_frozen_while_the_frame_command_is_saturated():
+    """FLIGHT-NOTES item 3 extension: no rhohat wind-up while the demand sits on a limit,
+    even on ticks whose re-derived command is no longer rate limited; dhat still adapts."""
+    frozen = _saturating_flight(freeze=True)
+    assert frozen.adaptive.rhohat == frozen.s.rhohat0
+    assert frozen.adaptive.dhat != pytest.approx(frozen.s.dhat0_m, rel=1e-6)
+    free = _saturating_flight(freeze=False)
+    assert free.adaptive.rhohat != pytest.approx(free.s.rhohat0, rel=1e-6)
