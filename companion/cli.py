@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "check": ("companion.cli_commands.check", "pre-flight check of link, streams, params, camera"),
     "plot": ("companion.plotting.command", "draw the paper's figures from a flight log"),
     "demo": ("sim.demo.command", "one-command demo: stand-in + companion, closed loop"),
+    "sweep": ("sim.sweep.command", "Monte Carlo campaign of randomized demo flights"),
 }
 
 

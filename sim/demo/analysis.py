@@ -70,6 +70,8 @@ class CompanionLog:
     engagements: int
     failsafes: list[str]  # the companion's failsafe reasons
     frames: np.ndarray  # (N, 3): t, dhat, rhohat of the engaged frames
+    # (t, reason) of each failsafe, so a score can keep only those inside its window
+    failsafe_events: tuple[tuple[float, str], ...] = ()
 
     def transitions(self) -> list[dict]:
         return [r for r in self.records if r.get("kind") == "event" and "to" in r]
@@ -82,6 +84,7 @@ def read_companion_log(path: str | Path) -> CompanionLog:
     t_eng = t_dis = None
     engagements = 0
     failsafes: list[str] = []
+    events: list[tuple[float, str]] = []
     for r in records:
         if r.get("kind") != "event" or "to" not in r:
             continue
@@ -91,11 +94,13 @@ def read_companion_log(path: str | Path) -> CompanionLog:
         elif r.get("from") == "engaged" and t_dis is None:
             t_dis = float(r["t"])
         if r["to"] == "failsafe":
-            failsafes.append(f"companion at {float(r['t']):.2f} s: {r.get('text', '')}")
+            text = f"companion at {float(r['t']):.2f} s: {r.get('text', '')}"
+            failsafes.append(text)
+            events.append((float(r["t"]), text))
     frames = np.array([(r["t"], r["dhat"], r["rhohat"]) for r in records
                        if r.get("kind") == "frame" and r.get("engaged")
                        and r.get("dhat") is not None], float).reshape(-1, 3)
-    return CompanionLog(records, t_eng, t_dis, engagements, failsafes, frames)
+    return CompanionLog(records, t_eng, t_dis, engagements, failsafes, frames, tuple(events))
 
 
 def autopilot_failsafes(truth: Truth, t0: float, t1: float) -> list[str]:
@@ -122,7 +127,11 @@ def summarize(truth: Truth, log: CompanionLog, *, t_end: float | None = None,
         raise ValueError(f"no ground truth between engagement ({t0:.2f} s) and {t1:.2f} s")
     t = truth.t[sel] - t0
     pos = truth.position[sel]
-    failsafes = log.failsafes + autopilot_failsafes(truth, t0, t1)
+    # Only the failsafes inside the scored window: the landing that follows it (the depth
+    # estimate leaving its range near the floor) is not the servo's.
+    companion = ([text for t, text in log.failsafe_events if t0 <= t <= t1]
+                 if log.failsafe_events else log.failsafes)
+    failsafes = companion + autopilot_failsafes(truth, t0, t1)
     # ground contact while the companion flew (not the landing at the end)
     contact = bool(truth.on_ground[sel].any())
     s = score(t, pos, np.asarray(goal, float), failsafes=failsafes, ground_contact=contact)

@@ -7,6 +7,9 @@ disarm) and writes to `--out` (default out/demo): the companion's flight log and
 stand-in's ground truth, the paper's four figures of this flight, the 3-D trajectory and
 summary.json. Lockstep (deterministic, faster than real time) unless `--realtime`.
 
+`--randomize` flies the scenario that `ibvs sweep` draws from the same seed (random start,
+dhat(0), mass, image noise, gusts; sim/sweep/scenario.py) instead of the paper's.
+
 Exit codes: 0 flown and converged; 1 the flight failed or did not converge (the message says
 what happened; both processes are stopped); 2 bad options.
 """
@@ -45,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tuned (configs/gains_tuned.toml, default), paper "
                              "(configs/gains_paper.toml) or a TOML file with a [gains] table")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    parser.add_argument("--randomize", action="store_true",
+                        help="fly the randomized scenario of this seed (start, dhat(0), mass, "
+                             "noise, gusts): flight K of `ibvs sweep` (docs/SWEEP.md)")
     parser.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     parser.add_argument("--realtime", action="store_true",
                         help="real time, for watching: camera views on :8090 and :8091")
@@ -78,12 +84,25 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         console.print(f"ibvs demo: --out {out} exists and is not a folder")
         return EXIT_USAGE
-    spec = FlightSpec(dialect=args.dialect, gains=args.gains, seed=args.seed,
-                      realtime=args.realtime, out_dir=out, sim_limit_s=args.sim_limit,
-                      wall_limit_s=args.wall_limit,
-                      say=lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
-                                                     soft_wrap=True))
-    console.rule(f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}")
+    options = {"realtime": args.realtime, "sim_limit_s": args.sim_limit,
+               "wall_limit_s": args.wall_limit,
+               "say": lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
+                                                 soft_wrap=True)}
+    title = f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}"
+    if args.randomize:
+        from sim.sweep.campaign import flight_spec
+
+        spec, scenario = flight_spec(args.seed, args.dialect, args.gains, out, **options)
+        title += " (randomized)"
+    else:
+        spec = FlightSpec(dialect=args.dialect, gains=args.gains, seed=args.seed, out_dir=out,
+                          **options)
+    console.rule(title)
+    if args.randomize:
+        s = scenario
+        console.print(f"scenario of seed {s.seed}: start {list(s.start_ned_m)} m, dhat(0) "
+                      f"{s.dhat0_m:g} m (d = {s.depth_m:g} m), mass x{s.mass_scale:g}, image "
+                      f"noise {s.noise_std:g}, gusts {s.gust_std_m_s:g} m/s")
     result = run_flight(spec)
     if result.summary is not None and not args.no_figures and result.flight_log is not None:
         try:

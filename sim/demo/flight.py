@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import os
 import shutil
 import signal
@@ -128,7 +129,10 @@ class FlightSpec:
     # Extra TOML tables for the generated config, merged over the defaults, e.g.
     # {"faults": {"frame_drop": 0.1}, "physics": {"rotor_drag_per_s": 0.0}}.
     tables: dict[str, dict] = field(default_factory=dict)
-    takeoff_alt_m: float = 3.0
+    # Where the companion engages: the stand-in spawns the vehicle below it on the floor
+    # (`[scenario] spawn_ned_m`) and the autopilot takes off to its height.
+    start_ned_m: tuple[float, float, float] = START_NED_M
+    takeoff_alt_m: float | None = None  # None: the start's height above the floor
     start_tolerance_m: float = 0.15
     hold_s: float = 10.0  # hold after settling (5 % band) before landing
     servo_s: float | None = None  # fly exactly this long after engagement instead
@@ -142,6 +146,22 @@ class FlightSpec:
     wall_limit_s: float = 600.0
     prefer_default_ports: bool = True
     say: Callable[[str], None] | None = None  # progress lines (None: silent)
+
+    def takeoff_altitude_m(self) -> float:
+        return -self.start_ned_m[2] if self.takeoff_alt_m is None else self.takeoff_alt_m
+
+    def check(self) -> None:
+        """Raise ValueError naming what is wrong with this spec (before anything starts)."""
+        if self.dialect not in ("px4", "ardupilot"):
+            raise ValueError(f"dialect must be px4 or ardupilot, got {self.dialect!r}")
+        gains_file(self.gains)
+        start = tuple(self.start_ned_m)
+        if len(start) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v)
+                                      for v in start):
+            raise ValueError(f"start_ned_m must be 3 finite numbers (NED, m), got {start!r}")
+        if not 0.5 <= self.takeoff_altitude_m() <= 100.0:
+            raise ValueError(f"the takeoff height must be 0.5..100 m, got "
+                             f"{self.takeoff_altitude_m():g} m (start_ned_m z = {start[2]:g})")
 
 
 @dataclass
@@ -205,6 +225,9 @@ def flight_config(spec: FlightSpec, ports: Ports, out_dir: Path, control_socket:
         # the plan follows the position on the GCS link: 1 Hz there by default
         "telemetry": {"normal": {"LOCAL_POSITION_NED": 10.0, "HEARTBEAT": 1.0}},
         "autopilot": {"dialect": spec.dialect},
+        # the vehicle waits on the floor below the start; the takeoff climbs to it
+        "scenario": {"spawn_ned_m": [float(spec.start_ned_m[0]), float(spec.start_ned_m[1]),
+                                     0.0]},
         "service": {
             "link_url": f"udpin:127.0.0.1:{ports.companion}",
             "camera_source": f"sim://127.0.0.1:{ports.frames}",
@@ -447,17 +470,18 @@ class Plan:
         elif self.phase == "arm":
             self._step_cmd(t, ("arm",), "takeoff", "ibvs arm", tries=10, done=lambda: o.armed)
         elif self.phase == "takeoff":
-            self._step_cmd(t, ("takeoff", "--alt", f"{spec.takeoff_alt_m:g}"), "climb",
+            self._step_cmd(t, ("takeoff", "--alt", f"{spec.takeoff_altitude_m():g}"), "climb",
                            "ibvs takeoff", done=lambda: o.airborne())
         elif self.phase == "climb":
             if o.position is None:
                 return
-            err = float(np.linalg.norm(o.position - np.array(START_NED_M)))
+            err = float(np.linalg.norm(o.position - np.array(spec.start_ned_m)))
             if err < spec.start_tolerance_m and o.speed() < 0.05 and t - self.phase_t > 3.0:
                 self._enter("offboard", t)
             elif t - self.phase_t > 45.0:
-                raise FlightFailed(f"the vehicle did not reach the start {START_NED_M} within "
-                                   f"45 s of the takeoff (at {np.round(o.position, 2).tolist()})")
+                raise FlightFailed(f"the vehicle did not reach the start {spec.start_ned_m} "
+                                   f"within 45 s of the takeoff (at "
+                                   f"{np.round(o.position, 2).tolist()})")
         elif self.phase == "offboard":
             self._step_cmd(t, ("mode", "offboard"), "engage", "ibvs mode offboard", tries=5,
                            done=lambda: o.mode in ("offboard", "guided_nogps"))
@@ -697,9 +721,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     failed flight (FlightResult.failure says what happened); raises ValueError for bad specs."""
     say = spec.say or (lambda _text: None)
     out_dir = Path(spec.out_dir).resolve()  # the processes run in the repository folder
-    if spec.dialect not in ("px4", "ardupilot"):
-        raise ValueError(f"dialect must be px4 or ardupilot, got {spec.dialect!r}")
-    gains_file(spec.gains)  # a clear error before anything starts
+    spec.check()  # a clear error before anything starts
     for sub in ("truth", "companion"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     out_dir.mkdir(parents=True, exist_ok=True)

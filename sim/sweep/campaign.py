@@ -1,0 +1,262 @@
+"""A Monte Carlo campaign of randomized demo flights (issue 5 section 4).
+
+Flight K (K = seed, seed + 1, ...) flies the scenario `sim.sweep.scenario.draw_scenario(K)`
+with the demo's flight plan (sim/demo/flight.py) in a worker process; each flight starts
+its own stand-in and companion on fresh ports. `ibvs demo --seed K --randomize` (plus the
+campaign's --dialect and --gains) replays flight K: it builds the same FlightSpec through
+`flight_spec` below.
+
+Success of a flight: the summary says `converged` (DESIGN.md "Scoring a flight": settled
+into 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact) AND the final
+error is <= 2 cm (issue 5 section 2, the tuned gains' target). A flight that never engaged
+(no summary) is a failure too.
+
+The statistics (pure functions below) and the report are computed from the flight records
+alone, so sweep.json can be re-reported without flying again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+SUCCESS_FINAL_ERROR_M = 0.02
+WORST_SHOWN = 10
+FLIGHT_WALL_LIMIT_S = 600.0
+FLIGHT_SIM_LIMIT_S = 240.0
+
+
+@dataclass(frozen=True)
+class FlightJob:
+    seed: int
+    dialect: str
+    gains: str
+    out_dir: str
+    keep_logs: bool = False
+
+
+def flight_spec(seed: int, dialect: str = "px4", gains: str = "tuned", out_dir: Path | str =
+                "out/demo", **overrides):
+    """The randomized FlightSpec of flight `seed` and its Scenario (shared with `ibvs demo
+    --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields (ports,
+    output, progress) that do not change what is flown up to the end of the scored hold."""
+    from sim.demo.flight import FlightSpec
+    from sim.sweep.scenario import randomized_spec
+
+    fields = {"sim_limit_s": FLIGHT_SIM_LIMIT_S, **overrides}
+    base = FlightSpec(dialect=dialect, gains=gains, seed=seed, out_dir=Path(out_dir), **fields)
+    return randomized_spec(base)
+
+
+def replay_command(seed: int, dialect: str, gains: str) -> str:
+    """The command line that flies campaign flight `seed` again, alone."""
+    extra = "" if dialect == "px4" else f" --dialect {dialect}"
+    extra += "" if gains == "tuned" else f" --gains {gains}"
+    return f"ibvs demo --seed {seed} --randomize{extra}"
+
+
+def is_success(summary: dict | None) -> bool:
+    if not summary:
+        return False
+    error = summary.get("final_position_error_m")
+    return bool(summary.get("converged")) and error is not None and (
+        error <= SUCCESS_FINAL_ERROR_M)
+
+
+def fly_one(job: FlightJob) -> dict:
+    """Worker: fly one randomized flight; its record for sweep.json (never raises)."""
+    out = Path(job.out_dir)
+    record: dict = {"seed": job.seed, "replay": replay_command(job.seed, job.dialect, job.gains),
+                    "out_dir": str(out)}
+    try:
+        # landing adds nothing to the scores (they end where the plan asks to land)
+        spec, scenario = flight_spec(job.seed, job.dialect, job.gains, out, land=False,
+                                     prefer_default_ports=False,
+                                     wall_limit_s=FLIGHT_WALL_LIMIT_S)
+        record["draws"] = scenario.to_dict()
+        from sim.demo.flight import run_flight
+
+        result = run_flight(spec)
+        record.update({"failure": result.failure, "summary": result.summary,
+                       "wall_s": round(result.wall_s, 2), "sim_s": round(result.sim_s, 2)})
+    except Exception as exc:  # noqa: BLE001 - one broken flight must not end the campaign
+        record.update({"failure": f"{type(exc).__name__}: {exc}", "summary": None})
+    record["success"] = is_success(record.get("summary"))
+    if record["success"] and not job.keep_logs:
+        # 3 MB of logs per flight: keep the failures' (to investigate), drop the rest
+        for sub in ("truth", "companion"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+    return record
+
+
+def run_campaign(seeds: Iterable[int], *, dialect: str, gains: str, out_dir: Path,
+                 workers: int, keep_logs: bool = False,
+                 on_done: Callable[[dict], None] | None = None) -> list[dict]:
+    """Fly every seed in `workers` processes; records sorted by seed."""
+    import multiprocessing
+
+    jobs = [FlightJob(s, dialect, gains, str(out_dir / "flights" / f"seed-{s:06d}"), keep_logs)
+            for s in seeds]
+    records: list[dict] = []
+    # spawn: a fresh interpreter per worker, nothing inherited from the parent's threads
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        pending = {pool.submit(fly_one, job): job for job in jobs}
+        try:
+            while pending:
+                done, _ = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    job = pending.pop(fut)
+                    try:
+                        rec = fut.result()
+                    except Exception as exc:  # noqa: BLE001 - a worker process died
+                        rec = {"seed": job.seed, "failure": f"worker died: {exc}",
+                               "summary": None, "success": False,
+                               "replay": replay_command(job.seed, dialect, gains)}
+                    records.append(rec)
+                    if on_done is not None:
+                        on_done(rec)
+        except KeyboardInterrupt:
+            for fut in pending:
+                fut.cancel()
+            raise
+    return sorted(records, key=lambda r: r["seed"])
+
+
+# ------------------------------------------------------------------------------ statistics
+
+
+def quantile(values: list[float], q: float) -> float:
+    """Linear-interpolated quantile (numpy's default) of a non-empty list."""
+    xs = sorted(values)
+    pos = q * (len(xs) - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
+
+
+def distribution(values: list[float]) -> dict | None:
+    if not values:
+        return None
+    return {"n": len(values), "median": quantile(values, 0.5), "p90": quantile(values, 0.9),
+            "p99": quantile(values, 0.99), "max": max(values)}
+
+
+def _badness(rec: dict) -> tuple:
+    """Sort key, worst first: failures, then the largest final error, then the slowest."""
+    s = rec.get("summary") or {}
+    err = s.get("final_position_error_m")
+    settle = s.get("settling_time_s")
+    return (rec.get("success", False), -(err if err is not None else math.inf),
+            -(settle if settle is not None else math.inf))
+
+
+def statistics(records: list[dict]) -> dict:
+    n = len(records)
+    ok = [r for r in records if r.get("success")]
+    summaries = [r["summary"] for r in records if r.get("summary")]
+    settle = [s["settling_time_s"] for s in summaries if s.get("settling_time_s") is not None]
+    err = [s["final_position_error_m"] for s in summaries
+           if s.get("final_position_error_m") is not None]
+    return {
+        "flights": n,
+        "successes": len(ok),
+        "success_rate": len(ok) / n if n else 0.0,
+        "not_settled": sum(1 for s in summaries if s.get("settling_time_s") is None),
+        "no_summary": n - len(summaries),
+        "settling_time_s": distribution(settle),
+        "final_position_error_m": distribution(err),
+        "overshoot_xy_percent": distribution([s["overshoot_xy_percent"] for s in summaries
+                                              if s.get("overshoot_xy_percent") is not None]),
+        "max_tilt_deg": distribution([s["max_tilt_deg"] for s in summaries
+                                      if s.get("max_tilt_deg") is not None]),
+        "worst": [r["seed"] for r in sorted(records, key=_badness)[:WORST_SHOWN]],
+    }
+
+
+def why_failed(rec: dict) -> str:
+    """One line: what made this flight fail (or its scores when it succeeded)."""
+    s = rec.get("summary")
+    if s is None:
+        return rec.get("failure") or "no summary"
+    parts = []
+    if s.get("failsafes"):
+        parts.append("failsafe: " + "; ".join(s["failsafes"]))
+    if s.get("ground_contact"):
+        parts.append("ground contact")
+    if s.get("settling_time_s") is None:
+        parts.append("never settled into 5 %")
+    err = s.get("final_position_error_m")
+    if err is not None and err > SUCCESS_FINAL_ERROR_M:
+        parts.append(f"final error {err * 100:.1f} cm > {SUCCESS_FINAL_ERROR_M * 100:g} cm")
+    if rec.get("failure") and not parts:
+        parts.append(rec["failure"])
+    return ", ".join(parts) if parts else "ok"
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
+    return "-" if value is None else f"{value * scale:.{digits}f}"
+
+
+def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
+    """sweep.md: the campaign's table, distributions and worst cases."""
+    by_seed = {r["seed"]: r for r in records}
+    lines = [
+        f"# ibvs sweep: {stats['flights']} flights, {meta['dialect']}, gains {meta['gains']}",
+        "",
+        f"Seeds {meta['first_seed']}..{meta['first_seed'] + stats['flights'] - 1}, "
+        f"{meta['workers']} workers, {meta['wall_s']:.0f} s wall. Success = converged "
+        f"(sim/scoring.py) and final error <= {SUCCESS_FINAL_ERROR_M * 100:g} cm.",
+        "",
+        f"**Success rate: {stats['successes']}/{stats['flights']} "
+        f"({stats['success_rate'] * 100:.1f} %)**; never settled: {stats['not_settled']}, "
+        f"no summary (failed before or at engagement): {stats['no_summary']}.",
+        "",
+        "| score | n | median | p90 | p99 | max |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    rows = (("settling time (5 %), s", "settling_time_s", 1.0, 2),
+            ("final error, cm", "final_position_error_m", 100.0, 2),
+            ("overshoot x-y, %", "overshoot_xy_percent", 1.0, 1),
+            ("max tilt, deg", "max_tilt_deg", 1.0, 1))
+    for label, key, scale, digits in rows:
+        d = stats.get(key)
+        if d is None:
+            lines.append(f"| {label} | 0 | - | - | - | - |")
+            continue
+        lines.append(f"| {label} | {d['n']} | " + " | ".join(
+            _fmt(d[q], scale, digits) for q in ("median", "p90", "p99", "max")) + " |")
+    lines += ["", "## Worst flights", "",
+              "| seed | start (m) | dhat0/d | mass | noise | gust (m/s) | settle (s) | "
+              "error (cm) | verdict | replay |",
+              "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
+    for seed in stats["worst"]:
+        r = by_seed[seed]
+        d = r.get("draws") or {}
+        s = r.get("summary") or {}
+        start = d.get("start_ned_m")
+        ratio = (d["dhat0_m"] / -start[2]) if start else None
+        lines.append(
+            f"| {seed} | {[round(v, 2) for v in start] if start else '-'} | {_fmt(ratio)} | "
+            f"{_fmt(d.get('mass_scale'))} | {_fmt(d.get('noise_std'), 1, 1)} | "
+            f"{_fmt(d.get('gust_std_m_s'))} | {_fmt(s.get('settling_time_s'))} | "
+            f"{_fmt(s.get('final_position_error_m'), 100.0)} | "
+            f"{'ok' if r.get('success') else why_failed(r)} | `{r['replay']}` |")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(out_dir: Path, meta: dict, records: list[dict]) -> tuple[dict, str]:
+    stats = statistics(records)
+    report = report_markdown(meta, stats, records)
+    (out_dir / "sweep.json").write_text(json.dumps(
+        {"meta": meta, "statistics": stats, "flights": records}, indent=1) + "\n")
+    (out_dir / "sweep.md").write_text(report)
+    return stats, report

@@ -1,0 +1,117 @@
+"""`ibvs sweep`: a Monte Carlo campaign of randomized demo flights (docs/SWEEP.md).
+
+N flights, seeds S .. S+N-1, each a full closed loop (`ibvs sim --lockstep` + `ibvs run` +
+the demo's plan) in one of W worker processes, with a progress bar. Prints and writes
+(DIR/sweep.md, DIR/sweep.json) the success rate, the distributions of the settling time and
+the final error, and the worst flights, each with the `ibvs demo --seed K --randomize`
+command that flies it again.
+
+Exit codes: 0 the campaign ran (whatever its success rate); 1 interrupted; 2 bad options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_INTERRUPTED = 1
+EXIT_USAGE = 2
+MAX_FLIGHTS = 100_000
+MAX_WORKERS = 64
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--flights", type=int, default=200, metavar="N",
+                        help="number of flights (default 200)")
+    parser.add_argument("--workers", type=int, default=2, metavar="W",
+                        help="parallel flights (default 2; each is 2 processes + a worker)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S",
+                        help="seed of the first flight; flight i uses S + i (default 0)")
+    parser.add_argument("--dialect", choices=("px4", "ardupilot"), default="px4",
+                        help="the stand-in's autopilot personality (default px4)")
+    parser.add_argument("--gains", default="tuned",
+                        help="tuned (default), paper or a TOML file with a [gains] table")
+    parser.add_argument("--out", default="out/sweep", metavar="DIR",
+                        help="output folder (default out/sweep)")
+    parser.add_argument("--keep-logs", action="store_true",
+                        help="keep every flight's logs (default: only the failed flights')")
+
+
+def _check(args: argparse.Namespace) -> str | None:
+    from sim.demo.flight import gains_file
+
+    if not 1 <= args.flights <= MAX_FLIGHTS:
+        return f"--flights must be 1..{MAX_FLIGHTS}, got {args.flights}"
+    if not 1 <= args.workers <= MAX_WORKERS:
+        return f"--workers must be 1..{MAX_WORKERS}, got {args.workers}"
+    if args.seed < 0:
+        return f"--seed must be >= 0, got {args.seed}"
+    try:
+        gains_file(args.gains)
+    except ValueError as exc:
+        return str(exc)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return f"--out {out} exists and is not a folder"
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from sim.sweep.campaign import run_campaign, write_outputs
+
+    console = Console(highlight=False)
+    problem = _check(args)
+    if problem:
+        console.print(f"ibvs sweep: {problem}")
+        return EXIT_USAGE
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = range(args.seed, args.seed + args.flights)
+    console.rule(f"ibvs sweep: {args.flights} flights, {args.dialect}, gains {args.gains}, "
+                 f"{args.workers} workers")
+    successes = failures = 0
+    wall0 = time.monotonic()
+    progress = Progress(TextColumn("[bold]flights"), BarColumn(), MofNCompleteColumn(),
+                        TextColumn("{task.fields[tally]}"), TimeElapsedColumn(),
+                        TimeRemainingColumn(), console=console)
+    with progress:
+        task = progress.add_task("flights", total=args.flights, tally="")
+
+        def on_done(rec: dict) -> None:
+            nonlocal successes, failures
+            if rec.get("success"):
+                successes += 1
+            else:
+                failures += 1
+                from sim.sweep.campaign import why_failed
+                progress.console.print(f"[red]seed {rec['seed']} failed[/red]: "
+                                       f"{why_failed(rec)}  ({rec['replay']})")
+            progress.update(task, advance=1,
+                            tally=f"[green]{successes} ok[/green] [red]{failures} failed[/red]")
+
+        try:
+            records = run_campaign(seeds, dialect=args.dialect, gains=args.gains, out_dir=out,
+                                   workers=args.workers, keep_logs=args.keep_logs,
+                                   on_done=on_done)
+        except KeyboardInterrupt:
+            console.print("ibvs sweep: interrupted (the running flights stop their processes)")
+            return EXIT_INTERRUPTED
+    meta = {"dialect": args.dialect, "gains": args.gains, "first_seed": args.seed,
+            "workers": args.workers, "wall_s": time.monotonic() - wall0}
+    stats, report = write_outputs(out, meta, records)
+    console.print(report, markup=False, soft_wrap=True)
+    console.print(f"written: {out / 'sweep.md'}, {out / 'sweep.json'}; "
+                  f"failed flights' logs under {out / 'flights'}")
+    return EXIT_OK
