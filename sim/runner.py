@@ -260,6 +260,12 @@ class Simulation:
             for msg, _addr in link.poll():
                 self._process(msg, link_id)
         self._drain_outbox()
+        self._send_batches()  # answers go out now, not at the end of the next tick
+
+    def _send_batches(self) -> None:
+        """Write every link's collected frames (a few datagrams per link, see run())."""
+        for link in self.links.values():
+            link.send_batch()
 
     def _process(self, msg, link_id: int) -> None:
         try:
@@ -423,6 +429,7 @@ class Simulation:
     def _tick_barrier(self) -> None:
         """End of a lockstep tick: markers out, then wait for every peer's acknowledgement."""
         now_ms = self.ap.time_boot_ms
+        self._send_batches()  # the tick's telemetry, before its marker
         if self.frame_server is not None:
             # in-stream tick record, then a bounded wait until clients hold every byte
             self.frame_server.publish_tick(self.ap.time_usec)
@@ -434,6 +441,7 @@ class Simulation:
         for peer in self.peers.values():
             peer.waiting_since_wall = start
             self._send_to_link(peer.link, marker, exempt=True)
+        self._send_batches()
         fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
         timeout = self.cfg.lockstep.peer_timeout_s
         while True:
@@ -450,6 +458,7 @@ class Simulation:
             if readable or any(isinstance(link, TcpLink) for link in self.links.values()):
                 self._poll_links()
         self._in_barrier = False
+        self._send_batches()  # e.g. the STATUSTEXT of a dropped peer
 
     def _drop_peer(self, peer: Peer) -> None:
         self.peers.pop((peer.link, peer.sysid, peer.compid), None)
@@ -548,7 +557,22 @@ class Simulation:
     # ------------------------------------------------------------------ the loop
 
     def run(self, duration_s: float | None = None) -> RunSummary:
-        """Run until `duration_s` of simulated time (None: until stop()/Ctrl-C)."""
+        """Run until `duration_s` of simulated time (None: until stop()/Ctrl-C).
+
+        While running, each link collects what it sends and writes it as a few datagrams
+        (as PX4 does once per loop iteration): at the end of each lockstep tick, before its
+        marker, and in real time after each physics step; answers to received messages go
+        out as soon as they are handled.
+        """
+        for link in self.links.values():
+            link.begin_batch()
+        try:
+            return self._run(duration_s)
+        finally:
+            for link in self.links.values():
+                link.end_batch()
+
+    def _run(self, duration_s: float | None) -> RunSummary:
         wall0 = time.monotonic()
         end_step = None if duration_s is None else self.step_index + int(
             round(duration_s / self.dt_s))
@@ -586,6 +610,8 @@ class Simulation:
                 if has_tcp or not fds or self.step_index % 4 == 0:
                     self._poll_links()  # TCP has no select() here; UDP is also polled
             self.step()
+            if not self.lockstep:
+                self._send_batches()  # the end of a real-time loop iteration
         if self.truth_log is not None:
             self.truth_log.flush()
         return self.summary(time.monotonic() - wall0)

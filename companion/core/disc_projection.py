@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from companion.core.camera_model import CameraModel
@@ -258,6 +259,148 @@ def _from_outline(name, outline, whole_in_field, rect) -> DiscProjection:
     return DiscProjection(name, outline, visible, centroid, area, full_area, whole_in_field and inside)
 
 
+class DiscProjector:
+    """`project_discs` prepared for one camera and one set of discs (the renderer's form).
+
+    Everything that does not change from frame to frame is worked out once: the discs' rim
+    samples in NED for each vertex count used, the field cone, the image rectangle and the
+    lens terms. A frame then costs a handful of vectorised calls: one affine map of every
+    disc's rim to the optical frame, one lens call for every outline wholly in the field,
+    one batched shoelace. `project_discs` is this, built for one call.
+
+    centers_ned (n, 3), radii_m (n,): the discs; names: one per disc (default "0", "1", ...);
+    tol_px: chord error allowed on the outline; cos_limit: from `field_limit_cos(camera)`.
+    """
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        centers_ned: np.ndarray,
+        radii_m: np.ndarray,
+        *,
+        names: list[str] | None = None,
+        tol_px: float = 0.01,
+        cos_limit: float | None = None,
+    ) -> None:
+        centers = np.asarray(centers_ned, dtype=np.float64).reshape(-1, 3)
+        radii = np.asarray(radii_m, dtype=np.float64).ravel()
+        require_finite("disc centres", centers)
+        if radii.size != len(centers) or not np.all(radii > 0) or not np.all(np.isfinite(radii)):
+            raise CameraModelError(f"need one positive finite radius per disc, got {radii.tolist()}")
+        if not tol_px > 0:
+            raise CameraModelError(f"tol_px must be positive, got {tol_px!r}")
+        if camera.kind not in ("fisheye", "pinhole"):
+            raise CameraModelError("the ideal spherical camera has no pixels")
+        self.camera = camera
+        self.names = list(names) if names is not None else [str(i) for i in range(len(centers))]
+        if len(self.names) != len(centers):
+            raise CameraModelError(f"need one name per disc: {len(centers)} discs, "
+                                   f"{len(self.names)} names")
+        self.tol_px = float(tol_px)
+        self.cos_limit = field_limit_cos(camera) if cos_limit is None else float(cos_limit)
+        self._centers = centers
+        self._radii = radii
+        self._radii_list = radii.tolist()
+        self._rect = image_rect(camera)
+        self._fisheye = camera.kind == "fisheye"
+        self._K, self._dist = camera.K, camera.dist
+        self._zero = np.zeros(3)
+        self._focal_px = float(max(camera.K[0, 0], camera.K[1, 1]))
+        self._R_body_cam = camera.R_body_cam
+        self._t_cam = camera.t_body_cam @ camera.R_body_cam  # the mount offset, optical frame
+        self._rims: dict[int, np.ndarray] = {}
+
+    def _rim_samples(self, n: int) -> np.ndarray:
+        """(discs, n, 3) rim samples in NED for n vertices (cached: few counts recur)."""
+        rims = self._rims.get(n)
+        if rims is None:
+            centers = self._centers
+            rims = np.empty((len(centers), n, 3))
+            rims[:, :, :2] = centers[:, None, :2] + self._radii[:, None, None] * _unit_circle(n)
+            rims[:, :, 2] = centers[:, None, 2]
+            if len(self._rims) < 64:
+                self._rims[n] = rims
+        return rims
+
+    def project(self, position_ned: np.ndarray, R_ned_body: np.ndarray) -> list[DiscProjection]:
+        """Every disc seen from a pose (body origin in NED, rotation body -> NED)."""
+        position = np.asarray(position_ned, dtype=np.float64).ravel()
+        R = np.asarray(R_ned_body, dtype=np.float64).reshape(3, 3)
+        require_finite("camera position", position)
+        require_finite("attitude", R)
+        if position.size != 3:
+            raise CameraModelError("the position must be a 3-vector (NED, m)")
+        names = self.names
+        count = len(names)
+        cos_limit, rect = self.cos_limit, self._rect
+        # NED -> optical frame as p_cam = p_ned @ A + b
+        A = R @ self._R_body_cam
+        b = -(position @ A) - self._t_cam
+        if count == 0:
+            return []
+
+        # One vertex count for all discs (vectorizes everything), from an upper bound on the
+        # largest disc's radius in pixels: no lens call needed.
+        n = _vertex_count(self._radius_px_bound((self._centers @ A + b).tolist()), self.tol_px)
+        rims = self._rim_samples(n) @ A + b  # (discs, n, 3) in the optical frame
+        in_field = rims[..., 2] - cos_limit * np.sqrt(np.einsum("dij,dij->di", rims, rims))
+        disc_in_field = (in_field.min(axis=1) >= 0.0).tolist()
+
+        results: list[DiscProjection | None] = [None] * count
+        easy = [i for i in range(count) if disc_in_field[i]]
+        for i in range(count):
+            if not disc_in_field[i]:
+                results[i] = _finish(self.camera, names[i], rims[i], cos_limit, rect)
+        if not easy:
+            return results  # type: ignore[return-value]
+        pts = rims if len(easy) == count else rims[easy]
+        # The lens call of CameraModel.project_cam, for every outline wholly in the field at
+        # once (samples inside the cone are in front of the camera).
+        if self._fisheye:
+            out, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), self._zero, self._zero,
+                                               self._K, self._dist)
+        else:
+            out, _ = cv2.projectPoints(pts.reshape(-1, 3), self._zero, self._zero, self._K,
+                                       self._dist)
+        outlines = out.reshape(len(easy), n, 2)
+        areas, centroids = _batched_area_centroid(outlines)
+        lo = outlines.min(axis=1).tolist()
+        hi = outlines.max(axis=1).tolist()
+        areas_list = areas.tolist()
+        x_min, y_min, x_max, y_max = rect
+        for k, i in enumerate(easy):
+            outline = outlines[k]
+            area = areas_list[k]
+            if (lo[k][0] >= x_min and lo[k][1] >= y_min and hi[k][0] <= x_max
+                    and hi[k][1] <= y_max and area >= MIN_VISIBLE_AREA_PX2):
+                results[i] = DiscProjection(names[i], outline, outline, centroids[k], area, area,
+                                            True)
+            else:
+                results[i] = _from_outline(names[i], outline, True, rect)
+        return results  # type: ignore[return-value]
+
+    def _radius_px_bound(self, centres_cam: list[list[float]]) -> float:
+        """An upper bound on the largest disc's radius in pixels (sets the vertex count).
+
+        Seen face-on at range |p| and angle theta off the axis, a radius R spans at most
+        f R / |p| times the lens's largest local stretch there: theta / sin(theta) for a
+        fisheye, 1 / cos^2(theta) for a pinhole; distortion is allowed 50 %. Plain floats:
+        a few discs, a few numbers each.
+        """
+        cos_limit = self.cos_limit
+        bound = 0.0
+        for (x, y, z), radius in zip(centres_cam, self._radii_list, strict=True):
+            near = max(math.sqrt(x * x + y * y + z * z) - radius, 1e-6)
+            cos_t = min(max(z / near, cos_limit), 1.0)
+            if self._fisheye:
+                theta = math.acos(cos_t)
+                stretch = theta / max(math.sin(theta), 1e-6) if theta > 1e-6 else 1.0
+            else:
+                stretch = 1.0 / (cos_t * cos_t)
+            bound = max(bound, 1.5 * self._focal_px * radius / near * stretch)
+        return bound
+
+
 def project_discs(
     camera: CameraModel,
     centers_ned: np.ndarray,
@@ -272,78 +415,12 @@ def project_discs(
     """Project horizontal discs (centres (n, 3) in NED, radii in m) seen from a pose.
 
     position_ned: the body origin in NED; R_ned_body: rotation body -> NED. cos_limit: from
-    `field_limit_cos(camera)`; pass it when projecting every frame with one camera. The
-    renderer calls this every frame, so the common case (every disc inside the field cone) is
-    vectorized: two lens calls (a size probe, then all outlines) and no per-vertex Python.
+    `field_limit_cos(camera)`. Projecting every frame with one camera and one disc set, keep
+    a `DiscProjector` instead (this builds one per call).
     """
-    centers = np.asarray(centers_ned, dtype=np.float64).reshape(-1, 3)
-    radii = np.asarray(radii_m, dtype=np.float64).ravel()
-    position = np.asarray(position_ned, dtype=np.float64).ravel()
-    R = np.asarray(R_ned_body, dtype=np.float64).reshape(3, 3)
-    require_finite("disc centres", centers)
-    require_finite("camera position", position)
-    require_finite("attitude", R)
-    if position.size != 3:
-        raise CameraModelError("the position must be a 3-vector (NED, m)")
-    if radii.size != len(centers) or not np.all(radii > 0) or not np.all(np.isfinite(radii)):
-        raise CameraModelError(f"need one positive finite radius per disc, got {radii.tolist()}")
-    if not tol_px > 0:
-        raise CameraModelError(f"tol_px must be positive, got {tol_px!r}")
-    names = list(names) if names is not None else [str(i) for i in range(len(centers))]
-    if cos_limit is None:
-        cos_limit = field_limit_cos(camera)
-    rect = image_rect(camera)
-    A, b = _ned_to_cam(camera, position, R)
-
-    # One vertex count for all discs (vectorizes everything), from an upper bound on the
-    # largest disc's radius in pixels: no lens call needed.
-    n = _vertex_count(_radius_px_bound(camera, centers, radii, A, b, cos_limit), tol_px)
-    ned = np.empty((len(centers), n, 3))
-    ned[:, :, :2] = centers[:, None, :2] + radii[:, None, None] * _unit_circle(n)
-    ned[:, :, 2] = centers[:, None, 2]
-    rims = ned @ A + b  # (discs, n, 3) in the optical frame
-    in_field = rims[..., 2] - cos_limit * np.sqrt(np.einsum("dij,dij->di", rims, rims))
-    disc_in_field = in_field.min(axis=1) >= 0.0
-
-    results: list[DiscProjection | None] = [None] * len(centers)
-    for i in np.flatnonzero(~disc_in_field):
-        results[i] = _finish(camera, names[i], rims[i], cos_limit, rect)
-    easy = np.flatnonzero(disc_in_field)
-    if len(easy):
-        outlines = camera.project_cam(rims[easy].reshape(-1, 3)).reshape(len(easy), n, 2)
-        areas, centroids = _batched_area_centroid(outlines)
-        lo = outlines.min(axis=1)
-        hi = outlines.max(axis=1)
-        inside = (lo[:, 0] >= rect[0]) & (lo[:, 1] >= rect[1]) & (hi[:, 0] <= rect[2]) & (
-            hi[:, 1] <= rect[3]
-        )
-        for k, i in enumerate(easy):
-            outline = outlines[k]
-            if inside[k] and areas[k] >= MIN_VISIBLE_AREA_PX2:
-                area = float(areas[k])
-                results[i] = DiscProjection(names[i], outline, outline, centroids[k], area, area, True)
-            else:
-                results[i] = _from_outline(names[i], outline, True, rect)
-    return results  # type: ignore[return-value]
-
-
-def _radius_px_bound(camera, centers, radii, A, b, cos_limit) -> float:
-    """An upper bound on the largest disc's radius in pixels (sets the vertex count).
-
-    Seen face-on at range |p| and angle theta off the axis, a radius R spans at most
-    f R / |p| times the lens's largest local stretch there: theta / sin(theta) for a fisheye,
-    1 / cos^2(theta) for a pinhole; distortion is allowed 50 %.
-    """
-    c = centers @ A + b
-    rng = np.sqrt(np.einsum("ij,ij->i", c, c))
-    cos_t = np.clip(c[:, 2] / np.maximum(rng - radii, 1e-6), cos_limit, 1.0)
-    if camera.kind == "fisheye":
-        theta = np.arccos(cos_t)
-        stretch = np.where(theta > 1e-6, theta / np.maximum(np.sin(theta), 1e-6), 1.0)
-    else:
-        stretch = 1.0 / (cos_t * cos_t)
-    f = max(camera.K[0, 0], camera.K[1, 1])
-    return float(np.max(1.5 * f * radii / np.maximum(rng - radii, 1e-6) * stretch))
+    projector = DiscProjector(camera, centers_ned, radii_m, names=names, tol_px=tol_px,
+                              cos_limit=cos_limit)
+    return projector.project(position_ned, R_ned_body)
 
 
 def _batched_area_centroid(polys: np.ndarray):
@@ -351,13 +428,13 @@ def _batched_area_centroid(polys: np.ndarray):
     p = polys - polys[:, :1]  # local origins keep the cross products well conditioned
     q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
     cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
-    signed = 0.5 * cross.sum(axis=1)
-    degenerate = np.abs(signed) < 1e-12
-    safe = np.where(degenerate, 1.0, signed)
-    cx = ((p[..., 0] + q[..., 0]) * cross).sum(axis=1) / (6.0 * safe)
-    cy = ((p[..., 1] + q[..., 1]) * cross).sum(axis=1) / (6.0 * safe)
-    areas = np.where(degenerate, 0.0, np.abs(signed))
-    return areas, polys[:, 0] + np.column_stack([cx, cy])
+    twice_signed = cross.sum(axis=1)
+    # the first moments, sum of (p + q) * cross, both coordinates in one call
+    moments = np.einsum("kni,kn->ki", p + q, cross)
+    degenerate = np.abs(twice_signed) < 2e-12
+    safe = np.where(degenerate, 1.0, twice_signed)
+    areas = np.where(degenerate, 0.0, 0.5 * np.abs(twice_signed))
+    return areas, polys[:, 0] + moments / (3.0 * safe)[:, None]
 
 
 def project_disc(

@@ -3,9 +3,10 @@
 Rendering has a budget of about 1 ms per 640x480 frame on one core, so it never touches the
 whole frame with anything expensive:
 
-- Lens distortion is applied to the disc *outlines* (`companion.core.disc_projection` projects
-  sampled rims through the camera model), never to the image: a plain floor looks the same
-  distorted or not, so no full-frame remap is needed.
+- Lens distortion is applied to the disc *outlines* (a `companion.core.disc_projection`
+  `DiscProjector`, prepared once per camera and layout, projects sampled rims through the
+  camera model), never to the image: a plain floor looks the same distorted or not, so no
+  full-frame remap is needed.
 - Each disc is filled only inside its bounding box, supersampled (up to 8x8 per pixel) and
   box-filtered down, so edge pixels carry their true area coverage and the rendered blob's
   intensity centroid matches the polygon's area centroid to a few hundredths of a pixel.
@@ -34,7 +35,7 @@ import numpy as np
 
 from companion.config import CameraConfig, TargetsConfig
 from companion.core.camera_model import CameraModel
-from companion.core.disc_projection import DiscProjection, field_limit_cos, project_discs
+from companion.core.disc_projection import DiscProjection, DiscProjector, field_limit_cos
 from companion.core.quaternion import quat_to_matrix
 
 # Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
@@ -110,6 +111,10 @@ class CameraRenderer:
         self._centres = targets.points_inertial()
         self._radii = np.array([b.radius_m for b in targets.blobs])
         self._names = [b.name for b in targets.blobs]
+        # what project_discs would compute every frame, prepared once for this camera and layout
+        self._projector = DiscProjector(self.camera, self._centres, self._radii,
+                                        names=self._names, tol_px=self.tol_px,
+                                        cos_limit=self._cos_limit)
 
         self._gain = _lighting_gain(self.width, self.height, vignette, gradient)
         floor = np.asarray(floor_bgr, dtype=np.float32)
@@ -168,10 +173,7 @@ class CameraRenderer:
         if self._saw_nothing and self._all_outside_field(position_ned, R_ned_body):
             projections = self._empty_projections
         else:
-            projections = project_discs(
-                self.camera, self._centres, self._radii, position_ned, R_ned_body,
-                names=self._names, tol_px=self.tol_px, cos_limit=self._cos_limit,
-            )
+            projections = self._projector.project(position_ned, R_ned_body)
         self.last_projections = projections
         self._saw_nothing = not any(len(proj.outline_px) for proj in projections)
         painted = [(proj.visible_px, lit) for proj, lit in zip(projections, self._lit_discs,

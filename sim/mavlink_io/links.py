@@ -8,7 +8,12 @@ Per DESIGN.md "Processes, ports and links" and MAVLINK.md 1.1:
 - everything undecodable (random bytes, truncated or corrupted frames) is counted in
   `counters` and ignored;
 - MAVLink-level faults: seeded packet loss in both directions and a delay of outgoing
-  packets in *simulated* time (so lockstep runs stay repeatable).
+  packets in *simulated* time (so lockstep runs stay repeatable);
+- batched output: between `begin_batch()` and `end_batch()` the frames a link sends are
+  collected and `send_batch()` writes them as few datagrams of up to `MAX_BATCH_BYTES` each,
+  as PX4 fills a datagram per loop iteration (every MAVLink parser reads several frames per
+  datagram). The faults act per frame before batching: a lost frame is lost, a delayed one
+  goes out in a later batch.
 
 Packing uses pymavlink's generated classes (`msg.pack(mav)`), one sequence counter per link.
 """
@@ -29,6 +34,26 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 MAX_PEERS = 32
 MAX_DATAGRAM = 65535
+# Bytes of MAVLink frames per batched datagram: below a 1500-byte Ethernet MTU with IP and UDP
+# headers, so a real network never fragments it (a frame is at most 280 bytes).
+MAX_BATCH_BYTES = 1400
+
+
+def join_frames(frames: list[bytes], limit: int = MAX_BATCH_BYTES) -> list[bytes]:
+    """Whole frames, in order, joined into as few chunks of at most `limit` bytes as a
+    greedy fill gives (a frame longer than `limit` travels alone; no frame is ever split)."""
+    chunks: list[bytes] = []
+    group: list[bytes] = []
+    size = 0
+    for frame in frames:
+        if group and size + len(frame) > limit:
+            chunks.append(b"".join(group))
+            group, size = [], 0
+        group.append(frame)
+        size += len(frame)
+    if group:
+        chunks.append(b"".join(group))
+    return chunks
 
 
 @dataclass(frozen=True)
@@ -129,6 +154,41 @@ class Link:
         self.signing: Signing | None = None
         self._suppress: frozenset[str] = frozenset()
         self._v1 = False
+        self._batch: list[bytes] | None = None  # frames waiting for send_batch(), if batching
+
+    # ------------------------------------------------------------------ batching
+
+    def begin_batch(self) -> None:
+        """Collect outgoing frames until `send_batch()` / `end_batch()` (idempotent)."""
+        if self._batch is None:
+            self._batch = []
+
+    def send_batch(self) -> None:
+        """Write the collected frames as few datagrams as fit; keep batching."""
+        batch = self._batch
+        if batch:
+            self._batch = []
+            for chunk in join_frames(batch) if len(batch) > 1 else batch:
+                self.counters["tx_datagrams"] += 1
+                self._transmit(chunk)
+
+    def end_batch(self) -> None:
+        """Write what was collected and send every later frame at once again."""
+        self.send_batch()
+        self._batch = None
+
+    @property
+    def batching(self) -> bool:
+        return self._batch is not None
+
+    def _out(self, buf: bytes) -> None:
+        """One frame past the faults: into the batch, or straight to the socket."""
+        batch = self._batch
+        if batch is not None:
+            batch.append(buf)
+        else:
+            self.counters["tx_datagrams"] += 1
+            self._transmit(buf)
 
     def set_signing(self, signing: Signing | None) -> None:
         """Sign every outgoing frame with `signing.key` (link_id = this link's id) and check
@@ -181,7 +241,7 @@ class Link:
         mav.seq = (mav.seq + 1) % 256
         if exempt or not self._faults_active:
             self.counters["tx_messages"] += 1
-            self._transmit(buf)
+            self._out(buf)
             return
         self.send_raw(buf, now_s)
 
@@ -207,13 +267,13 @@ class Link:
                 self._delay_seq += 1
                 heapq.heappush(self._delayed, (now_s + delay / 1000.0, self._delay_seq, buf))
                 return
-        self._transmit(buf)
+        self._out(buf)
 
     def flush(self, now_s: float) -> None:
-        """Transmit delayed packets whose release time has come."""
+        """Send delayed packets whose release time has come (into the batch, if batching)."""
         while self._delayed and self._delayed[0][0] <= now_s:
             _, _, buf = heapq.heappop(self._delayed)
-            self._transmit(buf)
+            self._out(buf)
 
     def incoming_lost(self) -> bool:
         """The loss fault's verdict on one received message (seeded; the caller decides
@@ -224,6 +284,7 @@ class Link:
         return False
 
     def _transmit(self, buf: bytes) -> None:
+        """Write one datagram (UDP) or chunk of the stream (TCP) to every peer."""
         raise NotImplementedError
 
     def poll(self) -> list:
