@@ -1,0 +1,130 @@
+"""`ibvs sweep`: the scenario draw (pure, no processes), the statistics, and a tiny campaign
+flown end to end whose flight is then replayed by `ibvs demo --seed K --randomize`."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from sim.sweep.campaign import distribution, is_success, quantile, replay_command, statistics
+from sim.sweep.scenario import (
+    Ranges,
+    default_control_config,
+    draw_scenario,
+    image_margin_px,
+    randomized_spec,
+)
+
+SEEDS = range(40)
+
+
+@pytest.fixture(scope="module")
+def draws():
+    return [draw_scenario(k) for k in SEEDS]
+
+
+def test_same_seed_same_draws(draws):
+    again = [draw_scenario(k) for k in SEEDS[:5]]
+    assert again == draws[:5]
+    assert len({d.start_ned_m for d in draws}) == len(draws)  # seeds differ
+
+
+def test_draws_stay_inside_their_ranges(draws):
+    r = Ranges()
+    for d in draws:
+        x, y, z = d.start_ned_m
+        assert r.depth_m[0] - 1e-4 <= -z <= r.depth_m[1] + 1e-4
+        assert math.hypot(x, y) <= r.horizontal_radius_m + 1e-4
+        ratio = d.dhat0_m / d.depth_m
+        assert r.dhat0_over_d[0] * (1 - 1e-3) <= ratio <= r.dhat0_over_d[1] * (1 + 1e-3)
+        assert r.mass_scale[0] <= d.mass_scale <= r.mass_scale[1]
+        assert r.noise_std[0] <= d.noise_std <= r.noise_std[1]
+        assert r.gust_std_m_s[0] <= d.gust_std_m_s <= r.gust_std_m_s[1]
+    # the ranges are used, not just respected: both ends of dhat0/d, heavier and lighter
+    ratios = [d.dhat0_m / d.depth_m for d in draws]
+    assert min(ratios) < 0.5 and max(ratios) > 2.0
+    assert min(d.mass_scale for d in draws) < 0.95 < 1.05 < max(d.mass_scale for d in draws)
+
+
+def test_every_disc_is_inside_the_image_at_the_start(draws):
+    """Checked independently of the sampler: the camera model's projection of each disc
+    outline from the level start pose, every vertex inside the image with the margin."""
+    from companion.core.camera_model import CameraModel
+    from companion.core.disc_projection import project_targets
+
+    control = default_control_config()
+    camera = CameraModel.from_config(control.camera)
+    margin = Ranges().visibility_margin_px
+    for d in draws:
+        discs = project_targets(camera, control.targets, np.array(d.start_ned_m), np.eye(3))
+        assert len(discs) == len(control.targets.blobs) == 4
+        for disc in discs:
+            assert disc.fully_visible, (d.seed, disc.name)
+            assert camera.in_image(disc.outline_px, margin).all(), (d.seed, disc.name)
+
+
+def test_a_start_that_loses_a_disc_is_rejected():
+    assert image_margin_px((0.0, 0.0, -3.0)) > 100  # above the pattern: well inside
+    assert image_margin_px((6.0, 0.0, -2.0)) < 0  # 72 deg off the optical axis: outside
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        draw_scenario(-1)
+
+
+def test_randomized_spec_flies_the_draws():
+    from sim.demo.flight import FlightSpec
+
+    spec, scenario = randomized_spec(FlightSpec(seed=7, tables={"physics": {"mass_scale": 1.0}}))
+    assert spec.start_ned_m == scenario.start_ned_m
+    assert spec.takeoff_altitude_m() == pytest.approx(scenario.depth_m)
+    assert spec.tables["estimator"]["dhat0_m"] == scenario.dhat0_m
+    assert spec.tables["frames"]["noise_std"] == scenario.noise_std
+    assert spec.tables["physics"]["gust_std_m_s"] == scenario.gust_std_m_s
+    assert spec.tables["physics"]["mass_scale"] == 1.0  # an explicit override wins
+
+
+def test_statistics_and_success_rule():
+    assert quantile([3.0, 1.0, 2.0, 4.0], 0.9) == pytest.approx(np.quantile([1, 2, 3, 4], 0.9))
+    d = distribution(list(range(101)))
+    assert (d["median"], d["p90"], d["p99"], d["max"]) == (50, 90, 99, 100)
+    ok = {"converged": True, "final_position_error_m": 0.019, "settling_time_s": 8.0}
+    assert is_success(ok)
+    assert not is_success({**ok, "final_position_error_m": 0.021})  # 2 cm, not scoring's 5
+    assert not is_success({**ok, "converged": False}) and not is_success(None)
+    records = [{"seed": 1, "success": True, "summary": ok},
+               {"seed": 2, "success": False, "summary": None, "failure": "x"}]
+    stats = statistics(records)
+    assert stats["success_rate"] == 0.5 and stats["worst"][0] == 2
+    assert replay_command(5, "ardupilot", "paper") == (
+        "ibvs demo --seed 5 --randomize --dialect ardupilot --gains paper")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_tiny_campaign_runs_and_its_flight_replays(tmp_path):
+    """Two flights in two workers write the report; flight 0 flown again by `ibvs demo
+    --seed 0 --randomize` (which also lands) scores the same to 1e-9: lockstep flights are
+    deterministic, and the replay builds the same spec."""
+    from companion.cli import main
+
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--flights", "2", "--workers", "2", "--seed", "0",
+                 "--out", str(out)]) == 0
+    report = json.loads((out / "sweep.json").read_text())
+    assert [f["seed"] for f in report["flights"]] == [0, 1]
+    assert report["statistics"]["flights"] == 2
+    assert "Success rate" in (out / "sweep.md").read_text()
+    flight = report["flights"][0]
+    assert flight["summary"] is not None, flight.get("failure")
+    assert flight["replay"] == "ibvs demo --seed 0 --randomize"
+
+    replay = tmp_path / "replay"
+    main(["demo", "--seed", "0", "--randomize", "--out", str(replay), "--no-figures"])
+    again = json.loads((replay / "summary.json").read_text())
+    for key in ("final_position_error_m", "settling_time_s", "max_tilt_deg",
+                "dhat_over_d_initial"):
+        assert again[key] == pytest.approx(flight["summary"][key], abs=1e-9), key
+    assert again["initial_position_m"] == pytest.approx(flight["draws"]["start_ned_m"],
+                                                        abs=0.15)
