@@ -45,6 +45,7 @@ START_NED_M = (2.0, 1.5, -3.0)
 GOAL_NED_M = (0.0, 0.0, -1.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
 ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
+OFFBOARD_MODES = ("offboard", "guided_nogps")  # where the companion flies (PX4, ArduPilot)
 # Wall time given to the companion to finish a tick before a command is sent in it.
 COMPANION_SETTLE_S = 0.05
 # Wall time we wait for a command's CLI thread once the telemetry shows its effect.
@@ -145,7 +146,19 @@ class FlightSpec:
     sim_limit_s: float = 240.0
     wall_limit_s: float = 600.0
     prefer_default_ports: bool = True
+    # Lockstep at wall-clock pace while a plan command runs (None: when a MAVLink loss or
+    # delay fault is configured). See Orchestrator.ack.
+    pace_commands: bool | None = None
     say: Callable[[str], None] | None = None  # progress lines (None: silent)
+
+    def link_faults(self) -> bool:
+        """A MAVLink loss or delay fault is configured (spec.tables["faults"])."""
+        f = self.tables.get("faults", {})
+        return any(float(f.get(key, 0.0) or 0.0) > 0.0
+                   for key in ("mavlink_loss", "mavlink_delay_ms", "mavlink_jitter_ms"))
+
+    def paces_commands(self) -> bool:
+        return self.link_faults() if self.pace_commands is None else self.pace_commands
 
     def takeoff_altitude_m(self) -> float:
         return -self.start_ned_m[2] if self.takeoff_alt_m is None else self.takeoff_alt_m
@@ -397,6 +410,9 @@ class Plan:
         self.companion_killed = False
 
     # --- helpers
+    def command_running(self) -> bool:
+        return self.call is not None and self.call.is_alive()
+
     def _enter(self, phase: str, t: float) -> None:
         self.phase, self.phase_t, self.retries = phase, t, 0
         self.times.setdefault(phase, t)
@@ -484,7 +500,7 @@ class Plan:
                                    f"{np.round(o.position, 2).tolist()})")
         elif self.phase == "offboard":
             self._step_cmd(t, ("mode", "offboard"), "engage", "ibvs mode offboard", tries=5,
-                           done=lambda: o.mode in ("offboard", "guided_nogps"))
+                           done=lambda: o.mode in OFFBOARD_MODES)
         elif self.phase == "engage":
             self._step_cmd(t, ("engage",), "servo", "ibvs engage", tries=20, every_s=0.5)
             if self.phase == "servo":
@@ -529,9 +545,12 @@ class Plan:
             else:
                 raise FlightFailed(f"unknown plan event {ev.action!r}")
         scripted = bool(spec.events) or spec.allow_mode_change
-        if not scripted and o.mode not in ("offboard", "guided_nogps"):
-            raise FlightFailed(f"the autopilot left offboard control (mode {o.mode}) at "
-                               f"t = {t:.2f} s")
+        # Judged from HEARTBEATs that came after the engagement only: on a lossy link the
+        # last one we got may be older than the switch to offboard.
+        left = o.first_mode_since(self.engaged_at, exclude=OFFBOARD_MODES)
+        if not scripted and left is not None:
+            raise FlightFailed(f"the autopilot left offboard control (mode {left[1]}) at "
+                               f"t = {left[0]:.2f} s")
         err = o.goal_error()
         if err <= 0.05 * self.e0:
             if self.inside_since is None:
@@ -547,8 +566,6 @@ class Plan:
         elif since >= spec.max_servo_s:
             self.outcome = f"not settled within {spec.max_servo_s:g} s of engagement"
             self._end_servo(t)
-        elif not scripted and since > 2 and o.mode_changed_since(self.engaged_at):
-            raise FlightFailed("the autopilot changed mode while the companion flew")
 
     def _end_servo(self, t: float) -> None:
         self.times["servo_end"] = t
@@ -587,6 +604,9 @@ class Orchestrator:
         self.statustexts: list[tuple[float, str]] = []
         self.commands: list[tuple[float, str, int]] = []
         self._command_started = False
+        self.pace_commands = spec.paces_commands() and not spec.realtime
+        self._last_ack: tuple[float, float] | None = None  # (tick time, wall time) of our ack
+        self.mode_seen_t = -1.0  # simulated time of the last autopilot HEARTBEAT we got
         self.companion: Process | None = None
         self.standin: Process | None = None
         self.last_rx_wall = time.monotonic()
@@ -613,8 +633,13 @@ class Orchestrator:
         p = earlier[-1] if earlier else self.position
         return float(np.linalg.norm(p - np.array(GOAL_NED_M)))
 
-    def mode_changed_since(self, t: float) -> bool:
-        return any(tm > t + 0.5 for tm, _ in self.mode_log)
+    def first_mode_since(self, t: float, exclude: tuple[str, ...] = ()
+                         ) -> tuple[float, str] | None:
+        """The first (time, mode) a HEARTBEAT showed after `t` that is not in `exclude`."""
+        if self.mode_seen_t > t and self.mode not in exclude and not any(
+                tm > t for tm, _ in self.mode_log):
+            return self.mode_seen_t, self.mode  # unchanged since before t, seen again
+        return next(((tm, m) for tm, m in self.mode_log if tm > t and m not in exclude), None)
 
     def _handle(self, msg) -> float | None:
         """Absorb one message; the tick time when it is a lockstep TICK marker."""
@@ -638,6 +663,7 @@ class Orchestrator:
                 if self.mode:
                     self.say(f"t = {self.t:6.2f} s  autopilot mode {name}")
             self.mode = name
+            self.mode_seen_t = self.t
             self.armed = bool(msg.base_mode & 128)
         elif mtype == "LOCAL_POSITION_NED":
             self.t = max(self.t, msg.time_boot_ms / 1000.0)
@@ -678,13 +704,29 @@ class Orchestrator:
             if self.lockstep:
                 self.conn.mav.named_value_int_send(0, b"LOCKSTEP", 0)
 
-    def ack(self, t: float) -> None:
+    def ack(self, t: float, command_running: bool = False) -> None:
+        """Acknowledge tick `t`, letting simulated time go on.
+
+        `command_running`: a plan command (`ibvs arm` ...) is under way. The companion times
+        its command retries and confirmations on the wall clock (1 s to a COMMAND_ACK, 3 s
+        to the HEARTBEAT that confirms), as it must on a real vehicle. Under MAVLink loss
+        those timeouts fire, and at lockstep speed (10x and more) a retry would land tens of
+        simulated seconds late, at a tick set by the host's load. With `pace_commands`,
+        time therefore runs at wall-clock pace while a command is under way: each retry
+        lands at its intended simulated delay, the plan's own timeouts (simulated time)
+        mean what they say, and the flight is the same from run to run (to a tick)."""
         if self._command_started:
             # The companion forwards a command within milliseconds; hold the tick meanwhile
             # so that the command lands at this tick (determinism), not at a later one.
             time.sleep(0.15)
             self._command_started = False
+        elif command_running and self.pace_commands and self._last_ack is not None:
+            t_prev, wall_prev = self._last_ack
+            delay = wall_prev + (t - t_prev) - time.monotonic()
+            if delay > 0:
+                time.sleep(min(delay, 0.5))
         self.conn.mav.named_value_int_send(int(round(t * 1000)), b"TICK", 0)
+        self._last_ack = (t, time.monotonic())
 
     def command_started(self) -> None:
         self._command_started = True
@@ -836,7 +878,7 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
                 continue
             orch.t = max(orch.t, tick)
             plan.on_tick(tick)
-            orch.ack(tick)
+            orch.ack(tick, command_running=plan.command_running())
         elif orch.t > last_plan_t:
             last_plan_t = orch.t
             plan.on_tick(orch.t)

@@ -112,3 +112,63 @@ def test_summary_refuses_a_flight_that_never_engaged():
 def test_readme_mentions_the_demo():
     readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
     assert "## Closed-loop flights" in readme
+
+
+def test_the_start_sets_the_spawn_and_the_takeoff_height(tmp_path):
+    from sim.config import load_sim_config
+
+    spec = FlightSpec(out_dir=tmp_path, start_ned_m=(-1.25, 0.5, -3.5))
+    path = tmp_path / "flight.toml"
+    path.write_text(flight_config(spec, Ports(), tmp_path, tmp_path / "c.sock"))
+    assert load_sim_config(path).scenario.spawn_ned_m == [-1.25, 0.5, 0.0]
+    assert spec.takeoff_altitude_m() == 3.5
+    default = FlightSpec(out_dir=tmp_path)
+    assert default.start_ned_m == (2.0, 1.5, -3.0) and default.takeoff_altitude_m() == 3.0
+
+
+def test_bad_starts_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="start_ned_m must be 3 finite numbers"):
+        FlightSpec(out_dir=tmp_path, start_ned_m=(0.0, float("nan"), -3.0)).check()
+    with pytest.raises(ValueError, match="takeoff height must be 0.5..100 m"):
+        FlightSpec(out_dir=tmp_path, start_ned_m=(0.0, 0.0, 0.2)).check()
+
+
+def test_commands_are_paced_only_under_link_faults(tmp_path):
+    assert not FlightSpec(out_dir=tmp_path).paces_commands()
+    lossy = FlightSpec(out_dir=tmp_path, tables={"faults": {"mavlink_loss": 0.1}})
+    assert lossy.paces_commands()
+    assert FlightSpec(out_dir=tmp_path, tables={"faults": {"mavlink_delay_ms": 30.0}},
+                      ).paces_commands()
+    assert not FlightSpec(out_dir=tmp_path, tables={"faults": {"frame_drop": 0.1}},
+                          ).paces_commands()
+    assert not FlightSpec(out_dir=tmp_path, tables={"faults": {"mavlink_loss": 0.1}},
+                          pace_commands=False).paces_commands()
+
+
+def test_leaving_offboard_is_judged_from_heartbeats_after_engagement():
+    from sim.demo.flight import OFFBOARD_MODES, Orchestrator
+
+    o = Orchestrator.__new__(Orchestrator)  # the telemetry bookkeeping only, no socket
+    o.mode, o.mode_seen_t, o.mode_log = "hold", 8.0, [(3.0, "takeoff"), (5.0, "hold")]
+    # engaged at 9 s; the HEARTBEAT that showed OFFBOARD was lost: nothing seen since
+    assert o.first_mode_since(9.0, exclude=OFFBOARD_MODES) is None
+    o.mode, o.mode_seen_t = "offboard", 10.0
+    o.mode_log.append((10.0, "offboard"))  # the next one shows it: fine
+    assert o.first_mode_since(9.0, exclude=OFFBOARD_MODES) is None
+    o.mode, o.mode_seen_t = "hold", 11.0
+    o.mode_log.append((11.0, "hold"))  # then the autopilot really left offboard
+    assert o.first_mode_since(9.0, exclude=OFFBOARD_MODES) == (11.0, "hold")
+    # still in the old mode in a HEARTBEAT after the engagement: left (never entered)
+    o.mode, o.mode_seen_t, o.mode_log = "hold", 9.5, [(5.0, "hold")]
+    assert o.first_mode_since(9.0, exclude=OFFBOARD_MODES) == (9.5, "hold")
+
+
+def test_summary_ignores_failsafes_after_the_scored_window():
+    t = np.arange(0.0, 30.0, 0.01)
+    pos = np.tile([0.0, 0.0, -1.0], (len(t), 1))
+    landing = "companion at 28.98 s: depth estimate 0.30 m outside [0.3, 30.0] m"
+    log = CompanionLog(records=[], t_engaged=1.0, t_disengaged=None, engagements=1,
+                       failsafes=[landing], frames=np.zeros((0, 3)),
+                       failsafe_events=((28.98, landing),))
+    assert summarize(_truth(t, pos), log, t_end=28.0)["failsafes"] == []
+    assert summarize(_truth(t, pos), log, t_end=29.5)["failsafes"] == [landing]
