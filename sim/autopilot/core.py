@@ -182,6 +182,11 @@ class Autopilot:
         self._text_id = 0
         self._battery_dt = 0.0
         self._t_cached, self._t_us = 0.0, 0
+        self._kin_cache: _Kinematics | None = None
+        lat0 = math.radians(settings.home_lat_deg)
+        # flat-earth degrees per metre north and east of home (GPS-like messages)
+        self._deg_per_m = (math.degrees(1.0 / 6378137.0),
+                           math.degrees(1.0 / (6378137.0 * math.cos(lat0))))
         self.battery = tel.BatteryModel()
         self.links: dict[int, tel.StreamTable] = {}
         self._builder_map = self._builders()
@@ -258,11 +263,23 @@ class Autopilot:
         return IN_AIR
 
     def _motor_mean(self) -> float:
-        cmd = getattr(self.truth, "motor_command", None) if self.truth is not None else None
-        if cmd is None or len(cmd) == 0:
+        kin = self._kin()
+        if kin is None or not kin.motor:
             return 0.0
-        return float(sum(cmd.tolist()) / len(cmd)) if hasattr(cmd, "tolist") else float(
-            sum(cmd) / len(cmd))
+        return sum(kin.motor) / len(kin.motor)
+
+    def _kin(self) -> _Kinematics | None:
+        """The truth's numbers as plain floats, worked out once per physics step: several
+        messages a step read the same attitude, position and Euler angles."""
+        truth = self.truth
+        if truth is None:
+            return None
+        kin = self._kin_cache
+        if kin is None or kin.truth is not truth:
+            kin = _Kinematics(truth)
+            # only an immutable TruthState may be reused (a test's stand-in may change)
+            self._kin_cache = kin if hasattr(truth, "floats") else None
+        return kin
 
     def _climbing_out(self) -> bool:
         return self._takeoff is not None
@@ -1153,11 +1170,16 @@ class Autopilot:
 
     def _geodetic(self, ned) -> tuple[int, int, int]:
         """Flat-earth lat/lon (degE7) and AMSL altitude (mm) of a local NED point."""
-        lat0 = math.radians(self.s.home_lat_deg)
-        lat = self.s.home_lat_deg + math.degrees(float(ned[0]) / 6378137.0)
-        lon = self.s.home_lon_deg + math.degrees(float(ned[1]) / (6378137.0 * math.cos(lat0)))
+        per_m_n, per_m_e = self._deg_per_m
+        lat = self.s.home_lat_deg + float(ned[0]) * per_m_n
+        lon = self.s.home_lon_deg + float(ned[1]) * per_m_e
         alt = self.s.home_alt_m - float(ned[2])  # the NED origin is on the floor at home alt
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000))
+
+    def _vehicle_geodetic(self, kin: _Kinematics) -> tuple[int, int, int]:
+        if kin.geodetic is None:
+            kin.geodetic = self._geodetic(kin.pos)
+        return kin.geodetic
 
     def _sys_status(self):
         present = _SENSORS_BASE | _SENSOR_PREARM | (_SENSOR_GPS if self.s.position_available
@@ -1176,20 +1198,24 @@ class Autopilot:
         return mavlink.MAVLink_system_time_message(unix_us, self.time_boot_ms)
 
     def _rates(self) -> tuple[float, float, float]:
-        if self.truth is None:
-            return 0.0, 0.0, 0.0
-        return tuple(self.truth.rates_body.tolist())  # Python floats, one call
+        kin = self._kin()
+        return (0.0, 0.0, 0.0) if kin is None else kin.rates
 
-    def _quat(self):
-        return self.truth.quat_wxyz if self.truth is not None else np.array([1.0, 0, 0, 0])
+    def _quat(self) -> tuple[float, float, float, float]:
+        kin = self._kin()
+        return (1.0, 0.0, 0.0, 0.0) if kin is None else kin.quat
+
+    def _euler(self) -> tuple[float, float, float]:
+        kin = self._kin()
+        return (0.0, 0.0, 0.0) if kin is None else kin.euler()
 
     def _attitude(self):
-        roll, pitch, yaw = euler_from_quat(self._quat())
+        roll, pitch, yaw = self._euler()
         return mavlink.MAVLink_attitude_message(self.time_boot_ms, roll, pitch, yaw,
                                                 *self._rates())
 
     def _attitude_quaternion(self):
-        q = self._quat().tolist()
+        q = self._quat()
         return mavlink.MAVLink_attitude_quaternion_message(
             self.time_boot_ms, q[0], q[1], q[2], q[3], *self._rates(), [0.0, 0.0, 0.0, 0.0])
 
@@ -1243,15 +1269,16 @@ class Autopilot:
             int(self.battery.consumed_mah), -1, self.battery.remaining_pct())
 
     def _vfr_hud(self):
-        if self.truth is None:
+        kin = self._kin()
+        if kin is None:
             return None
-        v = self.truth.velocity_ned
-        heading = int(math.degrees(yaw_from_quat(self._quat()))) % 360
+        v = kin.vel
+        heading = int(math.degrees(kin.euler()[2])) % 360
         throttle = int(100 * self._motor_mean())
-        alt = self.s.home_alt_m - float(self.truth.position_ned[2])
+        alt = self.s.home_alt_m - kin.pos[2]
+        speed = math.hypot(v[0], v[1])
         return mavlink.MAVLink_vfr_hud_message(
-            float(np.hypot(v[0], v[1])), float(np.hypot(v[0], v[1])), heading,
-            max(0, min(100, throttle)), alt, -float(v[2]))
+            speed, speed, heading, max(0, min(100, throttle)), alt, -v[2])
 
     def _attitude_target(self):
         sp = self.setpoint
@@ -1263,9 +1290,9 @@ class Autopilot:
             float(sp.rates[1]), float(sp.rates[2]), float(sp.thrust))
 
     def _servo_output(self):
-        cmd = getattr(self.truth, "motor_command", None) if self.truth is not None else None
-        cmd = np.zeros(4) if cmd is None else np.asarray(cmd)
-        pwm = [int(1000 + 1000 * min(max(float(c), 0.0), 1.0)) if self.armed else 900
+        kin = self._kin()
+        cmd = (0.0,) * 4 if kin is None or not kin.motor else kin.motor
+        pwm = [int(1000 + 1000 * min(max(c, 0.0), 1.0)) if self.armed else 900
                for c in cmd[:4]]
         return mavlink.MAVLink_servo_output_raw_message(
             self.time_usec & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0)
@@ -1277,32 +1304,35 @@ class Autopilot:
             caps, version, 0, 0, 0, CUSTOM_VERSION, [0] * 8, [0] * 8, 0, 0, 0)
 
     def _local_position(self):
-        if self.truth is None:
+        kin = self._kin()
+        if kin is None:
             return None
         # Local frame = the pattern/NED frame of the ground truth (origin on the floor).
-        p, v = self.truth.position_ned.tolist(), self.truth.velocity_ned.tolist()
+        p, v = kin.pos, kin.vel
         return mavlink.MAVLink_local_position_ned_message(
             self.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
 
     def _global_position(self):
-        if self.truth is None:
+        kin = self._kin()
+        if kin is None:
             return None
-        lat, lon, alt = self._geodetic(self.truth.position_ned)
-        v = self.truth.velocity_ned
-        rel = int(round(-(float(self.truth.position_ned[2]) - float(self.home_ned[2])) * 1000))
-        hdg = int(round(math.degrees(yaw_from_quat(self._quat())) * 100)) % 36000
+        lat, lon, alt = self._vehicle_geodetic(kin)
+        v = kin.vel
+        rel = int(round(-(kin.pos[2] - float(self.home_ned[2])) * 1000))
+        hdg = int(round(math.degrees(kin.euler()[2]) * 100)) % 36000
         return mavlink.MAVLink_global_position_int_message(
             self.time_boot_ms, lat, lon, alt, rel, int(v[0] * 100), int(v[1] * 100),
             int(v[2] * 100), hdg)
 
     def _gps_raw(self):
-        if self.truth is None:
+        kin = self._kin()
+        if kin is None:
             return None
-        lat, lon, alt = self._geodetic(self.truth.position_ned)
-        v = self.truth.velocity_ned
+        lat, lon, alt = self._vehicle_geodetic(kin)
+        v = kin.vel
         cog = int(round(math.degrees(math.atan2(v[1], v[0])) * 100)) % 36000
         return mavlink.MAVLink_gps_raw_int_message(
-            self.time_usec, 3, lat, lon, alt, 80, 120, int(np.hypot(v[0], v[1]) * 100), cog,
+            self.time_usec, 3, lat, lon, alt, 80, 120, int(math.hypot(v[0], v[1]) * 100), cog,
             12)
 
     def _home_position(self):
@@ -1314,6 +1344,36 @@ class Autopilot:
     def _gps_origin(self):
         lat, lon, alt = self._geodetic((0.0, 0.0, 0.0))
         return mavlink.MAVLink_gps_global_origin_message(lat, lon, alt, self.time_usec)
+
+
+class _Kinematics:
+    """One truth's position, velocity, attitude, rates and motor commands as Python floats
+    (NED, body FRD, SI), with its Euler angles and geodetic position worked out on demand."""
+
+    __slots__ = ("truth", "pos", "vel", "quat", "rates", "motor", "_euler", "geodetic")
+
+    def __init__(self, truth) -> None:
+        self.truth = truth
+        floats = getattr(truth, "floats", None)
+        if floats is not None:  # a TruthState: one flat tuple, no arrays
+            self.pos, self.vel = floats[0:3], floats[3:6]
+            self.quat, self.rates = floats[6:10], floats[10:13]
+            self.motor: tuple[float, ...] = floats[23:27]
+        else:
+            self.pos = tuple(float(v) for v in truth.position_ned)
+            self.vel = tuple(float(v) for v in truth.velocity_ned)
+            self.quat = tuple(float(v) for v in truth.quat_wxyz)
+            self.rates = tuple(float(v) for v in truth.rates_body)
+            cmd = getattr(truth, "motor_command", None)
+            self.motor = () if cmd is None else tuple(float(v) for v in cmd)
+        self._euler: tuple[float, float, float] | None = None
+        self.geodetic: tuple[int, int, int] | None = None
+
+    def euler(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) rad, computed once."""
+        if self._euler is None:
+            self._euler = euler_from_quat(self.quat)
+        return self._euler
 
 
 def _param_id(raw) -> str:
