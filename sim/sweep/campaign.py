@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -147,6 +148,47 @@ def distribution(values: list[float]) -> dict | None:
             "p99": quantile(values, 0.99), "max": max(values)}
 
 
+def _dhat0_ratio(rec: dict) -> float | None:
+    d = rec.get("draws")
+    return d["dhat0_m"] / -d["start_ned_m"][2] if d else None
+
+
+def _off_axis_deg(rec: dict) -> float | None:
+    """How far off the pattern's vertical the start is, seen from the pattern centre."""
+    d = rec.get("draws")
+    if not d:
+        return None
+    x, y, z = d["start_ned_m"]
+    return math.degrees(math.atan2(math.hypot(x, y), -z))
+
+
+BREAKDOWNS = {
+    # name: (what, edges of the bins)
+    "dhat0_over_d": (_dhat0_ratio, (0.25, 0.5, 0.8, 1.25, 2.0, 4.0)),
+    "off_axis_deg": (_off_axis_deg, (0.0, 15.0, 30.0, 45.0, 60.0)),
+    "mass_scale": (lambda r: (r.get("draws") or {}).get("mass_scale"), (0.85, 0.95, 1.05, 1.15)),
+    "gust_std_m_s": (lambda r: (r.get("draws") or {}).get("gust_std_m_s"),
+                     (0.0, 0.1, 0.2, 0.3)),
+}
+
+
+def breakdown(records: list[dict], value: Callable[[dict], float | None],
+              edges: tuple[float, ...]) -> list[dict]:
+    """Successes per bin [edges[i], edges[i+1]) of one drawn quantity (last bin closed)."""
+    bins = [{"low": lo, "high": hi, "flights": 0, "successes": 0}
+            for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    for rec in records:
+        v = value(rec)
+        if v is None:
+            continue
+        for i, b in enumerate(bins):
+            if b["low"] <= v < b["high"] or (i == len(bins) - 1 and v == b["high"]):
+                b["flights"] += 1
+                b["successes"] += bool(rec.get("success"))
+                break
+    return bins
+
+
 def _badness(rec: dict) -> tuple:
     """Sort key, worst first: failures, then the largest final error, then the slowest."""
     s = rec.get("summary") or {}
@@ -176,7 +218,37 @@ def statistics(records: list[dict]) -> dict:
         "max_tilt_deg": distribution([s["max_tilt_deg"] for s in summaries
                                       if s.get("max_tilt_deg") is not None]),
         "worst": [r["seed"] for r in sorted(records, key=_badness)[:WORST_SHOWN]],
+        "failure_causes": _causes(records),
+        "breakdowns": {name: breakdown(records, fn, edges)
+                       for name, (fn, edges) in BREAKDOWNS.items()},
     }
+
+
+def _causes(records: list[dict]) -> dict[str, int]:
+    """How many failed flights show each cause (a flight may show several)."""
+    counts: dict[str, int] = {}
+    for rec in records:
+        if rec.get("success"):
+            continue
+        s = rec.get("summary")
+        causes = []
+        if s is None:
+            causes.append("no summary (failed before or at engagement)")
+        else:
+            for text in s.get("failsafes") or []:
+                reason = text.split(": ", 1)[-1]  # "companion at 12.06 s: <reason>"
+                # "IBVS failsafe: depth estimate 30.37 m outside ..." -> up to its numbers
+                causes.append(re.split(r"\s[-\d\[(]", reason)[0][:60])
+            if s.get("ground_contact"):
+                causes.append("ground contact")
+            if s.get("settling_time_s") is None:
+                causes.append("never settled into 5 %")
+            err = s.get("final_position_error_m")
+            if err is not None and err > SUCCESS_FINAL_ERROR_M:
+                causes.append(f"final error > {SUCCESS_FINAL_ERROR_M * 100:g} cm")
+        for c in causes or ["other"]:
+            counts[c] = counts.get(c, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
 def why_failed(rec: dict) -> str:
@@ -215,6 +287,9 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         f"Seeds {meta['first_seed']}..{meta['first_seed'] + stats['flights'] - 1}, "
         f"{meta['workers']} workers, {meta['wall_s']:.0f} s wall. Success = converged "
         f"(sim/scoring.py) and final error <= {SUCCESS_FINAL_ERROR_M * 100:g} cm.",
+        *([f"Code: commit {meta['code']['commit'][:10]}"
+           + (f", modified: {', '.join(meta['code']['modified'])}"
+              if meta["code"]["modified"] else "") + "."] if meta.get("code") else []),
         "",
         f"**Success rate: {stats['successes']}/{stats['flights']} "
         f"({stats['success_rate'] * 100:.1f} %)**; never settled: {stats['not_settled']}, "
@@ -234,6 +309,16 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
             continue
         lines.append(f"| {label} | {d['n']} | " + " | ".join(
             _fmt(d[q], scale, digits) for q in ("median", "p90", "p99", "max")) + " |")
+    if stats.get("failure_causes"):
+        lines += ["", "## What the failed flights show", "", "| cause | flights |",
+                  "| --- | ---: |"]
+        lines += [f"| {cause} | {n} |" for cause, n in stats["failure_causes"].items()]
+    labels = {"dhat0_over_d": "dhat(0)/d", "off_axis_deg": "start off-axis angle, deg",
+              "mass_scale": "true mass / assumed", "gust_std_m_s": "gust std, m/s"}
+    for name, bins in stats.get("breakdowns", {}).items():
+        lines += ["", f"Success by {labels.get(name, name)}: " + ", ".join(
+            f"[{b['low']:g}, {b['high']:g}) {b['successes']}/{b['flights']}"
+            for b in bins if b["flights"])]
     lines += ["", "## Worst flights", "",
               "| seed | start (m) | dhat0/d | mass | noise | gust (m/s) | settle (s) | "
               "error (cm) | verdict | replay |",

@@ -109,9 +109,28 @@ def run(args: argparse.Namespace) -> int:
             console.print("ibvs sweep: interrupted (the running flights stop their processes)")
             return EXIT_INTERRUPTED
     meta = {"dialect": args.dialect, "gains": args.gains, "first_seed": args.seed,
-            "workers": args.workers, "wall_s": time.monotonic() - wall0}
+            "workers": args.workers, "wall_s": time.monotonic() - wall0,
+            "code": _code_version()}
     stats, report = write_outputs(out, meta, records)
     console.print(report, markup=False, soft_wrap=True)
     console.print(f"written: {out / 'sweep.md'}, {out / 'sweep.json'}; "
                   f"failed flights' logs under {out / 'flights'}")
     return EXIT_OK
+
+
+def _code_version() -> dict | None:
+    """The commit flown and the tracked files changed since (a campaign is only as
+    replayable as its code)."""
+    import subprocess
+
+    from sim.demo.flight import REPO
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=REPO, capture_output=True, text=True, timeout=10,
+                               check=True).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": head, "modified": [line[3:] for line in dirty if line.strip()]}
