@@ -253,9 +253,11 @@ class Simulation:
         return self.step_index * self.dt_s
 
     def _poll_links(self) -> None:
+        # idle UDP sockets: one select() for all instead of recvfrom()s raising EAGAIN
+        udp = [link for link in self.links.values() if isinstance(link, UdpLink)]
+        ready = select.select(udp, (), (), 0)[0] if udp else ()
         for link_id, link in list(self.links.items()):
-            # an idle UDP socket: one select() instead of a recvfrom() raising EAGAIN
-            if isinstance(link, UdpLink) and not link.readable():
+            if isinstance(link, UdpLink) and link not in ready:
                 continue
             for msg, _addr in link.poll():
                 self._process(msg, link_id)
@@ -503,8 +505,7 @@ class Simulation:
         t = self.t_s
         ap = self.ap
         ap.step(t, self.truth)
-        motors = self.fc.update(self.truth)
-        self.mc.step(motors)
+        self.mc.step(self.fc.motor_commands(self.truth))
         self.step_index += 1
         self.truth = self.mc.truth()
         t = self.t_s
@@ -518,10 +519,13 @@ class Simulation:
             if now_us >= tables[link_id].earliest_us:
                 for msg in ap.telemetry_due(link_id):
                     link.send(msg, t)
-            link.flush(t)
+            if link.has_delayed:
+                link.flush(t)
         if ap.has_outbox:
             self._drain_outbox()
-        if self.renderer is not None:
+        # a frame due (exposure or release of a latent one): most steps have none
+        if self.renderer is not None and (now_us >= self._next_exposure_us
+                                          or self._frame_queue):
             self._camera(t)
         if self.truth_log is not None and self.step_index % self._log_every == 0:
             self.truth_log.write(t, self.truth, ap)

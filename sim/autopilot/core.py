@@ -170,6 +170,8 @@ class Autopilot:
         self._last_sp_s = -math.inf
         self._hold_pos = self.home_ned.copy()
         self._hold_yaw = 0.0
+        self._hold_source: np.ndarray | None = None
+        self._hold_tuple: tuple[float, ...] = ()
         self._takeoff: dict | None = None
         self._takeoff_height: float | None = None
         self._last_gcs_s: float | None = None
@@ -636,7 +638,16 @@ class Autopilot:
             # no pilot: keep wings level and hold height (never happens without RC)
             self._level_hold_altitude(dt)
             return
-        fc.position_setpoint(self._hold_pos, self._hold_yaw)
+        fc.position_setpoint(self._hold_floats(), self._hold_yaw)
+
+    def _hold_floats(self) -> tuple[float, ...]:
+        """The hold position as a tuple, converted once per new hold (`_hold_pos` is only
+        ever replaced, never changed in place): the flight controller skips re-checking an
+        unchanged tuple setpoint."""
+        if self._hold_source is not self._hold_pos:
+            self._hold_source = self._hold_pos
+            self._hold_tuple = tuple(float(v) for v in self._hold_pos)
+        return self._hold_tuple
 
     def _land_speed(self) -> float:
         if self.px4:

@@ -139,6 +139,9 @@ class FlightController:
 
     def position_setpoint(self, position_ned, yaw_rad: float) -> None:
         """Hold (or fly to) a NED position with a heading, e.g. takeoff to (x, y, -3)."""
+        if (self.mode == "position" and position_ned.__class__ is tuple
+                and position_ned == self._pos_sp and yaw_rad == self._yaw_sp):
+            return  # a hold streams the same (immutable, already checked) setpoint every step
         self._pos_sp = _finite(position_ned, 3, "position setpoint")  # type: ignore[assignment]
         self._yaw_sp = _finite_scalar(yaw_rad, "yaw")
         self._enter_outer("position")
@@ -198,16 +201,20 @@ class FlightController:
 
     def update(self, truth: TruthState) -> np.ndarray:
         """Motor commands (4,) in [0, 1] for this physics step."""
+        return np.array(self.motor_commands(truth))
+
+    def motor_commands(self, truth: TruthState) -> list[float]:
+        """`update` as a list of four floats (the stand-in's loop: no array per step)."""
         v = truth.floats  # plain floats: no numpy on this path (it runs at 400 Hz)
         q = v[6:10]
         rates = v[10:13]
         self._update_land_detector(truth, v)
         if self.mode == "idle":
             self._tick = 0
-            return np.zeros(4)
+            return [0.0, 0.0, 0.0, 0.0]
         if self.mode == "armed_idle":
             self._tick = 0
-            return np.full(4, self.gains.idle_motor_command)
+            return [float(self.gains.idle_motor_command)] * 4
         if self.mode in ("position", "velocity", "land"):
             if self._tick % self._outer_every == 0:
                 self._outer_loop(v, q)
@@ -216,7 +223,7 @@ class FlightController:
                 # Landed: spool down to zero thrust and stop fighting the floor.
                 self.thrust_target = 0.0
                 self.rates.reset()
-                return np.zeros(4)
+                return [0.0, 0.0, 0.0, 0.0]
         if self._ignore_attitude and self.mode == "attitude":
             rate_sp = self._rate_ff or (0.0, 0.0, 0.0)
         else:
@@ -242,7 +249,7 @@ class FlightController:
             j[2] * acc[2] + (j[1] - j[0]) * p * qr,
         )
         collective = thrust_curve(self.thrust_target, self.curve)
-        return np.array(self.mixer.mix(collective, torque))
+        return self.mixer.mix(collective, torque)
 
     def _update_land_detector(self, truth: TruthState, v: tuple[float, ...]) -> None:
         dt = self.dt_s

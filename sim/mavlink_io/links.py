@@ -269,6 +269,11 @@ class Link:
                 return
         self._out(buf)
 
+    @property
+    def has_delayed(self) -> bool:
+        """Whether the delay fault holds packets (`flush` has something to release)."""
+        return bool(self._delayed)
+
     def flush(self, now_s: float) -> None:
         """Send delayed packets whose release time has come (into the batch, if batching)."""
         while self._delayed and self._delayed[0][0] <= now_s:
