@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
     console.rule(f"ibvs sweep: {args.flights} flights, {args.dialect}, gains {args.gains}, "
                  f"{args.workers} workers")
     successes = failures = 0
+    code = _code_version()  # at the start: the processes import the tree as it is now
     wall0 = time.monotonic()
     progress = Progress(TextColumn("[bold]flights"), BarColumn(), MofNCompleteColumn(),
                         TextColumn("{task.fields[tally]}"), TimeElapsedColumn(),
@@ -110,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_INTERRUPTED
     meta = {"dialect": args.dialect, "gains": args.gains, "first_seed": args.seed,
             "workers": args.workers, "wall_s": time.monotonic() - wall0,
-            "code": _code_version()}
+            "code": code}
     stats, report = write_outputs(out, meta, records)
     console.print(report, markup=False, soft_wrap=True)
     console.print(f"written: {out / 'sweep.md'}, {out / 'sweep.json'}; "
