@@ -193,6 +193,20 @@ def field_limit_cos(camera: CameraModel) -> float:
 
 # ------------------------------------------------------------------------------ the projection
 
+
+@dataclass(frozen=True)
+class OutlineStack:
+    """The outlines of the discs wholly in view from one pose, stacked.
+
+    outlines: (k, n, 2) pixels, row j is the `outline_px` (and `visible_px`) of disc
+    `discs[j]`; lo, hi: each row's smallest and largest (x, y).
+    """
+
+    outlines: np.ndarray
+    discs: list[int]
+    lo: list[tuple[float, float]]
+    hi: list[tuple[float, float]]
+
 _UNIT_CIRCLES: dict[int, np.ndarray] = {}
 
 
@@ -324,6 +338,13 @@ class DiscProjector:
 
     def project(self, position_ned: np.ndarray, R_ned_body: np.ndarray) -> list[DiscProjection]:
         """Every disc seen from a pose (body origin in NED, rotation body -> NED)."""
+        return self.project_stacked(position_ned, R_ned_body)[0]
+
+    def project_stacked(
+        self, position_ned: np.ndarray, R_ned_body: np.ndarray
+    ) -> tuple[list[DiscProjection], OutlineStack | None]:
+        """`project`, plus the outlines of the discs wholly in view as one stacked array
+        with their pixel bounds (None when there is none): a renderer needs no restacking."""
         position = np.asarray(position_ned, dtype=np.float64).ravel()
         R = np.asarray(R_ned_body, dtype=np.float64).reshape(3, 3)
         require_finite("camera position", position)
@@ -337,14 +358,18 @@ class DiscProjector:
         A = R @ self._R_body_cam
         b = -(position @ A) - self._t_cam
         if count == 0:
-            return []
+            return [], None
 
         # One vertex count for all discs (vectorizes everything), from an upper bound on the
         # largest disc's radius in pixels: no lens call needed.
-        n = _vertex_count(self._radius_px_bound((self._centers @ A + b).tolist()), self.tol_px)
+        bound_px, all_in_cone = self._radius_px_bound((self._centers @ A + b).tolist())
+        n = _vertex_count(bound_px, self.tol_px)
         rims = self._rim_samples(n) @ A + b  # (discs, n, 3) in the optical frame
-        in_field = rims[..., 2] - cos_limit * np.sqrt(np.einsum("dij,dij->di", rims, rims))
-        disc_in_field = (in_field.min(axis=1) >= 0.0).tolist()
+        if all_in_cone:
+            disc_in_field = [True] * count  # every sample passes the test below
+        else:
+            in_field = rims[..., 2] - cos_limit * np.sqrt(np.einsum("dij,dij->di", rims, rims))
+            disc_in_field = (in_field.min(axis=1) >= 0.0).tolist()
 
         results: list[DiscProjection | None] = [None] * count
         easy = [i for i in range(count) if disc_in_field[i]]
@@ -352,7 +377,7 @@ class DiscProjector:
             if not disc_in_field[i]:
                 results[i] = _finish(self.camera, names[i], rims[i], cos_limit, rect)
         if not easy:
-            return results  # type: ignore[return-value]
+            return results, None  # type: ignore[return-value]
         pts = rims if len(easy) == count else rims[easy]
         # The lens call of CameraModel.project_cam, for every outline wholly in the field at
         # once (samples inside the cone are in front of the camera).
@@ -364,33 +389,50 @@ class DiscProjector:
                                        self._dist)
         outlines = out.reshape(len(easy), n, 2)
         areas, centroids = _batched_area_centroid(outlines)
-        lo = outlines.min(axis=1).tolist()
-        hi = outlines.max(axis=1).tolist()
+        xs, ys = outlines[..., 0], outlines[..., 1]
+        x_lo, y_lo, x_hi, y_hi = np.array(
+            (xs.min(axis=1), ys.min(axis=1), xs.max(axis=1), ys.max(axis=1))).tolist()
         areas_list = areas.tolist()
         x_min, y_min, x_max, y_max = rect
+        whole: list[int] = []  # rows of `outlines` wholly in view
         for k, i in enumerate(easy):
             outline = outlines[k]
             area = areas_list[k]
-            if (lo[k][0] >= x_min and lo[k][1] >= y_min and hi[k][0] <= x_max
-                    and hi[k][1] <= y_max and area >= MIN_VISIBLE_AREA_PX2):
+            if (x_lo[k] >= x_min and y_lo[k] >= y_min and x_hi[k] <= x_max
+                    and y_hi[k] <= y_max and area >= MIN_VISIBLE_AREA_PX2):
                 results[i] = DiscProjection(names[i], outline, outline, centroids[k], area, area,
                                             True)
+                whole.append(k)
             else:
                 results[i] = _from_outline(names[i], outline, True, rect)
-        return results  # type: ignore[return-value]
+        if not whole:
+            return results, None  # type: ignore[return-value]
+        if len(whole) < len(easy):
+            outlines = outlines[whole]
+        stack = OutlineStack(
+            outlines, [easy[k] for k in whole], [(x_lo[k], y_lo[k]) for k in whole],
+            [(x_hi[k], y_hi[k]) for k in whole])
+        return results, stack  # type: ignore[return-value]
 
-    def _radius_px_bound(self, centres_cam: list[list[float]]) -> float:
-        """An upper bound on the largest disc's radius in pixels (sets the vertex count).
+    def _radius_px_bound(self, centres_cam: list[list[float]]) -> tuple[float, bool]:
+        """An upper bound on the largest disc's radius in pixels (sets the vertex count),
+        and whether every disc is certainly inside the field cone.
 
         Seen face-on at range |p| and angle theta off the axis, a radius R spans at most
         f R / |p| times the lens's largest local stretch there: theta / sin(theta) for a
-        fisheye, 1 / cos^2(theta) for a pinhole; distortion is allowed 50 %. Plain floats:
+        fisheye, 1 / cos^2(theta) for a pinhole; distortion is allowed 50 %. A rim point p of
+        a disc of centre c has p_z >= c_z - R and |p| <= |c| + R, so c_z - R >= cos_limit
+        (|c| + R) puts the whole rim in the cone (1 um of margin for rounding). Plain floats:
         a few discs, a few numbers each.
         """
         cos_limit = self.cos_limit
         bound = 0.0
+        all_in_cone = True
         for (x, y, z), radius in zip(centres_cam, self._radii_list, strict=True):
-            near = max(math.sqrt(x * x + y * y + z * z) - radius, 1e-6)
+            rng = math.sqrt(x * x + y * y + z * z)
+            if all_in_cone and z - radius < cos_limit * (rng + radius) + 1e-6:
+                all_in_cone = False
+            near = max(rng - radius, 1e-6)
             cos_t = min(max(z / near, cos_limit), 1.0)
             if self._fisheye:
                 theta = math.acos(cos_t)
@@ -398,7 +440,7 @@ class DiscProjector:
             else:
                 stretch = 1.0 / (cos_t * cos_t)
             bound = max(bound, 1.5 * self._focal_px * radius / near * stretch)
-        return bound
+        return bound, all_in_cone
 
 
 def project_discs(

@@ -35,7 +35,12 @@ import numpy as np
 
 from companion.config import CameraConfig, TargetsConfig
 from companion.core.camera_model import CameraModel
-from companion.core.disc_projection import DiscProjection, DiscProjector, field_limit_cos
+from companion.core.disc_projection import (
+    DiscProjection,
+    DiscProjector,
+    OutlineStack,
+    field_limit_cos,
+)
 from companion.core.quaternion import quat_to_matrix
 
 # Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
@@ -170,17 +175,20 @@ class CameraRenderer:
     def render_matrix(self, position_ned, R_ned_body: np.ndarray) -> np.ndarray:
         """As `render`, with the attitude as a rotation matrix body -> NED."""
         # The cull test only pays on the floor: skip it while the last frame saw an outline.
+        stack = None
         if self._saw_nothing and self._all_outside_field(position_ned, R_ned_body):
             projections = self._empty_projections
         else:
-            projections = self._projector.project(position_ned, R_ned_body)
+            projections, stack = self._projector.project_stacked(position_ned, R_ned_body)
         self.last_projections = projections
         self._saw_nothing = not any(len(proj.outline_px) for proj in projections)
         painted = [(proj.visible_px, lit) for proj, lit in zip(projections, self._lit_discs,
                                                                 strict=True) if proj.visible]
+        if stack is not None and len(stack.discs) != len(painted):
+            stack = None  # some disc is cut by the image border: painted one by one
         if self._noise_pos is None:
             frame = self._floor.copy()
-            self._paint_discs(frame, painted)
+            self._paint_discs(frame, painted, stack)
             return frame
         offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
         end = offset + self._frame_bytes
@@ -189,7 +197,7 @@ class CameraRenderer:
         neg = self._noise_neg[offset:end].reshape(shape)  # type: ignore[index]
         if self._floor_low is None:  # the general path: every pass over the whole frame
             frame = self._floor.copy()
-            self._paint_discs(frame, painted)
+            self._paint_discs(frame, painted, stack)
             cv2.add(frame, pos, dst=frame)
             cv2.subtract(frame, neg, dst=frame)
             return frame
@@ -201,7 +209,7 @@ class CameraRenderer:
         # saturating adds (a disc colour may saturate). Boxes may overlap: paint them all
         # first, then noise each box from the canvas (idempotent), then clean the canvas.
         canvas = self._canvas
-        boxes = self._paint_discs(canvas, painted)
+        boxes = self._paint_discs(canvas, painted, stack)
         if not boxes:
             return frame
         # Outside the disc boxes the canvas is the floor, whose noised value the one-pass add
@@ -269,14 +277,24 @@ class CameraRenderer:
             return None
         return x0, y0, x1, y1, span_px
 
-    def _paint_discs(self, frame: np.ndarray, painted) -> list:
+    def _paint_discs(self, frame: np.ndarray, painted, stack: OutlineStack | None = None) -> list:
         """Paint every (polygon, lit) in `painted` into `frame`; returns the boxes painted.
 
         Outlines of one length (the common case: project_discs gives every fully visible
         disc the same vertex count) are prepared together, the same operations on a stacked
-        array; the rest one by one.
+        array; the rest one by one. `stack`: the same polygons, already stacked with their
+        bounds by the projector (every painted disc wholly in view).
         """
         boxes = []
+        if stack is not None and len(painted) > 1:
+            lo, hi = stack.lo, stack.hi
+            spans = [(h[0] - lo_[0]) + (h[1] - lo_[1]) for lo_, h in zip(lo, hi, strict=True)]
+            fixed = self._fixed_outlines(stack.outlines, lo, hi, spans)
+            for (box, s, pts), (_, lit) in zip(fixed, painted, strict=True):
+                if box is not None:
+                    self._fill_and_blend(frame, pts, s, lit, box)
+                    boxes.append(box)
+            return boxes
         if len(painted) > 1 and len({len(poly) for poly, _ in painted}) == 1:
             polys = np.stack([poly for poly, _ in painted])
             lo = polys.min(axis=1)
