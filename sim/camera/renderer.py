@@ -201,8 +201,9 @@ class CameraRenderer:
             cv2.add(frame, pos, dst=frame)
             cv2.subtract(frame, neg, dst=frame)
             return frame
-        # floor + noise in one pass (a new array: callers may keep it) ...
-        frame = cv2.add(self._floor_low, self._noise_shifted[offset:end].reshape(shape))  # type: ignore[index]
+        # floor + noise in one pass (a new array: callers may keep it); numpy's plain add, a
+        # little faster here than cv2.add, is exact: the start-up check rules out overflow ...
+        frame = np.add(self._floor_low, self._noise_shifted[offset:end].reshape(shape))  # type: ignore[index]
         if not painted:
             return frame
         # ... then each disc's box again, painted on the clean floor and noised with the

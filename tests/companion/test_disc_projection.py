@@ -15,10 +15,12 @@ from companion.config import CameraConfig, Target, TargetsConfig
 from companion.core.camera_model import CameraModel
 from companion.core.disc_projection import (
     DiscNotVisible,
+    DiscProjector,
     area_centroids_px,
     clip_polygon_to_rect,
     polygon_area_centroid,
     project_disc,
+    project_discs,
     project_targets,
 )
 from companion.core.errors import CameraModelError, NonFiniteInput
@@ -139,3 +141,111 @@ def test_measured_rays_differ_from_centre_rays_by_the_centroid_bias():
     angle = np.arccos(np.clip((rays * centre_rays).sum(axis=1), -1, 1))
     # Small but not zero: ~0.03 px at ~4 mrad/px here, i.e. around 1e-4 rad.
     assert np.all(angle < 1e-3) and np.all(angle > 1e-6)
+
+
+# ------------------------------------------------------------------ the prepared projector
+
+DEFAULT_TARGETS = TargetsConfig(blobs=[
+    Target(name="red", x_m=2.25, y_m=1.5, rgb=[255, 0, 0]),
+    Target(name="green", x_m=1.75, y_m=1.5, rgb=[0, 255, 0]),
+    Target(name="blue", x_m=2.0, y_m=1.75, rgb=[0, 0, 255]),
+    Target(name="yellow", x_m=2.0, y_m=1.25, rgb=[255, 255, 0]),
+])
+
+
+def _random_poses(n: int, seed: int):
+    """Hover-like poses over the pattern (most see every disc) and wilder ones (cut or lost)."""
+    g = np.random.default_rng(seed)
+    for i in range(n):
+        spread = 0.3 if i % 2 else 1.2
+        position = np.array([2.0 + g.uniform(-1.5, 1.5), 1.5 + g.uniform(-1.5, 1.5),
+                             -g.uniform(0.05, 5.0)])
+        yield position, Rotation.from_rotvec(g.normal(0.0, spread, 3)).as_matrix()
+
+
+def _sampled_reference(camera, center, radius, n, position, R):
+    """One disc the plain way: n rim samples, each through the camera model, then the
+    shoelace formula (what the prepared projector must reproduce when the disc is in view)."""
+    phi = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    rim = center + radius * np.column_stack([np.cos(phi), np.sin(phi), 0.0 * phi])
+    pixels = camera.project_cam(camera.body_to_cam((rim - position) @ R))
+    area, centroid = polygon_area_centroid(pixels)
+    return pixels, area, centroid
+
+
+@pytest.mark.parametrize("camera", [FISHEYE, PINHOLE], ids=["fisheye", "pinhole"])
+def test_prepared_projector_equals_the_per_disc_computation(camera):
+    """Outlines, areas and centroids of wholly visible discs match sampling each disc alone
+    through the camera model to 1e-9 px (float rounding of the batched arithmetic only)."""
+    centres = DEFAULT_TARGETS.points_inertial()
+    radii = np.array([b.radius_m for b in DEFAULT_TARGETS.blobs])
+    projector = DiscProjector(camera, centres, radii, tol_px=0.02)
+    checked = 0
+    for position, R in _random_poses(300, seed=1):
+        for i, proj in enumerate(projector.project(position, R)):
+            if not proj.fully_visible:
+                continue
+            pixels, area, centroid = _sampled_reference(camera, centres[i], radii[i],
+                                                        len(proj.outline_px), position, R)
+            assert np.abs(proj.outline_px - pixels).max() < 1e-9
+            assert abs(proj.area_px - area) < 1e-9 * max(1.0, area)
+            assert np.abs(proj.centroid_px - centroid).max() < 1e-9
+            checked += 1
+    assert checked > 300  # most hover poses see all four discs
+
+
+def test_prepared_projector_is_project_discs_whatever_it_projected_before():
+    """Its caches (rim samples per vertex count) never leak one pose into the next: a
+    projector reused over many poses gives exactly what a fresh project_discs call gives."""
+    centres = DEFAULT_TARGETS.points_inertial()
+    radii = np.array([b.radius_m for b in DEFAULT_TARGETS.blobs])
+    names = [b.name for b in DEFAULT_TARGETS.blobs]
+    projector = DiscProjector(FISHEYE, centres, radii, names=names)
+    cut = 0
+    for position, R in _random_poses(200, seed=2):
+        got, stack = projector.project_stacked(position, R)
+        want = project_discs(FISHEYE, centres, radii, position, R, names=names)
+        for a, b in zip(got, want, strict=True):
+            assert (a.name, a.visible, a.fully_visible) == (b.name, b.visible, b.fully_visible)
+            assert np.array_equal(a.outline_px, b.outline_px)
+            assert np.array_equal(a.visible_px, b.visible_px)
+            assert a.area_px == b.area_px and a.full_area_px == b.full_area_px
+            assert (a.centroid_px is None) == (b.centroid_px is None)
+            if a.centroid_px is not None:
+                assert np.array_equal(a.centroid_px, b.centroid_px)
+        # the stack holds exactly the wholly visible discs, with their bounds
+        whole = [i for i, p in enumerate(got) if p.fully_visible]
+        cut += len(whole) < len(got)
+        if not whole:
+            assert stack is None
+            continue
+        assert stack is not None and stack.discs == whole
+        for row, i in enumerate(stack.discs):
+            assert np.array_equal(stack.outlines[row], got[i].outline_px)
+            assert stack.lo[row] == tuple(got[i].outline_px.min(axis=0).tolist())
+            assert stack.hi[row] == tuple(got[i].outline_px.max(axis=0).tolist())
+    assert cut > 20  # the partial and empty cases were exercised too
+
+
+def test_prepared_projector_rejects_bad_input_with_clear_errors():
+    centres = DEFAULT_TARGETS.points_inertial()
+    radii = np.array([b.radius_m for b in DEFAULT_TARGETS.blobs])
+    with pytest.raises(CameraModelError, match="one name per disc"):
+        DiscProjector(FISHEYE, centres, radii, names=["only-one"])
+    with pytest.raises(CameraModelError, match="radius"):
+        DiscProjector(FISHEYE, centres, radii[:2])
+    with pytest.raises(CameraModelError, match="tol_px"):
+        DiscProjector(FISHEYE, centres, radii, tol_px=0.0)
+    with pytest.raises(NonFiniteInput):
+        DiscProjector(FISHEYE, centres * np.nan, radii)
+    with pytest.raises(CameraModelError, match="no pixels"):
+        DiscProjector(CameraModel.from_config(CameraConfig(model="sphere")), centres, radii)
+    projector = DiscProjector(FISHEYE, centres, radii)
+    with pytest.raises(NonFiniteInput):
+        projector.project([2.0, math.inf, -3.0], LEVEL)
+    with pytest.raises(NonFiniteInput):
+        projector.project([2.0, 1.5, -3.0], LEVEL * np.nan)
+    with pytest.raises(CameraModelError, match="3-vector"):
+        projector.project([2.0, 1.5], LEVEL)
+    assert DiscProjector(FISHEYE, np.zeros((0, 3)), np.zeros(0)).project_stacked(
+        [0.0, 0.0, -1.0], LEVEL) == ([], None)
