@@ -46,6 +46,8 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
+from companion.link.timeouts import wait_within
+
 log = logging.getLogger("companion.control")
 
 MAX_LINE = 64 * 1024
@@ -315,7 +317,7 @@ class ControlClient:
 
     async def connect(self, timeout_s: float = 1.0) -> None:
         try:
-            self._reader, self._writer = await asyncio.wait_for(
+            self._reader, self._writer = await wait_within(
                 asyncio.open_unix_connection(str(self.path), limit=MAX_LINE), timeout_s)
         except (OSError, asyncio.TimeoutError) as exc:
             raise ControlError(f"no companion is listening on {self.path} ({exc})",
@@ -347,7 +349,7 @@ class ControlClient:
         try:
             self._writer.write(line)
             await self._writer.drain()
-            raw = await asyncio.wait_for(self._reader.readline(), timeout_s)
+            raw = await wait_within(self._reader.readline(), timeout_s)
         except asyncio.TimeoutError:
             raise ControlError(f"the companion did not answer {op!r} within {timeout_s:g} s",
                                code="timeout") from None

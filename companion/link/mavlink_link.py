@@ -62,6 +62,7 @@ from companion.link.params import (  # noqa: E402
     values_equal,
 )
 from companion.link.statustext import StatustextAssembler, chunk_text  # noqa: E402
+from companion.link.timeouts import wait_within  # noqa: E402
 from companion.link.urls import ParsedUrl, parse_connection_url  # noqa: E402
 
 log = logging.getLogger("companion.link")
@@ -109,6 +110,7 @@ AUTOPILOT_VERSION_CAP_SET_ATTITUDE_TARGET = 64
 REBOOT_TIME_STEP_MS = 1000  # time_boot_ms going back by more than this is a reboot
 HEARTBEAT_GAP_S = 3.0  # the autopilot heard again after this much silence: re-request streams
 REOPEN_BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)  # waits between reopen attempts (last repeats)
+CLOSE_TASKS_TIMEOUT_S = 2.0  # close() waits this long at most for its tasks to stop
 
 
 class LinkError(RuntimeError):
@@ -484,17 +486,20 @@ class MavlinkLink:
     async def close(self) -> None:
         """Stop the HEARTBEAT and the reader, close the port. Safe to call twice."""
         self._closing = True
-        for task in (self._reopen_task, self._restore_task):
-            if task is not None:
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
-        self._reopen_task = self._restore_task = None
-        for task in self._tasks:
+        tasks = [task for task in (self._reopen_task, self._restore_task, *self._tasks)
+                 if task is not None and not task.done()]
+        for task in tasks:
             task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        if tasks:
+            # Bounded: a task that ignored its cancel is logged, the port is closed anyway.
+            _, still_running = await asyncio.wait(tasks, timeout=CLOSE_TASKS_TIMEOUT_S)
+            for task in still_running:
+                log.error("link task %s did not stop within %g s", task.get_name(),
+                          CLOSE_TASKS_TIMEOUT_S)
+        for task in (self._reopen_task, self._restore_task, *self._tasks):
+            if task is not None and task.done() and not task.cancelled():
+                task.exception()  # retrieved, so asyncio does not report it at exit
+        self._reopen_task = self._restore_task = None
         self._tasks.clear()
         if self._reader_fd is not None and self._loop is not None:
             with contextlib.suppress(Exception):
@@ -876,7 +881,7 @@ class MavlinkLink:
                 fut.set_result(msg)
         unsubscribe = self.subscribe(msg_type, on_msg)
         try:
-            return await asyncio.wait_for(fut, timeout_s)
+            return await wait_within(fut, timeout_s)
         except asyncio.TimeoutError:
             return None
         finally:
@@ -1107,7 +1112,7 @@ class MavlinkLink:
     async def _await_ack(self, fut: asyncio.Future, ack_timeout_s: float,
                          in_progress_timeout_s: float, command: int) -> Any | None:
         try:
-            ack = await asyncio.wait_for(asyncio.shield(fut), ack_timeout_s)
+            ack = await wait_within(asyncio.shield(fut), ack_timeout_s)
         except asyncio.TimeoutError:
             return None
         if int(ack.result) != RESULT_IN_PROGRESS:
@@ -1118,7 +1123,7 @@ class MavlinkLink:
             waiter = (command, fut2)
             self._ack_waiters.append(waiter)
             try:
-                ack2 = await asyncio.wait_for(fut2, max(0.01, deadline - self.now()))
+                ack2 = await wait_within(fut2, max(0.01, deadline - self.now()))
             except asyncio.TimeoutError:
                 return ack
             finally:

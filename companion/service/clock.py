@@ -22,6 +22,7 @@ import time
 from typing import Protocol
 
 from companion.link.clock import AutopilotClock
+from companion.link.timeouts import wait_within
 
 
 class ServiceClock(Protocol):
@@ -118,7 +119,9 @@ class LockstepClock:
     async def wait_period(self, period_s: float) -> float:
         """Wait for the next tick (every tick is acknowledged, whatever the period)."""
         try:
-            t = await asyncio.wait_for(self._ticks.get(), self.stall_s)
+            # Not asyncio.wait_for: on 3.10/3.11 it loses a cancel that lands as a tick
+            # arrives, and the setpoint loop then outlives the service's shutdown.
+            t = await wait_within(self._ticks.get(), self.stall_s)
         except asyncio.TimeoutError:
             # No tick: let time run in wall time so the timeouts notice the silence.
             self.stalls += 1

@@ -38,6 +38,7 @@ import numpy as np
 
 from companion.core.camera_model import CameraModel
 from companion.link import modes
+from companion.link.timeouts import wait_within
 from companion.service import state_machine as sm
 from companion.service.clock import LockstepClock, make_clock
 from companion.service.config import CompanionConfig
@@ -57,6 +58,7 @@ POSITION_FRESH_S = 1.0
 HIGHRES_IMU_ACCEL_GYRO_BITS = 0x3F
 CRITICAL_STATUSES = (5, 6, 8)
 EVENT_REPEAT_S = 5.0  # the same event text is sent at most this often
+SHUTDOWN_STEP_S = 5.0  # each shutdown step (tasks, camera, link) gets this long at most
 
 
 class FrameLike(Protocol):
@@ -210,7 +212,7 @@ class CompanionService:
                 await self._stop.wait()
             else:
                 with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(self._stop.wait(), duration_s)
+                    await wait_within(self._stop.wait(), duration_s)
         finally:
             await self.shutdown()
         return 0
@@ -278,11 +280,20 @@ class CompanionService:
                  self.svc.camera_source, self.svc.clock, self.log_path)
 
     async def shutdown(self) -> None:
-        for task in self._tasks:
+        """Stop every task and close link, camera, sockets and logs. Every await is bounded
+        (SHUTDOWN_STEP_S each), so a part that does not stop is logged, never a hang."""
+        self._stop.set()  # the loops end at their next check even if a cancel were lost
+        tasks = [task for task in self._tasks if not task.done()]
+        for task in tasks:
             task.cancel()
+        if tasks:
+            _, still_running = await asyncio.wait(tasks, timeout=SHUTDOWN_STEP_S)
+            for task in still_running:
+                log.error("task %s did not stop within %g s of its cancel", task.get_name(),
+                          SHUTDOWN_STEP_S)
         for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+            if task.done() and not task.cancelled():
+                task.exception()  # retrieved: a failed task is not reported again at exit
         self._tasks.clear()
         for unsub in self._unsubscribe:
             unsub()
@@ -291,17 +302,14 @@ class CompanionService:
             with contextlib.suppress(Exception):
                 self._send_named_int("LOCKSTEP", 0, 0)
         if self._control_server is not None:
-            with contextlib.suppress(Exception):
-                await self._control_server.close()
+            await self._bounded("the control socket's close", self._control_server.close())
         if self.debug_view is not None:
             with contextlib.suppress(Exception):
                 self.debug_view.close()
         if self._frame_source is not None:
-            with contextlib.suppress(Exception):
-                await self._frame_source.close()
+            await self._bounded("the camera's close", self._frame_source.close())
         if self._link is not None:
-            with contextlib.suppress(Exception):
-                await self._link.close()
+            await self._bounded("the link's close", self._link.close())
         if self.flight_log is not None:
             self.flight_log.write("event", {
                 "t": self.clock.now(), "text": "stopped", "steps": self.watchdog.steps,
@@ -309,6 +317,15 @@ class CompanionService:
             self.flight_log.close()
         if self.tlog is not None:
             self.tlog.close()
+
+    async def _bounded(self, what: str, awaitable: Any) -> None:
+        """One shutdown step: its errors are logged, and it may take SHUTDOWN_STEP_S at most."""
+        try:
+            await wait_within(awaitable, SHUTDOWN_STEP_S)
+        except asyncio.TimeoutError:
+            log.error("%s did not finish within %g s; going on", what, SHUTDOWN_STEP_S)
+        except Exception as exc:
+            log.warning("%s failed: %s", what, exc)
 
     # --------------------------------------------------------------------- wiring
 
@@ -510,7 +527,7 @@ class CompanionService:
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._requests.append(_PendingRequest(request, fut))
         try:
-            return await asyncio.wait_for(fut, timeout_s)
+            return await wait_within(fut, timeout_s)
         except asyncio.TimeoutError:
             return sm.Reply(request, False, "the companion's control loop did not answer in time")
 

@@ -660,10 +660,9 @@ async def test_debug_view_serves_annotated_frames_while_watched(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-# Known flaky: hangs about one run in three in a full suite (never alone); the stand-in then
-# runs on to its limit and the service's shutdown never returns. Not yet explained (issue 4
-# closing note). Non-strict xfail so it stays visible without failing CI until it is fixed.
-@pytest.mark.xfail(strict=False, reason="hangs intermittently in full-suite runs; under investigation")
+# It used to hang about one run in three on a loaded host: asyncio.wait_for (3.11) dropped
+# the shutdown's cancel when a tick arrived at that moment, so the setpoint loop ran on
+# (companion.link.timeouts; replayed deterministically in test_cancellation.py).
 async def test_against_the_ardupilot_stand_in(tmp_path):
     sim = StandIn(tmp_path, dialect="ardupilot")
     try:
