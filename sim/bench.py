@@ -1,9 +1,10 @@
 """`ibvs bench` figure for the stand-in: real-time factor of the whole loop, alone.
 
 Physics (400 Hz JSBSim + inner loops), autopilot, every default telemetry stream packed and
-sent on both UDP links, the camera rendered at 25 Hz (640x480, noise and distortion) and
-offered to the frame server and the MJPEG view (nobody connected), and the ground-truth log,
-in lockstep with no peer (as fast as it goes). Sockets are on free loopback ports.
+sent on both UDP links (batched into one or two datagrams per 20 ms tick, as in any lockstep
+run), the camera rendered at 25 Hz (640x480, noise and distortion) and offered to the frame
+server and the MJPEG view (nobody connected), and the ground-truth log, in lockstep with no
+peer (as fast as it goes). Sockets are on free loopback ports.
 
 The machine is shared (2 cores, other jobs running), so one run's wall time mostly measures
 the neighbours. Each case runs `repeats` times, interleaved; the figure is the best run
@@ -63,6 +64,7 @@ def bench_standin(sim_seconds: float = 10.0, seed: int = 0, repeats: int = 3) ->
     walls: dict[str, list[float]] = {label: [] for label, _, _ in cases}
     cpus: dict[str, list[float]] = {label: [] for label, _, _ in cases}
     frames = 0
+    wire: dict[str, float] = {}
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # as `ibvs sim` runs it
     try:
@@ -83,6 +85,12 @@ def bench_standin(sim_seconds: float = 10.0, seed: int = 0, repeats: int = 3) ->
                     walls[label].append(summary.wall_time_s)
                     if camera and not hovering:
                         frames = summary.frames - frames0
+                    if hovering and not wire:  # whole run, take-off included: per sim second
+                        c, t = summary.counters, summary.sim_time_s
+                        wire = {"mavlink_messages_per_s": round(
+                                    (c.get("api_tx_messages", 0) + c.get("gcs_tx_messages", 0)) / t),
+                                "udp_datagrams_per_s": round(
+                                    (c.get("api_tx_datagrams", 0) + c.get("gcs_tx_datagrams", 0)) / t)}
     finally:
         cv2.setNumThreads(threads)
     out: dict = {}
@@ -93,6 +101,7 @@ def bench_standin(sim_seconds: float = 10.0, seed: int = 0, repeats: int = 3) ->
         out[f"realtime_factor_{label}_cpu"] = round(sim_seconds / min(cpus[label]), 1)
         out[f"wall_s_{label}"] = round(best, 3)
     out["frames"] = frames
+    out.update(wire)
     out["sim_seconds"] = sim_seconds
     out["repeats"] = repeats
     out["target"] = ">= 30x with the camera"

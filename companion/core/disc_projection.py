@@ -392,16 +392,15 @@ class DiscProjector:
         xs, ys = outlines[..., 0], outlines[..., 1]
         x_lo, y_lo, x_hi, y_hi = np.array(
             (xs.min(axis=1), ys.min(axis=1), xs.max(axis=1), ys.max(axis=1))).tolist()
-        areas_list = areas.tolist()
         x_min, y_min, x_max, y_max = rect
         whole: list[int] = []  # rows of `outlines` wholly in view
         for k, i in enumerate(easy):
             outline = outlines[k]
-            area = areas_list[k]
+            area = areas[k]
             if (x_lo[k] >= x_min and y_lo[k] >= y_min and x_hi[k] <= x_max
                     and y_hi[k] <= y_max and area >= MIN_VISIBLE_AREA_PX2):
-                results[i] = DiscProjection(names[i], outline, outline, centroids[k], area, area,
-                                            True)
+                results[i] = DiscProjection(names[i], outline, outline, np.array(centroids[k]),
+                                            area, area, True)
                 whole.append(k)
             else:
                 results[i] = _from_outline(names[i], outline, True, rect)
@@ -465,18 +464,27 @@ def project_discs(
     return projector.project(position_ned, R_ned_body)
 
 
-def _batched_area_centroid(polys: np.ndarray):
-    """Shoelace areas and centroids of polygons stacked as (k, n, 2)."""
+def _batched_area_centroid(polys: np.ndarray) -> tuple[list[float], list[tuple[float, float]]]:
+    """Shoelace areas and area centroids of polygons stacked as (k, n, 2), as k floats and k
+    (x, y) pairs (a degenerate polygon: area 0, centroid its first vertex). The sums are
+    vectorised; the few per-polygon numbers are plain floats."""
     p = polys - polys[:, :1]  # local origins keep the cross products well conditioned
     q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
     cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
-    twice_signed = cross.sum(axis=1)
-    # the first moments, sum of (p + q) * cross, both coordinates in one call
-    moments = np.einsum("kni,kn->ki", p + q, cross)
-    degenerate = np.abs(twice_signed) < 2e-12
-    safe = np.where(degenerate, 1.0, twice_signed)
-    areas = np.where(degenerate, 0.0, 0.5 * np.abs(twice_signed))
-    return areas, polys[:, 0] + moments / (3.0 * safe)[:, None]
+    twice_signed = cross.sum(axis=1).tolist()
+    # first moments: sum over the vertices of (p + q) * cross, both coordinates in one call
+    moments = np.matmul(cross[:, None, :], p + q).reshape(-1, 2).tolist()
+    areas: list[float] = []
+    centroids: list[tuple[float, float]] = []
+    for twice, (mx, my), (ox, oy) in zip(twice_signed, moments, polys[:, 0].tolist(),
+                                         strict=True):
+        if abs(twice) < 2e-12:
+            areas.append(0.0)
+            centroids.append((ox, oy))
+        else:
+            areas.append(0.5 * abs(twice))
+            centroids.append((ox + mx / (3.0 * twice), oy + my / (3.0 * twice)))
+    return areas, centroids
 
 
 def project_disc(

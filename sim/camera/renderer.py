@@ -326,30 +326,30 @@ class CameraRenderer:
         k = len(polys)
         boxes = [self._box_from_extent(lo[i][0], lo[i][1], hi[i][0], hi[i][1], spans[i])
                  for i in range(k)]
-        offsets, ss, scale, shrink = [], [], [], []
+        # per outline: x offset, y offset, factor, shrink scale (1: none), in one array
+        params, ss, shrink = [], [], []
         for box in boxes:
             if box is None:  # nothing to paint: any harmless numbers
-                offsets.append((0.0, 0.0))
+                params.append((0.0, 0.0, 1.0, 1.0))
                 ss.append(1)
-                scale.append(1.0)
                 shrink.append(False)
                 continue
             x0, y0, x1, y1, span_px = box
             s = self._factor(x1 - x0, y1 - y0)
-            offsets.append((x0 - 0.5, y0 - 0.5))
             ss.append(s)
             radius = span_px * s * 0.25
             big = radius > 2.0
             shrink.append(big)
-            scale.append(1.0 - (_FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius) / radius
-                         if big else 1.0)
-        offsets = np.array(offsets).reshape(k, 1, 2)
-        factors = np.array(ss, dtype=np.float64).reshape(k, 1, 1)
-        scale = np.array(scale).reshape(k, 1, 1)
-        shrink = np.array(shrink).reshape(k, 1, 1)
-        pts = (polys - offsets) * factors - 0.5
-        centre = pts.sum(axis=1, keepdims=True) / polys.shape[1]
-        pts = np.where(shrink, centre + (pts - centre) * scale, pts)
+            params.append((x0 - 0.5, y0 - 0.5, float(s),
+                           1.0 - (_FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius) / radius
+                           if big else 1.0))
+        table = np.array(params).reshape(k, 1, 4)
+        pts = (polys - table[:, :, 0:2]) * table[:, :, 2:3] - 0.5
+        if any(shrink):
+            centre = pts.sum(axis=1, keepdims=True) / polys.shape[1]
+            shrunk = centre + (pts - centre) * table[:, :, 3:4]
+            pts = shrunk if all(shrink) else np.where(
+                np.array(shrink).reshape(k, 1, 1), shrunk, pts)
         fixed = (pts * _FIX_ONE).astype(np.int32)
         return [(boxes[i], ss[i], fixed[i]) for i in range(k)]
 
