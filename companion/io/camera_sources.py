@@ -170,6 +170,17 @@ class _LatestSlot:
                                 f"{timeout_s:.2f} s (stream time {self.stream_time_us} us): "
                                 "is the stand-in in lockstep?")
 
+    def take_if_tick(self, time_us: int) -> tuple[bool, Frame | None]:
+        """Non-blocking `wait_tick`: (True, frame or None) if the tick record for `time_us`
+        has arrived already, else (False, None) and nothing is taken."""
+        with self._cond:
+            if self._error is not None or self.stream_time_us < 0:
+                return False, None  # the blocking path raises the error / drains
+            if self.stream_time_us < time_us:
+                return False, None
+            frame, self._frame = self._frame, None
+            return True, frame
+
     def wait_seq(self, seq: int, timeout_s: float, name: str, closed) -> Frame | None:
         return self._wait_until(lambda: self.newest_seq >= seq, timeout_s, name, closed,
                                 lambda: f"frame {seq} did not arrive within {timeout_s:.2f} s "
@@ -424,6 +435,17 @@ class SimSource(FrameSource):
         frame = self._slot.wait_tick(time_us, timeout_s, self.name, lambda: self._closed)
         self.dropped = self._slot.dropped
         return frame
+
+    def stream_time_ready(self, time_us: int) -> tuple[bool, Frame | None]:
+        """`wait_stream_time` without waiting: (True, its result) when the tick record for
+        `time_us` is already in (the usual case in lockstep: the stand-in sends frames and
+        tick record before the tick's telemetry), else (False, None) and nothing is taken."""
+        if self._closed:
+            return False, None
+        ready, frame = self._slot.take_if_tick(time_us)
+        if ready:
+            self.dropped = self._slot.dropped
+        return ready, frame
 
     def wait_for_seq(self, seq: int, timeout_s: float = 5.0) -> Frame | None:
         """Lockstep (docs/LOCKSTEP.md): the stand-in's TICK marker names the last frame it

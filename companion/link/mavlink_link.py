@@ -113,6 +113,31 @@ REOPEN_BACKOFF_S = (0.2, 0.5, 1.0, 2.0, 5.0)  # waits between reopen attempts (l
 CLOSE_TASKS_TIMEOUT_S = 2.0  # close() waits this long at most for its tasks to stop
 
 
+# What the link itself reads of the autopilot's messages (`_from_autopilot`, `landed_state`):
+# always decoded. Any other type is decoded only while someone subscribed to it (or to "*").
+LINK_DECODES = frozenset({
+    "HEARTBEAT", "COMMAND_ACK", "STATUSTEXT", "TIMESYNC", "SYSTEM_TIME", "ATTITUDE",
+    "PARAM_VALUE", "EXTENDED_SYS_STATE", "AUTOPILOT_VERSION",
+})
+MAVLINK2_MAGIC = 0xFD
+MAVLINK2_HEADER_LEN = 10
+MAVLINK_IFLAG_SIGNED = 0x01
+_MSG_NAMES = {msg_id: cls.msgname for msg_id, cls in mavlink.mavlink_map.items()}
+_CRC_EXTRA = {msg_id: bytes((cls.crc_extra,)) for msg_id, cls in mavlink.mavlink_map.items()}
+
+
+class RawFrame:
+    """A valid MAVLink frame nobody asked to see decoded: its type and its bytes, decoded
+    only if `MavlinkLink.last()` is asked for it."""
+
+    __slots__ = ("msg_id", "name", "data")
+
+    def __init__(self, msg_id: int, name: str, data: bytes) -> None:
+        self.msg_id = msg_id
+        self.name = name
+        self.data = data
+
+
 class LinkError(RuntimeError):
     """The link cannot do what was asked; the message says why in words."""
 
@@ -374,6 +399,8 @@ class MavlinkLink:
         self._reopen_task: asyncio.Task | None = None
         self._restore_on_heartbeat = False
         self._closing = False
+        self._raw_callbacks: list[Callable[[bytes], None]] = []
+        self._lazy_decoder = mavlink.MAVLink(None)  # decodes RawFrames on demand (`last`)
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -630,6 +657,9 @@ class MavlinkLink:
         if conn.first_byte:
             conn.auto_mavlink_version(data)
         mav = conn.mav
+        fast = self._read_clean_datagram(mav, data)
+        if fast is not None:
+            return fast
         msgs = mav.parse_buffer(data) or []
         if mav.buf_len() > 0:
             self.counters.garbage += 1
@@ -639,6 +669,73 @@ class MavlinkLink:
         for msg in msgs:
             conn.post_message(msg)
         return msgs
+
+    def _read_clean_datagram(self, mav: Any, data: bytes) -> list[Any] | None:
+        """The usual datagram, cheaply: unsigned MAVLink 2 frames back to back filling it
+        exactly, every CRC good. Frames of types nobody reads (no subscriber, not used by
+        the link) stay undecoded `RawFrame`s; the rest are decoded by pymavlink as before
+        (without mavutil's `post_message` bookkeeping, which nothing here reads). None: the
+        datagram is anything else (garbage, MAVLink 1, signing, a bad CRC, an unknown
+        type), and the caller parses it the general way, counting what is wrong."""
+        view = memoryview(data)
+        size = len(data)
+        spans: list[tuple[int, int, int]] = []
+        pos = 0
+        while pos < size:
+            if size - pos < MAVLINK2_HEADER_LEN + 2 or data[pos] != MAVLINK2_MAGIC:
+                return None
+            if data[pos + 2] & MAVLINK_IFLAG_SIGNED:
+                return None
+            end = pos + MAVLINK2_HEADER_LEN + data[pos + 1] + 2
+            if end > size:
+                return None
+            msg_id = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
+            crc_extra = _CRC_EXTRA.get(msg_id)
+            if crc_extra is None:
+                return None
+            # pymavlink's CRC (native with fastcrc): header after the magic, payload, extra
+            crc = mavlink.x25crc(data[pos + 1:end - 2] + crc_extra).crc
+            if crc != data[end - 2] | data[end - 1] << 8:
+                return None
+            spans.append((msg_id, pos, end))
+            pos = end
+        out: list[Any] = []
+        for msg_id, start, end in spans:
+            name = _MSG_NAMES[msg_id]
+            if self._wants_decoded(name, data[start + 5], data[start + 6]):
+                out.append(mav.decode(bytearray(view[start:end])))
+            else:
+                out.append(RawFrame(msg_id, name, bytes(view[start:end])))
+        return out
+
+    def _wants_decoded(self, name: str, src_system: int, src_component: int) -> bool:
+        """Whether a frame of type `name` from that source must become a message object."""
+        ident = self.identity
+        if ident is None or (src_system, src_component) != (ident.system_id,
+                                                            ident.component_id):
+            return True  # identification and the "@any" subscribers take decoded messages
+        return bool(name in LINK_DECODES or self._callbacks.get(name)
+                    or self._queues.get(name) or self._callbacks.get("*")
+                    or self._queues.get("*"))
+
+    def _handle_raw(self, frame: RawFrame) -> None:
+        """An undecoded frame from the autopilot: counted, cached, timed, logged raw."""
+        now = self.now()
+        self.counters.received += 1
+        self._last[frame.name] = (frame, now)
+        tracker = self._rates.get(frame.name)
+        if tracker is None:
+            tracker = self._rates[frame.name] = _RateTracker()
+        tracker.add(now)
+        self._dispatch_raw(frame.data)
+
+    def _dispatch_raw(self, data: bytes) -> None:
+        for cb in tuple(self._raw_callbacks):
+            try:
+                cb(data)
+            except Exception:
+                self.counters.callback_errors += 1
+                log.exception("raw-frame subscriber raised")
 
     def _link_lost(self, reason: str) -> None:
         if self.closed_reason is None:
@@ -657,6 +754,9 @@ class MavlinkLink:
             self._reopen_task = self._loop.create_task(self._reopen_loop(), name="mavlink-reopen")
 
     def _handle(self, msg: Any) -> None:
+        if type(msg) is RawFrame:
+            self._handle_raw(msg)
+            return
         now = self.now()
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
@@ -835,6 +935,8 @@ class MavlinkLink:
                     with contextlib.suppress(asyncio.QueueEmpty):
                         q.get_nowait()  # keep the newest: an old sample is worth less
                 q.put_nowait(msg)
+        if self._raw_callbacks:
+            self._dispatch_raw(msg.get_msgbuf())
 
     def _dispatch_any_source(self, mtype: str, msg: Any) -> None:
         for cb in tuple(self._callbacks.get("@any", ())):
@@ -843,6 +945,8 @@ class MavlinkLink:
             except Exception:
                 self.counters.callback_errors += 1
                 log.exception("any-source subscriber raised")
+        if self._raw_callbacks:
+            self._dispatch_raw(msg.get_msgbuf())
 
     # --------------------------------------------------------------------- subscriptions
 
@@ -856,6 +960,17 @@ class MavlinkLink:
         def unsubscribe() -> None:
             with contextlib.suppress(ValueError):
                 self._callbacks[key].remove(callback)
+        return unsubscribe
+
+    def subscribe_raw(self, callback: Callable[[bytes], None]) -> Callable[[], None]:
+        """Call `callback(frame_bytes)` with every valid frame a "*" or "@any" subscriber
+        would see, decoded or not, in arrival order (the .tlog): unlike "*", it does not
+        make the link decode every message. Returns an unsubscribe function."""
+        self._raw_callbacks.append(callback)
+
+        def unsubscribe() -> None:
+            with contextlib.suppress(ValueError):
+                self._raw_callbacks.remove(callback)
         return unsubscribe
 
     def queue(self, msg_type: str, maxsize: int = 64) -> asyncio.Queue:
@@ -891,7 +1006,13 @@ class MavlinkLink:
 
     def last(self, msg_type: str) -> tuple[Any, float] | None:
         """(latest message of that type from the autopilot, its local arrival time) or None."""
-        return self._last.get(msg_type.upper())
+        key = msg_type.upper()
+        entry = self._last.get(key)
+        if entry is not None and type(entry[0]) is RawFrame:
+            # Decoded now that someone asks (it was valid: its CRC was checked on arrival).
+            entry = (self._lazy_decoder.decode(bytearray(entry[0].data)), entry[1])
+            self._last[key] = entry
+        return entry
 
     def age_s(self, msg_type: str) -> float:
         entry = self._last.get(msg_type.upper())
@@ -913,7 +1034,7 @@ class MavlinkLink:
         return [(s, t) for ts, s, t in self._statustexts if ts >= since_s]
 
     def landed_state(self) -> int | None:
-        entry = self._last.get("EXTENDED_SYS_STATE")
+        entry = self.last("EXTENDED_SYS_STATE")
         return None if entry is None else int(entry[0].landed_state)
 
     def snapshot(self) -> dict[str, Any]:

@@ -43,6 +43,13 @@ class ServiceCamera:
 
     async def frame_at_tick(self, time_us: int, timeout_s: float = 5.0) -> Any | None:
         """Lockstep: the newest frame the stand-in published up to tick `time_us` (or None)."""
+        ready_now = getattr(self.source, "stream_time_ready", None)
+        if ready_now is not None:
+            # Usually the tick record is in already: no worker-thread round trip (~50 per
+            # simulated second) for an answer the blocking call would give at once.
+            ready, frame = ready_now(int(time_us))
+            if ready:
+                return frame
         try:
             return await asyncio.get_running_loop().run_in_executor(
                 None, self.source.wait_stream_time, int(time_us), timeout_s)

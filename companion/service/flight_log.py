@@ -43,8 +43,22 @@ def software_version() -> str:
         return "unknown"
 
 
+_PASS_THROUGH = (int, str, bool, type(None))  # exact types JSON takes as they are
+
+
 def _plain(value: Any) -> Any:
     """JSON-friendly: arrays to lists, non-finite floats to None."""
+    kind = type(value)
+    # Fast paths for what records are made of (exact types: numpy scalars, which subclass
+    # float/int, take the general path below). Same output, a few times cheaper per record.
+    if kind is float:
+        return value if math.isfinite(value) else None
+    if kind in _PASS_THROUGH:
+        return value
+    if kind is list or kind is tuple:
+        return [_plain(v) for v in value]
+    if kind is dict:
+        return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, np.ndarray):
         return _plain(value.tolist())
     if isinstance(value, (list, tuple)):
@@ -170,7 +184,11 @@ class TelemetryLog:
             buf = msg.get_msgbuf()
         except Exception:
             return
-        if not buf:
+        self.write_frame(buf)
+
+    def write_frame(self, buf: bytes | bytearray) -> None:
+        """One raw MAVLink frame (as received or sent), stamped now."""
+        if self._fh is None or not buf:
             return
         usec = int(time.time() * 1.0e6) & ~3
         self._fh.write(struct.pack(">Q", usec) + bytes(buf))

@@ -364,8 +364,12 @@ class CompanionService:
 
     def _attach_tlog(self) -> None:
         self.tlog = TelemetryLog(self.tlog_path)
-        self._unsubscribe.append(self._link.subscribe("*", self.tlog.write_message))
-        self._unsubscribe.append(self._link.subscribe("@any", self.tlog.write_message))
+        if hasattr(self._link, "subscribe_raw"):
+            # Raw frames: the .tlog's content without making the link decode every message.
+            self._unsubscribe.append(self._link.subscribe_raw(self.tlog.write_frame))
+        else:  # a link without raw frames (test fakes)
+            self._unsubscribe.append(self._link.subscribe("*", self.tlog.write_message))
+            self._unsubscribe.append(self._link.subscribe("@any", self.tlog.write_message))
         conn = getattr(self._link, "_conn", None)
         mav = getattr(conn, "mav", None)
         if mav is not None and hasattr(mav, "set_send_callback"):
@@ -427,14 +431,26 @@ class CompanionService:
         self._event(f"the autopilot's clock went back from {last_s:.1f} s to {now_s:.1f} s: "
                     "it rebooted", severity=4)
 
+    def _attitude_is_repeat(self, t: float) -> bool:
+        """A sample the attitude buffer would refuse whatever its values: not newer than its
+        newest, and not a reboot's jump back (> 1 s), which clears the buffer. ATTITUDE and
+        ATTITUDE_QUATERNION carry the same instants, so every other sample is one; skipping
+        it here saves its conversion and checks, with the same buffer afterwards."""
+        latest = self.control.attitude.latest_time
+        return latest is not None and latest - 1.0 <= t <= latest
+
     def _on_attitude_quaternion(self, msg: Any) -> None:
         t = self._stamp(msg.time_boot_ms)
+        if self._attitude_is_repeat(t):
+            return
         q = [msg.q1, msg.q2, msg.q3, msg.q4]
         if self.control.on_attitude(t, q, [msg.rollspeed, msg.pitchspeed, msg.yawspeed]):
             self._attitude_t = t
 
     def _on_attitude(self, msg: Any) -> None:
         t = self._stamp(msg.time_boot_ms)
+        if self._attitude_is_repeat(t):
+            return
         q = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
         if self.control.on_attitude(t, q, [msg.rollspeed, msg.pitchspeed, msg.yawspeed]):
             self._attitude_t = t

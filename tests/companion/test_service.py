@@ -335,7 +335,8 @@ async def test_failsafe_depth_out_of_bounds(tmp_path):
         assert (await h.engage()).accepted
         from companion.core.law import AdaptiveState
 
-        h.service.control.adaptive = AdaptiveState(dhat=50.0, rhohat=1.0)
+        beyond = 2.0 * h.cfg.limits.max_depth_m  # outside whatever the vehicle config allows
+        h.service.control.adaptive = AdaptiveState(dhat=beyond, rhohat=1.0)
         await wait_for(lambda: h.service.machine.state == sm.State.FAILSAFE, 2.0, "failsafe")
         assert "depth estimate" in h.service.machine.reason
 

@@ -1,0 +1,138 @@
+"""The link's receive fast path: clean datagrams split and CRC-checked by the link, frames of
+types nobody reads kept undecoded (but counted, timed, cached and in the raw feed), anything
+irregular parsed the general way. Pure: frames are built with pymavlink and fed directly."""
+
+from __future__ import annotations
+
+import pytest
+
+import companion.link.mavlink_link as ml
+from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink, RawFrame
+
+mavlink = ml.mavlink
+
+
+class _Collect:
+    def __init__(self) -> None:
+        self.data = bytearray()
+
+    def write(self, data: bytes) -> None:
+        self.data += data
+
+
+def _frames(*build) -> list[bytes]:
+    """Each message packed as its own MAVLink 2 frame from system 1, component 1."""
+    out = []
+    for fn in build:
+        sink = _Collect()
+        mav = mavlink.MAVLink(sink, srcSystem=1, srcComponent=1)
+        mav.robust_parsing = True
+        fn(mav)
+        out.append(bytes(sink.data))
+    return out
+
+
+def _attitude(mav):
+    mav.attitude_send(1500, 0.1, -0.2, 0.3, 0.01, 0.02, 0.03)
+
+
+def _global_position(mav):
+    mav.global_position_int_send(1500, 473977418, 85455939, 500000, 3000, 12, -5, 7, 9000)
+
+
+def _vfr_hud(mav):
+    mav.vfr_hud_send(1.5, 1.4, 90, 50, 3.0, -0.1)
+
+
+def _link() -> MavlinkLink:
+    link = MavlinkLink("udpout:127.0.0.1:9")  # never opened: frames are fed directly
+    link.identity = AutopilotIdentity(1, 1, "px4", 2, 12)
+    return link
+
+
+def _receive(link: MavlinkLink, datagram: bytes) -> list:
+    mav = mavlink.MAVLink(None)
+    msgs = link._read_clean_datagram(mav, datagram)
+    assert msgs is not None, "a clean datagram takes the fast path"
+    for msg in msgs:
+        link._handle(msg)
+    return msgs
+
+
+def test_unread_types_stay_raw_but_are_counted_cached_and_logged():
+    link = _link()
+    seen, raw = [], []
+    link.subscribe("ATTITUDE", seen.append)
+    link.subscribe_raw(raw.append)
+    frames = _frames(_attitude, _global_position, _vfr_hud)
+    msgs = _receive(link, b"".join(frames))
+
+    assert [type(m) is RawFrame for m in msgs] == [False, True, True]
+    assert len(seen) == 1 and seen[0].roll == pytest.approx(0.1)
+    assert raw == frames  # every frame, byte for byte, in arrival order (the .tlog)
+    assert link.counters.received == 3
+    assert link.message_types() == ["ATTITUDE", "GLOBAL_POSITION_INT", "VFR_HUD"]
+    gpi, _ = link.last("GLOBAL_POSITION_INT")  # decoded when asked for
+    assert gpi.get_type() == "GLOBAL_POSITION_INT"
+    assert (gpi.lat, gpi.lon, gpi.relative_alt, gpi.hdg) == (473977418, 85455939, 3000, 9000)
+    assert link.last("VFR_HUD")[0].groundspeed == pytest.approx(1.4)
+
+
+def test_a_star_subscriber_gets_every_type_decoded():
+    link = _link()
+    everything = []
+    link.subscribe("*", everything.append)
+    msgs = _receive(link, b"".join(_frames(_attitude, _global_position, _vfr_hud)))
+    assert not any(type(m) is RawFrame for m in msgs)
+    assert [m.get_type() for m in everything] == ["ATTITUDE", "GLOBAL_POSITION_INT", "VFR_HUD"]
+
+
+def test_before_identification_everything_is_decoded():
+    link = _link()
+    link.identity = None  # the autopilot's HEARTBEAT decides who it is
+    msgs = link._read_clean_datagram(mavlink.MAVLink(None), b"".join(_frames(_vfr_hud)))
+    assert msgs is not None and type(msgs[0]) is not RawFrame
+
+
+@pytest.mark.parametrize("damage", ["crc", "garbage_tail", "truncated", "v1_magic"])
+def test_irregular_datagrams_take_the_general_path(damage):
+    frames = _frames(_attitude, _vfr_hud)
+    data = bytearray(b"".join(frames))
+    if damage == "crc":
+        data[len(frames[0]) - 1] ^= 0xFF
+    elif damage == "garbage_tail":
+        data += b"\x01\x02\x03"
+    elif damage == "truncated":
+        del data[-3:]
+    else:
+        data[0] = 0xFE
+    assert _link()._read_clean_datagram(mavlink.MAVLink(None), bytes(data)) is None
+
+
+def test_general_path_still_counts_a_bad_crc():
+    """End to end through `_read_datagram`: the damaged frame is counted, the other kept."""
+    frames = _frames(_attitude, _vfr_hud)
+    data = bytearray(b"".join(frames))
+    data[len(frames[0]) - 1] ^= 0xFF  # the ATTITUDE frame's CRC
+
+    class _Conn:
+        first_byte = False
+
+        def __init__(self) -> None:
+            self.mav = mavlink.MAVLink(None)
+            self.mav.robust_parsing = True
+
+        def pre_message(self) -> None:
+            pass
+
+        def recv(self) -> bytes:
+            return bytes(data)
+
+        def post_message(self, msg) -> None:
+            pass
+
+    link = _link()
+    for msg in link._read_datagram(_Conn()):
+        link._handle(msg)
+    assert link.counters.bad_crc == 1
+    assert link.message_types() == ["VFR_HUD"]
