@@ -40,7 +40,7 @@ def test_tuned_gains_file_is_the_default_and_loads(tmp_path):
     path.write_text(flight_config(FlightSpec(out_dir=tmp_path), Ports(), tmp_path,
                                   tmp_path / "c.sock"))
     cfg = load_companion_config(path)
-    assert (cfg.gains.k, cfg.gains.sigma, cfg.gains.c, cfg.gains.lambda_) == (1.0, 0.05, 3.0,
+    assert (cfg.gains.k, cfg.gains.sigma, cfg.gains.c, cfg.gains.lambda_) == (0.9, 0.05, 3.0,
                                                                              0.05)
     assert cfg.estimator.freeze_adaptation_when_saturated
 
