@@ -15,7 +15,9 @@ tolerance (0.01 px by default).
 
 Pixel convention: OpenCV's, pixel centres at integer coordinates, so the image covers
 [-0.5, W - 0.5] x [-0.5, H - 0.5] and `cv2.moments` of a rendered mask agrees with these
-centroids. Pure functions: numbers in, numbers out.
+centroids. Pure functions: numbers in, numbers out. `DiscProjector` is `project_discs` prepared
+once for a camera and a disc layout (the renderer projects every frame with one); it keeps only
+caches of what never changes, so its answers do not depend on what it projected before.
 """
 
 from __future__ import annotations

@@ -436,7 +436,9 @@ class TcpLink(Link):
     def _transmit(self, buf: bytes) -> None:
         for conn in list(self.clients):
             try:
-                conn.send(buf)  # a slow client loses data rather than blocking physics
+                # a slow client loses data rather than blocking physics
+                if conn.send(buf) < len(buf):
+                    self.counters["tx_tcp_partial"] += 1  # its parser resyncs on the next frame
             except (BlockingIOError, InterruptedError):
                 self.counters["tx_tcp_full"] += 1
             except OSError:
