@@ -53,6 +53,7 @@ FLAG_TICK = 0x0002
 
 MAX_DIMENSION = 8192
 _MAX_HEADER_SIZE = 1024  # a future minor extension may lengthen the header up to this
+_HEADER_CHUNK = 2 * _MAX_HEADER_SIZE  # stream bytes staged at a time while seeking a header
 
 
 class FrameProtocolError(ValueError):
@@ -197,8 +198,12 @@ class FrameDecoder:
 
     def __init__(self, *, strict: bool = False) -> None:
         self.strict = strict
-        self._buf = bytearray()
+        self._buf = bytearray()  # header bytes (and any garbage before them)
         self._header: FrameHeader | None = None
+        # The pixels of the record being received: copied in once, straight from the
+        # stream's chunks (a 640x480 frame is 0.9 MB: no staging buffer, no memmove).
+        self._payload: bytearray | None = None
+        self._filled = 0
         self.errors = 0
         self.last_error: str | None = None
         self.skipped_bytes = 0
@@ -206,31 +211,67 @@ class FrameDecoder:
 
     @property
     def buffered(self) -> int:
-        return len(self._buf)
+        """Bytes held of records not yet complete (0: nothing is half-received)."""
+        held = len(self._buf)
+        if self._payload is not None and self._header is not None:
+            held += self._header.header_size + self._filled
+        return held
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
-        self._buf += data
+        view = memoryview(data).cast("B")
+        pos, size = 0, len(view)
         out: list[Frame] = []
         while True:
-            if self._header is None and not self._take_header():
-                return out
-            header = self._header
-            assert header is not None
-            end = header.header_size + header.payload_len
-            if len(self._buf) < end:
-                return out
-            payload = self._buf[header.header_size:end]  # a copy: a writable image
-            del self._buf[:end]
-            self._header = None
-            if header.flags & FLAG_TICK:
-                out.append(Frame(header.seq, header.exposure_us, _NO_IMAGE, header.flags))
+            if self._payload is not None:
+                pos = self._fill_payload(view, pos)
+                if self._filled < len(self._payload):
+                    return out  # every byte taken: the rest of the pixels comes later
+                out.append(self._finish_payload())
                 continue
-            shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 else (
-                header.height, header.width,
-            )
-            image = np.frombuffer(payload, dtype=np.uint8).reshape(shape)
-            self.frames += 1
-            out.append(Frame(header.seq, header.exposure_us, image, header.flags))
+            if self._header is None:
+                self._take_header()
+            header = self._header
+            if header is not None and len(self._buf) >= header.header_size:
+                del self._buf[:header.header_size]
+                if header.payload_len == 0:  # a tick record
+                    self._header = None
+                    out.append(Frame(header.seq, header.exposure_us, _NO_IMAGE, header.flags))
+                else:
+                    self._payload, self._filled = bytearray(header.payload_len), 0
+                continue
+            if pos >= size:
+                return out
+            # Header bytes are staged in small chunks, so the pixels after them are not.
+            take = min(size - pos, _HEADER_CHUNK)
+            self._buf += view[pos:pos + take]
+            pos += take
+
+    def _fill_payload(self, view: memoryview, pos: int) -> int:
+        """Copy what is staged, then what `view` holds from `pos`, into the pixels."""
+        payload = self._payload
+        assert payload is not None
+        if self._buf:
+            take = min(len(payload) - self._filled, len(self._buf))
+            payload[self._filled:self._filled + take] = self._buf[:take]
+            del self._buf[:take]
+            self._filled += take
+        take = min(len(payload) - self._filled, len(view) - pos)
+        if take > 0:
+            payload[self._filled:self._filled + take] = view[pos:pos + take]
+            self._filled += take
+            pos += take
+        return pos
+
+    def _finish_payload(self) -> Frame:
+        header, payload = self._header, self._payload
+        assert header is not None and payload is not None
+        self._header, self._payload, self._filled = None, None, 0
+        shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 else (
+            header.height, header.width,
+        )
+        image = np.frombuffer(payload, dtype=np.uint8).reshape(shape)  # writable: a bytearray
+        self.frames += 1
+        return Frame(header.seq, header.exposure_us, image, header.flags)
 
     def _take_header(self) -> bool:
         """Parse a header at the buffer's start, resynchronising past garbage. True if found."""
