@@ -91,20 +91,34 @@ def test_ardupilot_tuned_flight_converges(ardupilot_tuned):
 # ------------------------------------------------------------------ the paper's gains
 
 
+# The paper's assumptions in the full loop: no drag, no trim bias, exact hover thrust, no
+# camera noise or latency, and no extension beyond the paper (hover estimate, trim
+# compensation). The paper's camera is ideal; a pixel camera is not: with 6 cm discs at
+# 640x480 the centroids are 1-2 px wide above 10 m, and the noise of W they cause is rectified
+# by the law's -W <W, eta> into a climbing force (docs/GAINS.md 5). So this configuration uses
+# 10 cm discs, a 1280x960 camera and a 1 Hz W low-pass (the ideal camera's W is noise-free).
+_PAPER_DISCS = [
+    {"name": name, "x_m": x, "y_m": y, "radius_m": 0.1, "rgb": rgb}
+    for name, x, y, rgb in (("red", 0.25, 0.0, [220, 40, 40]), ("green", 0.0, 0.25, [40, 190, 60]),
+                            ("blue", -0.25, 0.0, [40, 70, 220]),
+                            ("yellow", 0.0, -0.25, [230, 210, 40]))
+]
 PAPER_LIKE = {
     "vehicle": {"rotor_drag_per_s": 0.0},
     "physics": {"rotor_drag_per_s": 0.0, "vertical_drag_per_s": 0.0, "max_thrust_scale": 1.0,
                 "max_thrust_run_std": 0.0, "trim_bias_m_s2": [0.0, 0.0]},
     "frames": {"noise_std": 0.0},
-    "camera": {"latency_ms": 0.0},
-    "estimator": {"flow_lowpass_hz": 0.0},
-    "service": {"hover_estimator": {"enabled": False}, "hover_thrust_source": "config"},
+    "targets": {"blobs": _PAPER_DISCS},
+    "camera": {"latency_ms": 0.0, "width_px": 1280, "height_px": 960, "fx_px": 500.0,
+               "fy_px": 500.0, "cx_px": 639.5, "cy_px": 479.5},
+    "estimator": {"flow_lowpass_hz": 1.0},
+    "service": {"hover_estimator": {"enabled": False}, "hover_thrust_source": "config",
+                "trim_compensation": False},
 }
 
 
 @pytest.fixture(scope="module")
 def paper_gains(tmp_path_factory):
-    # the discs are lost at ~23 m, 55 s in: the companion's failsafe (hold) then takes over
     return fly(tmp_path_factory, "paper", gains="paper", tables=PAPER_LIKE, servo_s=60.0,
                land=False, allow_mode_change=True)
 
@@ -140,12 +154,6 @@ def test_paper_gains_follow_the_paper_run_for_25_s(paper_gains):
     assert err[0] <= 0.2 and err[1] <= 0.2 and err[2] <= 0.5, err
 
 
-@pytest.mark.xfail(reason="the paper gains' depth mode is nearly neutral (pole ~0.007 1/s): the "
-                          "climb above 10 m, where the 6 cm discs span 1-2 px, drifts from the "
-                          "ideal camera's run (z off by 0.6 m at 30 s, 4-4.6 m at 50 s, x by "
-                          "0.15-0.36 m); at ~55 s "
-                          "the discs are lost at 23 m (README 'Closed-loop flights')",
-                   strict=False)
 def test_paper_gains_follow_the_paper_run_for_60_s(paper_gains):
     """Issue 5 section 3: over the first 60 s, x and y within 0.2 m and z within 0.5 m."""
     err = _paper_reference_error(paper_gains, 60.0)
