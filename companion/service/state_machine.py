@@ -300,6 +300,15 @@ def _left_control(obs: Observation) -> str | None:
     return None
 
 
+def _operator_disengaged(s: _Step, request: Request | None, reason: str) -> bool:
+    """An operator's DISENGAGE while servoing or in failsafe: back to READY, answered OK."""
+    if request != Request.DISENGAGE:
+        return False
+    s.go(State.READY, reason, SEVERITY_NOTICE)
+    s.actions.append(Reply(request, True, "disengaged"))
+    return True
+
+
 def _engaged(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
     obs = s.obs
     left = _left_control(obs)
@@ -307,9 +316,7 @@ def _engaged(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         s.go(State.READY, left, SEVERITY_WARNING)
         _reply_refused(s, request, left)
         return
-    if request == Request.DISENGAGE:
-        s.go(State.READY, "disengaged by operator", SEVERITY_NOTICE)
-        s.actions.append(Reply(request, True, "disengaged"))
+    if _operator_disengaged(s, request, "disengaged by operator"):
         return
     if request == Request.ENGAGE:
         s.actions.append(Reply(request, True, "already engaged"))
@@ -325,9 +332,7 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         s.go(State.READY, f"failsafe over: {left}", SEVERITY_WARNING)
         _reply_refused(s, request, left)
         return
-    if request == Request.DISENGAGE:
-        s.go(State.READY, "failsafe cancelled by operator", SEVERITY_NOTICE)
-        s.actions.append(Reply(request, True, "disengaged"))
+    if _operator_disengaged(s, request, "failsafe cancelled by operator"):
         return
     if request == Request.ENGAGE:
         s.actions.append(Reply(request, False, f"cannot engage: in failsafe ({s.machine.reason})"))
