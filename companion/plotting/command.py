@@ -93,76 +93,37 @@ def full_lyapunov(s: Series, depth_true: np.ndarray) -> np.ndarray:
 
 
 def draw(s: Series, truth: dict[str, np.ndarray] | None, out_dir: Path, fmt: str) -> list[Path]:
-    import matplotlib
+    from companion.plotting.figures import Curve, Panel, draw_panels
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    depth = None
     if truth is not None:
         tt = truth["t_s"] - (s.t_engage or 0.0)
         keep = tt >= 0
         depth = np.interp(s.t_abs, truth["t_s"], -truth["z_m"])
-
-    def save(fig, name: str) -> None:
-        p = out_dir / f"{name}.{fmt}"
-        fig.tight_layout()
-        fig.savefig(p)
-        plt.close(fig)
-        paths.append(p)
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    if truth is not None:
-        for c, lab in (("x_m", "x"), ("y_m", "y"), ("z_m", "z")):
-            ax.plot(tt[keep], truth[c][keep], label=lab)
-        ax.set_ylabel("position (m, NED)")
-        ax.set_title("Fig. 1: inertial trajectory")
+        fig1 = Panel("fig1_trajectory", "Fig. 1: inertial trajectory", "position (m, NED)",
+                     [Curve(tt[keep], truth[c][keep], lab)
+                      for c, lab in (("x_m", "x"), ("y_m", "y"), ("z_m", "z"))])
     else:
-        for i, lab in enumerate(("delta_x", "delta_y", "delta_z")):
-            ax.plot(s.t, s.delta[:, i], label=lab)
-        ax.set_ylabel("image error delta")
-        ax.set_title("Fig. 1: image error (no ground truth given)")
-    ax.set_xlabel("time since engagement (s)")
-    ax.legend()
-    ax.grid(True, alpha=0.3)
-    save(fig, "fig1_trajectory")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(s.t, s.dhat, label="dhat (estimate)")
-    if depth is not None:
-        ax.plot(s.t, depth, label="d (true)")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("depth (m)")
-    ax.set_title("Fig. 2: depth and its estimate")
-    ax.legend()
-    ax.grid(True, alpha=0.3)
-    save(fig, "fig2_depth")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(s.t, s.rhohat, label="rhohat")
-    if depth is not None:
-        ax.plot(s.t, depth / s.dhat, "--", label="1/a = d/dhat")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("rhohat")
-    ax.set_title("Fig. 3: adaptive parameter")
-    ax.legend()
-    ax.grid(True, alpha=0.3)
-    save(fig, "fig3_rhohat")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(s.t, s.L_meas, label="measurable part")
-    if depth is not None:
-        ax.plot(s.t, full_lyapunov(s, depth), label="full L (with ground truth)")
-    ax.set_yscale("log")
-    ax.set_xlabel("time since engagement (s)")
-    ax.set_ylabel("L")
-    ax.set_title("Fig. 4: Lyapunov function")
-    ax.legend()
-    ax.grid(True, alpha=0.3)
-    save(fig, "fig4_lyapunov")
-    return paths
+        depth = None
+        fig1 = Panel("fig1_trajectory", "Fig. 1: image error (no ground truth given)",
+                     "image error delta",
+                     [Curve(s.t, s.delta[:, i], lab)
+                      for i, lab in enumerate(("delta_x", "delta_y", "delta_z"))])
+    with_truth = depth is not None
+    panels = [
+        fig1,
+        Panel("fig2_depth", "Fig. 2: depth and its estimate", "depth (m)",
+              [Curve(s.t, s.dhat, "dhat (estimate)")]
+              + ([Curve(s.t, depth, "d (true)")] if with_truth else [])),
+        Panel("fig3_rhohat", "Fig. 3: adaptive parameter", "rhohat",
+              [Curve(s.t, s.rhohat, "rhohat")]
+              + ([Curve(s.t, depth / s.dhat, "1/a = d/dhat", "--")] if with_truth else [])),
+        Panel("fig4_lyapunov", "Fig. 4: Lyapunov function", "L",
+              [Curve(s.t, s.L_meas, "measurable part")]
+              + ([Curve(s.t, full_lyapunov(s, depth), "full L (with ground truth)")]
+                 if with_truth else []),
+              log_y=True),
+    ]
+    return draw_panels(panels, out_dir, fmt=fmt, xlabel="time since engagement (s)", dpi=100)
 
 
 def run(args: argparse.Namespace) -> int:

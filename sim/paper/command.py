@@ -119,53 +119,26 @@ def write_csv(run: PaperRun, path: Path) -> None:
 
 
 def write_figures(run: PaperRun, goal: np.ndarray, out: Path) -> list[Path]:
-    import matplotlib
+    from companion.plotting.figures import Curve, Level, Panel, draw_panels
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths = []
     sc = run.scenario
-    subtitle = f"{sc.gains.law} law, flow {sc.flow}, k={sc.gains.k:g} sigma={sc.gains.sigma:g} c={sc.gains.c:g} lambda={sc.gains.lam:g}"
-
-    def save(fig, name: str) -> None:
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i, (lab, col) in enumerate(zip("xyz", ("tab:blue", "tab:orange", "tab:green"), strict=True)):
-        ax.plot(run.t, run.position[:, i], color=col, label=f"{lab}")
-        ax.axhline(goal[i], color=col, ls=":", lw=0.8)
-    ax.set(xlabel="time (s)", ylabel="position (m, NED)", title=f"Fig. 1: inertial trajectory\n{subtitle}")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    save(fig, "fig1_trajectory.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(run.t, run.d, label="true depth d")
-    ax.plot(run.t, run.dhat, label="estimate dhat", ls="--")
-    ax.set(xlabel="time (s)", ylabel="depth (m)", title=f"Fig. 2: true depth and its estimate\n{subtitle}")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    save(fig, "fig2_depth.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(run.t, run.rhohat, label="rhohat")
-    ax.axhline(run.d[0] / run.dhat[0], color="k", ls=":", label="rho = 1/a = d(0)/dhat(0)")
-    ax.set(xlabel="time (s)", ylabel="rhohat (-)", title=f"Fig. 3: adaptive estimate of rho\n{subtitle}")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    save(fig, "fig3_rhohat.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(run.t, run.L)
-    ax.set(xlabel="time (s)", ylabel="L (-)", title=f"Fig. 4: Lyapunov function\n{subtitle}")
-    ax.grid(alpha=0.3)
-    save(fig, "fig4_lyapunov.png")
-    return paths
+    subtitle = (f"{sc.gains.law} law, flow {sc.flow}, k={sc.gains.k:g} sigma={sc.gains.sigma:g}"
+                f" c={sc.gains.c:g} lambda={sc.gains.lam:g}")
+    colours = ("tab:blue", "tab:orange", "tab:green")
+    t = run.t
+    panels = [
+        Panel("fig1_trajectory", "Fig. 1: inertial trajectory", "position (m, NED)",
+              [Curve(t, run.position[:, i], lab, color=col)
+               for i, (lab, col) in enumerate(zip("xyz", colours, strict=True))],
+              [Level(float(goal[i]), color=col) for i, col in enumerate(colours)]),
+        Panel("fig2_depth", "Fig. 2: true depth and its estimate", "depth (m)",
+              [Curve(t, run.d, "true depth d"), Curve(t, run.dhat, "estimate dhat", "--")]),
+        Panel("fig3_rhohat", "Fig. 3: adaptive estimate of rho", "rhohat (-)",
+              [Curve(t, run.rhohat, "rhohat")],
+              [Level(float(run.d[0] / run.dhat[0]), "rho = 1/a = d(0)/dhat(0)")]),
+        Panel("fig4_lyapunov", "Fig. 4: Lyapunov function", "L (-)", [Curve(t, run.L)]),
+    ]
+    return draw_panels(panels, out, subtitle=subtitle)
 
 
 def print_table(summary: dict) -> None:
