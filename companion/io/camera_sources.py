@@ -322,15 +322,18 @@ class SimSource(FrameSource):
                 # Receive and decode under the I/O lock, so wait_drained() sees either bytes
                 # still in the socket or frames already in the slot, never neither.
                 with self._io_lock:
+                    # The rest of a frame's pixels go straight into its buffer (one copy less
+                    # of 0.9 MB per 640x480 frame); headers and the rest via `view`.
+                    space = decoder.payload_space()
                     try:
-                        n = sock.recv_into(view)
+                        n = sock.recv_into(view if space is None else space)
                     except (BlockingIOError, TimeoutError):
                         continue
                     except OSError:
                         n = 0
                     if n == 0:
                         break  # the stand-in went away; reconnect
-                    if self._consume(decoder, view[:n]):
+                    if self._consume(decoder, view[:n] if space is None else None, n):
                         bad_in_a_row = 0
                         garbage_mark = decoder.skipped_bytes
                     else:
@@ -360,10 +363,11 @@ class SimSource(FrameSource):
             if not self._closed:
                 time.sleep(0.1)
 
-    def _consume(self, decoder: FrameDecoder, data: memoryview) -> bool:
-        """Decode received bytes into the slot. True if a good record came out."""
+    def _consume(self, decoder: FrameDecoder, data: memoryview | None, n: int = 0) -> bool:
+        """Decode received bytes into the slot (`data` None: `n` bytes were received into
+        the decoder's payload space). True if a good record came out."""
         errors_before = decoder.errors
-        records = decoder.feed(data)
+        records = decoder.feed(data) if data is not None else decoder.payload_received(n)
         now = local_now_s()
         if decoder.errors > errors_before:
             self.errors += decoder.errors - errors_before

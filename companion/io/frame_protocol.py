@@ -246,6 +246,22 @@ class FrameDecoder:
             self._buf += view[pos:pos + take]
             pos += take
 
+    def payload_space(self) -> memoryview | None:
+        """Where the rest of the pixels being received go, for a reader that receives into
+        it directly (`sock.recv_into`, then `payload_received`): None when no frame is half
+        received or bytes are still staged."""
+        if self._payload is None or self._buf:
+            return None
+        return memoryview(self._payload)[self._filled:]
+
+    def payload_received(self, n: int) -> list[Frame]:
+        """`n` bytes were written at the start of `payload_space()`: the frame, if complete."""
+        payload = self._payload
+        if payload is None or not 0 <= n <= len(payload) - self._filled:
+            raise ValueError(f"payload_received({n}) without that much payload_space()")
+        self._filled += n
+        return [self._finish_payload()] if self._filled == len(payload) else []
+
     def _fill_payload(self, view: memoryview, pos: int) -> int:
         """Copy what is staged, then what `view` holds from `pos`, into the pixels."""
         payload = self._payload

@@ -32,6 +32,7 @@ import numpy as np
 
 LOG_FORMAT_VERSION = 1
 HEADER_RESERVE_BYTES = 4096  # room in the header line for the autopilot's identity/version
+_TLOG_STAMP = struct.Struct(">Q")  # a .tlog record's big-endian microsecond UNIX time
 
 
 def software_version() -> str:
@@ -173,7 +174,7 @@ class TelemetryLog:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb")  # noqa: SIM115 (kept open for the run)
+        self._fh = open(self.path, "wb", buffering=1 << 16)  # noqa: SIM115 (open for the run)
         self._last_flush = time.monotonic()
         self.messages = 0
 
@@ -191,7 +192,8 @@ class TelemetryLog:
         if self._fh is None or not buf:
             return
         usec = int(time.time() * 1.0e6) & ~3
-        self._fh.write(struct.pack(">Q", usec) + bytes(buf))
+        self._fh.write(_TLOG_STAMP.pack(usec))
+        self._fh.write(buf)  # bytes or bytearray as they are: no copy
         self.messages += 1
         now = time.monotonic()
         if now - self._last_flush >= 1.0:

@@ -135,3 +135,34 @@ def test_any_garbage_between_frames_is_skipped(garbage, chunk):
     for k in range(0, len(stream), chunk):
         out += dec.feed(stream[k:k + chunk])
     assert [f.seq for f in out] == [0, 1, 2]
+
+
+@settings(max_examples=40, deadline=None)
+@given(chunks=st.lists(st.integers(1, 5000), min_size=1, max_size=40))
+def test_receiving_into_the_payload_space_gives_the_same_frames(chunks):
+    """A reader that `recv_into`s the decoder's payload space (the camera thread) and one
+    that feeds every byte get the same frames, tick records and all, in any chunking."""
+    rng = np.random.default_rng(2)
+    imgs = [_image(rng), _image(rng, (30, 20)), _image(rng, (40, 50, 3))]
+    stream = (pack_frame(0, 5, imgs[0]) + pack_tick(0, 10) + pack_frame(1, 15, imgs[1])
+              + pack_frame(2, 25, imgs[2]) + pack_tick(2, 30))
+    dec, frames, pos, k = FrameDecoder(strict=True), [], 0, 0
+    while pos < len(stream):
+        want = chunks[k % len(chunks)]
+        k += 1
+        space = dec.payload_space()
+        if space is None:
+            data = stream[pos:pos + want]
+            frames += dec.feed(data)
+        else:
+            data = stream[pos:pos + min(want, len(space))]
+            space[:len(data)] = data  # what recv_into does
+            frames += dec.payload_received(len(data))
+        pos += len(data)
+        assert dec.buffered == 0 or pos < len(stream)
+    assert [(f.seq, f.exposure_us, f.is_tick) for f in frames] == [
+        (0, 5, False), (0, 10, True), (1, 15, False), (2, 25, False), (2, 30, True)]
+    for f, img in zip([f for f in frames if not f.is_tick], imgs, strict=True):
+        assert np.array_equal(f.image, img) and f.image.flags.writeable
+    with pytest.raises(ValueError, match="payload_received"):
+        dec.payload_received(1)  # nothing is being received
