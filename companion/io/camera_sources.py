@@ -244,6 +244,9 @@ class _LatestSlot:
 # ---------------------------------------------------------------------------------- sim://
 
 
+HEADER_READ_BYTES = 4096  # a read outside a frame's pixels: headers, tick records, garbage
+
+
 class SimSource(FrameSource):
     """The stand-in's raw-frame stream over TCP (sim://host:port)."""
 
@@ -322,11 +325,12 @@ class SimSource(FrameSource):
                 # Receive and decode under the I/O lock, so wait_drained() sees either bytes
                 # still in the socket or frames already in the slot, never neither.
                 with self._io_lock:
-                    # The rest of a frame's pixels go straight into its buffer (one copy less
-                    # of 0.9 MB per 640x480 frame); headers and the rest via `view`.
+                    # A frame's pixels go straight from the socket into its array: headers
+                    # (and tick records) are read in small gulps through `view`, so the
+                    # pixels after them are not copied twice (0.9 MB per 640x480 frame).
                     space = decoder.payload_space()
                     try:
-                        n = sock.recv_into(view if space is None else space)
+                        n = sock.recv_into(view[:HEADER_READ_BYTES] if space is None else space)
                     except (BlockingIOError, TimeoutError):
                         continue
                     except OSError:

@@ -201,8 +201,9 @@ class FrameDecoder:
         self._buf = bytearray()  # header bytes (and any garbage before them)
         self._header: FrameHeader | None = None
         # The pixels of the record being received: copied in once, straight from the
-        # stream's chunks (a 640x480 frame is 0.9 MB: no staging buffer, no memmove).
-        self._payload: bytearray | None = None
+        # stream's chunks (a 640x480 frame is 0.9 MB: no staging buffer, no memmove), into
+        # an uninitialised array (a bytearray would be zero-filled first: one more pass).
+        self._payload: memoryview | None = None
         self._filled = 0
         self.errors = 0
         self.last_error: str | None = None
@@ -237,7 +238,8 @@ class FrameDecoder:
                     self._header = None
                     out.append(Frame(header.seq, header.exposure_us, _NO_IMAGE, header.flags))
                 else:
-                    self._payload, self._filled = bytearray(header.payload_len), 0
+                    pixels = np.empty(header.payload_len, dtype=np.uint8)
+                    self._payload, self._filled = memoryview(pixels), 0
                 continue
             if pos >= size:
                 return out
@@ -252,7 +254,7 @@ class FrameDecoder:
         received or bytes are still staged."""
         if self._payload is None or self._buf:
             return None
-        return memoryview(self._payload)[self._filled:]
+        return self._payload[self._filled:]
 
     def payload_received(self, n: int) -> list[Frame]:
         """`n` bytes were written at the start of `payload_space()`: the frame, if complete."""
@@ -285,7 +287,7 @@ class FrameDecoder:
         shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 else (
             header.height, header.width,
         )
-        image = np.frombuffer(payload, dtype=np.uint8).reshape(shape)  # writable: a bytearray
+        image = np.asarray(payload.obj).reshape(shape)  # the array received into: writable
         self.frames += 1
         return Frame(header.seq, header.exposure_us, image, header.flags)
 
