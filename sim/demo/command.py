@@ -114,12 +114,35 @@ def run(args: argparse.Namespace) -> int:
     console.print(f"outputs in {out}/: summary.json, flight.toml, truth/truth.csv, "
                   "companion/flight-*.jsonl (+ .tlog), fig1..fig5 .png, standin.out, "
                   "companion.out")
-    if result.ok:
+    verdict = _verdict(result)
+    if verdict is None:
         console.print(f"[green]converged[/green] in {result.sim_s:.1f} s of simulated time "
                       f"({result.wall_s:.1f} s wall, {result.rtf():.1f}x real time)")
         return EXIT_OK
-    console.print(f"[red]FAILED[/red]: {result.failure}")
+    console.print(f"[red]FAILED[/red]: {verdict}")
     return EXIT_FAILED
+
+
+def _verdict(result) -> str | None:
+    """None when the flight converged; else what went wrong. The plan's own check (inside the
+    5 % band for the hold) is not the whole story: the scores can still say no (a failsafe
+    in the hold, a final error above 5 cm), and then the demo did not converge either."""
+    if not result.ok:
+        return result.failure
+    s = result.summary
+    if s is None:
+        return "the flight was not scored"
+    if not s.get("converged"):
+        reasons = [f"failsafe {f}" for f in s.get("failsafes") or []]
+        if s.get("ground_contact"):
+            reasons.append("ground contact")
+        err = s.get("final_position_error_m")
+        if err is not None and err > 0.05:
+            reasons.append(f"final error {err * 100:.1f} cm > 5 cm")
+        if s.get("settling_time_s") is None:
+            reasons.append("never settled into 5 %")
+        return "the scores say not converged: " + ("; ".join(reasons) or "see summary.json")
+    return None
 
 
 def _figures(result, out: Path) -> None:

@@ -172,3 +172,19 @@ def test_summary_ignores_failsafes_after_the_scored_window():
                        failsafe_events=((28.98, landing),))
     assert summarize(_truth(t, pos), log, t_end=28.0)["failsafes"] == []
     assert summarize(_truth(t, pos), log, t_end=29.5)["failsafes"] == [landing]
+
+
+def test_the_demo_fails_when_the_scores_say_not_converged():
+    from types import SimpleNamespace
+
+    from sim.demo.command import _verdict
+
+    good = {"converged": True, "final_position_error_m": 0.01, "settling_time_s": 9.0,
+            "failsafes": [], "ground_contact": False}
+    assert _verdict(SimpleNamespace(ok=True, failure=None, summary=good)) is None
+    assert _verdict(SimpleNamespace(ok=False, failure="the stand-in exited", summary=good)) == (
+        "the stand-in exited")
+    held = {**good, "converged": False, "failsafes": ["companion at 20.00 s: targets lost"]}
+    text = _verdict(SimpleNamespace(ok=True, failure=None, summary=held))
+    assert "not converged" in text and "targets lost" in text
+    assert "not scored" in _verdict(SimpleNamespace(ok=True, failure=None, summary=None))
