@@ -163,6 +163,13 @@ class EstimatorConfig(Section):
     freeze_adaptation_when_saturated: bool = False
     rhohat_min: PositiveFloat = 0.05
     rhohat_max: PositiveFloat = 20.0
+    # Identify the input gain a = dhat/d from the IMU and the image flow while servoing and
+    # set rhohat = 1/a once it is known (an extension of the paper, docs/GAINS.md 4a): a wrong
+    # initial depth guess then no longer scales the loop gain.
+    input_gain_from_imu: bool = False
+    input_gain_window_s: PositiveFloat = 0.4
+    input_gain_min_excitation: PositiveFloat = 0.5
+    input_gain_reapply_change: PositiveFloat = 0.15  # a new estimate this far off is applied
 
 
 # ---------------------------------------------------------------------------------- vehicle

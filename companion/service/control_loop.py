@@ -22,14 +22,16 @@ state machine turns into a failsafe.
 from __future__ import annotations
 
 import bisect
+import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from companion.core import features as feat
 from companion.core import flow as flowmod
 from companion.core import hover_estimator as hover
+from companion.core import input_gain as gain_id
 from companion.core import law
 from companion.core.actuation import (
     ActuationLimits,
@@ -44,6 +46,8 @@ from companion.core.actuation import (
 from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, TargetAboveHorizon
 from companion.core.quaternion import quat_from_euler, slerp
 from companion.service.state_machine import SetpointKind
+
+log = logging.getLogger(__name__)
 
 E3 = np.array([0.0, 0.0, 1.0])
 MAX_FRAME_GAP_S = 0.5  # a longer gap between frames restarts the W differencing
@@ -160,6 +164,9 @@ class LoopSettings:
     trim_time_constant_s: float = 5.0
     trim_max_m_s2: float = 0.3
     trim_max_flow_per_s: float = 0.05
+    # Input-gain identification (an extension beyond the paper, docs/GAINS.md 4a).
+    input_gain: gain_id.InputGainParams | None = None
+    input_gain_reapply_change: float = 0.15
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -202,6 +209,11 @@ class LoopSettings:
             trim_compensation=svc.trim_compensation,
             trim_time_constant_s=svc.trim_time_constant_s,
             trim_max_m_s2=svc.trim_max_m_s2,
+            input_gain=gain_id.InputGainParams(
+                window_s=cfg.estimator.input_gain_window_s,
+                min_excitation=cfg.estimator.input_gain_min_excitation,
+            ) if cfg.estimator.input_gain_from_imu else None,
+            input_gain_reapply_change=cfg.estimator.input_gain_reapply_change,
         )
 
 
@@ -251,6 +263,7 @@ class LoopTelemetry:
     q: list[float] = field(default_factory=lambda: [float("nan")] * 3)
     frames: int = 0
     frames_rejected: int = 0
+    input_gain: float | None = None  # dhat/d identified from the IMU (None: not yet / off)
 
 
 class ControlLoop:
@@ -282,6 +295,9 @@ class ControlLoop:
         self.accel_bias_samples = 0
         self.trim_xy = np.zeros(2)  # body-frame horizontal specific force of the thrust axis
         self._trim_t: float | None = None
+        self.gain_id = (gain_id.InputGainIdentifier(settings.input_gain)
+                        if settings.input_gain is not None else None)
+        self.input_gain_applied: float | None = None  # the a whose 1/a rhohat was set to
 
     # ------------------------------------------------------------------------- inputs
 
@@ -326,6 +342,13 @@ class ControlLoop:
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
         if self.s.trim_compensation and fxy is not None and flying:
             self._update_trim(t_s, fxy - self.accel_bias_xy)
+        if self.gain_id is not None and fxy is not None and flying:
+            pose = self.attitude.at(t_s)
+            if pose is not None:
+                f = np.array([fxy[0] - self.accel_bias_xy[0], fxy[1] - self.accel_bias_xy[1],
+                              specific_force_z - self.accel_bias_z])
+                self.gain_id.on_imu(t_s, gain_id.acceleration_ned(pose[0], f),
+                                    self.adaptive.dhat)
 
     def _calibrate_on_ground(self, f_z: float, f_xy: np.ndarray | None) -> None:
         if not self.s.accel_bias_calibration or not math.isfinite(f_z):
@@ -375,6 +398,9 @@ class ControlLoop:
         self._held_thrust_ned = None
         self._t_integrated = t_s
         self.fault = None
+        if self.gain_id is not None:
+            self.gain_id.reset()
+        self.input_gain_applied = None
         latest = self.attitude.latest()
         current_yaw = yaw_of(latest[0]) if latest is not None else 0.0
         self.yaw_ref = self.s.yaw_rad if self.s.yaw_mode == "fixed" else current_yaw
@@ -440,9 +466,27 @@ class ControlLoop:
         else:
             est = flowmod.flow_body(prev.q, prev.Q, rec.q, rec.Q, rec.omega, dt,
                                     literal=self.s.flow == "literal", R_ned_body=rec.R, t_curr=rec.t_s)
+        if self.gain_id is not None:
+            self.gain_id.on_flow(est.t_s, est.W_A)  # unfiltered: the filter's lag would bias a
+            self._apply_input_gain()
         # Low-pass in the inertial frame (the body frame turns between frames), use in the body.
         W_A = self._lowpass.update(est.W_A, est.t_s)
         return rec.R.T @ W_A
+
+    def _apply_input_gain(self) -> None:
+        """rhohat = 1/a once a = dhat/d is identified (again if a later estimate differs)."""
+        a = self.gain_id.estimate()
+        if a is None:
+            return
+        applied = self.input_gain_applied
+        if applied is not None and abs(a / applied - 1.0) <= self.s.input_gain_reapply_change:
+            return
+        lo, hi = self.s.rhohat_bounds
+        self.adaptive = replace(self.adaptive, rhohat=min(max(1.0 / a, lo), hi))
+        self.input_gain_applied = a
+        self.telemetry.input_gain = a
+        log.info("input gain identified: dhat/d = %.3f, rhohat set to %.3f", a,
+                 self.adaptive.rhohat)
 
     def _control_from_frame(self, rec: FrameRecord) -> None:
         W = self._flow(rec)

@@ -17,6 +17,7 @@ from companion.core.actuation import (
     thrust_to_newtons,
 )
 from companion.core.features import true_rays_body
+from companion.core.input_gain import InputGainParams
 from companion.service.config import load_companion_config
 from companion.service.control_loop import AttitudeBuffer, ControlLoop, LoopSettings
 from companion.service.state_machine import SetpointKind
@@ -101,7 +102,8 @@ def test_faults_become_words_not_nans():
 
 
 def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: float = 0.0,
-        ground_s: float = 0.0, trim=(0.0, 0.0), trim_compensation: bool = False):
+        ground_s: float = 0.0, trim=(0.0, 0.0), trim_compensation: bool = False,
+        dhat0_m: float | None = None, input_gain: bool = False):
     """Point mass from the paper's start (2, 1.5, -3); the motors hover 1 kg at 0.5, the
     vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
     ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints."""
@@ -109,6 +111,9 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: floa
     if not estimator:
         settings = replace(settings, hover_estimator=None)
     settings = replace(settings, trim_compensation=trim_compensation)
+    if dhat0_m is not None:
+        settings = replace(settings, dhat0_m=dhat0_m)
+    settings = replace(settings, input_gain=InputGainParams() if input_gain else None)
     loop = ControlLoop(settings)
     trim_body = np.array([trim[0], trim[1], 0.0])
     p, v, q = np.array([2.0, 1.5, -3.0]), np.zeros(3), np.array([1.0, 0, 0, 0])
@@ -216,3 +221,20 @@ def test_rhohat_is_frozen_while_the_frame_command_is_saturated():
     assert frozen.adaptive.dhat != pytest.approx(frozen.s.dhat0_m, rel=1e-6)
     free = _saturating_flight(freeze=False)
     assert free.adaptive.rhohat != pytest.approx(free.s.rhohat0, rel=1e-6)
+
+
+@pytest.mark.parametrize("dhat0_m", [0.75, 12.0])  # a = dhat/d = 1/4 and 4 at d = 3 m
+def test_input_gain_identified_and_rhohat_set_to_its_inverse(dhat0_m):
+    """Extension (docs/GAINS.md 4a): the IMU and the flow give a = dhat/d during the first
+    climb; rhohat = 1/a restores the loop gain, and the flight converges."""
+    p, loop = fly(1.0, estimator=True, dhat0_m=dhat0_m, input_gain=True)
+    a = dhat0_m / 3.0
+    assert loop.input_gain_applied == pytest.approx(a, rel=0.1)
+    assert loop.adaptive.rhohat * a == pytest.approx(1.0, rel=0.15)  # g = a rhohat ~ 1
+    assert np.linalg.norm(p - np.array([0, 0, -1.0])) < 0.05
+
+
+def test_without_the_identification_rhohat_keeps_the_guess_error():
+    _, loop = fly(1.0, estimator=True, dhat0_m=12.0, seconds=5.0)
+    assert loop.input_gain_applied is None
+    assert loop.adaptive.rhohat > 0.9  # g stays ~4: the paper's update does not find 1/a
