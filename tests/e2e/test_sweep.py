@@ -128,3 +128,18 @@ def test_a_tiny_campaign_runs_and_its_flight_replays(tmp_path):
         assert again[key] == pytest.approx(flight["summary"][key], abs=1e-9), key
     assert again["initial_position_m"] == pytest.approx(flight["draws"]["start_ned_m"],
                                                         abs=0.15)
+
+
+def test_sweep_rejects_bad_options(capsys, tmp_path):
+    from companion.cli import main
+
+    assert main(["sweep", "--flights", "0"]) == 2
+    assert main(["sweep", "--workers", "0"]) == 2
+    assert main(["sweep", "--seed", "-3"]) == 2
+    assert main(["sweep", "--gains", "nonsense"]) == 2
+    (tmp_path / "file").write_text("")
+    assert main(["sweep", "--out", str(tmp_path / "file")]) == 2
+    out = capsys.readouterr().out
+    for text in ("--flights", "--workers", "--seed", "nonsense", "not a folder"):
+        assert text in out
+    assert "Traceback" not in out
