@@ -224,30 +224,43 @@ def statistics(records: list[dict]) -> dict:
     }
 
 
+LATE_SETTLING_S = 30.0  # settled, but after this long: it oscillated first
+
+
+def primary_cause(rec: dict) -> str:
+    """The one cause a failed flight is counted under ("ok" for a success), first match of:
+    no summary, a failsafe (its kind), ground contact, never settled, settled late, final
+    error 2-5 cm, final error above 5 cm."""
+    if rec.get("success"):
+        return "ok"
+    s = rec.get("summary")
+    if s is None:
+        return "no summary (failed before or at engagement)"
+    if s.get("failsafes"):
+        reason = s["failsafes"][0].split(": ", 1)[-1]  # "companion at 12.06 s: <reason>"
+        # "IBVS failsafe: depth estimate 30.37 m outside ..." -> up to its numbers
+        kind = re.split(r"\s[-\d\[(]", reason)[0]
+        return re.sub(r"\s(for|at|of)$", "", kind)[:60]
+    if s.get("ground_contact"):
+        return "ground contact"
+    settle = s.get("settling_time_s")
+    if settle is None:
+        return "never settled into 5 %"
+    if settle > LATE_SETTLING_S:
+        return f"settled after {LATE_SETTLING_S:g} s"
+    err = s.get("final_position_error_m")
+    if err is not None and err <= 0.05:
+        return f"final error {SUCCESS_FINAL_ERROR_M * 100:g}-5 cm"
+    return "final error > 5 cm"
+
+
 def _causes(records: list[dict]) -> dict[str, int]:
-    """How many failed flights show each cause (a flight may show several)."""
+    """How many failed flights each primary cause accounts for, most frequent first."""
     counts: dict[str, int] = {}
     for rec in records:
-        if rec.get("success"):
-            continue
-        s = rec.get("summary")
-        causes = []
-        if s is None:
-            causes.append("no summary (failed before or at engagement)")
-        else:
-            for text in s.get("failsafes") or []:
-                reason = text.split(": ", 1)[-1]  # "companion at 12.06 s: <reason>"
-                # "IBVS failsafe: depth estimate 30.37 m outside ..." -> up to its numbers
-                causes.append(re.split(r"\s[-\d\[(]", reason)[0][:60])
-            if s.get("ground_contact"):
-                causes.append("ground contact")
-            if s.get("settling_time_s") is None:
-                causes.append("never settled into 5 %")
-            err = s.get("final_position_error_m")
-            if err is not None and err > SUCCESS_FINAL_ERROR_M:
-                causes.append(f"final error > {SUCCESS_FINAL_ERROR_M * 100:g} cm")
-        for c in causes or ["other"]:
-            counts[c] = counts.get(c, 0) + 1
+        if not rec.get("success"):
+            cause = primary_cause(rec)
+            counts[cause] = counts.get(cause, 0) + 1
     return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
@@ -310,9 +323,28 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         lines.append(f"| {label} | {d['n']} | " + " | ".join(
             _fmt(d[q], scale, digits) for q in ("median", "p90", "p99", "max")) + " |")
     if stats.get("failure_causes"):
-        lines += ["", "## What the failed flights show", "", "| cause | flights |",
-                  "| --- | ---: |"]
-        lines += [f"| {cause} | {n} |" for cause, n in stats["failure_causes"].items()]
+        # primary cause by dhat(0)/d bin: the draw that matters most for this law
+        fn, edges = BREAKDOWNS["dhat0_over_d"]
+        bins = list(zip(edges[:-1], edges[1:], strict=True))
+
+        def bin_of(rec: dict) -> int | None:
+            v = fn(rec)
+            return None if v is None else next(
+                (i for i, (lo, hi) in enumerate(bins) if lo <= v < hi or v == edges[-1]), None)
+
+        table: dict[str, list[int]] = {}
+        for rec in records:
+            i = bin_of(rec)
+            row = table.setdefault(primary_cause(rec), [0] * (len(bins) + 1))
+            if i is not None:
+                row[i] += 1
+            row[-1] += 1
+        order = ["ok", *stats["failure_causes"]]
+        lines += ["", "## Failures by primary cause and dhat(0)/d", "",
+                  "| cause | " + " | ".join(f"[{lo:g}, {hi:g})" for lo, hi in bins) + " | all |",
+                  "| --- |" + " ---: |" * (len(bins) + 1)]
+        lines += [f"| {cause} | " + " | ".join(str(n) for n in table[cause]) + " |"
+                  for cause in order if cause in table]
     labels = {"dhat0_over_d": "dhat(0)/d", "off_axis_deg": "start off-axis angle, deg",
               "mass_scale": "true mass / assumed", "gust_std_m_s": "gust std, m/s"}
     for name, bins in stats.get("breakdowns", {}).items():

@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output folder (default out/sweep)")
     parser.add_argument("--keep-logs", action="store_true",
                         help="keep every flight's logs (default: only the failed flights')")
+    parser.add_argument("--report-only", action="store_true",
+                        help="fly nothing: rewrite DIR/sweep.md from DIR/sweep.json and print it")
 
 
 def _check(args: argparse.Namespace) -> str | None:
@@ -77,6 +79,8 @@ def run(args: argparse.Namespace) -> int:
         console.print(f"ibvs sweep: {problem}")
         return EXIT_USAGE
     out = Path(args.out).resolve()
+    if args.report_only:
+        return _report_only(out, console)
     out.mkdir(parents=True, exist_ok=True)
     seeds = range(args.seed, args.seed + args.flights)
     console.rule(f"ibvs sweep: {args.flights} flights, {args.dialect}, gains {args.gains}, "
@@ -135,3 +139,20 @@ def _code_version() -> dict | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return {"commit": head, "modified": [line[3:] for line in dirty if line.strip()]}
+
+
+def _report_only(out: Path, console) -> int:
+    import json
+
+    from sim.sweep.campaign import write_outputs
+
+    path = out / "sweep.json"
+    try:
+        data = json.loads(path.read_text())
+        meta, records = data["meta"], data["flights"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        console.print(f"ibvs sweep --report-only: cannot read {path}: {exc}")
+        return EXIT_USAGE
+    _, report = write_outputs(out, meta, records)
+    console.print(report, markup=False, soft_wrap=True)
+    return EXIT_OK

@@ -143,3 +143,37 @@ def test_sweep_rejects_bad_options(capsys, tmp_path):
     for text in ("--flights", "--workers", "--seed", "nonsense", "not a folder"):
         assert text in out
     assert "Traceback" not in out
+
+
+def test_each_failure_has_one_primary_cause(tmp_path, capsys):
+    from companion.cli import main
+    from sim.sweep.campaign import primary_cause, write_outputs
+
+    ok = {"converged": True, "final_position_error_m": 0.01, "settling_time_s": 8.0,
+          "failsafes": [], "ground_contact": False}
+    assert primary_cause({"success": True, "summary": ok}) == "ok"
+    depth = {**ok, "converged": False,
+             "failsafes": ["companion at 11.78 s: IBVS failsafe: depth estimate 30.09 m "
+                           "outside [0.3, 30.0] m"], "settling_time_s": None}
+    assert primary_cause({"summary": depth}) == "IBVS failsafe: depth estimate"
+    assert primary_cause({"summary": {**ok, "settling_time_s": None}}) == (
+        "never settled into 5 %")
+    assert primary_cause({"summary": {**ok, "settling_time_s": 59.8}}) == "settled after 30 s"
+    assert primary_cause({"summary": {**ok, "final_position_error_m": 0.03}}) == (
+        "final error 2-5 cm")
+    assert primary_cause({"summary": None}).startswith("no summary")
+
+    records = [{"seed": 3, "success": True, "summary": ok, "replay": "r3",
+                "draws": {"start_ned_m": [1.0, 0.0, -3.0], "dhat0_m": 3.0, "mass_scale": 1.0,
+                          "noise_std": 2.0, "gust_std_m_s": 0.1}},
+               {"seed": 4, "success": False, "summary": depth, "replay": "r4",
+                "draws": {"start_ned_m": [1.0, 0.0, -3.0], "dhat0_m": 9.0, "mass_scale": 1.0,
+                          "noise_std": 2.0, "gust_std_m_s": 0.1}}]
+    meta = {"dialect": "px4", "gains": "tuned", "first_seed": 3, "workers": 1, "wall_s": 1.0}
+    write_outputs(tmp_path, meta, records)
+    (tmp_path / "sweep.md").unlink()
+    assert main(["sweep", "--report-only", "--out", str(tmp_path)]) == 0
+    report = (tmp_path / "sweep.md").read_text()
+    assert "**Success rate: 1/2 (50.0 %)**" in report
+    assert "| IBVS failsafe: depth estimate | 0 | 0 | 0 | 0 | 1 | 1 |" in report
+    assert "`r4`" in report
