@@ -1,15 +1,19 @@
 """One closed-loop flight: `ibvs sim` and `ibvs run` as separate processes, real MAVLink.
 
-The flight plan (PX4: arm, take off 3 m, wait for the position hold to settle at the paper's
-start (2, 1.5, -3), `ibvs mode offboard`, `ibvs engage`, servo to the goal (0, 0, -1), hold,
-`ibvs mode land`, disarm; ArduPilot: GUIDED first, then GUIDED_NOGPS) is issued through the
-same code path as the `ibvs` commands (companion/cli.py -> the companion's control socket).
+The flight plan (PX4: arm, take off to the start's height, wait for the position hold to
+settle at the start (`FlightSpec.start_ned_m`, by default the paper's (2, 1.5, -3); the
+stand-in spawns the vehicle on the floor below it), `ibvs mode offboard`, `ibvs engage`,
+servo to the goal (0, 0, -1), hold, `ibvs mode land`, disarm; ArduPilot: GUIDED first, then
+GUIDED_NOGPS) is issued through the same code path as the `ibvs` commands (companion/cli.py
+-> the companion's control socket).
 
 Time: by default the stand-in runs in lockstep (docs/LOCKSTEP.md) and this orchestrator joins
 it as a second peer on the stand-in's GCS link. Each plan action happens while the stand-in
 waits for our acknowledgement of a tick, so it takes effect at that tick whatever the host's
 load: the same seed gives the same flight. With `realtime` the stand-in runs at wall-clock
 speed (live camera views on :8090 and :8091) and the plan follows the telemetry.
+Under a MAVLink loss or delay fault, time runs at wall-clock pace while a plan command is
+under way (`Orchestrator.ack`): the companion's command retries are timed on the wall clock.
 
 Every failure (a process exits, the stand-in falls silent, a step of the plan is refused, the
 time limits) ends both processes by their PIDs and is reported in `FlightResult.failure`.
