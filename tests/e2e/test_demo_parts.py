@@ -40,9 +40,9 @@ def test_tuned_gains_file_is_the_default_and_loads(tmp_path):
     path.write_text(flight_config(FlightSpec(out_dir=tmp_path), Ports(), tmp_path,
                                   tmp_path / "c.sock"))
     cfg = load_companion_config(path)
-    assert (cfg.gains.k, cfg.gains.sigma, cfg.gains.c, cfg.gains.lambda_) == (0.9, 0.05, 3.0,
+    assert (cfg.gains.k, cfg.gains.sigma, cfg.gains.c, cfg.gains.lambda_) == (0.9, 0.03, 3.0,
                                                                              0.05)
-    assert cfg.estimator.freeze_adaptation_when_saturated
+    assert cfg.estimator.freeze_adaptation_when_saturated and cfg.estimator.input_gain_from_imu
 
 
 def test_unknown_gains_are_a_clear_error():
