@@ -26,7 +26,8 @@ What it does (MAVLINK.md 1, 4.1, 4.3, 4.6):
 - Cheap reception (`_read_clean_datagram`): a datagram of well-formed unsigned MAVLink 2
   frames is split and CRC-checked here; frames of types nobody subscribed to (and the link
   does not read) stay undecoded `RawFrame`s, still counted, rate-tracked, cached (decoded
-  when `last()` asks) and handed to `subscribe_raw` (the .tlog). Any other datagram goes
+  when `last()` asks) and handed to `subscribe_raw` (the .tlog); reboots are detected on
+  the decoded types' time stamps (ATTITUDE, always decoded, among them). Any other datagram goes
   through pymavlink's parser as before. The streams' rates are left as the autopilot has
   them (other clients may share the link); only the streams the companion needs are set.
 - Robustness: a TCP/serial link that closed (peer gone, read error, USB unplugged) is
