@@ -10,6 +10,8 @@ flight-log record follows the setpoint, as in the service; with_log_* include it
 cost per frame). The service is
 engaged, with a time-stamped attitude stream around each exposure, on one OpenCV thread.
 The flight descends from 3 m to 1.2 m over the default pattern while drifting sideways.
+`bench_closed_loop_cpu()` (`python -m companion.service.bench --closed-loop`) flies the
+closed-loop bench and reports each process's CPU per simulated second.
 Timing only: never pass/fail.
 """
 
@@ -174,6 +176,77 @@ def bench_frame_to_setpoint(n_frames: int = 150, repeats: int = 4) -> dict[str, 
         cv2.setNumThreads(threads)
 
 
+def _children_cpu_s() -> dict[int, tuple[str, float]]:
+    """{pid: (command line, user + system CPU seconds)} of this process's children (Linux
+    /proc; empty elsewhere)."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    pids: set[int] = set()
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{tid}/children") as fh:
+                pids.update(int(p) for p in fh.read().split())
+    except OSError:
+        return {}
+    out = {}
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                cmd = fh.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue  # it just ended
+        out[pid] = (cmd, (int(fields[11]) + int(fields[12])) / tick)
+    return out
+
+
+def bench_closed_loop_cpu(servo_s: float = 20.0) -> dict[str, Any]:
+    """The closed-loop bench (`sim.demo.bench`) with each process's CPU time: on a shared
+    host the real-time factor follows the load, while CPU per simulated second is what the
+    lockstep's speed depends on (the processes take turns). Start-up is included.
+    {"real_time_factor", "sim_s", "companion_cpu_s", "standin_cpu_s", "*_ms_per_sim_s"}."""
+    import threading
+
+    from sim.demo.bench import bench_closed_loop
+
+    last: dict[int, tuple[str, float]] = {}
+    done = threading.Event()
+
+    def sample() -> None:  # the newest reading of each child before it exits
+        while not done.wait(0.05):
+            last.update(_children_cpu_s())
+
+    sampler = threading.Thread(target=sample, name="cpu-sampler", daemon=True)
+    sampler.start()
+    try:
+        result = bench_closed_loop(servo_s=servo_s)
+    finally:
+        done.set()
+        sampler.join(timeout=2.0)
+    cpu = {"companion": 0.0, "standin": 0.0}
+    for cmd, seconds in last.values():
+        if " run " in f"{cmd} ":
+            cpu["companion"] += seconds
+        elif " sim " in f"{cmd} ":
+            cpu["standin"] += seconds
+    sim_s = float(result["sim_s"]) or math.nan
+    return {
+        "real_time_factor": result["real_time_factor"], "sim_s": result["sim_s"],
+        "flight_ok": result["flight_ok"],
+        "companion_cpu_s": round(cpu["companion"], 2),
+        "standin_cpu_s": round(cpu["standin"], 2),
+        "companion_ms_per_sim_s": round(1000.0 * cpu["companion"] / sim_s, 1),
+        "standin_ms_per_sim_s": round(1000.0 * cpu["standin"] / sim_s, 1),
+    }
+
+
 if __name__ == "__main__":  # pragma: no cover - a manual run
-    for size, figures in bench_frame_to_setpoint().items():
-        print(size, figures)
+    import sys
+
+    if "--closed-loop" in sys.argv:
+        print(bench_closed_loop_cpu())
+    else:
+        for size, figures in bench_frame_to_setpoint().items():
+            print(size, figures)
