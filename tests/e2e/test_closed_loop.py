@@ -255,21 +255,10 @@ FAULTS = {
 }
 
 
-# Known flaky (two of four clean-clone CI rehearsals): with 10 % loss during the *plan* (arm,
-# takeoff, mode), the CLI's retries run on wall-clock timeouts while lockstep time runs
-# faster, so the flight before engagement differs from run to run (once the takeoff never
-# happened, once OFFBOARD was left 20 ms after engagement). Servoing under loss converged in
-# every run that got there (8.8 s, 0.8 cm). To fix: plan commands paced by simulated time, or
-# the loss applied from engagement on. Kept visible as a non-strict xfail until then.
-_FLAKY_PLAN_UNDER_LOSS = pytest.mark.xfail(
-    strict=False, reason="plan commands under 10 % loss use wall-clock retries (see comment)")
-
-
-@pytest.fixture(
-    scope="module",
-    params=[pytest.param(n, marks=_FLAKY_PLAN_UNDER_LOSS) if n == "packet_loss" else n
-            for n in sorted(FAULTS)],
-)
+# Under 10 % loss the plan's commands (arm, takeoff, mode) retry on the wall clock: the demo
+# runs the lockstep at wall-clock pace while one is in flight (sim/demo/flight.py), so the
+# flight before engagement is the same every run.
+@pytest.fixture(scope="module", params=sorted(FAULTS))
 def faulty(request, tmp_path_factory):
     return request.param, fly(tmp_path_factory, request.param, tables=FAULTS[request.param],
                               land=False)
