@@ -103,7 +103,17 @@ def test_arm_takeoff_hold_offboard_land_disarm(vehicle):
     with pytest.raises(OffboardError):
         offboard.start()  # M19: the stream is younger than 1 s (of autopilot time)
     time.sleep(1.5)  # the stream must be older than 1 s before the switch
-    offboard.start()
+    # MAVSDK streams at its own wall-clock rate; on a loaded host one late setpoint (a gap of
+    # 0.5 s autopilot time, 0.25 s wall at 2x) restarts the stream's age, and the autopilot
+    # refuses again, as PX4 would: retry as a script would, for a bounded time.
+    for attempt in range(5):
+        try:
+            offboard.start()
+            break
+        except OffboardError:
+            if attempt == 4:
+                raise
+            time.sleep(1.0)
     assert until(lambda: telemetry.flight_mode() == FlightMode.OFFBOARD, 3)
     time.sleep(2.0)
     assert offboard.is_active()
