@@ -158,7 +158,11 @@ def test_px4_check_with_the_stand_in_camera(px4_sim, capsys):
     rc = main(["check", "--no-link", "--frames", "5",
                "--camera", f"sim://127.0.0.1:{px4_sim.frames_port}"])
     out = capsys.readouterr().out
-    assert "OK   calibration" in out and "OK   camera" in out, out
+    assert "OK   calibration" in out, out
+    # The stand-in runs on the wall clock here: on a loaded host it falls behind real time and
+    # the check rightly warns about the frame rate; either way the frames were read.
+    rate_warned = "WARN camera" in out and "camera delivers" in out
+    assert ("OK   camera" in out or rate_warned) and "FAIL camera" not in out, out
     assert " blobs " in out  # whether the pattern is in view depends on where the vehicle is
     assert rc in (EXIT_OK, EXIT_REFUSED)
 
