@@ -28,7 +28,8 @@ EXTRA_BENCHES = [
     ("MAVLink link (companion)", "companion.link.bench", "bench_link", ""),
     ("frame transport (stand-in -> companion)", "sim.camera.bench", "bench_frame_transport", ""),
     ("stand-in real-time factor", "sim.bench", "bench_standin", ">= 30x alone"),
-    ("closed loop real-time factor", "sim.demo.bench", "bench_closed_loop", ">= 10x"),
+    ("closed loop real-time factor, with each process's CPU per simulated second",
+     "companion.service.bench", "bench_closed_loop_cpu", ">= 10x"),
 ]
 
 
