@@ -33,8 +33,10 @@ GRAVITY = 9.80665
 class InputGainParams:
     window_s: float = 0.4  # one regression sample per window of frames
     # The image-side signal the estimate rests on, sum of |a int A/dhat dt|^2 = the flow
-    # change the acceleration caused, (1/s)^2: against a W noise of ~0.02 1/s, 0.5 gives ~3 %.
-    min_excitation: float = 0.5
+    # change the acceleration caused, (1/s)^2: against a W noise of ~0.02 1/s, 0.15 gives
+    # ~8 % (a later estimate 15 % off is applied again). Larger values leave gentle starts
+    # (little climb) unidentified, and a low guess then flies with a low loop gain.
+    min_excitation: float = 0.15
     a_bounds: tuple[float, float] = (0.05, 20.0)  # a larger mismatch is no estimate
 
     def __post_init__(self) -> None:
