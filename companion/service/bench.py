@@ -182,23 +182,25 @@ def _children_cpu_s() -> dict[int, tuple[str, float]]:
     import os
 
     tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    pids: set[int] = set()
+    me = os.getpid()
     try:
-        for tid in os.listdir("/proc/self/task"):
-            with open(f"/proc/self/task/{tid}/children") as fh:
-                pids.update(int(p) for p in fh.read().split())
+        entries = [e for e in os.listdir("/proc") if e.isdigit()]
     except OSError:
         return {}
     out = {}
-    for pid in pids:
+    # /proc/<pid>/stat's ppid, not /proc/self/task/*/children: that file needs a kernel
+    # option some kernels (this project's VMs) are built without.
+    for entry in entries:
         try:
-            with open(f"/proc/{pid}/stat") as fh:
+            with open(f"/proc/{entry}/stat") as fh:
                 fields = fh.read().rsplit(")", 1)[1].split()
-            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            if int(fields[1]) != me:
+                continue
+            with open(f"/proc/{entry}/cmdline", "rb") as fh:
                 cmd = fh.read().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
+        except (OSError, IndexError, ValueError):
             continue  # it just ended
-        out[pid] = (cmd, (int(fields[11]) + int(fields[12])) / tick)
+        out[int(entry)] = (cmd, (int(fields[11]) + int(fields[12])) / tick)
     return out
 
 
@@ -216,7 +218,9 @@ def bench_closed_loop_cpu(servo_s: float = 20.0) -> dict[str, Any]:
 
     def sample() -> None:  # the newest reading of each child before it exits
         while not done.wait(0.05):
-            last.update(_children_cpu_s())
+            for pid, (cmd, seconds) in _children_cpu_s().items():
+                # an exited, not yet reaped child has an empty command line: keep the old one
+                last[pid] = (cmd or last.get(pid, ("", 0.0))[0], seconds)
 
     sampler = threading.Thread(target=sample, name="cpu-sampler", daemon=True)
     sampler.start()
