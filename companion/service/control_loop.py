@@ -307,8 +307,6 @@ class ControlLoop:
 
     def set_hover_thrust(self, hover_thrust: float) -> None:
         """A better starting hover value (the autopilot's parameter): restart the estimate."""
-        from dataclasses import replace
-
         self.s = replace(self.s, hover_thrust=hover_thrust)
         if self.s.hover_estimator is not None:
             self.hover_est = hover.initial_estimate(hover_thrust, self.s.hover_estimator)
