@@ -736,13 +736,18 @@ class MavlinkLink:
         tracker.add(now)
         self._dispatch_raw(frame.data)
 
-    def _dispatch_raw(self, data: bytes) -> None:
-        for cb in tuple(self._raw_callbacks):
+    def _notify(self, callbacks, arg: Any, what: str) -> None:
+        """Call each subscriber with arg; one that raises is counted and logged, not fatal.
+        Iterates over a copy: a callback may unsubscribe itself."""
+        for cb in tuple(callbacks):
             try:
-                cb(data)
+                cb(arg)
             except Exception:
                 self.counters.callback_errors += 1
-                log.exception("raw-frame subscriber raised")
+                log.exception("%s subscriber raised", what)
+
+    def _dispatch_raw(self, data: bytes) -> None:
+        self._notify(self._raw_callbacks, data, "raw-frame")
 
     def _link_lost(self, reason: str) -> None:
         if self.closed_reason is None:
@@ -895,12 +900,7 @@ class MavlinkLink:
         return unsubscribe
 
     def _autopilot_restarted(self, reason: str) -> None:
-        for cb in tuple(self._restart_callbacks):
-            try:
-                cb(reason)
-            except Exception:
-                self.counters.callback_errors += 1
-                log.exception("autopilot-restart subscriber raised")
+        self._notify(self._restart_callbacks, reason, "autopilot-restart")
         if not self._streams or self._loop is None or self._closing:
             return
         if self._restore_task is not None and not self._restore_task.done():
@@ -931,12 +931,9 @@ class MavlinkLink:
 
     def _dispatch(self, mtype: str, msg: Any) -> None:
         for key in (mtype, "*"):
-            for cb in tuple(self._callbacks.get(key, ())):  # a callback may unsubscribe
-                try:
-                    cb(msg)
-                except Exception:
-                    self.counters.callback_errors += 1
-                    log.exception("subscriber of %s raised", mtype)
+            callbacks = self._callbacks.get(key)
+            if callbacks:
+                self._notify(callbacks, msg, mtype)
             for q in tuple(self._queues.get(key, ())):
                 if q.full():
                     with contextlib.suppress(asyncio.QueueEmpty):
@@ -946,12 +943,9 @@ class MavlinkLink:
             self._dispatch_raw(msg.get_msgbuf())
 
     def _dispatch_any_source(self, mtype: str, msg: Any) -> None:
-        for cb in tuple(self._callbacks.get("@any", ())):
-            try:
-                cb(msg)
-            except Exception:
-                self.counters.callback_errors += 1
-                log.exception("any-source subscriber raised")
+        callbacks = self._callbacks.get("@any")
+        if callbacks:
+            self._notify(callbacks, msg, "any-source")
         if self._raw_callbacks:
             self._dispatch_raw(msg.get_msgbuf())
 
