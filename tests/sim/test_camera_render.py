@@ -11,23 +11,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
+from companion.config import CameraConfig
 from companion.core.camera_model import CameraModel
 from companion.core.disc_projection import project_targets
 from sim.camera.renderer import CameraRenderer, quat_wxyz_to_matrix
 
 START = np.array([2.0, 1.5, -3.0])
 GOAL = np.array([0.0, 0.0, -1.0])
-
-
-@pytest.fixture(scope="module")
-def camera_cfg() -> CameraConfig:
-    return validate(CameraConfig, read_toml(CONFIG_DIR / "camera_default.toml")["camera"])
-
-
-@pytest.fixture(scope="module")
-def targets() -> TargetsConfig:
-    return validate(TargetsConfig, read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
 
 
 def _quat(rotvec) -> np.ndarray:

@@ -12,20 +12,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
+from companion.config import TargetsConfig, validate
 from companion.core.disc_projection import project_discs
 from companion.core.quaternion import quat_to_matrix
 from sim.camera.renderer import _NOISE_BANK_EXTRA, CameraRenderer
-
-
-@pytest.fixture(scope="module")
-def camera_cfg() -> CameraConfig:
-    return validate(CameraConfig, read_toml(CONFIG_DIR / "camera_default.toml")["camera"])
-
-
-@pytest.fixture(scope="module")
-def targets() -> TargetsConfig:
-    return validate(TargetsConfig, read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
 
 
 def _reference_frame(r: CameraRenderer, rng: np.random.Generator, position, quat) -> np.ndarray:
