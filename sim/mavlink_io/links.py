@@ -15,7 +15,9 @@ Per DESIGN.md "Processes, ports and links" and MAVLINK.md 1.1:
   datagram). The faults act per frame before batching: a lost frame is lost, a delayed one
   goes out in a later batch.
 
-Packing uses pymavlink's generated classes (`msg.pack(mav)`), one sequence counter per link.
+Messages are pymavlink's generated classes, one sequence counter per link. Unsigned frames are
+framed here (`frame_unsigned`: the bytes pymavlink's `msg.pack(mav)` makes, a few times
+cheaper, for the hundreds of telemetry frames per second); signed ones by pymavlink.
 """
 
 from __future__ import annotations
@@ -23,10 +25,13 @@ from __future__ import annotations
 import contextlib
 import errno
 import heapq
+import operator
 import select
 import socket
+import struct
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +59,90 @@ def join_frames(frames: list[bytes], limit: int = MAX_BATCH_BYTES) -> list[bytes
     if group:
         chunks.append(b"".join(group))
     return chunks
+
+
+# ------------------------------------------------------------------------------ framing
+
+# pymavlink's X.25 CRC (fastcrc's, in C), or None when fastcrc is missing: then every frame
+# is packed by pymavlink itself.
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)
+_V2_HEADER = struct.Struct("<BBBBBBHB")  # len, incompat, compat, seq, sys, comp, id (24 bit)
+_V1_HEADER = struct.Struct("<BBBBB")  # len, seq, sys, comp, id
+# message class -> (payload packer, message id, CRC extra as a byte), or None: pymavlink packs
+_FRAMING: dict[type, tuple[Callable[[object], bytes], int, bytes] | None] = {}
+
+
+def _payload_packer(cls: type) -> Callable[[object], bytes] | None:
+    """What pymavlink's generated `pack` hands its framing: the struct-packed payload, fields
+    in wire order, arrays flattened, char arrays as the raw bytes given (`_<name>_raw`).
+    None for a class without pymavlink's usual metadata (it is then packed by pymavlink)."""
+    try:
+        names = list(cls.ordered_fieldnames)  # type: ignore[attr-defined]
+        lengths = list(cls.array_lengths)  # type: ignore[attr-defined]
+        types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))  # type: ignore[attr-defined]
+        pack = cls.unpacker.pack  # type: ignore[attr-defined]
+    except (AttributeError, TypeError, ValueError):
+        return None
+    if len(names) != len(lengths) or not names or set(names) != set(types):
+        return None
+    attrs = [f"_{n}_raw" if types[n] == "char" and k else n
+             for n, k in zip(names, lengths, strict=True)]
+    get = operator.attrgetter(*attrs)
+    arrays = [(i, k) for i, (n, k) in enumerate(zip(names, lengths, strict=True))
+              if k and types[n] != "char"]
+    single = len(attrs) == 1  # attrgetter of one name gives the value, not a tuple
+    if not arrays:
+        return (lambda msg: pack(get(msg))) if single else (lambda msg: pack(*get(msg)))
+
+    def packer(msg) -> bytes:
+        values = (get(msg),) if single else get(msg)
+        flat: list = []
+        start = 0
+        for i, k in arrays:  # each array's first k elements in place of the array
+            flat.extend(values[start:i])
+            flat.extend(values[i][j] for j in range(k))
+            start = i + 1
+        flat.extend(values[start:])
+        return pack(*flat)
+
+    return packer
+
+
+def _framing(cls: type) -> tuple[Callable[[object], bytes], int, bytes] | None:
+    spec = _FRAMING.get(cls, False)
+    if spec is False:
+        packer = _payload_packer(cls) if _MCRF4XX is not None else None
+        msgid, extra = getattr(cls, "id", None), getattr(cls, "crc_extra", None)
+        spec = None if packer is None or not isinstance(msgid, int) or not isinstance(
+            extra, int) else (packer, msgid, bytes((extra,)))
+        _FRAMING[cls] = spec
+    return spec  # type: ignore[return-value]
+
+
+def frame_unsigned(msg, seq: int, sysid: int, compid: int, mavlink1: bool = False) -> bytes | None:
+    """The unsigned frame pymavlink's `msg.pack(mav)` makes (same bytes), several times
+    cheaper: no header object, one CRC call per part. None if this message must be packed by
+    pymavlink (no fastcrc, an unusual class, or an id MAVLink 1 cannot carry)."""
+    spec = _framing(msg.__class__)
+    if spec is None:
+        return None
+    packer, msgid, extra = spec
+    payload = packer(msg)
+    if mavlink1:
+        if msgid > 255:
+            return None
+        head = _V1_HEADER.pack(len(payload), seq, sysid, compid, msgid)
+        magic = b"\xfe"
+    else:
+        # MAVLink 2 drops the payload's trailing zeros (keeping at least one byte)
+        if payload[-1:] == b"\x00":
+            payload = payload.rstrip(b"\x00") or payload[:1]
+        head = _V2_HEADER.pack(len(payload), 0, 0, seq, sysid, compid, msgid & 0xFFFF,
+                               msgid >> 16)
+        magic = b"\xfd"
+    body = head + payload
+    crc = _MCRF4XX(extra, _MCRF4XX(body, 0xFFFF))  # type: ignore[misc]
+    return magic + body + crc.to_bytes(2, "little")
 
 
 @dataclass(frozen=True)
@@ -144,6 +233,7 @@ class Link:
         self.name = name
         self.profile = profile
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._sysid, self._compid = sysid, compid
         self.faults = faults or LinkFaults()
         # Separate streams for the two directions, so traffic one way cannot shift the other.
         self._rng_out = np.random.default_rng([seed, link_id, 1])
@@ -223,8 +313,13 @@ class Link:
         self._v1 = bool(v1)
 
     def pack(self, msg) -> bytes:
-        buf = msg.pack(self.mav, force_mavlink1=self._v1)
-        self.mav.seq = (self.mav.seq + 1) % 256
+        """One frame of `msg` with this link's ids, sequence, framing and signing."""
+        mav = self.mav
+        buf = None if self.signing is not None else frame_unsigned(
+            msg, mav.seq, self._sysid, self._compid, self._v1)
+        if buf is None:
+            buf = msg.pack(mav, force_mavlink1=self._v1)
+        mav.seq = (mav.seq + 1) % 256
         return buf
 
     def send(self, msg, now_s: float, exempt: bool = False) -> None:
@@ -235,10 +330,7 @@ class Link:
         if self._v1 and msg.get_msgId() > 255:
             self.counters["tx_not_in_mavlink1"] += 1
             return
-        # pack() inlined: this runs for every telemetry message (hundreds per second)
-        mav = self.mav
-        buf = msg.pack(mav, force_mavlink1=self._v1)
-        mav.seq = (mav.seq + 1) % 256
+        buf = self.pack(msg)
         if exempt or not self._faults_active:
             self.counters["tx_messages"] += 1
             self._out(buf)
