@@ -46,13 +46,19 @@ _NO_SETPOINT = "," * 10 + "\n"
 
 def format_row(t_s: float, truth, autopilot) -> str:
     """One CSV line (with newline) for the state after a physics step."""
-    p, q, v, w = truth.position_ned, truth.quat_wxyz, truth.velocity_ned, truth.rates_body
-    m = truth.motor_command
+    f = getattr(truth, "floats", None)  # a TruthState: its plain floats, no arrays
+    if f is not None:
+        state = (t_s, f[0], f[1], f[2], f[6], f[7], f[8], f[9], f[3], f[4], f[5], f[10], f[11],
+                 f[12], -f[2], f[23], f[24], f[25], f[26])
+    else:
+        p, q, v, w = truth.position_ned, truth.quat_wxyz, truth.velocity_ned, truth.rates_body
+        m = truth.motor_command
+        state = (t_s, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v[0], v[1], v[2], w[0], w[1],
+                 w[2], -p[2], m[0], m[1], m[2], m[3])
     line = _STATE_FORMAT % (
-        t_s, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v[0], v[1], v[2], w[0], w[1], w[2],
-        -p[2], m[0], m[1], m[2], m[3], autopilot.mode.name,
-        "1" if autopilot.armed else "0", "1" if truth.on_ground else "0",
-        autopilot.landed_state, "1" if autopilot.failsafe else "0")
+        *state, autopilot.mode.name, "1" if autopilot.armed else "0",
+        "1" if truth.on_ground else "0", autopilot.landed_state,
+        "1" if autopilot.failsafe else "0")
     sp = autopilot.setpoint
     if sp is None:
         return line + _NO_SETPOINT
