@@ -100,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         sim.close()
     print(f"stopped at t = {summary.sim_time_s:.2f} s sim, {summary.frames} frames", flush=True)
+    if summary.peer_wait_wall_s:
+        waits = ", ".join(f"{k} {v:.2f} s" for k, v in summary.peer_wait_wall_s.items())
+        print(f"lockstep: wall time spent waiting for each peer: {waits}", flush=True)
     garbage = {k: v for k, v in summary.counters.items()
                if "garbage" in k or "bad" in k or "invalid" in k}
     if garbage:

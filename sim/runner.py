@@ -34,6 +34,9 @@ from sim.truth_log import TruthLog
 API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2
 # Lockstep control messages are between the stand-in and its peers: never forwarded.
 _LOCKSTEP_NAMES = ("LOCKSTEP", "TICK")
+# The join's value: 1 a classic peer (answers each tick before time goes on), 2 a pipelined
+# one (the stand-in runs one tick ahead of it; docs/LOCKSTEP.md "Pipelined peers").
+JOIN_CLASSIC, JOIN_PIPELINED = 1, 2
 # Unsigned frames still accepted while signatures are required (MAVLINK.md 5.3):
 # PX4: RADIO_STATUS, ADSB_VEHICLE, COLLISION; ArduPilot: RADIO_STATUS, RADIO.
 _PX4_UNSIGNED_OK = frozenset({109, 246, 247})
@@ -42,11 +45,18 @@ _AP_UNSIGNED_OK = frozenset({109, 166})
 
 @dataclass
 class Peer:
+    """A lockstep peer. `lag_ticks` 1 (pipelined): the stand-in runs one tick ahead of it, and
+    what it sends in answer to tick k is held and applied at t_{k+1} (docs/LOCKSTEP.md)."""
+
     link: int
     sysid: int
     compid: int
     acked_ms: int = -1
     waiting_since_wall: float = 0.0
+    lag_ticks: int = 0
+    waited_wall_s: float = 0.0  # wall time the stand-in spent waiting for this peer
+    # pipelined: (message, acknowledged tick time or None) in arrival order, not yet applied
+    held: list = field(default_factory=list)
 
 
 @dataclass
@@ -56,6 +66,8 @@ class RunSummary:
     steps: int
     frames: int
     counters: dict = field(default_factory=dict)
+    # lockstep: wall time spent waiting for each peer ("sysid/compid"), joined or gone
+    peer_wait_wall_s: dict = field(default_factory=dict)
 
     @property
     def speedup(self) -> float:
@@ -160,6 +172,8 @@ class Simulation:
 
         # lockstep
         self.peers: dict[tuple[int, int, int], Peer] = {}
+        self._pipelined_peers = 0  # how many joined peers run one tick behind
+        self._gone_peer_wait_s: Counter[str] = Counter()  # waits of peers that left
 
         # ground truth
         self.truth_log = None
@@ -270,6 +284,8 @@ class Simulation:
             link.send_batch()
 
     def _process(self, msg, link_id: int) -> None:
+        if self._pipelined_peers and self._hold_for_peer(msg, link_id):
+            return
         try:
             self._process_one(msg, link_id)
         except Exception as exc:  # noqa: BLE001 - bad input must never stop the stand-in
@@ -411,12 +427,17 @@ class Simulation:
                     # joined before time started: it owes the first tick (t = 0); joined
                     # during a tick's wait: it starts with the next tick
                     acked = -1 if self.step_index == 0 and not self._in_barrier else now_ms
+                    lag = 1 if int(msg.value) == JOIN_PIPELINED else 0
                     self.peers[key] = Peer(*key, acked_ms=acked,
-                                           waiting_since_wall=time.monotonic())
-                    self.ap.statustext(6, f"Lockstep peer {key[1]}/{key[2]} joined")
+                                           waiting_since_wall=time.monotonic(), lag_ticks=lag)
+                    self._count_pipelined()
+                    self.ap.statustext(6, f"Lockstep peer {key[1]}/{key[2]} joined"
+                                       + (" (pipelined)" if lag else ""))
                 answer = self.cfg.lockstep.tick_ms
             else:
-                self.peers.pop(key, None)
+                peer = self.peers.get(key)
+                if peer is not None:
+                    self._forget_peer(peer)
                 answer = 0
             self._send_to_link(link_id, mavlink.MAVLink_named_value_int_message(
                 now_ms, b"LOCKSTEP", answer), exempt=True)
@@ -427,6 +448,64 @@ class Simulation:
         peer = self.peers.get((link_id, msg.get_srcSystem(), msg.get_srcComponent()))
         if peer is not None:
             peer.acked_ms = max(peer.acked_ms, int(msg.time_boot_ms))
+
+    def _count_pipelined(self) -> None:
+        self._pipelined_peers = sum(1 for p in self.peers.values() if p.lag_ticks)
+
+    def _hold_for_peer(self, msg, link_id: int) -> bool:
+        """A pipelined peer's message is held until its tick is applied; True if held.
+
+        Its acknowledgement counts at once (the barrier waits for it); the message itself,
+        like everything the peer sent before it, takes effect one tick after the tick it
+        answers, whatever the moment it arrived: so the run repeats exactly."""
+        try:
+            peer = self.peers.get((link_id, msg.get_srcSystem(), msg.get_srcComponent()))
+            if peer is None or not peer.lag_ticks:
+                return False
+            mtype = msg.get_type()
+            if mtype == "NAMED_VALUE_INT" and _name(msg) == "LOCKSTEP":
+                return False  # joining and leaving act at once
+            ack = None
+            if mtype == "SET_ATTITUDE_TARGET" or (mtype == "NAMED_VALUE_INT"
+                                                  and _name(msg) == "TICK"):
+                ack = int(msg.time_boot_ms)
+                peer.acked_ms = max(peer.acked_ms, ack)
+        except Exception:  # noqa: BLE001 - a malformed message is the handler's to count
+            return False
+        peer.held.append((msg, ack))
+        return True
+
+    def _release_held(self, now_ms: int) -> None:
+        """Apply what each pipelined peer sent up to its acknowledgement of the tick
+        `lag_ticks` before `now_ms`, in arrival order; keep what answers later ticks."""
+        tick_ms = self.cfg.lockstep.tick_ms
+        for peer in list(self.peers.values()):
+            if not peer.held:
+                continue
+            due_ms = now_ms - peer.lag_ticks * tick_ms
+            cut = 0
+            for i, (_msg, ack) in enumerate(peer.held):
+                if ack is not None and ack <= due_ms:
+                    cut = i + 1
+            if cut:
+                batch, peer.held = peer.held[:cut], peer.held[cut:]
+                self._apply_held(batch, peer.link)
+
+    def _apply_held(self, batch: list, link_id: int) -> None:
+        for msg, _ack in batch:
+            try:
+                self._process_one(msg, link_id)
+            except Exception as exc:  # noqa: BLE001 - as in _process
+                self.counters["handler_errors"] += 1
+                self.counters[f"handler_error_{type(exc).__name__}"] += 1
+
+    def _forget_peer(self, peer: Peer) -> None:
+        """A peer leaves (or is dropped): what it sent still takes effect, now."""
+        self.peers.pop((peer.link, peer.sysid, peer.compid), None)
+        self._count_pipelined()
+        self._gone_peer_wait_s[f"{peer.sysid}/{peer.compid}"] += peer.waited_wall_s
+        held, peer.held = peer.held, []
+        self._apply_held(held, peer.link)
 
     def _tick_barrier(self) -> None:
         """End of a lockstep tick: markers out, then wait for every peer's acknowledgement."""
@@ -446,24 +525,39 @@ class Simulation:
         self._send_batches()
         fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
         timeout = self.cfg.lockstep.peer_timeout_s
+        tick_ms = self.cfg.lockstep.tick_ms
+
+        def waiting() -> list[Peer]:
+            # a pipelined peer owes the tick before this one
+            return [p for p in self.peers.values()
+                    if p.acked_ms < now_ms - p.lag_ticks * tick_ms]
+
+        last = start
         while True:
-            waiting = [p for p in self.peers.values() if p.acked_ms < now_ms]
-            if not waiting:
+            late = waiting()
+            if not late:
                 break
             now = time.monotonic()
-            for p in waiting:
+            for p in late:
+                # wall time spent waiting, charged to whoever was still owed (`ibvs sim`
+                # prints it: which peer sets the pace of a lockstep run)
+                p.waited_wall_s += now - last
                 if now - p.waiting_since_wall > timeout:
                     self._drop_peer(p)
-            if not [p for p in self.peers.values() if p.acked_ms < now_ms]:
+            last = now
+            if not waiting():
                 break
             readable, _, _ = select.select(fds, [], [], 0.05) if fds else ([], [], [])
             if readable or any(isinstance(link, TcpLink) for link in self.links.values()):
                 self._poll_links()
+        if self._pipelined_peers:
+            self._release_held(now_ms)
+            self._drain_outbox()
         self._in_barrier = False
         self._send_batches()  # e.g. the STATUSTEXT of a dropped peer
 
     def _drop_peer(self, peer: Peer) -> None:
-        self.peers.pop((peer.link, peer.sysid, peer.compid), None)
+        self._forget_peer(peer)
         self.counters["lockstep_peers_dropped"] += 1
         self.ap.statustext(WARNING, f"Lockstep peer {peer.sysid}/{peer.compid} dropped")
         self._drain_outbox()
@@ -546,7 +640,7 @@ class Simulation:
                     renderer = self.occluded_renderer
                     self.counters["frames_occluded_fault"] += 1
                 image = renderer.render(self.truth.position_ned, self.truth.quat_wxyz)
-                release = t_s + self.cfg.camera.latency_ms / 1000.0
+                release = t_s + self._frame_delay_s()
                 self._frame_queue.append((release, seq, t_us, image))
         while self._frame_queue and self._frame_queue[0][0] <= t_s + 1e-9:
             _, seq, exp_us, image = self._frame_queue.pop(0)
@@ -557,6 +651,16 @@ class Simulation:
             if self.mjpeg is not None:
                 _mjpeg_push(self.mjpeg, image)
             self.last_frame = (seq, exp_us, image)
+
+    def _frame_delay_s(self) -> float:
+        """From exposure to publication: the camera's latency, less one tick when a peer is
+        pipelined, since that peer's answer takes effect one tick after it saw the frame;
+        so exposure to actuation stays the configured latency (never published before the
+        exposure, though)."""
+        latency_s = self.cfg.camera.latency_ms / 1000.0
+        if self._pipelined_peers:
+            return max(0.0, latency_s - self.cfg.lockstep.tick_ms / 1000.0)
+        return latency_s
 
     # ------------------------------------------------------------------ the loop
 
@@ -625,8 +729,11 @@ class Simulation:
         counters.update({f"ap_{k}": v for k, v in self.ap.counters.items()})
         for link in self.links.values():
             counters.update({f"{link.name}_{k}": v for k, v in link.counters.items()})
+        waits = Counter(self._gone_peer_wait_s)
+        for p in self.peers.values():
+            waits[f"{p.sysid}/{p.compid}"] += p.waited_wall_s
         return RunSummary(self.t_s, wall_s, self.step_index, self.frames_published,
-                          dict(counters))
+                          dict(counters), {k: round(v, 3) for k, v in waits.items()})
 
     def connect_help(self) -> list[str]:
         """Lines telling a person where to connect."""

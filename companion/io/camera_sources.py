@@ -140,11 +140,22 @@ class FrameSource(ABC):
 
 
 class _LatestSlot:
-    """The newest frame (or error) from a reader thread; older unread frames are dropped."""
+    """The newest frame (or error) from a reader thread; older unread frames are dropped.
+
+    Each frame is filed under the stream time (the last tick record) at which it arrived. A
+    lockstep stand-in sends a tick's frames before that tick's record, so a frame filed
+    under s was published at the first tick after s. A pipelined lockstep stand-in
+    (docs/LOCKSTEP.md) may already have sent the next tick's frames while the companion is
+    still at tick k: `take_if_tick`/`wait_tick` hand out only frames published up to k and
+    keep the later ones. Without tick records (real-time sources) every frame is filed
+    under -1, and the newest one wins, as before.
+    """
+
+    MAX_PENDING = 4  # ticks' worth of frames kept; a pipelined peer is at most one behind
 
     def __init__(self) -> None:
         self._cond = threading.Condition()
-        self._frame: Frame | None = None
+        self._pending: list[tuple[int, Frame]] = []  # (stream time at arrival, frame)
         self._error: CameraSourceError | None = None
         self.stream_time_us = -1
         self.newest_seq = -1
@@ -152,12 +163,36 @@ class _LatestSlot:
 
     def put(self, frame: Frame) -> None:
         with self._cond:
-            if self._frame is not None:
+            stamp = self.stream_time_us
+            if self._pending and self._pending[-1][0] == stamp:
+                self._pending[-1] = (stamp, frame)  # same tick: the newer frame wins
                 self.dropped += 1
-            self._frame = frame
+            else:
+                self._pending.append((stamp, frame))
+                if len(self._pending) > self.MAX_PENDING:
+                    del self._pending[0]
+                    self.dropped += 1
             self.newest_seq = max(self.newest_seq, frame.seq)
             self._error = None
             self._cond.notify_all()
+
+    def _take_newest(self) -> Frame | None:
+        """The newest frame (dropping older unread ones); call with the lock held."""
+        if not self._pending:
+            return None
+        self.dropped += len(self._pending) - 1
+        frame = self._pending[-1][1]
+        self._pending.clear()
+        return frame
+
+    def _take_up_to(self, time_us: int) -> Frame | None:
+        """The newest frame published up to the tick at `time_us`; later ones stay."""
+        due = [entry for entry in self._pending if entry[0] < time_us]
+        if not due:
+            return None
+        self.dropped += len(due) - 1
+        del self._pending[:len(due)]
+        return due[-1][1]
 
     def advance(self, time_us: int) -> None:
         with self._cond:
@@ -168,7 +203,8 @@ class _LatestSlot:
         return self._wait_until(lambda: self.stream_time_us >= time_us, timeout_s, name, closed,
                                 lambda: f"no tick record for t = {time_us} us within "
                                 f"{timeout_s:.2f} s (stream time {self.stream_time_us} us): "
-                                "is the stand-in in lockstep?")
+                                "is the stand-in in lockstep?",
+                                take=lambda: self._take_up_to(time_us))
 
     def take_if_tick(self, time_us: int) -> tuple[bool, Frame | None]:
         """Non-blocking `wait_tick`: (True, frame or None) if the tick record for `time_us`
@@ -178,15 +214,14 @@ class _LatestSlot:
                 return False, None  # the blocking path raises the error / drains
             if self.stream_time_us < time_us:
                 return False, None
-            frame, self._frame = self._frame, None
-            return True, frame
+            return True, self._take_up_to(time_us)
 
     def wait_seq(self, seq: int, timeout_s: float, name: str, closed) -> Frame | None:
         return self._wait_until(lambda: self.newest_seq >= seq, timeout_s, name, closed,
                                 lambda: f"frame {seq} did not arrive within {timeout_s:.2f} s "
                                 f"(newest received: {self.newest_seq})")
 
-    def _wait_until(self, ready, timeout_s, name, closed, why) -> Frame | None:
+    def _wait_until(self, ready, timeout_s, name, closed, why, take=None) -> Frame | None:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while not ready():
@@ -198,8 +233,7 @@ class _LatestSlot:
                 if left <= 0:
                     raise SourceTimeout(f"{name}: {why()}")
                 self._cond.wait(left)
-            frame, self._frame = self._frame, None
-            return frame
+            return take() if take is not None else self._take_newest()
 
     def new_stream(self) -> None:
         """A new connection (the stand-in restarted): its clock and numbering start afresh."""
@@ -217,8 +251,7 @@ class _LatestSlot:
 
     def take_nowait(self) -> Frame | None:
         with self._cond:
-            frame, self._frame = self._frame, None
-            return frame
+            return self._take_newest()
 
     def fail(self, error: CameraSourceError) -> None:
         with self._cond:
@@ -228,7 +261,7 @@ class _LatestSlot:
     def take(self, timeout_s: float, name: str, closed: Callable[[], bool]) -> Frame:
         deadline = time.monotonic() + timeout_s
         with self._cond:
-            while self._frame is None:
+            while not self._pending:
                 if self._error is not None:
                     raise self._error
                 if closed():
@@ -237,8 +270,7 @@ class _LatestSlot:
                 if left <= 0:
                     raise SourceTimeout(f"{name}: no new frame within {timeout_s:.2f} s")
                 self._cond.wait(left)
-            frame, self._frame = self._frame, None
-            return frame
+            return self._take_newest()
 
 
 # ---------------------------------------------------------------------------------- sim://

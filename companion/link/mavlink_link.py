@@ -161,6 +161,16 @@ class ParamRejected(LinkError):
     """The autopilot answered a PARAM_SET with a different value than the one sent."""
 
 
+def _is_tick_marker(msg: Any) -> bool:
+    """A lockstep stand-in's NAMED_VALUE_INT "TICK" (docs/LOCKSTEP.md)."""
+    if type(msg) is RawFrame or msg.get_type() != "NAMED_VALUE_INT":
+        return False
+    name = msg.name
+    if isinstance(name, bytes):
+        name = name.decode("ascii", "replace")
+    return name.rstrip("\x00") == "TICK"
+
+
 def command_name(command: int) -> str:
     entry = mavlink.enums.get("MAV_CMD", {}).get(command)
     return entry.name.removeprefix("MAV_CMD_") if entry is not None else f"command {command}"
@@ -316,6 +326,7 @@ class LinkCounters:
     reopens: int = 0  # lost links reopened
     reboots: int = 0  # autopilot reboots seen (time_boot_ms went back)
     stream_restores: int = 0  # times the requested streams were asked for again
+    gate_overflows: int = 0  # tick gate opened because nothing released it (a bug)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -408,6 +419,11 @@ class MavlinkLink:
         self._closing = False
         self._raw_callbacks: list[Callable[[bytes], None]] = []
         self._lazy_decoder = mavlink.MAVLink(None)  # decodes RawFrames on demand (`last`)
+        # Tick gate (a pipelined lockstep peer, docs/LOCKSTEP.md): after a TICK marker,
+        # what follows belongs to the next tick and waits until `release_tick_gate()`.
+        self.tick_gate = False
+        self._gate_closed = False
+        self._gated: deque[Any] = deque()
 
     # ------------------------------------------------------------------------ lifecycle
 
@@ -630,11 +646,48 @@ class MavlinkLink:
                 continue
             if not msgs or msgs[0] is None:
                 break
+            if self.tick_gate:
+                self._handle_gated(msgs)
+                continue
             for msg in msgs:
                 self._handle(msg)
         else:
             if self._loop is not None:
                 self._loop.call_soon(self._on_readable)  # more may be buffered
+
+    GATE_LIMIT = 20_000  # messages held behind a closed tick gate before it fails open
+
+    def _handle_gated(self, msgs: Iterable[Any]) -> None:
+        """Tick gate on: handle messages up to and including a TICK marker, then hold the
+        rest (the stand-in's next tick) until the service has stepped this one."""
+        for msg in msgs:
+            if self._gate_closed:
+                self._gated.append(msg)
+                if len(self._gated) > self.GATE_LIMIT:
+                    log.warning("tick gate: %d messages held and no release; opening it",
+                                len(self._gated))
+                    self.counters.gate_overflows += 1
+                    self.release_tick_gate(everything=True)
+                continue
+            self._handle(msg)
+            if _is_tick_marker(msg) and self._from_identified_autopilot(msg):
+                self._gate_closed = True
+
+    def _from_identified_autopilot(self, msg: Any) -> bool:
+        ident = self.identity
+        return ident is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == (
+            ident.system_id, ident.component_id)
+
+    def release_tick_gate(self, everything: bool = False) -> None:
+        """The service stepped the last tick: handle what was held, up to the next marker
+        (`everything`: all of it, and leave the gate open)."""
+        self._gate_closed = False
+        held, self._gated = self._gated, deque()
+        if everything:
+            for msg in held:
+                self._handle(msg)
+            return
+        self._handle_gated(held)
 
     @staticmethod
     def _peer_closed(conn: Any) -> bool:

@@ -85,7 +85,11 @@ class LockstepClock:
 
     lockstep = True
 
-    def __init__(self, stall_s: float = 3.0, monotonic=time.monotonic) -> None:
+    def __init__(self, stall_s: float = 3.0, monotonic=time.monotonic,
+                 pipelined: bool = False) -> None:
+        # pipelined (docs/LOCKSTEP.md): the stand-in runs one tick ahead, so the next marker
+        # may arrive while a step runs; every tick is then stepped, in order
+        self.pipelined = pipelined
         self._now = 0.0  # the stand-in's time: last tick (or telemetry stamp)
         self._stall_s = 0.0  # wall time run on since the stand-in fell silent
         self._ticks: asyncio.Queue[float] = asyncio.Queue()
@@ -131,13 +135,16 @@ class LockstepClock:
             self._last_advance_wall = wall
             return self.now()
         self.stalled = False
-        # Ticks queued while a step ran are collapsed to the newest: acknowledge the latest.
+        if self.pipelined:
+            return t
+        # Classic peer: ticks queued while a step ran (after a stall) are collapsed to the
+        # newest: acknowledge the latest.
         while not self._ticks.empty():
             t = self._ticks.get_nowait()
         return t
 
 
-def make_clock(kind: str) -> RealTimeClock | LockstepClock:
+def make_clock(kind: str, pipelined: bool = False) -> RealTimeClock | LockstepClock:
     if kind == "lockstep":
-        return LockstepClock()
+        return LockstepClock(pipelined=pipelined)
     return RealTimeClock()

@@ -55,6 +55,9 @@ class ServiceConfig(Section):
     # "realtime": the autopilot clock estimated from time stamps; "lockstep": paced by the
     # stand-in's tick markers (docs/LOCKSTEP.md).
     clock: Literal["realtime", "lockstep"] = "realtime"
+    # Lockstep only: join as a pipelined peer, so the stand-in simulates the next tick while
+    # we work on this one (about twice the speed on two cores; docs/LOCKSTEP.md).
+    lockstep_pipelined: bool = True
     setpoint_rate_hz: Annotated[float, Field(ge=20, le=500, allow_inf_nan=False)] = 50.0
     attitude_rate_hz: Annotated[float, Field(ge=20, le=1000, allow_inf_nan=False)] = 100.0
     imu_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 100.0

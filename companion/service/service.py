@@ -134,7 +134,7 @@ class CompanionService:
         self.cfg = cfg
         self.svc = cfg.service
         self.config_path = config_path
-        self.clock = make_clock(self.svc.clock)
+        self.clock = make_clock(self.svc.clock, pipelined=self.svc.lockstep_pipelined)
         self.settings = LoopSettings.from_config(cfg)
         self.control = ControlLoop(self.settings)
         self.safety = sm.SafetyConfig(
@@ -669,7 +669,10 @@ class CompanionService:
 
     async def _join_lockstep(self) -> None:
         for _ in range(30):
-            self._send_named_int("LOCKSTEP", 1, 0)
+            # the join's value: 1 a classic peer, 2 a pipelined one (docs/LOCKSTEP.md); a
+            # pipelined peer steps each tick on exactly what came before its marker
+            self._link.tick_gate = self.svc.lockstep_pipelined
+            self._send_named_int("LOCKSTEP", 2 if self.svc.lockstep_pipelined else 1, 0)
             for _ in range(20):
                 if self._lockstep_joined:
                     self._event("joined the stand-in's lockstep")
@@ -833,6 +836,9 @@ class CompanionService:
                 log.exception("control step failed")
                 self._event(f"control step failed: {exc}")
             self.watchdog_record(self._wall() - start, t)
+            link = self._link
+            if link is not None and link.tick_gate:
+                link.release_tick_gate()  # this tick is answered: on to the next one
 
     async def _run_tick_hooks(self, t: float) -> None:
         """Scripted scenarios: hooks run at each tick, before its setpoint/acknowledgement.

@@ -210,6 +210,34 @@ def test_lockstep_tick_records_make_frame_delivery_deterministic():
     assert got == [(t // 2, t) if t % 2 == 0 else None for t in range(30)]
 
 
+def test_pipelined_lockstep_keeps_the_next_ticks_frame_for_the_next_tick():
+    """docs/LOCKSTEP.md "Pipelined peers": the stand-in may already have sent tick k+1's
+    frame (and its tick record) while the companion is still at tick k. Tick k gets its own
+    frame, tick k+1 the later one; nothing is lost or handed out twice."""
+    shape = (48, 64, 3)
+    server = FrameServer(port=0, lockstep=True)
+    with server, open_source(server.url, expected_size=(64, 48)) as src:
+        _wait_for_clients(server, 1)
+        # tick 1 (20 ms): frame A; tick 2 (40 ms): frame B, both sent before the companion
+        # looks at tick 1
+        server.publish(np.full(shape, 1, np.uint8), exposure_us=0)
+        server.publish_tick(20_000)
+        server.publish(np.full(shape, 2, np.uint8), exposure_us=20_000)
+        server.publish_tick(40_000)
+        assert server.flush(timeout_s=5.0)
+        deadline = time.monotonic() + 5.0
+        while src.stream_time_us < 40_000:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        first = src.wait_stream_time(20_000, timeout_s=5.0)
+        second = src.wait_stream_time(40_000, timeout_s=5.0)
+        third = src.wait_stream_time(40_000, timeout_s=5.0)
+    assert first is not None and int(first.image[0, 0, 0]) == 1
+    assert second is not None and int(second.image[0, 0, 0]) == 2
+    assert third is None
+    assert src.dropped == 0
+
+
 def test_lockstep_wait_for_the_frame_the_tick_marker_names():
     """docs/LOCKSTEP.md: the MAVLink TICK marker carries the last published frame's seq;
     wait_for_seq returns that frame once it is in, or None if no new frame was due."""

@@ -136,3 +136,50 @@ def test_general_path_still_counts_a_bad_crc():
         link._handle(msg)
     assert link.counters.bad_crc == 1
     assert link.message_types() == ["VFR_HUD"]
+
+
+def _decoded(*build) -> list:
+    parser = mavlink.MAVLink(None)
+    return [parser.decode(bytearray(frame)) for frame in _frames(*build)]
+
+
+def test_tick_gate_hands_each_tick_over_only_when_the_last_one_was_stepped():
+    """docs/LOCKSTEP.md "Pipelined peers": the stand-in may already be sending tick k+1
+    while the service steps tick k. With the gate on, nothing after a TICK marker reaches
+    the subscribers until the service releases the gate, one tick at a time; a TICK from
+    anyone but the autopilot does not close it."""
+    link = _link()
+    seen: list[tuple[str, int]] = []
+    link.subscribe("ATTITUDE", lambda m: seen.append(("att", m.time_boot_ms)))
+    link.subscribe("NAMED_VALUE_INT", lambda m: seen.append(("tick", m.time_boot_ms)))
+    link.tick_gate = True
+    msgs = _decoded(lambda m: m.attitude_send(10, 0, 0, 0, 0, 0, 0),
+                    lambda m: m.named_value_int_send(20, b"TICK", -1),
+                    lambda m: m.attitude_send(30, 0, 0, 0, 0, 0, 0),
+                    lambda m: m.named_value_int_send(40, b"TICK", -1),
+                    lambda m: m.attitude_send(50, 0, 0, 0, 0, 0, 0))
+    link._handle_gated(msgs)
+    assert seen == [("att", 10), ("tick", 20)]
+    link.release_tick_gate()
+    assert seen[2:] == [("att", 30), ("tick", 40)]
+    link.release_tick_gate()
+    assert seen[4:] == [("att", 50)]
+    # a stray TICK from another system is passed on, but does not hold anything back
+    stray_sink = _Collect()
+    stray = mavlink.MAVLink(stray_sink, srcSystem=7, srcComponent=1)
+    stray.named_value_int_send(60, b"TICK", -1)
+    stray_msg = mavlink.MAVLink(None).decode(bytearray(stray_sink.data))
+    link._handle_gated([stray_msg, *_decoded(lambda m: m.attitude_send(70, 0, 0, 0, 0, 0, 0))])
+    assert seen[-1] == ("att", 70)
+
+
+def test_tick_gate_that_nobody_releases_fails_open_and_counts_it():
+    link = _link()
+    link.tick_gate = True
+    link.GATE_LIMIT = 5
+    got: list[int] = []
+    link.subscribe("ATTITUDE", lambda m: got.append(m.time_boot_ms))
+    link._handle_gated(_decoded(lambda m: m.named_value_int_send(20, b"TICK", -1)))
+    link._handle_gated(_decoded(*[(lambda m, i=i: m.attitude_send(i, 0, 0, 0, 0, 0, 0))
+                                  for i in range(8)]))
+    assert got[:6] == list(range(6)) and link.counters.gate_overflows == 1

@@ -8,6 +8,7 @@ the offboard-loss failsafe fires in simulated time.
 
 from __future__ import annotations
 
+import random
 import socket
 import time
 
@@ -22,6 +23,8 @@ RUN_S = 4.5
 
 
 class ScriptedPeer:
+    JOIN_VALUE = 1  # a classic peer
+
     def __init__(self, port: int):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
@@ -51,7 +54,8 @@ class ScriptedPeer:
             for msg in self.messages():
                 mtype = msg.get_type()
                 if mtype == "HEARTBEAT" and not joined:
-                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", 1))
+                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP",
+                                                                      self.JOIN_VALUE))
                 elif mtype == "NAMED_VALUE_INT" and msg.name == "LOCKSTEP":
                     assert msg.value == 20  # tick_ms
                     joined = True
@@ -76,12 +80,31 @@ class ScriptedPeer:
         return True
 
 
-def _lockstep_run(tmp_path, name: str, faults: dict | None = None):
+class PipelinedPeer(ScriptedPeer):
+    """The same script as a pipelined peer (join value 2): the stand-in runs one tick ahead,
+    and this peer answers each marker after a random wall-clock pause, so its answers reach
+    the stand-in at ever different moments of the next tick."""
+
+    JOIN_VALUE = 2
+
+    def __init__(self, port: int, jitter_seed: int):
+        super().__init__(port)
+        self.rng = random.Random(jitter_seed)
+        self.max_markers_ahead = 0
+
+    def on_tick(self, t_ms: int) -> bool:
+        answered = self.ticks[-1] if self.ticks else -20
+        self.max_markers_ahead = max(self.max_markers_ahead, (t_ms - answered) // 20)
+        time.sleep(self.rng.uniform(0.0, 0.004))
+        return super().on_tick(t_ms)
+
+
+def _lockstep_run(tmp_path, name: str, faults: dict | None = None, peer_factory=None):
     log_dir = tmp_path / name
     rs = RunningSim("px4", lockstep=True, seed=42, log_dir=log_dir, max_sim_s=RUN_S,
                     tables={"lockstep": {"wait_for_peers": 1, "join_timeout_s": 20.0,
                                          "peer_timeout_s": 1.0}, "faults": faults or {}})
-    peer = ScriptedPeer(rs.api_port)
+    peer = ScriptedPeer(rs.api_port) if peer_factory is None else peer_factory(rs.api_port)
     rs.start()
     try:
         peer.run()
@@ -116,6 +139,32 @@ def test_lockstep_peer_gates_time_and_runs_repeat_byte_for_byte(tmp_path):
     assert log1 == log2, "two lockstep runs with the same seed differ"
 
 
+def _first_row(log: bytes, column: str, value: str) -> float:
+    rows = log.decode().splitlines()
+    col = rows[0].split(",").index(column)
+    return next(float(r.split(",")[0]) for r in rows[1:] if r.split(",")[col] == value)
+
+
+def test_pipelined_peer_runs_one_tick_behind_and_repeats_byte_for_byte(tmp_path):
+    """docs/LOCKSTEP.md "Pipelined peers": the stand-in simulates tick k+1 while the peer
+    works on tick k, so its answers take effect exactly one tick (20 ms) later than a
+    classic peer's, whenever they arrive: two runs with different wall-clock timing of the
+    answers give the same bytes."""
+    _rs, _peer, classic = _lockstep_run(tmp_path, "classic")
+    rs1, peer1, log1 = _lockstep_run(tmp_path, "p1", peer_factory=lambda p: PipelinedPeer(p, 1))
+    rs2, peer2, log2 = _lockstep_run(tmp_path, "p2", peer_factory=lambda p: PipelinedPeer(p, 2))
+    assert peer1.ticks == list(range(0, SILENT_FROM_MS, 20)) == peer2.ticks
+    # never more than one marker beyond the one being answered
+    assert peer1.max_markers_ahead <= 2 and peer2.max_markers_ahead <= 2
+    assert log1 == log2, "two pipelined lockstep runs with the same seed differ"
+    # the arm command and the thrust step sent at tick 1300 act one tick later
+    assert _first_row(log1, "armed", "1") == pytest.approx(_first_row(classic, "armed", "1")
+                                                           + 0.02)
+    assert _first_row(log1, "sp_thrust", "0.620000") == pytest.approx(
+        _first_row(classic, "sp_thrust", "0.620000") + 0.02)
+    assert rs1.sim.counters["lockstep_peers_dropped"] == 1  # the silence still drops it
+
+
 def test_lockstep_without_peers_runs_free_and_deterministic(tmp_path):
     logs = []
     for name in ("a", "b"):
@@ -146,7 +195,8 @@ class FramePeer(ScriptedPeer):
             for msg in self.messages():
                 mtype = msg.get_type()
                 if mtype == "HEARTBEAT" and not joined:
-                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", 1))
+                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP",
+                                                                      self.JOIN_VALUE))
                 elif mtype == "NAMED_VALUE_INT" and msg.name == "LOCKSTEP":
                     joined = True
                 elif mtype == "NAMED_VALUE_INT" and msg.name == "TICK":
@@ -197,3 +247,37 @@ def test_lockstep_with_mavlink_loss_and_delay_still_repeats(tmp_path):
     assert 110 < rs1.sim.ap.counters["setpoints"] < 145
     rs2, peer2, log2 = _lockstep_run(tmp_path, "b", faults)
     assert log1 == log2
+
+
+def _join(sim, value: int) -> None:
+    """A LOCKSTEP join (value 1/2) or leave (0) from 1/191, as if received on the API link."""
+    msg = mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", value)
+    msg._header = mavlink.MAVLink_header(msg.id, srcSystem=1, srcComponent=191)
+    sim._process(msg, 0)
+
+
+def test_frames_are_published_one_tick_early_for_a_pipelined_peer():
+    """A pipelined peer's answer to a frame acts one tick after it saw the frame, so the
+    stand-in publishes frames one tick before exposure + latency: exposure to actuation
+    stays the configured camera latency (never earlier than the exposure)."""
+    from sim.config import load_sim_config, updated
+    from sim.runner import Simulation
+
+    cfg = updated(load_sim_config(), camera={"latency_ms": 40.0})
+    sim = Simulation(cfg, lockstep=True, open_links=False, camera=False)
+    try:
+        assert sim._frame_delay_s() == pytest.approx(0.040)
+        _join(sim, 2)
+        assert sim._pipelined_peers == 1
+        assert sim._frame_delay_s() == pytest.approx(0.020)
+        _join(sim, 0)
+        assert sim._pipelined_peers == 0 and sim._frame_delay_s() == pytest.approx(0.040)
+    finally:
+        sim.close()
+    short = Simulation(updated(cfg, camera={"latency_ms": 5.0}), lockstep=True,
+                       open_links=False, camera=False)
+    try:
+        _join(short, 2)
+        assert short._frame_delay_s() == 0.0
+    finally:
+        short.close()
