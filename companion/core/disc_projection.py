@@ -384,8 +384,11 @@ class DiscProjector:
         # The lens call of CameraModel.project_cam, for every outline wholly in the field at
         # once (samples inside the cone are in front of the camera).
         if self._fisheye:
-            out, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), self._zero, self._zero,
-                                               self._K, self._dist)
+            # fisheye.projectPoints with a zero pose is x/z, y/z then distortPoints: the same
+            # operations, bit for bit (checked in the tests), without the Jacobian
+            # (2n x 15) that the Python binding always has projectPoints compute.
+            normalized = pts[..., :2] / pts[..., 2:3]
+            out = cv2.fisheye.distortPoints(normalized.reshape(-1, 1, 2), self._K, self._dist)
         else:
             out, _ = cv2.projectPoints(pts.reshape(-1, 3), self._zero, self._zero, self._K,
                                        self._dist)

@@ -194,6 +194,40 @@ def test_prepared_projector_equals_the_per_disc_computation(camera):
     assert checked > 300  # most hover poses see all four discs
 
 
+def test_fisheye_outlines_are_bit_for_bit_what_fisheye_projectpoints_gives():
+    """The projector's lens call (x/z, y/z then cv2.fisheye.distortPoints, no Jacobian) makes
+    exactly the pixels of cv2.fisheye.projectPoints with a zero pose, so rendered frames do
+    not change by a bit; checked on the projector's own rims and on a million wild points."""
+    import cv2
+
+    centres = DEFAULT_TARGETS.points_inertial()
+    radii = np.array([b.radius_m for b in DEFAULT_TARGETS.blobs])
+    projector = DiscProjector(FISHEYE, centres, radii, tol_px=0.02)
+    zero = np.zeros(3)
+    checked = 0
+    for position, R in _random_poses(200, seed=3):
+        got, stack = projector.project_stacked(position, R)
+        if stack is None:
+            continue
+        A = R @ FISHEYE.R_body_cam
+        b = -(position @ A) - FISHEYE.t_body_cam @ FISHEYE.R_body_cam
+        n = stack.outlines.shape[1]
+        rims = projector._rim_samples(n)[stack.discs] @ A + b
+        want, _ = cv2.fisheye.projectPoints(rims.reshape(-1, 1, 3), zero, zero, FISHEYE.K,
+                                            FISHEYE.dist)
+        assert np.array_equal(stack.outlines.reshape(-1, 2), want.reshape(-1, 2))
+        checked += 1
+    assert checked > 100
+    g = np.random.default_rng(4)
+    pts = np.column_stack([g.normal(0, 2, 10**6), g.normal(0, 2, 10**6),
+                           g.uniform(1e-3, 6, 10**6)])
+    want, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), zero, zero, FISHEYE.K,
+                                        FISHEYE.dist)
+    got = cv2.fisheye.distortPoints((pts[:, :2] / pts[:, 2:]).reshape(-1, 1, 2), FISHEYE.K,
+                                    FISHEYE.dist)
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+
+
 def test_prepared_projector_is_project_discs_whatever_it_projected_before():
     """Its caches (rim samples per vertex count) never leak one pose into the next: a
     projector reused over many poses gives exactly what a fresh project_discs call gives."""
