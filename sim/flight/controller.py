@@ -110,6 +110,8 @@ class FlightController:
         self._vel_cmd: list[float] | None = None  # slew-limited velocity setpoint
         self._hold_xy: tuple[float, float] | None = None
         self._outer_clamped = False
+        self._axes_key: tuple | None = None  # what _outer_axes' table was made for
+        self._axes: tuple[tuple[float, ...], ...] = ()
 
     # ------------------------------------------------------------- setpoints
 
@@ -270,6 +272,20 @@ class FlightController:
             self.landed = True
             self._reset_integrators()
 
+    def _outer_axes(self, g: FlightControlConfig, dt: float) -> tuple[tuple[float, ...], ...]:
+        """(slew step, kp, ki, kd, integrator limit) per NED axis, cached for these gains
+        (a frozen config: the same object always holds the same numbers)."""
+        key = self._axes_key
+        if key is None or key[0] is not g or key[1] != dt:
+            key = (g, dt)
+            step_xy = g.max_accel_xy_m_s2 * dt
+            step_z = 0.5 * G_NOMINAL * dt
+            xy = (step_xy, g.velocity_p, g.velocity_i, g.velocity_d, 3.0)
+            self._axes = (xy, xy, (step_z, g.velocity_p_z, g.velocity_i_z, g.velocity_d_z,
+                                   0.5 * G_NOMINAL))
+            self._axes_key = key
+        return self._axes
+
     def _outer_loop(self, v: tuple[float, ...], q) -> None:
         """Position/velocity loops; v: the truth's floats (TruthState layout)."""
         g = self.gains
@@ -299,28 +315,29 @@ class FlightController:
         if self._vel_cmd is None:
             self._vel_cmd = list(vel)
         cmd = self._vel_cmd
-        step_xy = g.max_accel_xy_m_s2 * dt
-        step_z = 0.5 * G_NOMINAL * dt
-        ff = [0.0, 0.0, 0.0]
-        for i in range(3):
-            lim = step_z if i == 2 else step_xy
-            dv = max(-lim, min(lim, want[i] - cmd[i]))
-            cmd[i] += dv
-            ff[i] = dv / dt
+        # Per axis (x, y, z): slew limit, velocity gains, integrator limit; looked up once
+        # per call (the loops below run at the outer-loop rate, every few physics steps).
+        axes = self._outer_axes(g, dt)
         # Velocity PID -> acceleration setpoint (NED), D on measured acceleration.
         acc = v[13:16]
         a_sp = [0.0, 0.0, 0.0]
-        for i in range(3):
-            kp = g.velocity_p_z if i == 2 else g.velocity_p
-            ki = g.velocity_i_z if i == 2 else g.velocity_i
-            kd = g.velocity_d_z if i == 2 else g.velocity_d
+        vel_int = self._vel_int
+        integrate = not self.landed
+        clamped = self._outer_clamped
+        for i, (step, kp, ki, kd, lim_i) in enumerate(axes):
+            # max(-step, min(step, x)) as comparisons (the same result, NaN included)
+            dv = want[i] - cmd[i]
+            dv = dv if dv < step else step
+            dv = dv if dv > -step else -step
+            cmd[i] += dv
             err = cmd[i] - vel[i]
             # Anti-windup: no integration on the floor, nor while the last output was
             # clamped (tilt or thrust limit) in the direction that would grow it.
-            if not self.landed and not (self._outer_clamped and err * self._vel_int[i] > 0):
-                lim = 0.5 * G_NOMINAL if i == 2 else 3.0
-                self._vel_int[i] = max(-lim, min(lim, self._vel_int[i] + ki * err * dt))
-            a_sp[i] = ff[i] + kp * err + self._vel_int[i] - kd * acc[i]
+            if integrate and not (clamped and err * vel_int[i] > 0):
+                w = vel_int[i] + ki * err * dt
+                w = w if w < lim_i else lim_i
+                vel_int[i] = w if w > -lim_i else -lim_i
+            a_sp[i] = dv / dt + kp * err + vel_int[i] - kd * acc[i]
         # Horizontal acceleration limit, then the tilt limit on the thrust vector.
         ah = math.hypot(a_sp[0], a_sp[1])
         if ah > g.max_accel_xy_m_s2:

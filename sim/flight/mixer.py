@@ -61,17 +61,33 @@ class QuadXMixer:
 
     def mix(self, collective_rel: float, torque: tuple[float, float, float]) -> list[float]:
         """collective_rel: per-motor relative thrust c(T) wanted; torque: N m, body FRD."""
+        # The four motors written out (this runs every physics step): the same operations,
+        # in the same order, as the per-motor loops they replace; min/max as comparisons
+        # that pick the same element (the first of equals, NaN as the builtins do).
         c = 0.0 if not collective_rel > 0.0 else (1.0 if collective_rel > 1.0 else collective_rel)
         tx, ty, tz = torque
         ro, pi, ya = self._roll, self._pitch, self._yaw
-        rp = [tx * ro[0] + ty * pi[0], tx * ro[1] + ty * pi[1],
-              tx * ro[2] + ty * pi[2], tx * ro[3] + ty * pi[3]]
-        yw = [tz * ya[0], tz * ya[1], tz * ya[2], tz * ya[3]]
+        r0, r1 = tx * ro[0] + ty * pi[0], tx * ro[1] + ty * pi[1]
+        r2, r3 = tx * ro[2] + ty * pi[2], tx * ro[3] + ty * pi[3]
+        y0, y1, y2, y3 = tz * ya[0], tz * ya[1], tz * ya[2], tz * ya[3]
         saturated = False
-        lo, hi = min(rp), max(rp)
+        lo = r0
+        if r1 < lo:
+            lo = r1
+        if r2 < lo:
+            lo = r2
+        if r3 < lo:
+            lo = r3
+        hi = r0
+        if r1 > hi:
+            hi = r1
+        if r2 > hi:
+            hi = r2
+        if r3 > hi:
+            hi = r3
         if hi - lo > 1.0:
             s = 1.0 / (hi - lo)
-            rp = [v * s for v in rp]
+            r0, r1, r2, r3 = r0 * s, r1 * s, r2 * s, r3 * s
             lo, hi = lo * s, hi * s
             saturated = True
         if c + hi > 1.0:
@@ -81,16 +97,15 @@ class QuadXMixer:
             # Not enough thrust for the differential: shrink roll/pitch (no thrust boost,
             # which would climb when the pilot asked for little).
             s = c / -lo if lo < 0 else 0.0
-            rp = [v * s for v in rp]
+            r0, r1, r2, r3 = r0 * s, r1 * s, r2 * s, r3 * s
             saturated = True
         # Yaw: largest fraction of the request that keeps every motor in range.
         k = 1.0
-        for i in range(4):
-            y = yw[i]
+        for r, y in ((r0, y0), (r1, y1), (r2, y2), (r3, y3)):
             if y > 1e-12:
-                room = (1.0 - c - rp[i]) / y
+                room = (1.0 - c - r) / y
             elif y < -1e-12:
-                room = (c + rp[i]) / -y
+                room = (c + r) / -y
             else:
                 continue
             if room < k:
@@ -99,13 +114,17 @@ class QuadXMixer:
             k = k if k > 0.0 else 0.0
             saturated = True
         self.saturated = saturated
-        out = [c + rp[0] + k * yw[0], c + rp[1] + k * yw[1], c + rp[2] + k * yw[2],
-               c + rp[3] + k * yw[3]]
-        out = [0.0 if r < 0.0 else (1.0 if r > 1.0 else r) for r in out]
+        m0, m1, m2, m3 = c + r0 + k * y0, c + r1 + k * y1, c + r2 + k * y2, c + r3 + k * y3
+        m0 = 0.0 if m0 < 0.0 else (1.0 if m0 > 1.0 else m0)
+        m1 = 0.0 if m1 < 0.0 else (1.0 if m1 > 1.0 else m1)
+        m2 = 0.0 if m2 < 0.0 else (1.0 if m2 > 1.0 else m2)
+        m3 = 0.0 if m3 < 0.0 else (1.0 if m3 > 1.0 else m3)
         f = self.curve
         if f > 1e-9:
             # inverse_thrust_curve written out (f > 1e-12 here): the same operations
             b = 1.0 - f
             bb, f4, f2 = b * b, 4.0 * f, 2.0 * f
-            out = [(-b + math.sqrt(bb + f4 * r)) / f2 for r in out]
-        return out
+            sqrt = math.sqrt
+            return [(-b + sqrt(bb + f4 * m0)) / f2, (-b + sqrt(bb + f4 * m1)) / f2,
+                    (-b + sqrt(bb + f4 * m2)) / f2, (-b + sqrt(bb + f4 * m3)) / f2]
+        return [m0, m1, m2, m3]
