@@ -51,6 +51,7 @@ from companion.link.timeouts import wait_within
 log = logging.getLogger("companion.control")
 
 MAX_LINE = 64 * 1024
+READ_ONLY_OPS = frozenset({"ping", "ops", "status"})
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
 
@@ -110,6 +111,10 @@ class ControlServer:
         self._handlers: dict[str, Handler] = {}
         self._server: asyncio.AbstractServer | None = None
         self.requests_served = 0
+        # requests that act (everything but the read-only ping/ops/status), counted as they
+        # are handed to their handler: a caller polling `status` can tell that its command
+        # has reached the companion (the demo's lockstep orchestrator does)
+        self.requests_dispatched = 0
         self.register("ping", self._ping)
         self.register("ops", self._ops)
 
@@ -208,6 +213,8 @@ class ControlServer:
                     "error": f"this companion does not support {req['op']!r}; it supports: "
                              f"{', '.join(sorted(self._handlers))}"}
         self.requests_served += 1
+        if req["op"] not in READ_ONLY_OPS:
+            self.requests_dispatched += 1
         try:
             result = await handler(args)
         except ControlRefused as exc:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -280,6 +281,12 @@ class ControlLoop:
         self._held_thrust_ned: np.ndarray | None = None
         self._frame_hover_u = math.nan  # the hover thrust the frame's command was derived with
         self.last_command: AttitudeCommand | None = None
+        # From a setpoint's time stamp to the moment the autopilot flies it: 0 on hardware
+        # (a few ms, below the IMU's period), one tick behind a pipelined lockstep stand-in
+        # (docs/LOCKSTEP.md). The hover estimator pairs each IMU sample with the thrust in
+        # effect when it was measured.
+        self.actuation_delay_s = 0.0
+        self._thrust_history: deque[tuple[float, float | None]] = deque(maxlen=32)
         self._last_tick_t: float | None = None
         self.yaw_ref: float = 0.0
         self.targets_visible = False
@@ -329,12 +336,13 @@ class ControlLoop:
         if on_ground_idle:
             self._calibrate_on_ground(specific_force_z, fxy)
             return
-        if self.last_command is None:
+        thrust = self.thrust_in_effect(t_s)
+        if thrust is None:
             return
         flying = airborne and engaged
         if self.hover_est is not None:
             self.hover_est = hover.update(
-                self.hover_est, self.s.hover_estimator, t_s, self.last_command.thrust,
+                self.hover_est, self.s.hover_estimator, t_s, thrust,
                 specific_force_z - self.accel_bias_z, airborne=flying,
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
@@ -347,6 +355,17 @@ class ControlLoop:
                               specific_force_z - self.accel_bias_z])
                 self.gain_id.on_imu(t_s, gain_id.acceleration_ned(pose[0], f),
                                     self.adaptive.dhat)
+
+    def thrust_in_effect(self, t_s: float) -> float | None:
+        """The commanded thrust the vehicle flew just before `t_s` (None: no command then):
+        the newest command that took effect (its time + actuation_delay_s) before t_s."""
+        thrust = None
+        for t_effect, u in self._thrust_history:
+            if t_effect < t_s - 1e-9:
+                thrust = u
+            else:
+                break
+        return thrust
 
     def _calibrate_on_ground(self, f_z: float, f_xy: np.ndarray | None) -> None:
         if not self.s.accel_bias_calibration or not math.isfinite(f_z):
@@ -551,6 +570,7 @@ class ControlLoop:
         current_yaw = yaw_of(latest[0]) if latest is not None else 0.0
         if kind == SetpointKind.NONE:
             self.last_command = None
+            self._thrust_history.append((t_s + self.actuation_delay_s, None))
             return None
         if kind == SetpointKind.CONTROL:
             try:
@@ -571,6 +591,7 @@ class ControlLoop:
             self.fault = "non-finite setpoint"
             cmd = level_command(self.yaw_ref, hover_u)
         self.last_command = cmd
+        self._thrust_history.append((t_s + self.actuation_delay_s, cmd.thrust))
         self.telemetry.dhat = self.adaptive.dhat
         self.telemetry.rhohat = self.adaptive.rhohat
         return cmd

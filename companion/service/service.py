@@ -51,6 +51,8 @@ from companion.service.control_loop import (
 from companion.service.flight_log import FlightLog, TelemetryLog, run_stamp
 
 log = logging.getLogger("companion.service")
+# Event-loop passes given, at each lockstep tick, to what that tick's messages woke.
+LOCKSTEP_SETTLE_PASSES = 3
 
 MAV_SEVERITY_INFO = 6
 LANDED_ON_GROUND = 1
@@ -181,6 +183,7 @@ class CompanionService:
         self.setpoints_sent = 0
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
         self.steps = 0
+        self._last_step_t: float | None = None  # autopilot time of the last step
         self.tick_hooks: list[Callable[[float], Any]] = []  # scripted runs (sim time)
         self._last_step_s = 0.0
         self._event_last: dict[str, float] = {}
@@ -476,6 +479,9 @@ class CompanionService:
             self.clock.on_tick(int(msg.time_boot_ms), int(msg.value))
         elif name == "LOCKSTEP":
             self._lockstep_joined = int(msg.value) > 0
+            if self._lockstep_joined and self.svc.lockstep_pipelined:
+                # the stand-in flies our setpoints one tick (its answer: tick_ms) later
+                self.control.actuation_delay_s = int(msg.value) / 1000.0
 
     def _on_any_source(self, msg: Any) -> None:
         if msg.get_type() == "NAMED_VALUE_INT":
@@ -566,6 +572,9 @@ class CompanionService:
             "frames": tel.frames,
             "setpoints_sent": self.setpoints_sent,
             "steps": self.watchdog.steps,
+            "last_step_t": self._last_step_t,
+            "control_requests": self._control_server.requests_dispatched
+            if self._control_server is not None else 0,
             "overruns": self.watchdog.overruns,
             "worst_step_ms": round(self.watchdog.worst_s * 1000, 3),
             "frame_to_setpoint_ms_median": float(np.median(self.frame_to_setpoint_ms))
@@ -825,6 +834,12 @@ class CompanionService:
     async def _setpoints(self) -> None:
         while not self._stop.is_set():
             t = await self.clock.wait_period(self.period_s)
+            if self.clock.lockstep:
+                # Coroutines this tick's messages woke (a command's COMMAND_ACK, a parameter
+                # read) act within this tick, before its acknowledgement, whatever the
+                # scheduling: a fixed number of loop passes, so lockstep runs repeat.
+                for _ in range(LOCKSTEP_SETTLE_PASSES):
+                    await asyncio.sleep(0)
             await self._frames_for_tick(t)
             if self.tick_hooks:
                 await self._run_tick_hooks(t)
@@ -863,6 +878,7 @@ class CompanionService:
     def step(self, t: float) -> None:
         """One setpoint period at autopilot time t (seconds)."""
         self.steps += 1
+        self._last_step_t = t
         obs = self.observe(t)
         pending = self._requests.pop(0) if self._requests else None
         self.machine, actions = sm.step(self.machine, obs, self.safety,

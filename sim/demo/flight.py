@@ -43,6 +43,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 
 from companion.config import CONFIG_DIR  # noqa: E402
+from sim.demo.probe import CompanionProbe  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 START_NED_M = (2.0, 1.5, -3.0)
@@ -50,8 +51,17 @@ GOAL_NED_M = (0.0, 0.0, -1.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
 ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
 OFFBOARD_MODES = ("offboard", "guided_nogps")  # where the companion flies (PX4, ArduPilot)
-# Wall time given to the companion to finish a tick before a command is sent in it.
+# Wall time given to the companion to finish a tick before a command is sent in it, and to
+# forward the command before we acknowledge the tick, when its control socket cannot tell
+# us (sim/demo/probe.py); the bounds on asking it.
 COMPANION_SETTLE_S = 0.05
+COMMAND_HOLD_S = 0.15
+STEPPED_WAIT_S = 1.0
+DISPATCH_WAIT_S = 1.0
+# Where nothing can happen for a while (waiting for the position hold, servoing, landing),
+# we acknowledge this far ahead and look again then: the stand-in need not wait for us on
+# every tick. The plan's checks then run every LOOK_AHEAD_S of simulated time.
+LOOK_AHEAD_S = 0.2
 # Wall time we wait for a command's CLI thread once the telemetry shows its effect.
 CONFIRM_WAIT_S = 0.5  # below the companion's 1 s lockstep stall fallback
 
@@ -423,13 +433,17 @@ class Plan:
         self.o.say(f"t = {t:6.2f} s  {phase}")
 
     def _start(self, t: float, *argv: str) -> None:
+        before = None
         if self.o.lockstep:
             # Let the companion finish its own work for this tick first, so that a request it
             # handles itself (engage) always lands at its next step, never at this one.
-            time.sleep(COMPANION_SETTLE_S)
+            probe = self.o.probe
+            if probe is None or not probe.wait_stepped(t, STEPPED_WAIT_S):
+                time.sleep(COMPANION_SETTLE_S)
+            before = probe.control_requests() if probe is not None else None
         self.call = CliCall([*argv, "--socket", self.sock], t)
         self.call.start()
-        self.o.command_started()
+        self.o.command_started(before)
 
     def _result(self, t: float) -> int | None:
         """Exit code of the running command once it finished (None while it runs)."""
@@ -478,6 +492,37 @@ class Plan:
         else:
             self._retry_or_fail(t, what, rc, tries, every_s)
 
+    def quiet_ticks(self, t: float, tick_s: float) -> int:
+        """How many ticks after `t` the plan surely does nothing but watch (0: it may act at
+        the next tick). Bounded by LOOK_AHEAD_S, and never past a time the plan acts at."""
+        if self.call is not None or self.done:
+            return 0
+        # The next point of a fixed grid in simulated time, not LOOK_AHEAD_S after `t`: a
+        # phase entered when a CLI call returned (a wall-clock moment) then still looks at
+        # the same ticks in every run.
+        horizon = (math.floor(t / LOOK_AHEAD_S + 1e-6) + 1) * LOOK_AHEAD_S
+        if self.phase == "boot":
+            horizon = min(horizon, 2.0)
+        elif self.phase in ("climb", "landing"):
+            pass
+        elif self.phase == "observe":
+            horizon = min(horizon, self.phase_t + self.spec.observe_after_event_s)
+        elif self.phase == "servo" and self.engaged_at is not None:
+            spec = self.spec
+            ends = [self.engaged_at + spec.max_servo_s]
+            if self.pending_events:
+                ends.append(self.engaged_at + self.pending_events[0].after_s)
+            if spec.servo_s is not None:
+                ends.append(self.engaged_at + spec.servo_s)
+            if self.inside_since is not None:
+                ends.append(self.inside_since + spec.hold_s)
+            horizon = min(horizon, *ends)
+        elif t < self.phase_t:  # a command step waiting to (re)try
+            horizon = min(horizon, self.phase_t)
+        else:
+            return 0
+        return max(0, math.ceil((horizon - t) / tick_s - 1e-6))
+
     # --- the plan
     def on_tick(self, t: float) -> None:
         o, spec = self.o, self.spec
@@ -496,7 +541,10 @@ class Plan:
             if o.position is None:
                 return
             err = float(np.linalg.norm(o.position - np.array(spec.start_ned_m)))
-            if err < spec.start_tolerance_m and o.speed() < 0.05 and t - self.phase_t > 3.0:
+            # from the takeoff's start (a tick fixed by simulated time), not from this phase's
+            # (the moment the takeoff command returned)
+            since = t - self.times.get("takeoff", self.phase_t)
+            if err < spec.start_tolerance_m and o.speed() < 0.05 and since > 3.0:
                 self._enter("offboard", t)
             elif t - self.phase_t > 45.0:
                 raise FlightFailed(f"the vehicle did not reach the start {spec.start_ned_m} "
@@ -608,6 +656,10 @@ class Orchestrator:
         self.statustexts: list[tuple[float, str]] = []
         self.commands: list[tuple[float, str, int]] = []
         self._command_started = False
+        self._requests_before: int | None = None
+        self.probe = None  # a CompanionProbe once the control socket's path is known
+        self.tick_s = 0.02  # the stand-in's lockstep tick (its answer to our join)
+        self.acked_until = -1.0  # simulated time we acknowledged up to
         self.pace_commands = spec.paces_commands() and not spec.realtime
         self._last_ack: tuple[float, float] | None = None  # (tick time, wall time) of our ack
         self.mode_seen_t = -1.0  # simulated time of the last autopilot HEARTBEAT we got
@@ -699,6 +751,8 @@ class Orchestrator:
                 self._handle(msg)
             if self._lockstep_answer is not None:
                 self.lockstep = self._lockstep_answer > 0
+                if self.lockstep:
+                    self.tick_s = self._lockstep_answer / 1000.0
                 return self.lockstep
         raise FlightFailed("the stand-in did not answer on its GCS link within "
                            f"{timeout_s:g} s")
@@ -720,9 +774,12 @@ class Orchestrator:
         lands at its intended simulated delay, the plan's own timeouts (simulated time)
         mean what they say, and the flight is the same from run to run (to a tick)."""
         if self._command_started:
-            # The companion forwards a command within milliseconds; hold the tick meanwhile
-            # so that the command lands at this tick (determinism), not at a later one.
-            time.sleep(0.15)
+            # Hold the tick until the companion has forwarded the command, so that it lands
+            # at a tick fixed by simulated time (determinism), not at a later one.
+            before, probe = self._requests_before, self.probe
+            if before is None or probe is None or not probe.wait_dispatched(
+                    before, DISPATCH_WAIT_S):
+                time.sleep(COMMAND_HOLD_S)  # it cannot tell us: allow it the time
             self._command_started = False
         elif command_running and self.pace_commands and self._last_ack is not None:
             t_prev, wall_prev = self._last_ack
@@ -731,9 +788,13 @@ class Orchestrator:
                 time.sleep(min(delay, 0.5))
         self.conn.mav.named_value_int_send(int(round(t * 1000)), b"TICK", 0)
         self._last_ack = (t, time.monotonic())
+        self.acked_until = t
 
-    def command_started(self) -> None:
+    def command_started(self, requests_before: int | None = None) -> None:
+        """A plan command's CLI call has started; `requests_before`: the companion's count of
+        dispatched requests just before (None: unknown)."""
         self._command_started = True
+        self._requests_before = requests_before
 
     # --- disturbances
     def pilot_mode(self, name: str) -> None:
@@ -742,8 +803,9 @@ class Orchestrator:
 
         dialect = self.spec.dialect
         p1, p2, p3 = modes.resolve(dialect, name).set_mode_params()
-        self.conn.mav.command_long_send(1, 1, 176, 0, p1, p2, p3, 0, 0, 0, 0)  # DO_SET_MODE
-        self.command_started()
+        # DO_SET_MODE, sent before this tick's acknowledgement on the same socket: the
+        # stand-in applies it at this tick
+        self.conn.mav.command_long_send(1, 1, 176, 0, p1, p2, p3, 0, 0, 0, 0)
 
     def kill_companion(self) -> None:
         if self.companion is not None:
@@ -755,6 +817,8 @@ class Orchestrator:
 
     def close(self) -> None:
         self.leave()
+        if self.probe is not None:
+            self.probe.close()
         with contextlib.suppress(Exception):
             self.conn.close()
 
@@ -781,6 +845,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     env = {**os.environ, "IBVS_CONTROL_SOCKET": str(socket_path), "MAVLINK20": "1"}
     wall0 = time.monotonic()
     orch = Orchestrator(spec, ports, say)
+    orch.probe = CompanionProbe(socket_path)
     plan = Plan(spec, socket_path, orch)
     sim = companion = None
     failure: str | None = None
@@ -881,8 +946,11 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
             if tick is None:
                 continue
             orch.t = max(orch.t, tick)
+            if tick < orch.acked_until - 1e-9:
+                continue  # acknowledged ahead: the plan looks again at acked_until
             plan.on_tick(tick)
-            orch.ack(tick, command_running=plan.command_running())
+            ahead = 0 if plan.command_running() else plan.quiet_ticks(tick, orch.tick_s)
+            orch.ack(tick + ahead * orch.tick_s, command_running=plan.command_running())
         elif orch.t > last_plan_t:
             last_plan_t = orch.t
             plan.on_tick(orch.t)

@@ -238,3 +238,20 @@ def test_without_the_identification_rhohat_keeps_the_guess_error():
     _, loop = fly(1.0, estimator=True, dhat0_m=12.0, seconds=5.0)
     assert loop.input_gain_applied is None
     assert loop.adaptive.rhohat > 0.9  # g stays ~4: the paper's update does not find 1/a
+
+
+def test_imu_samples_are_paired_with_the_thrust_in_effect_when_measured():
+    """The hover estimator compares each IMU sample with the thrust the vehicle flew then.
+    Behind a pipelined lockstep stand-in a setpoint is flown one tick after its stamp
+    (actuation_delay_s): pairing the sample with the last command sent instead biased the
+    hover estimate by ~3 % in the full-thrust climb (measured in the demo flight)."""
+    loop = _loop()
+    loop.attitude.add(0.0, [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    loop.tick(1.00, SetpointKind.NEUTRAL, landed=False)
+    first = loop.last_command.thrust
+    assert loop.thrust_in_effect(1.00) is None  # nothing flown before the first setpoint
+    assert loop.thrust_in_effect(1.01) == pytest.approx(first)
+    loop.actuation_delay_s = 0.02
+    loop.tick(1.02, SetpointKind.NONE, landed=False)  # no setpoint: nothing to pair with
+    assert loop.thrust_in_effect(1.03) == pytest.approx(first)  # still flying the first
+    assert loop.thrust_in_effect(1.05) is None

@@ -113,7 +113,10 @@ PAPER_LIKE = {
                "fy_px": 500.0, "cx_px": 639.5, "cy_px": 479.5},
     "estimator": {"flow_lowpass_hz": 1.0},
     "service": {"hover_estimator": {"enabled": False}, "hover_thrust_source": "config",
-                "trim_compensation": False},
+                "trim_compensation": False,
+                # the paper's loop has no delay at all: no camera latency, and no tick of
+                # processing time either (a classic lockstep peer, docs/LOCKSTEP.md)
+                "lockstep_pipelined": False},
 }
 
 

@@ -188,3 +188,92 @@ def test_the_demo_fails_when_the_scores_say_not_converged():
     text = _verdict(SimpleNamespace(ok=True, failure=None, summary=held))
     assert "not converged" in text and "targets lost" in text
     assert "not scored" in _verdict(SimpleNamespace(ok=True, failure=None, summary=None))
+
+
+def _plan(tmp_path, **spec_kw):
+    from sim.demo.flight import Orchestrator, Plan
+
+    o = Orchestrator.__new__(Orchestrator)  # no sockets: the plan's timing only
+    return Plan(FlightSpec(out_dir=tmp_path, **spec_kw), tmp_path / "c.sock", o)
+
+
+def test_the_plan_acknowledges_ahead_only_where_it_cannot_act(tmp_path):
+    """In lockstep the orchestrator acknowledges up to the next point of a fixed 0.2 s grid
+    (sim.demo.flight.LOOK_AHEAD_S) while the plan only watches, so the stand-in need not
+    wait for it every tick; never past a time the plan acts at, never while a command is
+    under way."""
+    from sim.demo.flight import PlanEvent
+
+    tick = 0.02
+    plan = _plan(tmp_path, servo_s=12.0, events=[PlanEvent(6.0, "pilot_mode", "hold")])
+    assert plan.quiet_ticks(0.0, tick) == 10  # boot: up to 0.2 s
+    assert plan.quiet_ticks(1.9, tick) == 5  # ... but it arms at 2.0 s
+    plan.phase, plan.phase_t = "climb", 3.22
+    assert plan.quiet_ticks(3.22, tick) == 9  # the grid point 3.4 s, whatever the entry
+    plan.phase = "arm"
+    assert plan.quiet_ticks(4.0, tick) == 0  # about to send a command
+    plan.phase_t = 4.5  # ... or waiting to retry one at 4.5 s
+    assert plan.quiet_ticks(4.0, tick) == 10 and plan.quiet_ticks(4.4, tick) == 5
+    plan.phase, plan.engaged_at = "servo", 10.0
+    assert plan.quiet_ticks(15.9, tick) == 5  # the event at 16.0 s
+    plan.pending_events = []
+    assert plan.quiet_ticks(21.9, tick) == 5  # the end of the servo phase at 22.0 s
+    plan.call = object()  # a CLI call under way: look at every tick
+    assert plan.quiet_ticks(15.0, tick) == 0
+
+
+def test_the_probe_reads_the_companion_status_and_waits_bounded(tmp_path):
+    """sim/demo/probe.py against a real ControlServer: the last step's time and the count
+    of acting requests, and a wait that gives up."""
+    import asyncio
+    import threading
+
+    from companion.link.control_socket import ControlServer
+    from sim.demo.probe import CompanionProbe
+
+    state = {"last_step_t": 1.0}
+    path = tmp_path / "c.sock"
+    ready, stop = threading.Event(), None
+
+    async def serve():
+        nonlocal stop
+        server = ControlServer(path)
+
+        async def status(_args):
+            return {"companion": {**state, "control_requests": server.requests_dispatched}}
+
+        async def arm(_args):
+            return {}
+        server.register("status", status)
+        server.register("arm", arm)
+        await server.start()
+        stop = asyncio.Event()
+        ready.set()
+        await stop.wait()
+        await server.close()
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_until_complete, args=(serve(),), daemon=True)
+    thread.start()
+    assert ready.wait(10.0)
+    probe = CompanionProbe(path)
+    try:
+        assert probe.control_requests() == 0  # status requests are not counted
+        assert probe.wait_stepped(1.0, 1.0)
+        assert not probe.wait_stepped(1.02, 0.05) and probe.timeouts == 1
+        state["last_step_t"] = 1.02
+        assert probe.wait_stepped(1.02, 1.0)
+        asyncio.run_coroutine_threadsafe(server_request(path, "arm"), loop).result(10.0)
+        assert probe.wait_dispatched(0, 1.0) and probe.control_requests() == 1
+    finally:
+        probe.close()
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(10.0)
+    assert CompanionProbe(tmp_path / "nobody.sock").status() is None
+
+
+async def server_request(path, op):
+    from companion.link.control_socket import ControlClient
+
+    async with ControlClient(path) as client:
+        return await client.request(op)
