@@ -201,33 +201,36 @@ class CameraRenderer:
             cv2.add(frame, pos, dst=frame)
             cv2.subtract(frame, neg, dst=frame)
             return frame
-        # floor + noise in one pass (a new array: callers may keep it); numpy's plain add, a
-        # little faster here than cv2.add, is exact: the start-up check rules out overflow ...
-        frame = np.add(self._floor_low, self._noise_shifted[offset:end].reshape(shape))  # type: ignore[index]
-        if not painted:
-            return frame
-        # ... then each disc's box again, painted on the clean floor and noised with the
-        # saturating adds (a disc colour may saturate). Boxes may overlap: paint them all
-        # first, then noise each box from the canvas (idempotent), then clean the canvas.
+        # The discs first: each disc's box painted on the clean floor and noised with the
+        # saturating adds (a disc colour may saturate), into small patches. Boxes may
+        # overlap: paint them all first, then noise each box from the canvas (idempotent),
+        # then clean the canvas. This runs before the full-frame pass below, which streams
+        # megabytes through the caches: the many small calls here find them warm.
+        patches = []
         canvas = self._canvas
-        boxes = self._paint_discs(canvas, painted, stack)
-        if not boxes:
-            return frame
-        # Outside the disc boxes the canvas is the floor, whose noised value the one-pass add
-        # already gave exactly: so one box around them all is as right as each box alone,
-        # and far fewer calls when the discs are close together (as from a few metres up).
-        area = sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1, _ in boxes)
-        ux0, uy0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
-        ux1, uy1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
-        if len(boxes) > 1 and (ux1 - ux0) * (uy1 - uy0) <= 2 * area + _UNION_SLACK_PX:
-            boxes = [(ux0, uy0, ux1, uy1, 0.0)]
-        floor = self._floor
-        for x0, y0, x1, y1, _ in boxes:
-            out = frame[y0:y1, x0:x1]
-            cv2.add(canvas[y0:y1, x0:x1], pos[y0:y1, x0:x1], dst=out)
-            cv2.subtract(out, neg[y0:y1, x0:x1], dst=out)
-        for x0, y0, x1, y1, _ in boxes:  # only once every box is noised (boxes may overlap)
-            canvas[y0:y1, x0:x1] = floor[y0:y1, x0:x1]
+        boxes = self._paint_discs(canvas, painted, stack) if painted else []
+        if boxes:
+            # Outside the disc boxes the canvas is the floor, whose noised value the one-pass
+            # add gives exactly: so one box around them all is as right as each box alone,
+            # and far fewer calls when the discs are close together (as from a few metres up).
+            area = sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1, _ in boxes)
+            ux0, uy0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+            ux1, uy1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+            if len(boxes) > 1 and (ux1 - ux0) * (uy1 - uy0) <= 2 * area + _UNION_SLACK_PX:
+                boxes = [(ux0, uy0, ux1, uy1, 0.0)]
+            for x0, y0, x1, y1, _ in boxes:
+                patch = cv2.add(canvas[y0:y1, x0:x1], pos[y0:y1, x0:x1])
+                cv2.subtract(patch, neg[y0:y1, x0:x1], dst=patch)
+                patches.append((x0, y0, x1, y1, patch))
+            floor = self._floor
+            for x0, y0, x1, y1, _ in boxes:  # only once every box is noised (they may overlap)
+                canvas[y0:y1, x0:x1] = floor[y0:y1, x0:x1]
+        # Then floor + noise in one pass (a new array: callers may keep it); numpy's plain
+        # add, a little faster here than cv2.add, is exact: the start-up check rules out
+        # overflow. The disc patches go on top.
+        frame = np.add(self._floor_low, self._noise_shifted[offset:end].reshape(shape))  # type: ignore[index]
+        for x0, y0, x1, y1, patch in patches:
+            frame[y0:y1, x0:x1] = patch
         return frame
 
     def _all_outside_field(self, position_ned, R_ned_body: np.ndarray) -> bool:
