@@ -347,6 +347,19 @@ class DiscProjector:
     ) -> tuple[list[DiscProjection], OutlineStack | None]:
         """`project`, plus the outlines of the discs wholly in view as one stacked array
         with their pixel bounds (None when there is none): a renderer needs no restacking."""
+        results, stack = self._project(position_ned, R_ned_body, lean=False)
+        return results, stack  # type: ignore[return-value]
+
+    def project_outlines(
+        self, position_ned: np.ndarray, R_ned_body: np.ndarray
+    ) -> tuple[list[DiscProjection] | None, OutlineStack | None]:
+        """`project_stacked` for a renderer: when every disc is wholly in view (the stack
+        holds them all, in order), the per-disc projections are not made and None stands
+        in their place; `project_stacked` of the same pose gives them, and this very stack.
+        Otherwise exactly `project_stacked`."""
+        return self._project(position_ned, R_ned_body, lean=True)
+
+    def _project(self, position_ned, R_ned_body, lean: bool):
         position = np.asarray(position_ned, dtype=np.float64).ravel()
         R = np.asarray(R_ned_body, dtype=np.float64).reshape(3, 3)
         require_finite("camera position", position)
@@ -379,7 +392,7 @@ class DiscProjector:
             if not disc_in_field[i]:
                 results[i] = _finish(self.camera, names[i], rims[i], cos_limit, rect)
         if not easy:
-            return results, None  # type: ignore[return-value]
+            return results, None
         pts = rims if len(easy) == count else rims[easy]
         # The lens call of CameraModel.project_cam, for every outline wholly in the field at
         # once (samples inside the cone are in front of the camera).
@@ -393,30 +406,37 @@ class DiscProjector:
             out, _ = cv2.projectPoints(pts.reshape(-1, 3), self._zero, self._zero, self._K,
                                        self._dist)
         outlines = out.reshape(len(easy), n, 2)
-        areas, centroids = _batched_area_centroid(outlines)
-        xs, ys = outlines[..., 0], outlines[..., 1]
-        x_lo, y_lo, x_hi, y_hi = np.array(
-            (xs.min(axis=1), ys.min(axis=1), xs.max(axis=1), ys.max(axis=1))).tolist()
+        x_lo, y_lo = outlines.min(axis=1).T.tolist()
+        x_hi, y_hi = outlines.max(axis=1).T.tolist()
         x_min, y_min, x_max, y_max = rect
+        inside = [x_lo[k] >= x_min and y_lo[k] >= y_min and x_hi[k] <= x_max
+                  and y_hi[k] <= y_max for k in range(len(easy))]
+        # Lean: every disc in the field and inside the image leaves only the area test (the
+        # same numbers as _batched_area_centroid's), and no per-disc results.
+        if lean and len(easy) == count and all(inside) and all(
+                a >= MIN_VISIBLE_AREA_PX2 for a in _batched_areas(outlines)):
+            return None, OutlineStack(outlines, list(range(count)),
+                                      list(zip(x_lo, y_lo, strict=True)),
+                                      list(zip(x_hi, y_hi, strict=True)))
+        areas, centroids = _batched_area_centroid(outlines)
         whole: list[int] = []  # rows of `outlines` wholly in view
         for k, i in enumerate(easy):
             outline = outlines[k]
             area = areas[k]
-            if (x_lo[k] >= x_min and y_lo[k] >= y_min and x_hi[k] <= x_max
-                    and y_hi[k] <= y_max and area >= MIN_VISIBLE_AREA_PX2):
+            if inside[k] and area >= MIN_VISIBLE_AREA_PX2:
                 results[i] = DiscProjection(names[i], outline, outline, np.array(centroids[k]),
                                             area, area, True)
                 whole.append(k)
             else:
                 results[i] = _from_outline(names[i], outline, True, rect)
         if not whole:
-            return results, None  # type: ignore[return-value]
+            return results, None
         if len(whole) < len(easy):
             outlines = outlines[whole]
         stack = OutlineStack(
             outlines, [easy[k] for k in whole], [(x_lo[k], y_lo[k]) for k in whole],
             [(x_hi[k], y_hi[k]) for k in whole])
-        return results, stack  # type: ignore[return-value]
+        return results, stack
 
     def _radius_px_bound(self, centres_cam: list[list[float]]) -> tuple[float, bool]:
         """An upper bound on the largest disc's radius in pixels (sets the vertex count),
@@ -469,14 +489,27 @@ def project_discs(
     return projector.project(position_ned, R_ned_body)
 
 
+def _shoelace_terms(polys: np.ndarray):
+    """Per-vertex shoelace terms of polygons stacked as (k, n, 2): (p, q, cross, twice the
+    signed areas as k floats), p the vertices about each first vertex (local origins keep
+    the cross products well conditioned), q the next vertices."""
+    p = polys - polys[:, :1]
+    q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
+    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
+    return p, q, cross, cross.sum(axis=1).tolist()
+
+
+def _batched_areas(polys: np.ndarray) -> list[float]:
+    """The areas `_batched_area_centroid` gives, without the centroids."""
+    return [0.0 if abs(twice) < 2e-12 else 0.5 * abs(twice)
+            for twice in _shoelace_terms(polys)[3]]
+
+
 def _batched_area_centroid(polys: np.ndarray) -> tuple[list[float], list[tuple[float, float]]]:
     """Shoelace areas and area centroids of polygons stacked as (k, n, 2), as k floats and k
     (x, y) pairs (a degenerate polygon: area 0, centroid its first vertex). The sums are
     vectorised; the few per-polygon numbers are plain floats."""
-    p = polys - polys[:, :1]  # local origins keep the cross products well conditioned
-    q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
-    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
-    twice_signed = cross.sum(axis=1).tolist()
+    p, q, cross, twice_signed = _shoelace_terms(polys)
     # first moments: sum over the vertices of (p + q) * cross, both coordinates in one call
     moments = np.matmul(cross[:, None, :], p + q).reshape(-1, 2).tolist()
     areas: list[float] = []

@@ -147,8 +147,20 @@ class CameraRenderer:
             DiscProjection(name, np.zeros((0, 2)), np.zeros((0, 2)), None, 0.0, 0.0, False)
             for name in self._names
         ]
-        self.last_projections: list[DiscProjection] = []
+        self._last_projections: list[DiscProjection] | None = []
+        self._last_pose: tuple[np.ndarray, np.ndarray] | None = None
         self._saw_nothing = True
+
+    @property
+    def last_projections(self) -> list[DiscProjection]:
+        """Every disc as projected for the last frame (outline, visible part, area centroid).
+
+        Made on first use when the frame did not need them (every disc wholly in view: it
+        was painted from the outlines alone), from the same pose: the same numbers."""
+        if self._last_projections is None:
+            assert self._last_pose is not None
+            self._last_projections = self._projector.project(*self._last_pose)
+        return self._last_projections
 
     @property
     def floor_image(self) -> np.ndarray:
@@ -179,13 +191,21 @@ class CameraRenderer:
         if self._saw_nothing and self._all_outside_field(position_ned, R_ned_body):
             projections = self._empty_projections
         else:
-            projections, stack = self._projector.project_stacked(position_ned, R_ned_body)
-        self.last_projections = projections
-        self._saw_nothing = not any(len(proj.outline_px) for proj in projections)
-        painted = [(proj.visible_px, lit) for proj, lit in zip(projections, self._lit_discs,
-                                                                strict=True) if proj.visible]
-        if stack is not None and len(stack.discs) != len(painted):
-            stack = None  # some disc is cut by the image border: painted one by one
+            projections, stack = self._projector.project_outlines(position_ned, R_ned_body)
+        if projections is None:  # every disc wholly in view: the stack is all it takes
+            assert stack is not None
+            self._last_pose = (np.array(position_ned, dtype=np.float64),
+                               np.array(R_ned_body, dtype=np.float64))
+            self._last_projections = None
+            self._saw_nothing = False
+            painted = list(zip(stack.outlines, self._lit_discs, strict=True))
+        else:
+            self._last_projections = projections
+            self._saw_nothing = not any(len(proj.outline_px) for proj in projections)
+            painted = [(proj.visible_px, lit) for proj, lit in zip(
+                projections, self._lit_discs, strict=True) if proj.visible]
+            if stack is not None and len(stack.discs) != len(painted):
+                stack = None  # some disc is cut by the image border: painted one by one
         if self._noise_pos is None:
             frame = self._floor.copy()
             self._paint_discs(frame, painted, stack)

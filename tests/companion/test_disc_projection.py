@@ -261,6 +261,30 @@ def test_prepared_projector_is_project_discs_whatever_it_projected_before():
     assert cut > 20  # the partial and empty cases were exercised too
 
 
+def test_project_outlines_is_project_stacked_without_the_per_disc_results_when_all_in_view():
+    centres = DEFAULT_TARGETS.points_inertial()
+    radii = np.array([b.radius_m for b in DEFAULT_TARGETS.blobs])
+    projector = DiscProjector(FISHEYE, centres, radii, tol_px=0.02)
+    lean = 0
+    for position, R in _random_poses(300, seed=5):
+        results, stack = projector.project_outlines(position, R)
+        want, want_stack = projector.project_stacked(position, R)
+        if results is None:  # every disc wholly in view: the same stack, nothing else
+            lean += 1
+            assert all(p.fully_visible for p in want) and want_stack is not None
+        else:
+            assert len(results) == len(want)
+            for a, b in zip(results, want, strict=True):
+                assert np.array_equal(a.visible_px, b.visible_px)
+                assert (a.area_px, a.fully_visible) == (b.area_px, b.fully_visible)
+        assert (stack is None) == (want_stack is None)
+        if stack is not None:
+            assert np.array_equal(stack.outlines, want_stack.outlines)
+            assert (stack.discs, stack.lo, stack.hi) == (
+                want_stack.discs, want_stack.lo, want_stack.hi)
+    assert 50 < lean < 300  # both paths taken
+
+
 def test_prepared_projector_rejects_bad_input_with_clear_errors():
     centres = DEFAULT_TARGETS.points_inertial()
     radii = np.array([b.radius_m for b in DEFAULT_TARGETS.blobs])

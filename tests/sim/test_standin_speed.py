@@ -59,6 +59,9 @@ def _check_equal(renderer: CameraRenderer, seed: int, n: int = 30) -> int:
         for got, ref in zip(renderer.last_projections, projections, strict=True):
             assert got.visible == ref.visible and np.array_equal(got.visible_px, ref.visible_px)
             assert np.array_equal(got.outline_px, ref.outline_px)
+            # made on demand when the frame needed only the outlines: the same numbers
+            assert (got.area_px, got.full_area_px) == (ref.area_px, ref.full_area_px)
+            assert np.array_equal(got.centroid_px, ref.centroid_px)
         seen += sum(p.visible for p in projections)
     return seen
 
