@@ -208,7 +208,8 @@ def bench_closed_loop_cpu(servo_s: float = 20.0) -> dict[str, Any]:
     """The closed-loop bench (`sim.demo.bench`) with each process's CPU time: on a shared
     host the real-time factor follows the load, while CPU per simulated second is what the
     lockstep's speed depends on (the processes take turns). Start-up is included.
-    {"real_time_factor", "sim_s", "companion_cpu_s", "standin_cpu_s", "*_ms_per_sim_s"}."""
+    {"real_time_factor", "real_time_factor_servo", "sim_s", "companion_cpu_s", "standin_cpu_s",
+    "*_ms_per_sim_s"}."""
     import threading
 
     from sim.demo.bench import bench_closed_loop
@@ -237,7 +238,9 @@ def bench_closed_loop_cpu(servo_s: float = 20.0) -> dict[str, Any]:
             cpu["standin"] += seconds
     sim_s = float(result["sim_s"]) or math.nan
     return {
-        "real_time_factor": result["real_time_factor"], "sim_s": result["sim_s"],
+        "real_time_factor": result["real_time_factor"],
+        "real_time_factor_servo": result.get("real_time_factor_servo"),
+        "sim_s": result["sim_s"],
         "flight_ok": result["flight_ok"],
         "companion_cpu_s": round(cpu["companion"], 2),
         "standin_cpu_s": round(cpu["standin"], 2),

@@ -12,7 +12,8 @@ from pathlib import Path
 
 
 def bench_closed_loop(servo_s: float = 20.0, seed: int = 0) -> dict:
-    """Fly once in lockstep; {"real_time_factor", "sim_s", "wall_s", ...}."""
+    """Fly once in lockstep; {"real_time_factor" (the whole flight from take-off),
+    "real_time_factor_servo" (engaged), "sim_s", "wall_s", ...}."""
     from sim.demo.flight import FlightSpec, run_flight
 
     with tempfile.TemporaryDirectory(prefix="ibvs-bench-") as tmp:
@@ -22,6 +23,9 @@ def bench_closed_loop(servo_s: float = 20.0, seed: int = 0) -> dict:
     return {
         "what": "closed loop (ibvs sim --lockstep + ibvs run), camera 25 Hz 640x480",
         "real_time_factor": round(result.rtf(), 2),
+        # while the companion servos (the closed loop proper, no take-off commands)
+        "real_time_factor_servo": (round(result.servo_rtf(), 2)
+                                   if result.servo_rtf() is not None else None),
         "sim_s": round(result.loop_sim_s, 2),
         "wall_s": round(result.loop_wall_s, 2),
         "wall_s_with_startup": round(result.wall_s, 2),

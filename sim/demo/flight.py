@@ -206,6 +206,7 @@ class FlightResult:
     loop_wall_s: float  # wall time of the flight itself (without process start-up)
     loop_sim_s: float
     plan_times: dict[str, float]  # simulated time of each plan step
+    plan_wall_times: dict[str, float]  # the wall clock (monotonic) at each plan step
     statustexts: list[tuple[float, str]]
     mode_log: list[tuple[float, str]]  # (simulated time the HEARTBEAT showed it, mode)
     exit_codes: dict[str, int | None]  # of both processes after the flight
@@ -214,6 +215,15 @@ class FlightResult:
     def rtf(self) -> float:
         """Real-time factor of the flight itself (simulated s per wall s, no start-up)."""
         return self.loop_sim_s / self.loop_wall_s if self.loop_wall_s > 0 else 0.0
+
+    def servo_rtf(self) -> float | None:
+        """Real-time factor while the companion servos (engaged to the end of the servo): the
+        closed loop proper, without the take-off's commands."""
+        t, w = self.plan_times, self.plan_wall_times
+        if not {"servo", "servo_end"} <= set(t) or not {"servo", "servo_end"} <= set(w):
+            return None
+        wall = w["servo_end"] - w["servo"]
+        return (t["servo_end"] - t["servo"]) / wall if wall > 0 else None
 
 
 # ------------------------------------------------------------------------------ config
@@ -413,6 +423,7 @@ class Plan:
         self.call: CliCall | None = None
         self.retries = 0
         self.times: dict[str, float] = {}
+        self.wall_times: dict[str, float] = {}  # wall clock (monotonic) at the same points
         self.engaged_at: float | None = None
         self.last_started = 0.0
         self.e0 = 0.0
@@ -430,6 +441,7 @@ class Plan:
     def _enter(self, phase: str, t: float) -> None:
         self.phase, self.phase_t, self.retries = phase, t, 0
         self.times.setdefault(phase, t)
+        self.wall_times.setdefault(phase, time.monotonic())
         self.o.say(f"t = {t:6.2f} s  {phase}")
 
     def _start(self, t: float, *argv: str) -> None:
@@ -621,6 +633,7 @@ class Plan:
 
     def _end_servo(self, t: float) -> None:
         self.times["servo_end"] = t
+        self.wall_times["servo_end"] = time.monotonic()
         if self.spec.land and not self.companion_killed:
             self._enter("land", t)
         else:
@@ -922,6 +935,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
                         flight_log=flight_log, ports=ports, lockstep=orch.lockstep,
                         wall_s=wall_s, sim_s=orch.t, loop_wall_s=loop_wall,
                         loop_sim_s=loop_sim, plan_times=plan.times,
+                        plan_wall_times=plan.wall_times,
                         statustexts=orch.statustexts, mode_log=orch.mode_log,
                         exit_codes={p.name: p.exited() for p in (sim, companion)
                                     if p is not None},
