@@ -136,15 +136,17 @@ class StreamTable:
             return []
         out = []
         earliest = now_us + 10**9
-        for msgid, interval in self.interval_us.items():
-            nxt = self._next_us.get(msgid, now_us)
+        next_us = self._next_us
+        for msgid, interval in self.interval_us.items():  # runs ~150 times a second a link
+            nxt = next_us.get(msgid, now_us)
             if now_us >= nxt:
                 out.append(msgid)
                 nxt += interval
                 if nxt <= now_us:  # fell behind: skip rather than burst
                     nxt = now_us + interval
-                self._next_us[msgid] = nxt
-            earliest = min(earliest, nxt)
+                next_us[msgid] = nxt
+            if nxt < earliest:
+                earliest = nxt
         self._earliest_us = earliest
         return out
 

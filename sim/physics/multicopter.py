@@ -470,22 +470,37 @@ class Multicopter:
         self._gyro_bias = tuple(gyro.tolist())
         self._imu_last_t = 0.0
         self._earth_field = EARTH_FIELD_NED_GAUSS
+        # Standard normals drawn ahead in blocks and handed out in order: a Generator's
+        # stream does not depend on how the draws are split, so every sample gets the very
+        # numbers one standard_normal call per sample gave, at a fraction of the calls.
+        self._normals: list[float] = []
+        self._normals_i = 0
+
+    def _imu_normals(self, k: int) -> list[float]:
+        """The next k standard normals of the IMU's generator."""
+        i = self._normals_i
+        buf = self._normals
+        if i + k > len(buf):
+            buf = self._normals = buf[i:] + self._imu_rng.standard_normal(1024).tolist()
+            i = 0
+        self._normals_i = i + k
+        return buf[i:i + k]
 
     def imu(self) -> ImuSample:
         """A noisy, biased IMU sample of the current state (draws from the IMU's RNG)."""
         p = self.physics
-        rng = self._imu_rng
         dt = self._t - self._imu_last_t
         self._imu_last_t = self._t
         ab, gb = self._accel_bias, self._gyro_bias
         if dt > 0 and (p.accel_bias_walk_m_s2_sqrt_s > 0 or p.gyro_bias_walk_rad_s_sqrt_s > 0):
-            walk = (rng.standard_normal(6) * math.sqrt(dt)).tolist()
+            root_dt = math.sqrt(dt)
+            walk = [w * root_dt for w in self._imu_normals(6)]
             ka, kg = p.accel_bias_walk_m_s2_sqrt_s, p.gyro_bias_walk_rad_s_sqrt_s
             ab = self._accel_bias = (ab[0] + ka * walk[0], ab[1] + ka * walk[1],
                                      ab[2] + ka * walk[2])
             gb = self._gyro_bias = (gb[0] + kg * walk[3], gb[1] + kg * walk[4],
                                     gb[2] + kg * walk[5])
-        n = rng.standard_normal(10).tolist()
+        n = self._imu_normals(10)
         # Vibration grows with rotor thrust (relative to hover); white noise adds in quadrature.
         th = self._thrust
         vib = (th[0] + th[1] + th[2] + th[3]) / (self.mass_kg * self.gravity_m_s2)
