@@ -186,6 +186,9 @@ class Multicopter:
         self._alpha = 1.0 - math.exp(-self.dt_s / (vehicle.motor_time_constant_ms * 1e-3))
         self._k_yaw = physics.yaw_moment_per_thrust_m
         self._arm_xy = vehicle.arm_length_m / math.sqrt(2.0)
+        # per motor: (x d, y d, spin k), the factors of its thrust in the body moments
+        self._arm_terms = tuple((sx * self._arm_xy, sy * self._arm_xy, spin * self._k_yaw)
+                                for sx, sy, spin in MOTOR_DIRECTIONS)
         drag = vehicle.rotor_drag_per_s if physics.rotor_drag_per_s is None \
             else physics.rotor_drag_per_s
         # Drag coefficients per newton of thrust: at hover thrust (m g) they give
@@ -279,16 +282,26 @@ class Multicopter:
         alpha = self._alpha
         thrust = self._thrust
         cmd = self._command
-        values = motor_commands.tolist() if isinstance(motor_commands, np.ndarray) \
-            else [float(v) for v in motor_commands]
-        b = 1.0 - f_curve
-        for i in range(4):
-            u = values[i]
-            u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)  # NaN -> 0
-            cmd[i] = u
-            # thrust_curve(u, f) written out (the same operations, without the call)
-            rel = u if f_curve == 0.0 else f_curve * u * u + b * u
-            thrust[i] += alpha * (fmax * rel - thrust[i])
+        u0, u1, u2, u3 = motor_commands.tolist() if isinstance(motor_commands, np.ndarray) \
+            else map(float, motor_commands)
+        # NaN -> 0, then [0, 1]
+        u0 = 0.0 if not u0 > 0.0 else (1.0 if u0 > 1.0 else u0)
+        u1 = 0.0 if not u1 > 0.0 else (1.0 if u1 > 1.0 else u1)
+        u2 = 0.0 if not u2 > 0.0 else (1.0 if u2 > 1.0 else u2)
+        u3 = 0.0 if not u3 > 0.0 else (1.0 if u3 > 1.0 else u3)
+        cmd[0], cmd[1], cmd[2], cmd[3] = u0, u1, u2, u3
+        # thrust_curve(u, f) and the motor lag written out per motor (the same operations)
+        if f_curve == 0.0:
+            r0, r1, r2, r3 = u0, u1, u2, u3
+        else:
+            b = 1.0 - f_curve
+            r0, r1 = f_curve * u0 * u0 + b * u0, f_curve * u1 * u1 + b * u1
+            r2, r3 = f_curve * u2 * u2 + b * u2, f_curve * u3 * u3 + b * u3
+        t0, t1, t2, t3 = thrust
+        thrust[0] = t0 + alpha * (fmax * r0 - t0)
+        thrust[1] = t1 + alpha * (fmax * r1 - t1)
+        thrust[2] = t2 + alpha * (fmax * r2 - t2)
+        thrust[3] = t3 + alpha * (fmax * r3 - t3)
         self._apply_forces()
         self._fdm.run()
         self._steps += 1
@@ -297,16 +310,24 @@ class Multicopter:
 
     def _apply_forces(self) -> None:
         """Net body force and moment of the rotors (thrust, torques, drag, trim) to JSBSim."""
-        thrust = self._thrust
-        total = thrust[0] + thrust[1] + thrust[2] + thrust[3]
-        d = self._arm_xy
-        k = self._k_yaw
+        t0, t1, t2, t3 = self._thrust
+        total = t0 + t1 + t2 + t3
+        # r x F for a force -F e_z at (x, y, 0): (-y F, x F, 0); plus the reaction torque.
+        # Per motor (MOTOR_DIRECTIONS) written out, the same operations in the same order.
+        (x0, y0, k0), (x1, y1, k1), (x2, y2, k2), (x3, y3, k3) = self._arm_terms
         mx = my = mz = 0.0
-        for i, (sx, sy, spin) in enumerate(MOTOR_DIRECTIONS):
-            # r x F for a force -F e_z at (x, y, 0): (-y F, x F, 0); plus the reaction torque.
-            mx -= sy * d * thrust[i]
-            my += sx * d * thrust[i]
-            mz += spin * k * thrust[i]
+        mx -= y0 * t0
+        mx -= y1 * t1
+        mx -= y2 * t2
+        mx -= y3 * t3
+        my += x0 * t0
+        my += x1 * t1
+        my += x2 * t2
+        my += x3 * t3
+        mz += k0 * t0
+        mz += k1 * t1
+        mz += k2 * t2
+        mz += k3 * t3
 
         # Air-relative velocity in body axes drives the rotor drag.
         wn, we, wd = self._wind_now()
