@@ -123,7 +123,7 @@ def frame_unsigned(msg, seq: int, sysid: int, compid: int, mavlink1: bool = Fals
     """The unsigned frame pymavlink's `msg.pack(mav)` makes (same bytes), several times
     cheaper: no header object, one CRC call per part. None if this message must be packed by
     pymavlink (no fastcrc, an unusual class, or an id MAVLink 1 cannot carry)."""
-    spec = _framing(msg.__class__)
+    spec = _FRAMING.get(msg.__class__) or _framing(msg.__class__)
     if spec is None:
         return None
     packer, msgid, extra = spec

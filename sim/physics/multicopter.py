@@ -419,24 +419,27 @@ class Multicopter:
         return (w[0] + g[0], w[1] + g[1], w[2] + g[2])
 
     def _read_state(self) -> None:
-        v = [get() for get in self._get]
+        # the sixteen property getters (see __init__), unpacked and called one by one
+        # (cheaper than a comprehension: this runs every physics step)
+        g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15 = self._get
         h, m_ = self._ecef_home, self._ecef_to_ned
-        ex, ey, ez = v[0] * FT - h[0], v[1] * FT - h[1], v[2] * FT - h[2]
+        ft = FT
+        ex, ey, ez = g0() * ft - h[0], g1() * ft - h[1], g2() * ft - h[2]
         self._pos = (
             m_[0] * ex + m_[1] * ey + m_[2] * ez,
             m_[3] * ex + m_[4] * ey + m_[5] * ez,
             m_[6] * ex + m_[7] * ey + m_[8] * ez,
         )
-        self._vel = (v[3] * FT, v[4] * FT, v[5] * FT)
-        q = quat_from_euler(v[6], v[7], v[8])
+        self._vel = (g3() * ft, g4() * ft, g5() * ft)
+        q = quat_from_euler(g6(), g7(), g8())
         if q[0] < 0:  # one sign for the same attitude (w >= 0), as PX4 reports it
             q = (-q[0], -q[1], -q[2], -q[3])
         self._quat = q
         self._rot = _rotation_from_quat(q)
-        self._rates = (v[9], v[10], v[11])
+        self._rates = (g9(), g10(), g11())
         m = self.mass_kg
-        self._sf = (v[12] * LBF / m, v[13] * LBF / m, v[14] * LBF / m)
-        self._on_ground = abs(v[15]) > 1e-9
+        self._sf = (g12() * LBF / m, g13() * LBF / m, g14() * LBF / m)
+        self._on_ground = abs(g15()) > 1e-9
         self._truth: TruthState | None = None
 
     # ---------------------------------------------------------------- outputs
