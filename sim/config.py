@@ -159,6 +159,10 @@ class LockstepConfig(Section):
     wait_for_peers: Annotated[int, Field(ge=0, le=16)] = 0
     join_timeout_s: PositiveFloat = 30.0
     peer_timeout_s: PositiveFloat = 5.0
+    # Also wait, at each tick, until every frame client holds the tick's frames before the
+    # marker goes out: only for a peer that reads frames without the stream's tick records
+    # (docs/LOCKSTEP.md). Off: the peer waits for what it needs, the stand-in goes on.
+    flush_frames: bool = False
 
 
 class LogConfig(Section):

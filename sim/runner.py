@@ -510,11 +510,12 @@ class Simulation:
     def _tick_barrier(self) -> None:
         """End of a lockstep tick: markers out, then wait for every peer's acknowledgement."""
         now_ms = self.ap.time_boot_ms
-        self._send_batches()  # the tick's telemetry, before its marker
         if self.frame_server is not None:
-            # in-stream tick record, then a bounded wait until clients hold every byte
+            # The tick record follows the tick's frames on the frame stream. A peer waits for
+            # it (or for the frame the marker names), so nothing here waits for delivery.
             self.frame_server.publish_tick(self.ap.time_usec)
-            self.frame_server.flush(1.0)
+            if self.cfg.lockstep.flush_frames:
+                self.frame_server.flush(1.0)  # bounded: until clients hold every byte
         marker = mavlink.MAVLink_named_value_int_message(now_ms, b"TICK",
                                                           self.last_published_seq)
         start = time.monotonic()
@@ -522,6 +523,7 @@ class Simulation:
         for peer in self.peers.values():
             peer.waiting_since_wall = start
             self._send_to_link(peer.link, marker, exempt=True)
+        # one datagram per link (while it fits): the tick's telemetry, then its marker
         self._send_batches()
         fds = [link for link in self.links.values() if isinstance(link, UdpLink)]
         timeout = self.cfg.lockstep.peer_timeout_s

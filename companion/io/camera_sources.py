@@ -199,12 +199,16 @@ class _LatestSlot:
             self.stream_time_us = max(self.stream_time_us, int(time_us))
             self._cond.notify_all()
 
-    def wait_tick(self, time_us: int, timeout_s: float, name: str, closed) -> Frame | None:
+    def wait_tick(self, time_us: int, timeout_s: float, name: str, closed,
+                  take: bool = True) -> Frame | None:
+        """Until the tick record for `time_us` (or later) is in; then the frames published up
+        to it (`take` False: leave them)."""
         return self._wait_until(lambda: self.stream_time_us >= time_us, timeout_s, name, closed,
                                 lambda: f"no tick record for t = {time_us} us within "
                                 f"{timeout_s:.2f} s (stream time {self.stream_time_us} us): "
                                 "is the stand-in in lockstep?",
-                                take=lambda: self._take_up_to(time_us))
+                                take=(lambda: self._take_up_to(time_us)) if take
+                                else (lambda: None))
 
     def take_if_tick(self, time_us: int) -> tuple[bool, Frame | None]:
         """Non-blocking `wait_tick`: (True, frame or None) if the tick record for `time_us`
@@ -276,6 +280,9 @@ class _LatestSlot:
 # ---------------------------------------------------------------------------------- sim://
 
 
+# How long a lockstep read waits for the stream's first tick record before it takes the
+# stream for one without records (an older stand-in) and drains it instead.
+FIRST_TICK_RECORD_WAIT_S = 1.0
 HEADER_READ_BYTES = 4096  # a read outside a frame's pixels: headers, tick records, garbage
 
 
@@ -300,6 +307,7 @@ class SimSource(FrameSource):
         super().__init__(f"sim://{host}:{port}", expected_size)
         self.host, self.port = host, port
         self._slot = _LatestSlot()
+        self._without_tick_records = False  # learnt once: the stream carries no tick records
         self._closed = False
         self._sock: socket.socket | None = None
         self._io_lock = threading.Lock()
@@ -470,6 +478,14 @@ class SimSource(FrameSource):
         On a stream that has carried no tick record yet this is `wait_drained()` (equally
         deterministic behind a stand-in that flush()es before announcing the tick).
         """
+        if self._slot.stream_time_us < 0 and not self._without_tick_records:
+            # A lockstep stand-in sends a record every tick, but no longer waits until we
+            # hold it before it announces the tick: give the first one a moment to arrive.
+            with contextlib.suppress(SourceTimeout):
+                self._slot.wait_tick(0, min(timeout_s, FIRST_TICK_RECORD_WAIT_S), self.name,
+                                     lambda: self._closed, take=False)
+            if self._slot.stream_time_us < 0:
+                self._without_tick_records = True  # an older stand-in: drain instead
         if self._slot.stream_time_us < 0:
             return self.wait_drained(timeout_s)
         frame = self._slot.wait_tick(time_us, timeout_s, self.name, lambda: self._closed)

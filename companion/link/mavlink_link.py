@@ -161,6 +161,29 @@ class ParamRejected(LinkError):
     """The autopilot answered a PARAM_SET with a different value than the one sent."""
 
 
+class _WriteBatch:
+    """Stands in for a pymavlink connection's `write` while batching: collects the packed
+    frames and writes them as one buffer, never more than MAX_DATAGRAM_BYTES at a time."""
+
+    MAX_DATAGRAM_BYTES = 1400  # below a typical path MTU, as MAVLink routers batch
+
+    def __init__(self, target: Any) -> None:
+        self.target = target
+        self._parts: list[bytes] = []
+        self._size = 0
+
+    def write(self, buf: bytes) -> None:
+        if self._size + len(buf) > self.MAX_DATAGRAM_BYTES:
+            self.flush()
+        self._parts.append(bytes(buf))
+        self._size += len(buf)
+
+    def flush(self) -> None:
+        if self._parts:
+            data, self._parts, self._size = b"".join(self._parts), [], 0
+            self.target.write(data)
+
+
 def _is_tick_marker(msg: Any) -> bool:
     """A lockstep stand-in's NAMED_VALUE_INT "TICK" (docs/LOCKSTEP.md)."""
     if type(msg) is RawFrame or msg.get_type() != "NAMED_VALUE_INT":
@@ -1115,6 +1138,27 @@ class MavlinkLink:
         }
 
     # ------------------------------------------------------------------------- sending
+
+    @contextlib.contextmanager
+    def batched(self):
+        """Messages sent inside go out together: one write, so one UDP datagram while they
+        fit (as PX4 and the stand-in batch theirs). Each datagram wakes the receiving
+        process; the service sends a step's messages this way, its setpoint last."""
+        conn = self._conn
+        mav = getattr(conn, "mav", None)
+        if mav is None or isinstance(mav.file, _WriteBatch):
+            yield  # no connection, or already batching
+            return
+        batch = _WriteBatch(mav.file)
+        mav.file = batch
+        try:
+            yield
+        finally:
+            mav.file = batch.target
+            try:
+                batch.flush()
+            except OSError as exc:  # as an unbatched send would: the link is gone
+                self._link_lost(f"write error: {exc}")
 
     def _send(self, fn: Callable[[Any], None]) -> None:
         if self._conn is None:

@@ -891,21 +891,25 @@ class CompanionService:
         cmd = self.control.tick(t, kind, obs.landed)
         link = self._link
         ms = int(round(t * 1000)) if self.clock.lockstep else link.time_boot_ms()
-        sent = False
-        if cmd is not None and obs.link_open and link.identity is not None:
-            try:
-                thrust = self.control.wire_thrust(cmd, obs.dialect)
-                if obs.dialect == "ardupilot" and self._ap_thrust_is_climb_rate:
-                    thrust = 0.5  # neutral as a climb rate: hold altitude (never engaged so)
-                link.send_attitude_target(ms, cmd.q_wxyz, thrust)
-                self.setpoints_sent += 1
-                sent = True
-            except ValueError as exc:
-                self._event(f"setpoint refused by the link: {exc}")
-        if self.clock.lockstep and not sent and obs.link_open:
-            with contextlib.suppress(Exception):
-                self._send_named_int("TICK", 0, int(round(t * 1000)))
-        self._publish(t, obs)
+        batched = getattr(link, "batched", None)
+        # One datagram for the step's messages; the setpoint (the lockstep acknowledgement)
+        # goes last.
+        with batched() if batched is not None else contextlib.nullcontext():
+            self._publish(t, obs)
+            sent = False
+            if cmd is not None and obs.link_open and link.identity is not None:
+                try:
+                    thrust = self.control.wire_thrust(cmd, obs.dialect)
+                    if obs.dialect == "ardupilot" and self._ap_thrust_is_climb_rate:
+                        thrust = 0.5  # neutral as a climb rate: hold altitude (never engaged)
+                    link.send_attitude_target(ms, cmd.q_wxyz, thrust)
+                    self.setpoints_sent += 1
+                    sent = True
+                except ValueError as exc:
+                    self._event(f"setpoint refused by the link: {exc}")
+            if self.clock.lockstep and not sent and obs.link_open:
+                with contextlib.suppress(Exception):
+                    self._send_named_int("TICK", 0, int(round(t * 1000)))
         if self.flight_log is not None:
             self.flight_log.write("step", {
                 "t": t, "state": self.machine.state.value, "setpoint": kind.value,

@@ -183,3 +183,34 @@ def test_tick_gate_that_nobody_releases_fails_open_and_counts_it():
     link._handle_gated(_decoded(*[(lambda m, i=i: m.attitude_send(i, 0, 0, 0, 0, 0, 0))
                                   for i in range(8)]))
     assert got[:6] == list(range(6)) and link.counters.gate_overflows == 1
+
+
+def test_batched_sends_go_out_as_one_datagram_while_they_fit():
+    """MavlinkLink.batched(): the service's step messages in one write (one datagram on
+    UDP) in the order sent; above 1400 bytes a new one starts; outside, one write each."""
+    class _Conn:
+        def __init__(self) -> None:
+            self.writes: list[bytes] = []
+            self.mav = mavlink.MAVLink(self, srcSystem=1, srcComponent=191)
+
+        def write(self, data: bytes) -> None:
+            self.writes.append(bytes(data))
+
+    link = _link()
+    link._conn = conn = _Conn()
+    with link.batched():
+        link.send_named_value_float(1000, "dhat", 2.0)
+        link.send_attitude_target(1000, [1.0, 0.0, 0.0, 0.0], 0.5)
+        assert conn.writes == []
+    assert len(conn.writes) == 1
+    parsed = mavlink.MAVLink(None).parse_buffer(conn.writes[0])
+    assert [m.get_type() for m in parsed] == ["NAMED_VALUE_FLOAT", "SET_ATTITUDE_TARGET"]
+    conn.writes.clear()
+    with link.batched():
+        for i in range(100):  # 100 x ~21 bytes: more than one datagram's worth
+            link.send_named_value_float(i, "x", float(i))
+    assert len(conn.writes) == 2 and all(len(w) <= 1400 for w in conn.writes)
+    assert len(mavlink.MAVLink(None).parse_buffer(b"".join(conn.writes))) == 100
+    conn.writes.clear()
+    link.send_named_value_float(1, "y", 1.0)
+    assert len(conn.writes) == 1  # unbatched: as before
