@@ -409,6 +409,9 @@ class MavlinkLink:
 
         self.identity: AutopilotIdentity | None = None
         self.heartbeat: HeartbeatState | None = None
+        # (mode name, link time) of the last DO_SET_MODE the autopilot ACCEPTED from us: the
+        # mode it flies now, known up to a second before a HEARTBEAT shows it
+        self.mode_accepted: tuple[str, float] | None = None
         self.counters = LinkCounters()
         self.autopilot_clock = AutopilotClock()
         self.closed_reason: str | None = None
@@ -1382,6 +1385,7 @@ class MavlinkLink:
             p1 = float(int(p1) | modes.MODE_FLAG_SAFETY_ARMED)  # as MAVSDK / QGC send it
         res = await self.command_long(CMD_DO_SET_MODE, [p1, p2, p3], **command_kwargs)
         if res.accepted:
+            self.mode_accepted = (info.name, self.now())
             hb = await self.wait_heartbeat_state(
                 lambda h: h.mode is not None and h.mode.name == info.name, confirm_timeout_s)
             res.confirmed = hb is not None

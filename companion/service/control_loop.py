@@ -324,8 +324,15 @@ class ControlLoop:
 
     def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool,
                on_ground_idle: bool = False,
-               specific_force_xy: tuple[float, float] | None = None) -> None:
+               specific_force_xy: tuple[float, float] | None = None,
+               flying_our_setpoints: bool = False) -> None:
         """A HIGHRES_IMU sample: refine the hover thrust (and the trim) while flying the servo.
+
+        The hover thrust is refined whenever the vehicle flies our setpoints: engaged, and also
+        in the control mode before engaging (`flying_our_setpoints`), where the neutral
+        setpoint holds the hover value. A vehicle 15 % lighter than the configured hover
+        thrust assumes otherwise climbs at 1.7 m/s^2 in the second between the switch to
+        OFFBOARD and the engagement (seen in `ibvs sweep`, seed 78).
 
         Resting on the ground with the motors off, the specific force is exactly -g R^T e3,
         so those samples measure the accelerometer's bias; it is removed from the flight
@@ -343,7 +350,8 @@ class ControlLoop:
         if self.hover_est is not None:
             self.hover_est = hover.update(
                 self.hover_est, self.s.hover_estimator, t_s, thrust,
-                specific_force_z - self.accel_bias_z, airborne=flying,
+                specific_force_z - self.accel_bias_z,
+                airborne=airborne and (engaged or flying_our_setpoints),
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
         if self.s.trim_compensation and fxy is not None and flying:

@@ -468,7 +468,22 @@ class CompanionService:
         self.control.on_imu(t, float(msg.zacc), airborne=landed is False,
                             engaged=self.machine.state == sm.State.ENGAGED,
                             on_ground_idle=landed is True and disarmed,
-                            specific_force_xy=(float(msg.xacc), float(msg.yacc)))
+                            specific_force_xy=(float(msg.xacc), float(msg.yacc)),
+                            flying_our_setpoints=self._flying_our_setpoints())
+
+    def _flying_our_setpoints(self) -> bool:
+        """The autopilot is in the companion's control mode (so it flies our setpoints): as
+        the last HEARTBEAT shows, or as it accepted our DO_SET_MODE since that HEARTBEAT."""
+        link = self._link
+        control_mode = modes.ATTITUDE_CONTROL_MODE.get(self._dialect(), "offboard")
+        hb = getattr(link, "heartbeat", None)
+        if hb is not None and hb.mode is not None and hb.mode.name == control_mode:
+            return True
+        accepted = getattr(link, "mode_accepted", None)
+        if accepted is None or accepted[0] != control_mode:
+            return False
+        last_hb = link.last("HEARTBEAT")
+        return last_hb is None or last_hb[1] < accepted[1]
 
     def _on_local_position(self, msg: Any) -> None:
         self._position_t = self._stamp(msg.time_boot_ms)

@@ -255,3 +255,25 @@ def test_imu_samples_are_paired_with_the_thrust_in_effect_when_measured():
     loop.tick(1.02, SetpointKind.NONE, landed=False)  # no setpoint: nothing to pair with
     assert loop.thrust_in_effect(1.03) == pytest.approx(first)  # still flying the first
     assert loop.thrust_in_effect(1.05) is None
+
+
+def test_hover_thrust_is_learnt_while_the_autopilot_flies_our_neutral_setpoint():
+    """In the control mode before engaging, the neutral setpoint holds the hover value: a
+    vehicle lighter than it assumes climbs until engaged (a second, until the HEARTBEAT
+    shows OFFBOARD). The estimate is refined there too, never while the autopilot flies its
+    own thrust (another mode)."""
+    def hover_after(flying_our_setpoints: bool) -> float:
+        loop = _loop()
+        loop.attitude.add(0.0, [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        start = loop.hover_thrust
+        t = 0.0
+        for _ in range(100):  # 1 s at 100 Hz, accelerating upward at 1.7 m/s^2
+            t += 0.01
+            loop.tick(t, SetpointKind.NEUTRAL, landed=False)
+            loop.on_imu(t, -(9.80665 + 1.7), airborne=True, engaged=False,
+                        flying_our_setpoints=flying_our_setpoints)
+        return loop.hover_thrust - start
+
+    assert hover_after(False) == 0.0
+    # more thrust than hover makes the vehicle climb: the hover value comes down
+    assert hover_after(True) < -0.02

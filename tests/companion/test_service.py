@@ -844,3 +844,32 @@ async def test_lockstep_runs_are_repeatable(tmp_path):
     diff = next((i for i, (a, b) in enumerate(zip(first, second, strict=False)) if a != b), None)
     assert diff is None, f"runs differ from row {diff}:\n{first[diff]}\n{second[diff]}"
     assert len(first) == len(second)
+
+
+def test_our_accepted_mode_switch_counts_before_the_heartbeat_shows_it():
+    """_flying_our_setpoints: from the HEARTBEAT, or from the autopilot's ACCEPTED answer to
+    our own DO_SET_MODE when that is newer than the last HEARTBEAT (up to a second sooner)."""
+    from types import SimpleNamespace
+
+    from companion.link import modes
+
+    class _Link:
+        identity = SimpleNamespace(dialect="px4")
+
+        def __init__(self) -> None:
+            self.heartbeat = SimpleNamespace(mode=modes.resolve("px4", "hold"))
+            self.mode_accepted = None
+            self.hb_t = 5.0
+
+        def last(self, name):
+            return (object(), self.hb_t) if name == "HEARTBEAT" else None
+
+    svc = CompanionService.__new__(CompanionService)
+    svc._link = link = _Link()
+    assert not svc._flying_our_setpoints()
+    link.mode_accepted = ("offboard", 5.5)  # accepted after the last HEARTBEAT
+    assert svc._flying_our_setpoints()
+    link.hb_t = 6.0  # a newer HEARTBEAT still shows HOLD: the pilot switched back
+    assert not svc._flying_our_setpoints()
+    link.heartbeat = SimpleNamespace(mode=modes.resolve("px4", "offboard"))
+    assert svc._flying_our_setpoints()
