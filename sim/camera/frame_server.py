@@ -173,9 +173,11 @@ class FrameServer:
         self._seq = int(seq) + 1
         flags = FLAG_LOCKSTEP if self.lockstep else 0
         header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
-        payload = memoryview(image).cast("B")
         with self._lock:
             self.published += 1
+            if not self._clients:  # nobody connected: counted, nothing to queue or wake
+                return int(seq)
+            payload = memoryview(image).cast("B")
             for client in list(self._clients.values()):
                 if client.dead:
                     continue
