@@ -495,7 +495,9 @@ def _shoelace_terms(polys: np.ndarray):
     the cross products well conditioned), q the next vertices."""
     p = polys - polys[:, :1]
     q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
-    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
+    # p_x q_y - q_x p_y, as (p_x q_y, p_y q_x) in one product (IEEE products commute)
+    pq = p * q[..., ::-1]
+    cross = pq[..., 0] - pq[..., 1]
     return p, q, cross, cross.sum(axis=1).tolist()
 
 
