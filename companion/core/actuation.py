@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput
+from companion.core.linalg3 import cross3
 from companion.core.quaternion import matrix_to_quat, quat_to_matrix
 from companion.core.thrust_model import (  # noqa: F401  (part of this module's API)
     GRAVITY,
@@ -102,13 +103,17 @@ def attitude_from_z_and_yaw(b3_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
 
     Requires b3 below the horizon (b3_z > 0); the ZYX yaw of the result is then exactly yaw.
     """
-    b3 = np.asarray(b3_ned, float)
-    b3 = b3 / np.linalg.norm(b3)
-    y_c = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    b1 = np.cross(y_c, b3)
-    b1 /= np.linalg.norm(b1)
-    b2 = np.cross(b3, b1)
-    return np.column_stack([b1, b2, b3])
+    # On Python floats: numpy's np.cross and column_stack cost ~40 us here at 3x3 (this runs
+    # at every setpoint); the same operations in the same order.
+    x, y, z = (float(v) for v in np.asarray(b3_ned, float).ravel())
+    n = math.sqrt(x * x + y * y + z * z)
+    x, y, z = x / n, y / n, z / n
+    cx, cy = -math.sin(yaw_rad), math.cos(yaw_rad)  # y_c = (cx, cy, 0)
+    b1x, b1y, b1z = cy * z, -cx * z, cx * y - cy * x  # y_c x b3
+    m = math.sqrt(b1x * b1x + b1y * b1y + b1z * b1z)
+    b1x, b1y, b1z = b1x / m, b1y / m, b1z / m
+    b2x, b2y, b2z = y * b1z - z * b1y, z * b1x - x * b1z, x * b1y - y * b1x  # b3 x b1
+    return np.array([[b1x, b2x, x], [b1y, b2y, y], [b1z, b2z, z]])
 
 
 # One implementation of the quaternion algebra for the whole project.
@@ -244,13 +249,13 @@ def _rotate_towards(a: np.ndarray, b: np.ndarray, max_angle: float) -> tuple[np.
     angle = math.acos(cos_ab)
     if angle <= max_angle:
         return b, False
-    axis = np.cross(a, b)
+    axis = cross3(a, b)
     n = np.linalg.norm(axis)
     if n < 1e-12:  # opposite vectors cannot happen for two below-horizon directions
         return b, False
     axis /= n
     # Rodrigues rotation of a about axis by max_angle
-    rotated = a * math.cos(max_angle) + np.cross(axis, a) * math.sin(max_angle)
+    rotated = a * math.cos(max_angle) + cross3(axis, a) * math.sin(max_angle)
     return rotated / np.linalg.norm(rotated), True
 
 

@@ -25,8 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput, require_finite
-from companion.core.law import cross3
-from companion.core.linalg3 import solve3
+from companion.core.linalg3 import cross3, solve3
 
 
 @dataclass(frozen=True)

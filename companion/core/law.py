@@ -22,15 +22,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from companion.core.errors import CoreError, InvalidDepth, NonFiniteInput
+from companion.core.linalg3 import cross3
 
 LAWS = ("modified", "theorem41")
-
-
-def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b for 3-vectors; numpy's general np.cross costs ~15 us a call, this ~2 us."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def skew(v: np.ndarray) -> np.ndarray:

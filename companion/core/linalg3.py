@@ -16,6 +16,13 @@ import numpy as np
 from companion.core.errors import CoreError, NonFiniteInput
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors; numpy's general np.cross costs ~15 us a call, this ~2 us."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def solve3(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """x with M x = b for a 3x3 M. Raises NonFiniteInput / CoreError instead of returning NaN."""
     (a, bb, c), (d, e, f), (g, h, i) = M.tolist()
