@@ -93,3 +93,14 @@ def test_a_link_frames_with_its_ids_and_sequence_and_signs_with_pymavlink():
     parser.signing.secret_key = bytes(range(32))
     got = parser.parse_buffer(signed)
     assert [m.get_type() for m in got] == ["ATTITUDE"] and got[0].get_signed()
+
+
+def test_without_fastcrc_every_frame_is_left_to_pymavlink(monkeypatch):
+    from sim.mavlink_io import links
+
+    monkeypatch.setattr(links, "_MCRF4XX", None)
+    monkeypatch.setattr(links, "_FRAMING", {})
+    msg = mavlink.MAVLink_attitude_message(5, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0)
+    assert frame_unsigned(msg, 0, 1, 1) is None
+    link = Link(0, "test", "onboard", 1, 1)
+    assert link.pack(msg) == msg.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=1))
