@@ -412,6 +412,7 @@ class MavlinkLink:
         # (mode name, link time) of the last DO_SET_MODE the autopilot ACCEPTED from us: the
         # mode it flies now, known up to a second before a HEARTBEAT shows it
         self.mode_accepted: tuple[str, float] | None = None
+        self._mode_requested: str | None = None  # the mode of our last DO_SET_MODE
         self.counters = LinkCounters()
         self.autopilot_clock = AutopilotClock()
         self.closed_reason: str | None = None
@@ -1265,6 +1266,11 @@ class MavlinkLink:
         tcomp = getattr(msg, "target_component", 0)
         if tsys not in (0, self.source_system) or tcomp not in (0, self.source_component):
             return  # an ACK for another client on the same link
+        if (msg.command == CMD_DO_SET_MODE and int(msg.result) == RESULT_ACCEPTED
+                and self._mode_requested is not None):
+            # noted here, as the ACK is handled, not when set_mode() resumes: a lockstep
+            # run then knows it at the same tick every time
+            self.mode_accepted = (self._mode_requested, self.now())
         for command, fut in list(self._ack_waiters):
             if command == msg.command and not fut.done():
                 fut.set_result(msg)
@@ -1383,9 +1389,9 @@ class MavlinkLink:
         p1, p2, p3 = info.set_mode_params()
         if self.heartbeat is not None and self.heartbeat.armed:
             p1 = float(int(p1) | modes.MODE_FLAG_SAFETY_ARMED)  # as MAVSDK / QGC send it
+        self._mode_requested = info.name
         res = await self.command_long(CMD_DO_SET_MODE, [p1, p2, p3], **command_kwargs)
         if res.accepted:
-            self.mode_accepted = (info.name, self.now())
             hb = await self.wait_heartbeat_state(
                 lambda h: h.mode is not None and h.mode.name == info.name, confirm_timeout_s)
             res.confirmed = hb is not None

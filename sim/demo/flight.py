@@ -504,10 +504,15 @@ class Plan:
         else:
             self._retry_or_fail(t, what, rc, tries, every_s)
 
-    def quiet_ticks(self, t: float, tick_s: float) -> int:
+    def quiet_ticks(self, t: float, tick_s: float, during_call: bool = True) -> int:
         """How many ticks after `t` the plan surely does nothing but watch (0: it may act at
-        the next tick). Bounded by LOOK_AHEAD_S, and never past a time the plan acts at."""
-        if self.call is not None or self.done:
+        the next tick). Bounded by LOOK_AHEAD_S, and never past a time the plan acts at.
+
+        While a command runs (`during_call`) the plan waits for its effect in the telemetry
+        (HEARTBEAT at 1 Hz, the climb) and collects the CLI call's result at the grid's
+        points; a call that ends without the effect showing (a refusal) is then seen at a
+        point set by the wall clock, like any failure."""
+        if self.done or (self.call is not None and not during_call):
             return 0
         # The next point of a fixed grid in simulated time, not LOOK_AHEAD_S after `t`: a
         # phase entered when a CLI call returned (a wall-clock moment) then still looks at
@@ -519,6 +524,8 @@ class Plan:
             pass
         elif self.phase == "observe":
             horizon = min(horizon, self.phase_t + self.spec.observe_after_event_s)
+        elif self.call is not None:
+            pass  # a command under way: look again at the grid's next point
         elif self.phase == "servo" and self.engaged_at is not None:
             spec = self.spec
             ends = [self.engaged_at + spec.max_servo_s]
@@ -963,7 +970,8 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
             if tick < orch.acked_until - 1e-9:
                 continue  # acknowledged ahead: the plan looks again at acked_until
             plan.on_tick(tick)
-            ahead = 0 if plan.command_running() else plan.quiet_ticks(tick, orch.tick_s)
+            # under wall-clock pacing (link faults) a running command gets every tick
+            ahead = plan.quiet_ticks(tick, orch.tick_s, during_call=not orch.pace_commands)
             orch.ack(tick + ahead * orch.tick_s, command_running=plan.command_running())
         elif orch.t > last_plan_t:
             last_plan_t = orch.t

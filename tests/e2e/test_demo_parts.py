@@ -200,8 +200,8 @@ def _plan(tmp_path, **spec_kw):
 def test_the_plan_acknowledges_ahead_only_where_it_cannot_act(tmp_path):
     """In lockstep the orchestrator acknowledges up to the next point of a fixed 0.2 s grid
     (sim.demo.flight.LOOK_AHEAD_S) while the plan only watches, so the stand-in need not
-    wait for it every tick; never past a time the plan acts at, never while a command is
-    under way."""
+    wait for it every tick; never past a time the plan acts at, and while a command runs
+    only if its retries are not paced by the wall clock."""
     from sim.demo.flight import PlanEvent
 
     tick = 0.02
@@ -218,8 +218,9 @@ def test_the_plan_acknowledges_ahead_only_where_it_cannot_act(tmp_path):
     assert plan.quiet_ticks(15.9, tick) == 5  # the event at 16.0 s
     plan.pending_events = []
     assert plan.quiet_ticks(21.9, tick) == 5  # the end of the servo phase at 22.0 s
-    plan.call = object()  # a CLI call under way: look at every tick
-    assert plan.quiet_ticks(15.0, tick) == 0
+    plan.phase, plan.call = "arm", object()  # a command under way: its effect at the grid
+    assert plan.quiet_ticks(15.0, tick) == 10
+    assert plan.quiet_ticks(15.0, tick, during_call=False) == 0  # paced: every tick
 
 
 def test_the_probe_reads_the_companion_status_and_waits_bounded(tmp_path):
