@@ -20,7 +20,9 @@ whole frame with anything expensive:
   general treatment (paint on a clean floor, then the two saturating noise adds), so the
   frame is identical, byte for byte, to copy + paint + add + subtract over the whole frame.
 - Frames in which every disc is certainly outside the lens's field (e.g. sitting on the
-  floor) skip the outline projection: a bounding-sphere test on the disc centres.
+  floor) skip the outline projection: a bounding-sphere test on the disc centres. Frames in
+  which every disc is wholly in view are painted from the projector's stacked outlines
+  alone; the per-disc projections (`last_projections`) are made only if someone asks.
 
 Output: (H, W, 3) uint8 BGR, a new array every frame (callers may keep it, e.g. a frame
 server sending it in the background).
