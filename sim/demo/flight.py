@@ -680,6 +680,7 @@ class Orchestrator:
         self.probe = None  # a CompanionProbe once the control socket's path is known
         self.tick_s = 0.02  # the stand-in's lockstep tick (its answer to our join)
         self.acked_until = -1.0  # simulated time we acknowledged up to
+        self.first_tick: tuple[float, float] | None = None  # (its time, wall clock) in lockstep
         self.pace_commands = spec.paces_commands() and not spec.realtime
         self._last_ack: tuple[float, float] | None = None  # (tick time, wall time) of our ack
         self.mode_seen_t = -1.0  # simulated time of the last autopilot HEARTBEAT we got
@@ -905,6 +906,10 @@ def run_flight(spec: FlightSpec) -> FlightResult:
         try:
             _loop(orch, plan, spec, alive)
         finally:
+            # the flight from its first tick: the companion's start-up (imports, autopilot
+            # set-up before it joins, while simulated time stands still) is not in it
+            if orch.first_tick is not None:
+                loop_sim0, loop_wall0 = orch.first_tick
             loop_wall = time.monotonic() - loop_wall0
             loop_sim = orch.t - loop_sim0
     except FlightFailed as exc:
@@ -967,6 +972,8 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
             if tick is None:
                 continue
             orch.t = max(orch.t, tick)
+            if orch.first_tick is None:
+                orch.first_tick = (tick, now)
             if tick < orch.acked_until - 1e-9:
                 continue  # acknowledged ahead: the plan looks again at acked_until
             plan.on_tick(tick)
