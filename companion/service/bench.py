@@ -176,6 +176,19 @@ def bench_frame_to_setpoint(n_frames: int = 150, repeats: int = 4) -> dict[str, 
         cv2.setNumThreads(threads)
 
 
+def _cpu_s_of(pid: int) -> float | None:
+    """User + system CPU seconds of one process (Linux /proc), None once it is gone."""
+    import os
+
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / tick
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def _children_cpu_s() -> dict[int, tuple[str, float]]:
     """{pid: (command line, user + system CPU seconds)} of this process's children (Linux
     /proc; empty elsewhere)."""
@@ -218,8 +231,23 @@ def bench_closed_loop_cpu(servo_s: float = 20.0) -> dict[str, Any]:
     done = threading.Event()
 
     def sample() -> None:  # the newest reading of each child before it exits
+        import time as _time
+
+        next_scan = 0.0
         while not done.wait(0.05):
-            for pid, (cmd, seconds) in _children_cpu_s().items():
+            # Scanning all of /proc for our children costs more than the reading itself:
+            # once both programs are known, scan once a second and read their two files.
+            now = _time.monotonic()
+            if len(last) < 2 or now >= next_scan:
+                readings = _children_cpu_s()
+                next_scan = now + 1.0
+            else:
+                readings = {}
+                for pid in last:
+                    seconds = _cpu_s_of(pid)
+                    if seconds is not None:
+                        readings[pid] = ("", seconds)  # the command line is known already
+            for pid, (cmd, seconds) in readings.items():
                 # an exited, not yet reaped child has an empty command line: keep the old one
                 last[pid] = (cmd or last.get(pid, ("", 0.0))[0], seconds)
 
