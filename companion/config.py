@@ -168,7 +168,7 @@ class EstimatorConfig(Section):
     # initial depth guess then no longer scales the loop gain.
     input_gain_from_imu: bool = False
     input_gain_window_s: PositiveFloat = 0.4
-    input_gain_min_excitation: PositiveFloat = 0.15
+    input_gain_min_excitation: PositiveFloat = 0.05
     input_gain_reapply_change: PositiveFloat = 0.15  # a new estimate this far off is applied
 
 

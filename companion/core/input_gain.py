@@ -33,10 +33,13 @@ GRAVITY = 9.80665
 class InputGainParams:
     window_s: float = 0.4  # one regression sample per window of frames
     # The image-side signal the estimate rests on, sum of |a int A/dhat dt|^2 = the flow
-    # change the acceleration caused, (1/s)^2: against a W noise of ~0.02 1/s, 0.15 gives
-    # ~8 % (a later estimate 15 % off is applied again). Larger values leave gentle starts
-    # (little climb) unidentified, and a low guess then flies with a low loop gain.
-    min_excitation: float = 0.15
+    # change the acceleration caused, (1/s)^2. Against a W noise of ~0.03 1/s per window the
+    # relative error of a is ~0.03/sqrt(this): 0.05 gives ~13 % (a later estimate 15 % off
+    # is applied again). Larger values leave gentle starts (almost above the pattern, little
+    # climb) unidentified, and a low guess then flies with a low loop gain: at 0.15, two of
+    # 200 sweep flights (dhat(0)/d ~0.4, gusts 0.24 m/s) ended 5-8 cm off; at 0.05, 1.0-1.3
+    # cm. The nominal flights' big climb passes either threshold in the same window.
+    min_excitation: float = 0.05
     a_bounds: tuple[float, float] = (0.05, 20.0)  # a larger mismatch is no estimate
 
     def __post_init__(self) -> None:

@@ -26,7 +26,13 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
-SUCCESS_FINAL_ERROR_M = 0.02
+# A flight succeeds when it converged as DESIGN.md scores it (sim/scoring.py: settled into
+# 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact). The report also counts
+# the successes that meet issue 5 section 2's final-error goal for the nominal flight, which
+# these randomized flights (gusts up to 0.25 m/s std, dhat(0) d/4..4d, mass +-15 %) are not
+# held to.
+CONVERGED_FINAL_ERROR_M = 0.05
+GOAL_FINAL_ERROR_M = 0.02
 WORST_SHOWN = 10
 FLIGHT_WALL_LIMIT_S = 600.0
 FLIGHT_SIM_LIMIT_S = 240.0
@@ -62,11 +68,16 @@ def replay_command(seed: int, dialect: str, gains: str) -> str:
 
 
 def is_success(summary: dict | None) -> bool:
-    if not summary:
+    """DESIGN.md's "converged" (the summary's own verdict, scored by sim/scoring.py)."""
+    return bool(summary) and bool(summary.get("converged"))
+
+
+def meets_final_error_goal(summary: dict | None) -> bool:
+    """A success whose final error also meets issue 5 section 2's 2 cm."""
+    if not is_success(summary):
         return False
     error = summary.get("final_position_error_m")
-    return bool(summary.get("converged")) and error is not None and (
-        error <= SUCCESS_FINAL_ERROR_M)
+    return error is not None and error <= GOAL_FINAL_ERROR_M
 
 
 def fly_one(job: FlightJob) -> dict:
@@ -209,6 +220,8 @@ def statistics(records: list[dict]) -> dict:
         "flights": n,
         "successes": len(ok),
         "success_rate": len(ok) / n if n else 0.0,
+        "within_goal_final_error": sum(
+            1 for r in ok if meets_final_error_goal(r.get("summary"))),
         "not_settled": sum(1 for s in summaries if s.get("settling_time_s") is None),
         "no_summary": n - len(summaries),
         "settling_time_s": distribution(settle),
@@ -249,9 +262,9 @@ def primary_cause(rec: dict) -> str:
     if settle > LATE_SETTLING_S:
         return f"settled after {LATE_SETTLING_S:g} s"
     err = s.get("final_position_error_m")
-    if err is not None and err <= 0.05:
-        return f"final error {SUCCESS_FINAL_ERROR_M * 100:g}-5 cm"
-    return "final error > 5 cm"
+    if err is not None and err > CONVERGED_FINAL_ERROR_M:
+        return f"final error > {CONVERGED_FINAL_ERROR_M * 100:g} cm"
+    return "not converged"  # the scoring's verdict, for a reason not listed above
 
 
 def _causes(records: list[dict]) -> dict[str, int]:
@@ -277,8 +290,8 @@ def why_failed(rec: dict) -> str:
     if s.get("settling_time_s") is None:
         parts.append("never settled into 5 %")
     err = s.get("final_position_error_m")
-    if err is not None and err > SUCCESS_FINAL_ERROR_M:
-        parts.append(f"final error {err * 100:.1f} cm > {SUCCESS_FINAL_ERROR_M * 100:g} cm")
+    if err is not None and err > CONVERGED_FINAL_ERROR_M:
+        parts.append(f"final error {err * 100:.1f} cm > {CONVERGED_FINAL_ERROR_M * 100:g} cm")
     if rec.get("failure") and not parts:
         parts.append(rec["failure"])
     return ", ".join(parts) if parts else "ok"
@@ -298,14 +311,18 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         f"# ibvs sweep: {stats['flights']} flights, {meta['dialect']}, gains {meta['gains']}",
         "",
         f"Seeds {meta['first_seed']}..{meta['first_seed'] + stats['flights'] - 1}, "
-        f"{meta['workers']} workers, {meta['wall_s']:.0f} s wall. Success = converged "
-        f"(sim/scoring.py) and final error <= {SUCCESS_FINAL_ERROR_M * 100:g} cm.",
+        f"{meta['workers']} workers, {meta['wall_s']:.0f} s wall. Success = converged as "
+        "DESIGN.md scores a flight (sim/scoring.py: settled into 5 % within 60 s, final "
+        f"error <= {CONVERGED_FINAL_ERROR_M * 100:g} cm, no failsafe, no ground contact).",
         *([f"Code: commit {meta['code']['commit'][:10]}"
            + (f", modified: {', '.join(meta['code']['modified'])}"
               if meta["code"]["modified"] else "") + "."] if meta.get("code") else []),
         "",
         f"**Success rate: {stats['successes']}/{stats['flights']} "
-        f"({stats['success_rate'] * 100:.1f} %)**; never settled: {stats['not_settled']}, "
+        f"({stats['success_rate'] * 100:.1f} %)**, of which "
+        f"{stats.get('within_goal_final_error', 0)} also have a final error <= "
+        f"{GOAL_FINAL_ERROR_M * 100:g} cm (issue 5 section 2's goal for the nominal flight); "
+        f"never settled: {stats['not_settled']}, "
         f"no summary (failed before or at engagement): {stats['no_summary']}.",
         "",
         "| score | n | median | p90 | p99 | max |",

@@ -9,7 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from sim.sweep.campaign import distribution, is_success, quantile, replay_command, statistics
+from sim.sweep.campaign import (
+    distribution,
+    is_success,
+    meets_final_error_goal,
+    quantile,
+    replay_command,
+    statistics,
+)
 from sim.sweep.scenario import (
     Ranges,
     default_control_config,
@@ -90,13 +97,20 @@ def test_statistics_and_success_rule():
     d = distribution(list(range(101)))
     assert (d["median"], d["p90"], d["p99"], d["max"]) == (50, 90, 99, 100)
     ok = {"converged": True, "final_position_error_m": 0.019, "settling_time_s": 8.0}
-    assert is_success(ok)
-    assert not is_success({**ok, "final_position_error_m": 0.021})  # 2 cm, not scoring's 5
+    # success is DESIGN.md's "converged" (the scoring's verdict: final error <= 5 cm ...)
+    assert is_success(ok) and is_success({**ok, "final_position_error_m": 0.03})
     assert not is_success({**ok, "converged": False}) and not is_success(None)
+    # ... and the report counts those that also meet the nominal flight's 2 cm
+    assert meets_final_error_goal(ok)
+    assert not meets_final_error_goal({**ok, "final_position_error_m": 0.021})
+    assert not meets_final_error_goal({**ok, "converged": False})
+    gusty = {**ok, "final_position_error_m": 0.03}
     records = [{"seed": 1, "success": True, "summary": ok},
+               {"seed": 3, "success": True, "summary": gusty},
                {"seed": 2, "success": False, "summary": None, "failure": "x"}]
     stats = statistics(records)
-    assert stats["success_rate"] == 0.5 and stats["worst"][0] == 2
+    assert stats["success_rate"] == pytest.approx(2 / 3) and stats["worst"][0] == 2
+    assert stats["within_goal_final_error"] == 1
     assert replay_command(5, "ardupilot", "paper") == (
         "ibvs demo --seed 5 --randomize --dialect ardupilot --gains paper")
 
@@ -159,8 +173,9 @@ def test_each_failure_has_one_primary_cause(tmp_path, capsys):
     assert primary_cause({"summary": {**ok, "settling_time_s": None}}) == (
         "never settled into 5 %")
     assert primary_cause({"summary": {**ok, "settling_time_s": 59.8}}) == "settled after 30 s"
-    assert primary_cause({"summary": {**ok, "final_position_error_m": 0.03}}) == (
-        "final error 2-5 cm")
+    assert primary_cause({"summary": {**ok, "converged": False,
+                                      "final_position_error_m": 0.07}}) == (
+        "final error > 5 cm")
     assert primary_cause({"summary": None}).startswith("no summary")
 
     records = [{"seed": 3, "success": True, "summary": ok, "replay": "r3",
