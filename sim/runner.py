@@ -311,7 +311,7 @@ class Simulation:
         if mtype == "SET_ATTITUDE_TARGET" and self.peers:
             self._note_ack(msg, link_id)  # a setpoint lost below still acknowledges
         link = self.links.get(link_id)
-        if link is not None and link.incoming_lost():
+        if link is not None and link.incoming_lost(msg, self.t_s):
             return
         handle, forward = is_for(msg, self.sysid, Autopilot.COMPID)
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == Autopilot.COMPID:

@@ -8,7 +8,11 @@ Per DESIGN.md "Processes, ports and links" and MAVLINK.md 1.1:
 - everything undecodable (random bytes, truncated or corrupted frames) is counted in
   `counters` and ignored;
 - MAVLink-level faults: seeded packet loss in both directions and a delay of outgoing
-  packets in *simulated* time (so lockstep runs stay repeatable);
+  packets in *simulated* time (so lockstep runs stay repeatable). Each frame's fate is a
+  keyed hash of (seed, link, direction, simulated time, the frame without its sequence
+  number, CRC and signature), not the next draw of a generator: a frame a peer sends at a
+  wall-clock moment (its HEARTBEAT, a command retry) decides only its own fate, never shifts
+  the others';
 - batched output: between `begin_batch()` and `end_batch()` the frames a link sends are
   collected and `send_batch()` writes them as few datagrams of up to `MAX_BATCH_BYTES` each,
   as PX4 fills a datagram per loop iteration (every MAVLink parser reads several frames per
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import heapq
 import operator
 import select
@@ -34,7 +39,6 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 MAX_PEERS = 32
@@ -171,6 +175,17 @@ class Signing:
     accept_unsigned: object = None  # Callable[[int], bool]
 
 
+def frame_identity(buf: bytes) -> bytes:
+    """A MAVLink frame without what its sender's sequence and signing change: MAVLink 2 all
+    but the sequence byte, the CRC and a signature; MAVLink 1 all but the sequence and CRC."""
+    if len(buf) >= 12 and buf[0] == 0xFD:
+        end = len(buf) - 2 - (13 if buf[2] & 0x01 else 0)
+        return buf[:4] + buf[5:end]
+    if len(buf) >= 8 and buf[0] == 0xFE:
+        return buf[:2] + buf[3:-2]
+    return buf
+
+
 def signing_timestamp_now() -> int:
     """Signing timestamp: units of 10 us since 2015-01-01 00:00:00 UTC (wall clock)."""
     return int((time.time() - 1420070400.0) * 1e5)
@@ -235,9 +250,9 @@ class Link:
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._sysid, self._compid = sysid, compid
         self.faults = faults or LinkFaults()
-        # Separate streams for the two directions, so traffic one way cannot shift the other.
-        self._rng_out = np.random.default_rng([seed, link_id, 1])
-        self._rng_in = np.random.default_rng([seed, link_id, 2])
+        # The faults' verdicts: a keyed hash per frame (see the module's docstring)
+        self._fault_key = hashlib.blake2b(f"{int(seed)}/{int(link_id)}".encode(),
+                                          digest_size=32).digest()
         self._delayed: list[tuple[float, int, bytes]] = []
         self._delay_seq = 0
         self.counters: Counter[str] = Counter()
@@ -346,15 +361,25 @@ class Link:
         self._faults = faults
         self._faults_active = faults.active  # read per message: a plain attribute
 
+    def _uniforms(self, direction: int, now_s: float, buf: bytes) -> tuple[float, float]:
+        """Two uniform numbers in [0, 1) for one frame: its loss and its jitter draw."""
+        t_us = int(round(now_s * 1e6))
+        digest = hashlib.blake2b(t_us.to_bytes(8, "little", signed=True) + bytes((direction,))
+                                 + frame_identity(buf), digest_size=16,
+                                 key=self._fault_key).digest()
+        return (int.from_bytes(digest[:8], "little") / 2.0 ** 64,
+                int.from_bytes(digest[8:], "little") / 2.0 ** 64)
+
     def send_raw(self, buf: bytes, now_s: float) -> None:
         self.counters["tx_messages"] += 1
         if self._faults_active:
-            if self.faults.loss > 0 and self._rng_out.random() < self.faults.loss:
+            u_loss, u_jitter = self._uniforms(1, now_s, buf)
+            if self.faults.loss > 0 and u_loss < self.faults.loss:
                 self.counters["tx_dropped_fault"] += 1
                 return
             delay = self.faults.delay_ms
             if self.faults.jitter_ms > 0:
-                delay += self.faults.jitter_ms * float(self._rng_out.random())
+                delay += self.faults.jitter_ms * u_jitter
             if delay > 0:
                 self._delay_seq += 1
                 heapq.heappush(self._delayed, (now_s + delay / 1000.0, self._delay_seq, buf))
@@ -372,10 +397,17 @@ class Link:
             _, _, buf = heapq.heappop(self._delayed)
             self._out(buf)
 
-    def incoming_lost(self) -> bool:
-        """The loss fault's verdict on one received message (seeded; the caller decides
-        which messages it applies to, so the lockstep protocol itself is never lost)."""
-        if self.faults.loss > 0 and self._rng_in.random() < self.faults.loss:
+    def incoming_lost(self, msg, now_s: float) -> bool:
+        """The loss fault's verdict on one received message, processed at simulated time
+        `now_s` (seeded; the caller decides which messages it applies to, so the lockstep
+        protocol itself is never lost)."""
+        if self.faults.loss <= 0:
+            return False
+        try:
+            buf = bytes(msg.get_msgbuf())
+        except (AttributeError, TypeError):
+            buf = b""
+        if self._uniforms(2, now_s, buf)[0] < self.faults.loss:
             self.counters["rx_dropped_fault"] += 1
             return True
         return False

@@ -191,6 +191,30 @@ def test_mavlink_loss_and_delay_faults_are_seeded():
     assert len(link.wire) == 1
 
 
+def test_loss_verdicts_do_not_shift_when_a_peer_adds_frames_at_wall_clock_moments():
+    """Each frame's fate is its own (a keyed hash of seed, link, direction, time and the frame
+    without its sequence number): the companion's wall-clock HEARTBEATs, landing at a
+    different tick in every run, used to take draws from a shared generator and change which
+    of the other frames were lost."""
+    att = [mavlink.MAVLink_attitude_message(i * 10, 0.01 * i, 0.0, 0.0, 0.0, 0.0, 0.0)
+           for i in range(500)]
+    hb = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
+
+    def survivors(extra_every: int | None) -> list[bytes]:
+        link = _Recorder(LinkFaults(loss=0.3))
+        for i, msg in enumerate(att):
+            link.now = i * 0.01
+            if extra_every and i % extra_every == 0:
+                link.send(hb, link.now)  # shifts the sequence numbers of all that follows
+            link.send(msg, link.now)
+        parsed = mavlink.MAVLink(None).parse_buffer(b"".join(buf for _t, buf in link.wire))
+        return [m.get_payload() for m in parsed if m.get_type() == "ATTITUDE"]
+
+    plain, with_heartbeats = survivors(None), survivors(7)
+    assert plain == with_heartbeats
+    assert 0.6 * 500 < len(plain) < 0.8 * 500  # 30 % lost, give or take
+
+
 def test_wire_faults_for_client_tests():
     sim = make_sim(faults={"no_ack_commands": [400], "forced_results": {"176": 4},
                            "ack_wrong_target": True, "offboard_min_stream_s": 3.0})
