@@ -286,6 +286,9 @@ class Simulation:
     def _process(self, msg, link_id: int) -> None:
         if self._pipelined_peers and self._hold_for_peer(msg, link_id):
             return
+        self._process_guarded(msg, link_id)
+
+    def _process_guarded(self, msg, link_id: int) -> None:
         try:
             self._process_one(msg, link_id)
         except Exception as exc:  # noqa: BLE001 - bad input must never stop the stand-in
@@ -493,11 +496,7 @@ class Simulation:
 
     def _apply_held(self, batch: list, link_id: int) -> None:
         for msg, _ack in batch:
-            try:
-                self._process_one(msg, link_id)
-            except Exception as exc:  # noqa: BLE001 - as in _process
-                self.counters["handler_errors"] += 1
-                self.counters[f"handler_error_{type(exc).__name__}"] += 1
+            self._process_guarded(msg, link_id)
 
     def _forget_peer(self, peer: Peer) -> None:
         """A peer leaves (or is dropped): what it sent still takes effect, now."""
