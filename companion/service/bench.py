@@ -176,17 +176,24 @@ def bench_frame_to_setpoint(n_frames: int = 150, repeats: int = 4) -> dict[str, 
         cv2.setNumThreads(threads)
 
 
-def _cpu_s_of(pid: int) -> float | None:
-    """User + system CPU seconds of one process (Linux /proc), None once it is gone."""
+def _stat_of(pid: int | str) -> tuple[int, float] | None:
+    """(parent pid, user + system CPU seconds) of one process from Linux /proc/<pid>/stat;
+    None once it is gone (or elsewhere)."""
     import os
 
     tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     try:
         with open(f"/proc/{pid}/stat") as fh:
             fields = fh.read().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / tick
+        return int(fields[1]), (int(fields[11]) + int(fields[12])) / tick
     except (OSError, IndexError, ValueError):
         return None
+
+
+def _cpu_s_of(pid: int) -> float | None:
+    """User + system CPU seconds of one process, None once it is gone."""
+    stat = _stat_of(pid)
+    return None if stat is None else stat[1]
 
 
 def _children_cpu_s() -> dict[int, tuple[str, float]]:
@@ -194,7 +201,6 @@ def _children_cpu_s() -> dict[int, tuple[str, float]]:
     /proc; empty elsewhere)."""
     import os
 
-    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
     me = os.getpid()
     try:
         entries = [e for e in os.listdir("/proc") if e.isdigit()]
@@ -204,16 +210,15 @@ def _children_cpu_s() -> dict[int, tuple[str, float]]:
     # /proc/<pid>/stat's ppid, not /proc/self/task/*/children: that file needs a kernel
     # option some kernels (this project's VMs) are built without.
     for entry in entries:
+        stat = _stat_of(entry)
+        if stat is None or stat[0] != me:
+            continue  # not ours, or it just ended
         try:
-            with open(f"/proc/{entry}/stat") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-            if int(fields[1]) != me:
-                continue
             with open(f"/proc/{entry}/cmdline", "rb") as fh:
                 cmd = fh.read().replace(b"\0", b" ").decode(errors="replace")
-        except (OSError, IndexError, ValueError):
+        except OSError:
             continue  # it just ended
-        out[int(entry)] = (cmd, (int(fields[11]) + int(fields[12])) / tick)
+        out[int(entry)] = (cmd, stat[1])
     return out
 
 
