@@ -474,16 +474,23 @@ class CompanionService:
     def _flying_our_setpoints(self) -> bool:
         """The autopilot is in the companion's control mode (so it flies our setpoints): as
         the last HEARTBEAT shows, or as it accepted our DO_SET_MODE since that HEARTBEAT."""
-        link = self._link
-        control_mode = modes.ATTITUDE_CONTROL_MODE.get(self._dialect(), "offboard")
-        hb = getattr(link, "heartbeat", None)
-        if hb is not None and hb.mode is not None and hb.mode.name == control_mode:
+        if self._heartbeat_in_control_mode():
             return True
+        link = self._link
         accepted = getattr(link, "mode_accepted", None)
-        if accepted is None or accepted[0] != control_mode:
+        if accepted is None or accepted[0] != self._control_mode():
             return False
         last_hb = link.last("HEARTBEAT")
         return last_hb is None or last_hb[1] < accepted[1]
+
+    def _control_mode(self) -> str:
+        """The mode the companion flies in for this autopilot (OFFBOARD, GUIDED_NOGPS)."""
+        return modes.ATTITUDE_CONTROL_MODE.get(self._dialect(), "offboard")
+
+    def _heartbeat_in_control_mode(self) -> bool:
+        hb = getattr(self._link, "heartbeat", None)
+        return bool(hb is not None and hb.mode is not None
+                    and hb.mode.name == self._control_mode())
 
     def _on_local_position(self, msg: Any) -> None:
         self._position_t = self._stamp(msg.time_boot_ms)
@@ -524,9 +531,8 @@ class CompanionService:
         link = self._link
         hb = getattr(link, "heartbeat", None)
         dialect = self._dialect()
-        control_mode = modes.ATTITUDE_CONTROL_MODE.get(dialect, "offboard")
         mode_name = hb.mode_label if hb is not None else "?"
-        in_mode = bool(hb is not None and hb.mode is not None and hb.mode.name == control_mode)
+        in_mode = self._heartbeat_in_control_mode()
         fault = self.control.take_fault()
         hb_age = None if self._hb_t is None else max(0.0, t - self._hb_t)
         att_age = None if self._attitude_t is None else max(0.0, t - self._attitude_t)
