@@ -475,8 +475,10 @@ class SimSource(FrameSource):
 
         Deterministic: a lockstep stand-in sends tick T's frames and its tick record before
         tick T's telemetry, so this returns the same frame however threads are scheduled.
-        On a stream that has carried no tick record yet this is `wait_drained()` (equally
-        deterministic behind a stand-in that flush()es before announcing the tick).
+        Before the stream's first tick record it waits up to FIRST_TICK_RECORD_WAIT_S for
+        one (a lockstep stand-in no longer waits until we hold a tick's bytes before it
+        announces the tick); a stream that carries none is then drained, `wait_drained()`
+        (deterministic behind a stand-in that flush()es before announcing the tick).
         """
         if self._slot.stream_time_us < 0 and not self._without_tick_records:
             # A lockstep stand-in sends a record every tick, but no longer waits until we
