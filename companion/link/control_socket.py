@@ -29,13 +29,21 @@ handler said no, with the reason), "unavailable" (it cannot act yet, e.g. the co
 autopilot on its link), "error" (the handler failed), "timeout" (client side).
 
 Lines are limited to 64 KiB; a malformed line gets a "bad_request" answer and the connection
-stays open.
+stays open. Arguments are strictly typed (`OP_ARGS`): a boolean is a JSON boolean, a number a
+JSON number, and an unknown or mistyped field is a "bad_request" that names it; nesting deeper
+than `MAX_DEPTH` is refused before it is looked at.
+
+One companion per socket: the server holds an exclusive lock (`<socket>.lock`, flock) for as
+long as it listens, and only the holder of that lock may remove or replace the socket file. A
+second companion fails to start, whatever the first one's state (busy, stalled, not
+answering), instead of taking its socket over.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import json
 import logging
 import os
@@ -46,11 +54,14 @@ from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
 from companion.link.timeouts import wait_within
 
 log = logging.getLogger("companion.control")
 
 MAX_LINE = 64 * 1024
+MAX_DEPTH = 8  # requests are flat; anything deeper is refused unparsed
 READ_ONLY_OPS = frozenset({"ping", "ops", "status"})
 Handler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
 
@@ -69,6 +80,75 @@ class ControlError(RuntimeError):
     def __init__(self, message: str, code: str = "error") -> None:
         super().__init__(message)
         self.code = code
+
+
+class _Args(BaseModel):
+    """Strict request arguments: no coercion ("false" is not a boolean), no unknown fields."""
+
+    model_config = ConfigDict(strict=True, extra="forbid", frozen=True)
+
+
+class NoArgs(_Args):
+    pass
+
+
+class ForceArgs(_Args):
+    force: bool = False
+
+
+class ModeArgs(_Args):
+    name: str = Field(min_length=1, max_length=32)
+
+
+class TakeoffArgs(_Args):
+    alt_m: float = Field(gt=0.0, le=1000.0, allow_inf_nan=False)
+
+
+class ParamArgs(_Args):
+    name: str = Field(min_length=1, max_length=16)  # MAVLink param ids are 16 chars
+
+
+# The documented ops and their arguments. An op not listed here (a test's or an extension's)
+# gets its arguments as a plain JSON object and checks them itself.
+OP_ARGS: dict[str, type[_Args]] = {
+    "ping": NoArgs, "ops": NoArgs, "status": NoArgs, "engage": NoArgs, "disengage": NoArgs,
+    "link_status": NoArgs, "arm": ForceArgs, "disarm": ForceArgs, "mode": ModeArgs,
+    "takeoff": TakeoffArgs, "param_get": ParamArgs,
+}
+
+
+def _describe_validation(op: str, exc: ValidationError) -> str:
+    """The first problem in words a user can act on, naming the field."""
+    err = exc.errors()[0]
+    field = ".".join(str(part) for part in err.get("loc", ())) or "args"
+    if err.get("type") == "extra_forbidden":
+        allowed = ", ".join(OP_ARGS[op].model_fields) or "none"
+        return f"{op}: unknown argument {field!r} (allowed: {allowed})"
+    return f"{op}: argument {field!r}: {err.get('msg', 'invalid')} (got {err.get('input')!r})"
+
+
+def _nesting_depth_exceeds(text: str, limit: int) -> bool:
+    """Whether brackets nest deeper than `limit` (strings skipped): checked before parsing,
+    so a hostile line cannot make the JSON parser recurse."""
+    depth = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > limit:
+                return True
+        elif ch in "]}":
+            depth -= 1
+    return False
 
 
 def default_socket_path() -> Path:
@@ -110,6 +190,7 @@ class ControlServer:
         self.path = Path(path) if path is not None else default_socket_path()
         self._handlers: dict[str, Handler] = {}
         self._server: asyncio.AbstractServer | None = None
+        self._lock_fd: int | None = None
         self.requests_served = 0
         # requests that act (everything but the read-only ping/ops/status), counted as they
         # are handed to their handler: a caller polling `status` can tell that its command
@@ -128,25 +209,50 @@ class ControlServer:
     async def _ops(self, args: dict[str, Any]) -> dict[str, Any]:
         return {"ops": sorted(self._handlers)}
 
+    @property
+    def lock_path(self) -> Path:
+        return self.path.with_name(self.path.name + ".lock")
+
+    def _take_lock(self) -> None:
+        """The exclusive, process-lifetime claim on this socket path (released by the kernel
+        when the process dies, so a crashed companion never blocks the next one)."""
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise ControlError(f"another companion is already running (it holds "
+                               f"{self.lock_path}); stop it first") from None
+        self._lock_fd = fd
+
+    def _release_lock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)  # closing the descriptor drops the flock
+            self._lock_fd = None
+
     async def start(self) -> None:
-        """Listen. Raises ControlError if another companion already listens on the path."""
+        """Listen. Raises ControlError if another companion holds this socket path."""
         _prepare_dir(self.path)
-        if self.path.exists():
-            if await is_companion_running(self.path):
-                raise ControlError(f"another companion is already running (control socket "
-                                   f"{self.path} answers); stop it first")
-            if not stat.S_ISSOCK(self.path.lstat().st_mode):
-                raise ControlError(f"{self.path} exists and is not a socket; refusing to "
-                                   "replace it (choose another control_socket path)")
-            self.path.unlink()  # stale socket of a companion that died
-        self._server = await asyncio.start_unix_server(self._serve, path=str(self.path),
-                                                       limit=MAX_LINE)
-        os.chmod(self.path, 0o600)
+        self._take_lock()
+        try:
+            if self.path.exists() or self.path.is_symlink():
+                if not stat.S_ISSOCK(self.path.lstat().st_mode):
+                    raise ControlError(f"{self.path} exists and is not a socket; refusing to "
+                                       "replace it (choose another control_socket path)")
+                self.path.unlink()  # we hold the lock: this is a dead companion's socket
+            self._server = await asyncio.start_unix_server(self._serve, path=str(self.path),
+                                                           limit=MAX_LINE)
+            os.chmod(self.path, 0o600)
+        except BaseException:
+            self._release_lock()
+            raise
         log.info("control socket listening on %s", self.path)
 
     async def close(self) -> None:
-        """Stop listening and remove our socket file (never another companion's)."""
+        """Stop listening and remove our socket file (never another companion's: only the
+        lock's holder removes it)."""
         if self._server is None:
+            self._release_lock()
             return
         self._server.close()
         with contextlib.suppress(Exception):
@@ -154,6 +260,7 @@ class ControlServer:
         self._server = None
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
+        self._release_lock()
 
     async def __aenter__(self) -> ControlServer:
         await self.start()
@@ -195,23 +302,42 @@ class ControlServer:
     async def handle_line(self, line: bytes) -> dict[str, Any]:
         """One request line in, one response dict out (never raises)."""
         try:
-            req = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            text = line.decode("utf-8")
+            if _nesting_depth_exceeds(text, MAX_DEPTH):
+                return {"id": None, "ok": False, "code": "bad_request",
+                        "error": f"request nested deeper than {MAX_DEPTH} levels"}
+            req = json.loads(text)
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
             return {"id": None, "ok": False, "code": "bad_request",
                     "error": f"not a JSON line: {exc}"}
         if not isinstance(req, dict) or not isinstance(req.get("op"), str):
             return {"id": None, "ok": False, "code": "bad_request",
                     "error": 'a request is a JSON object with an "op" string'}
         rid = req.get("id")
+        if rid is not None and (isinstance(rid, bool) or not isinstance(rid, (int, str))):
+            return {"id": None, "ok": False, "code": "bad_request",
+                    "error": '"id" must be an integer or a string'}
+        unknown = set(req) - {"id", "op", "args"}
+        if unknown:
+            return {"id": rid, "ok": False, "code": "bad_request",
+                    "error": f"unknown request field(s): {', '.join(sorted(unknown))}"}
+        op = req["op"]
         args = req.get("args", {})
         if not isinstance(args, dict):
             return {"id": rid, "ok": False, "code": "bad_request",
                     "error": '"args" must be a JSON object'}
-        handler = self._handlers.get(req["op"])
+        handler = self._handlers.get(op)
         if handler is None:
             return {"id": rid, "ok": False, "code": "unknown_op",
-                    "error": f"this companion does not support {req['op']!r}; it supports: "
+                    "error": f"this companion does not support {op[:40]!r}; it supports: "
                              f"{', '.join(sorted(self._handlers))}"}
+        schema = OP_ARGS.get(op)
+        if schema is not None:
+            try:
+                args = schema.model_validate(args).model_dump()
+            except ValidationError as exc:
+                return {"id": rid, "ok": False, "code": "bad_request",
+                        "error": _describe_validation(op, exc)}
         self.requests_served += 1
         if req["op"] not in READ_ONLY_OPS:
             self.requests_dispatched += 1
@@ -250,9 +376,7 @@ def register_link_commands(server: ControlServer, link: Any,
 
     async def mode(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        name = args.get("name")
-        if not isinstance(name, str) or not name:
-            raise ValueError('mode needs {"name": "<mode>"}')
+        name = ModeArgs.model_validate(args).name
         from companion.link.modes import ModeError
         try:
             return (await link.set_mode(name)).to_dict()
@@ -261,23 +385,19 @@ def register_link_commands(server: ControlServer, link: Any,
 
     async def arm(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        return (await link.arm(force=bool(args.get("force", False)))).to_dict()
+        return (await link.arm(force=ForceArgs.model_validate(args).force)).to_dict()
 
     async def disarm(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        return (await link.disarm(force=bool(args.get("force", False)))).to_dict()
+        return (await link.disarm(force=ForceArgs.model_validate(args).force)).to_dict()
 
     async def takeoff(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        alt = args.get("alt_m")
-        if not isinstance(alt, (int, float)):
-            raise ValueError('takeoff needs {"alt_m": <metres>}')
-        return (await link.takeoff(float(alt))).to_dict()
+        alt = TakeoffArgs.model_validate(args).alt_m
+        return (await link.takeoff(alt)).to_dict()
 
     async def param_get(args: dict[str, Any]) -> dict[str, Any]:
-        name = args.get("name")
-        if not isinstance(name, str) or not name:
-            raise ValueError('param_get needs {"name": "<PARAM>"}')
+        name = ParamArgs.model_validate(args).name
         await ready()
         from companion.link.mavlink_link import ParamTimeout
         try:

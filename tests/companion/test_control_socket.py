@@ -184,3 +184,91 @@ async def test_never_replaces_a_file_that_is_not_a_socket(sock_path):
     with pytest.raises(ControlError, match="not a socket"):
         await ControlServer(sock_path).start()
     assert sock_path.read_text() == "precious"
+
+
+# ------------------------------------------------------------------ strict requests, one owner
+
+
+async def _echo(args):
+    return dict(args)
+
+
+@pytest.mark.parametrize("line, words", [
+    (b'{"op": "arm", "args": {"force": "false"}}', "'force'"),  # a string is not a boolean
+    (b'{"op": "arm", "args": {"force": 0}}', "'force'"),
+    (b'{"op": "arm", "args": {"forse": true}}', "unknown argument 'forse'"),
+    (b'{"op": "takeoff", "args": {"alt_m": true}}', "'alt_m'"),
+    (b'{"op": "takeoff", "args": {"alt_m": "3"}}', "'alt_m'"),
+    (b'{"op": "takeoff", "args": {"alt_m": -1}}', "'alt_m'"),
+    (b'{"op": "mode", "args": {"name": 7}}', "'name'"),
+    (b'{"op": "engage", "args": {"now": true}}', "unknown argument 'now'"),
+    (b'{"op": "arm", "id": [1]}', '"id"'),
+    (b'{"op": "arm", "extra": 1}', "extra"),
+    (b'[' * 40000 + b']' * 40000, "nested deeper"),
+    (b'{"op": "arm", "args": {"force": ' + b'[' * 5000 + b']' * 5000 + b'}}', "nested deeper"),
+])
+async def test_mistyped_or_hostile_requests_are_bad_requests_naming_the_field(sock_path, line,
+                                                                              words):
+    server = ControlServer(sock_path)
+    for op in ("arm", "takeoff", "mode", "engage"):
+        server.register(op, _echo)
+    resp = await server.handle_line(line)
+    assert resp["ok"] is False and resp["code"] == "bad_request", resp
+    assert words in resp["error"], resp
+
+
+async def test_typed_arguments_reach_the_handler_as_their_types(sock_path):
+    server = ControlServer(sock_path)
+    server.register("arm", _echo)
+    server.register("takeoff", _echo)
+    assert (await server.handle_line(b'{"op": "arm"}'))["result"] == {"force": False}
+    assert (await server.handle_line(b'{"op": "arm", "args": {"force": true}}')
+            )["result"] == {"force": True}
+    assert (await server.handle_line(b'{"op": "takeoff", "args": {"alt_m": 3}}')
+            )["result"] == {"alt_m": 3.0}
+
+
+async def test_a_second_server_never_takes_over_a_silent_one(sock_path):
+    """The first companion holds the lock even while it does not answer: the second fails to
+    start and leaves the first one's socket in place."""
+    first = ControlServer(sock_path)
+
+    async def stalled(args):  # a busy companion: its ping answers after any client gave up
+        await asyncio.sleep(30)
+        return {}
+
+    first.register("ping", stalled)
+    await first.start()
+    try:
+        assert not await is_companion_running(sock_path, timeout_s=0.2)
+        second = ControlServer(sock_path)
+        with pytest.raises(ControlError, match="already running"):
+            await second.start()
+        await second.close()
+        assert sock_path.exists()
+    finally:
+        await first.close()
+    assert not sock_path.exists()
+    async with ControlServer(sock_path):  # the lock is free again
+        assert await is_companion_running(sock_path)
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_json = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+                     lambda inner: st.lists(inner, max_size=4)
+                     | st.dictionaries(st.text(max_size=6), inner, max_size=4), max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(raw=st.binary(max_size=200) | _json.map(lambda v: json.dumps(v).encode())
+       | st.fixed_dictionaries({"op": st.sampled_from(["arm", "takeoff", "mode", "ping", "x"]),
+                                "args": _json}).map(lambda v: json.dumps(v).encode()))
+def test_any_line_gets_an_answer_and_never_an_exception(tmp_path, raw):
+    server = ControlServer(tmp_path / "f.sock")
+    for op in ("arm", "takeoff", "mode"):
+        server.register(op, _echo)
+    resp = asyncio.run(server.handle_line(raw))
+    assert isinstance(resp, dict) and isinstance(resp.get("ok"), bool)
+    json.dumps(resp, default=str)
