@@ -12,6 +12,11 @@ newest frame. JPEG encoding happens in the viewers' threads, once per new frame 
 viewers there are, at most `max_fps` times a second, and not at all while nobody watches. This
 view is for people only: the control path gets raw frames (companion.io.frame_protocol).
 
+It can never starve the process it runs in: at most `max_clients` connections are served at
+once (one thread each; the next ones get a 503 and are closed without a thread), and every
+connection has a socket timeout, so a client that sends its request too slowly or stops
+reading the stream is dropped after `client_timeout_s`.
+
     cv2.VideoCapture("http://127.0.0.1:8090/stream.mjpg")
 """
 
@@ -29,6 +34,57 @@ import numpy as np
 STAND_IN_PORT = 8090
 COMPANION_DEBUG_PORT = 8091
 _BOUNDARY = "frame"
+DEFAULT_MAX_CLIENTS = 8
+DEFAULT_CLIENT_TIMEOUT_S = 5.0
+_BUSY = b"HTTP/1.0 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+
+
+class _BoundedHTTPServer(ThreadingHTTPServer):
+    """ThreadingHTTPServer with a cap on concurrent connections: over the cap a connection is
+    answered 503 from the accepting thread (non-blocking send) and closed, so a flood of
+    clients costs no threads."""
+
+    daemon_threads = True
+
+    def __init__(self, address, handler, max_clients: int) -> None:
+        super().__init__(address, handler)
+        self.max_clients = max_clients
+        self._active = 0
+        self._active_lock = threading.Lock()
+        self.refused = 0
+
+    @property
+    def active(self) -> int:
+        with self._active_lock:
+            return self._active
+
+    def process_request(self, request, client_address) -> None:
+        with self._active_lock:
+            full = self._active >= self.max_clients
+            if not full:
+                self._active += 1
+        if full:
+            self.refused += 1
+            with contextlib.suppress(OSError):
+                request.setblocking(False)
+                request.send(_BUSY)
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._release()
+            raise
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        with self._active_lock:
+            self._active -= 1
 
 
 class MjpegServerError(RuntimeError):
@@ -46,6 +102,8 @@ class MjpegServer:
         title: str = "camera",
         quality: int = 80,
         max_fps: float = 15.0,
+        max_clients: int = DEFAULT_MAX_CLIENTS,
+        client_timeout_s: float = DEFAULT_CLIENT_TIMEOUT_S,
     ) -> None:
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise MjpegServerError(f"the live view listens on loopback only, not {host!r}")
@@ -53,6 +111,11 @@ class MjpegServer:
             raise MjpegServerError(f"JPEG quality must be 1..100, got {quality}")
         if not max_fps > 0:
             raise MjpegServerError(f"max_fps must be positive, got {max_fps}")
+        if not 1 <= int(max_clients) <= 256:
+            raise MjpegServerError(f"max_clients must be 1..256, got {max_clients}")
+        if not 0.1 <= float(client_timeout_s) <= 600.0:
+            raise MjpegServerError(f"client_timeout_s must be 0.1..600 s, got {client_timeout_s}")
+        self.max_clients, self.client_timeout_s = int(max_clients), float(client_timeout_s)
         self.host, self.port, self.title = host, int(port), title
         self.quality, self.min_interval_s = int(quality), 1.0 / max_fps
         self._cond = threading.Condition()
@@ -63,7 +126,7 @@ class MjpegServer:
         self._encode_lock = threading.Lock()
         self._viewers = 0
         self._closing = False
-        self._httpd: ThreadingHTTPServer | None = None
+        self._httpd: _BoundedHTTPServer | None = None
         self._thread: threading.Thread | None = None
         self.encoded = 0  # JPEG encodes so far (zero while nobody watches)
 
@@ -74,13 +137,12 @@ class MjpegServer:
             return self
         handler = _make_handler(self)
         try:
-            httpd = ThreadingHTTPServer((self.host, self.port), handler)
+            httpd = _BoundedHTTPServer((self.host, self.port), handler, self.max_clients)
         except OSError as exc:
             raise MjpegServerError(
                 f"cannot serve the live view on {self.host}:{self.port}: {exc.strerror} "
                 "(another viewer server running? choose another port)"
             ) from None
-        httpd.daemon_threads = True
         self._httpd = httpd
         self.port = httpd.server_address[1]
         self._thread = threading.Thread(
@@ -115,6 +177,16 @@ class MjpegServer:
     def viewers(self) -> int:
         with self._cond:
             return self._viewers
+
+    @property
+    def connections(self) -> int:
+        """Connections being served now (streams, pages and snapshots)."""
+        return self._httpd.active if self._httpd is not None else 0
+
+    @property
+    def refused(self) -> int:
+        """Connections turned away because `max_clients` were being served."""
+        return self._httpd.refused if self._httpd is not None else 0
 
     # ----------------------------------------------------------------------- publishing
 
@@ -166,6 +238,7 @@ def _make_handler(server: MjpegServer) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.0"
         server_version = "ibvs-mjpeg/1"
+        timeout = server.client_timeout_s  # StreamRequestHandler: the socket's timeout
 
         def log_message(self, format: str, *args) -> None:  # noqa: A002 - quiet by design
             return

@@ -3,6 +3,7 @@ exist, nothing is encoded while nobody watches."""
 
 from __future__ import annotations
 
+import socket
 import threading
 import time
 import urllib.request
@@ -85,3 +86,67 @@ def test_port_in_use_is_a_clear_error():
         MjpegServer(port=server.port).start()
     with pytest.raises(MjpegServerError, match="loopback only"):
         MjpegServer(host="0.0.0.0")
+
+
+# ------------------------------------------------------------- bounded clients, slow clients
+
+
+def _connect(port: int) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port), timeout=5.0)
+    return s
+
+
+def _wait_until(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_connections_over_the_cap_get_503_without_a_thread():
+    with MjpegServer(port=0, max_clients=3, client_timeout_s=30.0) as srv:
+        silent = [_connect(srv.port) for _ in range(3)]  # never send a request line
+        assert _wait_until(lambda: srv.connections == 3, 5.0)
+        threads_before = threading.active_count()
+        extra = [_connect(srv.port) for _ in range(20)]
+        for s in extra:
+            assert s.recv(64).startswith(b"HTTP/1.0 503")
+            s.close()
+        assert srv.refused == 20
+        assert threading.active_count() <= threads_before + 1
+        for s in silent:
+            s.close()
+
+
+def test_a_client_that_never_finishes_its_request_is_dropped_after_the_timeout():
+    with MjpegServer(port=0, max_clients=1, client_timeout_s=0.3) as srv:
+        slow = _connect(srv.port)
+        slow.sendall(b"GET /snap")  # and nothing more
+        assert _wait_until(lambda: srv.connections == 1, 5.0)
+        assert _wait_until(lambda: srv.connections == 0, 3.0)  # freed by the timeout
+        srv.publish(np.zeros((8, 8, 3), np.uint8))
+        with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/snapshot.jpg",
+                                    timeout=5.0) as resp:
+            assert resp.status == 200
+        slow.close()
+
+
+def test_a_viewer_that_stops_reading_is_dropped():
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8) for _ in range(2)]
+    with MjpegServer(port=0, max_clients=2, client_timeout_s=0.3, max_fps=200.0,
+                     quality=95) as srv:
+        viewer = _connect(srv.port)
+        viewer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        viewer.sendall(b"GET /stream.mjpg HTTP/1.0\r\n\r\n")  # then never reads
+        assert _wait_until(lambda: srv.viewers == 1, 5.0)
+        deadline = time.monotonic() + 10.0
+        i = 0
+        while srv.viewers and time.monotonic() < deadline:  # noisy ~1 MB JPEGs fill the pipe
+            srv.publish(frames[i % 2])
+            i += 1
+            time.sleep(0.01)
+        assert srv.viewers == 0 and srv.connections == 0
+        viewer.close()
