@@ -7,6 +7,7 @@ vehicle, limits) plus `[service]`. Load it with `load_companion_config(path)`: e
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -22,6 +23,8 @@ from companion.config import (
     load,
 )
 from companion.vision.config import VisionConfig
+
+log = logging.getLogger(__name__)
 
 __all__ = ["ServiceConfig", "HoverEstimatorConfig", "CompanionConfig", "load_companion_config",
            "ConfigError"]
@@ -102,6 +105,20 @@ class ServiceConfig(Section):
     seed: Annotated[int, Field(ge=0)] = 0
     # Control socket (Unix, owner-only); empty: $XDG_RUNTIME_DIR/ibvs/companion.sock.
     control_socket: str = ""
+    # Keys of the safe envelope (companion/safety_envelope.py, docs/SAFETY.md) this config may
+    # leave, each named on purpose; every override in effect is logged at start-up.
+    envelope_overrides: list[str] = Field(default_factory=list)
+
+    @field_validator("envelope_overrides")
+    @classmethod
+    def _known_overrides(cls, names: list[str]) -> list[str]:
+        from companion.safety_envelope import ENVELOPE, unknown_overrides
+
+        unknown = unknown_overrides(names)
+        if unknown:
+            raise ValueError(f"not keys of the safe envelope: {unknown}; the keys are: "
+                             f"{', '.join(ENVELOPE)}")
+        return names
 
     @field_validator("link_url")
     @classmethod
@@ -128,6 +145,17 @@ class CompanionConfig(ControlConfig):
             )
         return self
 
+    @model_validator(mode="after")
+    def _inside_the_safe_envelope(self) -> CompanionConfig:
+        from companion.safety_envelope import refused
+
+        outside = refused(self, self.service.envelope_overrides)
+        if outside:
+            raise ValueError(
+                "; ".join(v.describe() for v in outside)
+                + ". To fly outside it anyway, name the key in [service] envelope_overrides")
+        return self
+
 
 def load_companion_config(path: str | Path) -> CompanionConfig:
     """Load and validate a companion config; raises ConfigError naming file and key.
@@ -139,5 +167,10 @@ def load_companion_config(path: str | Path) -> CompanionConfig:
     if cfg.camera.calibration_file:
         from companion.io.calibration import resolve_camera
 
-        cfg = cfg.model_copy(update={"camera": resolve_camera(cfg.camera, path)})
+        cfg = CompanionConfig.model_validate(
+            {**dict(cfg), "camera": resolve_camera(cfg.camera, path)})  # envelope rechecked
+    from companion.safety_envelope import violations
+
+    for v in violations(cfg):  # only overridden ones are left: say so at every start
+        log.warning("%s: safe envelope overridden: %s", path, v.describe())
     return cfg
