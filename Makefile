@@ -6,7 +6,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench paper clean
+.PHONY: demo test lint bench paper fuzz clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,16 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+
+# The long fuzz campaign: FUZZ_SECONDS per target (tests/fuzz/targets.py), crashes kept in
+# out/fuzz/. CI runs a short one as part of the test suite.
+FUZZ_SECONDS ?= 600
+fuzz: $(STAMP)
+	mkdir -p out/fuzz
+	for t in $$($(BIN)/python -c "from tests.fuzz.targets import TARGETS; print(' '.join(TARGETS))"); do \
+		$(BIN)/python -m tests.fuzz.run $$t -max_total_time=$(FUZZ_SECONDS) -timeout=5 \
+			-rss_limit_mb=2048 -artifact_prefix=out/fuzz/$$t- || exit 1; \
+	done
 
 bench: $(STAMP)
 	$(BIN)/ibvs bench

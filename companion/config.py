@@ -12,6 +12,8 @@ this edge and radians everywhere inside the code.
 from __future__ import annotations
 
 import math
+import os
+import stat
 import sys
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -24,6 +26,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+MAX_CONFIG_BYTES = 1 << 20  # a config or calibration file is a few KiB; refuse anything huge
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -237,13 +240,14 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 def read_toml(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """Read a TOML file with its includes resolved. Raises ConfigError naming the file."""
     path = Path(path)
+    if "\0" in str(path):
+        raise ConfigError(f"{str(path)!r}: a file name cannot contain a NUL byte")
     resolved = path.resolve()
     if resolved in _seen:
         chain = " -> ".join(str(p) for p in (*_seen, resolved))
         raise ConfigError(f"{path}: include cycle: {chain}")
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        data = tomllib.loads(read_small_file(path).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
     except IsADirectoryError:
@@ -254,6 +258,12 @@ def read_toml(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not valid TOML: not UTF-8 text") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid TOML: nested too deeply") from None
+    except ConfigError:
+        raise
+    except (OSError, ValueError) as exc:  # ELOOP, ENAMETOOLONG, a NUL in the name, ...
+        raise ConfigError(f"{path}: cannot read it: {exc}") from None
     includes = data.pop("include", [])
     if isinstance(includes, str):
         includes = [includes]
@@ -265,6 +275,20 @@ def read_toml(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     merged = _merge(merged, data)
     merged.setdefault("_source", str(path))
     return merged
+
+
+def read_small_file(path: Path, limit: int = MAX_CONFIG_BYTES) -> bytes:
+    """The bytes of a regular file of at most `limit` bytes; ConfigError otherwise. A device,
+    a FIFO or a huge file named by mistake (or by an `include`) would otherwise hang the
+    reader or exhaust memory."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO must not block the open
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{path}: not a regular file")
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        raise ConfigError(f"{path}: larger than {limit // 1024} KiB: not a config file")
+    return data
 
 
 def format_validation_error(source: str, exc: ValidationError) -> str:

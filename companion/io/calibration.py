@@ -24,7 +24,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from companion.config import CameraConfig, ConfigError, MountConfig, read_toml, validate
+from companion.config import (
+    CameraConfig,
+    ConfigError,
+    MountConfig,
+    read_small_file,
+    read_toml,
+    validate,
+)
 from companion.core.camera_model import CameraModel, mount_rotation
 
 _PINHOLE_NAMES = {"pinhole", "plumb_bob", "rational_polynomial", "radtan", "radial-tangential",
@@ -142,7 +149,9 @@ def _from_toml(path: Path) -> Calibration:
 
 def _open_storage(path: Path) -> cv2.FileStorage:
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_small_file(path).decode("utf-8")
+    except ConfigError as exc:
+        raise CalibrationError(str(exc)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"{path}: not readable: {exc}") from None
     is_yaml = path.suffix.lower() in (".yaml", ".yml")

@@ -349,7 +349,7 @@ class SimSource(FrameSource):
                     self.reconnects += 1
                 except CameraOpenError:
                     continue
-            decoder = FrameDecoder()
+            decoder = FrameDecoder(max_size=self.expected_size)
             self._slot.new_stream()
             with self._io_lock:
                 self._decoder = decoder

@@ -194,10 +194,20 @@ class FrameDecoder:
     connection) or counts the error, skips to the next valid header and carries on
     (strict=False, the default). `errors` counts the corrupt headers seen, `last_error` says
     what the latest one was, `skipped_bytes` how much garbage was thrown away.
+
+    `max_size` (width, height): a header announcing a larger frame than this is refused like
+    a corrupt one, before a byte of its payload is read or allocated (a camera source passes
+    the configured camera's size, so a hostile or broken peer cannot make it allocate up to
+    8192 x 8192 x 3 bytes per header).
     """
 
-    def __init__(self, *, strict: bool = False) -> None:
+    def __init__(self, *, strict: bool = False,
+                 max_size: tuple[int, int] | None = None) -> None:
         self.strict = strict
+        if max_size is not None and not (0 < max_size[0] <= MAX_DIMENSION
+                                         and 0 < max_size[1] <= MAX_DIMENSION):
+            raise ValueError(f"max_size {max_size} outside 1..{MAX_DIMENSION}")
+        self.max_size = max_size
         self._buf = bytearray()  # header bytes (and any garbage before them)
         self._header: FrameHeader | None = None
         # The pixels of the record being received: copied in once, straight from the
@@ -303,11 +313,22 @@ class FrameDecoder:
             if len(self._buf) < HEADER_SIZE:
                 return False
             try:
-                self._header = parse_header(self._buf)
+                header = parse_header(self._buf)
+                self._check_size(header)
+                self._header = header
                 return True
             except FrameProtocolError as exc:
                 self._fail(str(exc))
                 self._skip_to_magic(1)
+
+    def _check_size(self, header: FrameHeader) -> None:
+        if self.max_size is None or header.payload_len == 0:
+            return
+        max_w, max_h = self.max_size
+        if header.width > max_w or header.height > max_h:
+            raise FrameProtocolError(
+                f"frame {header.seq} announces {header.width}x{header.height}, larger than "
+                f"the camera's {max_w}x{max_h}: refused before its payload")
 
     def _fail(self, message: str) -> None:
         self.errors += 1

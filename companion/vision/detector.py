@@ -319,6 +319,12 @@ class BlobDetector:
                         rejected="no contrast against the floor")
         x = ox + sx0 + mom["m10"] / m00
         y = oy + sy0 + mom["m01"] / m00
+        # The coverage is signed (noise below the floor's colour counts negative), so a blob
+        # with almost no net contrast can put its centroid outside its own pixels, even
+        # outside the image: that is no measurement of a disc.
+        if not (ox + sx0 - 0.5 <= x <= ox + sx1 - 0.5 and oy + sy0 - 0.5 <= y <= oy + sy1 - 0.5):
+            return Blob(spec.name, math.nan, math.nan, 0.0, count, 0.0, None, None, None, bbox,
+                        rejected="centroid outside its own pixels (too little contrast)")
         # Contrast: alpha of fully covered pixels (the eroded hard mask when it has any), so
         # the area does not depend on the lighting; a tiny blob's peak pixel is never full.
         inner = cv2.erode(comp, None) if count >= 9 else None

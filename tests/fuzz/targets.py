@@ -1,0 +1,246 @@
+"""Fuzz targets: every parser and entry point an outsider's bytes reach, each a function of one
+byte string that returns normally or raises only the error the entry point documents.
+
+Each target is run by atheris (coverage-guided, `tests/fuzz/run.py`, `make fuzz`) and by
+hypothesis where atheris is not installed. A crash is any other exception, a hang (the
+driver's per-input timeout) or an allocation over the driver's memory limit; each one found
+becomes a regression test in tests/fuzz/test_regressions.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import os
+import struct
+import tempfile
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import CONFIG_DIR, ConfigError, TargetsConfig, read_toml, validate
+from companion.io import frame_protocol as fp
+from companion.io.calibration import load_calibration
+from companion.link.control_socket import ControlServer
+from companion.service.config import load_companion_config
+from companion.vision.config import VisionConfig
+from companion.vision.detector import VisionError
+from companion.vision.tracker import BlobTracker
+
+CAMERA_SIZE = (160, 120)  # small frames: many executions per second, same code paths
+_SCRATCH = Path(tempfile.mkdtemp(prefix="ibvs-fuzz-"))
+
+
+class _Bytes:
+    """Draws typed values from the front of a byte string (an atheris-free data provider)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data, self.pos = data, 0
+
+    def take(self, n: int) -> bytes:
+        out = self.data[self.pos:self.pos + n]
+        self.pos += len(out)
+        return out
+
+    def uint(self, n: int = 1) -> int:
+        return int.from_bytes(self.take(n).ljust(n, b"\0"), "little")
+
+    def rest(self) -> bytes:
+        return self.take(len(self.data))
+
+
+# --------------------------------------------------------------------- frame stream bytes
+
+
+def frame_stream(data: bytes) -> None:
+    """Raw bytes from the camera's TCP stream into the decoder, split at fuzzed points: it
+    never raises (non-strict), and whatever it yields is a well-formed frame no larger than
+    the configured camera."""
+    src = _Bytes(data)
+    cuts = [src.uint(2) for _ in range(3)]
+    body = src.rest()
+    dec = fp.FrameDecoder(max_size=CAMERA_SIZE)
+    frames = []
+    last = 0
+    for cut in sorted(c % (len(body) + 1) for c in cuts) + [len(body)]:
+        frames += dec.feed(body[last:cut])
+        last = cut
+    for f in frames:
+        if f.is_tick:
+            assert f.image.size == 0
+        else:
+            assert f.width <= CAMERA_SIZE[0] and f.height <= CAMERA_SIZE[1]
+            assert f.image.dtype == np.uint8
+    assert dec.buffered <= len(body)
+    strict = fp.FrameDecoder(strict=True, max_size=CAMERA_SIZE)
+    with contextlib.suppress(fp.FrameProtocolError):
+        strict.feed(body)
+
+
+def _framed(data: bytes) -> bytes:
+    """A valid header in front of fuzzed bytes, so the fuzzer starts inside a frame."""
+    src = _Bytes(data)
+    w, h = 1 + src.uint() % CAMERA_SIZE[0], 1 + src.uint() % CAMERA_SIZE[1]
+    return fp.pack_header(src.uint(4), src.uint(4), w, h, fp.PIXEL_BGR8) + src.rest()
+
+
+def frame_stream_in_frame(data: bytes) -> None:
+    frame_stream(b"\0\0\0\0\0\0" + _framed(data))
+
+
+# -------------------------------------------------------------- decoded frames into vision
+
+_DTYPES = (np.uint8, np.uint8, np.uint8, np.float32, np.float64, np.int16, np.uint16, np.bool_)
+_TRACKER: BlobTracker | None = None
+
+
+def _tracker() -> BlobTracker:
+    global _TRACKER
+    if _TRACKER is None:
+        targets = validate(TargetsConfig,
+                           read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
+        _TRACKER = BlobTracker(targets, VisionConfig(), *CAMERA_SIZE)
+    return _TRACKER
+
+
+def vision_frame(data: bytes) -> None:
+    """Any array a broken camera source could hand over (wrong size, type, shape; all
+    black, all saturated, NaN-laden floats; random pixels), with any time stamp: the tracker
+    returns detections or raises VisionError, nothing else; a state it keeps across frames
+    must survive a bad one."""
+    src = _Bytes(data)
+    kind = src.uint() % 8
+    dtype = _DTYPES[src.uint() % len(_DTYPES)]
+    w, h = CAMERA_SIZE
+    if src.uint() % 4 == 0:  # a wrong size or shape now and then
+        shape: tuple[int, ...] = tuple(src.uint() % 200 for _ in range(1 + src.uint() % 4))
+    else:
+        shape = (h, w, 3)
+    t_raw = src.take(8)
+    t = struct.unpack("<d", t_raw.ljust(8, b"\0"))[0] if src.uint() % 2 else None
+    n = int(np.prod(shape, dtype=np.int64)) if shape else 0
+    if n > 4 * w * h * 3:
+        shape, n = (h, w, 3), h * w * 3
+    if kind == 0:
+        img = np.zeros(shape, dtype)
+    elif kind == 1:
+        img = np.full(shape, 255, dtype) if dtype != np.bool_ else np.ones(shape, dtype)
+    elif kind == 2 and np.issubdtype(dtype, np.floating):
+        img = np.full(shape, np.nan, dtype)
+    else:
+        raw = np.frombuffer(src.rest().ljust(1, b"\0"), np.uint8)
+        img = np.resize(raw, n).reshape(shape).astype(dtype, copy=False) if n else np.zeros(
+            shape, dtype)
+    tracker = _tracker()
+    try:
+        det = tracker.update(img, t)
+    except VisionError:
+        return
+    assert len(det.targets) == len(tracker.names)
+    for target in det.targets:  # a found centroid is a finite point inside the image
+        if target.found:
+            inside = (-0.5 <= target.x_px <= CAMERA_SIZE[0] - 0.5
+                      and -0.5 <= target.y_px <= CAMERA_SIZE[1] - 0.5)
+            assert inside, (target, img.shape, img.dtype, t)
+
+
+# -------------------------------------------------------------------- config and calibration
+
+
+def _write(name: str, data: bytes) -> Path:
+    path = _SCRATCH / name
+    path.write_bytes(data)
+    return path
+
+
+def config_file(data: bytes) -> None:
+    """A companion config file's bytes: it loads, or ConfigError names what is wrong."""
+    path = _write("fuzz.toml", data)
+    with contextlib.suppress(ConfigError):
+        load_companion_config(path)
+
+
+def config_over_defaults(data: bytes) -> None:
+    """Fuzzed tables over the real defaults, so the fuzzer reaches the schema checks."""
+    head = f'include = ["{CONFIG_DIR / "companion_default.toml"}"]\n'.encode()
+    config_file(head + data)
+
+
+def calibration_file(data: bytes) -> None:
+    """A calibration file (YAML/JSON via OpenCV, or TOML): loads, or CalibrationError."""
+    suffix = (".yaml", ".json", ".toml", ".xml")[data[0] % 4] if data else ".yaml"
+    path = _write("calib" + suffix, data[1:])
+    with contextlib.suppress(ConfigError):
+        load_calibration(path)
+
+
+# -------------------------------------------------------------------- control socket, CLI
+
+_SERVER: ControlServer | None = None
+
+
+async def _echo(args: dict) -> dict:
+    return dict(args)
+
+
+def control_line(data: bytes) -> None:
+    """One control-socket line: always an answer dict, never an exception."""
+    global _SERVER
+    if _SERVER is None:
+        _SERVER = ControlServer(_SCRATCH / "c.sock")
+        for op in ("arm", "disarm", "mode", "takeoff", "param_get", "engage"):
+            _SERVER.register(op, _echo)
+    resp = asyncio.run(_SERVER.handle_line(data))
+    assert isinstance(resp, dict) and isinstance(resp["ok"], bool)
+
+
+def cli_args(data: bytes) -> None:
+    """`ibvs` arguments (parsing only: nothing is run): parsed, or argparse's usage error."""
+    from companion.cli import SUBCOMMANDS, build_parser
+
+    words = data.decode("utf-8", "replace").split("\0")[:12]
+    names = list(SUBCOMMANDS)
+    if words and words[0][:1].isdigit():
+        words[0] = names[int(words[0][0]) % len(names)]
+    selected = words[0] if words and words[0] in SUBCOMMANDS else None
+    parser = build_parser(selected)
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            parser.parse_args(words)
+        except SystemExit as exc:
+            assert exc.code in (0, 2), exc.code
+
+
+TARGETS: dict[str, Callable[[bytes], None]] = {
+    "frame_stream": frame_stream,
+    "frame_stream_in_frame": frame_stream_in_frame,
+    "vision_frame": vision_frame,
+    "config_file": config_file,
+    "config_over_defaults": config_over_defaults,
+    "calibration_file": calibration_file,
+    "control_line": control_line,
+    "cli_args": cli_args,
+}
+
+
+def seeds(name: str) -> list[bytes]:
+    """A few valid inputs per target, so a short campaign starts deep inside the parser."""
+    frame = fp.pack_frame(1, 40_000, np.zeros((120, 160, 3), np.uint8))
+    tick = fp.pack_tick(2, 60_000)
+    head = fp.pack_header(3, 1, 16, 8, fp.PIXEL_GRAY8)
+    crc_bad = head[:40] + struct.pack("<I", zlib.crc32(head[:40]) ^ 1)
+    defaults = (CONFIG_DIR / "companion_default.toml").read_bytes()
+    calib = (Path(__file__).resolve().parents[2] / "deploy" / "camera_calibration.yaml")
+    return {
+        "frame_stream": [b"\0" * 6 + frame + tick, b"\0" * 6 + b"junk" + tick + crc_bad],
+        "frame_stream_in_frame": [bytes(8) + bytes(100)],
+        "vision_frame": [bytes([3, 0, 1]) + os.urandom(64), bytes([0, 3, 1])],
+        "config_file": [defaults, b'include = ["nope.toml"]\n'],
+        "config_over_defaults": [b"[gains]\nk = 0.5\n", b'[service]\nclock = "lockstep"\n'],
+        "calibration_file": [b"\0" + calib.read_bytes() if calib.exists() else b"\0"],
+        "control_line": [b'{"op": "arm", "args": {"force": false}}', b'{"op": "ping"}'],
+        "cli_args": [b"run\0--config\0x.toml", b"demo\0--seed\x003"],
+    }[name]
