@@ -8,8 +8,10 @@ that is not installed or fails is reported as such instead of stopping the run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
+import sys
 import time
 
 import numpy as np
@@ -74,11 +76,12 @@ def bench_control_step(n_targets: int, repeats: int) -> dict:
     return percentiles_us(samples)
 
 
-def run(args: argparse.Namespace) -> int:
+def measure(only: str, repeats: int) -> dict:
+    """Every figure, keyed by title; a bench that is missing or fails is a string instead."""
     results: dict = {}
     for n in (4, 16):
-        results[f"control_step_{n}_targets"] = bench_control_step(n, args.repeats)
-    if args.only == "all":
+        results[f"control_step_{n}_targets"] = bench_control_step(n, repeats)
+    if only == "all":
         for title, module, func, _target in EXTRA_BENCHES:
             try:
                 results[title] = getattr(importlib.import_module(module), func)()
@@ -86,9 +89,17 @@ def run(args: argparse.Namespace) -> int:
                 results[title] = "not available in this build"
             except Exception as exc:  # a benchmark never fails the command
                 results[title] = f"failed: {type(exc).__name__}: {exc}"
+    return results
+
+
+def run(args: argparse.Namespace) -> int:
     if args.json:
+        # stdout carries the JSON document alone: the benches' progress lines go to stderr
+        with contextlib.redirect_stdout(sys.stderr):
+            results = measure(args.only, args.repeats)
         print(json.dumps(results, indent=2))
         return 0
+    results = measure(args.only, args.repeats)
     from rich.console import Console
     from rich.table import Table
 

@@ -1,6 +1,7 @@
 """Validated configuration shared by the companion, the stand-in and the paper run.
 
-TOML files in `configs/`. A file may pull in others with `include = ["a.toml", ...]`
+TOML files; the defaults are in `CONFIG_DIR` (the source tree's `configs/`, shipped in the
+wheel as `companion/configs/`). A file may pull in others with `include = ["a.toml", ...]`
 (paths relative to the including file; later files and the including file win, tables are
 merged key by key). Every error names the file, the dotted key and what is wrong, and is
 raised as `ConfigError` (never a raw traceback from the parser or the validator).
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 import sys
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -24,7 +26,18 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+def _config_dir() -> Path:
+    """The default configs: `companion/configs/` in an installed wheel (setup.py maps the
+    top-level `configs/` there), else the source tree's `configs/` (a checkout or an editable
+    install, where the package folder is the source folder)."""
+    packaged = resources.files("companion") / "configs"
+    if isinstance(packaged, Path) and packaged.is_dir():
+        return packaged
+    return Path(__file__).resolve().parent.parent / "configs"
+
+
+CONFIG_DIR = _config_dir()
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]

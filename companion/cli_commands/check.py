@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import time
-from pathlib import Path
 from typing import Any
 
 from companion import preflight
@@ -32,9 +31,10 @@ from companion.cli_commands._common import (
     run_async,
     say,
 )
+from companion.config import CONFIG_DIR
 from companion.preflight import Finding, StreamSample
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "companion_default.toml"
+DEFAULT_CONFIG = CONFIG_DIR / "companion_default.toml"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

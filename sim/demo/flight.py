@@ -43,9 +43,9 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 
 from companion.config import CONFIG_DIR  # noqa: E402
+from sim.demo.child_env import companion_cli_env  # noqa: E402
 from sim.demo.probe import CompanionProbe  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[2]
 START_NED_M = (2.0, 1.5, -3.0)
 GOAL_NED_M = (0.0, 0.0, -1.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
@@ -307,8 +307,9 @@ class Process:
         self.name = name
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen([sys.executable, "-m", "companion.cli", *argv], cwd=REPO,
-                                     stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.proc = subprocess.Popen([sys.executable, "-m", "companion.cli", *argv],
+                                     cwd=log_path.parent, stdout=self._log,
+                                     stderr=subprocess.STDOUT, env=companion_cli_env(env))
         self.pid = self.proc.pid
 
     def exited(self) -> int | None:
@@ -851,7 +852,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     """Fly `spec`: start both processes, run the plan, stop both, score. Never raises for a
     failed flight (FlightResult.failure says what happened); raises ValueError for bad specs."""
     say = spec.say or (lambda _text: None)
-    out_dir = Path(spec.out_dir).resolve()  # the processes run in the repository folder
+    out_dir = Path(spec.out_dir).resolve()  # the processes run in this folder
     spec.check()  # a clear error before anything starts
     for sub in ("truth", "companion"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)

@@ -125,16 +125,19 @@ def run(args: argparse.Namespace) -> int:
 
 def _code_version() -> dict | None:
     """The commit flown and the tracked files changed since (a campaign is only as
-    replayable as its code)."""
+    replayable as its code); None outside a git checkout (an installed wheel)."""
     import subprocess
 
-    from sim.demo.flight import REPO
+    from sim.demo.child_env import import_root
 
+    repo = import_root()
+    if not (repo / ".git").exists():
+        return None
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True,
                               text=True, timeout=10, check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=REPO, capture_output=True, text=True, timeout=10,
+                               cwd=repo, capture_output=True, text=True, timeout=10,
                                check=True).stdout.split("\n")
     except (OSError, subprocess.SubprocessError):
         return None
