@@ -1,13 +1,12 @@
 """What the `ibvs mode/arm/disarm/takeoff/status/engage/disengage/check` commands share.
 
 Routing (DESIGN.md, "Processes, ports and links"): when a companion runs (its control socket
-answers) a command goes through it, because the companion owns the link; a `--connect` that
-would bind a local port (udpin/tcpin) or open a serial port is then refused, since it would
-steal part of the companion's stream. Otherwise the command opens the link itself
-(`--connect`, default udpin:0.0.0.0:14540) and closes it on exit.
+answers) a command goes through it (companion/client.py), because the companion owns the
+link; a `--connect` that would bind a local port (udpin/tcpin) or open a serial port is then
+refused, since it would steal part of the companion's stream. Otherwise the command opens the
+link itself (`--connect`, default udpin:0.0.0.0:14540) and closes it on exit.
 
-Exit codes: 0 accepted and confirmed by the HEARTBEAT; 2 bad usage; 3 refused / denied;
-4 timed out (no answer, or no confirmation); 5 no link / no companion / companion error.
+Exit codes and the lines that report outcomes: companion/cli_commands/outcomes.py.
 """
 
 from __future__ import annotations
@@ -19,13 +18,20 @@ import logging
 import socket
 import sys
 from collections.abc import Awaitable, Callable
-from typing import Any
+from typing import Any, TypeVar
 
-EXIT_OK = 0
-EXIT_USAGE = 2
-EXIT_REFUSED = 3
-EXIT_TIMEOUT = 4
-EXIT_LINK = 5
+from companion.cli_commands.outcomes import (
+    EXIT_LINK,
+    EXIT_OK,
+    EXIT_USAGE,
+    Outcome,
+    command_outcome,
+    error_outcome,
+)
+from companion.client import CommandResult, CompanionClient, CompanionError, NoCompanion
+
+T = TypeVar("T")
+Forward = Callable[[CompanionClient], Awaitable[CommandResult]]
 
 DEFAULT_URL = "udpin:0.0.0.0:14540"
 
@@ -52,33 +58,19 @@ def err(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def exit_code_for(result: Any) -> int:
-    """Exit code for a CommandResult: 0 only when accepted AND confirmed."""
-    if result.result is None:
-        return EXIT_TIMEOUT
-    if not result.accepted:
-        return EXIT_REFUSED
-    if result.confirmed is False:
-        return EXIT_TIMEOUT
-    return EXIT_OK
+def show(outcome: Outcome) -> int:
+    """Print an outcome's line (stdout when OK, else stderr); its exit code."""
+    (say if outcome.ok else err)(outcome.line)
+    return outcome.code
 
 
-def report(result: Any) -> int:
+def report(result: CommandResult) -> int:
     """Print what the autopilot reported and return the exit code."""
-    code = exit_code_for(result)
-    line = result.describe()
-    if code == EXIT_OK:
-        say(f"OK: {line}")
-    elif code == EXIT_REFUSED:
-        err(f"REFUSED: {line}")
-    else:
-        err(f"TIMED OUT: {line}")
-    return code
+    return show(command_outcome(result))
 
 
 async def companion_running(args: argparse.Namespace) -> bool:
-    from companion.link.control_socket import is_companion_running
-    return await is_companion_running(args.socket)
+    return await CompanionClient(args.socket).running()
 
 
 def direct_link_allowed(url: str) -> str | None:
@@ -149,10 +141,10 @@ async def with_link(args: argparse.Namespace,
         await link.close()
 
 
-async def route(args: argparse.Namespace, op: str, op_args: dict[str, Any],
-                direct: Callable[[Any], Awaitable[int]],
-                timeout_s: float = 30.0) -> int:
-    """Through the companion when one runs, else over our own link (see module doc)."""
+async def route(args: argparse.Namespace, forward: Forward,
+                direct: Callable[[Any], Awaitable[int]]) -> int:
+    """Through the companion when one runs (`forward(client)`), else over our own link
+    (`direct(link)`); see the module doc."""
     if await companion_running(args):
         if args.connect:
             why = direct_link_allowed(args.connect)
@@ -160,54 +152,35 @@ async def route(args: argparse.Namespace, op: str, op_args: dict[str, Any],
                 err(why)
                 return EXIT_LINK
             return await with_link(args, direct)
-        return await via_companion(args, op, op_args, timeout_s)
+        return await via_companion(args, forward)
     return await with_link(args, direct)
 
 
-async def via_companion(args: argparse.Namespace, op: str, op_args: dict[str, Any],
-                        timeout_s: float = 30.0) -> int:
+async def via_companion(args: argparse.Namespace, forward: Forward) -> int:
     """Send a forwarded autopilot command through the companion and report its ack."""
-    from companion.link.control_socket import ControlClient, ControlError
-    from companion.link.mavlink_link import CommandResult
     try:
-        async with ControlClient(args.socket) as client:
-            result = await client.request(op, op_args, timeout_s=timeout_s)
-    except ControlError as exc:
-        return _control_error(exc)
+        async with CompanionClient(args.socket) as companion:
+            result = await forward(companion)
+    except CompanionError as exc:
+        return show(error_outcome(exc))
     say("(through the running companion)")
-    return report(CommandResult.from_dict(result))
+    return report(result)
 
 
-def _control_error(exc: Any) -> int:
-    code = getattr(exc, "code", "error")
-    if code == "refused":
-        err(f"REFUSED by the companion: {exc}")
-        return EXIT_REFUSED
-    if code == "timeout":
-        err(f"TIMED OUT: {exc}")
-        return EXIT_TIMEOUT
-    if code == "bad_request":
-        err(f"bad request: {exc}")
-        return EXIT_USAGE
-    err(f"COMPANION: {exc}")
-    return EXIT_LINK
-
-
-async def companion_request(args: argparse.Namespace, op: str,
-                            op_args: dict[str, Any] | None = None,
-                            timeout_s: float = 10.0) -> tuple[int, dict[str, Any] | None]:
+async def companion_request(args: argparse.Namespace,
+                            ask: Callable[[CompanionClient], Awaitable[T]]
+                            ) -> tuple[int, T | None]:
     """A request only a running companion can answer (engage, disengage, its status)."""
-    from companion.link.control_socket import ControlClient, ControlError, default_socket_path
+    companion = CompanionClient(args.socket)
     try:
-        async with ControlClient(args.socket) as client:
-            return EXIT_OK, await client.request(op, op_args or {}, timeout_s=timeout_s)
-    except ControlError as exc:
-        if exc.code == "no_companion":
-            path = args.socket or default_socket_path()
-            err(f"no companion is running (nothing answers on {path}); start one with "
-                "`ibvs run --config FILE`")
-            return EXIT_LINK, None
-        return _control_error(exc), None
+        async with companion:
+            return EXIT_OK, await ask(companion)
+    except NoCompanion:
+        err(f"no companion is running (nothing answers on {companion.path}); start one with "
+            "`ibvs run --config FILE`")
+        return EXIT_LINK, None
+    except CompanionError as exc:
+        return show(error_outcome(exc)), None
 
 
 def run_async(coro: Awaitable[int]) -> int:

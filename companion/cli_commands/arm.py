@@ -17,4 +17,4 @@ def run(args: argparse.Namespace) -> int:
     async def direct(link) -> int:
         return report(await link.arm(force=args.force))
 
-    return run_async(route(args, "arm", {"force": args.force}, direct))
+    return run_async(route(args, lambda companion: companion.arm(force=args.force), direct))

@@ -20,10 +20,6 @@ from typing import Any
 
 from companion import preflight
 from companion.cli_commands._common import (
-    EXIT_LINK,
-    EXIT_OK,
-    EXIT_REFUSED,
-    EXIT_USAGE,
     add_link_arguments,
     companion_running,
     direct_link_allowed,
@@ -32,6 +28,7 @@ from companion.cli_commands._common import (
     run_async,
     say,
 )
+from companion.cli_commands.outcomes import EXIT_LINK, EXIT_OK, EXIT_REFUSED, EXIT_USAGE
 from companion.preflight import Finding, StreamSample
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "companion_default.toml"
@@ -118,10 +115,10 @@ async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[
 
 async def _link_checks_companion(args: argparse.Namespace,
                                  cfg: Any) -> tuple[list[Finding], int]:
-    from companion.link.control_socket import ControlClient, ControlError
+    from companion.client import CompanionClient, CompanionError
     try:
-        async with ControlClient(args.socket) as client:
-            snap = await client.request("link_status")
+        async with CompanionClient(args.socket) as companion:
+            snap = await companion.link_status()
             ap = snap.get("autopilot")
             hb = snap.get("heartbeat") or {}
             if ap is None:
@@ -138,14 +135,14 @@ async def _link_checks_companion(args: argparse.Namespace,
             values: dict[str, Any] = {}
             for name in preflight.params_for(ap["dialect"]):
                 try:
-                    values[name] = (await client.request("param_get", {"name": name}))["value"]
-                except ControlError:
+                    values[name] = await companion.param_value(name)
+                except CompanionError:
                     values[name] = None
             findings += _param_findings(ap["dialect"], values, cfg,
                                         position=float(rates.get("LOCAL_POSITION_NED", 0)) > 0)
             findings += preflight.check_link_quality(snap.get("counters") or {})
             return findings, EXIT_OK
-    except ControlError as exc:
+    except CompanionError as exc:
         return [Finding("link", "fail", f"the companion did not answer: {exc}")], EXIT_LINK
 
 

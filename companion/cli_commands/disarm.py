@@ -21,4 +21,5 @@ def run(args: argparse.Namespace) -> int:
     async def direct(link) -> int:
         return report(await link.disarm(force=args.force))
 
-    return run_async(route(args, "disarm", {"force": args.force}, direct))
+    return run_async(route(args, lambda companion: companion.disarm(force=args.force),
+                           direct))

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import argparse
 
-from companion.cli_commands._common import EXIT_OK, add_link_arguments, companion_request, say
-from companion.cli_commands._common import run_async as _run_async
-from companion.cli_commands.engage import describe
+from companion.cli_commands._common import add_link_arguments, companion_request, run_async, show
+from companion.cli_commands.outcomes import servo_outcome
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -16,9 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     async def go() -> int:
-        code, result = await companion_request(args, "disengage")
-        if code == EXIT_OK and result is not None:
-            say(f"OK: {describe(result)}")
-        return code
+        code, reply = await companion_request(args, lambda companion: companion.disengage())
+        return show(servo_outcome(reply)) if reply is not None else code
 
-    return _run_async(go())
+    return run_async(go())

@@ -8,25 +8,17 @@ from __future__ import annotations
 
 import argparse
 
-from companion.cli_commands._common import EXIT_OK, add_link_arguments, companion_request, say
-from companion.cli_commands._common import run_async as _run_async
+from companion.cli_commands._common import add_link_arguments, companion_request, run_async, show
+from companion.cli_commands.outcomes import servo_outcome
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_link_arguments(parser)
 
 
-def describe(result: dict) -> str:
-    state = result.get("state", "?")
-    detail = result.get("detail") or result.get("reason") or ""
-    return f"companion state: {state}" + (f" ({detail})" if detail else "")
-
-
 def run(args: argparse.Namespace) -> int:
     async def go() -> int:
-        code, result = await companion_request(args, "engage")
-        if code == EXIT_OK and result is not None:
-            say(f"OK: {describe(result)}")
-        return code
+        code, reply = await companion_request(args, lambda companion: companion.engage())
+        return show(servo_outcome(reply)) if reply is not None else code
 
-    return _run_async(go())
+    return run_async(go())

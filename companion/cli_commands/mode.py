@@ -9,14 +9,8 @@ from __future__ import annotations
 
 import argparse
 
-from companion.cli_commands._common import (
-    EXIT_USAGE,
-    add_link_arguments,
-    err,
-    report,
-    route,
-    run_async,
-)
+from companion.cli_commands._common import add_link_arguments, err, report, route, run_async
+from companion.cli_commands.outcomes import EXIT_USAGE
 from companion.link import modes
 
 
@@ -53,4 +47,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"asking for {info.label} ...", flush=True)
         return report(await link.set_mode(args.name, confirm_timeout_s=args.confirm_timeout))
 
-    return run_async(route(args, "mode", {"name": args.name}, direct))
+    return run_async(route(args, lambda companion: companion.mode(args.name), direct))

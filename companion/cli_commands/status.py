@@ -11,8 +11,6 @@ import asyncio
 import json
 
 from companion.cli_commands._common import (
-    EXIT_LINK,
-    EXIT_OK,
     add_link_arguments,
     companion_request,
     companion_running,
@@ -20,6 +18,7 @@ from companion.cli_commands._common import (
     say,
     with_link,
 )
+from companion.cli_commands.outcomes import EXIT_LINK, EXIT_OK
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,15 +79,13 @@ def run(args: argparse.Namespace) -> int:
 
     async def go() -> int:
         if not args.connect and await companion_running(args):
-            code, result = await companion_request(args, "status")
-            if result is None:
+            code, status = await companion_request(args, lambda companion: companion.status())
+            if status is None:
                 return code
             if args.json:
-                say(json.dumps(result, indent=2, default=str))
+                say(json.dumps(status.raw, indent=2, default=str))
             else:
-                for line in format_companion(result.get("companion") or {}):
-                    say(line)
-                for line in format_link(result.get("link") or {}):
+                for line in format_companion(status.companion) + format_link(status.link):
                     say(line)
             return EXIT_OK
         return await with_link(args, direct)

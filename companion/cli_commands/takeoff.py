@@ -10,14 +10,8 @@ from __future__ import annotations
 import argparse
 import math
 
-from companion.cli_commands._common import (
-    EXIT_USAGE,
-    add_link_arguments,
-    err,
-    report,
-    route,
-    run_async,
-)
+from companion.cli_commands._common import add_link_arguments, err, report, route, run_async
+from companion.cli_commands.outcomes import EXIT_USAGE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,4 +28,4 @@ def run(args: argparse.Namespace) -> int:
     async def direct(link) -> int:
         return report(await link.takeoff(args.alt))
 
-    return run_async(route(args, "takeoff", {"alt_m": args.alt}, direct))
+    return run_async(route(args, lambda companion: companion.takeoff(args.alt), direct))

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from companion.cli import main
-from companion.cli_commands._common import (
+from companion.cli_commands.outcomes import (
     EXIT_LINK,
     EXIT_OK,
     EXIT_REFUSED,
