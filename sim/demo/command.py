@@ -64,7 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from sim.demo.flight import FlightSpec, gains_file, run_flight
+    from sim.demo.flight import run_flight
+    from sim.demo.spec import FlightSpec, gains_file
 
     console = Console(highlight=False)
     for name in ("sim_limit", "wall_limit"):

@@ -1,7 +1,7 @@
 """A Monte Carlo campaign of randomized demo flights (issue 5 section 4).
 
 Flight K (K = seed, seed + 1, ...) flies the scenario `sim.sweep.scenario.draw_scenario(K)`
-with the demo's flight plan (sim/demo/flight.py) in a worker process; each flight starts
+with the demo's flight plan (sim/demo/plan.py) in a worker process; each flight starts
 its own stand-in and companion on fresh ports. `ibvs demo --seed K --randomize` (plus the
 campaign's --dialect and --gains) replays flight K: it builds the same FlightSpec through
 `flight_spec` below.
@@ -52,7 +52,7 @@ def flight_spec(seed: int, dialect: str = "px4", gains: str = "tuned", out_dir: 
     """The randomized FlightSpec of flight `seed` and its Scenario (shared with `ibvs demo
     --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields (ports,
     output, progress) that do not change what is flown up to the end of the scored hold."""
-    from sim.demo.flight import FlightSpec
+    from sim.demo.spec import FlightSpec
     from sim.sweep.scenario import randomized_spec
 
     fields = {"sim_limit_s": FLIGHT_SIM_LIMIT_S, **overrides}

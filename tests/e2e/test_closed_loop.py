@@ -1,5 +1,5 @@
 """Closed-loop flights: `ibvs sim --lockstep` and `ibvs run` as separate processes, real
-MAVLink over loopback, the flight plan of `ibvs demo` (sim/demo/flight.py), both dialects.
+MAVLink over loopback, the flight plan of `ibvs demo` (sim/demo/plan.py), both dialects.
 
 Deterministic (lockstep, seeded faults) and faster than real time. Each flight is flown once
 per module (module-scoped fixtures) and shared by its assertions; every flight has a
@@ -259,7 +259,7 @@ FAULTS = {
 
 
 # Under 10 % loss the plan's commands (arm, takeoff, mode) retry on the wall clock: the demo
-# runs the lockstep at wall-clock pace while one is in flight (sim/demo/flight.py), so the
+# runs the lockstep at wall-clock pace while one is in flight (sim/demo/orchestrator.py), so the
 # flight before engagement is the same every run.
 @pytest.fixture(scope="module", params=sorted(FAULTS))
 def faulty(request, tmp_path_factory):

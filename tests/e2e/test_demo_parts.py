@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 from pathlib import Path
 
@@ -9,7 +11,9 @@ import numpy as np
 import pytest
 
 from sim.demo.analysis import CompanionLog, Truth, summarize
-from sim.demo.flight import FlightSpec, Ports, choose_ports, flight_config, gains_file
+from sim.demo.flight_config import flight_config
+from sim.demo.ports import Ports, choose_ports
+from sim.demo.spec import FlightSpec, gains_file
 
 
 def test_generated_config_loads_for_both_processes(tmp_path):
@@ -43,6 +47,22 @@ def test_tuned_gains_file_is_the_default_and_loads(tmp_path):
     assert (cfg.gains.k, cfg.gains.sigma, cfg.gains.c, cfg.gains.lambda_) == (0.9, 0.03, 3.0,
                                                                              0.05)
     assert cfg.estimator.freeze_adaptation_when_saturated and cfg.estimator.input_gain_from_imu
+
+
+def test_spec_tables_merge_into_the_generated_tables(tmp_path):
+    """A spec table given as a dotted name or with a sub-table merges key by key over the
+    flight's own (here the GCS stream rates and the API link's ports)."""
+    from sim.config import load_sim_config
+
+    spec = FlightSpec(out_dir=tmp_path, tables={"links.api": {"bind_port": 15001},
+                                                "telemetry": {"normal": {"ATTITUDE": 50.0}}})
+    path = tmp_path / "flight.toml"
+    path.write_text(flight_config(spec, Ports(), tmp_path, tmp_path / "c.sock"))
+    cfg = load_sim_config(path)
+    assert (cfg.links.api.bind_port, cfg.links.api.remote_port) == (15001, 14540)
+    assert cfg.telemetry.normal == {"LOCAL_POSITION_NED": 10.0, "HEARTBEAT": 1.0,
+                                    "ATTITUDE": 50.0}
+    assert path.read_text().startswith("# Written by `ibvs demo`")
 
 
 def test_unknown_gains_are_a_clear_error():
@@ -146,9 +166,10 @@ def test_commands_are_paced_only_under_link_faults(tmp_path):
 
 
 def test_leaving_offboard_is_judged_from_heartbeats_after_engagement():
-    from sim.demo.flight import OFFBOARD_MODES, Orchestrator
+    from sim.demo.plan import OFFBOARD_MODES
+    from sim.demo.telemetry import Telemetry
 
-    o = Orchestrator.__new__(Orchestrator)  # the telemetry bookkeeping only, no socket
+    o = Telemetry(say=lambda _text: None)
     o.mode, o.mode_seen_t, o.mode_log = "hold", 8.0, [(3.0, "takeoff"), (5.0, "hold")]
     # engaged at 9 s; the HEARTBEAT that showed OFFBOARD was lost: nothing seen since
     assert o.first_mode_since(9.0, exclude=OFFBOARD_MODES) is None
@@ -190,19 +211,46 @@ def test_the_demo_fails_when_the_scores_say_not_converged():
     assert "not scored" in _verdict(SimpleNamespace(ok=True, failure=None, summary=None))
 
 
-def _plan(tmp_path, **spec_kw):
-    from sim.demo.flight import Orchestrator, Plan
+class _QuietPeer:
+    """A PlanPeer without sockets or processes: the plan's timing only."""
 
-    o = Orchestrator.__new__(Orchestrator)  # no sockets: the plan's timing only
-    return Plan(FlightSpec(out_dir=tmp_path, **spec_kw), tmp_path / "c.sock", o)
+    lockstep = True
+    probe = None
+
+    def __init__(self) -> None:
+        from sim.demo.telemetry import Telemetry
+
+        self.telemetry = Telemetry(say=self.say)
+        self.said: list[str] = []
+
+    def say(self, text: str) -> None:
+        self.said.append(text)
+
+    def command_started(self, requests_before=None) -> None:
+        pass
+
+    def pilot_mode(self, name: str) -> None:
+        pass
+
+    def kill_companion(self) -> None:
+        pass
+
+    def kill_standin(self) -> None:
+        pass
+
+
+def _plan(tmp_path, **spec_kw):
+    from sim.demo.plan import Plan
+
+    return Plan(FlightSpec(out_dir=tmp_path, **spec_kw), tmp_path / "c.sock", _QuietPeer())
 
 
 def test_the_plan_acknowledges_ahead_only_where_it_cannot_act(tmp_path):
     """In lockstep the orchestrator acknowledges up to the next point of a fixed 0.2 s grid
-    (sim.demo.flight.LOOK_AHEAD_S) while the plan only watches, so the stand-in need not
+    (sim.demo.plan.LOOK_AHEAD_S) while the plan only watches, so the stand-in need not
     wait for it every tick; never past a time the plan acts at, and while a command runs
     only if its retries are not paced by the wall clock."""
-    from sim.demo.flight import PlanEvent
+    from sim.demo.spec import PlanEvent
 
     tick = 0.02
     plan = _plan(tmp_path, servo_s=12.0, events=[PlanEvent(6.0, "pilot_mode", "hold")])
@@ -223,53 +271,66 @@ def test_the_plan_acknowledges_ahead_only_where_it_cannot_act(tmp_path):
     assert plan.quiet_ticks(15.0, tick, during_call=False) == 0  # paced: every tick
 
 
-def test_the_probe_reads_the_companion_status_and_waits_bounded(tmp_path):
-    """sim/demo/probe.py against a real ControlServer: the last step's time and the count
-    of acting requests, and a wait that gives up."""
+@contextlib.contextmanager
+def _control_server(path, handlers):
+    """A real ControlServer with `handlers` (op -> async fn(server, args)) on its own event
+    loop in a thread, as the companion's is in its own process."""
     import asyncio
     import threading
 
     from companion.link.control_socket import ControlServer
-    from sim.demo.probe import CompanionProbe
 
-    state = {"last_step_t": 1.0}
-    path = tmp_path / "c.sock"
-    ready, stop = threading.Event(), None
+    ready, state = threading.Event(), {}
 
     async def serve():
-        nonlocal stop
         server = ControlServer(path)
-
-        async def status(_args):
-            return {"companion": {**state, "control_requests": server.requests_dispatched}}
-
-        async def arm(_args):
-            return {}
-        server.register("status", status)
-        server.register("arm", arm)
+        for op, fn in handlers.items():
+            server.register(op, functools.partial(fn, server))
         await server.start()
-        stop = asyncio.Event()
+        state["stop"] = asyncio.Event()
         ready.set()
-        await stop.wait()
+        await state["stop"].wait()
         await server.close()
 
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_until_complete, args=(serve(),), daemon=True)
     thread.start()
     assert ready.wait(10.0)
-    probe = CompanionProbe(path)
     try:
-        assert probe.control_requests() == 0  # status requests are not counted
-        assert probe.wait_stepped(1.0, 1.0)
-        assert not probe.wait_stepped(1.02, 0.05) and probe.timeouts == 1
-        state["last_step_t"] = 1.02
-        assert probe.wait_stepped(1.02, 1.0)
-        asyncio.run_coroutine_threadsafe(server_request(path, "arm"), loop).result(10.0)
-        assert probe.wait_dispatched(0, 1.0) and probe.control_requests() == 1
+        yield loop
     finally:
-        probe.close()
-        loop.call_soon_threadsafe(stop.set)
+        loop.call_soon_threadsafe(state["stop"].set)
         thread.join(10.0)
+
+
+def test_the_probe_reads_the_companion_status_and_waits_bounded(tmp_path):
+    """sim/demo/probe.py against a real ControlServer: the last step's time and the count
+    of acting requests, and a wait that gives up."""
+    import asyncio
+
+    from sim.demo.probe import CompanionProbe
+
+    state = {"last_step_t": 1.0}
+    path = tmp_path / "c.sock"
+
+    async def status(server, _args):
+        return {"companion": {**state, "control_requests": server.requests_dispatched}}
+
+    async def arm(_server, _args):
+        return {}
+
+    with _control_server(path, {"status": status, "arm": arm}) as loop:
+        probe = CompanionProbe(path)
+        try:
+            assert probe.control_requests() == 0  # status requests are not counted
+            assert probe.wait_stepped(1.0, 1.0)
+            assert not probe.wait_stepped(1.02, 0.05) and probe.timeouts == 1
+            state["last_step_t"] = 1.02
+            assert probe.wait_stepped(1.02, 1.0)
+            asyncio.run_coroutine_threadsafe(server_request(path, "arm"), loop).result(10.0)
+            assert probe.wait_dispatched(0, 1.0) and probe.control_requests() == 1
+        finally:
+            probe.close()
     assert CompanionProbe(tmp_path / "nobody.sock").status() is None
 
 
@@ -278,3 +339,51 @@ async def server_request(path, op):
 
     async with ControlClient(path) as client:
         return await client.request(op)
+
+
+def _call(command, path):
+    from sim.demo.plan_commands import CompanionCall
+
+    call = CompanionCall(command, path, t_sim=2.0)
+    call.start()
+    call.join(20.0)
+    assert not call.is_alive()
+    return call.outcome
+
+
+def test_the_plans_commands_reach_the_companion_and_report_as_ibvs_does(tmp_path):
+    """sim/demo/plan_commands.py: each plan command is one typed request to the companion;
+    its outcome is the exit code and line `ibvs` gives (0 accepted and confirmed, 3 refused,
+    4 not confirmed, 5 no companion)."""
+    from companion.link.control_socket import ControlRefused
+    from companion.link.mavlink_link import CMD_COMPONENT_ARM_DISARM, CommandResult
+    from sim.demo import plan_commands as cmd
+
+    path = tmp_path / "c.sock"
+    seen = []
+
+    async def arm(_server, args):
+        seen.append(("arm", args))
+        return CommandResult(CMD_COMPONENT_ARM_DISARM, 0, 1, 0.1, confirmed=True,
+                             detail="armed").to_dict()
+
+    async def takeoff(_server, args):
+        seen.append(("takeoff", args))
+        return CommandResult(22, 0, 1, 0.1, confirmed=False, detail="still on the ground"
+                             ).to_dict()
+
+    async def engage(_server, _args):
+        raise ControlRefused("the targets are not in view")
+
+    with _control_server(path, {"arm": arm, "takeoff": takeoff, "engage": engage}):
+        armed = _call(cmd.arm(), path)
+        climb = _call(cmd.takeoff(3.14159265), path)
+        refused = _call(cmd.engage(), path)
+    assert (armed.code, armed.line) == (0, "OK: COMPONENT_ARM_DISARM: ACCEPTED (armed)")
+    assert climb.code == 4 and climb.line.startswith("TIMED OUT:")
+    assert refused.code == 3 and "targets are not in view" in refused.line
+    # the height as `ibvs takeoff --alt 3.14159` carries it
+    assert seen == [("arm", {"force": False}), ("takeoff", {"alt_m": 3.14159})]
+    assert cmd.takeoff(3.14159265).label == "takeoff --alt 3.14159"
+    gone = _call(cmd.mode("land"), path)
+    assert gone.code == 5 and gone.line.startswith("COMPANION:")

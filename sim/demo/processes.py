@@ -1,0 +1,73 @@
+"""The flight's two programs as child processes (`python -m companion.cli sim|run ...`),
+each with its output in a file, started and stopped by their own PIDs only."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sim.demo.spec import FlightFailed
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+class Process:
+    """A child process (`python -m companion.cli ...`) with its output in a file."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+        self.name = name
+        self.log_path = log_path
+        self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen([sys.executable, "-m", "companion.cli", *argv], cwd=REPO,
+                                     stdout=self._log, stderr=subprocess.STDOUT, env=env)
+        self.pid = self.proc.pid
+
+    def exited(self) -> int | None:
+        return self.proc.poll()
+
+    def tail(self, n: int = 6) -> str:
+        self._log.flush()
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n:])
+
+    def kill_hard(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        """SIGINT (both programs flush their logs on it), then SIGKILL; by our own PID only."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGINT)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        self._log.close()
+
+
+def wait_for_tcp(port: int, proc: Process, timeout_s: float) -> None:
+    """Until the stand-in's frame server accepts connections (it is then fully up)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.exited() is not None:
+            raise FlightFailed(f"the stand-in exited at start (code {proc.exited()}):\n"
+                               f"{proc.tail()}")
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise FlightFailed(f"the stand-in's frame server did not open port {port} in "
+                       f"{timeout_s:g} s")

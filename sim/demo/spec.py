@@ -1,0 +1,135 @@
+"""What a closed-loop flight is asked to do (`FlightSpec`, `PlanEvent`), how it went
+(`FlightResult`), and the checks a spec passes before anything starts."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion.config import CONFIG_DIR
+from sim.demo.ports import Ports
+
+START_NED_M = (2.0, 1.5, -3.0)
+GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
+
+
+class FlightFailed(Exception):
+    """A flight ended early: a process exited, the stand-in fell silent, a step of the plan
+    was refused, a time limit was reached. The message says which."""
+
+
+def gains_file(gains: str) -> Path:
+    """The gains TOML of "tuned", "paper" or a file path; ValueError when there is none."""
+    path = GAINS_FILES.get(gains, Path(gains))
+    if not path.is_file():
+        raise ValueError(f"--gains: {gains!r} is neither 'tuned', 'paper' nor a TOML file")
+    return path.resolve()
+
+
+@dataclass(frozen=True)
+class PlanEvent:
+    """A scripted disturbance, `after_s` seconds of simulated time after engagement.
+
+    action: "pilot_mode" (the pilot switches the autopilot to mode `arg` from the ground
+    station link, not through the companion), "kill_companion" (SIGKILL to `ibvs run`) or
+    "kill_standin" (SIGKILL to `ibvs sim`: the flight fails).
+    """
+
+    after_s: float
+    action: str
+    arg: str = ""
+
+
+@dataclass
+class FlightSpec:
+    dialect: str = "px4"
+    gains: str = "tuned"  # "tuned", "paper" or a TOML file with a [gains] table
+    seed: int = 0
+    realtime: bool = False
+    out_dir: Path = Path("out/demo")
+    # Extra TOML tables for the generated config, merged over the defaults, e.g.
+    # {"faults": {"frame_drop": 0.1}, "physics": {"rotor_drag_per_s": 0.0}}.
+    tables: dict[str, dict] = field(default_factory=dict)
+    # Where the companion engages: the stand-in spawns the vehicle below it on the floor
+    # (`[scenario] spawn_ned_m`) and the autopilot takes off to its height.
+    start_ned_m: tuple[float, float, float] = START_NED_M
+    takeoff_alt_m: float | None = None  # None: the start's height above the floor
+    start_tolerance_m: float = 0.15
+    hold_s: float = 10.0  # hold after settling (5 % band) before landing
+    servo_s: float | None = None  # fly exactly this long after engagement instead
+    max_servo_s: float = 60.0  # give up on settling after this long
+    events: list[PlanEvent] = field(default_factory=list)
+    # A mode change while the companion flies is a failure unless expected (a failsafe test)
+    allow_mode_change: bool = False
+    observe_after_event_s: float = 15.0  # after a kill: watch the autopilot this long
+    land: bool = True
+    sim_limit_s: float = 240.0
+    wall_limit_s: float = 600.0
+    prefer_default_ports: bool = True
+    # Lockstep at wall-clock pace while a plan command runs (None: when a MAVLink loss or
+    # delay fault is configured). See Orchestrator.ack.
+    pace_commands: bool | None = None
+    say: Callable[[str], None] | None = None  # progress lines (None: silent)
+
+    def link_faults(self) -> bool:
+        """A MAVLink loss or delay fault is configured (spec.tables["faults"])."""
+        f = self.tables.get("faults", {})
+        return any(float(f.get(key, 0.0) or 0.0) > 0.0
+                   for key in ("mavlink_loss", "mavlink_delay_ms", "mavlink_jitter_ms"))
+
+    def paces_commands(self) -> bool:
+        return self.link_faults() if self.pace_commands is None else self.pace_commands
+
+    def takeoff_altitude_m(self) -> float:
+        return -self.start_ned_m[2] if self.takeoff_alt_m is None else self.takeoff_alt_m
+
+    def check(self) -> None:
+        """Raise ValueError naming what is wrong with this spec (before anything starts)."""
+        if self.dialect not in ("px4", "ardupilot"):
+            raise ValueError(f"dialect must be px4 or ardupilot, got {self.dialect!r}")
+        gains_file(self.gains)
+        start = tuple(self.start_ned_m)
+        if len(start) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v)
+                                      for v in start):
+            raise ValueError(f"start_ned_m must be 3 finite numbers (NED, m), got {start!r}")
+        if not 0.5 <= self.takeoff_altitude_m() <= 100.0:
+            raise ValueError(f"the takeoff height must be 0.5..100 m, got "
+                             f"{self.takeoff_altitude_m():g} m (start_ned_m z = {start[2]:g})")
+
+
+@dataclass
+class FlightResult:
+    ok: bool
+    failure: str | None
+    summary: dict | None
+    out_dir: Path
+    truth_csv: Path | None
+    flight_log: Path | None
+    ports: Ports
+    lockstep: bool
+    wall_s: float
+    sim_s: float
+    loop_wall_s: float  # wall time of the flight itself (without process start-up)
+    loop_sim_s: float
+    plan_times: dict[str, float]  # simulated time of each plan step
+    plan_wall_times: dict[str, float]  # the wall clock (monotonic) at each plan step
+    statustexts: list[tuple[float, str]]
+    mode_log: list[tuple[float, str]]  # (simulated time the HEARTBEAT showed it, mode)
+    exit_codes: dict[str, int | None]  # of both processes after the flight
+    # (t, the command as `ibvs` reads it, the exit code `ibvs` gives for its outcome)
+    commands: list[tuple[float, str, int]]
+
+    def rtf(self) -> float:
+        """Real-time factor of the flight itself (simulated s per wall s, no start-up)."""
+        return self.loop_sim_s / self.loop_wall_s if self.loop_wall_s > 0 else 0.0
+
+    def servo_rtf(self) -> float | None:
+        """Real-time factor while the companion servos (engaged to the end of the servo): the
+        closed loop proper, without the take-off's commands."""
+        t, w = self.plan_times, self.plan_wall_times
+        if not {"servo", "servo_end"} <= set(t) or not {"servo", "servo_end"} <= set(w):
+            return None
+        wall = w["servo_end"] - w["servo"]
+        return (t["servo_end"] - t["servo"]) / wall if wall > 0 else None
