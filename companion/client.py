@@ -172,9 +172,11 @@ class CompanionClient:
         """The companion's MavlinkLink.snapshot() plus the autopilot's recent STATUSTEXTs."""
         return await self._request("link_status", {}, timeout_s)
 
-    async def param_value(self, name: str, timeout_s: float = REQUEST_TIMEOUT_S) -> float:
-        """An autopilot parameter read through the companion (CompanionRefused: no answer)."""
-        return float((await self._request("param_get", {"name": name}, timeout_s))["value"])
+    async def param_value(self, name: str,
+                          timeout_s: float = REQUEST_TIMEOUT_S) -> float | int:
+        """An autopilot parameter read through the companion: an int for integer types
+        (companion/link/params.py). CompanionRefused when the autopilot did not answer."""
+        return (await self._request("param_get", {"name": name}, timeout_s))["value"]
 
     async def _command(self, op: str, args: dict[str, Any], timeout_s: float) -> CommandResult:
         return CommandResult.from_dict(await self._request(op, args, timeout_s))

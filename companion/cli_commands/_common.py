@@ -28,7 +28,8 @@ from companion.cli_commands.outcomes import (
     command_outcome,
     error_outcome,
 )
-from companion.client import CommandResult, CompanionClient, CompanionError, NoCompanion
+from companion.client import CompanionClient, CompanionError, NoCompanion
+from companion.link.mavlink_link import CommandResult
 
 T = TypeVar("T")
 Forward = Callable[[CompanionClient], Awaitable[CommandResult]]

@@ -21,7 +21,8 @@ from companion.cli_commands.outcomes import (
     error_outcome,
     servo_outcome,
 )
-from companion.client import CommandResult, CompanionClient, CompanionError, ServoReply
+from companion.client import CompanionClient, CompanionError, ServoReply
+from companion.link.mavlink_link import CommandResult
 
 EXIT_CRASHED = 1  # the call itself failed (a bug, not an answer)
 
