@@ -1,15 +1,17 @@
 """A synchronous look at the companion from the demo's orchestrator, over its control socket.
 
 In lockstep the orchestrator holds the stand-in's tick while a plan command is sent, so the
-command lands at a tick fixed by simulated time. It used to hold it for a fixed 0.2 s of wall
-time per command, guessing how long the companion takes; the probe asks instead:
-`wait_stepped(t)` (the companion has finished its step at t: a request it handles itself
-lands at its next step) and `wait_dispatched(n)` (the companion has handed the command to
-its handler, which puts a forwarded MAVLink command on the wire in the same step of its
-event loop). Both are bounded; on a timeout the caller holds the tick as before.
+command lands at a tick fixed by simulated time. Rather than guess how long the companion
+takes, the probe asks it: `wait_stepped(t)` (the companion has finished its step at t: a
+request it handles itself lands at its next step) and `wait_dispatched(n)` (the companion
+has handed the command to its handler, which puts a forwarded MAVLink command on the wire in
+the same step of its event loop). Both are bounded; on a timeout the caller holds the tick
+for a fixed wall time instead (sim/demo/plan.py, sim/demo/orchestrator.py).
 
-The protocol is the control socket's (companion/link/control_socket.py: JSON lines); the
-client is written here, blocking, because the orchestrator's loop is not asyncio.
+The protocol is the control socket's (companion/link/control_socket.py: JSON lines). This
+client is blocking, polling `status` on one persistent connection every 0.5 ms, because the
+orchestrator's loop is not asyncio; the plan's commands themselves go through
+companion/client.py (sim/demo/plan_commands.py).
 """
 
 from __future__ import annotations
