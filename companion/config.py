@@ -30,6 +30,7 @@ else:  # pragma: no cover
 
 MAX_CONFIG_BYTES = 1 << 20  # a config or calibration file is a few KiB; refuse anything huge
 
+
 def _config_dir() -> Path:
     """The default configs: `companion/configs/` in an installed wheel (setup.py maps the
     top-level `configs/` there), else the source tree's `configs/` (a checkout or an editable
