@@ -43,24 +43,24 @@ class _NullWriter:
 
 
 class _NullConnection:
-    """The part of a pymavlink connection `MavlinkLink._send` uses: `.mav` (the real packer)."""
+    """The part of a pymavlink connection a link sends through: `write`."""
 
     def __init__(self) -> None:
-        from pymavlink.dialects.v20 import common as mavlink
-
         self.writer = _NullWriter()
-        self.mav = mavlink.MAVLink(self.writer, srcSystem=1, srcComponent=191)
+
+    def write(self, data: bytes) -> None:
+        self.writer.write(data)
 
     def close(self) -> None:
         pass
 
 
-def _null_link() -> Any:
+def _null_link(wire: _NullConnection) -> Any:
     """A real `MavlinkLink`, identified as a PX4 autopilot, writing into a null writer."""
     from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink
 
     link = MavlinkLink("udpout:127.0.0.1:9")  # never opened: the connection is the null one
-    link._conn = _NullConnection()
+    link.attach_connection(wire)
     link.identity = AutopilotIdentity(1, 1, "px4", 2, 12)
     return link
 
@@ -114,7 +114,8 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
         poses = _poses(n_frames)
         packets = [pack_frame(k, (k + 1) * FRAME_PERIOD_US, renderer.render(p, q))
                    for k, (p, q) in enumerate(poses)]
-        link = _null_link()
+        wire = _NullConnection()
+        link = _null_link(wire)
         service = CompanionService(cfg, link=link, open_camera=False, control_socket=False,
                                    log_dir=log_dir)
         service.flight_log = FlightLog(service.log_path, service.svc.log_flush_s)
@@ -160,7 +161,7 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
         return {"median_ms": stats["median_ms"], "p99_ms": stats["p99_ms"],
                 "with_log_median_ms": cpu["median_ms"], "with_log_p99_ms": cpu["p99_ms"],
                 "frames": len(samples), "all_targets_found": all_found,
-                "setpoints_sent": service.setpoints_sent, "wire_bytes": link._conn.writer.bytes}
+                "setpoints_sent": service.setpoints_sent, "wire_bytes": wire.writer.bytes}
 
 
 def bench_frame_to_setpoint(n_frames: int = 150, repeats: int = 4) -> dict[str, Any]:

@@ -38,6 +38,16 @@ import numpy as np
 
 from companion.core.camera_model import CameraModel
 from companion.link import modes
+from companion.link.port import (
+    AttitudeSample,
+    AutopilotPort,
+    AutopilotVersion,
+    HeartbeatState,
+    ImuSample,
+    NamedInt,
+    PositionStamp,
+    Statustext,
+)
 from companion.link.timeouts import wait_within
 from companion.service import state_machine as sm
 from companion.service.clock import LockstepClock, make_clock
@@ -46,7 +56,6 @@ from companion.service.control_loop import (
     ControlLoop,
     LoopSettings,
     OverrunWatchdog,
-    euler_to_quaternion,
 )
 from companion.service.flight_log import FlightLog, TelemetryLog, run_stamp
 
@@ -57,7 +66,6 @@ LOCKSTEP_SETTLE_PASSES = 3
 MAV_SEVERITY_INFO = 6
 LANDED_ON_GROUND = 1
 POSITION_FRESH_S = 1.0
-HIGHRES_IMU_ACCEL_GYRO_BITS = 0x3F
 CRITICAL_STATUSES = (5, 6, 8)
 EVENT_REPEAT_S = 5.0  # the same event text is sent at most this often
 SHUTDOWN_STEP_S = 5.0  # each shutdown step (tasks, camera, link) gets this long at most
@@ -86,7 +94,7 @@ def settle_heap() -> None:
     gc.freeze()
 
 
-def autopilot_version_info(version: Any) -> dict[str, Any]:
+def autopilot_version_info(version: AutopilotVersion | None) -> dict[str, Any]:
     """What the flight log keeps of an AUTOPILOT_VERSION answer (None: it timed out).
 
     flight_sw_version packs major, minor, patch and the release type into its four bytes
@@ -94,16 +102,16 @@ def autopilot_version_info(version: Any) -> dict[str, Any]:
     """
     if version is None:
         return {"flight_sw_version": None, "version_status": "AUTOPILOT_VERSION not answered"}
-    sw = int(version.flight_sw_version)
+    sw = version.flight_sw_version
     release = {0: "dev", 64: "alpha", 128: "beta", 192: "rc", 255: "official"}.get(
         sw & 0xFF, f"type {sw & 0xFF}")
-    custom = bytes(int(b) & 0xFF for b in getattr(version, "flight_custom_version", b""))
+    custom = version.flight_custom_version
     return {
         "flight_sw_version": sw,
         "flight_sw_version_text": f"{sw >> 24 & 0xFF}.{sw >> 16 & 0xFF}.{sw >> 8 & 0xFF} {release}",
         "flight_custom_version": custom.hex() or None,
-        "board_version": int(getattr(version, "board_version", 0)),
-        "capabilities": int(version.capabilities),
+        "board_version": version.board_version,
+        "capabilities": version.capabilities,
         "version_status": "answered",
     }
 
@@ -125,7 +133,7 @@ class CompanionService:
         self,
         cfg: CompanionConfig,
         *,
-        link: Any = None,
+        link: AutopilotPort | None = None,
         frame_source: FrameSource | None = None,
         open_camera: bool = True,
         config_path: str | None = None,
@@ -201,7 +209,7 @@ class CompanionService:
     # -------------------------------------------------------------------- lifecycle
 
     @property
-    def link(self) -> Any:
+    def link(self) -> AutopilotPort | None:
         return self._link
 
     def stop(self) -> None:
@@ -238,13 +246,12 @@ class CompanionService:
             except ValueError as exc:  # a malformed connection string
                 self.flight_log.close()
                 raise ServiceError(str(exc)) from None
-        if self.clock.lockstep and hasattr(self._link, "heartbeat_gap_s"):
+        if self.clock.lockstep:
             # A lockstep simulation is restarted, not rebooted: it pauses in wall time at will
             # (its peers, a plan step), and a previous run's stand-in may still be heard
             # at its own time for a moment. Neither is an autopilot reboot, and re-requesting
             # streams mid-run could shift their phase and break the run's repeatability.
-            self._link.heartbeat_gap_s = math.inf
-            self._link.detect_reboots = False
+            self._link.ignore_restarts()
         try:
             await self._link.open()
         except LinkError as exc:
@@ -367,55 +374,40 @@ class CompanionService:
 
     def _attach_tlog(self) -> None:
         self.tlog = TelemetryLog(self.tlog_path)
-        if hasattr(self._link, "subscribe_raw"):
-            # Raw frames: the .tlog's content without making the link decode every message.
-            self._unsubscribe.append(self._link.subscribe_raw(self.tlog.write_frame))
-        else:  # a link without raw frames (test fakes)
-            self._unsubscribe.append(self._link.subscribe("*", self.tlog.write_message))
-            self._unsubscribe.append(self._link.subscribe("@any", self.tlog.write_message))
-        conn = getattr(self._link, "_conn", None)
-        mav = getattr(conn, "mav", None)
-        if mav is not None and hasattr(mav, "set_send_callback"):
-            # Sent messages too (pymavlink calls this with each packed message).
-            mav.set_send_callback(lambda msg, *a, **k: self.tlog and self.tlog.write_message(msg))
+        # Raw frames both ways: the .tlog's content without making the link decode everything.
+        self._unsubscribe.append(self._link.record_traffic(self.tlog.write_frame))
 
     def _subscribe(self) -> None:
-        sub = self._link.subscribe
-        handlers = {
-            "HEARTBEAT": self._on_heartbeat,
-            "ATTITUDE_QUATERNION": self._on_attitude_quaternion,
-            "ATTITUDE": self._on_attitude,
-            "HIGHRES_IMU": self._on_highres_imu,
-            "LOCAL_POSITION_NED": self._on_local_position,
-            "NAMED_VALUE_INT": self._on_named_int,
-            "STATUSTEXT": self._on_statustext,
-        }
-        for name, fn in handlers.items():
-            self._unsubscribe.append(sub(name, self._guard(fn)))
-        self._unsubscribe.append(sub("@any", self._guard(self._on_any_source)))
-        on_restart = getattr(self._link, "on_autopilot_restart", None)
-        if on_restart is not None:  # a reboot / reopen: the link re-requests the streams
-            self._unsubscribe.append(on_restart(
+        link = self._link
+        self._unsubscribe += [
+            link.on_heartbeat(self._guard(self._on_heartbeat)),
+            link.on_attitude(self._guard(self._on_attitude)),
+            link.on_imu(self._guard(self._on_imu)),
+            link.on_local_position(self._guard(self._on_local_position)),
+            link.on_named_int(self._guard(self._on_named_int)),
+            link.on_statustext(self._guard(self._on_statustext)),
+            # a reboot / reopen: the link re-requests the streams
+            link.on_autopilot_restart(
                 lambda reason: self._event(f"{reason}; re-requesting the streams",
-                                           severity=4)))
+                                           severity=4)),
+        ]
 
     def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
-        """A malformed message is a logged rejection, never a crash of the service."""
+        """A sample the service cannot use is a logged rejection, never a crash."""
 
-        def wrapped(msg: Any) -> None:
+        def wrapped(sample: Any) -> None:
             try:
-                fn(msg)
+                fn(sample)
             except Exception as exc:
-                log.warning("rejected %s: %s", getattr(msg, "get_type", lambda: "?")(), exc)
+                log.warning("rejected %s: %s", type(sample).__name__, exc)
         return wrapped
 
     # ----------------------------------------------------------------- message handlers
 
-    def _on_heartbeat(self, msg: Any) -> None:
+    def _on_heartbeat(self, hb: HeartbeatState) -> None:
         self._hb_t = self.clock.now()
 
-    def _stamp(self, time_boot_ms: int) -> float:
-        t = int(time_boot_ms) / 1000.0
+    def _stamp(self, t: float) -> float:
         last = self._last_stamp_s
         if last is not None and t < last - 1.0 and not self.clock.lockstep:
             self._autopilot_clock_restarted(last, t)
@@ -442,33 +434,24 @@ class CompanionService:
         latest = self.control.attitude.latest_time
         return latest is not None and latest - 1.0 <= t <= latest
 
-    def _on_attitude_quaternion(self, msg: Any) -> None:
-        t = self._stamp(msg.time_boot_ms)
+    def _on_attitude(self, sample: AttitudeSample) -> None:
+        t = self._stamp(sample.time_s)
         if self._attitude_is_repeat(t):
             return
-        q = [msg.q1, msg.q2, msg.q3, msg.q4]
-        if self.control.on_attitude(t, q, [msg.rollspeed, msg.pitchspeed, msg.yawspeed]):
+        if self.control.on_attitude(t, sample.q_wxyz, sample.body_rates):
             self._attitude_t = t
 
-    def _on_attitude(self, msg: Any) -> None:
-        t = self._stamp(msg.time_boot_ms)
-        if self._attitude_is_repeat(t):
-            return
-        q = euler_to_quaternion(msg.roll, msg.pitch, msg.yaw)
-        if self.control.on_attitude(t, q, [msg.rollspeed, msg.pitchspeed, msg.yawspeed]):
-            self._attitude_t = t
-
-    def _on_highres_imu(self, msg: Any) -> None:
-        if int(msg.fields_updated) & HIGHRES_IMU_ACCEL_GYRO_BITS != HIGHRES_IMU_ACCEL_GYRO_BITS:
+    def _on_imu(self, sample: ImuSample) -> None:
+        if not sample.accel_gyro_valid:
             return  # MAVLINK.md 4.5: ignore accel/gyro of an incomplete sample
-        t = int(msg.time_usec) / 1e6
         landed = self._landed()
         hb = self._link.heartbeat
         disarmed = hb is not None and not hb.armed
-        self.control.on_imu(t, float(msg.zacc), airborne=landed is False,
+        fx, fy, fz = sample.specific_force
+        self.control.on_imu(sample.time_s, fz, airborne=landed is False,
                             engaged=self.machine.state == sm.State.ENGAGED,
                             on_ground_idle=landed is True and disarmed,
-                            specific_force_xy=(float(msg.xacc), float(msg.yacc)),
+                            specific_force_xy=(fx, fy),
                             flying_our_setpoints=self._flying_our_setpoints())
 
     def _flying_our_setpoints(self) -> bool:
@@ -476,44 +459,37 @@ class CompanionService:
         the last HEARTBEAT shows, or as it accepted our DO_SET_MODE since that HEARTBEAT."""
         if self._heartbeat_in_control_mode():
             return True
-        link = self._link
-        accepted = getattr(link, "mode_accepted", None)
-        if accepted is None or accepted[0] != self._control_mode():
+        accepted = self._link.mode_accepted
+        if accepted is None or accepted.mode != self._control_mode():
             return False
-        last_hb = link.last("HEARTBEAT")
-        return last_hb is None or last_hb[1] < accepted[1]
+        hb = self._link.heartbeat
+        return hb is None or hb.received_s < accepted.at_s
 
     def _control_mode(self) -> str:
         """The mode the companion flies in for this autopilot (OFFBOARD, GUIDED_NOGPS)."""
         return modes.ATTITUDE_CONTROL_MODE.get(self._dialect(), "offboard")
 
     def _heartbeat_in_control_mode(self) -> bool:
-        hb = getattr(self._link, "heartbeat", None)
+        hb = self._link.heartbeat
         return bool(hb is not None and hb.mode is not None
                     and hb.mode.name == self._control_mode())
 
-    def _on_local_position(self, msg: Any) -> None:
-        self._position_t = self._stamp(msg.time_boot_ms)
+    def _on_local_position(self, stamp: PositionStamp) -> None:
+        self._position_t = self._stamp(stamp.time_s)
 
-    def _on_named_int(self, msg: Any) -> None:
-        name = str(msg.name).rstrip("\x00")
-        if name == "TICK" and isinstance(self.clock, LockstepClock):
-            self.clock.on_tick(int(msg.time_boot_ms), int(msg.value))
-        elif name == "LOCKSTEP":
-            self._lockstep_joined = int(msg.value) > 0
+    def _on_named_int(self, value: NamedInt) -> None:
+        if value.name == "TICK" and isinstance(self.clock, LockstepClock):
+            self.clock.on_tick(value.time_boot_ms, value.value)
+        elif value.name == "LOCKSTEP":
+            self._lockstep_joined = value.value > 0
             if self._lockstep_joined and self.svc.lockstep_pipelined:
                 # the stand-in flies our setpoints one tick (its answer: tick_ms) later
-                self.control.actuation_delay_s = int(msg.value) / 1000.0
+                self.control.actuation_delay_s = value.value / 1000.0
 
-    def _on_any_source(self, msg: Any) -> None:
-        if msg.get_type() == "NAMED_VALUE_INT":
-            self._on_named_int(msg)
-
-    def _on_statustext(self, msg: Any) -> None:
+    def _on_statustext(self, text: Statustext) -> None:
         if self.flight_log is not None:
             self.flight_log.write("autopilot_text", {
-                "t": self.clock.now(), "severity": int(msg.severity),
-                "text": str(msg.text).rstrip("\x00")})
+                "t": self.clock.now(), "severity": text.severity, "text": text.text})
 
     # ------------------------------------------------------------------ observation
 
@@ -524,12 +500,12 @@ class CompanionService:
         return state == LANDED_ON_GROUND
 
     def _dialect(self) -> str:
-        ident = getattr(self._link, "identity", None)
+        ident = self._link.identity if self._link is not None else None
         return ident.dialect if ident is not None else "px4"
 
     def observe(self, t: float) -> sm.Observation:
         link = self._link
-        hb = getattr(link, "heartbeat", None)
+        hb = link.heartbeat
         dialect = self._dialect()
         mode_name = hb.mode_label if hb is not None else "?"
         in_mode = self._heartbeat_in_control_mode()
@@ -649,9 +625,9 @@ class CompanionService:
         info: dict[str, Any] = {"system_id": ident.system_id, "component_id": ident.component_id,
                                 "dialect": ident.dialect, "mav_type": ident.mav_type}
         try:
-            version = await link.request_message("AUTOPILOT_VERSION", timeout_s=2.0)
+            version = await link.request_autopilot_version(timeout_s=2.0)
             info.update(autopilot_version_info(version))
-            if version is not None and not link.has_set_attitude_target(version):
+            if version is not None and not version.supports_set_attitude_target:
                 self._engage_blocker = ("the autopilot does not report SET_ATTITUDE_TARGET "
                                         "support (AUTOPILOT_VERSION capabilities)")
             self._log_autopilot_in_header(info)
@@ -912,10 +888,9 @@ class CompanionService:
         cmd = self.control.tick(t, kind, obs.landed)
         link = self._link
         ms = int(round(t * 1000)) if self.clock.lockstep else link.time_boot_ms()
-        batched = getattr(link, "batched", None)
         # One datagram for the step's messages; the setpoint (the lockstep acknowledgement)
         # goes last.
-        with batched() if batched is not None else contextlib.nullcontext():
+        with link.batched():
             self._publish(t, obs)
             sent = False
             if cmd is not None and obs.link_open and link.identity is not None:
@@ -991,9 +966,7 @@ class CompanionService:
     # ---------------------------------------------------------------------- helpers
 
     def _send_named_int(self, name: str, value: int, time_boot_ms: int) -> None:
-        raw = name.encode("ascii").ljust(10, b"\x00")
-        self._link._send(lambda mav: mav.named_value_int_send(
-            int(time_boot_ms) & 0xFFFFFFFF, raw, int(value)))
+        self._link.send_named_value_int(time_boot_ms, name, value)
 
     def _event(self, text: str, severity: int = MAV_SEVERITY_INFO,
                transition: sm.Transition | None = None) -> None:

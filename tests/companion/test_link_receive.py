@@ -6,10 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-import companion.link.mavlink_link as ml
-from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink, RawFrame
-
-mavlink = ml.mavlink
+from companion.link.datagrams import read_datagram, split_clean_datagram
+from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink, RawFrame, mavlink
 
 
 class _Collect:
@@ -52,10 +50,10 @@ def _link() -> MavlinkLink:
 
 def _receive(link: MavlinkLink, datagram: bytes) -> list:
     mav = mavlink.MAVLink(None)
-    msgs = link._read_clean_datagram(mav, datagram)
+    msgs = split_clean_datagram(mav, datagram, link.router.wants_decoded)
     assert msgs is not None, "a clean datagram takes the fast path"
     for msg in msgs:
-        link._handle(msg)
+        link.router.handle(msg)
     return msgs
 
 
@@ -90,7 +88,8 @@ def test_a_star_subscriber_gets_every_type_decoded():
 def test_before_identification_everything_is_decoded():
     link = _link()
     link.identity = None  # the autopilot's HEARTBEAT decides who it is
-    msgs = link._read_clean_datagram(mavlink.MAVLink(None), b"".join(_frames(_vfr_hud)))
+    msgs = split_clean_datagram(mavlink.MAVLink(None), b"".join(_frames(_vfr_hud)),
+                                link.router.wants_decoded)
     assert msgs is not None and type(msgs[0]) is not RawFrame
 
 
@@ -106,11 +105,13 @@ def test_irregular_datagrams_take_the_general_path(damage):
         del data[-3:]
     else:
         data[0] = 0xFE
-    assert _link()._read_clean_datagram(mavlink.MAVLink(None), bytes(data)) is None
+    link = _link()
+    assert split_clean_datagram(mavlink.MAVLink(None), bytes(data),
+                                link.router.wants_decoded) is None
 
 
 def test_general_path_still_counts_a_bad_crc():
-    """End to end through `_read_datagram`: the damaged frame is counted, the other kept."""
+    """End to end through `read_datagram`: the damaged frame is counted, the other kept."""
     frames = _frames(_attitude, _vfr_hud)
     data = bytearray(b"".join(frames))
     data[len(frames[0]) - 1] ^= 0xFF  # the ATTITUDE frame's CRC
@@ -132,8 +133,8 @@ def test_general_path_still_counts_a_bad_crc():
             pass
 
     link = _link()
-    for msg in link._read_datagram(_Conn()):
-        link._handle(msg)
+    for msg in read_datagram(_Conn(), link.router.wants_decoded, link.counters):
+        link.router.handle(msg)
     assert link.counters.bad_crc == 1
     assert link.message_types() == ["VFR_HUD"]
 
@@ -158,7 +159,7 @@ def test_tick_gate_hands_each_tick_over_only_when_the_last_one_was_stepped():
                     lambda m: m.attitude_send(30, 0, 0, 0, 0, 0, 0),
                     lambda m: m.named_value_int_send(40, b"TICK", -1),
                     lambda m: m.attitude_send(50, 0, 0, 0, 0, 0, 0))
-    link._handle_gated(msgs)
+    link.gate.feed(msgs)
     assert seen == [("att", 10), ("tick", 20)]
     link.release_tick_gate()
     assert seen[2:] == [("att", 30), ("tick", 40)]
@@ -169,18 +170,18 @@ def test_tick_gate_hands_each_tick_over_only_when_the_last_one_was_stepped():
     stray = mavlink.MAVLink(stray_sink, srcSystem=7, srcComponent=1)
     stray.named_value_int_send(60, b"TICK", -1)
     stray_msg = mavlink.MAVLink(None).decode(bytearray(stray_sink.data))
-    link._handle_gated([stray_msg, *_decoded(lambda m: m.attitude_send(70, 0, 0, 0, 0, 0, 0))])
+    link.gate.feed([stray_msg, *_decoded(lambda m: m.attitude_send(70, 0, 0, 0, 0, 0, 0))])
     assert seen[-1] == ("att", 70)
 
 
 def test_tick_gate_that_nobody_releases_fails_open_and_counts_it():
     link = _link()
     link.tick_gate = True
-    link.GATE_LIMIT = 5
+    link.gate.limit = 5
     got: list[int] = []
     link.subscribe("ATTITUDE", lambda m: got.append(m.time_boot_ms))
-    link._handle_gated(_decoded(lambda m: m.named_value_int_send(20, b"TICK", -1)))
-    link._handle_gated(_decoded(*[(lambda m, i=i: m.attitude_send(i, 0, 0, 0, 0, 0, 0))
+    link.gate.feed(_decoded(lambda m: m.named_value_int_send(20, b"TICK", -1)))
+    link.gate.feed(_decoded(*[(lambda m, i=i: m.attitude_send(i, 0, 0, 0, 0, 0, 0))
                                   for i in range(8)]))
     assert got[:6] == list(range(6)) and link.counters.gate_overflows == 1
 
@@ -197,7 +198,8 @@ def test_batched_sends_go_out_as_one_datagram_while_they_fit():
             self.writes.append(bytes(data))
 
     link = _link()
-    link._conn = conn = _Conn()
+    conn = _Conn()
+    link.attach_connection(conn)
     with link.batched():
         link.send_named_value_float(1000, "dhat", 2.0)
         link.send_attitude_target(1000, [1.0, 0.0, 0.0, 0.0], 0.5)

@@ -24,6 +24,7 @@ import pytest
 
 from companion.config import CONFIG_DIR
 from companion.link.mavlink_link import MavlinkLink, message_id
+from companion.link.port import AutopilotVersion
 from companion.service import state_machine as sm
 from companion.service.config import load_companion_config
 from companion.service.flight_log import FlightLog, read_flight_log
@@ -388,13 +389,10 @@ def test_header_must_come_first(tmp_path):
 
 
 def test_autopilot_version_decoded_or_marked_unanswered():
-    class Version:
-        flight_sw_version = 0x04050100 | 255
-        flight_custom_version = [0xAB, 0xCD, 0, 0, 0, 0, 0, 1]
-        board_version = 3
-        capabilities = 64
-
-    info = autopilot_version_info(Version())
+    version = AutopilotVersion(flight_sw_version=0x04050100 | 255,
+                               flight_custom_version=bytes([0xAB, 0xCD, 0, 0, 0, 0, 0, 1]),
+                               board_version=3, capabilities=64)
+    info = autopilot_version_info(version)
     assert info["flight_sw_version_text"] == "4.5.1 official"
     assert info["flight_custom_version"] == "abcd000000000001"
     assert info["version_status"] == "answered"
