@@ -119,7 +119,7 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
         service = CompanionService(cfg, link=link, open_camera=False, control_socket=False,
                                    log_dir=log_dir)
         service.flight_log = FlightLog(service.log_path, service.svc.log_flush_s)
-        service._tracker = service._make_tracker()
+        service.frames.tracker = service.frames.make_tracker()
         service.machine = sm.Machine(state=sm.State.ENGAGED, reason="bench")
         service.control.engage(0.0)
         settle_heap()  # as the service does once started
@@ -130,7 +130,7 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
             for r in range(repeats):
                 decoder = FrameDecoder()
                 base_us = r * (n_frames + 2) * FRAME_PERIOD_US
-                service._tracker.reset()
+                service.frames.tracker.reset()
                 service.control.engage(base_us / 1e6)
                 service.control.attitude.clear()
                 for k, packet in enumerate(packets):
@@ -148,10 +148,10 @@ def time_frames_to_setpoints(width: int, height: int, n_frames: int = 150, repea
                     # The order of the service's frame task: servo, send, then log/debug view.
                     t0 = time.perf_counter()
                     (frame,) = decoder.feed(packet)
-                    result = service._servo_frame(frame)
-                    service._send_control_now(t0)
+                    result = service.frames.servo_frame(frame)
+                    service.frames.send_control_now(t0)
                     t1 = time.perf_counter()
-                    service._record_frame(frame, result)
+                    service.frames.record_frame(frame, result)
                     samples.append(t1 - t0)
                     per_frame.append(time.perf_counter() - t0)
                     all_found += bool(service.control.targets_visible)

@@ -5,16 +5,21 @@ companion's link: HEARTBEAT (PX4 or ArduPilot), COMMAND_ACKs with scripted refus
 silences, STATUSTEXT reasons, mode / arm state that the HEARTBEAT then reports, parameters in
 each dialect's encoding, SET_MESSAGE_INTERVAL streams, TIMESYNC replies, and optional extra
 traffic (a GCS heartbeat, garbage bytes) to test the filters. Runs in a background thread.
+
+`FakePort` is the other kind of fake: an in-process autopilot behind the service's typed
+port (`companion.link.port.AutopilotPort`), for the service's parts without any MAVLink.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -22,13 +27,27 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from companion.link import modes  # noqa: E402
+from companion.link.clock import AutopilotClock  # noqa: E402
 from companion.link.control_socket import (  # noqa: E402
     ControlRefused,
     ControlServer,
     register_link_commands,
 )
-from companion.link.mavlink_link import MavlinkLink  # noqa: E402
-from companion.link.params import PARAM_INT32, PARAM_REAL32, decode_value, encode_value  # noqa: E402
+from companion.link.mavlink_link import MavlinkLink, ParamTimeout  # noqa: E402
+from companion.link.params import (  # noqa: E402
+    PARAM_INT32,
+    PARAM_REAL32,
+    ParamValue,
+    decode_value,
+    encode_value,
+)
+from companion.link.port import (  # noqa: E402
+    AutopilotIdentity,
+    AutopilotVersion,
+    HeartbeatState,
+    ModeAccepted,
+)
+from companion.link.results import CommandResult, StreamCheck  # noqa: E402
 
 mavlink = mavutil.mavlink
 
@@ -331,3 +350,137 @@ class CompanionThread:
     def __exit__(self, *exc) -> None:
         self.loop.call_soon_threadsafe(self._stop.set)
         self.thread.join(5)
+
+
+class FakePort:
+    """An autopilot behind the service's port, in-process (no socket, no pymavlink): it
+    implements `companion.link.port.AutopilotPort`. A test pushes typed samples
+    (`push_heartbeat`, `push`) and reads what the service sent (`sent`, `mode_requests`)."""
+
+    def __init__(self, dialect: str = "px4") -> None:
+        autopilot = modes.MAV_AUTOPILOT_PX4 if dialect == "px4" else modes.MAV_AUTOPILOT_ARDUPILOTMEGA
+        self.identity: AutopilotIdentity | None = AutopilotIdentity(1, 1, dialect, 2, autopilot)
+        self.heartbeat: HeartbeatState | None = None
+        self.mode_accepted: ModeAccepted | None = None
+        self.is_open = False
+        self.closed_reason: str | None = None
+        self.autopilot_clock = AutopilotClock()
+        self.tick_gate = False
+        self.t_ms = 0
+        self.landed: int | None = None
+        self.version: AutopilotVersion | None = AutopilotVersion(0x010E03FF, bytes(8), 0, 64)
+        self.params: dict[str, float | int] = {}
+        self.streams: dict[str, float] = {}
+        self.mode_requests: list[str] = []
+        self.sent: list[tuple[str, tuple]] = []
+        self.batches = 0
+        self.gate_releases = 0
+        self.restarts_ignored = False
+        self._callbacks: dict[str, list] = {}
+
+    # ------------------------------------------------------------ test drivers
+    def push(self, kind: str, sample: object) -> None:
+        """Deliver a sample to the service's callbacks of `kind` ("attitude", "imu", ...)."""
+        for cb in list(self._callbacks.get(kind, ())):
+            cb(sample)
+
+    def push_heartbeat(self, mode: str, armed: bool = False, system_status: int = 4,
+                       received_s: float | None = None) -> HeartbeatState:
+        assert self.identity is not None
+        info = modes.resolve(self.identity.dialect, mode)
+        self.heartbeat = HeartbeatState(info.custom_mode, info.base_mode(armed), system_status,
+                                        info, time.monotonic() if received_s is None else received_s)
+        self.push("heartbeat", self.heartbeat)
+        return self.heartbeat
+
+    def _add(self, kind: str, callback) -> Callable[[], None]:
+        callbacks = self._callbacks.setdefault(kind, [])
+        callbacks.append(callback)
+        return lambda: callback in callbacks and callbacks.remove(callback)
+
+    # ------------------------------------------------------------ the port
+    def time_boot_ms(self) -> int:
+        return self.t_ms
+
+    def landed_state(self) -> int | None:
+        return self.landed
+
+    def snapshot(self) -> dict:
+        return {"url": "fake", "identity": self.identity, "link_lost": self.closed_reason}
+
+    async def open(self) -> None:
+        self.is_open = True
+
+    async def close(self) -> None:
+        self.is_open = False
+
+    def ignore_restarts(self) -> None:
+        self.restarts_ignored = True
+
+    def on_heartbeat(self, callback):
+        return self._add("heartbeat", callback)
+
+    def on_attitude(self, callback):
+        return self._add("attitude", callback)
+
+    def on_imu(self, callback):
+        return self._add("imu", callback)
+
+    def on_local_position(self, callback):
+        return self._add("position", callback)
+
+    def on_named_int(self, callback):
+        return self._add("named_int", callback)
+
+    def on_statustext(self, callback):
+        return self._add("statustext", callback)
+
+    def on_autopilot_restart(self, callback):
+        return self._add("restart", callback)
+
+    def record_traffic(self, write_frame):
+        return self._add("traffic", write_frame)
+
+    @contextlib.contextmanager
+    def batched(self):
+        self.batches += 1
+        yield
+
+    def send_attitude_target(self, time_boot_ms, quat_wxyz, thrust, body_rates=None,
+                             type_mask=None) -> None:
+        self.sent.append(("SET_ATTITUDE_TARGET", (time_boot_ms, tuple(quat_wxyz), thrust)))
+
+    def send_named_value_float(self, time_boot_ms, name, value) -> None:
+        self.sent.append(("NAMED_VALUE_FLOAT", (time_boot_ms, name, value)))
+
+    def send_named_value_int(self, time_boot_ms, name, value) -> None:
+        self.sent.append(("NAMED_VALUE_INT", (time_boot_ms, name, value)))
+
+    def send_statustext(self, severity, text) -> int:
+        self.sent.append(("STATUSTEXT", (severity, text)))
+        return 1
+
+    def release_tick_gate(self, everything: bool = False) -> None:
+        self.gate_releases += 1
+
+    async def set_mode(self, name, *, confirm_timeout_s=3.0, **command_kwargs) -> CommandResult:
+        self.mode_requests.append(name)
+        return CommandResult(176, 0, 1, 0.0, confirmed=True)
+
+    async def request_autopilot_version(self, timeout_s: float) -> AutopilotVersion | None:
+        return self.version
+
+    async def set_message_interval(self, msg, rate_hz, **command_kwargs) -> CommandResult:
+        self.streams[str(msg).upper()] = rate_hz
+        return CommandResult(511, 0, 1, 0.0)
+
+    async def configure_streams(self, rates_hz, *, measure_s=1.0, min_fraction=0.8):
+        self.streams.update({k.upper(): v for k, v in rates_hz.items()})
+        return [StreamCheck(k.upper(), float(v), 0, float(v), min_fraction)
+                for k, v in rates_hz.items()]
+
+    async def param_get(self, name, *, timeout_s=1.0, retries=2) -> ParamValue:
+        if name not in self.params:
+            raise ParamTimeout(f"no parameter {name}")
+        value = self.params[name]
+        return ParamValue(name, value, PARAM_REAL32 if isinstance(value, float) else PARAM_INT32)

@@ -287,7 +287,7 @@ async def test_service_commands_nothing_while_the_link_is_down_then_is_ready(tmp
         await service.start()
         try:
             await wait_for(lambda: service.machine.state == sm.State.READY, 5.0, "ready")
-            await wait_for(lambda: service._setup_done, 8.0, "autopilot setup")
+            await wait_for(lambda: service.setup.done, 8.0, "autopilot setup")
             await wait_for(lambda: any(s == 1 for s, _ in fake.setpoints), 3.0, "setpoints")
             fake.accepting = False
             fake.drop()
@@ -326,9 +326,9 @@ async def test_service_after_an_autopilot_reboot_is_ready_on_the_new_clock(tmp_p
         service = CompanionService(cfg, open_camera=False, control_socket=False)
         await service.start()
         try:
-            await wait_for(lambda: service._setup_done, 8.0, "autopilot setup")
+            await wait_for(lambda: service.setup.done, 8.0, "autopilot setup")
             await wait_for(lambda: service.machine.state == sm.State.READY, 5.0, "ready")
-            await wait_for(lambda: service._attitude_t is not None and service._attitude_t > 50,
+            await wait_for(lambda: service.inputs.attitude_t is not None and service.inputs.attitude_t > 50,
                            5.0, "attitude on the old clock (the fake booted 100 s ago)")
             fake.intervals[SYSTEM_TIME] = 0.05
             await wait_for(lambda: service.link.last("SYSTEM_TIME") is not None, 5.0,
@@ -336,9 +336,9 @@ async def test_service_after_an_autopilot_reboot_is_ready_on_the_new_clock(tmp_p
             await asyncio.get_running_loop().run_in_executor(
                 None, reboot, fake, {SYSTEM_TIME: 0.05})
             await wait_for(lambda: ATT_Q in fake.intervals, 5.0, "attitude stream re-requested")
-            await wait_for(lambda: service._attitude_t is not None and service._attitude_t < 50,
+            await wait_for(lambda: service.inputs.attitude_t is not None and service.inputs.attitude_t < 50,
                            5.0, "attitude on the new clock")
-            await wait_for(lambda: service._hb_t is not None and service._hb_t < 50, 5.0,
+            await wait_for(lambda: service.inputs.heartbeat_t is not None and service.inputs.heartbeat_t < 50, 5.0,
                            "the HEARTBEAT timer on the new clock")
             steps = service.steps
             await wait_for(lambda: service.steps >= steps + 3, 5.0, "steps on the new clock")

@@ -33,6 +33,11 @@ from companion.service.flight_log import read_flight_log
 from companion.service.service import CompanionService
 from companion.vision.synthetic import SyntheticBlob, render_frame
 
+try:
+    from tests.companion.fake_autopilot import FakePort
+except ImportError:  # pragma: no cover - depends on pytest's import mode
+    from fake_autopilot import FakePort
+
 pytestmark = pytest.mark.timeout(60)
 
 POSE = np.array([0.3, 0.2, -1.5])
@@ -166,6 +171,8 @@ class FakeAutopilot:
 class FakeCamera:
     """25 Hz frames of the pattern seen level from POSE, stamped on the fake's clock."""
 
+    supports_lockstep = False  # free-running: the service reads it in its own task
+
     def __init__(self, cfg: CompanionConfig, ap: FakeAutopilot) -> None:
         self.ap = ap
         self.show_targets = True
@@ -226,7 +233,7 @@ class Harness:
         await self.service.start()
         self.ap.start()
         await wait_for(lambda: self.service.machine.state == sm.State.READY, 5.0, "ready")
-        await wait_for(lambda: self.service._setup_done, 8.0, "autopilot setup")
+        await wait_for(lambda: self.service.setup.done, 8.0, "autopilot setup")
         await wait_for(lambda: self.service.control.targets_visible, 5.0, "targets in view")
         return self
 
@@ -591,7 +598,7 @@ async def test_against_the_stand_in_engage_disengage_and_targets_lost(tmp_path):
         try:
             link = service.link
             await wait_for(lambda: service.machine.state == sm.State.READY, 20.0, "ready")
-            await wait_for(lambda: service._setup_done, 20.0, "setup")
+            await wait_for(lambda: service.setup.done, 20.0, "setup")
             assert (await link.arm()).ok
             assert (await link.takeoff(3.0)).ok
             await wait_sim_time(service, service.clock.now() + 15.0)
@@ -670,7 +677,7 @@ async def test_against_the_ardupilot_stand_in(tmp_path):
         service = await sim.start_companion()
         try:
             link = service.link
-            await wait_for(lambda: service._setup_done, 20.0, "setup")
+            await wait_for(lambda: service.setup.done, 20.0, "setup")
             assert (await link.set_mode("guided")).ok
             assert (await link.arm()).ok
             assert (await link.takeoff(3.0)).ok
@@ -846,30 +853,54 @@ async def test_lockstep_runs_are_repeatable(tmp_path):
     assert len(first) == len(second)
 
 
-def test_our_accepted_mode_switch_counts_before_the_heartbeat_shows_it():
-    """_flying_our_setpoints: from the HEARTBEAT, or from the autopilot's ACCEPTED answer to
+def test_our_accepted_mode_switch_counts_before_the_heartbeat_shows_it(tmp_path):
+    """flying_our_setpoints: from the HEARTBEAT, or from the autopilot's ACCEPTED answer to
     our own DO_SET_MODE when that is newer than the last HEARTBEAT (up to a second sooner)."""
-    from types import SimpleNamespace
+    from companion.link.port import ModeAccepted
 
-    from companion.link import modes
+    port = FakePort("px4")
+    service = CompanionService(make_config(tmp_path, free_udp_port()), link=port,
+                               open_camera=False, control_socket=False)
+    inputs = service.inputs
+    port.push_heartbeat("hold", received_s=5.0)
+    assert not inputs.flying_our_setpoints()
+    port.mode_accepted = ModeAccepted("offboard", 5.5)  # accepted after the last HEARTBEAT
+    assert inputs.flying_our_setpoints()
+    port.push_heartbeat("hold", received_s=6.0)  # a newer HEARTBEAT still shows HOLD
+    assert not inputs.flying_our_setpoints()
+    port.push_heartbeat("offboard", received_s=6.5)
+    assert inputs.flying_our_setpoints()
 
-    class _Link:
-        identity = SimpleNamespace(dialect="px4")
 
-        def __init__(self) -> None:
-            self.heartbeat = SimpleNamespace(mode=modes.resolve("px4", "hold"))
-            self.mode_accepted = None
-            self.hb_t = 5.0
+def test_the_link_and_the_fake_both_implement_the_port():
+    from companion.link.mavlink_link import MavlinkLink
+    from companion.link.port import AutopilotPort
 
-        def last(self, name):
-            return (object(), self.hb_t) if name == "HEARTBEAT" else None
+    assert isinstance(MavlinkLink("udpout:127.0.0.1:9"), AutopilotPort)
+    assert isinstance(FakePort(), AutopilotPort)
 
-    svc = CompanionService.__new__(CompanionService)
-    svc._link = link = _Link()
-    assert not svc._flying_our_setpoints()
-    link.mode_accepted = ("offboard", 5.5)  # accepted after the last HEARTBEAT
-    assert svc._flying_our_setpoints()
-    link.hb_t = 6.0  # a newer HEARTBEAT still shows HOLD: the pilot switched back
-    assert not svc._flying_our_setpoints()
-    link.heartbeat = SimpleNamespace(mode=modes.resolve("px4", "offboard"))
-    assert svc._flying_our_setpoints()
+
+async def test_a_step_through_the_port_sends_one_batch_with_the_setpoint_last(tmp_path):
+    """The service on the in-process port: samples in, one step, what went out."""
+    from companion.link.port import AttitudeSample, ImuSample, PositionStamp
+
+    port = FakePort("px4")
+    port.landed = 2  # in air
+    service = CompanionService(make_config(tmp_path, free_udp_port()), link=port,
+                               open_camera=False, control_socket=False)
+    service.inputs.subscribe(port)
+    await port.open()
+    port.push_heartbeat("hold", armed=True)
+    for k in range(5):
+        port.push("attitude", AttitudeSample(1.0 + 0.01 * k, (1.0, 0.0, 0.0, 0.0),
+                                             (0.0, 0.0, 0.0)))
+    port.push("imu", ImuSample(1.04, (0.0, 0.0, -9.80665), True))
+    port.push("position", PositionStamp(1.04))
+    assert service.inputs.attitude_t == pytest.approx(1.04)
+    service.step(1.05)
+    assert port.batches == 1
+    assert port.sent[-1][0] == "SET_ATTITUDE_TARGET"  # the setpoint goes last
+    _, (_, q, thrust) = port.sent[-1]
+    np.testing.assert_allclose(q, [1, 0, 0, 0], atol=1e-6)
+    assert thrust == pytest.approx(service.control.hover_thrust, abs=0.01)
+    assert service.machine.state == sm.State.READY

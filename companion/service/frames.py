@@ -1,0 +1,195 @@
+"""Camera frames to the control loop: blob tracker -> pixel centroids -> body rays -> control
+loop, then the frame's log record and the debug view. Free-running (a task reading the
+camera) or, in lockstep with a source that knows the stand-in's ticks, one read per tick."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from typing import Any, Protocol
+
+import numpy as np
+
+from companion.core.camera_model import CameraModel
+from companion.service import state_machine as sm
+from companion.service.clock import LockstepClock
+from companion.service.context import ServiceContext
+from companion.service.events import EventReporter
+
+
+class FrameLike(Protocol):
+    seq: int
+    exposure_us: int
+    image: np.ndarray
+
+
+class FrameSource(Protocol):
+    """What the service reads frames from (companion.service.camera or a test fake)."""
+
+    @property
+    def supports_lockstep(self) -> bool:
+        """Frames can be taken per lockstep tick (`frame_at_tick`)."""
+
+    async def read(self) -> FrameLike | None: ...
+
+    async def frame_at_tick(self, time_us: int, timeout_s: float = 5.0) -> FrameLike | None: ...
+
+    async def close(self) -> None: ...
+
+
+class FramePipeline:
+    def __init__(self, ctx: ServiceContext, event: EventReporter,
+                 landed: Callable[[], bool | None]) -> None:
+        self._ctx = ctx
+        self._event = event
+        self._landed = landed
+        cfg = ctx.cfg
+        self.camera = CameraModel.from_config(cfg.camera) if cfg.camera.model != "sphere" else None
+        self.source: FrameSource | None = None
+        self.tracker: Any = None
+        self.debug_view: Any = None  # the MJPEG live view of the detections (debug_view_port)
+        self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
+
+    # ---------------------------------------------------------------- wiring
+    def make_tracker(self) -> Any:
+        try:
+            from companion.vision.tracker import BlobTracker
+        except ImportError:
+            return None
+        cfg = self._ctx.cfg
+        return BlobTracker(cfg.targets, width_px=cfg.camera.width_px,
+                           height_px=cfg.camera.height_px, vision=cfg.vision)
+
+    def start_debug_view(self) -> None:
+        try:
+            from companion.io.mjpeg import MjpegServer, MjpegServerError
+        except ImportError:
+            self._event("debug view not available in this build")
+            return
+        try:
+            self.debug_view = MjpegServer(port=self._ctx.svc.debug_view_port,
+                                          title="companion").start()
+            self._event(f"debug view on {self.debug_view.url}")
+        except MjpegServerError as exc:
+            self._event(f"debug view not started: {exc}")
+
+    def _publish_debug_view(self, image: Any, detections: Any) -> None:
+        """Draw the detections only while someone watches (the drawing costs time)."""
+        if self.debug_view is None or detections is None or self.debug_view.viewers == 0:
+            return
+        from companion.vision.debug_view import draw_detections
+
+        control = self._ctx.control
+        tel = control.telemetry
+        status = (f"{self._ctx.machine.state.value} dhat {control.adaptive.dhat:.2f} "
+                  f"rho {control.adaptive.rhohat:.2f} |delta| {tel.delta_norm:.3f}")
+        self.debug_view.publish(draw_detections(image, detections, status=status))
+
+    # ---------------------------------------------------------------- free-running
+    async def run(self, stop: asyncio.Event) -> None:
+        source = self.source
+        assert source is not None
+        while not stop.is_set():
+            try:
+                frame = await source.read()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                self._event(f"camera read failed: {exc}")
+                await asyncio.sleep(0.1)
+                continue
+            if frame is None:
+                await asyncio.sleep(0.005)
+                continue
+            received = time.perf_counter()
+            try:
+                result = self.servo_frame(frame)
+                if self._ctx.svc.setpoint_on_frame and self._ctx.machine.state == sm.State.ENGAGED:
+                    self.send_control_now(received)
+                # The log record and the debug view after the setpoint: they are not on the
+                # frame-to-setpoint path (the latency budget).
+                self.record_frame(frame, result)
+            except Exception as exc:  # a bad frame is a logged rejection
+                self._event(f"frame {frame.seq} rejected: {exc}")
+
+    def send_control_now(self, received: float) -> None:
+        """Send the new frame's command at once instead of at the next tick (latency)."""
+        ctx = self._ctx
+        link = ctx.link
+        if link is None or link.identity is None or not link.is_open:
+            return
+        t = ctx.clock.now()
+        cmd = ctx.control.tick(t, sm.SetpointKind.CONTROL, self._landed())
+        if cmd is None:
+            return
+        link.send_attitude_target(link.time_boot_ms(), cmd.q_wxyz,
+                                  ctx.control.wire_thrust(cmd, ctx.dialect()))
+        ctx.setpoints_sent += 1
+        # Frame handed to the service -> its setpoint on the wire (vision + control + send).
+        self.frame_to_setpoint_ms.append((time.perf_counter() - received) * 1000.0)
+        if len(self.frame_to_setpoint_ms) > 2000:
+            del self.frame_to_setpoint_ms[:-1000]  # trimmed in batches, not per frame
+
+    # ---------------------------------------------------------------- one frame
+    def process_frame(self, frame: FrameLike) -> None:
+        """One frame: vision, rays, control (`servo_frame`), then its log record."""
+        self.record_frame(frame, self.servo_frame(frame))
+
+    def servo_frame(self, frame: FrameLike) -> tuple[float, Any, bool, bool, Any]:
+        """Tracker -> pixel centroids -> body rays -> the control loop. Returns what the log
+        record needs: (exposure time, detections, all found, engaged, frame record)."""
+        ctx = self._ctx
+        t = int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock
+        detections = self.tracker.update(frame.image, t) if self.tracker is not None else None
+        rays = None
+        all_found = bool(detections is not None and detections.all_found)
+        if all_found and self.camera is not None:
+            rays = self.camera.pixels_to_rays_body(detections.centroids_px())
+        engaged = ctx.machine.state == sm.State.ENGAGED
+        rec = ctx.control.on_frame(t, rays, all_found, engaged)
+        return t, detections, all_found, engaged, rec
+
+    def record_frame(self, frame: FrameLike, result: tuple[float, Any, bool, bool, Any]) -> None:
+        t, detections, all_found, engaged, rec = result
+        self._publish_debug_view(frame.image, detections)
+        ctx = self._ctx
+        if ctx.flight_log is not None:
+            control = ctx.control
+            tel = control.telemetry
+            ctx.flight_log.write("frame", {
+                "t": t, "seq": int(frame.seq), "all_found": all_found,
+                "centroids_px": detections.centroids_px() if detections is not None else None,
+                "q": rec.q if rec is not None else None,
+                "delta": rec.delta if rec is not None else None,
+                "W": rec.W_body if rec is not None else None,
+                "q_eig_min": rec.q_eig_min if rec is not None else None,
+                "dhat": control.adaptive.dhat, "rhohat": control.adaptive.rhohat,
+                "L_meas": tel.lyapunov_measurable if rec is not None and rec.terms else None,
+                "engaged": engaged,
+                # how old the exposure was when processed (camera + transport latency)
+                "age_ms": (ctx.clock.now() - t) * 1000.0,
+            })
+
+    # ---------------------------------------------------------------- lockstep
+    def by_tick(self) -> bool:
+        """Lockstep with a source that knows the stand-in's ticks: frames are taken per tick."""
+        return self._ctx.lockstep and self.source is not None and self.source.supports_lockstep
+
+    async def frames_for_tick(self, t: float) -> None:
+        """Lockstep: every frame the stand-in published up to this tick, before the step."""
+        if self.source is None or not self.by_tick():
+            return
+        clock = self._ctx.clock
+        if isinstance(clock, LockstepClock) and clock.stalled:
+            return  # no tick: the stand-in is silent, there is no tick record to wait for
+        try:
+            frame = await self.source.frame_at_tick(int(round(t * 1e6)), timeout_s=2.0)
+        except Exception as exc:
+            self._event(f"camera read failed: {exc}")
+            return
+        if frame is not None:
+            try:
+                self.process_frame(frame)
+            except Exception as exc:
+                self._event(f"frame {frame.seq} rejected: {exc}")
