@@ -1,15 +1,14 @@
 """A step's output in one datagram: the write buffer pymavlink's packer writes into.
 
 Each datagram wakes the receiving process (on this VM, a context switch each), so the
-service sends a step's messages inside `batch()`: they go out in one write, as PX4 and the
+service sends a step's messages in a batch: they go out in one write, as PX4 and the
 stand-in batch theirs, up to MAX_DATAGRAM_BYTES each. Outside a batch every frame is written
 at once. Every frame written is also handed to the listeners (the .tlog), in order.
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 
 class WriteBuffer:
@@ -52,15 +51,3 @@ class WriteBuffer:
         """Write what was collected (OSError: the connection failed)."""
         self._batching = False
         self.flush()
-
-    @contextlib.contextmanager
-    def batch(self) -> Iterator[None]:
-        """Frames written inside go out together when it ends (nested: the outer one's)."""
-        if self._batching:
-            yield
-            return
-        self.begin()
-        try:
-            yield
-        finally:
-            self.end()
