@@ -100,32 +100,48 @@ def flow_inertial(
     return FlowEstimate(W_A=W_A, W_body=Rc.T @ W_A, t_s=t_curr - 0.5 * dt)
 
 
-class LowPassFilter:
-    """First-order low-pass on a vector, driven by time stamps (autopilot clock).
+def check_cutoff(cutoff_hz: float) -> None:
+    """Refuse a low-pass cutoff that is negative or not finite (0 passes the input through)."""
+    if not math.isfinite(cutoff_hz) or cutoff_hz < 0:
+        raise CoreError(f"low-pass cutoff must be >= 0 Hz, got {cutoff_hz!r}")
 
-    cutoff_hz = 0 passes the input through. A non-monotonic time stamp resets the filter
-    instead of producing a negative step.
+
+@dataclass(frozen=True)
+class LowPassState:
+    """A first-order low-pass's memory: its output and the time stamp it belongs to."""
+
+    value: np.ndarray | None = None
+    t_s: float | None = None
+
+
+def low_pass(state: LowPassState, cutoff_hz: float, value: np.ndarray, t_s: float
+             ) -> tuple[LowPassState, np.ndarray]:
+    """One sample through a first-order low-pass driven by time stamps (autopilot clock).
+
+    cutoff_hz = 0 passes the input through. The first sample, or a non-monotonic time stamp,
+    restarts the filter at the sample instead of producing a negative step.
     """
+    value = np.asarray(value, float)
+    if not np.all(np.isfinite(value)):
+        raise NonFiniteInput(f"low-pass input is not finite: {value!r}")
+    if cutoff_hz == 0 or state.value is None or state.t_s is None or t_s <= state.t_s:
+        return LowPassState(value.copy(), t_s), value
+    alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff_hz * (t_s - state.t_s))
+    filtered = state.value + alpha * (value - state.value)
+    return LowPassState(filtered, t_s), filtered.copy()
+
+
+class LowPassFilter:
+    """`low_pass` with its memory kept: for callers that filter one stream in place."""
 
     def __init__(self, cutoff_hz: float) -> None:
-        if not math.isfinite(cutoff_hz) or cutoff_hz < 0:
-            raise CoreError(f"low-pass cutoff must be >= 0 Hz, got {cutoff_hz!r}")
+        check_cutoff(cutoff_hz)
         self.cutoff_hz = cutoff_hz
-        self._value: np.ndarray | None = None
-        self._t: float | None = None
+        self._state = LowPassState()
 
     def reset(self) -> None:
-        self._value = None
-        self._t = None
+        self._state = LowPassState()
 
     def update(self, value: np.ndarray, t_s: float) -> np.ndarray:
-        value = np.asarray(value, float)
-        if not np.all(np.isfinite(value)):
-            raise NonFiniteInput(f"low-pass input is not finite: {value!r}")
-        if self.cutoff_hz == 0 or self._value is None or self._t is None or t_s <= self._t:
-            self._value, self._t = value.copy(), t_s
-            return value
-        alpha = 1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * (t_s - self._t))
-        self._value = self._value + alpha * (value - self._value)
-        self._t = t_s
-        return self._value.copy()
+        self._state, out = low_pass(self._state, self.cutoff_hz, value, t_s)
+        return out

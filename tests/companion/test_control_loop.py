@@ -69,10 +69,10 @@ def test_between_frames_the_thrust_vector_is_held_and_dhat_integrates():
     # Second frame 40 ms later, moving down at 0.5 m/s: W has a depth component.
     p1 = p0 + np.array([0, 0, 0.02])
     loop.on_frame(0.44, true_rays_body(PTS, p1, np.eye(3)), True, engaged=True)
-    held = loop._held_thrust_ned.copy()
+    held = loop.state.held_thrust_ned.copy()
     dhat0 = loop.adaptive.dhat
     cmds = [loop.tick(0.44 + 0.02 * k, SetpointKind.CONTROL, landed=False) for k in range(1, 30)]
-    np.testing.assert_allclose(loop._held_thrust_ned, held)
+    np.testing.assert_allclose(loop.state.held_thrust_ned, held)
     np.testing.assert_allclose(cmds[-1].q_wxyz, cmds[-2].q_wxyz, atol=1e-12)  # settled on it
     assert loop.adaptive.dhat != pytest.approx(dhat0, rel=1e-6)
     # Moving down (towards the floor) shrinks the depth: dhat' = -dhat <eta, W> < 0.

@@ -87,7 +87,7 @@ def test_bad_samples_are_ignored_and_bad_params_refused():
     ident.on_imu(0.0, [np.nan, 0, 0], 2.0)
     ident.on_imu(0.0, [0, 0, 0], -1.0)
     ident.on_flow(0.0, [np.inf, 0, 0])
-    assert ident.estimate() is None and not ident._imu
+    assert ident.estimate() is None and not ident.state.imu
     with pytest.raises(ValueError, match="window"):
         InputGainParams(window_s=0.0)
     with pytest.raises(ValueError, match="bounds"):

@@ -1,0 +1,364 @@
+"""The visual servo task: set up once, then stepped purely, frame by frame and tick by tick.
+
+A `ServoTask` holds what does not change during a flight: the gains and law variant
+(`law.Gains`), the goal feature q*_A and Q0 (`features.GoalFeature`), the mass, the actuation
+limits and the extension switches. `ServoTask.step(state, input)` returns the next
+`ServoState` and what the input produced; it reads no clock, logs nothing and changes
+nothing it is given.
+
+Frames and units. Times are on the autopilot clock (s). R is the attitude body (FRD) -> NED
+at the input's time, Omega the body rates (rad/s); rays, q, Q, delta, W, eta, U and F are in
+the body frame unless a name ends in `_A` / `_ned` (inertial, NED). Thrusts are normalized
+(0..1); the held thrust vector is in NED, N.
+
+Inputs:
+- `FrameInput` (rays at the exposure time, with R and Omega interpolated there): eta = R^T e3,
+  q and Q (eq. 9, 11), delta = q - R^T q*_A (eq. 12); when engaged, W by differencing against
+  the previous frame (`flow_differencing`), optionally low-passed, the law's U and F (eq. 22),
+  and F turned into a limited thrust vector fixed in NED from then on.
+- `SetpointTick` (>= 20 Hz and >= the camera rate): dhat and rhohat integrated with the
+  latest frame's W, eta and U held; the held thrust vector re-sent (the attitude re-derived)
+  through the tilt/thrust rate limiter; or the neutral / failsafe setpoint.
+- `ImuSample` (the IMU's true acceleration): the input-gain identification's samples.
+- `Engage`: start the servo (dhat and rhohat from their configured start).
+
+Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (in words).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum
+from typing import overload
+
+import numpy as np
+
+from companion.core import features as feat
+from companion.core import input_gain as gain_id
+from companion.core import law
+from companion.core.actuation import (
+    ActuationLimits,
+    AttitudeCommand,
+    force_to_attitude,
+    level_command,
+    rate_limit,
+    thrust_vector_to_attitude,
+)
+from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, TargetAboveHorizon
+from companion.core.flow import LowPassState, check_cutoff, low_pass
+from companion.core.flow_differencing import MAX_FRAME_GAP_S, check_flow_form, flow_between
+
+E3 = np.array([0.0, 0.0, 1.0])
+YAW_MODES = ("hold", "fixed")
+
+
+class SetpointMode(str, Enum):
+    """What a tick sends (the safety state machine decides)."""
+
+    NONE = "none"  # nothing
+    NEUTRAL = "neutral"  # level at the current yaw: 0 thrust on the ground, hover in the air
+    CONTROL = "control"  # the servo's command
+    FAILSAFE_LEVEL = "failsafe_level"  # level at the yaw reference, hover thrust
+
+
+# ------------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    t_s: float  # exposure time
+    rays_body: np.ndarray  # (n, 3) unit rays to the targets, every target found
+    R: np.ndarray  # attitude at t_s
+    omega: np.ndarray  # body rates at t_s
+    engaged: bool
+    hover_thrust: float  # the hover thrust the command is derived with
+    trim_xy: np.ndarray = field(default_factory=lambda: np.zeros(2))  # m/s^2, body x, y
+
+
+@dataclass(frozen=True)
+class SetpointTick:
+    t_s: float
+    mode: SetpointMode
+    landed: bool | None  # None: unknown
+    hover_thrust: float
+    current_yaw: float  # rad, of the newest attitude sample (0 without one)
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    t_s: float
+    R: np.ndarray  # attitude at t_s
+    specific_force_body: np.ndarray  # bias-corrected, m/s^2
+
+
+@dataclass(frozen=True)
+class Engage:
+    t_s: float
+    current_yaw: float  # rad, of the newest attitude sample (0 without one)
+
+
+# ------------------------------------------------------------------------ state, outputs
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """What one frame produced (for the log and the next frame's differencing)."""
+
+    t_s: float
+    q: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    omega: np.ndarray
+    delta: np.ndarray
+    eta_body: np.ndarray
+    q_eig_min: float
+    W_body: np.ndarray | None = None  # these three once the law ran on the frame
+    terms: law.LawTerms | None = None
+    command: AttitudeCommand | None = None
+
+
+@dataclass(frozen=True)
+class ServoState:
+    adaptive: law.AdaptiveState
+    yaw_ref: float = 0.0  # rad
+    latest: FrameRecord | None = None  # the newest frame with features: W's previous frame
+    lowpass: LowPassState = LowPassState()  # of W, inertial frame
+    held_thrust_ned: np.ndarray | None = None  # the newest frame's limited thrust vector
+    frame_hover_u: float = math.nan  # the hover thrust that frame's command was derived with
+    last_command: AttitudeCommand | None = None  # the rate limiter's memory
+    last_tick_t: float | None = None
+    t_integrated: float | None = None  # dhat and rhohat are integrated up to this time
+    gain: gain_id.InputGainState = gain_id.InputGainState()
+    input_gain_applied: float | None = None  # the a whose 1/a rhohat was set to
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    record: FrameRecord | None  # None: the frame gave no features
+    targets_visible: bool
+    rejected: bool = False  # the frame could not be used (a target above the horizon)
+    fault: str | None = None
+    lyapunov_measurable: float | None = None  # once the law ran on the frame
+    input_gain: float | None = None  # a, when this frame set rhohat = 1/a
+
+
+@dataclass(frozen=True)
+class TickOutcome:
+    command: AttitudeCommand | None  # None: send nothing
+    fault: str | None = None
+
+
+# ---------------------------------------------------------------------------------- task
+
+
+@dataclass(frozen=True)
+class ServoTask:
+    gains: law.Gains
+    goal: feat.GoalFeature
+    mass_kg: float
+    limits: ActuationLimits
+    dhat0_m: float
+    rhohat0: float
+    flow: str = "inertial"  # `flow_differencing.FLOW_FORMS`
+    flow_lowpass_hz: float = 0.0
+    freeze_adaptation_when_saturated: bool = False
+    rhohat_bounds: tuple[float, float] | None = None
+    q_min_eigenvalue: float = 0.0
+    yaw_mode: str = "hold"  # "hold" (the yaw when engaging) or "fixed" (yaw_rad)
+    yaw_rad: float = 0.0
+    trim_compensation: bool = False  # subtract m trim from F (the frame's trim_xy)
+    input_gain: gain_id.InputGainParams | None = None  # None: no identification
+    input_gain_reapply_change: float = 0.15  # relative change of a that sets rhohat again
+
+    def __post_init__(self) -> None:
+        check_flow_form(self.flow)
+        check_cutoff(self.flow_lowpass_hz)
+        if self.yaw_mode not in YAW_MODES:
+            raise CoreError(f"yaw mode must be one of {YAW_MODES}, got {self.yaw_mode!r}")
+
+    def initial_state(self) -> ServoState:
+        return ServoState(adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0))
+
+    @overload
+    def step(self, state: ServoState, inputs: FrameInput) -> tuple[ServoState, FrameOutcome]: ...
+    @overload
+    def step(self, state: ServoState, inputs: SetpointTick) -> tuple[ServoState, TickOutcome]: ...
+    @overload
+    def step(self, state: ServoState, inputs: ImuSample | Engage) -> tuple[ServoState, None]: ...
+
+    def step(self, state: ServoState, inputs: FrameInput | SetpointTick | ImuSample | Engage
+             ) -> tuple[ServoState, FrameOutcome | TickOutcome | None]:
+        if isinstance(inputs, SetpointTick):
+            return self._tick(state, inputs)
+        if isinstance(inputs, FrameInput):
+            return self._frame(state, inputs)
+        if isinstance(inputs, ImuSample):
+            return self._imu(state, inputs), None
+        return self._engage(state, inputs), None
+
+    # ------------------------------------------------------------------------ frames
+
+    def _frame(self, state: ServoState, x: FrameInput) -> tuple[ServoState, FrameOutcome]:
+        eta = x.R.T @ E3
+        try:
+            f = feat.rays_to_features(x.rays_body, eta)
+        except TargetAboveHorizon:
+            return state, FrameOutcome(None, targets_visible=False, rejected=True)
+        except DegenerateTargets as exc:
+            fault = f"Q near singular ({exc})" if x.engaged else None
+            return state, FrameOutcome(None, targets_visible=False, fault=fault)
+        except NonFiniteInput as exc:
+            fault = f"non-finite numbers in the rays ({exc})" if x.engaged else None
+            return state, FrameOutcome(None, targets_visible=False, fault=fault)
+        eig_min = float(np.linalg.eigvalsh(f.Q)[0])
+        rec = FrameRecord(t_s=x.t_s, q=f.q, Q=f.Q, R=x.R, omega=x.omega,
+                          delta=feat.image_error(f.q, self.goal.q_star_A, x.R), eta_body=eta,
+                          q_eig_min=eig_min)
+        outcome = FrameOutcome(rec, targets_visible=True)
+        if x.engaged:
+            if eig_min < self.q_min_eigenvalue:
+                outcome = replace(outcome, fault=f"Q near singular (smallest eigenvalue {eig_min:.2e})")
+            else:
+                state, outcome = self._control(state, x, outcome)
+        return replace(state, latest=outcome.record), outcome
+
+    def _control(self, state: ServoState, x: FrameInput, outcome: FrameOutcome
+                 ) -> tuple[ServoState, FrameOutcome]:
+        """The law on an engaged frame. A CoreError part-way keeps what was updated before
+        it (the identification's samples, rhohat, the low-pass) and becomes the fault."""
+        rec = outcome.record
+        try:
+            est = flow_between(self.flow, state.latest, rec)
+            if est is None:
+                state = replace(state, lowpass=LowPassState())
+                W = np.zeros(3)  # first frame: assume at rest (the paper's start)
+            else:
+                if self.input_gain is not None:
+                    # unfiltered: the filter's lag would bias a
+                    state, applied = self._identify(state, est.t_s, est.W_A)
+                    if applied is not None:
+                        outcome = replace(outcome, input_gain=applied)
+                # Low-pass in the inertial frame (the body frame turns between frames),
+                # use in the body.
+                lowpass, W_A = low_pass(state.lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
+                state = replace(state, lowpass=lowpass)
+                W = rec.R.T @ W_A
+            terms = law.compute_law(self.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
+                                    self.goal.Q0_inv)
+            F = law.force(state.adaptive, terms, self.mass_kg)
+            if self.trim_compensation:
+                # Cancel the thrust axis's tilt: the actual force is the commanded one plus m trim.
+                F = F - self.mass_kg * np.array([x.trim_xy[0], x.trim_xy[1], 0.0])
+            cmd = force_to_attitude(F, rec.R, state.yaw_ref, self.mass_kg, x.hover_thrust,
+                                    self.limits)
+        except CoreError as exc:
+            return state, replace(outcome, fault=f"non-finite numbers in the law ({exc})")
+        rec = replace(rec, W_body=W, terms=terms, command=cmd)
+        state = replace(state, held_thrust_ned=cmd.thrust_ned, frame_hover_u=x.hover_thrust)
+        return state, replace(outcome, record=rec,
+                              lyapunov_measurable=law.lyapunov_measurable(self.gains, terms))
+
+    def _identify(self, state: ServoState, t_s: float, W_A: np.ndarray
+                  ) -> tuple[ServoState, float | None]:
+        """Feed a flow estimate to the identification; rhohat = 1/a once a = dhat/d is
+        identified (again if a later estimate differs). Returns the a applied, if any."""
+        gain = gain_id.add_flow(state.gain, self.input_gain, t_s, W_A)
+        state = replace(state, gain=gain)
+        a = gain_id.estimate(gain, self.input_gain)
+        if a is None:
+            return state, None
+        applied = state.input_gain_applied
+        if applied is not None and abs(a / applied - 1.0) <= self.input_gain_reapply_change:
+            return state, None
+        rhohat = 1.0 / a
+        if self.rhohat_bounds is not None:
+            lo, hi = self.rhohat_bounds
+            rhohat = min(max(rhohat, lo), hi)
+        adaptive = replace(state.adaptive, rhohat=rhohat)
+        return replace(state, adaptive=adaptive, input_gain_applied=a), a
+
+    def _imu(self, state: ServoState, x: ImuSample) -> ServoState:
+        if self.input_gain is None:
+            return state
+        A = gain_id.acceleration_ned(x.R, x.specific_force_body)
+        return replace(state, gain=gain_id.add_imu(state.gain, self.input_gain, x.t_s, A,
+                                                   state.adaptive.dhat))
+
+    def _engage(self, state: ServoState, x: Engage) -> ServoState:
+        """dhat and rhohat from their start, no frame, no held vector, the yaw reference set."""
+        return replace(
+            state, adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0),
+            lowpass=LowPassState(), latest=None, held_thrust_ned=None, t_integrated=x.t_s,
+            gain=gain_id.InputGainState(), input_gain_applied=None,
+            yaw_ref=self.yaw_rad if self.yaw_mode == "fixed" else x.current_yaw,
+        )
+
+    # ------------------------------------------------------------------------- ticks
+
+    def _tick(self, state: ServoState, x: SetpointTick) -> tuple[ServoState, TickOutcome]:
+        t_s, hover_u = x.t_s, x.hover_thrust
+        dt = 0.0 if state.last_tick_t is None else max(0.0, t_s - state.last_tick_t)
+        state = replace(state, last_tick_t=t_s)
+        if x.mode == SetpointMode.NONE:
+            return replace(state, last_command=None), TickOutcome(None)
+        fault = None
+        if x.mode == SetpointMode.CONTROL:
+            state, fault = self._integrate(state, t_s)
+            if state.held_thrust_ned is None:
+                desired = level_command(state.yaw_ref, hover_u)  # no frame yet since engaging
+            else:
+                desired = self._held_command(state, hover_u)
+        elif x.mode == SetpointMode.FAILSAFE_LEVEL:
+            desired = level_command(state.yaw_ref, hover_u)
+        else:  # neutral: level, the current yaw, 0 on the ground and hover in the air
+            state = replace(state, yaw_ref=x.current_yaw if self.yaw_mode == "hold" else self.yaw_rad)
+            desired = level_command(state.yaw_ref, hover_u if x.landed is False else 0.0)
+        cmd = rate_limit(state.last_command, desired, dt, self.mass_kg, hover_u, self.limits)
+        if not (np.all(np.isfinite(cmd.q_wxyz)) and math.isfinite(cmd.thrust)):
+            fault = "non-finite setpoint"
+            cmd = level_command(state.yaw_ref, hover_u)
+        return replace(state, last_command=cmd), TickOutcome(cmd, fault)
+
+    def _integrate(self, state: ServoState, t_s: float) -> tuple[ServoState, str | None]:
+        """dhat and rhohat from the last integrated time to t_s, the latest frame's W, eta and
+        U held (a gap is counted as MAX_FRAME_GAP_S at most)."""
+        rec = state.latest
+        if state.t_integrated is None:
+            return replace(state, t_integrated=t_s), None
+        dt = t_s - state.t_integrated
+        state = replace(state, t_integrated=t_s)
+        if rec is None or rec.terms is None or dt <= 0.0:
+            return state, None
+        dt = min(dt, MAX_FRAME_GAP_S)
+        # The tick re-derives its command from the frame's thrust vector, which the frame
+        # already clipped: that re-derived command never reads as saturated again, so the
+        # frame's own command says whether the law's demand sat on a limit.
+        frame_saturated = rec.command is not None and rec.command.saturated
+        tick_limited = state.last_command is not None and state.last_command.limited
+        freeze = self.freeze_adaptation_when_saturated and (frame_saturated or tick_limited)
+        try:
+            adaptive = law.integrate_adaptation(
+                state.adaptive, self.gains, rec.W_body, rec.eta_body, rec.terms, dt,
+                freeze_rhohat=freeze, rhohat_bounds=self.rhohat_bounds,
+            )
+        except CoreError as exc:
+            return state, f"non-finite numbers in the adaptation ({exc})"
+        return replace(state, adaptive=adaptive), None
+
+    def _held_command(self, state: ServoState, hover_u: float) -> AttitudeCommand:
+        """The held thrust vector's command at the current yaw reference and hover thrust.
+
+        The tick right after a frame (setpoint_on_frame) would re-derive exactly the frame's
+        own command: same vector, yaw and hover thrust, and a vector within the limits is
+        left as it is by limiting it again. That command is reused then (it is on the
+        frame-to-setpoint path); a saturated one is re-derived, as its flag would differ.
+        """
+        rec = state.latest
+        frame_cmd = rec.command if rec is not None else None
+        if (frame_cmd is not None and frame_cmd.thrust_ned is state.held_thrust_ned
+                and not frame_cmd.saturated and frame_cmd.yaw_rad == state.yaw_ref
+                and state.frame_hover_u == hover_u):
+            return frame_cmd
+        return thrust_vector_to_attitude(state.held_thrust_ned, state.yaw_ref, self.mass_kg,
+                                         hover_u, self.limits)
