@@ -8,6 +8,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.config import CONFIG_DIR
 from companion.core.actuation import (
@@ -15,11 +17,20 @@ from companion.core.actuation import (
     quaternion_to_rotation,
     rotation_to_quaternion,
     thrust_to_newtons,
+    yaw_of,
+)
+from companion.core.attitude_history import (
+    AttitudeHistory,
+    add_sample,
+    attitude_at,
+    latest_attitude,
 )
 from companion.core.features import true_rays_body
 from companion.core.input_gain import InputGainParams
+from companion.core.quaternion import quat_from_euler
+from companion.core.servo import Engage, FrameInput, SetpointMode, SetpointTick
 from companion.service.config import load_companion_config
-from companion.service.control_loop import AttitudeBuffer, ControlLoop, LoopSettings
+from companion.service.control_loop import AttitudeBuffer, ControlLoop, LoopSettings, servo_task
 from companion.service.state_machine import SetpointKind
 
 CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
@@ -277,3 +288,36 @@ def test_hover_thrust_is_learnt_while_the_autopilot_flies_our_neutral_setpoint()
     assert hover_after(False) == 0.0
     # more thrust than hover makes the vehicle climb: the hover value comes down
     assert hover_after(True) < -0.02
+
+
+@settings(max_examples=25, deadline=None)
+@given(x=st.floats(-2.0, 2.0), y=st.floats(-2.0, 2.0), z=st.floats(-4.0, -0.8),
+       v=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+       yaw_rate=st.floats(-0.5, 0.5))
+def test_the_loop_is_the_servo_task_s_pure_steps(x, y, z, v, yaw_rate):
+    """The stateful loop adds nothing to the servo's numbers: the same frames, attitudes and
+    ticks through `ServoTask.step` give bit-identical commands."""
+    settings_ = replace(LoopSettings.from_config(CFG), hover_estimator=None)
+    loop, task = ControlLoop(settings_), servo_task(settings_)
+    hist, hover_u = AttitudeHistory(), settings_.hover_thrust
+    loop.engage(0.0)
+    state, _ = task.step(task.initial_state(), Engage(0.0, 0.0))
+    for i in range(60):  # 0.6 s: attitude at 100 Hz, frames at 25 Hz, ticks at 50 Hz
+        t = 0.01 * i
+        q = quat_from_euler(0.02, -0.01, yaw_rate * t)
+        loop.on_attitude(t, q, [0.0, 0.0, yaw_rate])
+        hist, _ = add_sample(hist, t, q, [0.0, 0.0, yaw_rate])
+        if i % 4 == 0:
+            pos = np.array([x, y, z]) + np.array(v) * t
+            R, omega = attitude_at(hist, t)
+            rays = true_rays_body(PTS, pos, R)
+            rec = loop.on_frame(t, rays, True, engaged=True)
+            state, out = task.step(state, FrameInput(t, rays, R, omega, True, hover_u))
+            assert repr(rec) == repr(out.record)
+        if i % 2 == 0:
+            cmd = loop.tick(t, SetpointKind.CONTROL, landed=False)
+            yaw = yaw_of(latest_attitude(hist)[0])
+            state, out = task.step(state, SetpointTick(t, SetpointMode.CONTROL, False, hover_u, yaw))
+            np.testing.assert_array_equal(cmd.q_wxyz, out.command.q_wxyz)
+            assert cmd.thrust == out.command.thrust
+    assert loop.adaptive == state.adaptive

@@ -40,10 +40,13 @@ def test_bumps_and_bad_samples_are_no_bias():
     assert b.z == pytest.approx(0.1) and np.all(b.xy == 0.0)  # the z part still counts
 
 
-def _trim_after(f_xy, n: int, params: TrimParams = TrimParams(), W=np.zeros(3)) -> TrimEstimate:
+STILL = np.zeros(3)  # W of a vehicle at rest
+
+
+def _trim_after(f_xy, n: int, W: np.ndarray | None = STILL) -> TrimEstimate:
     est = TrimEstimate()
     for k in range(n):
-        est = update_trim(est, params, 0.01 * k, np.asarray(f_xy, float), W)
+        est = update_trim(est, TrimParams(), 0.01 * k, np.asarray(f_xy, float), W)
     return est
 
 

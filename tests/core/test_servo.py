@@ -1,0 +1,156 @@
+"""The servo task: pure steps (the given state is never changed, the same step gives the same
+result), the first frame's rest assumption, the held thrust vector, engage, faults in words."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.config import CONFIG_DIR
+from companion.core import features as feat
+from companion.core import law
+from companion.core.actuation import ActuationLimits, thrust_vector_to_attitude
+from companion.core.errors import CoreError
+from companion.core.features import true_rays_body
+from companion.core.servo import (
+    Engage,
+    FrameInput,
+    ServoTask,
+    SetpointMode,
+    SetpointTick,
+)
+from companion.service.config import load_companion_config
+
+CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
+PTS = CFG.targets.points_inertial()
+HOVER = 0.5
+
+
+def _task(**changes) -> ServoTask:
+    base = dict(gains=law.Gains.from_config(CFG.gains),
+                goal=feat.goal_feature(PTS, np.array([0.0, 0.0, -1.0])), mass_kg=1.0,
+                limits=ActuationLimits.from_config(CFG.limits), dhat0_m=2.0, rhohat0=1.0,
+                rhohat_bounds=(0.1, 10.0))
+    return ServoTask(**{**base, **changes})
+
+
+def _frame(t: float, pos, engaged: bool = True) -> FrameInput:
+    return FrameInput(t, true_rays_body(PTS, np.asarray(pos, float), np.eye(3)), np.eye(3),
+                      np.zeros(3), engaged, HOVER)
+
+
+def _tick(t: float, mode: SetpointMode = SetpointMode.CONTROL, landed=False) -> SetpointTick:
+    return SetpointTick(t, mode, landed, HOVER, 0.0)
+
+
+def _engaged(task: ServoTask, t: float = 0.0):
+    state, _ = task.step(task.initial_state(), Engage(t, 0.3))
+    return state
+
+
+coord = st.floats(-1.5, 1.5)
+height = st.floats(-4.0, -0.8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=coord, y=coord, z=height, vx=st.floats(-1, 1), vz=st.floats(-1, 1))
+def test_steps_are_pure(x, y, z, vx, vz):
+    task = _task(flow_lowpass_hz=3.0)
+    state = _engaged(task)
+    state, _ = task.step(state, _frame(0.00, [x, y, z]))
+    inputs = [_tick(0.01), _frame(0.04, [x + 0.04 * vx, y, z + 0.04 * vz]), _tick(0.05)]
+    for x_in in inputs:
+        before = copy.deepcopy(state)
+        s1, out1 = task.step(state, x_in)
+        s2, out2 = task.step(state, x_in)
+        assert repr(state) == repr(before)  # nothing given was changed, arrays included
+        assert repr((s1, out1)) == repr((s2, out2))  # the same step, the same result
+        state = s1
+
+
+def test_the_first_frame_assumes_rest_and_its_vector_is_held():
+    task = _task()
+    state, out = task.step(_engaged(task), _frame(0.0, [0.5, 0.2, -2.0]))
+    assert out.targets_visible and out.fault is None
+    np.testing.assert_array_equal(out.record.W_body, np.zeros(3))  # the paper's start
+    assert state.held_thrust_ned is out.record.command.thrust_ned
+    state, tick = task.step(state, _tick(0.01))
+    # Unsaturated: the frame's own command is what re-deriving the held vector gives.
+    derived = thrust_vector_to_attitude(state.held_thrust_ned, state.yaw_ref, 1.0, HOVER,
+                                        task.limits)
+    np.testing.assert_array_equal(tick.command.q_wxyz, derived.q_wxyz)
+    assert tick.command.thrust == derived.thrust
+
+
+def test_ticks_integrate_dhat_with_the_frame_s_flow_held():
+    task = _task()
+    state = _engaged(task)
+    p0 = np.array([0.5, 0.2, -2.0])
+    state, _ = task.step(state, _frame(0.00, p0))
+    state, _ = task.step(state, _frame(0.04, p0 + [0.0, 0.0, 0.02]))  # moving down
+    dhat0 = state.adaptive.dhat
+    for k in range(1, 10):
+        state, _ = task.step(state, _tick(0.04 + 0.02 * k))
+    assert state.adaptive.dhat < dhat0  # dhat' = -dhat <eta, W> < 0 towards the floor
+
+
+def test_engage_restarts_the_adaptation_and_sets_the_yaw_reference():
+    task = _task()
+    state = _engaged(task)
+    state, _ = task.step(state, _frame(0.00, [0.5, 0.2, -2.0]))
+    state, _ = task.step(state, _frame(0.04, [0.5, 0.2, -1.9]))
+    for k in range(5):
+        state, _ = task.step(state, _tick(0.05 + 0.02 * k))
+    again, _ = task.step(state, Engage(1.0, 0.7))
+    assert again.adaptive == law.AdaptiveState(2.0, 1.0)
+    assert again.latest is None and again.held_thrust_ned is None and again.yaw_ref == 0.7
+    fixed = _task(yaw_mode="fixed", yaw_rad=0.2)
+    assert _engaged(fixed).yaw_ref == 0.2
+
+
+def test_setpoint_modes():
+    task = _task()
+    state = _engaged(task)
+    state, out = task.step(state, _tick(0.00, SetpointMode.NEUTRAL, landed=True))
+    assert out.command.thrust == 0.0 and state.yaw_ref == 0.0  # the current yaw (0 here)
+    state, out = task.step(state, _tick(0.02, SetpointMode.NONE))
+    assert out.command is None and state.last_command is None  # the rate limiter forgets
+    state, out = task.step(state, _tick(0.04, SetpointMode.NEUTRAL, landed=False))
+    assert out.command.thrust == HOVER and not out.command.rate_limited
+    state, out = task.step(state, _tick(0.06, SetpointMode.FAILSAFE_LEVEL))
+    assert out.command.thrust == HOVER and out.command.tilt_rad == 0.0
+    state, out = task.step(state, _tick(0.08))  # no frame since engaging: level, hover
+    assert out.command.thrust == HOVER and out.command.tilt_rad == 0.0
+    assert state.last_command is out.command
+
+
+def test_faults_are_words_only_when_engaged():
+    task = _task(q_min_eigenvalue=1e-2)
+    nan = FrameInput(0.0, np.array([[np.nan, 0, 1]] * 4), np.eye(3), np.zeros(3), True, HOVER)
+    state = _engaged(task)
+    _, out = task.step(state, nan)
+    assert "non-finite" in out.fault and not out.targets_visible
+    _, out = task.step(state, FrameInput(0.0, nan.rays_body, np.eye(3), np.zeros(3), False, HOVER))
+    assert out.fault is None
+    far_state, out = task.step(state, _frame(0.0, [0.0, 0.0, -12.0]))
+    assert "singular" in out.fault and out.record.command is None
+    assert far_state.latest is out.record  # still the next frame's previous one
+    above = FrameInput(0.0, true_rays_body(PTS, np.array([0, 0, 2.0]), np.eye(3)), np.eye(3),
+                       np.zeros(3), True, HOVER)
+    _, out = task.step(state, above)
+    assert out.rejected and out.fault is None and not out.targets_visible
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(CoreError, match="flow form"):
+        _task(flow="sideways")
+    with pytest.raises(CoreError, match="cutoff"):
+        _task(flow_lowpass_hz=-1.0)
+    with pytest.raises(CoreError, match="yaw mode"):
+        _task(yaw_mode="spin")
+    assert math.isnan(_task().initial_state().frame_hover_u)
