@@ -245,6 +245,10 @@ class ControlLoop:
     def adaptive(self) -> law.AdaptiveState:
         return self.state.adaptive
 
+    @adaptive.setter
+    def adaptive(self, adaptive: law.AdaptiveState) -> None:
+        self.state = replace(self.state, adaptive=adaptive)
+
     @property
     def latest(self) -> FrameRecord | None:
         return self.state.latest
