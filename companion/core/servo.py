@@ -215,68 +215,74 @@ class ServoTask:
         rec = FrameRecord(t_s=x.t_s, q=f.q, Q=f.Q, R=x.R, omega=x.omega,
                           delta=feat.image_error(f.q, self.goal.q_star_A, x.R), eta_body=eta,
                           q_eig_min=eig_min)
-        outcome = FrameOutcome(rec, targets_visible=True)
-        if x.engaged:
-            if eig_min < self.q_min_eigenvalue:
-                outcome = replace(outcome, fault=f"Q near singular (smallest eigenvalue {eig_min:.2e})")
-            else:
-                state, outcome = self._control(state, x, outcome)
-        return replace(state, latest=outcome.record), outcome
+        if not x.engaged:
+            return replace(state, latest=rec), FrameOutcome(rec, targets_visible=True)
+        if eig_min < self.q_min_eigenvalue:
+            fault = f"Q near singular (smallest eigenvalue {eig_min:.2e})"
+            return replace(state, latest=rec), FrameOutcome(rec, targets_visible=True, fault=fault)
+        return self._control(state, x, rec)
 
-    def _control(self, state: ServoState, x: FrameInput, outcome: FrameOutcome
+    def _control(self, state: ServoState, x: FrameInput, rec: FrameRecord
                  ) -> tuple[ServoState, FrameOutcome]:
         """The law on an engaged frame. A CoreError part-way keeps what was updated before
         it (the identification's samples, rhohat, the low-pass) and becomes the fault."""
-        rec = outcome.record
+        gain, adaptive, applied, lowpass = (state.gain, state.adaptive, state.input_gain_applied,
+                                            state.lowpass)
+        newly_applied = None
         try:
             est = flow_between(self.flow, state.latest, rec)
             if est is None:
-                state = replace(state, lowpass=LowPassState())
+                lowpass = LowPassState()
                 W = np.zeros(3)  # first frame: assume at rest (the paper's start)
             else:
                 if self.input_gain is not None:
                     # unfiltered: the filter's lag would bias a
-                    state, applied = self._identify(state, est.t_s, est.W_A)
-                    if applied is not None:
-                        outcome = replace(outcome, input_gain=applied)
+                    gain = gain_id.add_flow(gain, self.input_gain, est.t_s, est.W_A)
+                    a = self._gain_to_apply(gain, applied)
+                    if a is not None:
+                        adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
+                        applied = newly_applied = a
                 # Low-pass in the inertial frame (the body frame turns between frames),
                 # use in the body.
-                lowpass, W_A = low_pass(state.lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
-                state = replace(state, lowpass=lowpass)
+                lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
                 W = rec.R.T @ W_A
             terms = law.compute_law(self.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
                                     self.goal.Q0_inv)
-            F = law.force(state.adaptive, terms, self.mass_kg)
+            F = law.force(adaptive, terms, self.mass_kg)
             if self.trim_compensation:
                 # Cancel the thrust axis's tilt: the actual force is the commanded one plus m trim.
                 F = F - self.mass_kg * np.array([x.trim_xy[0], x.trim_xy[1], 0.0])
             cmd = force_to_attitude(F, rec.R, state.yaw_ref, self.mass_kg, x.hover_thrust,
                                     self.limits)
         except CoreError as exc:
-            return state, replace(outcome, fault=f"non-finite numbers in the law ({exc})")
+            state = replace(state, latest=rec, gain=gain, adaptive=adaptive,
+                            input_gain_applied=applied, lowpass=lowpass)
+            return state, FrameOutcome(rec, targets_visible=True, input_gain=newly_applied,
+                                       fault=f"non-finite numbers in the law ({exc})")
         rec = replace(rec, W_body=W, terms=terms, command=cmd)
-        state = replace(state, held_thrust_ned=cmd.thrust_ned, frame_hover_u=x.hover_thrust)
-        return state, replace(outcome, record=rec,
-                              lyapunov_measurable=law.lyapunov_measurable(self.gains, terms))
+        state = replace(state, latest=rec, gain=gain, adaptive=adaptive, input_gain_applied=applied,
+                        lowpass=lowpass, held_thrust_ned=cmd.thrust_ned,
+                        frame_hover_u=x.hover_thrust)
+        return state, FrameOutcome(rec, targets_visible=True, input_gain=newly_applied,
+                                   lyapunov_measurable=law.lyapunov_measurable(self.gains, terms))
 
-    def _identify(self, state: ServoState, t_s: float, W_A: np.ndarray
-                  ) -> tuple[ServoState, float | None]:
-        """Feed a flow estimate to the identification; rhohat = 1/a once a = dhat/d is
-        identified (again if a later estimate differs). Returns the a applied, if any."""
-        gain = gain_id.add_flow(state.gain, self.input_gain, t_s, W_A)
-        state = replace(state, gain=gain)
+    def _gain_to_apply(self, gain: gain_id.InputGainState, applied: float | None) -> float | None:
+        """a = dhat/d once identified, unless rhohat was already set from an estimate this
+        close to it."""
         a = gain_id.estimate(gain, self.input_gain)
         if a is None:
-            return state, None
-        applied = state.input_gain_applied
+            return None
         if applied is not None and abs(a / applied - 1.0) <= self.input_gain_reapply_change:
-            return state, None
+            return None
+        return a
+
+    def _rhohat_for(self, a: float) -> float:
+        """rhohat = 1/a (restores the designed loop gain a rhohat = 1), within its bounds."""
         rhohat = 1.0 / a
         if self.rhohat_bounds is not None:
             lo, hi = self.rhohat_bounds
             rhohat = min(max(rhohat, lo), hi)
-        adaptive = replace(state.adaptive, rhohat=rhohat)
-        return replace(state, adaptive=adaptive, input_gain_applied=a), a
+        return rhohat
 
     def _imu(self, state: ServoState, x: ImuSample) -> ServoState:
         if self.input_gain is None:
@@ -299,37 +305,40 @@ class ServoTask:
     def _tick(self, state: ServoState, x: SetpointTick) -> tuple[ServoState, TickOutcome]:
         t_s, hover_u = x.t_s, x.hover_thrust
         dt = 0.0 if state.last_tick_t is None else max(0.0, t_s - state.last_tick_t)
-        state = replace(state, last_tick_t=t_s)
         if x.mode == SetpointMode.NONE:
-            return replace(state, last_command=None), TickOutcome(None)
+            return replace(state, last_tick_t=t_s, last_command=None), TickOutcome(None)
         fault = None
+        adaptive, t_integrated, yaw_ref = state.adaptive, state.t_integrated, state.yaw_ref
         if x.mode == SetpointMode.CONTROL:
-            state, fault = self._integrate(state, t_s)
+            t_integrated, adaptive, fault = self._integrate(state, t_s)
             if state.held_thrust_ned is None:
-                desired = level_command(state.yaw_ref, hover_u)  # no frame yet since engaging
+                desired = level_command(yaw_ref, hover_u)  # no frame yet since engaging
             else:
                 desired = self._held_command(state, hover_u)
         elif x.mode == SetpointMode.FAILSAFE_LEVEL:
-            desired = level_command(state.yaw_ref, hover_u)
+            desired = level_command(yaw_ref, hover_u)
         else:  # neutral: level, the current yaw, 0 on the ground and hover in the air
-            state = replace(state, yaw_ref=x.current_yaw if self.yaw_mode == "hold" else self.yaw_rad)
-            desired = level_command(state.yaw_ref, hover_u if x.landed is False else 0.0)
+            yaw_ref = x.current_yaw if self.yaw_mode == "hold" else self.yaw_rad
+            desired = level_command(yaw_ref, hover_u if x.landed is False else 0.0)
         cmd = rate_limit(state.last_command, desired, dt, self.mass_kg, hover_u, self.limits)
         if not (np.all(np.isfinite(cmd.q_wxyz)) and math.isfinite(cmd.thrust)):
             fault = "non-finite setpoint"
-            cmd = level_command(state.yaw_ref, hover_u)
-        return replace(state, last_command=cmd), TickOutcome(cmd, fault)
+            cmd = level_command(yaw_ref, hover_u)
+        state = replace(state, last_tick_t=t_s, t_integrated=t_integrated, adaptive=adaptive,
+                        yaw_ref=yaw_ref, last_command=cmd)
+        return state, TickOutcome(cmd, fault)
 
-    def _integrate(self, state: ServoState, t_s: float) -> tuple[ServoState, str | None]:
-        """dhat and rhohat from the last integrated time to t_s, the latest frame's W, eta and
-        U held (a gap is counted as MAX_FRAME_GAP_S at most)."""
+    def _integrate(self, state: ServoState, t_s: float
+                   ) -> tuple[float, law.AdaptiveState, str | None]:
+        """(time integrated to, dhat and rhohat there, fault): from the last integrated time
+        to t_s with the latest frame's W, eta and U held (a gap counts as MAX_FRAME_GAP_S at
+        most)."""
         rec = state.latest
         if state.t_integrated is None:
-            return replace(state, t_integrated=t_s), None
+            return t_s, state.adaptive, None
         dt = t_s - state.t_integrated
-        state = replace(state, t_integrated=t_s)
         if rec is None or rec.terms is None or dt <= 0.0:
-            return state, None
+            return t_s, state.adaptive, None
         dt = min(dt, MAX_FRAME_GAP_S)
         # The tick re-derives its command from the frame's thrust vector, which the frame
         # already clipped: that re-derived command never reads as saturated again, so the
@@ -343,8 +352,8 @@ class ServoTask:
                 freeze_rhohat=freeze, rhohat_bounds=self.rhohat_bounds,
             )
         except CoreError as exc:
-            return state, f"non-finite numbers in the adaptation ({exc})"
-        return replace(state, adaptive=adaptive), None
+            return t_s, state.adaptive, f"non-finite numbers in the adaptation ({exc})"
+        return t_s, adaptive, None
 
     def _held_command(self, state: ServoState, hover_u: float) -> AttitudeCommand:
         """The held thrust vector's command at the current yaw reference and hover thrust.
