@@ -120,6 +120,8 @@ class FrameRecord:
 
 @dataclass(frozen=True)
 class ServoState:
+    """Everything the servo remembers between steps; a step returns a new one."""
+
     adaptive: law.AdaptiveState
     yaw_ref: float = 0.0  # rad
     latest: FrameRecord | None = None  # the newest frame with features: W's previous frame
@@ -154,6 +156,9 @@ class TickOutcome:
 
 @dataclass(frozen=True)
 class ServoTask:
+    """The servo set up for a flight (mass in kg, dhat in m, yaw in rad); see the module's
+    docstring for the step's inputs, frames and units."""
+
     gains: law.Gains
     goal: feat.GoalFeature
     mass_kg: float
@@ -189,6 +194,7 @@ class ServoTask:
 
     def step(self, state: ServoState, inputs: FrameInput | SetpointTick | ImuSample | Engage
              ) -> tuple[ServoState, FrameOutcome | TickOutcome | None]:
+        """The next state and what the input produced (a tick's command, a frame's record)."""
         if isinstance(inputs, SetpointTick):
             return self._tick(state, inputs)
         if isinstance(inputs, FrameInput):
