@@ -4,6 +4,7 @@ closed loop on a point mass with attitude lag, motor lag and rotor drag (simulat
 from __future__ import annotations
 
 import math
+import pickle
 from dataclasses import replace
 
 import numpy as np
@@ -313,7 +314,7 @@ def test_the_loop_is_the_servo_task_s_pure_steps(x, y, z, v, yaw_rate):
             rays = true_rays_body(PTS, pos, R)
             rec = loop.on_frame(t, rays, True, engaged=True)
             state, out = task.step(state, FrameInput(t, rays, R, omega, True, hover_u))
-            assert repr(rec) == repr(out.record)
+            assert pickle.dumps(rec) == pickle.dumps(out.record)  # bit for bit
         if i % 2 == 0:
             cmd = loop.tick(t, SetpointKind.CONTROL, landed=False)
             yaw = yaw_of(latest_attitude(hist)[0])

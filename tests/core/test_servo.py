@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -68,8 +69,9 @@ def test_steps_are_pure(x, y, z, vx, vz):
         before = copy.deepcopy(state)
         s1, out1 = task.step(state, x_in)
         s2, out2 = task.step(state, x_in)
-        assert repr(state) == repr(before)  # nothing given was changed, arrays included
-        assert repr((s1, out1)) == repr((s2, out2))  # the same step, the same result
+        # nothing given was changed, arrays included; the same step, the same result (bits)
+        assert pickle.dumps(state) == pickle.dumps(before)
+        assert pickle.dumps((s1, out1)) == pickle.dumps((s2, out2))
         state = s1
 
 
