@@ -26,7 +26,8 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.link import modes
-from sim.autopilot.core import WARNING, Autopilot, AutopilotSettings
+from sim.autopilot.core import Autopilot, AutopilotSettings
+from sim.autopilot.mavconst import WARNING
 from sim.config import SimConfig
 from sim.mavlink_io.links import LinkFaults, Signing, TcpLink, UdpLink, is_for
 from sim.truth_log import TruthLog

@@ -11,11 +11,18 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.link import modes
-from sim.autopilot import core
+from sim.autopilot import mavconst as mav
 from sim.autopilot.core import Autopilot, AutopilotSettings
 from sim.autopilot.geometry import quat_from_euler
 from sim.autopilot.params import INT32, REAL32
-from sim.autopilot.telemetry import ATTITUDE, HIGHRES_IMU, PX4_RATES_HZ, StreamTable
+from sim.autopilot.telemetry import (
+    ATTITUDE,
+    HIGHRES_IMU,
+    HOME_POSITION,
+    LOCAL_POSITION_NED,
+    PX4_RATES_HZ,
+    StreamTable,
+)
 
 
 @dataclass
@@ -160,22 +167,22 @@ def test_heartbeat_fields_per_dialect():
 
 def test_mode_change_while_disarmed_is_always_accepted_px4():
     h = Harness()
-    assert h.command(core.CMD_DO_SET_MODE, 1, 6, 0) == core.ACCEPTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 6, 0) == mav.ACCEPTED
     assert h.ap.mode.name == "offboard"
     # arming in OFFBOARD without a stream is refused with a PX4-worded STATUSTEXT
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.TEMPORARILY_REJECTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.TEMPORARILY_REJECTED
     assert any("Arming denied" in t for t in h.texts())
 
 
 def test_offboard_needs_a_stream_older_than_one_second_once_armed():
     h = Harness()
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.ACCEPTED
-    assert h.command(core.CMD_DO_SET_MODE, 1, 6, 0) == core.TEMPORARILY_REJECTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.ACCEPTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 6, 0) == mav.TEMPORARILY_REJECTED
     assert any("Switching to Offboard is currently not available" in t for t in h.texts())
     h.advance(0.5, setpoint=attitude_sp())
-    assert h.command(core.CMD_DO_SET_MODE, 1, 6, 0) == core.TEMPORARILY_REJECTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 6, 0) == mav.TEMPORARILY_REJECTED
     h.advance(0.7, setpoint=attitude_sp())
-    assert h.command(core.CMD_DO_SET_MODE, 1, 6, 0) == core.ACCEPTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 6, 0) == mav.ACCEPTED
     assert h.ap.heartbeat().custom_mode == modes.PX4_MODES["offboard"].custom_mode
     h.advance(0.1, setpoint=attitude_sp(0.6))
     assert h.fc.last[0] == "attitude" and h.fc.last[2] == pytest.approx(0.6)
@@ -184,8 +191,8 @@ def test_offboard_needs_a_stream_older_than_one_second_once_armed():
 def _armed_in_offboard(**kw) -> Harness:
     h = Harness(**kw)
     h.advance(1.2, setpoint=attitude_sp())
-    assert h.command(core.CMD_DO_SET_MODE, 1, 6, 0) == core.ACCEPTED
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.ACCEPTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 6, 0) == mav.ACCEPTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.ACCEPTED
     h.fly()
     h.advance(0.2, setpoint=attitude_sp())
     return h
@@ -197,7 +204,7 @@ def test_offboard_loss_switches_to_hold_with_a_critical_statustext():
     assert h.ap.mode.name == "offboard"  # COM_OF_LOSS_T = 1.0 not yet exceeded
     h.advance(0.3)
     assert h.ap.mode.name == "hold"
-    assert h.ap.failsafe and h.ap.heartbeat().system_status == core.STATE_CRITICAL
+    assert h.ap.failsafe and h.ap.heartbeat().system_status == mav.STATE_CRITICAL
     assert "Offboard control lost" in h.texts()
     assert h.fc.last[0] == "position"
 
@@ -218,27 +225,27 @@ def test_offboard_loss_without_position_lands():
 
 def test_arming_checks_and_disarm_in_the_air():
     h = Harness(prearm_failure="Resolve system health failures first")
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.TEMPORARILY_REJECTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.TEMPORARILY_REJECTED
     assert "Arming denied: Resolve system health failures first" in h.texts()
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1, 21196) == core.ACCEPTED  # forced
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1, 21196) == mav.ACCEPTED  # forced
     h.fly()
     h.advance(0.1)
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 0) == core.TEMPORARILY_REJECTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 0) == mav.TEMPORARILY_REJECTED
     assert "Disarming denied: not landed" in h.texts()
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 0, 21196) == core.ACCEPTED  # kill
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 3) == core.UNSUPPORTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 0, 21196) == mav.ACCEPTED  # kill
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 3) == mav.UNSUPPORTED
 
 
 def test_retransmitted_commands_are_idempotent():
     h = Harness()
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.ACCEPTED
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.ACCEPTED
-    assert h.command(core.CMD_DO_SET_MODE, 1, 4, 3) == core.ACCEPTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.ACCEPTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.ACCEPTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 4, 3) == mav.ACCEPTED
 
 
 def test_auto_disarm_before_takeoff():
     h = Harness()
-    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(mav.CMD_COMPONENT_ARM_DISARM, 1)
     h.advance(9.5)
     assert h.ap.armed
     h.advance(1.0)
@@ -248,8 +255,8 @@ def test_auto_disarm_before_takeoff():
 
 def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
     h = Harness()
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.ACCEPTED
-    assert h.command(core.CMD_NAV_TAKEOFF, *[math.nan] * 7) == core.ACCEPTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.ACCEPTED
+    assert h.command(mav.CMD_NAV_TAKEOFF, *[math.nan] * 7) == mav.ACCEPTED
     assert h.ap.mode.name == "takeoff"
     h.advance(0.5)
     kind, pos, _ = h.fc.last
@@ -263,18 +270,18 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds():
 
 def test_no_position_makes_position_modes_unavailable():
     h = Harness(position_available=False)
-    h.command(core.CMD_DO_SET_MODE, 1, 6, 0)  # OFFBOARD while disarmed
-    assert h.command(core.CMD_NAV_TAKEOFF, *[math.nan] * 7) == core.TEMPORARILY_REJECTED
-    assert core.tel.LOCAL_POSITION_NED not in h.ap.links[0].interval_us
-    assert h.command(core.CMD_REQUEST_MESSAGE, core.tel.HOME_POSITION) == core.DENIED
+    h.command(mav.CMD_DO_SET_MODE, 1, 6, 0)  # OFFBOARD while disarmed
+    assert h.command(mav.CMD_NAV_TAKEOFF, *[math.nan] * 7) == mav.TEMPORARILY_REJECTED
+    assert LOCAL_POSITION_NED not in h.ap.links[0].interval_us
+    assert h.command(mav.CMD_REQUEST_MESSAGE, HOME_POSITION) == mav.DENIED
 
 
 def test_commands_addressed_elsewhere_get_no_answer():
     h = Harness()
-    msgs = h.send(mavlink.MAVLink_command_long_message(7, 1, core.CMD_COMPONENT_ARM_DISARM, 0,
+    msgs = h.send(mavlink.MAVLink_command_long_message(7, 1, mav.CMD_COMPONENT_ARM_DISARM, 0,
                                                        1, 0, 0, 0, 0, 0, 0))
     assert msgs == [] and not h.ap.armed
-    assert h.command(31000) == core.UNSUPPORTED
+    assert h.command(31000) == mav.UNSUPPORTED
 
 
 # ---------------------------------------------------------------------- setpoints
@@ -297,8 +304,8 @@ def test_ardupilot_ignores_setpoints_outside_guided():
 
 def _ap_flying_guided_nogps(**params) -> Harness:
     h = Harness("ardupilot", param_overrides=params)
-    assert h.command(core.CMD_DO_SET_MODE, 1, 20) == core.ACCEPTED
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.ACCEPTED
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 20) == mav.ACCEPTED
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.ACCEPTED
     h.fly()
     return h
 
@@ -332,8 +339,8 @@ def test_ardupilot_guid_timeout_levels_the_vehicle():
 
 def test_ardupilot_setpoint_in_guided_ends_position_hold():
     h = Harness("ardupilot")
-    assert h.command(core.CMD_DO_SET_MODE, 1, 4) == core.ACCEPTED
-    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 4) == mav.ACCEPTED
+    h.command(mav.CMD_COMPONENT_ARM_DISARM, 1)
     h.fly()
     h.advance(0.1)
     assert h.fc.last[0] == "position"
@@ -343,10 +350,10 @@ def test_ardupilot_setpoint_in_guided_ends_position_hold():
 
 def test_ardupilot_results_are_failed_not_temporarily_rejected():
     h = Harness("ardupilot", position_available=False)
-    assert h.command(core.CMD_DO_SET_MODE, 1, 4) == core.FAILED  # GUIDED needs position
-    assert h.command(core.CMD_DO_SET_MODE, 4, 4) == core.UNSUPPORTED  # no CUSTOM flag
-    h.command(core.CMD_DO_SET_MODE, 1, 9)
-    assert h.command(core.CMD_COMPONENT_ARM_DISARM, 1) == core.FAILED  # LAND not armable
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 4) == mav.FAILED  # GUIDED needs position
+    assert h.command(mav.CMD_DO_SET_MODE, 4, 4) == mav.UNSUPPORTED  # no CUSTOM flag
+    h.command(mav.CMD_DO_SET_MODE, 1, 9)
+    assert h.command(mav.CMD_COMPONENT_ARM_DISARM, 1) == mav.FAILED  # LAND not armable
     assert any(t.startswith("PreArm:") for t in h.texts())
 
 
@@ -418,11 +425,11 @@ def test_stream_table_rates_and_set_message_interval():
 
 def test_request_message_and_autopilot_version():
     h = Harness()
-    assert h.command(core.CMD_REQUEST_MESSAGE, 148) == core.ACCEPTED
+    assert h.command(mav.CMD_REQUEST_MESSAGE, 148) == mav.ACCEPTED
     versions = [o.msg for o in h.sent if o.msg.get_type() == "AUTOPILOT_VERSION"]
-    assert versions and versions[0].capabilities == core.PX4_CAPABILITIES
-    assert h.command(core.CMD_REQUEST_MESSAGE, 435) == core.DENIED
-    assert h.command(core.CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == core.FAILED
+    assert versions and versions[0].capabilities == mav.PX4_CAPABILITIES
+    assert h.command(mav.CMD_REQUEST_MESSAGE, 435) == mav.DENIED
+    assert h.command(mav.CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == mav.FAILED
 
 
 def test_timesync_reply_uses_the_autopilot_clock():
@@ -434,16 +441,16 @@ def test_timesync_reply_uses_the_autopilot_clock():
 
 def test_extended_sys_state_landed_states():
     h = Harness()
-    assert h.ap.landed_state == core.ON_GROUND
-    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
-    h.command(core.CMD_NAV_TAKEOFF, *[math.nan] * 7)
-    assert h.ap.landed_state == core.TAKEOFF_STATE
+    assert h.ap.landed_state == mav.ON_GROUND
+    h.command(mav.CMD_COMPONENT_ARM_DISARM, 1)
+    h.command(mav.CMD_NAV_TAKEOFF, *[math.nan] * 7)
+    assert h.ap.landed_state == mav.TAKEOFF_STATE
     h.fly()
     h.truth.position_ned = np.array([2.0, 1.5, -2.5])
     h.advance(0.02)
-    assert h.ap.landed_state == core.IN_AIR
-    h.command(core.CMD_NAV_LAND)
-    assert h.ap.landed_state == core.LANDING_STATE
+    assert h.ap.landed_state == mav.IN_AIR
+    h.command(mav.CMD_NAV_LAND)
+    assert h.ap.landed_state == mav.LANDING_STATE
 
 
 # ---------------------------------------------------------------------- fuzz
@@ -497,19 +504,19 @@ def test_random_messages_of_every_type_never_crash_or_arm(dialect):
 
 def test_takeoff_mode_selected_while_armed_on_the_floor_climbs():
     h = Harness()
-    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
-    assert h.command(core.CMD_DO_SET_MODE, 1, 4, 2) == core.ACCEPTED  # AUTO.TAKEOFF
-    assert h.ap.landed_state == core.TAKEOFF_STATE
+    h.command(mav.CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.command(mav.CMD_DO_SET_MODE, 1, 4, 2) == mav.ACCEPTED  # AUTO.TAKEOFF
+    assert h.ap.landed_state == mav.TAKEOFF_STATE
     h.advance(0.5)
     assert h.fc.last[0] == "position" and h.fc.last[1][2] < -0.5
 
 
 def test_takeoff_altitude_from_the_command_does_not_touch_the_parameter():
     h = Harness()
-    assert h.command(core.CMD_NAV_TAKEOFF, *[math.nan] * 6, 488.0 + 4.0) == core.ACCEPTED
+    assert h.command(mav.CMD_NAV_TAKEOFF, *[math.nan] * 6, 488.0 + 4.0) == mav.ACCEPTED
     assert h.ap.params.get("MIS_TAKEOFF_ALT") == 2.5
-    h.command(core.CMD_COMPONENT_ARM_DISARM, 1)
-    assert h.ap._takeoff["target_z"] == pytest.approx(-4.0)
+    h.command(mav.CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.ap.commander.state.takeoff.target_z == pytest.approx(-4.0)
 
 
 def test_set_mode_message_as_qgc_sends_it():
@@ -517,7 +524,7 @@ def test_set_mode_message_as_qgc_sends_it():
     offboard = modes.PX4_MODES["offboard"].custom_mode
     msgs = h.send(mavlink.MAVLink_set_mode_message(1, 1 | 128, offboard))
     (ack,) = [m for m in msgs if m.get_type() == "COMMAND_ACK"]
-    assert ack.command == 176 and ack.result == core.ACCEPTED  # disarmed: always accepted
+    assert ack.command == 176 and ack.result == mav.ACCEPTED  # disarmed: always accepted
     assert h.ap.mode.name == "offboard"
     h2 = Harness("ardupilot")
     (ack,) = [m for m in h2.send(mavlink.MAVLink_set_mode_message(1, 1, 20))
@@ -529,7 +536,7 @@ def test_command_int_and_get_message_interval():
     h = Harness()
     msgs = h.send(mavlink.MAVLink_command_int_message(1, 1, 0, 176, 0, 0, 1, 4, 6, 0, 0, 0, 0))
     (ack,) = [m for m in msgs if m.get_type() == "COMMAND_ACK"]
-    assert ack.result == core.ACCEPTED and h.ap.mode.name == "land"
+    assert ack.result == mav.ACCEPTED and h.ap.mode.name == "land"
     msgs = h.send(mavlink.MAVLink_command_long_message(1, 1, 510, 0, 30, 0, 0, 0, 0, 0, 0))
     (interval,) = [m for m in msgs if m.get_type() == "MESSAGE_INTERVAL"]
     assert interval.message_id == 30 and interval.interval_us == 10000  # 100 Hz on onboard
@@ -565,9 +572,9 @@ def _gcs_heartbeat():
 def test_gcs_link_loss_failsafe(dialect, params, expected):
     h = Harness(dialect, param_overrides=params)
     if dialect == "ardupilot":
-        h.command(core.CMD_DO_SET_MODE, 1, 5)  # LOITER
+        h.command(mav.CMD_DO_SET_MODE, 1, 5)  # LOITER
     h.send(_gcs_heartbeat())
-    h.command(core.CMD_COMPONENT_ARM_DISARM, 1, 21196 if dialect == "px4" else 2989)
+    h.command(mav.CMD_COMPONENT_ARM_DISARM, 1, 21196 if dialect == "px4" else 2989)
     h.fly()
     h.advance(4.0)
     assert h.ap.failsafe is None
