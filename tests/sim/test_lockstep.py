@@ -253,7 +253,7 @@ def _join(sim, value: int) -> None:
     """A LOCKSTEP join (value 1/2) or leave (0) from 1/191, as if received on the API link."""
     msg = mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", value)
     msg._header = mavlink.MAVLink_header(msg.id, srcSystem=1, srcComponent=191)
-    sim._process(msg, 0)
+    sim.receive(msg, 0)
 
 
 def test_frames_are_published_one_tick_early_for_a_pipelined_peer():
@@ -266,18 +266,18 @@ def test_frames_are_published_one_tick_early_for_a_pipelined_peer():
     cfg = updated(load_sim_config(), camera={"latency_ms": 40.0})
     sim = Simulation(cfg, lockstep=True, open_links=False, camera=False)
     try:
-        assert sim._frame_delay_s() == pytest.approx(0.040)
+        assert sim.feed.frame_delay_s() == pytest.approx(0.040)
         _join(sim, 2)
-        assert sim._pipelined_peers == 1
-        assert sim._frame_delay_s() == pytest.approx(0.020)
+        assert sim.sync.pipelined_peers == 1
+        assert sim.feed.frame_delay_s() == pytest.approx(0.020)
         _join(sim, 0)
-        assert sim._pipelined_peers == 0 and sim._frame_delay_s() == pytest.approx(0.040)
+        assert sim.sync.pipelined_peers == 0 and sim.feed.frame_delay_s() == pytest.approx(0.040)
     finally:
         sim.close()
     short = Simulation(updated(cfg, camera={"latency_ms": 5.0}), lockstep=True,
                        open_links=False, camera=False)
     try:
         _join(short, 2)
-        assert short._frame_delay_s() == 0.0
+        assert short.feed.frame_delay_s() == 0.0
     finally:
         short.close()

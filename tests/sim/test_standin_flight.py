@@ -146,7 +146,7 @@ def test_camera_rate_latency_drops_and_occlusion():
     sim.run(4.0)
     dropped = sim.counters["frames_dropped_fault"]
     # 25 Hz for 4 s, both ends included
-    assert dropped + sim.frames_published + len(sim._frame_queue) == 101
+    assert dropped + sim.frames_published + len(sim.feed.queue) == 101
     assert 15 <= dropped <= 45  # 30 % of 100 frames, seeded
     assert 0 < sim.counters["frames_occluded_fault"] <= 25
     seq, exposure_us, image = sim.last_frame
