@@ -71,12 +71,11 @@ class CameraFeed:
                                      title="stand-in camera").start()
 
     def close(self) -> None:
-        if self.frame_server is not None:
-            self.frame_server.close()
-            self.frame_server = None
-        if self.mjpeg is not None:
-            self.mjpeg.close()
-            self.mjpeg = None
+        """Stop the frame server and the live view (if they were started)."""
+        servers, self.frame_server, self.mjpeg = (self.frame_server, self.mjpeg), None, None
+        for server in servers:
+            if server is not None:
+                server.close()
 
     def due(self, now_us: int) -> bool:
         """Whether a frame is due now (an exposure or the release of a latent one)."""
