@@ -18,7 +18,8 @@ from sim.autopilot.core import Autopilot
 from sim.autopilot.outbox import Outgoing
 from sim.config import SimConfig
 from sim.lockstep import LOCKSTEP_NAMES, Lockstep, control_name
-from sim.mavlink_io.links import LinkFaults, Signing, TcpLink, UdpLink, is_for
+from sim.mavlink_io.framing import Signing
+from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
 from sim.plant import StepClock
 
 API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2

@@ -12,7 +12,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from standin_harness import sim_config
 
-from sim.mavlink_io.links import MAX_BATCH_BYTES, Link, LinkFaults, Signing, join_frames
+from sim.mavlink_io.framing import MAX_BATCH_BYTES, Signing, join_frames
+from sim.mavlink_io.links import Link, LinkFaults
 from sim.runner import Simulation
 
 pytestmark = pytest.mark.timeout(60)

@@ -11,7 +11,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim.mavlink_io import extra_dialect
-from sim.mavlink_io.links import Link, Signing, frame_unsigned
+from sim.mavlink_io.framing import Signing, frame_unsigned
+from sim.mavlink_io.links import Link
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -96,10 +97,10 @@ def test_a_link_frames_with_its_ids_and_sequence_and_signs_with_pymavlink():
 
 
 def test_without_fastcrc_every_frame_is_left_to_pymavlink(monkeypatch):
-    from sim.mavlink_io import links
+    from sim.mavlink_io import framing
 
-    monkeypatch.setattr(links, "_MCRF4XX", None)
-    monkeypatch.setattr(links, "_FRAMING", {})
+    monkeypatch.setattr(framing, "_MCRF4XX", None)
+    monkeypatch.setattr(framing, "_FRAMING", {})
     msg = mavlink.MAVLink_attitude_message(5, 0.1, -0.2, 0.3, 0.0, 0.0, 0.0)
     assert frame_unsigned(msg, 0, 1, 1) is None
     link = Link(0, "test", "onboard", 1, 1)
