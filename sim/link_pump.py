@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from sim.autopilot.core import Autopilot
 from sim.autopilot.outbox import Outgoing
 from sim.config import SimConfig
-from sim.lockstep import LOCKSTEP_NAMES, Lockstep, control_name
+from sim.lockstep import Lockstep, is_control
 from sim.mavlink_io.framing import Signing
 from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
 from sim.plant import StepClock
@@ -132,7 +132,7 @@ class LinkPump:
                 self.set_signing_key(None if not any(key) else key)
                 self.counters["setup_signing"] += 1
             return
-        if mtype == "NAMED_VALUE_INT" and control_name(msg) in LOCKSTEP_NAMES:
+        if is_control(msg):
             self.lockstep.control(msg, link_id)  # never subject to the loss fault
             return
         if mtype == "SET_ATTITUDE_TARGET" and self.lockstep.peers:

@@ -2,10 +2,11 @@
 leaving, their acknowledgements, the end-of-tick barrier and the messages a pipelined peer
 sent that are held until the tick they answer has been applied.
 
-Time advances in ticks; each tick ends with a TICK marker to every peer and waits for every
+Time advances in ticks; each tick ends with a tick marker to every peer and waits for every
 joined peer's acknowledgement (a silent peer is dropped after `peer_timeout_s`). A pipelined
-peer (join value 2) runs one tick behind: the stand-in simulates tick k+1 while the peer
-works on tick k, and what the peer sent in answer to tick k takes effect at t_{k+1}.
+peer (`Join.PIPELINED`) runs one tick behind: the stand-in simulates tick k+1 while the peer
+works on tick k, and what the peer sent in answer to tick k takes effect at t_{k+1}. The
+messages themselves are `companion.wire.lockstep`'s.
 """
 
 from __future__ import annotations
@@ -18,15 +19,10 @@ from typing import Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.wire import lockstep as wire
 from sim.autopilot.mavconst import INFO, WARNING
 from sim.config import LockstepConfig
 from sim.plant import StepClock
-
-# Lockstep control messages are between the stand-in and its peers: never forwarded.
-LOCKSTEP_NAMES = ("LOCKSTEP", "TICK")
-# The join's value: 1 a classic peer (answers each tick before time goes on), 2 a pipelined
-# one (the stand-in runs one tick ahead of it; docs/LOCKSTEP.md "Pipelined peers").
-JOIN_CLASSIC, JOIN_PIPELINED = 1, 2
 
 
 @dataclass
@@ -76,12 +72,14 @@ class TickRecords(Protocol):
     def publish_tick(self, t_us: int, flush: bool) -> None: ...
 
 
-def control_name(msg) -> str:
-    """A NAMED_VALUE_INT's name as text."""
-    raw = msg.name
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return raw.split("\x00", 1)[0]
+def is_control(msg) -> bool:
+    """A lockstep control message (a peer's join, leave or acknowledgement)."""
+    return msg.get_type() == "NAMED_VALUE_INT" and wire.is_control(msg.name)
+
+
+def _named_int(fields: wire.NamedValueInt) -> mavlink.MAVLink_named_value_int_message:
+    return mavlink.MAVLink_named_value_int_message(fields.time_boot_ms, fields.name_bytes,
+                                                   fields.value)
 
 
 class Lockstep:
@@ -104,17 +102,17 @@ class Lockstep:
     # ---------------------------------------------------------------- control
 
     def control(self, msg, link_id: int) -> None:
-        """A LOCKSTEP join/leave or a TICK acknowledgement."""
+        """A peer's join/leave or tick acknowledgement."""
         key = (link_id, msg.get_srcSystem(), msg.get_srcComponent())
-        name = control_name(msg)
+        request = wire.from_peer(msg.name, msg.time_boot_ms, msg.value)
         now_ms = self.clock.time_boot_ms
-        if name == "LOCKSTEP":
-            if msg.value and self.enabled:
+        if isinstance(request, wire.Join):
+            if request is not wire.Join.LEAVE and self.enabled:
                 if key not in self.peers:
                     # joined before time started: it owes the first tick (t = 0); joined
                     # during a tick's wait: it starts with the next tick
                     acked = -1 if self.steps.step_index == 0 and not self.in_barrier else now_ms
-                    lag = 1 if int(msg.value) == JOIN_PIPELINED else 0
+                    lag = request.lag_ticks
                     self.peers[key] = Peer(*key, acked_ms=acked,
                                            waiting_since_wall=time.monotonic(), lag_ticks=lag)
                     self._count_pipelined()
@@ -125,10 +123,10 @@ class Lockstep:
                 peer = self.peers.get(key)
                 if peer is not None:
                     self._forget_peer(peer)
-                answer = 0
-            self.links.send_to_link(link_id, mavlink.MAVLink_named_value_int_message(
-                now_ms, b"LOCKSTEP", answer), exempt=True)
-        elif name == "TICK":
+                answer = wire.NOT_IN_LOCKSTEP
+            self.links.send_to_link(link_id, _named_int(wire.join_answer(now_ms, answer)),
+                                    exempt=True)
+        elif isinstance(request, wire.TickAck):
             self.note_ack(msg, link_id)
 
     def note_ack(self, msg, link_id: int) -> None:
@@ -152,11 +150,11 @@ class Lockstep:
             if peer is None or not peer.lag_ticks:
                 return False
             mtype = msg.get_type()
-            if mtype == "NAMED_VALUE_INT" and control_name(msg) == "LOCKSTEP":
+            named = mtype == "NAMED_VALUE_INT"
+            if named and wire.is_lockstep(msg.name):
                 return False  # joining and leaving act at once
             ack = None
-            if mtype == "SET_ATTITUDE_TARGET" or (mtype == "NAMED_VALUE_INT"
-                                                  and control_name(msg) == "TICK"):
+            if mtype == "SET_ATTITUDE_TARGET" or (named and wire.is_tick(msg.name)):
                 ack = int(msg.time_boot_ms)
                 peer.acked_ms = max(peer.acked_ms, ack)
         except Exception:  # noqa: BLE001 - a malformed message is the handler's to count
@@ -171,7 +169,7 @@ class Lockstep:
         for peer in list(self.peers.values()):
             if not peer.held:
                 continue
-            due_ms = now_ms - peer.lag_ticks * tick_ms
+            due_ms = wire.owed_ms(now_ms, peer.lag_ticks, tick_ms)
             cut = 0
             for i, (_msg, ack) in enumerate(peer.held):
                 if ack is not None and ack <= due_ms:
@@ -218,8 +216,8 @@ class Lockstep:
             # The tick record follows the tick's frames on the frame stream. A peer waits for
             # it (or for the frame the marker names), so nothing here waits for delivery.
             self.frames.publish_tick(self.clock.time_usec, self.cfg.flush_frames)
-        last_seq = self.frames.last_published_seq if self.frames is not None else -1
-        marker = mavlink.MAVLink_named_value_int_message(now_ms, b"TICK", last_seq)
+        last_seq = self.frames.last_published_seq if self.frames is not None else wire.NO_FRAME
+        marker = _named_int(wire.tick_marker(now_ms, last_seq))
         start = time.monotonic()
         self.in_barrier = True
         for peer in self.peers.values():
@@ -234,7 +232,7 @@ class Lockstep:
         def waiting() -> list[Peer]:
             # a pipelined peer owes the tick before this one
             return [p for p in self.peers.values()
-                    if p.acked_ms < now_ms - p.lag_ticks * tick_ms]
+                    if p.acked_ms < wire.owed_ms(now_ms, p.lag_ticks, tick_ms)]
 
         last = start
         while True:

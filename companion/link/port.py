@@ -97,11 +97,12 @@ class PositionStamp:
 
 @dataclass(frozen=True, slots=True)
 class NamedInt:
-    """NAMED_VALUE_INT (the lockstep's TICK and LOCKSTEP among them, docs/LOCKSTEP.md)."""
+    """NAMED_VALUE_INT (the lockstep's control messages among them, docs/LOCKSTEP.md)."""
 
     time_boot_ms: int
     name: str
     value: int
+    from_autopilot: bool  # sent by the identified autopilot (else another system/component)
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,7 +173,8 @@ class AutopilotPort(Protocol):
     def on_local_position(self, callback: Callable[[PositionStamp], None]) -> Unsubscribe: ...
 
     def on_named_int(self, callback: Callable[[NamedInt], None]) -> Unsubscribe:
-        """NAMED_VALUE_INTs from the autopilot and from any other system or component."""
+        """NAMED_VALUE_INTs from the autopilot and from any other system or component
+        (`NamedInt.from_autopilot` says which)."""
 
     def on_statustext(self, callback: Callable[[Statustext], None]) -> Unsubscribe: ...
 

@@ -50,8 +50,9 @@ def position_stamp(msg: Any) -> PositionStamp:
     return PositionStamp(boot_s(msg.time_boot_ms))
 
 
-def named_int(msg: Any) -> NamedInt:
-    return NamedInt(int(msg.time_boot_ms), str(msg.name).rstrip("\x00"), int(msg.value))
+def named_int(msg: Any, from_autopilot: bool = True) -> NamedInt:
+    return NamedInt(int(msg.time_boot_ms), str(msg.name).rstrip("\x00"), int(msg.value),
+                    from_autopilot)
 
 
 def statustext(msg: Any) -> Statustext:

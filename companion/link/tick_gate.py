@@ -1,7 +1,7 @@
 """The lockstep tick gate of a pipelined peer (docs/LOCKSTEP.md "Pipelined peers").
 
 The stand-in may already send tick k+1 while the service steps tick k. With the gate on,
-messages are handled up to and including the autopilot's TICK marker; what follows is held
+messages are handled up to and including the autopilot's tick marker; what follows is held
 until the service has answered that tick (`release`), so each step sees exactly what came
 before its marker.
 """
@@ -15,6 +15,7 @@ from typing import Any
 
 from companion.link.protocol import RawFrame
 from companion.link.results import LinkCounters
+from companion.wire import lockstep as wire
 
 log = logging.getLogger("companion.link")
 
@@ -22,13 +23,10 @@ GATE_LIMIT = 20_000  # messages held behind a closed tick gate before it fails o
 
 
 def is_tick_marker(msg: Any) -> bool:
-    """A lockstep stand-in's NAMED_VALUE_INT "TICK" (docs/LOCKSTEP.md)."""
+    """A lockstep stand-in's tick marker (docs/LOCKSTEP.md)."""
     if type(msg) is RawFrame or msg.get_type() != "NAMED_VALUE_INT":
         return False
-    name = msg.name
-    if isinstance(name, bytes):
-        name = name.decode("ascii", "replace")
-    return name.rstrip("\x00") == "TICK"
+    return wire.is_tick(msg.name)
 
 
 class TickGate:

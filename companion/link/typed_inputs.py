@@ -57,10 +57,11 @@ class TypedInputs:
         return self._typed("LOCAL_POSITION_NED", samples.position_stamp, callback)
 
     def on_named_int(self, callback: Callable[[NamedInt], None]) -> Unsubscribe:
-        """NAMED_VALUE_INTs from the autopilot and from any other system or component."""
+        """NAMED_VALUE_INTs from the autopilot and from any other system or component (each
+        sample says which)."""
         def any_source(msg: Any) -> None:
             if msg.get_type() == "NAMED_VALUE_INT":
-                callback(samples.named_int(msg))
+                callback(samples.named_int(msg, from_autopilot=False))
         return _all([self._typed("NAMED_VALUE_INT", samples.named_int, callback),
                      self._subs.subscribe("@any", any_source)])
 

@@ -1,11 +1,10 @@
 """Setting the autopilot up once it is heard: its version (in the flight log's header), the
 streams the service reads, the parameters the dialect needs (ArduPilot GUID_OPTIONS,
-ATC_ANGLE_BOOST; the hover parameter when configured), and the lockstep join."""
+ATC_ANGLE_BOOST; the hover parameter when configured), then the pacer's lockstep join."""
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
 from typing import Any
 
 from companion.link.port import AutopilotPort, AutopilotVersion
@@ -39,13 +38,9 @@ def autopilot_version_info(version: AutopilotVersion | None) -> dict[str, Any]:
 
 
 class AutopilotSetup:
-    def __init__(self, ctx: ServiceContext, event: EventReporter,
-                 lockstep_joined: Callable[[], bool],
-                 send_named_int: Callable[[str, int, int], None]) -> None:
+    def __init__(self, ctx: ServiceContext, event: EventReporter) -> None:
         self._ctx = ctx
         self._event = event
-        self._lockstep_joined = lockstep_joined
-        self._send_named_int = send_named_int
         self.engage_blocker: str | None = None
         # ArduPilot with GUID_OPTIONS bit 3 clear reads `thrust` as a climb rate (0.5 = hold).
         self.thrust_is_climb_rate = False
@@ -87,8 +82,7 @@ class AutopilotSetup:
         except LinkError as exc:
             self._event(f"autopilot setup incomplete: {exc}")
         self._log_in_header(info)
-        if ctx.lockstep:
-            await self._join_lockstep()
+        await ctx.pacer.join(link, self._event)
         self.info = info
         self.done = True
         if ctx.flight_log is not None:
@@ -125,20 +119,6 @@ class AutopilotSetup:
         if log is None or self._header_has_autopilot:
             return
         self._header_has_autopilot = log.set_autopilot(dict(info))
-
-    async def _join_lockstep(self) -> None:
-        pipelined = self._ctx.svc.lockstep_pipelined
-        for _ in range(30):
-            # the join's value: 1 a classic peer, 2 a pipelined one (docs/LOCKSTEP.md); a
-            # pipelined peer steps each tick on exactly what came before its marker
-            self._link().tick_gate = pipelined
-            self._send_named_int("LOCKSTEP", 2 if pipelined else 1, 0)
-            for _ in range(20):
-                if self._lockstep_joined():
-                    self._event("joined the stand-in's lockstep")
-                    return
-                await asyncio.sleep(0.05)
-        self._event("the stand-in did not answer the lockstep join; pacing by its ticks anyway")
 
     async def check_ardupilot(self) -> None:
         """GUID_OPTIONS and ATC_ANGLE_BOOST as the companion needs them, else a blocker."""

@@ -11,7 +11,8 @@ interpolation) and every timeout and failsafe timer runs on this clock (DESIGN.m
   the host's load, and `wait_period` returns once per tick.
 
 Both offer `now()`, `observe(autopilot_s)` (a received stamp) and `wait_period(period_s)`
-(sleep to the next step, return its time).
+(sleep to the next step, return its time). The pacer that owns one
+(`companion.service.pacing`) decides what else a step waits for and sends.
 """
 
 from __future__ import annotations
@@ -94,7 +95,6 @@ class LockstepClock:
         self._stall_s = 0.0  # wall time run on since the stand-in fell silent
         self._ticks: asyncio.Queue[float] = asyncio.Queue()
         self.last_tick_ms: int | None = None
-        self.last_frame_seq: int = -1
         self.stall_s = stall_s
         self.stalls = 0
         self.stalled = False  # the last wait_period ended without a tick
@@ -111,10 +111,9 @@ class LockstepClock:
             self._now = autopilot_s
             self._last_advance_wall = self._monotonic()
 
-    def on_tick(self, time_boot_ms: int, frame_seq: int = -1) -> None:
-        """A TICK marker arrived: time is now t_k; wake the periodic loop."""
+    def on_tick(self, time_boot_ms: int) -> None:
+        """A tick marker arrived: time is now t_k; wake the periodic loop."""
         self.last_tick_ms = int(time_boot_ms)
-        self.last_frame_seq = int(frame_seq)
         self._now = max(self._now, time_boot_ms / 1000.0)
         self._stall_s = 0.0  # the stand-in's ticks are the truth again
         self._last_advance_wall = self._monotonic()
@@ -142,9 +141,3 @@ class LockstepClock:
         while not self._ticks.empty():
             t = self._ticks.get_nowait()
         return t
-
-
-def make_clock(kind: str, pipelined: bool = False) -> RealTimeClock | LockstepClock:
-    if kind == "lockstep":
-        return LockstepClock(pipelined=pipelined)
-    return RealTimeClock()

@@ -1,5 +1,6 @@
-"""What the service's parts share for one run: configuration, clock, control loop, the
-state machine's current state, the autopilot port and the flight log (both set at start)."""
+"""What the service's parts share for one run: configuration, pacer (and its clock), control
+loop, the state machine's current state, the autopilot port and the flight log (both set at
+start)."""
 
 from __future__ import annotations
 
@@ -11,12 +12,13 @@ from companion.service.clock import ServiceClock
 from companion.service.config import CompanionConfig, ServiceConfig
 from companion.service.control_loop import ControlLoop
 from companion.service.flight_log import FlightLog
+from companion.service.pacing import Pacer
 
 
 @dataclass
 class ServiceContext:
     cfg: CompanionConfig
-    clock: ServiceClock
+    pacer: Pacer
     control: ControlLoop
     machine: sm.Machine = field(default_factory=sm.Machine)
     link: AutopilotPort | None = None
@@ -28,8 +30,12 @@ class ServiceContext:
         return self.cfg.service
 
     @property
+    def clock(self) -> ServiceClock:
+        return self.pacer.clock
+
+    @property
     def lockstep(self) -> bool:
-        return self.clock.lockstep
+        return self.pacer.lockstep
 
     def dialect(self) -> str:
         ident = self.link.identity if self.link is not None else None

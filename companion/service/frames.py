@@ -1,6 +1,7 @@
 """Camera frames to the control loop: blob tracker -> pixel centroids -> body rays -> control
 loop, then the frame's log record and the debug view. Free-running (a task reading the
-camera) or, in lockstep with a source that knows the stand-in's ticks, one read per tick."""
+camera) or, when the pacer takes frames per step and the source knows the stand-in's ticks,
+the frames due at each step."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 
 from companion.core.camera_model import CameraModel
 from companion.service import state_machine as sm
-from companion.service.clock import LockstepClock
+from companion.service.camera import ServiceCamera
 from companion.service.context import ServiceContext
 from companion.service.events import EventReporter
 
@@ -24,20 +25,6 @@ class FrameLike(Protocol):
     image: np.ndarray
 
 
-class FrameSource(Protocol):
-    """What the service reads frames from (companion.service.camera or a test fake)."""
-
-    @property
-    def supports_lockstep(self) -> bool:
-        """Frames can be taken per lockstep tick (`frame_at_tick`)."""
-
-    async def read(self) -> FrameLike | None: ...
-
-    async def frame_at_tick(self, time_us: int, timeout_s: float = 5.0) -> FrameLike | None: ...
-
-    async def close(self) -> None: ...
-
-
 class FramePipeline:
     def __init__(self, ctx: ServiceContext, event: EventReporter,
                  landed: Callable[[], bool | None]) -> None:
@@ -46,7 +33,7 @@ class FramePipeline:
         self._landed = landed
         cfg = ctx.cfg
         self.camera = CameraModel.from_config(cfg.camera) if cfg.camera.model != "sphere" else None
-        self.source: FrameSource | None = None
+        self.source: ServiceCamera | None = None
         self.tracker: Any = None
         self.debug_view: Any = None  # the MJPEG live view of the detections (debug_view_port)
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
@@ -171,20 +158,21 @@ class FramePipeline:
                 "age_ms": (ctx.clock.now() - t) * 1000.0,
             })
 
-    # ---------------------------------------------------------------- lockstep
+    # ---------------------------------------------------------------- per step
     def by_tick(self) -> bool:
-        """Lockstep with a source that knows the stand-in's ticks: frames are taken per tick."""
-        return self._ctx.lockstep and self.source is not None and self.source.supports_lockstep
+        """The pacer takes frames per step and the source knows the stand-in's ticks."""
+        return (self._ctx.pacer.frames_per_step and self.source is not None
+                and self.source.tick_paced)
 
     async def frames_for_tick(self, t: float) -> None:
         """Lockstep: every frame the stand-in published up to this tick, before the step."""
         if self.source is None or not self.by_tick():
             return
-        clock = self._ctx.clock
-        if isinstance(clock, LockstepClock) and clock.stalled:
-            return  # no tick: the stand-in is silent, there is no tick record to wait for
+        time_us = self._ctx.pacer.frame_time_us(t)
+        if time_us is None:
+            return  # nothing due (the stand-in is silent: no tick record to wait for)
         try:
-            frame = await self.source.frame_at_tick(int(round(t * 1e6)), timeout_s=2.0)
+            frame = await self.source.frame_at_tick(time_us, timeout_s=2.0)
         except Exception as exc:
             self._event(f"camera read failed: {exc}")
             return

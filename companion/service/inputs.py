@@ -3,7 +3,7 @@ service clock, and the observation the state machine steps on.
 
 ATTITUDE_QUATERNION / ATTITUDE feed the control loop's attitude buffer, HIGHRES_IMU the
 hover-thrust and input-gain estimates, HEARTBEAT / EXTENDED_SYS_STATE / LOCAL_POSITION_NED
-the observation, NAMED_VALUE_INT TICK / LOCKSTEP the lockstep clock (docs/LOCKSTEP.md).
+the observation, NAMED_VALUE_INT the pacer (the lockstep's control messages, docs/LOCKSTEP.md).
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from companion.link.port import (
     Unsubscribe,
 )
 from companion.service import state_machine as sm
-from companion.service.clock import LockstepClock
 from companion.service.context import ServiceContext
 from companion.service.events import EventReporter
 
@@ -58,7 +57,6 @@ class AutopilotInputs:
         self.heartbeat_t: float | None = None
         self.attitude_t: float | None = None
         self.position_t: float | None = None
-        self.lockstep_joined = False
         self._last_stamp_s: float | None = None  # the newest autopilot time stamp seen
 
     def subscribe(self, link: AutopilotPort) -> list[Unsubscribe]:
@@ -132,14 +130,7 @@ class AutopilotInputs:
         self.position_t = self._stamp(stamp.time_s)
 
     def _on_named_int(self, value: NamedInt) -> None:
-        ctx = self._ctx
-        if value.name == "TICK" and isinstance(ctx.clock, LockstepClock):
-            ctx.clock.on_tick(value.time_boot_ms, value.value)
-        elif value.name == "LOCKSTEP":
-            self.lockstep_joined = value.value > 0
-            if self.lockstep_joined and ctx.svc.lockstep_pipelined:
-                # the stand-in flies our setpoints one tick (its answer: tick_ms) later
-                ctx.control.actuation_delay_s = value.value / 1000.0
+        self._ctx.pacer.on_named_int(value)
 
     def _on_statustext(self, text: Statustext) -> None:
         ctx = self._ctx

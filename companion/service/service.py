@@ -3,8 +3,10 @@
 `CompanionService` composes one part per job, sharing a `ServiceContext`:
 - `inputs` (`companion.service.inputs`): the autopilot's typed samples (through the port,
   `companion.link.port.AutopilotPort`) -> the control loop and the observation;
+- `pacer` (`pacing`): what paces the steps, wall time or a lockstep stand-in's ticks
+  (the join, the acknowledgements, the frames each step may use);
 - `setup` (`autopilot_setup`): once the autopilot is heard, its version, the streams, the
-  dialect's parameters, the lockstep join;
+  dialect's parameters, then the pacer's join;
 - `frames` (`frames`): camera frames -> blob tracker -> body rays -> control loop;
 - `setpoints` (`setpoints`): the fixed-rate step, state machine -> SET_ATTITUDE_TARGET;
 - `requests` (`requests`): engage/disengage, and the control socket;
@@ -27,18 +29,20 @@ from typing import Any
 
 import numpy as np
 
+from companion.io.frame_source import FrameSource
 from companion.link.port import AutopilotPort
 from companion.link.timeouts import wait_within
 from companion.service import state_machine as sm
 from companion.service.autopilot_setup import AutopilotSetup, autopilot_version_info
-from companion.service.clock import make_clock
+from companion.service.camera import ServiceCamera
 from companion.service.config import CompanionConfig
 from companion.service.context import ServiceContext
 from companion.service.control_loop import ControlLoop, LoopSettings
 from companion.service.events import EventReporter
 from companion.service.flight_log import FlightLog, TelemetryLog, run_stamp
-from companion.service.frames import FrameLike, FramePipeline, FrameSource
+from companion.service.frames import FrameLike, FramePipeline
 from companion.service.inputs import AutopilotInputs
+from companion.service.pacing import make_pacer
 from companion.service.requests import RequestQueue, ServiceError, start_control_socket
 from companion.service.setpoints import SetpointLoop
 
@@ -76,18 +80,18 @@ class CompanionService:
         self.cfg = cfg
         self.svc = cfg.service
         self.config_path = config_path
-        self.clock = make_clock(self.svc.clock, pipelined=self.svc.lockstep_pipelined)
         self.settings = LoopSettings.from_config(cfg)
         self.control = ControlLoop(self.settings)
-        self.ctx = ServiceContext(cfg, self.clock, self.control, link=link)
+        self.pacer = make_pacer(self.svc, on_actuation_delay=self._actuation_delay)
+        self.clock = self.pacer.clock
+        self.ctx = ServiceContext(cfg, self.pacer, self.control, link=link)
         self.event = EventReporter(self.ctx)
         self.inputs = AutopilotInputs(self.ctx, self.event,
                                       on_clock_restart=self._autopilot_clock_restarted)
-        self.setup = AutopilotSetup(self.ctx, self.event, lambda: self.inputs.lockstep_joined,
-                                    self._send_named_int)
+        self.setup = AutopilotSetup(self.ctx, self.event)
         self.requests = RequestQueue(self.setup.recheck_before_engage)
         self.frames = FramePipeline(self.ctx, self.event, self.inputs.landed)
-        self.frames.source = frame_source
+        self.frames.source = ServiceCamera(frame_source) if frame_source is not None else None
         self.setpoints = SetpointLoop(
             self.ctx, self.event, observe=self.observe, requests=self.requests,
             thrust_is_climb_rate=lambda: self.setup.thrust_is_climb_rate,
@@ -178,7 +182,7 @@ class CompanionService:
                 flight_log.close()
                 raise ServiceError(str(exc)) from None
         link = self.ctx.link
-        if self.clock.lockstep:
+        if self.pacer.lockstep:
             # A lockstep simulation is restarted, not rebooted: it pauses in wall time at will
             # (its peers, a plan step), and a previous run's stand-in may still be heard
             # at its own time for a moment. Neither is an autopilot reboot, and re-requesting
@@ -245,9 +249,7 @@ class CompanionService:
         for unsub in self._unsubscribe:
             unsub()
         self._unsubscribe.clear()
-        if self.inputs.lockstep_joined:
-            with contextlib.suppress(Exception):
-                self._send_named_int("LOCKSTEP", 0, 0)
+        self.pacer.leave(self.ctx.link)
         if self._control_server is not None:
             await self._bounded("the control socket's close", self._control_server.close())
         if self.frames.debug_view is not None:
@@ -280,9 +282,9 @@ class CompanionService:
     def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
         self._tasks.append(asyncio.create_task(coro))
 
-    def _send_named_int(self, name: str, value: int, time_boot_ms: int) -> None:
-        assert self.ctx.link is not None
-        self.ctx.link.send_named_value_int(time_boot_ms, name, value)
+    def _actuation_delay(self, delay_s: float) -> None:
+        """A pipelined lockstep stand-in flies our setpoints this much later."""
+        self.control.actuation_delay_s = delay_s
 
     def _autopilot_clock_restarted(self) -> None:
         self.setpoints.forget_telemetry_time()

@@ -1,7 +1,7 @@
 """The fixed-rate step: observation -> state machine -> actions (STATUSTEXT, mode requests,
 replies) -> control tick -> SET_ATTITUDE_TARGET (or the lockstep acknowledgement) ->
-telemetry, log, overrun watchdog. Paced by the service clock: wall time, or one step per
-lockstep tick (docs/LOCKSTEP.md)."""
+telemetry, log, overrun watchdog. Paced by the service's pacer (companion.service.pacing):
+wall time, or one step per lockstep tick (docs/LOCKSTEP.md)."""
 
 from __future__ import annotations
 
@@ -19,8 +19,6 @@ from companion.service.events import EventReporter
 from companion.service.requests import PendingRequest, RequestQueue
 
 log = logging.getLogger("companion.service")
-# Event-loop passes given, at each lockstep tick, to what that tick's messages woke.
-LOCKSTEP_SETTLE_PASSES = 3
 
 
 class SetpointLoop:
@@ -67,13 +65,7 @@ class SetpointLoop:
     async def run(self, stop: asyncio.Event, wall: Callable[[], float]) -> None:
         ctx = self._ctx
         while not stop.is_set():
-            t = await ctx.clock.wait_period(self.period_s)
-            if ctx.lockstep:
-                # Coroutines this tick's messages woke (a command's COMMAND_ACK, a parameter
-                # read) act within this tick, before its acknowledgement, whatever the
-                # scheduling: a fixed number of loop passes, so lockstep runs repeat.
-                for _ in range(LOCKSTEP_SETTLE_PASSES):
-                    await asyncio.sleep(0)
+            t = await ctx.pacer.next_step(self.period_s)
             await self._frames_for_tick(t)
             if self.tick_hooks:
                 await self._run_tick_hooks(t)
@@ -85,9 +77,7 @@ class SetpointLoop:
                 log.exception("control step failed")
                 self._event(f"control step failed: {exc}")
             self.watchdog_record(wall() - start, t)
-            link = ctx.link
-            if link is not None and link.tick_gate:
-                link.release_tick_gate()  # this tick is answered: on to the next one
+            ctx.pacer.step_done(ctx.link)
 
     async def _run_tick_hooks(self, t: float) -> None:
         """Scripted scenarios: hooks run at each tick, before its setpoint/acknowledgement.
@@ -127,7 +117,7 @@ class SetpointLoop:
         cmd = control.tick(t, kind, obs.landed)
         link = ctx.link
         assert link is not None
-        ms = int(round(t * 1000)) if ctx.lockstep else link.time_boot_ms()
+        ms = ctx.pacer.stamp_ms(t, link)
         # One datagram for the step's messages; the setpoint (the lockstep acknowledgement)
         # goes last.
         with link.batched():
@@ -143,9 +133,8 @@ class SetpointLoop:
                     sent = True
                 except ValueError as exc:
                     self._event(f"setpoint refused by the link: {exc}")
-            if ctx.lockstep and not sent and obs.link_open:
-                with contextlib.suppress(Exception):
-                    link.send_named_value_int(int(round(t * 1000)), "TICK", 0)
+            if obs.link_open:
+                ctx.pacer.acknowledge(link, t, sent)
         if ctx.flight_log is not None:
             ctx.flight_log.write("step", {
                 "t": t, "state": ctx.machine.state.value, "setpoint": kind.value,
@@ -193,7 +182,7 @@ class SetpointLoop:
         self._last_telemetry_t = t
         control = ctx.control
         tel = control.telemetry
-        ms = int(round(t * 1000)) if ctx.lockstep else link.time_boot_ms()
+        ms = ctx.pacer.stamp_ms(t, link)
         values = {
             "dhat": control.adaptive.dhat,
             "rhohat": control.adaptive.rhohat,

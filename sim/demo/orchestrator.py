@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from companion.wire import lockstep as wire
 from sim.demo.ports import Ports
 from sim.demo.probe import CompanionProbe
 from sim.demo.processes import Process
@@ -44,7 +45,7 @@ class Orchestrator:
         self._command_started = False
         self._requests_before: int | None = None
         self.probe: CompanionProbe | None = None  # once the control socket's path is known
-        self.tick_s = 0.02  # the stand-in's lockstep tick (its answer to our join)
+        self.tick_s = wire.to_s(wire.DEFAULT_TICK_MS)  # the stand-in's tick (its answer)
         self.acked_until = -1.0  # simulated time we acknowledged up to
         self.first_tick: tuple[float, float] | None = None  # (its time, wall clock) in lockstep
         self.pace_commands = spec.paces_commands() and not spec.realtime
@@ -55,13 +56,13 @@ class Orchestrator:
         self.last_rx_wall = time.monotonic()
 
     def handle(self, msg: Any) -> float | None:
-        """Absorb one message; the tick time when it is a lockstep TICK marker."""
+        """Absorb one message; the tick time when it is a lockstep tick marker."""
         if msg.get_type() == "NAMED_VALUE_INT":
-            name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name
-            if name == "TICK":
-                return msg.time_boot_ms / 1000.0
-            if name == "LOCKSTEP":
-                self._lockstep_answer = int(msg.value)
+            control = wire.from_standin(msg.name, msg.time_boot_ms, msg.value)
+            if isinstance(control, wire.TickMarker):
+                return wire.to_s(control.time_ms)
+            if isinstance(control, wire.JoinAnswer):
+                self._lockstep_answer = control.tick_ms
             return None
         self.telemetry.absorb(msg)
         return None
@@ -75,7 +76,7 @@ class Orchestrator:
         while time.monotonic() < deadline:
             alive()
             if self.conn.clients and time.monotonic() >= next_join:
-                self.conn.mav.named_value_int_send(0, b"LOCKSTEP", 1)
+                self._send(wire.join(wire.Join.CLASSIC))
                 next_join = time.monotonic() + 0.5
             msg = self.conn.recv_match(blocking=True, timeout=0.1)
             if msg is not None:
@@ -84,7 +85,7 @@ class Orchestrator:
             if self._lockstep_answer is not None:
                 self.lockstep = self._lockstep_answer > 0
                 if self.lockstep:
-                    self.tick_s = self._lockstep_answer / 1000.0
+                    self.tick_s = wire.to_s(self._lockstep_answer)
                 return self.lockstep
         raise FlightFailed("the stand-in did not answer on its GCS link within "
                            f"{timeout_s:g} s")
@@ -92,7 +93,7 @@ class Orchestrator:
     def leave(self) -> None:
         with contextlib.suppress(Exception):
             if self.lockstep:
-                self.conn.mav.named_value_int_send(0, b"LOCKSTEP", 0)
+                self._send(wire.join(wire.Join.LEAVE))
 
     def ack(self, t: float, command_running: bool = False) -> None:
         """Acknowledge tick `t`, letting simulated time go on.
@@ -118,9 +119,12 @@ class Orchestrator:
             delay = wall_prev + (t - t_prev) - time.monotonic()
             if delay > 0:
                 time.sleep(min(delay, 0.5))
-        self.conn.mav.named_value_int_send(int(round(t * 1000)), b"TICK", 0)
+        self._send(wire.tick_ack(wire.to_ms(t)))
         self._last_ack = (t, time.monotonic())
         self.acked_until = t
+
+    def _send(self, msg: wire.NamedValueInt) -> None:
+        self.conn.mav.named_value_int_send(msg.time_boot_ms, msg.name_bytes, msg.value)
 
     def command_started(self, requests_before: int | None = None) -> None:
         """A plan command's call has started; `requests_before`: the companion's count of

@@ -26,6 +26,7 @@ import companion.link.mavlink_link  # noqa: F401  (sets MAVLINK20 before pymavli
 from companion.config import CONFIG_DIR
 from companion.core.camera_model import CameraModel, world_to_body
 from companion.io.frame_protocol import Frame
+from companion.io.frame_source import SourceBase
 from companion.link import modes
 from companion.service import state_machine as sm
 from companion.service.config import CompanionConfig, load_companion_config
@@ -168,12 +169,12 @@ class FakeAutopilot:
         self.conn.close()
 
 
-class FakeCamera:
-    """25 Hz frames of the pattern seen level from POSE, stamped on the fake's clock."""
-
-    supports_lockstep = False  # free-running: the service reads it in its own task
+class FakeCamera(SourceBase):
+    """25 Hz frames of the pattern seen level from POSE, stamped on the fake's clock. A
+    `FrameSource` without lockstep ticks: the service reads it free-running, in its own task."""
 
     def __init__(self, cfg: CompanionConfig, ap: FakeAutopilot) -> None:
+        super().__init__("fake camera", None)
         self.ap = ap
         self.show_targets = True
         cam = CameraModel.from_config(cfg.camera)
@@ -188,16 +189,16 @@ class FakeCamera:
         self.seq = 0
         self._next = time.monotonic()
 
-    async def read(self):
+    def read(self, timeout_s: float = 1.0) -> Frame:
         delay = self._next - time.monotonic()
         if delay > 0:
-            await asyncio.sleep(delay)
+            time.sleep(delay)
         self._next = max(self._next + 0.04, time.monotonic() - 0.04)
         self.seq += 1
         image = self.image if self.show_targets else self.blank
         return Frame(self.seq, self.ap.boot_ms() * 1000 - 20_000, image)
 
-    async def close(self) -> None:
+    def close(self) -> None:
         pass
 
 
