@@ -14,9 +14,11 @@ import pytest
 from companion.io.camera_sources import (
     FLAG_CLOCK_UNSYNCED,
     CameraOpenError,
+    CameraSourceError,
     CorruptFrameError,
     EndOfStream,
     FrameSizeError,
+    FrameSource,
     SourceTimeout,
     open_source,
 )
@@ -150,6 +152,19 @@ def test_video_file_before_clock_sync_is_flagged(tmp_path):
         src.read()
 
 
+def test_a_capture_source_has_no_lockstep_ticks(tmp_path):
+    path = tmp_path / "one.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (32, 24))
+    writer.write(np.zeros((24, 32, 3), np.uint8))
+    writer.release()
+    with open_source(str(path)) as src:
+        assert isinstance(src, FrameSource) and not src.tick_paced
+        assert src.frame_at_tick_if_ready(0) == (False, None)
+        with pytest.raises(CameraSourceError, match="no lockstep ticks"):
+            src.frame_at_tick(0)
+        assert src.read().seq == 0  # nothing was taken
+
+
 @pytest.mark.parametrize(
     "source, message",
     [
@@ -189,11 +204,12 @@ def _wait_for_clients(server: FrameServer, n: int) -> None:
 
 def test_lockstep_tick_records_make_frame_delivery_deterministic():
     """A lockstep loop: 20 ms ticks, a frame every other tick. After each tick's publish,
-    publish_tick and flush, the companion's wait_stream_time(T) returns exactly that tick's
+    publish_tick and flush, the companion's frame_at_tick(T) returns exactly that tick's
     frame (or None on ticks without one), however the threads are scheduled."""
     shape = (480, 640, 3)
     server = FrameServer(port=0, lockstep=True)
     with server, open_source(server.url, expected_size=(640, 480)) as src:
+        assert isinstance(src, FrameSource) and src.tick_paced
         _wait_for_clients(server, 1)
         got = []
         for tick in range(30):
@@ -202,12 +218,35 @@ def test_lockstep_tick_records_make_frame_delivery_deterministic():
                 server.publish(np.full(shape, tick, np.uint8), exposure_us=t_us - 10_000 * (tick > 0))
             server.publish_tick(t_us)
             assert server.flush(timeout_s=5.0)
-            frame = src.wait_stream_time(t_us, timeout_s=5.0)
+            frame = src.frame_at_tick(t_us, timeout_s=5.0)
             got.append(None if frame is None else (frame.seq, int(frame.image[0, 0, 0])))
         assert src.stream_time_us == 29 * 20_000
         with pytest.raises(SourceTimeout, match="no tick record"):
-            src.wait_stream_time(10**9, timeout_s=0.1)
+            src.frame_at_tick(10**9, timeout_s=0.1)
     assert got == [(t // 2, t) if t % 2 == 0 else None for t in range(30)]
+
+
+def test_lockstep_frame_at_tick_if_ready_takes_nothing_before_the_tick_record():
+    """The non-blocking form: (False, None) until the tick's record is in, leaving the frame
+    for the tick; then (True, the frame), as the blocking call would give it."""
+    server = FrameServer(port=0, lockstep=True)
+    with server, open_source(server.url, expected_size=(64, 48)) as src:
+        _wait_for_clients(server, 1)
+        server.publish(np.full((48, 64, 3), 7, np.uint8), exposure_us=0)
+        assert server.flush(timeout_s=5.0)
+        deadline = time.monotonic() + 5.0
+        while src.stats()["received"] < 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        assert src.frame_at_tick_if_ready(20_000) == (False, None)
+        server.publish_tick(20_000)
+        assert server.flush(timeout_s=5.0)
+        while src.stream_time_us < 20_000:
+            assert time.monotonic() < deadline
+            time.sleep(0.005)
+        ready, frame = src.frame_at_tick_if_ready(20_000)
+        assert ready and frame is not None and int(frame.image[0, 0, 0]) == 7
+        assert src.frame_at_tick_if_ready(20_000) == (True, None)  # handed out once
 
 
 def test_pipelined_lockstep_keeps_the_next_ticks_frame_for_the_next_tick():
@@ -229,50 +268,45 @@ def test_pipelined_lockstep_keeps_the_next_ticks_frame_for_the_next_tick():
         while src.stream_time_us < 40_000:
             assert time.monotonic() < deadline
             time.sleep(0.005)
-        first = src.wait_stream_time(20_000, timeout_s=5.0)
-        second = src.wait_stream_time(40_000, timeout_s=5.0)
-        third = src.wait_stream_time(40_000, timeout_s=5.0)
+        first = src.frame_at_tick(20_000, timeout_s=5.0)
+        second = src.frame_at_tick(40_000, timeout_s=5.0)
+        third = src.frame_at_tick(40_000, timeout_s=5.0)
     assert first is not None and int(first.image[0, 0, 0]) == 1
     assert second is not None and int(second.image[0, 0, 0]) == 2
     assert third is None
     assert src.dropped == 0
 
 
-def test_lockstep_wait_for_the_frame_the_tick_marker_names():
-    """docs/LOCKSTEP.md: the MAVLink TICK marker carries the last published frame's seq;
-    wait_for_seq returns that frame once it is in, or None if no new frame was due."""
+def test_lockstep_frame_at_tick_is_the_frame_the_tick_marker_names():
+    """docs/LOCKSTEP.md: the tick marker carries the last published frame's seq; the frame
+    a tick's record makes due is that frame, or None if no new frame was due. No flush is
+    needed: the wait is for the record."""
     server = FrameServer(port=0, lockstep=True)
     with server, open_source(server.url) as src:
         _wait_for_clients(server, 1)
-        assert src.wait_for_seq(-1) is None  # nothing published yet
         got = []
-        last_seq = -1
-        for tick in range(12):
-            if tick % 3 == 0:
-                last_seq = server.publish(np.full((48, 64, 3), tick, np.uint8), exposure_us=tick)
-            frame = src.wait_for_seq(last_seq, timeout_s=5.0)
+        for tick in range(1, 13):
+            last_seq = None
+            if tick % 3 == 1:
+                last_seq = server.publish(np.full((48, 64, 3), tick, np.uint8),
+                                          exposure_us=tick)
+            server.publish_tick(tick * 20_000)
+            frame = src.frame_at_tick(tick * 20_000, timeout_s=5.0)
+            assert (frame.seq if frame is not None else None) == last_seq
             got.append(None if frame is None else frame.seq)
-        with pytest.raises(SourceTimeout, match="frame 99 did not arrive"):
-            src.wait_for_seq(99, timeout_s=0.1)
     assert got == [0, None, None, 1, None, None, 2, None, None, 3, None, None]
 
 
-def test_lockstep_without_markers_flush_then_drain_is_deterministic():
-    """The stand-in flush()es (every byte acknowledged by our TCP) before announcing a tick;
-    the companion's wait_stream_time on a stream without tick records then waits until the
-    stream is drained, and gets exactly the frames due."""
-    shape = (480, 640, 3)
-    server = FrameServer(port=0, lockstep=True)
+def test_lockstep_stream_without_tick_records_is_a_clear_timeout():
+    """A stand-in not in lockstep sends no tick records: frame_at_tick says so instead of
+    guessing which frames are due."""
+    server = FrameServer(port=0)
     with server, open_source(server.url) as src:
         _wait_for_clients(server, 1)
-        got = []
-        for tick in range(30):
-            if tick % 2 == 0:
-                server.publish(np.full(shape, tick, np.uint8), exposure_us=tick * 20_000)
-            assert server.flush(timeout_s=5.0)
-            frame = src.wait_stream_time(tick * 20_000, timeout_s=5.0)
-            got.append(None if frame is None else int(frame.image[0, 0, 0]))
-    assert got == [t if t % 2 == 0 else None for t in range(30)]
+        server.publish(np.zeros((48, 64, 3), np.uint8), exposure_us=0)
+        with pytest.raises(SourceTimeout, match="is the stand-in in lockstep"):
+            src.frame_at_tick(0, timeout_s=0.2)
+        assert src.read(timeout_s=5.0).seq == 0  # read free-running, it is there
 
 
 def test_http_mjpeg_stream_through_open_source():

@@ -8,6 +8,7 @@ import pytest
 
 from companion.link.datagrams import read_datagram, split_clean_datagram
 from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink, RawFrame, mavlink
+from companion.wire import lockstep as wire
 
 
 class _Collect:
@@ -139,6 +140,12 @@ def test_general_path_still_counts_a_bad_crc():
     assert link.message_types() == ["VFR_HUD"]
 
 
+def _marker(t_ms: int) -> tuple[int, bytes, int]:
+    """A lockstep tick marker's fields (no frame published yet)."""
+    marker = wire.tick_marker(t_ms, wire.NO_FRAME)
+    return marker.time_boot_ms, marker.name_bytes, marker.value
+
+
 def _decoded(*build) -> list:
     parser = mavlink.MAVLink(None)
     return [parser.decode(bytearray(frame)) for frame in _frames(*build)]
@@ -155,9 +162,9 @@ def test_tick_gate_hands_each_tick_over_only_when_the_last_one_was_stepped():
     link.subscribe("NAMED_VALUE_INT", lambda m: seen.append(("tick", m.time_boot_ms)))
     link.tick_gate = True
     msgs = _decoded(lambda m: m.attitude_send(10, 0, 0, 0, 0, 0, 0),
-                    lambda m: m.named_value_int_send(20, b"TICK", -1),
+                    lambda m: m.named_value_int_send(*_marker(20)),
                     lambda m: m.attitude_send(30, 0, 0, 0, 0, 0, 0),
-                    lambda m: m.named_value_int_send(40, b"TICK", -1),
+                    lambda m: m.named_value_int_send(*_marker(40)),
                     lambda m: m.attitude_send(50, 0, 0, 0, 0, 0, 0))
     link.gate.feed(msgs)
     assert seen == [("att", 10), ("tick", 20)]
@@ -168,7 +175,7 @@ def test_tick_gate_hands_each_tick_over_only_when_the_last_one_was_stepped():
     # a stray TICK from another system is passed on, but does not hold anything back
     stray_sink = _Collect()
     stray = mavlink.MAVLink(stray_sink, srcSystem=7, srcComponent=1)
-    stray.named_value_int_send(60, b"TICK", -1)
+    stray.named_value_int_send(*_marker(60))
     stray_msg = mavlink.MAVLink(None).decode(bytearray(stray_sink.data))
     link.gate.feed([stray_msg, *_decoded(lambda m: m.attitude_send(70, 0, 0, 0, 0, 0, 0))])
     assert seen[-1] == ("att", 70)
@@ -180,7 +187,7 @@ def test_tick_gate_that_nobody_releases_fails_open_and_counts_it():
     link.gate.limit = 5
     got: list[int] = []
     link.subscribe("ATTITUDE", lambda m: got.append(m.time_boot_ms))
-    link.gate.feed(_decoded(lambda m: m.named_value_int_send(20, b"TICK", -1)))
+    link.gate.feed(_decoded(lambda m: m.named_value_int_send(*_marker(20))))
     link.gate.feed(_decoded(*[(lambda m, i=i: m.attitude_send(i, 0, 0, 0, 0, 0, 0))
                                   for i in range(8)]))
     assert got[:6] == list(range(6)) and link.counters.gate_overflows == 1

@@ -16,14 +16,21 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from standin_harness import RunningSim
 
+from companion.wire import lockstep as wire
+
 pytestmark = pytest.mark.timeout(120)
 
 SILENT_FROM_MS = 3000
 RUN_S = 4.5
 
 
+def named(fields: wire.NamedValueInt) -> mavlink.MAVLink_named_value_int_message:
+    return mavlink.MAVLink_named_value_int_message(fields.time_boot_ms, fields.name_bytes,
+                                                   fields.value)
+
+
 class ScriptedPeer:
-    JOIN_VALUE = 1  # a classic peer
+    JOIN = wire.Join.CLASSIC
 
     def __init__(self, port: int):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -54,12 +61,11 @@ class ScriptedPeer:
             for msg in self.messages():
                 mtype = msg.get_type()
                 if mtype == "HEARTBEAT" and not joined:
-                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP",
-                                                                      self.JOIN_VALUE))
-                elif mtype == "NAMED_VALUE_INT" and msg.name == "LOCKSTEP":
+                    self.send(named(wire.join(self.JOIN)))
+                elif mtype == "NAMED_VALUE_INT" and wire.is_lockstep(msg.name):
                     assert msg.value == 20  # tick_ms
                     joined = True
-                elif mtype == "NAMED_VALUE_INT" and msg.name == "TICK":
+                elif mtype == "NAMED_VALUE_INT" and wire.is_tick(msg.name):
                     self.markers_seen += 1
                     if not self.on_tick(msg.time_boot_ms):
                         return
@@ -81,11 +87,11 @@ class ScriptedPeer:
 
 
 class PipelinedPeer(ScriptedPeer):
-    """The same script as a pipelined peer (join value 2): the stand-in runs one tick ahead,
+    """The same script as a pipelined peer: the stand-in runs one tick ahead,
     and this peer answers each marker after a random wall-clock pause, so its answers reach
     the stand-in at ever different moments of the next tick."""
 
-    JOIN_VALUE = 2
+    JOIN = wire.Join.PIPELINED
 
     def __init__(self, port: int, jitter_seed: int):
         super().__init__(port)
@@ -195,19 +201,19 @@ class FramePeer(ScriptedPeer):
             for msg in self.messages():
                 mtype = msg.get_type()
                 if mtype == "HEARTBEAT" and not joined:
-                    self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP",
-                                                                      self.JOIN_VALUE))
-                elif mtype == "NAMED_VALUE_INT" and msg.name == "LOCKSTEP":
+                    self.send(named(wire.join(self.JOIN)))
+                elif mtype == "NAMED_VALUE_INT" and wire.is_lockstep(msg.name):
                     joined = True
-                elif mtype == "NAMED_VALUE_INT" and msg.name == "TICK":
+                elif mtype == "NAMED_VALUE_INT" and wire.is_tick(msg.name):
                     t_ms = msg.time_boot_ms
                     if t_ms >= 1000:
-                        self.send(mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", 0))
+                        self.send(named(wire.join(wire.Join.LEAVE)))
                         return
-                    frame = self.source.wait_for_seq(msg.value, timeout_s=5.0)
+                    frame = self.source.frame_at_tick(t_ms * 1000, timeout_s=5.0)
                     if frame is not None:
+                        assert frame.seq == msg.value  # the marker names the tick's frame
                         self.frames.append((t_ms, frame.seq, frame.exposure_us))
-                    self.send(mavlink.MAVLink_named_value_int_message(t_ms, b"TICK", 0))
+                    self.send(named(wire.tick_ack(t_ms)))
 
 
 def test_lockstep_frames_reach_the_peer_stamped_and_in_order():
@@ -249,9 +255,9 @@ def test_lockstep_with_mavlink_loss_and_delay_still_repeats(tmp_path):
     assert log1 == log2
 
 
-def _join(sim, value: int) -> None:
-    """A LOCKSTEP join (value 1/2) or leave (0) from 1/191, as if received on the API link."""
-    msg = mavlink.MAVLink_named_value_int_message(0, b"LOCKSTEP", value)
+def _join(sim, mode: wire.Join) -> None:
+    """A join or leave from 1/191, as if received on the API link."""
+    msg = named(wire.join(mode))
     msg._header = mavlink.MAVLink_header(msg.id, srcSystem=1, srcComponent=191)
     sim.receive(msg, 0)
 
@@ -267,10 +273,10 @@ def test_frames_are_published_one_tick_early_for_a_pipelined_peer():
     sim = Simulation(cfg, lockstep=True, open_links=False, camera=False)
     try:
         assert sim.feed.frame_delay_s() == pytest.approx(0.040)
-        _join(sim, 2)
+        _join(sim, wire.Join.PIPELINED)
         assert sim.sync.pipelined_peers == 1
         assert sim.feed.frame_delay_s() == pytest.approx(0.020)
-        _join(sim, 0)
+        _join(sim, wire.Join.LEAVE)
         assert sim.sync.pipelined_peers == 0 and sim.feed.frame_delay_s() == pytest.approx(0.040)
     finally:
         sim.close()
