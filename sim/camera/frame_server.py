@@ -10,11 +10,11 @@ in each client's slot and makes one non-blocking send attempt right away (on loo
 frame usually fits in the socket buffer, so it is delivered before publish returns); whatever
 does not fit is finished by a background thread that also accepts and drops clients.
 
-Lockstep (docs/LOCKSTEP.md): call `publish()` for the tick's frame (it returns the seq the TICK
-marker names), optionally `publish_tick(t_us)`, then `flush()` (a bounded wait until every
-client has the bytes in its kernel socket buffer) before sending the tick's marker and
-waiting for the companion's reply. The companion waits for that seq (SimSource.wait_for_seq)
-or tick record (SimSource.wait_stream_time), so its reply to tick N always uses frame N,
+Lockstep (docs/LOCKSTEP.md): call `publish()` for the tick's frame (it returns the seq the tick
+marker names), then `publish_tick(t_us)`, optionally `flush()` (a bounded wait until every
+client has the bytes in its kernel socket buffer, for a reader that drains its socket),
+before sending the tick's marker and waiting for the companion's reply. The companion waits
+for the tick record (SimSource.frame_at_tick), so its reply to tick N always uses frame N,
 whatever the thread scheduling. See docs/FRAME_PROTOCOL.md, "Lockstep".
 """
 
@@ -199,7 +199,7 @@ class FrameServer:
         """Tell every client that all frames up to autopilot time `time_us` have been sent.
 
         A lockstep stand-in calls this once per tick, after that tick's publish() (if any) and
-        before flush(): the companion waits for it (SimSource.wait_stream_time) and so knows,
+        before flush(): the companion waits for it (SimSource.frame_at_tick) and so knows,
         without guessing about thread timing, that it holds every frame due at that tick.
         """
         if not self._running:
