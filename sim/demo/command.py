@@ -115,6 +115,11 @@ def run(args: argparse.Namespace) -> int:
     console.print(f"outputs in {out}/: summary.json, flight.toml, truth/truth.csv, "
                   "companion/flight-*.jsonl (+ .tlog), fig1..fig5 .png, standin.out, "
                   "companion.out")
+    if result.probe_timeouts:
+        console.print(f"[yellow]{result.probe_timeouts} plan command(s) timed by a wall-clock "
+                      "hold (the companion did not answer its control socket in time; a very "
+                      "loaded host?): this flight may differ from another run of its seed"
+                      "[/yellow]")
     verdict = _verdict(result)
     if verdict is None:
         console.print(f"[green]converged[/green] in {result.sim_s:.1f} s of simulated time "

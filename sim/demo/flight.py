@@ -150,7 +150,8 @@ def run_flight(spec: FlightSpec) -> FlightResult:
                         statustexts=tel.statustexts, mode_log=tel.mode_log,
                         exit_codes={p.name: p.exited() for p in (sim, companion)
                                     if p is not None},
-                        commands=plan.commands)
+                        commands=plan.commands,
+                        probe_timeouts=orch.probe.timeouts if orch.probe is not None else 0)
 
 
 def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], None]) -> None:

@@ -24,7 +24,7 @@ ORCHESTRATOR_IDS = (255, 190)  # a ground station's ids (MAVProxy/QGC)
 # Wall time given to the companion to forward a command before we acknowledge the tick,
 # when its control socket cannot tell us (sim/demo/probe.py); the bound on asking it.
 COMMAND_HOLD_S = 0.15
-DISPATCH_WAIT_S = 1.0
+DISPATCH_WAIT_S = 5.0  # generous: a timeout costs the flight its determinism
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 

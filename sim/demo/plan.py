@@ -30,7 +30,7 @@ OFFBOARD_MODES = ("offboard", "guided_nogps")  # where the companion flies (PX4,
 # Wall time given to the companion to finish a tick before a command is sent in it, when its
 # control socket cannot tell us (sim/demo/probe.py); the bound on asking it.
 COMPANION_SETTLE_S = 0.05
-STEPPED_WAIT_S = 1.0
+STEPPED_WAIT_S = 5.0  # generous: a timeout costs the flight its determinism
 # Where nothing can happen for a while (waiting for the position hold, servoing, landing),
 # we acknowledge this far ahead and look again then: the stand-in need not wait for us on
 # every tick. The plan's checks then run every LOOK_AHEAD_S of simulated time.

@@ -120,6 +120,10 @@ class FlightResult:
     exit_codes: dict[str, int | None]  # of both processes after the flight
     # (t, the command as `ibvs` reads it, the exit code `ibvs` gives for its outcome)
     commands: list[tuple[float, str, int]]
+    # Waits on the companion's control socket that ran out, so that a plan command was timed
+    # by a fixed wall-clock hold instead (sim/demo/probe.py): such a flight may differ from
+    # another run of the same seed by a tick. 0 on a healthy host.
+    probe_timeouts: int = 0
 
     def rtf(self) -> float:
         """Real-time factor of the flight itself (simulated s per wall s, no start-up)."""
