@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import io
+import math
 import os
 import struct
 import tempfile
@@ -228,6 +229,8 @@ TARGETS: dict[str, Callable[[bytes], None]] = {
 
 def seeds(name: str) -> list[bytes]:
     """A few valid inputs per target, so a short campaign starts deep inside the parser."""
+    if name in _SEEDS_EXTRA:
+        return _SEEDS_EXTRA[name]
     frame = fp.pack_frame(1, 40_000, np.zeros((120, 160, 3), np.uint8))
     tick = fp.pack_tick(2, 60_000)
     head = fp.pack_header(3, 1, 16, 8, fp.PIXEL_GRAY8)
@@ -244,3 +247,134 @@ def seeds(name: str) -> list[bytes]:
         "control_line": [b'{"op": "arm", "args": {"force": false}}', b'{"op": "ping"}'],
         "cli_args": [b"run\0--config\0x.toml", b"demo\0--seed\x003"],
     }[name]
+
+
+# ------------------------------------------------------------------- MAVLink bytes, both sides
+
+# The types each side reads; a frame is built around fuzzed payload bytes with a correct
+# CRC, so the fuzzer reaches the decoders and handlers with arbitrary field values (NaN,
+# infinities, huge stamps, any ids) instead of dying at the checksum.
+_COMPANION_READS = ("HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU",
+                    "LOCAL_POSITION_NED", "NAMED_VALUE_INT", "STATUSTEXT", "EXTENDED_SYS_STATE",
+                    "COMMAND_ACK", "PARAM_VALUE", "TIMESYNC", "AUTOPILOT_VERSION", "SYS_STATUS")
+_STANDIN_READS = ("HEARTBEAT", "SET_ATTITUDE_TARGET", "COMMAND_LONG", "COMMAND_INT",
+                  "SET_MODE", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET",
+                  "TIMESYNC", "SET_POSITION_TARGET_LOCAL_NED", "MISSION_REQUEST_LIST",
+                  "NAMED_VALUE_INT", "SETUP_SIGNING", "MANUAL_CONTROL", "REQUEST_DATA_STREAM")
+
+
+def _frames(data: bytes, names: tuple[str, ...]) -> list[bytes]:
+    """MAVLink 2 frames (valid CRC) made from the fuzz input; raw junk now and then."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    src = _Bytes(data)
+    out: list[bytes] = []
+    seq = 0
+    while src.pos < len(src.data) and len(out) < 16:
+        kind = src.uint()
+        if kind % 16 == 0:  # a junk datagram
+            out.append(src.take(src.uint() % 64))
+            continue
+        name = names[kind % len(names)]
+        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+        cls = mavlink.mavlink_map[msg_id]
+        sysid = 1 if src.uint() % 4 else src.uint()
+        compid = 1 if src.uint() % 4 else src.uint()
+        payload = src.take(cls.unpacker.size)  # a short one is a truncated MAVLink 2 payload
+        header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, seq & 0xFF, sysid, compid,
+                             msg_id & 0xFFFF, msg_id >> 16)
+        crc = mavlink.x25crc(header[1:] + payload)
+        crc.accumulate(struct.pack("B", cls.crc_extra))
+        out.append(header + payload + struct.pack("<H", crc.crc))
+        seq += 1
+    return out
+
+
+_COMPANION = None
+
+
+class _Sink:
+    """The part of a pymavlink connection a link sends through, dropping everything."""
+
+    def write(self, data: bytes) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _companion():
+    """A companion service on a link that is never opened: datagrams are fed directly."""
+    global _COMPANION
+    if _COMPANION is None:
+        from companion.link.mavlink_link import AutopilotIdentity, MavlinkLink
+        from companion.service.service import CompanionService
+
+        cfg = load_companion_config(CONFIG_DIR / "companion_default.toml")
+        cfg = cfg.model_copy(update={"service": cfg.service.model_copy(update={
+            "log_dir": str(_SCRATCH / "logs"), "tlog": False})})
+        link = MavlinkLink("udpout:127.0.0.1:9")
+        link.attach_connection(_Sink())  # what the link answers (TIMESYNC, ...) is dropped
+        link.identity = AutopilotIdentity(1, 1, "px4", 2, 12)
+        service = CompanionService(cfg, link=link, open_camera=False, control_socket=False)
+        service.inputs.subscribe(link)
+        _COMPANION = (service, link)
+    return _COMPANION
+
+
+def mavlink_to_companion(data: bytes) -> None:
+    """Datagrams on the companion's MAVLink port (any type it reads, any values, junk): the
+    link and the service take them without an exception, and the service still steps."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion.link.datagrams import split_clean_datagram
+
+    service, link = _companion()
+    mav = mavlink.MAVLink(None)
+    mav.robust_parsing = True
+    for datagram in _frames(data, _COMPANION_READS):
+        msgs = split_clean_datagram(mav, datagram, link.router.wants_decoded)
+        if msgs is None:
+            msgs = [m for m in (mav.parse_buffer(datagram) or []) if m.get_type() != "BAD_DATA"]
+        for msg in msgs:
+            link.router.handle(msg)
+    now = service.pacer.clock.now()
+    assert math.isfinite(now), f"the service clock is {now}"
+    service.step(now)
+    import json
+
+    json.dumps(service.status(), default=str)
+
+
+_STANDIN = None
+
+
+def mavlink_to_standin(data: bytes) -> None:
+    """Datagrams on the stand-in's links: parsed and handled without an exception (a bad
+    value is counted), and the autopilot still steps."""
+    global _STANDIN
+    from collections import Counter
+
+    from sim.autopilot.core import Autopilot, AutopilotSettings
+    from sim.mavlink_io.framing import Parser
+    from tests.sim.test_autopilot import FakeFC, FakeTruth
+
+    if _STANDIN is None:
+        fc, truth = FakeFC(), FakeTruth()
+        ap = Autopilot(AutopilotSettings(dialect="px4"), fc, home_ned=(0.0, 0.0, 0.0))
+        ap.add_link(0, "onboard")
+        ap.observe(0.0, truth)
+        _STANDIN = [ap, truth, Parser(Counter()), 0.0]
+    ap, truth, parser, t = _STANDIN
+    for datagram in _frames(data, _STANDIN_READS):
+        for msg in parser.feed(datagram):
+            ap.handle(msg, 0)
+    _STANDIN[3] = t = t + 0.01
+    ap.step(t, truth)
+    ap.take_outbox()
+
+
+TARGETS["mavlink_to_companion"] = mavlink_to_companion
+TARGETS["mavlink_to_standin"] = mavlink_to_standin
+_SEEDS_EXTRA = {"mavlink_to_companion": [bytes(range(1, 200)), b"\x01\x01\x01" + bytes(60)],
+                "mavlink_to_standin": [bytes(range(1, 200)), b"\x02\x01\x01" + bytes(60)]}
