@@ -37,6 +37,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+from companion.dialect import Dialect
+
 Severity = Literal["ok", "warn", "fail"]
 
 PX4_PARAMS = ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_THR_HOVER")
@@ -74,14 +76,14 @@ def failed(findings: Iterable[Finding]) -> bool:
 # ---------------------------------------------------------------------------------- link
 
 
-def check_heartbeat(dialect: str | None, system_id: int | None, mode_label: str | None,
+def check_heartbeat(dialect: Dialect | None, system_id: int | None, mode_label: str | None,
                     armed: bool | None, system_status: str | None,
                     heartbeat_age_s: float) -> list[Finding]:
     """The autopilot was found and is alive and healthy."""
     if dialect is None:
         return [Finding("link", "fail", "no autopilot heard",
                         "check the cable / port / baud rate and that the autopilot is on")]
-    out = [Finding("link", "ok", f"{_dialect_name(dialect)} autopilot, system {system_id}, "
+    out = [Finding("link", "ok", f"{dialect.label} autopilot, system {system_id}, "
                                  f"mode {mode_label}, {'ARMED' if armed else 'disarmed'}")]
     if not math.isfinite(heartbeat_age_s) or heartbeat_age_s > 3.0:
         out.append(Finding("link", "fail",
@@ -277,18 +279,18 @@ def check_ardupilot_params(values: Mapping[str, float | int | None], *,
     return out
 
 
-def check_params(dialect: str, values: Mapping[str, float | int | None], *,
+def check_params(dialect: Dialect, values: Mapping[str, float | int | None], *,
                  config_hover: float | None = None, position_available: bool = False,
                  compensate_angle_boost: bool = False) -> list[Finding]:
-    if dialect == "px4":
+    if dialect == Dialect.PX4:
         return check_px4_params(values, config_hover=config_hover,
                                 position_available=position_available)
     return check_ardupilot_params(values, config_hover=config_hover,
                                   compensate_angle_boost=compensate_angle_boost)
 
 
-def params_for(dialect: str) -> tuple[str, ...]:
-    return PX4_PARAMS if dialect == "px4" else ARDUPILOT_PARAMS
+def params_for(dialect: Dialect) -> tuple[str, ...]:
+    return PX4_PARAMS if dialect == Dialect.PX4 else ARDUPILOT_PARAMS
 
 
 # ------------------------------------------------------------------------ camera, blobs
@@ -340,6 +342,3 @@ def check_blobs(best_found: int, n_targets: int, required: int, summary: str) ->
     return [Finding("blobs", "fail", f"{summary}; {required} needed to fly",
                     "put the pattern in view, check the lighting and vision colour ranges")]
 
-
-def _dialect_name(dialect: str) -> str:
-    return {"px4": "PX4", "ardupilot": "ArduPilot"}.get(dialect, dialect)

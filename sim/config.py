@@ -26,7 +26,7 @@ from companion.config import (
     VehicleConfig,
     load,
 )
-from companion.link.modes import DIALECTS
+from companion.dialect import Dialect
 from sim.physics.config import FlightControlConfig, PhysicsConfig
 
 Port = Annotated[int, Field(ge=0, le=65535)]
@@ -68,7 +68,7 @@ class LinksConfig(Section):
 
 
 class AutopilotConfig(Section):
-    dialect: Literal["px4", "ardupilot"] = "px4"
+    dialect: Dialect = Dialect.PX4
     sysid: Annotated[int, Field(ge=1, le=250)] = 1
     mav_type: Annotated[int, Field(ge=1, le=50)] = 2
     # False: no position messages, position modes unavailable (a vehicle without GPS).
@@ -77,12 +77,6 @@ class AutopilotConfig(Section):
     ap_streams: Literal["mavproxy", "bare"] = "mavproxy"
     # Parameter overrides at start, by name (values in the parameter's own units).
     params: dict[str, float] = Field(default_factory=dict)
-
-    @field_validator("dialect")
-    @classmethod
-    def _dialect(cls, d: str) -> str:
-        assert d in DIALECTS
-        return d
 
 
 class TelemetryConfig(Section):

@@ -14,6 +14,7 @@ from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from sim.autopilot.core import Autopilot
 from sim.autopilot.outbox import Outgoing
 from sim.config import SimConfig
@@ -64,7 +65,7 @@ class LinkPump:
                     sysid=self.sysid, compid=Autopilot.COMPID, peer_timeout_s=lc.peer_timeout_s,
                     faults=faults, seed=self.seed)
                 self.links[link_id].configure_output(f.suppress_messages, f.mavlink1_only)
-            if self.cfg.autopilot.dialect == "ardupilot" and lc.tcp_port:
+            if self.cfg.autopilot.dialect == Dialect.ARDUPILOT and lc.tcp_port:
                 self.links[TCP_LINK] = TcpLink(
                     TCP_LINK, "tcp", "normal", (lc.bind_host, lc.tcp_port), sysid=self.sysid,
                     compid=Autopilot.COMPID, faults=faults, seed=self.seed)

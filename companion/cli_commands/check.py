@@ -29,6 +29,7 @@ from companion.cli_commands._common import (
 )
 from companion.cli_commands.outcomes import EXIT_LINK, EXIT_OK, EXIT_REFUSED, EXIT_USAGE
 from companion.config import CONFIG_DIR
+from companion.dialect import Dialect
 from companion.preflight import Finding, StreamSample
 
 DEFAULT_CONFIG = CONFIG_DIR / "companion_default.toml"
@@ -125,20 +126,21 @@ async def _link_checks_companion(args: argparse.Namespace,
                 return preflight.check_heartbeat(None, None, None, None, None,
                                                  float("inf")), EXIT_LINK
             findings = [Finding("link", "ok", "checked through the running companion")]
+            dialect = Dialect(ap["dialect"])
             findings += preflight.check_heartbeat(
-                ap["dialect"], ap["system_id"], hb.get("mode_label"), hb.get("armed"),
+                dialect, ap["system_id"], hb.get("mode_label"), hb.get("armed"),
                 hb.get("system_status"), float(hb.get("age_s", float("inf"))))
             rates = snap.get("rates_hz") or {}
             findings += preflight.check_streams([
                 StreamSample(name, hz, float(rates.get(name, 0.0)))
                 for name, hz in required_streams(cfg).items()])
             values: dict[str, Any] = {}
-            for name in preflight.params_for(ap["dialect"]):
+            for name in preflight.params_for(dialect):
                 try:
                     values[name] = await companion.param_value(name)
                 except CompanionError:
                     values[name] = None
-            findings += _param_findings(ap["dialect"], values, cfg,
+            findings += _param_findings(dialect, values, cfg,
                                         position=float(rates.get("LOCAL_POSITION_NED", 0)) > 0)
             findings += preflight.check_link_quality(snap.get("counters") or {})
             return findings, EXIT_OK
@@ -146,7 +148,7 @@ async def _link_checks_companion(args: argparse.Namespace,
         return [Finding("link", "fail", f"the companion did not answer: {exc}")], EXIT_LINK
 
 
-def _param_findings(dialect: str, values: dict[str, Any], cfg: Any,
+def _param_findings(dialect: Dialect, values: dict[str, Any], cfg: Any,
                     position: bool) -> list[Finding]:
     return preflight.check_params(
         dialect, values, config_hover=float(cfg.vehicle.hover_thrust),

@@ -22,7 +22,7 @@ Inputs:
 - `ImuSample` (the IMU's true acceleration): the input-gain identification's samples.
 - `Engage`: start the servo (dhat and rhohat from their configured start).
 
-Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (in words).
+Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (a `ServoFault`).
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from companion.core.actuation import (
     thrust_vector_to_attitude,
 )
 from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, TargetAboveHorizon
+from companion.core.faults import FaultKind, ServoFault
 from companion.core.flow import LowPassState, check_cutoff, low_pass
 from companion.core.flow_differencing import MAX_FRAME_GAP_S, check_flow_form, flow_between
 
@@ -140,7 +141,7 @@ class FrameOutcome:
     record: FrameRecord | None  # None: the frame gave no features
     targets_visible: bool
     rejected: bool = False  # the frame could not be used (a target above the horizon)
-    fault: str | None = None
+    fault: ServoFault | None = None
     lyapunov_measurable: float | None = None  # once the law ran on the frame
     input_gain: float | None = None  # a, when this frame set rhohat = 1/a
 
@@ -148,7 +149,7 @@ class FrameOutcome:
 @dataclass(frozen=True)
 class TickOutcome:
     command: AttitudeCommand | None  # None: send nothing
-    fault: str | None = None
+    fault: ServoFault | None = None
 
 
 # ---------------------------------------------------------------------------------- task
@@ -212,10 +213,12 @@ class ServoTask:
         except TargetAboveHorizon:
             return state, FrameOutcome(None, targets_visible=False, rejected=True)
         except DegenerateTargets as exc:
-            fault = f"Q near singular ({exc})" if x.engaged else None
+            fault = (ServoFault(FaultKind.Q_SINGULAR, f"Q near singular ({exc})")
+                     if x.engaged else None)
             return state, FrameOutcome(None, targets_visible=False, fault=fault)
         except NonFiniteInput as exc:
-            fault = f"non-finite numbers in the rays ({exc})" if x.engaged else None
+            fault = (ServoFault(FaultKind.NON_FINITE_RAYS, f"non-finite numbers in the rays ({exc})")
+                     if x.engaged else None)
             return state, FrameOutcome(None, targets_visible=False, fault=fault)
         eig_min = float(np.linalg.eigvalsh(f.Q)[0])
         rec = FrameRecord(t_s=x.t_s, q=f.q, Q=f.Q, R=x.R, omega=x.omega,
@@ -224,7 +227,8 @@ class ServoTask:
         if not x.engaged:
             return replace(state, latest=rec), FrameOutcome(rec, targets_visible=True)
         if eig_min < self.q_min_eigenvalue:
-            fault = f"Q near singular (smallest eigenvalue {eig_min:.2e})"
+            fault = ServoFault(FaultKind.Q_SINGULAR,
+                               f"Q near singular (smallest eigenvalue {eig_min:.2e})")
             return replace(state, latest=rec), FrameOutcome(rec, targets_visible=True, fault=fault)
         return self._control(state, x, rec)
 
@@ -264,7 +268,8 @@ class ServoTask:
             state = replace(state, latest=rec, gain=gain, adaptive=adaptive,
                             input_gain_applied=applied, lowpass=lowpass)
             return state, FrameOutcome(rec, targets_visible=True, input_gain=newly_applied,
-                                       fault=f"non-finite numbers in the law ({exc})")
+                                       fault=ServoFault(FaultKind.NON_FINITE_LAW,
+                                                        f"non-finite numbers in the law ({exc})"))
         rec = replace(rec, W_body=W, terms=terms, command=cmd)
         state = replace(state, latest=rec, gain=gain, adaptive=adaptive, input_gain_applied=applied,
                         lowpass=lowpass, held_thrust_ned=cmd.thrust_ned,
@@ -328,14 +333,14 @@ class ServoTask:
             desired = level_command(yaw_ref, hover_u if x.landed is False else 0.0)
         cmd = rate_limit(state.last_command, desired, dt, self.mass_kg, hover_u, self.limits)
         if not (np.all(np.isfinite(cmd.q_wxyz)) and math.isfinite(cmd.thrust)):
-            fault = "non-finite setpoint"
+            fault = ServoFault(FaultKind.NON_FINITE_SETPOINT, "non-finite setpoint")
             cmd = level_command(yaw_ref, hover_u)
         state = replace(state, last_tick_t=t_s, t_integrated=t_integrated, adaptive=adaptive,
                         yaw_ref=yaw_ref, last_command=cmd)
         return state, TickOutcome(cmd, fault)
 
     def _integrate(self, state: ServoState, t_s: float
-                   ) -> tuple[float, law.AdaptiveState, str | None]:
+                   ) -> tuple[float, law.AdaptiveState, ServoFault | None]:
         """(time integrated to, dhat and rhohat there, fault): from the last integrated time
         to t_s with the latest frame's W, eta and U held (a gap counts as MAX_FRAME_GAP_S at
         most)."""
@@ -358,7 +363,8 @@ class ServoTask:
                 freeze_rhohat=freeze, rhohat_bounds=self.rhohat_bounds,
             )
         except CoreError as exc:
-            return t_s, state.adaptive, f"non-finite numbers in the adaptation ({exc})"
+            return t_s, state.adaptive, ServoFault(FaultKind.NON_FINITE_ADAPTATION,
+                                                  f"non-finite numbers in the adaptation ({exc})")
         return t_s, adaptive, None
 
     def _held_command(self, state: ServoState, hover_u: float) -> AttitudeCommand:

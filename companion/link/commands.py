@@ -15,6 +15,7 @@ import math
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
+from companion.dialect import Dialect
 from companion.link import modes
 from companion.link.autopilot_texts import AutopilotTexts
 from companion.link.params import PARAM_REAL32, ParamValue
@@ -235,8 +236,8 @@ class VehicleCommands:
         magic = 0.0
         if force:
             ident = self._identity()
-            dialect = ident.dialect if ident else "px4"
-            magic = float(PX4_FORCE_MAGIC if dialect == "px4" else ARDUPILOT_FORCE_ARM_MAGIC)
+            dialect = ident.dialect if ident else Dialect.PX4
+            magic = float(PX4_FORCE_MAGIC if dialect == Dialect.PX4 else ARDUPILOT_FORCE_ARM_MAGIC)
         return await self._arm_disarm(True, magic, confirm_timeout_s, command_kwargs)
 
     async def disarm(self, force: bool = False, *, confirm_timeout_s: float = 3.0,
@@ -273,7 +274,7 @@ class VehicleCommands:
         if self._age_s("EXTENDED_SYS_STATE") > 2.0:
             with contextlib.suppress(LinkError):
                 await self._set_message_interval("EXTENDED_SYS_STATE", 5.0)
-        if ident.dialect == "px4":
+        if ident.dialect == Dialect.PX4:
             try:
                 await self._param_set("MIS_TAKEOFF_ALT", float(alt_m), PARAM_REAL32)
             except LinkError as exc:

@@ -2,10 +2,10 @@
 
 Pure data and functions, no I/O. Two dialects:
 
-- ``"px4"``: ``custom_mode`` is a little-endian uint32 whose byte 2 is the main mode and byte 3
+- ``Dialect.PX4`` (``"px4"``): ``custom_mode`` is a little-endian uint32 whose byte 2 is the main mode and byte 3
   the sub mode (MAVLINK.md 2.2); DO_SET_MODE carries p1 = base_mode with CUSTOM (1), p2 = main,
   p3 = sub.
-- ``"ardupilot"`` (Copter): ``custom_mode`` is the Copter mode number (MAVLINK.md 3.1);
+- ``Dialect.ARDUPILOT`` (``"ardupilot"``, Copter): ``custom_mode`` is the Copter mode number (MAVLINK.md 3.1);
   DO_SET_MODE carries p1 = 1, p2 = mode number.
 
 Every mode has one canonical lower-case *name* per dialect (``"hold"``, ``"offboard"``,
@@ -17,10 +17,10 @@ Every mode has one canonical lower-case *name* per dialect (``"hold"``, ``"offbo
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
-Dialect = Literal["px4", "ardupilot"]
-DIALECTS: tuple[Dialect, ...] = ("px4", "ardupilot")
+from companion.dialect import DIALECT_NAMES, Dialect
+
+DIALECTS: tuple[Dialect, ...] = tuple(Dialect)
 
 # MAV_AUTOPILOT values that identify a dialect in HEARTBEAT.autopilot.
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
@@ -59,7 +59,7 @@ class ModeInfo:
 
     def set_mode_params(self) -> tuple[float, float, float]:
         """(p1, p2, p3) of MAV_CMD_DO_SET_MODE (176) selecting this mode."""
-        if self.dialect == "px4":
+        if self.dialect == Dialect.PX4:
             main, sub = px4_decode(self.custom_mode)
             return (float(MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub))
         return (float(MODE_FLAG_CUSTOM_MODE_ENABLED), float(self.custom_mode), 0.0)
@@ -188,7 +188,7 @@ _AP_ALIASES: dict[str, str] = {
 
 def _px4_info(name: str) -> ModeInfo:
     label, main, sub, flags, needs_pos, needs_manual = _PX4_TABLE[name]
-    return ModeInfo("px4", name, label, px4_custom_mode(main, sub), flags, needs_pos, needs_manual)
+    return ModeInfo(Dialect.PX4, name, label, px4_custom_mode(main, sub), flags, needs_pos, needs_manual)
 
 
 def _ap_info(name: str) -> ModeInfo:
@@ -196,33 +196,38 @@ def _ap_info(name: str) -> ModeInfo:
     if name in _AP_GUIDED_FLAG_MODES:
         flags |= MODE_FLAG_GUIDED
     return ModeInfo(
-        "ardupilot", name, name.upper(), _AP_NUMBERS[name], flags,
+        Dialect.ARDUPILOT, name, name.upper(), _AP_NUMBERS[name], flags,
         name in _AP_POSITION_MODES, name in _AP_MANUAL_MODES,
     )
 
 
 PX4_MODES: dict[str, ModeInfo] = {n: _px4_info(n) for n in _PX4_TABLE}
 ARDUPILOT_MODES: dict[str, ModeInfo] = {n: _ap_info(n) for n in _AP_NUMBERS}
-_BY_DIALECT: dict[str, dict[str, ModeInfo]] = {"px4": PX4_MODES, "ardupilot": ARDUPILOT_MODES}
-_ALIASES: dict[str, dict[str, str]] = {"px4": _PX4_ALIASES, "ardupilot": _AP_ALIASES}
+_BY_DIALECT: dict[Dialect, dict[str, ModeInfo]] = {Dialect.PX4: PX4_MODES,
+                                                   Dialect.ARDUPILOT: ARDUPILOT_MODES}
+_ALIASES: dict[Dialect, dict[str, str]] = {Dialect.PX4: _PX4_ALIASES,
+                                           Dialect.ARDUPILOT: _AP_ALIASES}
 
 # The mode the companion flies in with SET_ATTITUDE_TARGET, per dialect.
-ATTITUDE_CONTROL_MODE: dict[str, str] = {"px4": "offboard", "ardupilot": "guided_nogps"}
+ATTITUDE_CONTROL_MODE: dict[Dialect, str] = {Dialect.PX4: "offboard",
+                                             Dialect.ARDUPILOT: "guided_nogps"}
 
 
 def check_dialect(dialect: str) -> Dialect:
-    """Return `dialect` if known, else raise ModeError naming the valid ones."""
-    if dialect not in _BY_DIALECT:
-        raise ModeError(f"unknown autopilot dialect {dialect!r}; expected one of {DIALECTS}")
-    return dialect  # type: ignore[return-value]
+    """The `Dialect` named by `dialect`, else raise ModeError naming the valid ones."""
+    try:
+        return Dialect(dialect)
+    except ValueError:
+        raise ModeError(f"unknown autopilot dialect {dialect!r}; "
+                        f"expected one of {DIALECT_NAMES}") from None
 
 
 def dialect_from_autopilot(autopilot: int) -> Dialect:
     """Dialect from HEARTBEAT.autopilot (12 PX4, 3 ArduPilot)."""
     if autopilot == MAV_AUTOPILOT_PX4:
-        return "px4"
+        return Dialect.PX4
     if autopilot == MAV_AUTOPILOT_ARDUPILOTMEGA:
-        return "ardupilot"
+        return Dialect.ARDUPILOT
     raise ModeError(f"HEARTBEAT.autopilot {autopilot} is neither PX4 (12) nor ArduPilot (3)")
 
 
@@ -233,7 +238,8 @@ def mode_names(dialect: str) -> list[str]:
 
 def resolve(dialect: str, name: str) -> ModeInfo:
     """Look up a mode by canonical name, alias or label (case-insensitive)."""
-    table = _BY_DIALECT[check_dialect(dialect)]
+    dialect = check_dialect(dialect)
+    table = _BY_DIALECT[dialect]
     key = name.strip().lower()
     key = _ALIASES[dialect].get(key, key)
     if key in table:
@@ -261,7 +267,7 @@ def from_custom_mode(dialect: str, custom_mode: int) -> ModeInfo | None:
     """
     dialect = check_dialect(dialect)
     custom_mode = int(custom_mode) & 0xFFFFFFFF
-    if dialect == "px4":
+    if dialect == Dialect.PX4:
         main, sub = px4_decode(custom_mode)
         if main == PX4_MAIN_AUTO and sub == 0:
             sub = PX4_AUTO_MISSION
@@ -293,7 +299,7 @@ def from_set_mode_command(dialect: str, p1: float, p2: float, p3: float) -> Mode
     dialect = check_dialect(dialect)
     base = int(p1) if p1 == p1 else 0  # NaN-safe
     if not base & MODE_FLAG_CUSTOM_MODE_ENABLED:
-        if dialect == "ardupilot":
+        if dialect == Dialect.ARDUPILOT:
             return None
         if base & MODE_FLAG_AUTO:
             return PX4_MODES["mission"]
@@ -304,7 +310,7 @@ def from_set_mode_command(dialect: str, p1: float, p2: float, p3: float) -> Mode
         return PX4_MODES["manual"]
     if p2 != p2 or not 0 <= p2 <= 255:
         return None
-    if dialect == "px4":
+    if dialect == Dialect.PX4:
         sub = int(p3) if p3 == p3 and 0 <= p3 <= 255 else 0
-        return from_custom_mode("px4", px4_custom_mode(int(p2), sub))
-    return from_custom_mode("ardupilot", int(p2))
+        return from_custom_mode(Dialect.PX4, px4_custom_mode(int(p2), sub))
+    return from_custom_mode(Dialect.ARDUPILOT, int(p2))

@@ -17,6 +17,8 @@ import math
 import struct
 from dataclasses import dataclass
 
+from companion.dialect import Dialect
+
 # MAV_PARAM_TYPE (MAVLINK.md 8.2)
 PARAM_UINT8 = 1
 PARAM_INT8 = 2
@@ -65,9 +67,9 @@ class ParamValue:
         return TYPE_NAMES.get(self.param_type, f"type {self.param_type}")
 
 
-def is_bytewise(dialect: str) -> bool:
+def is_bytewise(dialect: Dialect) -> bool:
     """True when integers travel as their bit pattern (PX4), False for the C cast (ArduPilot)."""
-    return dialect == "px4"
+    return dialect == Dialect.PX4
 
 
 def decode_value(dialect: str, raw: float, param_type: int) -> float | int:

@@ -13,6 +13,7 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
+from companion.dialect import Dialect
 from companion.link import modes
 from companion.link.clock import AutopilotClock
 from companion.link.params import ParamValue
@@ -29,7 +30,7 @@ Unsubscribe = Callable[[], None]
 class AutopilotIdentity:
     system_id: int
     component_id: int
-    dialect: modes.Dialect
+    dialect: Dialect
     mav_type: int
     autopilot: int
 

@@ -8,6 +8,7 @@ import asyncio
 from collections.abc import Callable
 from typing import Any
 
+from companion.dialect import Dialect
 from companion.link.port import AutopilotPort, AutopilotVersion
 from companion.link.protocol import LinkError
 from companion.service.context import ServiceContext
@@ -56,7 +57,7 @@ class AutopilotSetup:
     def blocker(self) -> str | None:
         """Why engaging is refused now (None: nothing in the autopilot's set-up)."""
         if (self.engage_blocker is None and not self.done
-                and self._ctx.dialect() == "ardupilot"):
+                and self._ctx.dialect() == Dialect.ARDUPILOT):
             return STILL_READING
         return self.engage_blocker
 
@@ -80,7 +81,7 @@ class AutopilotSetup:
                                        "support (AUTOPILOT_VERSION capabilities)")
             self._log_in_header(info)
             await self._request_streams(link, info)
-            if ident.dialect == "ardupilot":
+            if ident.dialect == Dialect.ARDUPILOT:
                 await self.check_ardupilot()
             if ctx.svc.hover_thrust_source == "autopilot":
                 await self._read_hover_param(ident.dialect)
@@ -165,12 +166,12 @@ class AutopilotSetup:
 
     async def recheck_before_engage(self) -> None:
         """The pilot may have fixed GUID_OPTIONS / ATC_ANGLE_BOOST since start-up: re-read."""
-        if self._ctx.dialect() == "ardupilot" and self.done and self.engage_blocker:
+        if self._ctx.dialect() == Dialect.ARDUPILOT and self.done and self.engage_blocker:
             self.engage_blocker = None
             await self.check_ardupilot()
 
-    async def _read_hover_param(self, dialect: str) -> None:
-        name = "MPC_THR_HOVER" if dialect == "px4" else "MOT_THST_HOVER"
+    async def _read_hover_param(self, dialect: Dialect) -> None:
+        name = "MPC_THR_HOVER" if dialect == Dialect.PX4 else "MOT_THST_HOVER"
         try:
             value = float((await self._link().param_get(name)).value)
         except LinkError as exc:

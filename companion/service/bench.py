@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from companion.config import CONFIG_DIR
+from companion.dialect import Dialect
 from companion.io.frame_protocol import FrameDecoder, pack_frame
 
 FRAME_PERIOD_US = 40_000  # 25 Hz camera
@@ -61,7 +62,7 @@ def _null_link(wire: _NullConnection) -> Any:
 
     link = MavlinkLink("udpout:127.0.0.1:9")  # never opened: the connection is the null one
     link.attach_connection(wire)
-    link.identity = AutopilotIdentity(1, 1, "px4", 2, 12)
+    link.identity = AutopilotIdentity(1, 1, Dialect.PX4, 2, 12)
     return link
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from companion.dialect import Dialect
 from companion.link.port import AutopilotPort
 from companion.service import state_machine as sm
 from companion.service.clock import ServiceClock
@@ -31,9 +32,9 @@ class ServiceContext:
     def lockstep(self) -> bool:
         return self.clock.lockstep
 
-    def dialect(self) -> str:
+    def dialect(self) -> Dialect:
         ident = self.link.identity if self.link is not None else None
-        return ident.dialect if ident is not None else "px4"
+        return ident.dialect if ident is not None else Dialect.PX4
 
     def link_ready(self) -> bool:
         """Open, and the autopilot identified: messages to it can be sent."""

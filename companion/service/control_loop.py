@@ -12,7 +12,7 @@ Everything it computes is a pure step of the core; this adapter only holds the r
 - `companion.core.input_gain` (inside the servo task): a = dhat/d, then rhohat = 1/a.
 
 Every method takes the autopilot time. Numerical trouble is never a NaN on the wire: it
-becomes a `fault` (in words) that the state machine turns into a failsafe.
+becomes a `ServoFault` that the state machine turns into a failsafe.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from companion.core import input_gain as gain_id
 from companion.core import law
 from companion.core import trim_estimator as trim
 from companion.core.actuation import ActuationLimits, AttitudeCommand, yaw_of
+from companion.core.faults import ServoFault
 from companion.core.quaternion import quat_from_euler
 from companion.core.servo import (
     Engage,
@@ -42,6 +43,7 @@ from companion.core.servo import (
     SetpointMode,
     SetpointTick,
 )
+from companion.dialect import Dialect
 from companion.service.state_machine import SetpointKind
 
 log = logging.getLogger(__name__)
@@ -227,7 +229,7 @@ class ControlLoop:
         self.actuation_delay_s = 0.0
         self._thrust_history: deque[tuple[float, float | None]] = deque(maxlen=32)
         self.targets_visible = False
-        self.fault: str | None = None
+        self.fault: ServoFault | None = None
         self.hover_est = (
             hover.initial_estimate(settings.hover_thrust, settings.hover_estimator)
             if settings.hover_estimator is not None
@@ -408,14 +410,14 @@ class ControlLoop:
             self.telemetry.rhohat = self.state.adaptive.rhohat
         return cmd
 
-    def wire_thrust(self, cmd: AttitudeCommand, dialect: str) -> float:
+    def wire_thrust(self, cmd: AttitudeCommand, dialect: Dialect) -> float:
         """The `thrust` field for the wire: clamped, angle boost compensated if asked."""
         u = cmd.thrust
-        if dialect == "ardupilot" and self.s.compensate_angle_boost:
+        if dialect == Dialect.ARDUPILOT and self.s.compensate_angle_boost:
             u *= math.cos(cmd.tilt_rad)  # ArduPilot divides by cos(tilt) again
         return float(min(max(u, 0.0), 1.0))
 
-    def take_fault(self) -> str | None:
+    def take_fault(self) -> ServoFault | None:
         """The fault of this step (cleared once read)."""
         fault, self.fault = self.fault, None
         return fault

@@ -12,6 +12,7 @@ import math
 from collections.abc import Callable, Coroutine
 from typing import Any
 
+from companion.dialect import Dialect
 from companion.service import state_machine as sm
 from companion.service.context import ServiceContext
 from companion.service.control_loop import OverrunWatchdog
@@ -136,7 +137,7 @@ class SetpointLoop:
             if cmd is not None and obs.link_open and link.identity is not None:
                 try:
                     thrust = control.wire_thrust(cmd, obs.dialect)
-                    if obs.dialect == "ardupilot" and self._thrust_is_climb_rate():
+                    if obs.dialect == Dialect.ARDUPILOT and self._thrust_is_climb_rate():
                         thrust = 0.5  # neutral as a climb rate: hold altitude (never engaged)
                     link.send_attitude_target(ms, cmd.q_wxyz, thrust)
                     ctx.setpoints_sent += 1

@@ -28,6 +28,9 @@ import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
+from companion.core.faults import ServoFault
+from companion.dialect import Dialect
+
 
 class State(str, Enum):
     IDLE = "idle"
@@ -47,6 +50,28 @@ class SetpointKind(str, Enum):
 class Request(str, Enum):
     ENGAGE = "engage"
     DISENGAGE = "disengage"
+
+
+class FailsafeCause(str, Enum):
+    """Why the companion failed safe while engaged."""
+
+    ATTITUDE_STALE = "attitude_stale"  # the attitude stream stopped or was never heard
+    SERVO_FAULT = "servo_fault"  # the servo's numbers failed (a `ServoFault`)
+    DEPTH_OUT_OF_RANGE = "depth_out_of_range"  # the depth estimate left the safe band
+    TARGETS_LOST = "targets_lost"  # not every target in view for too long
+
+    __str__ = str.__str__
+
+
+@dataclass(frozen=True)
+class Failsafe:
+    """A failsafe condition: its cause and the words the logs and STATUSTEXTs carry."""
+
+    cause: FailsafeCause
+    text: str
+
+    def __str__(self) -> str:
+        return self.text
 
 
 # MAVLink MAV_SEVERITY values for the STATUSTEXT of a transition.
@@ -79,13 +104,13 @@ class Observation:
     armed: bool = False
     in_control_mode: bool = False  # OFFBOARD / GUIDED_NOGPS
     mode_name: str = "?"
-    dialect: str = "px4"  # "px4" or "ardupilot"
+    dialect: Dialect = Dialect.PX4
     landed: bool | None = None  # EXTENDED_SYS_STATE; None: unknown
     position_valid: bool = False
     system_critical: bool = False
     attitude_age_s: float | None = None
     targets_visible: bool = False  # the latest frame shows every target
-    fault: str | None = None  # the control loop's numeric fault this step, in words
+    fault: ServoFault | None = None  # the control loop's numeric fault this step
     depth_estimate_m: float | None = None
     engage_blocker: str | None = None  # e.g. "GUID_OPTIONS bit 3 is not set"
 
@@ -100,7 +125,7 @@ class Machine:
     was_armed_in_mode: bool = False
     targets_lost_since_s: float | None = None
     failsafe_request_s: float | None = None
-    failsafe_reason: str = ""
+    failsafe: Failsafe | None = None  # while in FAILSAFE: why
 
 
 # ---------------------------------------------------------------------------------- actions
@@ -164,7 +189,7 @@ def _attitude_ok(obs: Observation, cfg: SafetyConfig) -> bool:
 
 def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
     """Why engaging is not allowed now, in words; None when it is."""
-    control_mode = "GUIDED_NOGPS" if obs.dialect == "ardupilot" else "OFFBOARD"
+    control_mode = "GUIDED_NOGPS" if obs.dialect == Dialect.ARDUPILOT else "OFFBOARD"
     if not _heartbeat_ok(obs, cfg):
         return "no autopilot heartbeat"
     if not obs.armed:
@@ -182,19 +207,20 @@ def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
     return None
 
 
-def failsafe_cause(machine: Machine, obs: Observation, cfg: SafetyConfig) -> str | None:
+def failsafe_cause(machine: Machine, obs: Observation, cfg: SafetyConfig) -> Failsafe | None:
     """The failsafe condition that holds now while engaged, if any."""
     if not _attitude_ok(obs, cfg):
         age = "never received" if obs.attitude_age_s is None else f"{obs.attitude_age_s:.2f} s old"
-        return f"attitude stream stale ({age})"
-    if obs.fault:
-        return obs.fault
+        return Failsafe(FailsafeCause.ATTITUDE_STALE, f"attitude stream stale ({age})")
+    if obs.fault is not None:
+        return Failsafe(FailsafeCause.SERVO_FAULT, obs.fault.text)
     d = obs.depth_estimate_m
     if d is not None and (not math.isfinite(d) or not cfg.min_depth_m <= d <= cfg.max_depth_m):
-        return f"depth estimate {d:.2f} m outside [{cfg.min_depth_m}, {cfg.max_depth_m}] m"
+        return Failsafe(FailsafeCause.DEPTH_OUT_OF_RANGE,
+                        f"depth estimate {d:.2f} m outside [{cfg.min_depth_m}, {cfg.max_depth_m}] m")
     lost = machine.targets_lost_since_s
     if lost is not None and obs.t_s - lost > cfg.targets_lost_timeout_s:
-        return f"targets lost for {obs.t_s - lost:.2f} s"
+        return Failsafe(FailsafeCause.TARGETS_LOST, f"targets lost for {obs.t_s - lost:.2f} s")
     return None
 
 
@@ -322,7 +348,7 @@ def _engaged(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         s.actions.append(Reply(request, True, "already engaged"))
     cause = failsafe_cause(s.machine, obs, cfg)
     if cause is not None:
-        s.go(State.FAILSAFE, cause, SEVERITY_CRITICAL, failsafe_request_s=None, failsafe_reason=cause)
+        s.go(State.FAILSAFE, cause.text, SEVERITY_CRITICAL, failsafe_request_s=None, failsafe=cause)
 
 
 def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
@@ -343,11 +369,11 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         return
     if cfg.failsafe_action == "hold" and obs.position_valid:
         mode = "hold"
-        why = f"failsafe ({m.failsafe_reason}): asking the autopilot to hold"
+        why = f"failsafe ({m.failsafe}): asking the autopilot to hold"
     else:
         mode = "land"
         no_pos = " (no valid position for hold)" if cfg.failsafe_action == "hold" else ""
-        why = f"failsafe ({m.failsafe_reason}): asking the autopilot to land{no_pos}"
+        why = f"failsafe ({m.failsafe}): asking the autopilot to land{no_pos}"
     s.actions.append(RequestMode(mode, why))
     s.machine = replace(m, failsafe_request_s=obs.t_s)
 
@@ -361,7 +387,7 @@ def setpoint_kind(machine: Machine, obs: Observation) -> SetpointKind:
     state = machine.state
     if state in (State.IDLE, State.WAITING_FOR_AUTOPILOT):
         return SetpointKind.NONE
-    if obs.dialect == "ardupilot" and not obs.in_control_mode:
+    if obs.dialect == Dialect.ARDUPILOT and not obs.in_control_mode:
         return SetpointKind.NONE
     if state == State.ENGAGED:
         return SetpointKind.CONTROL

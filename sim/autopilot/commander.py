@@ -20,8 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot import failsafe as fs
+from sim.autopilot.failsafe import FailsafeAction as Action
+from sim.autopilot.failsafe import FailsafeCause as Cause
 from sim.autopilot.geometry import yaw_from_quat
 from sim.autopilot.mavconst import (
     ACCEPTED,
@@ -64,7 +67,7 @@ class TakeoffPlan:
 class CommanderRules:
     """What the commander's decisions depend on besides its state (fixed for a run)."""
 
-    dialect: modes.Dialect
+    dialect: Dialect
     position_available: bool
     prearm_failure: str | None
     offboard_min_stream_s: float
@@ -73,7 +76,7 @@ class CommanderRules:
 
     @property
     def px4(self) -> bool:
-        return self.dialect == "px4"
+        return self.dialect == Dialect.PX4
 
 
 @dataclass
@@ -88,8 +91,8 @@ class CommanderState:
     landed: bool = True
     landed_since_s: float = 0.0
     terminated: bool = False
-    failsafe: str | None = None  # the active failsafe's cause (sim.autopilot.failsafe)
-    pending_failsafe: tuple[float, str] | None = None  # (due time, action)
+    failsafe: Cause | None = None  # the active failsafe's cause
+    pending_failsafe: tuple[float, Action] | None = None  # (due time, action)
     hold_yaw: float = 0.0
     takeoff: TakeoffPlan | None = None
     takeoff_height: float | None = None  # PX4 takeoff commanded while disarmed
@@ -209,7 +212,7 @@ class Commander:
             if st.landed:  # AUTO.TAKEOFF selected while armed on the floor: climb
                 self._start_takeoff(self.params.get("MIS_TAKEOFF_ALT"), now)
             else:  # already flying: nothing to take off from, loiter here
-                st.mode = modes.resolve("px4", "hold")
+                st.mode = modes.resolve(Dialect.PX4, "hold")
         if info.name == "land" and self.px4:  # (ArduPilot prints nothing here)
             self._say(INFO, "Landing at current position")
 
@@ -260,7 +263,7 @@ class Commander:
         st.pending_failsafe = None
         self._say(INFO, reason)
         if st.mode.name in ("land", "rtl", "mission") and self.px4:
-            st.mode = modes.resolve("px4", "hold")  # PX4 returns to Hold after auto-disarm
+            st.mode = modes.resolve(Dialect.PX4, "hold")  # PX4 returns to Hold after auto-disarm
 
     def terminate(self) -> None:
         """MAV_CMD_DO_FLIGHTTERMINATION: motors off at once, for good."""
@@ -295,7 +298,7 @@ class Commander:
             height = min(max(height, 0.5), 100.0)
             if not st.landed and st.armed:
                 return TEMPORARILY_REJECTED  # already flying
-            self._enter(modes.resolve("px4", "takeoff"), now)
+            self._enter(modes.resolve(Dialect.PX4, "takeoff"), now)
             if st.armed:
                 self._start_takeoff(height, now)
             else:
@@ -320,7 +323,7 @@ class Commander:
         st.hold_yaw = to.yaw
         st.airborne_since_arming = True
         if self.px4 and st.mode.name == "takeoff":
-            st.mode = modes.resolve("px4", "hold")
+            st.mode = modes.resolve(Dialect.PX4, "hold")
 
     # --------------------------------------------------------------------- the step
 
@@ -384,7 +387,7 @@ class Commander:
         if st.pending_failsafe is not None and t_s >= st.pending_failsafe[0]:
             action = st.pending_failsafe[1]
             st.pending_failsafe = None
-            self._failsafe_action(action, fs.OFFBOARD, now)
+            self._failsafe_action(action, Cause.OFFBOARD, now)
         self._gcs_link_check(now)
 
     def _gcs_link_check(self, now: Now) -> None:
@@ -408,7 +411,7 @@ class Commander:
             return
         action = fs.without_position(action, self.rules.position_available)
         self._say(CRITICAL, "Data link lost" if self.px4 else "GCS Failsafe")
-        self._failsafe_action(action, fs.GCS, now)
+        self._failsafe_action(action, Cause.GCS, now)
 
     def _offboard_lost(self, now: Now) -> None:
         t_s = now.t_s
@@ -418,27 +421,27 @@ class Commander:
         # PX4 falls through to Land/Descend without a position
         action = fs.without_position(action, self.rules.position_available)
         delay = self.params.get("COM_FAIL_ACT_T")
-        if action in (fs.RTL, fs.LAND) and delay > 0 and self.rules.position_available:
-            self._switch_failsafe(fs.HOLD, f"Failsafe: holding, then {action} in {delay:g} s",
-                                  fs.OFFBOARD, now)
+        if action in (Action.RTL, Action.LAND) and delay > 0 and self.rules.position_available:
+            self._switch_failsafe(Action.HOLD, f"Failsafe: holding, then {action} in {delay:g} s",
+                                  Cause.OFFBOARD, now)
             self.state.pending_failsafe = (t_s + delay, action)
         else:
-            self._failsafe_action(action, fs.OFFBOARD, now)
+            self._failsafe_action(action, Cause.OFFBOARD, now)
 
-    def _failsafe_action(self, action: str, cause: str, now: Now) -> None:
-        if action == fs.TERMINATE:
+    def _failsafe_action(self, action: Action, cause: Cause, now: Now) -> None:
+        if action == Action.TERMINATE:
             self.state.terminated = True
             self.state.armed = False
             self.state.failsafe = cause
             self._say(EMERGENCY, "Failsafe: flight termination")
-        elif action == fs.DISARM:
+        elif action == Action.DISARM:
             self._do_disarm("Failsafe: disarming")
         else:
             label = fs.ACTION_LABELS[action]
             self._switch_failsafe(action, f"Failsafe activated: switching to {label}", cause,
                                   now)
 
-    def _switch_failsafe(self, name: str, text: str, cause: str, now: Now) -> None:
+    def _switch_failsafe(self, name: Action, text: str, cause: Cause, now: Now) -> None:
         self._enter(modes.resolve(self.rules.dialect, name), now)
         self.state.failsafe = cause
         if self.px4:  # ArduPilot has already said "GCS Failsafe"

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot import telemetry as tel
 from sim.autopilot.mavconst import (
@@ -122,7 +123,7 @@ def _reposition(ap: Autopilot, msg, link: int, p: list[float]) -> int:
         return UNSUPPORTED
     if not (math.isfinite(p[1]) and int(p[1]) & 1):
         return UNSUPPORTED
-    return ap.request_mode(modes.resolve("px4", "hold"))
+    return ap.request_mode(modes.resolve(Dialect.PX4, "hold"))
 
 
 def _flight_termination(ap: Autopilot, msg, link: int, p: list[float]) -> int:

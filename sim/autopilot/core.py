@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot import telemetry as tel
 from sim.autopilot.builders import TelemetryBuilders
@@ -33,6 +34,7 @@ from sim.autopilot.commander import (
     system_status,
 )
 from sim.autopilot.drivers import ModeDrivers
+from sim.autopilot.failsafe import FailsafeCause
 from sim.autopilot.handlers import HANDLERS
 from sim.autopilot.mavconst import ACCEPTED, DENIED, PROTOCOL_VERSION_ID
 from sim.autopilot.observation import Observation
@@ -46,7 +48,7 @@ __all__ = ["Autopilot", "AutopilotSettings", "LocalSetpoint", "Outgoing", "Setpo
 
 @dataclass
 class AutopilotSettings:
-    dialect: str = "px4"
+    dialect: Dialect = Dialect.PX4
     sysid: int = 1
     position_available: bool = True
     hover_thrust: float = 0.5
@@ -74,8 +76,8 @@ class Autopilot:
     def __init__(self, settings: AutopilotSettings, flight_controller: FlightControl,
                  home_ned=(0.0, 0.0, 0.0)) -> None:
         self.s = settings
-        self.dialect: modes.Dialect = modes.check_dialect(settings.dialect)
-        self.px4 = self.dialect == "px4"
+        self.dialect: Dialect = modes.check_dialect(settings.dialect)
+        self.px4 = self.dialect == Dialect.PX4
         self.sysid = int(settings.sysid)
         self.fc = flight_controller
         overrides = dict(settings.param_overrides)
@@ -207,8 +209,8 @@ class Autopilot:
         return self.commander.state.terminated
 
     @property
-    def failsafe(self) -> str | None:
-        """The active failsafe's cause (sim.autopilot.failsafe), None if none."""
+    def failsafe(self) -> FailsafeCause | None:
+        """The active failsafe's cause, None if none."""
         return self.commander.state.failsafe
 
     @property

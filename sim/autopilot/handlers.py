@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot import telemetry as tel
 from sim.autopilot.commands import command, px4_mode_result
@@ -47,13 +48,13 @@ def on_set_mode(ap: Autopilot, msg, link: int) -> None:
         return
     if ap.px4:
         if not msg.base_mode & modes.MODE_FLAG_CUSTOM_MODE_ENABLED:
-            info = modes.from_set_mode_command("px4", msg.base_mode, math.nan, math.nan)
+            info = modes.from_set_mode_command(Dialect.PX4, msg.base_mode, math.nan, math.nan)
         else:
-            info = modes.from_custom_mode("px4", msg.custom_mode)
+            info = modes.from_custom_mode(Dialect.PX4, msg.custom_mode)
         result = px4_mode_result(ap, info, msg.custom_mode)
         ap.ack(msg, link, CMD_DO_SET_MODE, result)
     else:
-        info = modes.from_custom_mode("ardupilot", msg.custom_mode)
+        info = modes.from_custom_mode(Dialect.ARDUPILOT, msg.custom_mode)
         result = ap.request_mode(info) if info else UNSUPPORTED
         ap.ack(msg, link, CMD_SET_MODE_MESSAGE, result)
 

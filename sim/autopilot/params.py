@@ -18,7 +18,8 @@ import math
 import struct
 from dataclasses import dataclass
 
-from companion.link.modes import Dialect, check_dialect
+from companion.dialect import Dialect
+from companion.link.modes import check_dialect
 
 # MAV_PARAM_TYPE
 INT8 = 2
@@ -94,14 +95,14 @@ def ardupilot_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
 
 def encode_wire(dialect: Dialect, ptype: int, value: float) -> float:
     """The float that goes into PARAM_VALUE.param_value."""
-    if dialect == "px4" and ptype == INT32:
+    if dialect == Dialect.PX4 and ptype == INT32:
         return struct.unpack("<f", struct.pack("<i", int(value)))[0]
     return float(value)
 
 
 def decode_wire(dialect: Dialect, ptype: int, wire_value: float) -> float:
     """The parameter value a PARAM_SET carries (raises ValueError if not representable)."""
-    if dialect == "px4" and ptype == INT32:
+    if dialect == Dialect.PX4 and ptype == INT32:
         return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
     return float(wire_value)
 
@@ -126,7 +127,7 @@ class ParamStore:
     @classmethod
     def for_dialect(cls, dialect: str, hover_thrust: float, sysid: int,
                     overrides: dict[str, float] | None = None) -> ParamStore:
-        defs = px4_params if check_dialect(dialect) == "px4" else ardupilot_params
+        defs = px4_params if check_dialect(dialect) == Dialect.PX4 else ardupilot_params
         return cls(dialect, defs(hover_thrust, sysid), overrides)
 
     def __len__(self) -> int:
@@ -183,7 +184,7 @@ class ParamStore:
         d = self._defs.get(name)
         if d is None:
             return False, None  # unknown name: no reply (both autopilots)
-        if self.dialect == "px4" and wire_type != d.type:
+        if self.dialect == Dialect.PX4 and wire_type != d.type:
             return False, None  # PX4: type mismatch is not applied, no reply
         value = decode_wire(self.dialect, d.type, wire_value)
         err = self.set_local(name, value)

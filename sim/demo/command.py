@@ -21,6 +21,8 @@ import json
 import math
 from pathlib import Path
 
+from companion.dialect import Dialect
+
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
@@ -42,7 +44,7 @@ SUMMARY_ROWS = [
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dialect", choices=("px4", "ardupilot"), default="px4",
+    parser.add_argument("--dialect", type=Dialect, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
     parser.add_argument("--gains", default="tuned",
                         help="tuned (configs/gains_tuned.toml, default), paper "

@@ -9,6 +9,7 @@ from typing import Any
 import tomli_w
 
 from companion.config import CONFIG_DIR
+from companion.dialect import Dialect
 from sim.demo.ports import Ports
 from sim.demo.spec import FlightSpec, gains_file
 
@@ -41,7 +42,7 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
             "seed": spec.seed,
         },
     }
-    if spec.dialect == "ardupilot":
+    if spec.dialect == Dialect.ARDUPILOT:
         # Set once on a vehicle used with the companion (FLIGHT-NOTES, ArduPilot specifics):
         # the thrust field is a thrust, and no angle boost on top of the companion's thrust.
         tables["autopilot"]["params"] = {"GUID_OPTIONS": 8, "ATC_ANGLE_BOOST": 0}

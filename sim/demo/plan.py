@@ -20,6 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
+from companion.dialect import Dialect
 from sim.demo import plan_commands as cmd
 from sim.demo.plan_commands import CompanionCall, PlanCommand
 from sim.demo.probe import CompanionProbe
@@ -194,7 +195,7 @@ class Plan:
         o, spec = self.peer.telemetry, self.spec
         if self.phase == "boot":
             if t >= 2.0:
-                self._enter("guided" if spec.dialect == "ardupilot" else "arm", t)
+                self._enter("guided" if spec.dialect == Dialect.ARDUPILOT else "arm", t)
         elif self.phase == "guided":
             self._step_cmd(t, cmd.mode("guided"), "arm", "ibvs mode guided",
                            done=lambda: o.mode == "guided")

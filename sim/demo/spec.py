@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config import CONFIG_DIR
+from companion.dialect import DIALECT_NAMES, Dialect
 from sim.demo.ports import Ports
 
 START_NED_M = (2.0, 1.5, -3.0)
@@ -44,7 +45,7 @@ class PlanEvent:
 
 @dataclass
 class FlightSpec:
-    dialect: str = "px4"
+    dialect: Dialect = Dialect.PX4
     gains: str = "tuned"  # "tuned", "paper" or a TOML file with a [gains] table
     seed: int = 0
     realtime: bool = False
@@ -87,7 +88,7 @@ class FlightSpec:
 
     def check(self) -> None:
         """Raise ValueError naming what is wrong with this spec (before anything starts)."""
-        if self.dialect not in ("px4", "ardupilot"):
+        if self.dialect not in DIALECT_NAMES:
             raise ValueError(f"dialect must be px4 or ardupilot, got {self.dialect!r}")
         gains_file(self.gains)
         start = tuple(self.start_ned_m)

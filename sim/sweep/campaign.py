@@ -26,6 +26,8 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
+from companion.dialect import Dialect
+
 # A flight succeeds when it converged as DESIGN.md scores it (sim/scoring.py: settled into
 # 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact). The report also counts
 # the successes that meet issue 5 section 2's final-error goal for the nominal flight, which
@@ -41,13 +43,13 @@ FLIGHT_SIM_LIMIT_S = 240.0
 @dataclass(frozen=True)
 class FlightJob:
     seed: int
-    dialect: str
+    dialect: Dialect
     gains: str
     out_dir: str
     keep_logs: bool = False
 
 
-def flight_spec(seed: int, dialect: str = "px4", gains: str = "tuned", out_dir: Path | str =
+def flight_spec(seed: int, dialect: Dialect = Dialect.PX4, gains: str = "tuned", out_dir: Path | str =
                 "out/demo", **overrides):
     """The randomized FlightSpec of flight `seed` and its Scenario (shared with `ibvs demo
     --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields (ports,
@@ -60,9 +62,9 @@ def flight_spec(seed: int, dialect: str = "px4", gains: str = "tuned", out_dir: 
     return randomized_spec(base)
 
 
-def replay_command(seed: int, dialect: str, gains: str) -> str:
+def replay_command(seed: int, dialect: Dialect, gains: str) -> str:
     """The command line that flies campaign flight `seed` again, alone."""
-    extra = "" if dialect == "px4" else f" --dialect {dialect}"
+    extra = "" if dialect == Dialect.PX4 else f" --dialect {dialect}"
     extra += "" if gains == "tuned" else f" --gains {gains}"
     return f"ibvs demo --seed {seed} --randomize{extra}"
 
@@ -106,7 +108,7 @@ def fly_one(job: FlightJob) -> dict:
     return record
 
 
-def run_campaign(seeds: Iterable[int], *, dialect: str, gains: str, out_dir: Path,
+def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir: Path,
                  workers: int, keep_logs: bool = False,
                  on_done: Callable[[dict], None] | None = None) -> list[dict]:
     """Fly every seed in `workers` processes; records sorted by seed."""

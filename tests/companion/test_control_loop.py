@@ -26,6 +26,7 @@ from companion.core.attitude_history import (
     attitude_at,
     latest_attitude,
 )
+from companion.core.faults import FaultKind
 from companion.core.features import true_rays_body
 from companion.core.input_gain import InputGainParams
 from companion.core.quaternion import quat_from_euler
@@ -91,19 +92,22 @@ def test_between_frames_the_thrust_vector_is_held_and_dhat_integrates():
     assert loop.adaptive.dhat < dhat0
 
 
-def test_faults_become_words_not_nans():
+def test_faults_become_servo_faults_not_nans():
     loop = _loop()
     loop.engage(0.4)
     loop.on_frame(0.40, np.array([[np.nan, 0, 1]] * 4), True, engaged=True)
-    assert "non-finite" in loop.take_fault()
+    fault = loop.take_fault()
+    assert fault.kind == FaultKind.NON_FINITE_RAYS and "non-finite" in fault.text
     collinear = true_rays_body(np.array([[0, -0.25, 0], [0, 0, 0], [0, 0.25, 0], [0, 0.1, 0]]),
                                np.array([0, 0, -2.0]), np.eye(3))
     loop.on_frame(0.44, collinear, True, engaged=True)
-    assert "singular" in loop.take_fault()
+    fault = loop.take_fault()
+    assert fault.kind == FaultKind.Q_SINGULAR and "singular" in fault.text
     far = _loop(q_min_eigenvalue=1e-2)
     far.engage(0.4)
     far.on_frame(0.40, true_rays_body(PTS, np.array([0, 0, -12.0]), np.eye(3)), True, engaged=True)
-    assert "singular" in far.take_fault()
+    fault = far.take_fault()
+    assert fault.kind == FaultKind.Q_SINGULAR and "singular" in fault.text
     ok = _loop()  # the default threshold admits the paper's ~12 m
     ok.engage(0.4)
     ok.on_frame(0.40, true_rays_body(PTS, np.array([0, 0, -12.0]), np.eye(3)), True, engaged=True)

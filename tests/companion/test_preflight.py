@@ -8,6 +8,7 @@ import pytest
 
 from companion import preflight
 from companion.cli import main
+from companion.dialect import Dialect
 from companion.preflight import (
     Finding,
     StreamSample,
@@ -128,11 +129,11 @@ def test_streams():
 
 def test_heartbeat():
     assert failed(check_heartbeat(None, None, None, None, None, math.inf))
-    ok = check_heartbeat("px4", 1, "AUTO.LOITER", False, "STANDBY", 0.2)
+    ok = check_heartbeat(Dialect.PX4, 1, "AUTO.LOITER", False, "STANDBY", 0.2)
     assert not failed(ok) and "PX4 autopilot, system 1" in ok[0].message
-    assert failed(check_heartbeat("px4", 1, "AUTO.LOITER", False, "CRITICAL", 0.2))
-    assert failed(check_heartbeat("ardupilot", 1, "LOITER", False, "STANDBY", 4.0))
-    armed = check_heartbeat("px4", 1, "AUTO.LOITER", True, "ACTIVE", 0.2)
+    assert failed(check_heartbeat(Dialect.PX4, 1, "AUTO.LOITER", False, "CRITICAL", 0.2))
+    assert failed(check_heartbeat(Dialect.ARDUPILOT, 1, "LOITER", False, "STANDBY", 4.0))
+    armed = check_heartbeat(Dialect.PX4, 1, "AUTO.LOITER", True, "ACTIVE", 0.2)
     assert [f.severity for f in armed] == ["ok", "warn"]
 
 
@@ -216,8 +217,8 @@ def test_check_bad_config(tmp_path, capsys):
 
 
 def test_preflight_param_lists():
-    assert preflight.params_for("px4") == ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_THR_HOVER")
-    assert "GUID_OPTIONS" in preflight.params_for("ardupilot")
+    assert preflight.params_for(Dialect.PX4) == ("COM_OF_LOSS_T", "COM_OBL_RC_ACT", "MPC_THR_HOVER")
+    assert "GUID_OPTIONS" in preflight.params_for(Dialect.ARDUPILOT)
 
 # ---------------------------------------------------------------------------- deploy/
 

@@ -6,7 +6,9 @@ from dataclasses import replace
 
 import pytest
 
+from companion.core.faults import FaultKind, ServoFault
 from companion.service.state_machine import (
+    FailsafeCause,
     Machine,
     Observation,
     Reply,
@@ -189,24 +191,30 @@ def test_targets_lost_after_timeout_only():
     assert m.state == State.ENGAGED
     m, actions = run(m, replace(GOOD, t_s=1.35, targets_visible=False))
     assert m.state == State.FAILSAFE and "targets lost" in actions[-1].reason
+    assert m.failsafe is not None and m.failsafe.cause == FailsafeCause.TARGETS_LOST
+
+
+Q_SINGULAR = ServoFault(FaultKind.Q_SINGULAR, "Q near singular")
 
 
 @pytest.mark.parametrize(
-    "change, words",
+    "change, words, cause",
     [
-        (dict(attitude_age_s=0.8), "attitude stream stale"),
-        (dict(attitude_age_s=None), "attitude stream stale"),
-        (dict(fault="non-finite numbers in the law"), "non-finite"),
-        (dict(fault="Q near singular"), "singular"),
-        (dict(depth_estimate_m=45.0), "depth estimate"),
-        (dict(depth_estimate_m=0.1), "depth estimate"),
-        (dict(depth_estimate_m=float("nan")), "depth estimate"),
+        (dict(attitude_age_s=0.8), "attitude stream stale", FailsafeCause.ATTITUDE_STALE),
+        (dict(attitude_age_s=None), "attitude stream stale", FailsafeCause.ATTITUDE_STALE),
+        (dict(fault=ServoFault(FaultKind.NON_FINITE_LAW, "non-finite numbers in the law")),
+         "non-finite", FailsafeCause.SERVO_FAULT),
+        (dict(fault=Q_SINGULAR), "singular", FailsafeCause.SERVO_FAULT),
+        (dict(depth_estimate_m=45.0), "depth estimate", FailsafeCause.DEPTH_OUT_OF_RANGE),
+        (dict(depth_estimate_m=0.1), "depth estimate", FailsafeCause.DEPTH_OUT_OF_RANGE),
+        (dict(depth_estimate_m=float("nan")), "depth estimate", FailsafeCause.DEPTH_OUT_OF_RANGE),
     ],
 )
-def test_each_failsafe(change, words):
+def test_each_failsafe(change, words, cause):
     m, actions = run(engaged_machine(), replace(GOOD, t_s=0.1, **change))
     assert m.state == State.FAILSAFE
     assert words in actions[-1].reason
+    assert m.failsafe is not None and m.failsafe.cause == cause
 
 
 def test_paper_depths_do_not_trip_the_failsafe():
@@ -216,7 +224,7 @@ def test_paper_depths_do_not_trip_the_failsafe():
 
 
 def _into_failsafe(obs=GOOD):
-    m, _ = run(engaged_machine(), replace(obs, t_s=0.1, fault="Q near singular"))
+    m, _ = run(engaged_machine(), replace(obs, t_s=0.1, fault=Q_SINGULAR))
     assert m.state == State.FAILSAFE
     return m
 
@@ -247,7 +255,7 @@ def test_failsafe_lands_without_position():
 
 def test_failsafe_land_configured():
     cfg = replace(CFG, failsafe_action="land")
-    m, _ = run(engaged_machine(), replace(GOOD, t_s=0.1, fault="x"), cfg)
+    m, _ = run(engaged_machine(), replace(GOOD, t_s=0.1, fault=ServoFault(FaultKind.NON_FINITE_SETPOINT, "x")), cfg)
     m, actions = run(m, replace(GOOD, t_s=2.2), cfg)
     assert [a for a in actions if isinstance(a, RequestMode)][0].mode == "land"
 

@@ -17,6 +17,7 @@ from companion.core import features as feat
 from companion.core import law
 from companion.core.actuation import ActuationLimits, thrust_vector_to_attitude
 from companion.core.errors import CoreError
+from companion.core.faults import FaultKind
 from companion.core.features import true_rays_body
 from companion.core.servo import (
     Engage,
@@ -131,16 +132,18 @@ def test_setpoint_modes():
     assert state.last_command is out.command
 
 
-def test_faults_are_words_only_when_engaged():
+def test_faults_only_when_engaged():
     task = _task(q_min_eigenvalue=1e-2)
     nan = FrameInput(0.0, np.array([[np.nan, 0, 1]] * 4), np.eye(3), np.zeros(3), True, HOVER)
     state = _engaged(task)
     _, out = task.step(state, nan)
-    assert "non-finite" in out.fault and not out.targets_visible
+    assert out.fault.kind == FaultKind.NON_FINITE_RAYS and not out.targets_visible
+    assert "non-finite" in out.fault.text
     _, out = task.step(state, FrameInput(0.0, nan.rays_body, np.eye(3), np.zeros(3), False, HOVER))
     assert out.fault is None
     far_state, out = task.step(state, _frame(0.0, [0.0, 0.0, -12.0]))
-    assert "singular" in out.fault and out.record.command is None
+    assert out.fault.kind == FaultKind.Q_SINGULAR and out.record.command is None
+    assert "singular" in out.fault.text
     assert far_state.latest is out.record  # still the next frame's previous one
     above = FrameInput(0.0, true_rays_body(PTS, np.array([0, 0, 2.0]), np.eye(3)), np.eye(3),
                        np.zeros(3), True, HOVER)
