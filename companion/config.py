@@ -171,7 +171,7 @@ class EstimatorConfig(Section):
     dhat0_m: PositiveFloat = 2.0
     rhohat0: PositiveFloat = 1.0
     # How W is differenced: "inertial" rotates each frame's features by that frame's
-    # attitude and differences in the inertial frame (FLIGHT-NOTES item 5); "body" is the
+    # attitude and differences in the inertial frame (docs/GAINS.md §6.5); "body" is the
     # paper's body-frame form with the gyro's Omega; "literal" is the body form with the
     # newest frame's Q (the most literal reading of the paper).
     flow: Literal["inertial", "body", "literal"] = "inertial"

@@ -102,7 +102,7 @@ class FaultsConfig(Section):
     occlude_end_s: NonNegFloat = 0.0
     # A pre-arm check that fails with this text (empty: none).
     prearm_failure: str = ""
-    # Wire-protocol faults for testing clients (MAVLINK.md 6.4):
+    # Wire-protocol faults for testing clients (docs/WIRE.md §6.4):
     # commands (MAV_CMD ids) executed but never acknowledged;
     no_ack_commands: list[Annotated[int, Field(ge=0, le=65535)]] = Field(default_factory=list)
     # commands not executed, answered with this MAV_RESULT instead ("400" = 4: FAILED);
@@ -188,7 +188,7 @@ class FramesConfig(Section):
 
 
 class SigningConfig(Section):
-    """MAVLink 2 signing (MAVLINK.md 5): off unless a key is given here or by SETUP_SIGNING.
+    """MAVLink 2 signing (docs/WIRE.md §5): off unless a key is given here or by SETUP_SIGNING.
 
     Give the 32-byte key as 64 hex digits, or a passphrase (key = SHA-256 of it, as MAVProxy's
     `signing key <passphrase>`). Whether unsigned frames are still accepted is PX4's

@@ -24,7 +24,7 @@ from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
 from sim.plant import StepClock
 
 API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2
-# Unsigned frames still accepted while signatures are required (MAVLINK.md 5.3):
+# Unsigned frames still accepted while signatures are required (docs/WIRE.md §5.3):
 # PX4: RADIO_STATUS, ADSB_VEHICLE, COLLISION; ArduPilot: RADIO_STATUS, RADIO.
 _PX4_UNSIGNED_OK = frozenset({109, 246, 247})
 _AP_UNSIGNED_OK = frozenset({109, 166})
@@ -260,7 +260,7 @@ class LinkPump:
     # ------------------------------------------------------------------ signing
 
     def set_signing_key(self, key: bytes | None) -> None:
-        """Start (32-byte key) or stop (None) signing on every link (MAVLINK.md 5.3)."""
+        """Start (32-byte key) or stop (None) signing on every link (docs/WIRE.md §5.3)."""
         if key is not None and len(key) != 32:
             raise ValueError("a MAVLink signing key has 32 bytes")
         self.signing_key = key

@@ -156,7 +156,7 @@ class Simulation:
     # ------------------------------------------------------------------ messages
 
     def set_signing_key(self, key: bytes | None) -> None:
-        """Start (32-byte key) or stop (None) signing on every link (MAVLINK.md 5.3)."""
+        """Start (32-byte key) or stop (None) signing on every link (docs/WIRE.md §5.3)."""
         self.pump.set_signing_key(key)
 
     def inject(self, msg, link: int = API_LINK, src: tuple[int, int] = (255, 190)) -> list:

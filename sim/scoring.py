@@ -1,4 +1,4 @@
-"""Scoring a flight from ground truth, as the shared design notes define it.
+"""Scoring a flight from ground truth, as docs/SCORING.md defines it.
 
 e(t) is the position minus the goal in the pattern frame; t = 0 is the moment the companion
 engages (or the start of a simulation).

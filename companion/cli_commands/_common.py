@@ -1,6 +1,6 @@
 """What the `ibvs mode/arm/disarm/takeoff/status/engage/disengage/check` commands share.
 
-Routing (DESIGN.md, "Processes, ports and links"): when a companion runs (its control socket
+Routing (docs/CONVENTIONS.md §5): when a companion runs (its control socket
 answers) a command goes through it (companion/client.py), because the companion owns the
 link; a `--connect` that would bind a local port (udpin/tcpin) or open a serial port is then
 refused, since it would steal part of the companion's stream. Otherwise the command opens the

@@ -6,7 +6,7 @@ F = -T e3 + m g R^T e3. The rotor thrust therefore carries F minus gravity; in N
     thrust_ned = R F - m g e3        (points up, z < 0, in hover)
 
 The desired body z axis points along -thrust_ned, the yaw is held (or commanded) and the
-thrust magnitude is normalized with the hover thrust (MAVLINK.md 2.8: F = m g c(u)/c(u_h)
+thrust magnitude is normalized with the hover thrust (docs/WIRE.md §2.8: F = m g c(u)/c(u_h)
 with c(u) = f u^2 + (1 - f) u; f = 0 is linear: u = |T| / (m g) * u_h).
 
 Saturation never flips the vehicle: the upward component is clipped first (it always stays
@@ -50,7 +50,7 @@ class ActuationLimits:
     max_thrust: float = 0.9
     max_tilt_rate_rad_s: float = math.radians(180.0)
     max_thrust_rate_per_s: float = 2.0
-    motor_curve_factor: float = 0.0  # MAVLINK.md 2.8 f: 0 = thrust linear in the command
+    motor_curve_factor: float = 0.0  # docs/WIRE.md §2.8 f: 0 = thrust linear in the command
 
     def __post_init__(self) -> None:
         if not 0.0 < self.max_tilt_rad < math.radians(89.0):

@@ -1,7 +1,7 @@
 """Image features of the paper's Section III: q (eq. 9), Q (eq. 11), delta (eq. 12).
 
 All vectors are in the body frame unless a name says otherwise (`_A` / `_ned` for the
-inertial frame). `eta_body` is the floor normal in the body frame, R^T e3 (DESIGN.md).
+inertial frame). `eta_body` is the floor normal in the body frame, R^T e3 (docs/CONVENTIONS.md §1).
 """
 
 from __future__ import annotations

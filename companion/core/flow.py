@@ -11,7 +11,7 @@ Two forms:
 - `flow_body`: the paper's body-frame form with the gyro's Omega.
 - `flow_inertial`: rotate each frame's q and Q into the inertial frame with that frame's own
   attitude, difference there (no Omega needed: the rotation is in R), and hand back W in the
-  inertial frame (FLIGHT-NOTES item 5: this kept dhat/d constant to 2-3 % in a real loop
+  inertial frame (docs/GAINS.md §6.5: this kept dhat/d constant to 2-3 % in a real loop
   where the gyro form biased it by 24 %).
 
 Each estimate carries the time it belongs to (the midpoint of the two exposures).

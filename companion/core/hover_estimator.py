@@ -1,14 +1,14 @@
 """Online hover-thrust estimate from the accelerometer (an extension beyond the paper).
 
 The paper's law has no integral action, so a wrong hover-thrust value is a constant force
-error it cannot reject (FLIGHT-NOTES item 1: 0.4 % decided a flight). Like PX4's
+error it cannot reject (docs/GAINS.md §6.1: 0.4 % decided a flight). Like PX4's
 mc_hover_thrust_estimator, a one-state Kalman filter refines the hover thrust from the
 measured specific force against the commanded thrust.
 
 Measurement model. The rotors push along body -z, so the accelerometer's body-z specific
 force (HIGHRES_IMU z, FRD, m/s^2) is, whatever the attitude or the motion,
 
-    -f_z = g * c(u) / c(u_h)        c(u) = f u^2 + (1 - f) u     (MAVLINK.md 2.8)
+    -f_z = g * c(u) / c(u_h)        c(u) = f u^2 + (1 - f) u     (docs/WIRE.md §2.8)
 
 where u is the normalized thrust the motors actually produce (the command through the
 motors' first-order lag) and u_h the true hover thrust. With the state theta = 1 / c(u_h)

@@ -1,4 +1,4 @@
-"""Normalized thrust and force: the motor curve both autopilots use (MAVLINK.md 2.8).
+"""Normalized thrust and force: the motor curve both autopilots use (docs/WIRE.md §2.8).
 
 A motor command u in [0, 1] gives a relative thrust c(u) = f u^2 + (1 - f) u (PX4's
 THR_MDL_FAC f; 0 is linear). A normalized collective thrust T means the total force

@@ -1,4 +1,4 @@
-"""Commands to the autopilot (MAVLINK.md 4.3, command discipline).
+"""Commands to the autopilot (docs/WIRE.md §4.3, command discipline).
 
 `CommandChannel`: COMMAND_LONG with retries and `confirmation` counting up, matched
 COMMAND_ACKs (IN_PROGRESS waits, TEMPORARILY_REJECTED retried on request), and the

@@ -1,5 +1,5 @@
-"""The companion's MAVLink link to the autopilot: pymavlink under asyncio (MAVLINK.md 1, 4.1,
-4.3, 4.6), one `MavlinkLink` composing one part per concern:
+"""The companion's MAVLink link to the autopilot: pymavlink under asyncio (docs/WIRE.md §1, §4.1,
+§4.3, §4.6), one `MavlinkLink` composing one part per concern:
 
 - `transport`: the pymavlink connection, read on the event loop (no thread, no locks),
   datagrams read whole and repaired (`datagrams`), reopened with backoff when a TCP/serial
@@ -99,7 +99,7 @@ class MavlinkLink:
         reopen: bool = True,
         heartbeat_gap_s: float = HEARTBEAT_GAP_S,
     ) -> None:
-        """`source_system` 0 = adopt the autopilot's system id (MAVLINK.md 4.1);
+        """`source_system` 0 = adopt the autopilot's system id (docs/WIRE.md §4.1);
         `autopilot_system` 0 = the first autopilot heard; `reopen`: reopen a lost link."""
         self.parsed: ParsedUrl = parse_connection_url(url, baud)
         self.url = url

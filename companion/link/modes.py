@@ -2,11 +2,11 @@
 
 Pure data and functions, no I/O. Two dialects:
 
-- ``Dialect.PX4`` (``"px4"``): ``custom_mode`` is a little-endian uint32 whose byte 2 is the main mode and byte 3
-  the sub mode (MAVLINK.md 2.2); DO_SET_MODE carries p1 = base_mode with CUSTOM (1), p2 = main,
-  p3 = sub.
-- ``Dialect.ARDUPILOT`` (``"ardupilot"``, Copter): ``custom_mode`` is the Copter mode number (MAVLINK.md 3.1);
-  DO_SET_MODE carries p1 = 1, p2 = mode number.
+- ``Dialect.PX4``: ``custom_mode`` is a little-endian uint32 whose byte 2 is the main mode
+  and byte 3 the sub mode (docs/WIRE.md §2.2); DO_SET_MODE carries p1 = base_mode with
+  CUSTOM (1), p2 = main, p3 = sub.
+- ``Dialect.ARDUPILOT`` (Copter): ``custom_mode`` is the Copter mode number
+  (docs/WIRE.md §3.1); DO_SET_MODE carries p1 = 1, p2 = mode number.
 
 Every mode has one canonical lower-case *name* per dialect (``"hold"``, ``"offboard"``,
 ``"guided_nogps"``...) and a *label* as ground stations print it (``"AUTO.LOITER"``,
@@ -26,7 +26,7 @@ DIALECTS: tuple[Dialect, ...] = tuple(Dialect)
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
 
-# MAV_MODE_FLAG bits (MAVLINK.md 8.2).
+# MAV_MODE_FLAG bits (docs/WIRE.md §8.2).
 MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MODE_FLAG_TEST = 2
 MODE_FLAG_AUTO = 4
@@ -54,7 +54,7 @@ class ModeInfo:
     needs_manual_control: bool  # pilot-driven: needs RC/joystick input to fly
 
     def base_mode(self, armed: bool) -> int:
-        """HEARTBEAT.base_mode for this mode (MAVLINK.md 2.1 / 3.1)."""
+        """HEARTBEAT.base_mode for this mode (docs/WIRE.md §2.1 / §3.1)."""
         return self.base_flags | (MODE_FLAG_SAFETY_ARMED if armed else 0)
 
     def set_mode_params(self) -> tuple[float, float, float]:
@@ -158,7 +158,7 @@ _AP_NUMBERS: dict[str, int] = {
     "smart_rtl": 21, "flowhold": 22, "follow": 23, "zigzag": 24, "systemid": 25,
     "autorotate": 26, "auto_rtl": 27, "turtle": 28,
 }
-# Modes that set MAV_MODE_FLAG_GUIDED in ArduCopter's base_mode() (MAVLINK.md 3.1).
+# Modes that set MAV_MODE_FLAG_GUIDED in ArduCopter's base_mode() (docs/WIRE.md §3.1).
 _AP_GUIDED_FLAG_MODES = frozenset(
     {"auto", "rtl", "loiter", "avoid_adsb", "follow", "guided", "circle", "poshold", "brake",
      "smart_rtl"}
@@ -263,7 +263,7 @@ def to_wire(dialect: str, name: str, armed: bool = False) -> tuple[int, int]:
 def from_custom_mode(dialect: str, custom_mode: int) -> ModeInfo | None:
     """Mode for a HEARTBEAT/SET_MODE custom_mode, or None if the dialect has no such mode.
 
-    PX4 quirk kept here: AUTO with sub mode 0 is read as MISSION (MAVLINK.md 2.6 rule 4).
+    PX4 quirk kept here: AUTO with sub mode 0 is read as MISSION (docs/WIRE.md §2.6 rule 4).
     """
     dialect = check_dialect(dialect)
     custom_mode = int(custom_mode) & 0xFFFFFFFF

@@ -3,9 +3,9 @@
 PARAM_VALUE / PARAM_SET carry every value in one float field:
 
 - PX4 stores only INT32 (6) and REAL32 (9); an INT32 travels *bytewise*: its bit pattern is put
-  into the float field (so 4 arrives as 5.6e-45). MAVLINK.md 2.9.
+  into the float field (so 4 arrives as 5.6e-45). docs/WIRE.md §2.9.
 - ArduPilot uses the C cast: the number itself in the float, whatever its native type.
-  MAVLINK.md 3.5.
+  docs/WIRE.md §3.5.
 
 `decode_value` turns a received (float, type) into the number the autopilot means;
 `encode_value` turns a number into the float to put into PARAM_SET.
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from companion.dialect import Dialect
 
-# MAV_PARAM_TYPE (MAVLINK.md 8.2)
+# MAV_PARAM_TYPE (docs/WIRE.md §8.2)
 PARAM_UINT8 = 1
 PARAM_INT8 = 2
 PARAM_UINT16 = 3

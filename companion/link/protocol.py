@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported (MAVLINK.md 4.6.4)
+os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported (docs/WIRE.md §4.6 item 4)
 
 from pymavlink import mavutil  # noqa: E402
 

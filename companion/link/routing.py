@@ -3,7 +3,7 @@
 - Identity: the first HEARTBEAT from component 1 whose `autopilot` is PX4 (12) or ArduPilot
   (3), not a GCS or an onboard computer, and of the configured system id if one is set; the
   target ids come from the message source (pymavlink's `wait_heartbeat` leaves
-  target_component 0: MAVLINK.md pitfall 4.6.3). Everything else is counted.
+  target_component 0: docs/WIRE.md §4.6 item 3). Everything else is counted.
 - Routing: the autopilot's messages go to the link's own readers (`handlers` by type), the
   cache and the subscribers; other sources' to the "@any" subscribers; undecoded frames
   are counted, cached and handed to the raw feed.

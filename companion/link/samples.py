@@ -18,7 +18,7 @@ from companion.link.port import (
     Statustext,
 )
 
-HIGHRES_IMU_ACCEL_GYRO_BITS = 0x3F  # xacc..zacc, xgyro..zgyro updated (MAVLINK.md 4.5)
+HIGHRES_IMU_ACCEL_GYRO_BITS = 0x3F  # xacc..zacc, xgyro..zgyro updated (docs/WIRE.md §4.5)
 
 
 def boot_s(time_boot_ms: int) -> float:

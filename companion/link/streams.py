@@ -135,7 +135,7 @@ class StreamRequests:
     async def configure_streams(self, rates_hz: Mapping[str, float], *,
                                 measure_s: float = 1.0, min_fraction: float = 0.8
                                 ) -> list[StreamCheck]:
-        """Request each stream's rate, then measure what arrives (MAVLINK.md 4.1 step 6)."""
+        """Request each stream's rate, then measure what arrives (docs/WIRE.md §4.1 step 6)."""
         results: dict[str, int | None] = {}
         for name, hz in rates_hz.items():
             res = await self.set_message_interval(name, hz, retries=2)

@@ -28,7 +28,7 @@ class TimeSync:
         self._send(lambda mav, t=ts1: mav.timesync_send(0, t))
 
     def on_timesync(self, msg: Any, now: float) -> None:
-        if msg.tc1 == 0:  # a request: answer with our time (MAVLINK.md 2.4 TIMESYNC)
+        if msg.tc1 == 0:  # a request: answer with our time (docs/WIRE.md §2.4 TIMESYNC)
             self._send(lambda mav: mav.timesync_send(int(now * 1e9), msg.ts1))
         elif msg.ts1 in self._sent:
             self._sent.remove(msg.ts1)

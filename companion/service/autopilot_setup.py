@@ -111,7 +111,7 @@ class AutopilotSetup:
                 if not res.accepted:
                     self._event(f"stream {name} at {hz:g} Hz: {res.result_name}", severity=4)
             return
-        # Request each stream, then measure what arrives (MAVLINK.md 4.1 step 6).
+        # Request each stream, then measure what arrives (docs/WIRE.md §4.1 step 6).
         checks = await link.configure_streams(streams, measure_s=svc.stream_check_s)
         for check in checks:
             info.setdefault("streams_hz", {})[check.name] = round(check.measured_hz, 1)

@@ -1,4 +1,4 @@
-"""Timing of the companion's frame-to-setpoint path (issue 4 section 3); prints nothing.
+"""Timing of the companion's frame-to-setpoint path (docs/SCORING.md §8); prints nothing.
 
 `bench_frame_to_setpoint()` drives the service's own code on realistic frames from the
 stand-in's renderer (`sim.camera.renderer.CameraRenderer`: lit floor, discs, sensor noise)

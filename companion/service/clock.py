@@ -1,7 +1,7 @@
 """One clock for the service's periodic work: the autopilot's time since boot, in seconds.
 
 Everything the dynamics depend on (W differencing, dhat/rhohat integration, attitude
-interpolation) and every timeout and failsafe timer runs on this clock (DESIGN.md, "Time").
+interpolation) and every timeout and failsafe timer runs on this clock (docs/CONVENTIONS.md §4).
 
 - `RealTimeClock` (hardware, a real-time stand-in): the autopilot's clock is estimated from
   the time stamps it sends (`companion.link.clock.AutopilotClock`), and periods elapse in

@@ -69,7 +69,7 @@ class ServiceConfig(Section):
     # After requesting the streams, measure their rates this long and warn below 80 %.
     stream_check_s: Annotated[float, Field(ge=0.1, le=10, allow_inf_nan=False)] = 1.0
     telemetry_rate_hz: Annotated[float, Field(gt=0, le=50, allow_inf_nan=False)] = 10.0
-    # Safety (issue 4, section 5).
+    # Safety (docs/WIRE.md §4.5).
     engage_on_mode: bool = False
     heartbeat_timeout_s: PositiveFloat = 3.0
     attitude_timeout_s: PositiveFloat = 0.5

@@ -116,7 +116,7 @@ class AutopilotInputs:
 
     def _on_imu(self, sample: ImuSample) -> None:
         if not sample.accel_gyro_valid:
-            return  # MAVLINK.md 4.5: ignore accel/gyro of an incomplete sample
+            return  # docs/WIRE.md §4.5: ignore accel/gyro of an incomplete sample
         ctx = self._ctx
         landed = self.landed()
         hb = ctx.link.heartbeat if ctx.link is not None else None

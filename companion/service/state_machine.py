@@ -4,7 +4,7 @@ States: idle (link not open), waiting_for_autopilot, ready (streaming neutral se
 engaged (the visual servo flies), failsafe (level hover at hover thrust, then ask the
 autopilot for hold or land).
 
-Rules (issue 4, section 5; MAVLINK.md 4.5):
+Rules (docs/WIRE.md §4.5):
 - Engaging needs the autopilot armed, in the attitude-control mode (PX4 OFFBOARD, ArduPilot
   GUIDED_NOGPS), no dialect blocker (ArduPilot GUID_OPTIONS / angle boost), a fresh
   attitude stream, all targets in view, and an explicit engage request or the configured
@@ -379,7 +379,7 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
 
 
 def setpoint_kind(machine: Machine, obs: Observation) -> SetpointKind:
-    """What the setpoint stream carries in this state (dialect semantics, MAVLINK.md 4.3).
+    """What the setpoint stream carries in this state (dialect semantics, docs/WIRE.md §4.3).
 
     PX4 needs the stream from `ready` on, so the switch to OFFBOARD is accepted. ArduPilot
     must not see a setpoint outside GUIDED_NOGPS: in GUIDED it would end position hold.

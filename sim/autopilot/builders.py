@@ -27,7 +27,7 @@ from sim.autopilot.mavconst import (
 from sim.autopilot.observation import Kinematics, Observation
 from sim.autopilot.setpoints import OffboardInput
 
-# SYS_STATUS sensor bits (MAVLINK.md 2.4)
+# SYS_STATUS sensor bits (docs/WIRE.md §2.4)
 _SENSORS_BASE = (0x1 | 0x2 | 0x4 | 0x8 | 0x400 | 0x800 | 0x1000 | 0x2000 | 0x8000 | 0x100000
                  | 0x200000 | 0x2000000)
 _SENSOR_GPS = 0x20 | 0x4000
@@ -88,7 +88,7 @@ class TelemetryBuilders:
         sp = self.offboard.setpoint
         if self.px4 and st.mode.name == "offboard" and sp is not None and (
                 sp.type_mask & ATTITUDE_IGNORE):
-            base = 1 | (128 if st.armed else 0)  # body-rate offboard (MAVLINK.md 2.1)
+            base = 1 | (128 if st.armed else 0)  # body-rate offboard (docs/WIRE.md §2.1)
         autopilot = modes.MAV_AUTOPILOT_PX4 if self.px4 else modes.MAV_AUTOPILOT_ARDUPILOTMEGA
         return mavlink.MAVLink_heartbeat_message(
             self.mav_type, autopilot, base, st.mode.custom_mode, system_status(st), 3)

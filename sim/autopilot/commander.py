@@ -6,10 +6,10 @@ that state on, given the moment it happens at (`Now`: simulated time and ground 
 has no sockets and no clock of its own; what it wants said comes back as STATUSTEXT notices
 (`take_notices`), which the facade queues in order.
 
-PX4 parity follows MAVLINK.md 2.5-2.7 (mode changes always accepted while disarmed, OFFBOARD
+PX4 parity follows docs/WIRE.md §2.5-2.7 (mode changes always accepted while disarmed, OFFBOARD
 needs a setpoint stream older than 1 s at >= 2 Hz once armed, COM_OF_LOSS_T loss ->
 COM_OBL_RC_ACT failsafe with STATUSTEXT, auto-disarm). The ArduPilot personality follows
-MAVLINK.md 3.3-3.4 (FAILED results, GUID_TIMEOUT, GCS failsafe).
+docs/WIRE.md §3.3-3.4 (FAILED results, GUID_TIMEOUT, GCS failsafe).
 """
 
 from __future__ import annotations

@@ -162,7 +162,7 @@ def _set_message_interval(ap: Autopilot, msg, link: int, p: list[float]) -> int:
         return FAILED
     msgid = int(p[0])
     if msgid == tel.HEARTBEAT:
-        return ACCEPTED  # constant rate, never changed (MAVLINK.md 1.4)
+        return ACCEPTED  # constant rate, never changed (docs/WIRE.md §1.4)
     if not ap.s.position_available and msgid in tel.POSITION_MESSAGES:
         return FAILED
     return ACCEPTED if table.set_interval(msgid, p[1], ap.time_usec) else FAILED

@@ -60,7 +60,7 @@ class AutopilotSettings:
     home_lon_deg: float = 8.545594
     home_alt_m: float = 488.0
     rate_overrides_hz: dict[str, dict[int, float]] = field(default_factory=dict)
-    # wire faults for client tests (MAVLINK.md 6.4)
+    # wire faults for client tests (docs/WIRE.md §6.4)
     no_ack_commands: frozenset[int] = frozenset()
     forced_results: dict[int, int] = field(default_factory=dict)
     ack_wrong_target: bool = False

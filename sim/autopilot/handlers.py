@@ -156,7 +156,7 @@ def on_param_request_read(ap: Autopilot, msg, link: int) -> None:
         name = name if name in ap.params else None
     if name is None:
         ap.counters["param_unknown"] += 1
-        return  # no reply for unknown ids (MAVLINK.md 2.9)
+        return  # no reply for unknown ids (docs/WIRE.md §2.9)
     ap.outbox.send(_param_value(ap, name), link)
 
 

@@ -39,8 +39,8 @@ AP_FORCE_ARM = 2989
 IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4
 THRUST_BODY_SET, THROTTLE_IGNORE, ATTITUDE_IGNORE = 32, 64, 128
 
-PX4_CAPABILITIES = 58575  # MAVLINK.md 2.4 without FTP (not implemented)
-AP_CAPABILITIES = 195021  # MAVLINK.md 3.6 without FTP
+PX4_CAPABILITIES = 58575  # docs/WIRE.md §2.4 without FTP (not implemented)
+AP_CAPABILITIES = 195021  # docs/WIRE.md §3.6 without FTP
 PX4_SW_VERSION = (1 << 24) | (15 << 16) | (4 << 8) | 255  # v1.15.4 official
 AP_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | 255  # 4.5.7 official
 CUSTOM_VERSION = list(b"1bvs51m0")  # 8 bytes, a made-up hash prefix

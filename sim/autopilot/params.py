@@ -1,10 +1,10 @@
 """The stand-in's parameter table and the MAVLink parameter protocol rules (pure).
 
-PX4 (MAVLINK.md 2.9): only INT32 and REAL32; INT32 travels *bytewise* (the int32 bit pattern
+PX4 (docs/WIRE.md §2.9): only INT32 and REAL32; INT32 travels *bytewise* (the int32 bit pattern
 in the float field). A PARAM_SET whose type differs from the stored type is not applied and
 gets no reply; unknown names get no reply.
 
-ArduPilot (MAVLINK.md 3.5): native INT8/INT16/INT32/REAL32 with *C-cast* encoding (the
+ArduPilot (docs/WIRE.md §3.5): native INT8/INT16/INT32/REAL32 with *C-cast* encoding (the
 number itself in the float). The stored type never changes; a PARAM_SET is converted to it.
 
 Both: values outside a parameter's documented range, NaN or infinity are refused (no echo)
@@ -40,7 +40,7 @@ class ParamDef:
 
 
 def px4_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
-    """PX4-flavoured parameters (MAVLINK.md 2.9); MPC_THR_HOVER reports the nominal hover."""
+    """PX4-flavoured parameters (docs/WIRE.md §2.9); MPC_THR_HOVER reports the nominal hover."""
     return [
         ParamDef("MAV_SYS_ID", INT32, sysid, 1, 250, "system id (needs a restart)"),
         ParamDef("MAV_TYPE", INT32, 2, 0, 50, "HEARTBEAT.type"),
@@ -71,7 +71,7 @@ def px4_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
 
 
 def ardupilot_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
-    """ArduPilot Copter parameters (MAVLINK.md 3.5); MOT_THST_HOVER = nominal hover."""
+    """ArduPilot Copter parameters (docs/WIRE.md §3.5); MOT_THST_HOVER = nominal hover."""
     return [
         ParamDef("SYSID_THISMAV", INT16, sysid, 1, 255, "system id"),
         ParamDef("FRAME_CLASS", INT8, 1, 0, 15, "1 quad"),

@@ -103,7 +103,7 @@ def check_attitude_target(msg, px4: bool) -> AttitudeTarget | None:
 def thrust_body_z(msg) -> float | None:
     """Collective thrust from the `thrust_body` extension (bit 32, PX4 multicopter: the
     thrust vector's -z). pymavlink 2.4.50's SET_ATTITUDE_TARGET lacks the extension
-    (MAVLINK.md 6.6), so its three floats are read from the received payload bytes
+    (docs/WIRE.md §6.6), so its three floats are read from the received payload bytes
     39..51 (absent or truncated bytes are zero, as MAVLink 2 receivers must assume)."""
     buf = bytes(msg.get_msgbuf() or b"")
     if len(buf) < 10 or buf[0] != 0xFD:

@@ -1,7 +1,7 @@
 """Telemetry: per-link stream rate tables and the builders of every streamed message.
 
-Rates follow PX4's `configure_streams_to_default()` (MAVLINK.md 2.3): the API link uses the
-`onboard` profile, the GCS link `normal`. ArduPilot (MAVLINK.md 3.2) streams in groups; the
+Rates follow PX4's `configure_streams_to_default()` (docs/WIRE.md §2.3): the API link uses the
+`onboard` profile, the GCS link `normal`. ArduPilot (docs/WIRE.md §3.2) streams in groups; the
 default profile "mavproxy" behaves as if MAVProxy had asked for every group at 4 Hz, "bare"
 sends HEARTBEAT and STATUSTEXT only. SET_MESSAGE_INTERVAL works per message on both.
 

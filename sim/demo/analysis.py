@@ -1,6 +1,6 @@
 """Scores of a finished closed-loop flight, from the stand-in's truth and the companion's log.
 
-Pure apart from reading the two files. Scores follow DESIGN.md "Scoring a flight" through
+Pure apart from reading the two files. Scores follow docs/SCORING.md through
 sim/scoring.py: t = 0 at the companion's engagement; the scored window ends when the flight
 plan asked the vehicle to land (or at the end of the log).
 """

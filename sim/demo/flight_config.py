@@ -43,7 +43,7 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
         },
     }
     if spec.dialect == Dialect.ARDUPILOT:
-        # Set once on a vehicle used with the companion (FLIGHT-NOTES, ArduPilot specifics):
+        # Set once on a vehicle used with the companion (docs/GAINS.md §6.8):
         # the thrust field is a thrust, and no angle boost on top of the companion's thrust.
         tables["autopilot"]["params"] = {"GUID_OPTIONS": 8, "ATC_ANGLE_BOOST": 0}
     for name, values in spec.tables.items():

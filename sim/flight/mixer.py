@@ -1,4 +1,4 @@
-"""Quad X motor mixer and the normalized-thrust semantics of MAVLINK.md 2.8.
+"""Quad X motor mixer and the normalized-thrust semantics of docs/WIRE.md §2.8.
 
 Normalized collective thrust T in [0, 1] means a total force m g c(T) / c(T_h) along body
 -z, with c(u) = f u^2 + (1 - f) u the motor curve and T_h the hover thrust parameter; each
@@ -28,7 +28,7 @@ def hover_relative_thrust(hover_thrust: float, curve_factor: float) -> float:
 
 def thrust_norm_to_force(thrust_norm: float, mass_kg: float, hover_thrust: float,
                          curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
-    """Total force (N) the autopilot intends for a normalized thrust (MAVLINK.md 2.8)."""
+    """Total force (N) the autopilot intends for a normalized thrust (docs/WIRE.md §2.8)."""
     return thrust_to_newtons(min(1.0, max(0.0, thrust_norm)), mass_kg, hover_thrust, curve_factor,
                              gravity)
 

@@ -1,7 +1,7 @@
 """Messages newer than pymavlink 2.4.50's bundled XML, generated with pymavlink's own mavgen.
 
 pymavlink 2.4.50 lacks PROTOCOL_VERSION (300), which QGroundControl 4.x requests: without
-an answer it falls back to MAVLink 1 for the vehicle (MAVLINK.md 2.4, 6.6, 7.3). The message
+an answer it falls back to MAVLink 1 for the vehicle (docs/WIRE.md §2.4, §6.6, §7.3). The message
 is defined in `ibvs_extra.xml` beside this file (field layout of mavlink/common.xml; its CRC
 extra, 217, is computed by mavgen). The Python module is generated once into a cache
 directory (`$IBVS_CACHE_DIR`, default `~/.cache/ibvs`) and imported from there; its classes

@@ -122,7 +122,7 @@ def frame_unsigned(msg, seq: int, sysid: int, compid: int, mavlink1: bool = Fals
 
 @dataclass
 class Signing:
-    """MAVLink 2 signing of one stand-in (MAVLINK.md 5.3).
+    """MAVLink 2 signing of one stand-in (docs/WIRE.md §5.3).
 
     key: 32-byte secret, None = signing off (accept everything, sign nothing).
     accept_unsigned(msg_id) -> bool: whether an unsigned (or badly signed) frame of that id

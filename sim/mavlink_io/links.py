@@ -1,6 +1,6 @@
 """The stand-in's MAVLink links: UDP sockets laid out like PX4 SITL, an optional TCP listener.
 
-Per DESIGN.md "Processes, ports and links" and MAVLINK.md 1.1:
+Per docs/CONVENTIONS.md §5 and docs/WIRE.md §1.1:
 
 - each UDP link binds its own port and *sends first* to a fixed remote port, and also to
   every peer heard on its bound port within `peer_timeout_s` (10 s, wall clock);

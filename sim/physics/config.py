@@ -35,7 +35,7 @@ class PhysicsConfig(Section):
     # as real vehicles differ from their MPC_THR_HOVER.
     max_thrust_scale: Annotated[float, Field(gt=0.5, lt=2, allow_inf_nan=False)] = 1.012
     # Run-to-run spread of the motor strength (battery, props): a relative std drawn once per
-    # run from the seeded RNG (FLIGHT-NOTES: hover drifted 0.360-0.365 between runs).
+    # run from the seeded RNG (docs/GAINS.md §6.1: hover drifted 0.360-0.365 between runs).
     max_thrust_run_std: Annotated[float, Field(ge=0, le=0.1, allow_inf_nan=False)] = 0.004
     # Battery sag: the true maximum thrust falls by this fraction per minute of flight time,
     # so the true hover thrust creeps up during a run (0 = a perfect battery).
@@ -50,7 +50,7 @@ class PhysicsConfig(Section):
     vertical_drag_per_s: NonNegFloat = 0.05
     # Attitude trim bias: a small tilt of the thrust axis against the body z axis (motor
     # mounting, CG offset), given as the horizontal acceleration it causes in level hover,
-    # body x/y (FLIGHT-NOTES: 0.01-0.03 m/s^2).
+    # body x/y (docs/GAINS.md §6.2: 0.01-0.03 m/s^2).
     trim_bias_m_s2: Vec2 = Field(default_factory=lambda: [0.015, -0.012])
     # Wind: steady NED wind plus first-order Gauss-Markov gusts per axis (seeded).
     wind_ned_m_s: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])

@@ -11,7 +11,7 @@ the trim bias and hands JSBSim the net body force and moment as `external_reacti
 properties. JSBSim then integrates the 6-DOF motion (on its rotating WGS84 Earth, with its
 gravity) and the spring-damper ground contact, one `run()` per fixed physics step.
 
-Thrust model (MAVLINK.md 2.8): motor i makes `F_max_i * c(u_i)` after a first-order lag,
+Thrust model (docs/WIRE.md §2.8): motor i makes `F_max_i * c(u_i)` after a first-order lag,
 c(u) = f u^2 + (1 - f) u, where the nominal F_max follows from the configured mass and hover
 thrust (4 F_max c(T_h) = m g). The true F_max is scaled by `max_thrust_scale` (and a seeded
 per-run spread), and `mass_scale` changes only the true mass, so the true hover thrust
@@ -174,7 +174,7 @@ class Multicopter:
         f_true = physics.thrust_curve_factor
         nominal_total_max = vehicle.total_max_thrust_n(G_NOMINAL)
         if vehicle.max_thrust_per_motor_n is None:
-            # F_max = m g / c(T_h) (MAVLINK.md 2.8) with the motors' own curve, so the
+            # F_max = m g / c(T_h) (docs/WIRE.md §2.8) with the motors' own curve, so the
             # configured hover thrust is right up to max_thrust_scale and the run spread.
             nominal_total_max = vehicle.mass_kg * G_NOMINAL / thrust_curve(
                 vehicle.hover_thrust, f_true)

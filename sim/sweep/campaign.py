@@ -1,4 +1,4 @@
-"""A Monte Carlo campaign of randomized demo flights (issue 5 section 4).
+"""A Monte Carlo campaign of randomized demo flights (docs/SWEEP.md).
 
 Flight K (K = seed, seed + 1, ...) flies the scenario `sim.sweep.scenario.draw_scenario(K)`
 with the demo's flight plan (sim/demo/plan.py) in a worker process; each flight starts
@@ -6,9 +6,9 @@ its own stand-in and companion on fresh ports. `ibvs demo --seed K --randomize` 
 campaign's --dialect and --gains) replays flight K: it builds the same FlightSpec through
 `flight_spec` below.
 
-Success of a flight: the summary says `converged` (DESIGN.md "Scoring a flight": settled
+Success of a flight: the summary says `converged` (docs/SCORING.md §5: settled
 into 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact) AND the final
-error is <= 2 cm (issue 5 section 2, the tuned gains' target). A flight that never engaged
+error is <= 2 cm (docs/SCORING.md §6, the tuned gains' target). A flight that never engaged
 (no summary) is a failure too.
 
 The statistics (pure functions below) and the report are computed from the flight records
@@ -28,9 +28,9 @@ from pathlib import Path
 
 from companion.dialect import Dialect
 
-# A flight succeeds when it converged as DESIGN.md scores it (sim/scoring.py: settled into
+# A flight succeeds when it converged as docs/SCORING.md scores it (sim/scoring.py: settled into
 # 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact). The report also counts
-# the successes that meet issue 5 section 2's final-error goal for the nominal flight, which
+# the successes that meet the final-error goal for the nominal flight (docs/SCORING.md §6), which
 # these randomized flights (gusts up to 0.25 m/s std, dhat(0) d/4..4d, mass +-15 %) are not
 # held to.
 CONVERGED_FINAL_ERROR_M = 0.05
@@ -70,12 +70,12 @@ def replay_command(seed: int, dialect: Dialect, gains: str) -> str:
 
 
 def is_success(summary: dict | None) -> bool:
-    """DESIGN.md's "converged" (the summary's own verdict, scored by sim/scoring.py)."""
+    """docs/SCORING.md §5 "converged" (the summary's own verdict, scored by sim/scoring.py)."""
     return bool(summary) and bool(summary.get("converged"))
 
 
 def meets_final_error_goal(summary: dict | None) -> bool:
-    """A success whose final error also meets issue 5 section 2's 2 cm."""
+    """A success whose final error also meets the 2 cm of docs/SCORING.md §6."""
     if not is_success(summary):
         return False
     error = summary.get("final_position_error_m")
@@ -314,7 +314,7 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         "",
         f"Seeds {meta['first_seed']}..{meta['first_seed'] + stats['flights'] - 1}, "
         f"{meta['workers']} workers, {meta['wall_s']:.0f} s wall. Success = converged as "
-        "DESIGN.md scores a flight (sim/scoring.py: settled into 5 % within 60 s, final "
+        "docs/SCORING.md scores a flight (sim/scoring.py: settled into 5 % within 60 s, final "
         f"error <= {CONVERGED_FINAL_ERROR_M * 100:g} cm, no failsafe, no ground contact).",
         *([f"Code: commit {meta['code']['commit'][:10]}"
            + (f", modified: {', '.join(meta['code']['modified'])}"
@@ -323,7 +323,7 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         f"**Success rate: {stats['successes']}/{stats['flights']} "
         f"({stats['success_rate'] * 100:.1f} %)**, of which "
         f"{stats.get('within_goal_final_error', 0)} also have a final error <= "
-        f"{GOAL_FINAL_ERROR_M * 100:g} cm (issue 5 section 2's goal for the nominal flight); "
+        f"{GOAL_FINAL_ERROR_M * 100:g} cm (docs/SCORING.md §6, the goal for the nominal flight); "
         f"never settled: {stats['not_settled']}, "
         f"no summary (failed before or at engagement): {stats['no_summary']}.",
         "",

@@ -5,7 +5,7 @@ Flight K of a campaign draws everything from `numpy.random.default_rng([SCENARIO
 companion's generators, which are seeded with K too). `ibvs demo --seed K --randomize`
 calls the same functions, so it flies exactly the campaign's flight K.
 
-What is drawn (ranges in `Ranges`; DESIGN.md and issue 5 section 4):
+What is drawn (ranges in `Ranges`; docs/SWEEP.md "What is randomized, and how"):
 - the start (where the companion engages): depth uniform in [2, 4] m, horizontal position
   uniform in a disc about the pattern centre, redrawn until every disc of the pattern lies
   inside the image with a margin, as the camera model sees it from the level start pose;

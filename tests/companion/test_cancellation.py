@@ -1,6 +1,6 @@
 """Cancellation and shutdown: nothing outlives its cancel, no shutdown step waits forever.
 
-The companion's intermittent hang against the lockstep stand-in (issue 5): Python 3.11's
+The companion's intermittent hang against the lockstep stand-in: Python 3.11's
 `asyncio.wait_for` returned a tick that arrived in the same loop iteration as the shutdown's
 `cancel()` and dropped the cancellation, so the setpoint loop went on acknowledging ticks and
 `shutdown()` awaited it forever. These tests replay that interleaving step by step with

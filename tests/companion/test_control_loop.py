@@ -230,7 +230,7 @@ def _saturating_flight(freeze: bool) -> ControlLoop:
 
 
 def test_rhohat_is_frozen_while_the_frame_command_is_saturated():
-    """FLIGHT-NOTES item 3 extension: no rhohat wind-up while the demand sits on a limit,
+    """docs/GAINS.md §6.3 extension: no rhohat wind-up while the demand sits on a limit,
     even on ticks whose re-derived command is no longer rate limited; dhat still adapts."""
     frozen = _saturating_flight(freeze=True)
     assert frozen.adaptive.rhohat == frozen.s.rhohat0

@@ -1,6 +1,6 @@
 """Vision: blob detection, sub-pixel centroids, tracking, rejection, errors, debug view.
 
-Tolerances come from FLIGHT-NOTES item 6: at fx = 250 px one pixel is 0.004 rad; ray noise of
+Tolerances come from docs/GAINS.md §6.6: at fx = 250 px one pixel is 0.004 rad; ray noise of
 0.0005 rad (0.125 px) was harmless, 0.001 rad (0.25 px) slowed settling, 0.002 rad (0.5 px)
 diverged. Centroid noise must therefore stay below 0.125 px for blobs of 2 px radius and more
 (the default discs are 2 px in radius at about 7.5 m) and below 0.25 px even for the 1.25 px

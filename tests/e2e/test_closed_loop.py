@@ -3,8 +3,8 @@ MAVLink over loopback, the flight plan of `ibvs demo` (sim/demo/plan.py), both d
 
 Deterministic (lockstep, seeded faults) and faster than real time. Each flight is flown once
 per module (module-scoped fixtures) and shared by its assertions; every flight has a
-simulated-time and a wall-time limit. Tolerances come from the issue (5, section 3) and the
-scoring rules (DESIGN.md "Scoring a flight", sim/scoring.py).
+simulated-time and a wall-time limit. Tolerances come from docs/SCORING.md §7
+and its scoring rules (sim/scoring.py).
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def test_px4_tuned_flight_converges_lands_and_disarms(px4_tuned):
 
 
 def test_px4_tuned_meets_the_gain_targets(px4_tuned):
-    """Issue 5 section 2: 5 % band in <= 10 s, <= 10 % overshoot, <= 2 cm final error."""
+    """docs/SCORING.md §6: 5 % band in <= 10 s, <= 10 % overshoot, <= 2 cm final error."""
     s = scores(px4_tuned)
     assert s["settling_time_s"] is not None and s["settling_time_s"] <= 10.0
     assert s["overshoot_xy_percent"] <= 10.0
@@ -152,13 +152,13 @@ def _paper_reference_error(paper_gains, horizon_s: float) -> np.ndarray:
 
 
 def test_paper_gains_follow_the_paper_run_for_25_s(paper_gains):
-    """What holds in the full loop: the issue's tolerances (x, y 0.2 m, z 0.5 m) for 25 s."""
+    """What holds in the full loop: docs/SCORING.md §7 (x, y within 0.2 m, z within 0.5 m), 25 s."""
     err = _paper_reference_error(paper_gains, 25.0)
     assert err[0] <= 0.2 and err[1] <= 0.2 and err[2] <= 0.5, err
 
 
 def test_paper_gains_follow_the_paper_run_for_60_s(paper_gains):
-    """Issue 5 section 3: over the first 60 s, x and y within 0.2 m and z within 0.5 m."""
+    """docs/SCORING.md §7: over the first 60 s, x and y within 0.2 m and z within 0.5 m."""
     err = _paper_reference_error(paper_gains, 60.0)
     assert err[0] <= 0.2 and err[1] <= 0.2 and err[2] <= 0.5, err
 

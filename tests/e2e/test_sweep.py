@@ -97,7 +97,7 @@ def test_statistics_and_success_rule():
     d = distribution(list(range(101)))
     assert (d["median"], d["p90"], d["p99"], d["max"]) == (50, 90, 99, 100)
     ok = {"converged": True, "final_position_error_m": 0.019, "settling_time_s": 8.0}
-    # success is DESIGN.md's "converged" (the scoring's verdict: final error <= 5 cm ...)
+    # success is docs/SCORING.md §5 "converged" (the scoring's verdict: final error <= 5 cm ...)
     assert is_success(ok) and is_success({**ok, "final_position_error_m": 0.03})
     assert not is_success({**ok, "converged": False}) and not is_success(None)
     # ... and the report counts those that also meet the nominal flight's 2 cm

@@ -1,7 +1,6 @@
 """The stand-in autopilot's flight controller, closed loop on the JSBSim physics.
 
-Step-response bounds come from the issue (10 deg roll: 90 % in 0.1-0.4 s, <= 20 %
-overshoot); position tolerances from what a PX4-like hold delivers in still air.
+Step-response bounds: 10 deg roll, 90 % in 0.1-0.4 s, <= 20 % overshoot; position tolerances from what a PX4-like hold delivers in still air.
 """
 
 from __future__ import annotations

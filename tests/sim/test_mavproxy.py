@@ -1,4 +1,4 @@
-"""MAVProxy 1.8.75, a real ground station, against the stand-in's GCS link (MAVLINK.md 7.2).
+"""MAVProxy 1.8.75, a real ground station, against the stand-in's GCS link (docs/WIRE.md §7.2).
 
 MAVProxy is installed into a virtual environment of its own under a cache directory
 (`$IBVS_CACHE_DIR`, default `~/.cache/ibvs`), with `--no-deps` plus the few modules a console

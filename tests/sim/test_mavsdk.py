@@ -1,5 +1,5 @@
 """The real `mavsdk` package (4.1.0, sync API) against the stand-in, as a user would use it
-against PX4 SITL (MAVLINK.md 7.1): connect, telemetry, arm, takeoff, hold, offboard attitude
+against PX4 SITL (docs/WIRE.md §7.1): connect, telemetry, arm, takeoff, hold, offboard attitude
 start/stop, land, disarm, parameters.
 
 The stand-in runs in-process at 2x real time (MAVSDK's own timeouts are wall-clock and

@@ -35,7 +35,7 @@ def test_rests_on_the_floor_disarmed_and_accelerometer_reads_minus_g():
     assert abs(truth.position_ned[2]) < 0.005  # the floor is z = 0
     np.testing.assert_allclose(truth.position_ned[:2], [2.0, 1.5], atol=1e-3)
     np.testing.assert_allclose(truth.velocity_ned, 0.0, atol=1e-4)
-    # MAVLINK.md 2.8 regression: level on the ground -> (0, 0, -9.81 +- 0.05), FRD.
+    # docs/WIRE.md §2.8 regression: level on the ground -> (0, 0, -9.81 +- 0.05), FRD.
     np.testing.assert_allclose(truth.specific_force_body, [0.0, 0.0, -9.81], atol=0.05)
     # The effective gravity model matches what JSBSim applies (kinematic accel ~ 0 at rest).
     np.testing.assert_allclose(truth.accel_ned, 0.0, atol=2e-3)

@@ -1,4 +1,4 @@
-"""Flight scores as the design notes define them."""
+"""Flight scores as docs/SCORING.md defines them."""
 
 from __future__ import annotations
 
