@@ -28,6 +28,12 @@ Numbers are written with fixed formats so that identical runs give identical byt
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from sim.physics.state import TruthState
+
+if TYPE_CHECKING:
+    from sim.autopilot.core import Autopilot
 
 COLUMNS = [
     "t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "vx_m_s", "vy_m_s", "vz_m_s",
@@ -44,17 +50,11 @@ _SETPOINT_FORMAT = ",%.4f,%s" + ",%.6f" * 8 + "\n"
 _NO_SETPOINT = "," * 10 + "\n"
 
 
-def format_row(t_s: float, truth, autopilot) -> str:
+def format_row(t_s: float, truth: TruthState, autopilot: Autopilot) -> str:
     """One CSV line (with newline) for the state after a physics step."""
-    f = getattr(truth, "floats", None)  # a TruthState: its plain floats, no arrays
-    if f is not None:
-        state = (t_s, f[0], f[1], f[2], f[6], f[7], f[8], f[9], f[3], f[4], f[5], f[10], f[11],
-                 f[12], -f[2], f[23], f[24], f[25], f[26])
-    else:
-        p, q, v, w = truth.position_ned, truth.quat_wxyz, truth.velocity_ned, truth.rates_body
-        m = truth.motor_command
-        state = (t_s, p[0], p[1], p[2], q[0], q[1], q[2], q[3], v[0], v[1], v[2], w[0], w[1],
-                 w[2], -p[2], m[0], m[1], m[2], m[3])
+    f = truth.floats  # plain floats in TruthState's layout (POS, VEL, QUAT, RATES, ..., CMD)
+    state = (t_s, f[0], f[1], f[2], f[6], f[7], f[8], f[9], f[3], f[4], f[5], f[10], f[11],
+             f[12], -f[2], f[23], f[24], f[25], f[26])
     line = _STATE_FORMAT % (
         *state, autopilot.mode.name, "1" if autopilot.armed else "0",
         "1" if truth.on_ground else "0", autopilot.landed_state,
@@ -78,7 +78,7 @@ class TruthLog:
         self._rows = 0
         self._flush_every = flush_every_rows
 
-    def write(self, t_s: float, truth, autopilot) -> None:
+    def write(self, t_s: float, truth: TruthState, autopilot: Autopilot) -> None:
         self._fh.write(format_row(t_s, truth, autopilot))
         self._rows += 1
         if self._rows % self._flush_every == 0:

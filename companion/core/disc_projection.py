@@ -30,13 +30,28 @@ import numpy as np
 
 from companion.core.camera_model import CameraModel
 from companion.core.errors import CameraModelError, CoreError, require_finite
+from companion.core.field_of_view import field_limit_cos, image_rect
+from companion.core.polygon import (
+    batched_area_centroid,
+    batched_areas,
+    clip_half_plane,
+    clip_polygon_to_rect,
+    polygon_area_centroid,
+)
+
+# The geometry helpers live in polygon.py and field_of_view.py and are re-exported: the
+# renderer and the tests take the whole projection API from this module.
+__all__ = [
+    "MIN_VISIBLE_AREA_PX2", "DiscNotVisible", "DiscProjection", "DiscProjector", "OutlineStack",
+    "area_centroids_px", "clip_polygon_to_rect", "field_limit_cos", "image_rect",
+    "measured_rays_body", "polygon_area_centroid", "project_disc", "project_discs",
+    "project_targets",
+]
 
 # Smallest visible area that counts as "seen" (px^2): a sliver below this is noise for a detector.
 MIN_VISIBLE_AREA_PX2 = 1e-3
 MIN_VERTICES = 24
 MAX_VERTICES = 720
-# Fisheye lenses are limited to the front hemisphere here (project_cam needs z > 0).
-_MAX_FIELD_DEG = 89.5
 
 
 class DiscNotVisible(CoreError):
@@ -66,131 +81,6 @@ class DiscProjection:
     @property
     def visible(self) -> bool:
         return self.centroid_px is not None
-
-
-# ------------------------------------------------------------------------------ polygon helpers
-
-
-def polygon_area_centroid(polygon: np.ndarray) -> tuple[float, np.ndarray | None]:
-    """Unsigned area and area centroid of a simple polygon (n, 2) by the shoelace formula."""
-    poly = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
-    if len(poly) < 3:
-        return 0.0, None
-    # Shift to a local origin first: it keeps the cross products well conditioned.
-    origin = poly.mean(axis=0)
-    x, y = (poly - origin).T
-    xn = np.concatenate((x[1:], x[:1]))
-    yn = np.concatenate((y[1:], y[:1]))
-    cross = x * yn - xn * y
-    signed_area = 0.5 * cross.sum()
-    if abs(signed_area) < 1e-12:
-        return 0.0, None
-    cx = ((x + xn) * cross).sum() / (6.0 * signed_area)
-    cy = ((y + yn) * cross).sum() / (6.0 * signed_area)
-    return abs(float(signed_area)), origin + np.array([cx, cy])
-
-
-def _clip_half_plane(poly: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman step: keep the part of a closed polygon where `values` >= 0.
-
-    `values` is the signed distance of each vertex; crossings are interpolated linearly, which
-    is exact for a plane and close enough for the field cone (clipped edges lie outside the
-    image anyway).
-    """
-    if len(poly) == 0:
-        return poly
-    inside = values >= 0.0
-    if inside.all():
-        return poly
-    if not inside.any():
-        return poly[:0]
-    out = []
-    n = len(poly)
-    for i in range(n):
-        j = (i + 1) % n
-        a, b = poly[i], poly[j]
-        fa, fb = values[i], values[j]
-        if inside[i]:
-            out.append(a)
-        if inside[i] != inside[j]:
-            t = fa / (fa - fb)
-            out.append(a + t * (b - a))
-    return np.array(out, dtype=np.float64).reshape(-1, poly.shape[1])
-
-
-def clip_polygon_to_rect(
-    polygon: np.ndarray, x_min: float, y_min: float, x_max: float, y_max: float
-) -> np.ndarray:
-    """The part of a polygon (n, 2) inside an axis-aligned rectangle (a convex clip)."""
-    poly = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
-    if len(poly) == 0:
-        return poly
-    inside_all = (
-        (poly[:, 0] >= x_min).all()
-        and (poly[:, 0] <= x_max).all()
-        and (poly[:, 1] >= y_min).all()
-        and (poly[:, 1] <= y_max).all()
-    )
-    if inside_all:
-        return poly
-    for axis, bound, sign in ((0, x_min, 1.0), (0, x_max, -1.0), (1, y_min, 1.0), (1, y_max, -1.0)):
-        poly = _clip_half_plane(poly, sign * (poly[:, axis] - bound))
-        if len(poly) == 0:
-            break
-    return poly
-
-
-def image_rect(camera: CameraModel) -> tuple[float, float, float, float]:
-    """The image's area in pixel coordinates (pixel centres at integers)."""
-    return -0.5, -0.5, camera.width - 0.5, camera.height - 0.5
-
-
-# ------------------------------------------------------------------------------- field of view
-
-
-def _fisheye_theta_from_distorted(theta_d: float, dist: np.ndarray) -> float:
-    """Invert theta_d = theta (1 + k1 t^2 + k2 t^4 + k3 t^6 + k4 t^8) by bisection on [0, pi]."""
-    k1, k2, k3, k4 = dist[:4]
-
-    def forward(t: float) -> float:
-        t2 = t * t
-        return t * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-
-    lo, hi = 0.0, math.pi
-    if forward(hi) < theta_d:  # the model never reaches this radius: use the whole hemisphere
-        return hi
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if forward(mid) < theta_d:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
-
-
-def field_limit_cos(camera: CameraModel) -> float:
-    """cos of the half-angle of a cone a little wider than the image's field of view.
-
-    Outline samples outside this cone are clipped before projection: they are off the image,
-    and a lens model extrapolated far beyond its calibrated field folds back into it.
-    """
-    w, h = camera.width, camera.height
-    border = np.array(
-        [[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5],
-         [w / 2, -0.5], [w / 2, h - 0.5], [-0.5, h / 2], [w - 0.5, h / 2]]
-    )
-    if camera.kind == "fisheye":
-        K = camera.K
-        xn = (border[:, 0] - K[0, 2]) / K[0, 0]
-        yn = (border[:, 1] - K[1, 2]) / K[1, 1]
-        theta = max(_fisheye_theta_from_distorted(float(r), camera.dist) for r in np.hypot(xn, yn))
-    elif camera.kind == "pinhole":
-        rays = camera.pixels_to_rays_cam(border)
-        theta = float(np.max(np.arccos(np.clip(rays[:, 2], -1.0, 1.0))))
-    else:
-        raise CameraModelError("the ideal spherical camera has no pixels")
-    limit = min(theta * 1.05 + math.radians(2.0), math.radians(_MAX_FIELD_DEG))
-    return math.cos(limit)
 
 
 # ------------------------------------------------------------------------------ the projection
@@ -249,7 +139,7 @@ def _finish(camera, name, pts_cam, cos_limit, rect) -> DiscProjection:
     in_field = pts_cam[:, 2] - cos_limit * np.sqrt(np.einsum("ij,ij->i", pts_cam, pts_cam))
     whole_in_field = bool(in_field.min() >= 0.0)
     if not whole_in_field:
-        pts_cam = _clip_half_plane(pts_cam, in_field)
+        pts_cam = clip_half_plane(pts_cam, in_field)
         # Interpolation onto the cone can land a hair outside it; keep z strictly positive.
         if len(pts_cam):
             pts_cam = pts_cam[pts_cam[:, 2] > 0]
@@ -412,13 +302,13 @@ class DiscProjector:
         inside = [x_lo[k] >= x_min and y_lo[k] >= y_min and x_hi[k] <= x_max
                   and y_hi[k] <= y_max for k in range(len(easy))]
         # Lean: every disc in the field and inside the image leaves only the area test (the
-        # same numbers as _batched_area_centroid's), and no per-disc results.
+        # same numbers as batched_area_centroid's), and no per-disc results.
         if lean and len(easy) == count and all(inside) and all(
-                a >= MIN_VISIBLE_AREA_PX2 for a in _batched_areas(outlines)):
+                a >= MIN_VISIBLE_AREA_PX2 for a in batched_areas(outlines)):
             return None, OutlineStack(outlines, list(range(count)),
                                       list(zip(x_lo, y_lo, strict=True)),
                                       list(zip(x_hi, y_hi, strict=True)))
-        areas, centroids = _batched_area_centroid(outlines)
+        areas, centroids = batched_area_centroid(outlines)
         whole: list[int] = []  # rows of `outlines` wholly in view
         for k, i in enumerate(easy):
             outline = outlines[k]
@@ -487,44 +377,6 @@ def project_discs(
     projector = DiscProjector(camera, centers_ned, radii_m, names=names, tol_px=tol_px,
                               cos_limit=cos_limit)
     return projector.project(position_ned, R_ned_body)
-
-
-def _shoelace_terms(polys: np.ndarray):
-    """Per-vertex shoelace terms of polygons stacked as (k, n, 2): (p, q, cross, twice the
-    signed areas as k floats), p the vertices about each first vertex (local origins keep
-    the cross products well conditioned), q the next vertices."""
-    p = polys - polys[:, :1]
-    q = np.concatenate((p[:, 1:], p[:, :1]), axis=1)
-    # p_x q_y - q_x p_y, as (p_x q_y, p_y q_x) in one product (IEEE products commute)
-    pq = p * q[..., ::-1]
-    cross = pq[..., 0] - pq[..., 1]
-    return p, q, cross, cross.sum(axis=1).tolist()
-
-
-def _batched_areas(polys: np.ndarray) -> list[float]:
-    """The areas `_batched_area_centroid` gives, without the centroids."""
-    return [0.0 if abs(twice) < 2e-12 else 0.5 * abs(twice)
-            for twice in _shoelace_terms(polys)[3]]
-
-
-def _batched_area_centroid(polys: np.ndarray) -> tuple[list[float], list[tuple[float, float]]]:
-    """Shoelace areas and area centroids of polygons stacked as (k, n, 2), as k floats and k
-    (x, y) pairs (a degenerate polygon: area 0, centroid its first vertex). The sums are
-    vectorised; the few per-polygon numbers are plain floats."""
-    p, q, cross, twice_signed = _shoelace_terms(polys)
-    # first moments: sum over the vertices of (p + q) * cross, both coordinates in one call
-    moments = np.matmul(cross[:, None, :], p + q).reshape(-1, 2).tolist()
-    areas: list[float] = []
-    centroids: list[tuple[float, float]] = []
-    for twice, (mx, my), (ox, oy) in zip(twice_signed, moments, polys[:, 0].tolist(),
-                                         strict=True):
-        if abs(twice) < 2e-12:
-            areas.append(0.0)
-            centroids.append((ox, oy))
-        else:
-            areas.append(0.5 * abs(twice))
-            centroids.append((ox + mx / (3.0 * twice), oy + my / (3.0 * twice)))
-    return areas, centroids
 
 
 def project_disc(

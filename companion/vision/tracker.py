@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.config import ConfigError, TargetsConfig
+from companion.config import CameraConfig, ConfigError, TargetsConfig
 from companion.vision.config import VisionConfig
 from companion.vision.detector import (
     Blob,
@@ -138,13 +138,10 @@ class BlobTracker:
         self.reset()
 
     @classmethod
-    def from_configs(cls, targets: TargetsConfig, camera, vision: VisionConfig | None = None
-                     ) -> BlobTracker:
-        """A tracker for frames of the configured camera (camera: a CameraConfig or a
-        CameraModel; only its image size is used)."""
-        width = getattr(camera, "width_px", None) or camera.width
-        height = getattr(camera, "height_px", None) or camera.height
-        return cls(targets, vision or VisionConfig(), int(width), int(height))
+    def from_configs(cls, targets: TargetsConfig, camera: CameraConfig,
+                     vision: VisionConfig | None = None) -> BlobTracker:
+        """A tracker for frames of the configured camera (only its image size is used)."""
+        return cls(targets, vision or VisionConfig(), camera.width_px, camera.height_px)
 
     def reset(self) -> None:
         self._tracks = {n: _Track() for n in self.names}

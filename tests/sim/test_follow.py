@@ -21,9 +21,9 @@ from companion.core.camera_model import CameraModel
 from companion.core.disc_projection import area_centroids_px, project_targets
 from sim.camera.renderer import CameraRenderer, quat_wxyz_to_matrix
 from sim.config import load_sim_config, updated
-from sim.follow import (
+from sim.follow import Follower
+from sim.pose_interpolation import (
     ExtrapolationRefused,
-    Follower,
     NoPoseYet,
     PoseInterpolator,
     StaleStream,
