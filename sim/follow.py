@@ -204,7 +204,7 @@ class Follower:
                     self._link_down = True
                 time.sleep(0.5)
                 continue
-            self._render_due()
+            self.render_due()
         return FollowSummary(self.frames, time.monotonic() - wall0, dict(self.counters))
 
     def _on_message(self, msg, now: float) -> None:
@@ -295,7 +295,9 @@ class Follower:
             for stream_id, hz in ((6, self.position_rate_hz), (10, self.attitude_rate_hz)):
                 mav.request_data_stream_send(sysid, compid, stream_id, int(hz), 1)
 
-    def _render_due(self) -> None:
+    def render_due(self) -> None:
+        """Render every exposure on the grid whose pose both streams now cover (run() calls
+        this after each batch of messages)."""
         ready = self.interp.ready_until()
         if ready is None:
             return

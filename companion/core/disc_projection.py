@@ -216,7 +216,17 @@ class DiscProjector:
         self._t_cam = camera.t_body_cam @ camera.R_body_cam  # the mount offset, optical frame
         self._rims: dict[int, np.ndarray] = {}
 
-    def _rim_samples(self, n: int) -> np.ndarray:
+    @property
+    def centers_ned(self) -> np.ndarray:
+        """The discs' centres (n, 3), NED."""
+        return self._centers
+
+    @property
+    def radii_m(self) -> np.ndarray:
+        """The discs' radii (n,), m."""
+        return self._radii
+
+    def rim_samples(self, n: int) -> np.ndarray:
         """(discs, n, 3) rim samples in NED for n vertices (cached: few counts recur)."""
         rims = self._rims.get(n)
         if rims is None:
@@ -269,7 +279,7 @@ class DiscProjector:
         # largest disc's radius in pixels: no lens call needed.
         bound_px, all_in_cone = self._radius_px_bound((self._centers @ A + b).tolist())
         n = _vertex_count(bound_px, self.tol_px)
-        rims = self._rim_samples(n) @ A + b  # (discs, n, 3) in the optical frame
+        rims = self.rim_samples(n) @ A + b  # (discs, n, 3) in the optical frame
         if all_in_cone:
             disc_in_field = [True] * count  # every sample passes the test below
         else:

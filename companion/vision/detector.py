@@ -213,6 +213,23 @@ def window_around(x: float, y: float, half: float, width: int, height: int) -> R
     return clip_rect((xi - h, yi - h, xi + h + 1, yi + h + 1), width, height)
 
 
+def hsv_of_window(frame: np.ndarray, x0: int, y0: int, x1: int, y1: int,
+                  conversion: int = cv2.COLOR_BGR2HSV_FULL) -> np.ndarray:
+    """HSV_FULL (`conversion`: from BGR or RGB) of frame[y0:y1, x0:x1] (a view).
+
+    Speed only: OpenCV converts rows narrower than 64 pixels one pixel at a time (about
+    7 ns per pixel here) and wider rows vectorised (about 1 ns), so a narrow window is
+    converted with its rows widened to 64 pixels inside the image and cut back. The
+    conversion is per pixel: the values are the same.
+    """
+    W = frame.shape[1]
+    if x1 - x0 >= _HSV_VECTOR_WIDTH or W < _HSV_VECTOR_WIDTH:
+        return cv2.cvtColor(frame[y0:y1, x0:x1], conversion)
+    wx0 = max(0, min(x0 - (_HSV_VECTOR_WIDTH - (x1 - x0)) // 2, W - _HSV_VECTOR_WIDTH))
+    wide = cv2.cvtColor(frame[y0:y1, wx0:wx0 + _HSV_VECTOR_WIDTH], conversion)
+    return wide[:, x0 - wx0:x1 - wx0]
+
+
 class BlobDetector:
     """Finds the configured targets' blobs in windows or in the whole frame. Stateless."""
 
@@ -255,7 +272,8 @@ class BlobDetector:
         if x1 - x0 < 3 or y1 - y0 < 3:
             return []
         crop = frame[y0:y1, x0:x1]
-        hsv_crop = hsv_window if hsv_window is not None else self._hsv_of(frame, x0, y0, x1, y1)
+        hsv_crop = (hsv_window if hsv_window is not None
+                    else hsv_of_window(frame, x0, y0, x1, y1, self._to_hsv))
         mask = spec.mask(hsv_crop)
         if (self._open_kernel is not None and expect_radius_px is not None
                 and expect_radius_px >= self.vision.morph_min_radius_px):
@@ -274,21 +292,6 @@ class BlobDetector:
         coeff = np.append(d / dd, -float(floor @ d) / dd).astype(np.float32).reshape(1, 4)
         return [self._measure_component(spec, c, mask, crop, coeff, (x0, y0, x1, y1), (W, H))
                 for c in contours]
-
-    def _hsv_of(self, frame: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-        """HSV_FULL of frame[y0:y1, x0:x1] (a view).
-
-        Speed only: OpenCV converts rows narrower than 64 pixels one pixel at a time (about
-        7 ns per pixel here) and wider rows vectorised (about 1 ns), so a narrow window is
-        converted with its rows widened to 64 pixels inside the image and cut back. The
-        conversion is per pixel: the values are the same.
-        """
-        W = frame.shape[1]
-        if x1 - x0 >= _HSV_VECTOR_WIDTH or W < _HSV_VECTOR_WIDTH:
-            return cv2.cvtColor(frame[y0:y1, x0:x1], self._to_hsv)
-        wx0 = max(0, min(x0 - (_HSV_VECTOR_WIDTH - (x1 - x0)) // 2, W - _HSV_VECTOR_WIDTH))
-        wide = cv2.cvtColor(frame[y0:y1, wx0:wx0 + _HSV_VECTOR_WIDTH], self._to_hsv)
-        return wide[:, x0 - wx0:x1 - wx0]
 
     def _measure_component(self, spec: ColourSpec, contour: np.ndarray, mask: np.ndarray,
                            crop: np.ndarray, coeff: np.ndarray, window: Rect,
@@ -420,7 +423,7 @@ class BlobDetector:
             return found
         for rect in self.candidate_regions(frame):  # already clipped to the image
             x0, y0, x1, y1 = rect
-            hsv_crop = self._hsv_of(frame, x0, y0, x1, y1)
+            hsv_crop = hsv_of_window(frame, x0, y0, x1, y1, self._to_hsv)
             radius_guess = max(x1 - x0, y1 - y0) / 4.0  # the rect is ~twice the region's size
             for spec in wanted:
                 if not cv2.countNonZero(spec.mask(hsv_crop)):

@@ -154,6 +154,11 @@ class CameraRenderer:
         self._saw_nothing = True
 
     @property
+    def projector(self) -> DiscProjector:
+        """The prepared projection every frame is rendered with (discs, field cone, tol_px)."""
+        return self._projector
+
+    @property
     def last_projections(self) -> list[DiscProjection]:
         """Every disc as projected for the last frame (outline, visible part, area centroid).
 

@@ -130,6 +130,16 @@ class FakeAutopilot:
     def boot_ms(self) -> int:
         return int((time.monotonic() - self.boot) * 1000)
 
+    def restart(self, default_streams: dict[int, float] | None = None) -> None:
+        """Come back from a reboot: time since boot from zero, only `default_streams`
+        (message id -> period s) streaming, and a HEARTBEAT at once."""
+        self.boot = time.monotonic()
+        self.intervals.clear()
+        self._next_send.clear()
+        for msg_id, period_s in (default_streams or {}).items():
+            self.intervals[msg_id] = period_s
+        self._heartbeat()
+
     # ----------------------------------------------------------------------------- loop
     def _run(self) -> None:
         next_hb = 0.0

@@ -212,7 +212,7 @@ def test_fisheye_outlines_are_bit_for_bit_what_fisheye_projectpoints_gives():
         A = R @ FISHEYE.R_body_cam
         b = -(position @ A) - FISHEYE.t_body_cam @ FISHEYE.R_body_cam
         n = stack.outlines.shape[1]
-        rims = projector._rim_samples(n)[stack.discs] @ A + b
+        rims = projector.rim_samples(n)[stack.discs] @ A + b
         want, _ = cv2.fisheye.projectPoints(rims.reshape(-1, 1, 3), zero, zero, FISHEYE.K,
                                             FISHEYE.dist)
         assert np.array_equal(stack.outlines.reshape(-1, 2), want.reshape(-1, 2))

@@ -59,13 +59,8 @@ def reboot(fake: FakeAutopilot, default_streams: dict[int, float] | None = None,
         fake.heartbeat_hz = 1.0 / (silence_s + 10.0)  # no HEARTBEAT while "booting"
         fake.intervals.clear()
         time.sleep(silence_s)
-    fake.boot = time.monotonic()
-    fake.intervals.clear()
-    fake._next_send.clear()
-    for msg_id, period_s in (default_streams or {}).items():
-        fake.intervals[msg_id] = period_s
     fake.heartbeat_hz = hz
-    fake._heartbeat()
+    fake.restart(default_streams)
 
 
 # ---------------------------------------------------------------------- reboots over UDP

@@ -17,7 +17,7 @@ from companion.core.features import true_rays_body
 from companion.service.config import load_companion_config
 from companion.service.control_loop import AttitudeBuffer, ControlLoop, LoopSettings
 from companion.service.state_machine import SetpointKind
-from companion.vision.detector import BlobDetector
+from companion.vision.detector import hsv_of_window
 
 CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
 
@@ -27,17 +27,15 @@ CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
 def test_widened_hsv_window_has_the_values_of_a_plain_conversion(rect):
     rng = np.random.default_rng(3)
     frame = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
-    det = BlobDetector(CFG.targets, CFG.vision)
     x0, y0, x1, y1 = rect
-    got = det._hsv_of(frame, x0, y0, x1, y1)
+    got = hsv_of_window(frame, x0, y0, x1, y1)
     want = cv2.cvtColor(np.ascontiguousarray(frame[y0:y1, x0:x1]), cv2.COLOR_BGR2HSV_FULL)
     assert got.shape == want.shape and np.array_equal(got, want)
 
 
 def test_narrow_image_is_converted_as_it_is():
     frame = np.full((40, 30, 3), 128, np.uint8)
-    det = BlobDetector(CFG.targets, CFG.vision)
-    assert det._hsv_of(frame, 2, 3, 20, 30).shape == (27, 18, 3)
+    assert hsv_of_window(frame, 2, 3, 20, 30).shape == (27, 18, 3)
 
 
 def _engaged_loop(hover_estimator: bool) -> ControlLoop:

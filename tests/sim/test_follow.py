@@ -148,7 +148,7 @@ def test_follower_renders_on_its_grid_and_skips_a_stalled_stream():
         for k in range(51):  # 1 s of both streams, hovering at 3 m
             ip.add_position(1.0 + 0.02 * k, (2.0, 1.5, -3.0))
             ip.add_attitude(1.005 + 0.02 * k, (1.0, 0.0, 0.0, 0.0))
-        follower._render_due()
+        follower.render_due()
         # exposures k * 40 ms from 1.040 s (the grid after 1.005 s, where both streams
         # start) to 2.000 s (the position stream's newest sample)
         assert follower.frames == 25
@@ -158,7 +158,7 @@ def test_follower_renders_on_its_grid_and_skips_a_stalled_stream():
         for k in range(1, 41):
             ip.add_attitude(1.985 + 0.02 * k, (1.0, 0.0, 0.0, 0.0))
         ip.add_position(2.52, (2.0, 1.5, -3.0))
-        follower._render_due()
+        follower.render_due()
         assert follower.counters["frames_skipped_StaleStream"] == 12  # 2.04 .. 2.48 s
         assert follower.frames == 25 + 1  # and 2.520 s, exactly at the new sample
         assert any("LOCAL_POSITION_NED has a gap" in line for line in logged)

@@ -21,8 +21,9 @@ from sim.camera.renderer import _NOISE_BANK_EXTRA, CameraRenderer
 def _reference_frame(r: CameraRenderer, rng: np.random.Generator, position, quat) -> np.ndarray:
     """The plain algorithm, every pass over the whole frame (what the renderer must equal)."""
     R = quat_to_matrix(quat)
-    projections = project_discs(r.camera, r._centres, r._radii, position, R, names=r._names,
-                                tol_px=r.tol_px, cos_limit=r._cos_limit)
+    p = r.projector
+    projections = project_discs(r.camera, p.centers_ned, p.radii_m, position, R, names=p.names,
+                                tol_px=p.tol_px, cos_limit=p.cos_limit)
     frame = r.floor_image.copy()
     for i, proj in enumerate(projections):
         if proj.visible:
@@ -99,8 +100,9 @@ def test_floor_cull_reports_what_project_discs_reports(camera_cfg, targets):
         R = quat_to_matrix(quat)
         if renderer._all_outside_field(position, R):
             culled += 1
-            for proj in project_discs(renderer.camera, renderer._centres, renderer._radii,
-                                      position, R, cos_limit=renderer._cos_limit):
+            p = renderer.projector
+            for proj in project_discs(renderer.camera, p.centers_ned, p.radii_m, position, R,
+                                      cos_limit=p.cos_limit):
                 assert len(proj.outline_px) == 0 and not proj.visible
     assert culled >= 30  # every pose on the floor is culled
     assert not renderer._all_outside_field([math.nan, 0.0, -1.0], np.eye(3))
