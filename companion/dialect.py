@@ -6,6 +6,7 @@ A `str`-based enum: configs, the command line and JSON logs carry the same strin
 
 from __future__ import annotations
 
+import argparse
 from enum import Enum
 
 
@@ -24,3 +25,12 @@ class Dialect(str, Enum):
 
 
 DIALECT_NAMES: tuple[str, ...] = tuple(d.value for d in Dialect)
+
+
+def dialect_argument(text: str) -> Dialect:
+    """argparse `type=` of a --dialect option: the Dialect, or argparse's invalid-choice error."""
+    try:
+        return Dialect(text)
+    except ValueError:
+        names = ", ".join(repr(n) for n in DIALECT_NAMES)
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {names})") from None

@@ -13,13 +13,13 @@ import time
 from pathlib import Path
 
 from companion.config import ConfigError
-from companion.dialect import Dialect
+from companion.dialect import Dialect, dialect_argument
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="stand-in config (default: "
                         "configs/sim_default.toml)")
-    parser.add_argument("--dialect", type=Dialect, choices=tuple(Dialect),
+    parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect),
                         help="autopilot personality (default from the config: px4)")
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, metavar="X", default=1.0,

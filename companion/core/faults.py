@@ -28,6 +28,3 @@ class ServoFault:
 
     kind: FaultKind
     text: str
-
-    def __str__(self) -> str:
-        return self.text

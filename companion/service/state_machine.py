@@ -70,9 +70,6 @@ class Failsafe:
     cause: FailsafeCause
     text: str
 
-    def __str__(self) -> str:
-        return self.text
-
 
 # MAVLink MAV_SEVERITY values for the STATUSTEXT of a transition.
 SEVERITY_CRITICAL = 2
@@ -367,13 +364,14 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         return
     if m.failsafe_request_s is not None and obs.t_s - m.failsafe_request_s < cfg.failsafe_retry_s:
         return
+    reason = m.failsafe.text if m.failsafe is not None else ""
     if cfg.failsafe_action == "hold" and obs.position_valid:
         mode = "hold"
-        why = f"failsafe ({m.failsafe}): asking the autopilot to hold"
+        why = f"failsafe ({reason}): asking the autopilot to hold"
     else:
         mode = "land"
         no_pos = " (no valid position for hold)" if cfg.failsafe_action == "hold" else ""
-        why = f"failsafe ({m.failsafe}): asking the autopilot to land{no_pos}"
+        why = f"failsafe ({reason}): asking the autopilot to land{no_pos}"
     s.actions.append(RequestMode(mode, why))
     s.machine = replace(m, failsafe_request_s=obs.t_s)
 

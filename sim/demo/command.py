@@ -21,7 +21,7 @@ import json
 import math
 from pathlib import Path
 
-from companion.dialect import Dialect
+from companion.dialect import Dialect, dialect_argument
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -44,7 +44,7 @@ SUMMARY_ROWS = [
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dialect", type=Dialect, choices=tuple(Dialect), default=Dialect.PX4,
+    parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
     parser.add_argument("--gains", default="tuned",
                         help="tuned (configs/gains_tuned.toml, default), paper "

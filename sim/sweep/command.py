@@ -15,7 +15,7 @@ import argparse
 import time
 from pathlib import Path
 
-from companion.dialect import Dialect
+from companion.dialect import Dialect, dialect_argument
 
 EXIT_OK = 0
 EXIT_INTERRUPTED = 1
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="parallel flights (default 2; each is 2 processes + a worker)")
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="seed of the first flight; flight i uses S + i (default 0)")
-    parser.add_argument("--dialect", type=Dialect, choices=tuple(Dialect), default=Dialect.PX4,
+    parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
     parser.add_argument("--gains", default="tuned",
                         help="tuned (default), paper or a TOML file with a [gains] table")
