@@ -14,6 +14,7 @@ from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from sim.autopilot.core import Autopilot
 from sim.autopilot.outbox import Outgoing
 from sim.config import SimConfig
@@ -23,7 +24,7 @@ from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
 from sim.plant import StepClock
 
 API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2
-# Unsigned frames still accepted while signatures are required (MAVLINK.md 5.3):
+# Unsigned frames still accepted while signatures are required (docs/WIRE.md §5.3):
 # PX4: RADIO_STATUS, ADSB_VEHICLE, COLLISION; ArduPilot: RADIO_STATUS, RADIO.
 _PX4_UNSIGNED_OK = frozenset({109, 246, 247})
 _AP_UNSIGNED_OK = frozenset({109, 166})
@@ -64,7 +65,7 @@ class LinkPump:
                     sysid=self.sysid, compid=Autopilot.COMPID, peer_timeout_s=lc.peer_timeout_s,
                     faults=faults, seed=self.seed)
                 self.links[link_id].configure_output(f.suppress_messages, f.mavlink1_only)
-            if self.cfg.autopilot.dialect == "ardupilot" and lc.tcp_port:
+            if self.cfg.autopilot.dialect == Dialect.ARDUPILOT and lc.tcp_port:
                 self.links[TCP_LINK] = TcpLink(
                     TCP_LINK, "tcp", "normal", (lc.bind_host, lc.tcp_port), sysid=self.sysid,
                     compid=Autopilot.COMPID, faults=faults, seed=self.seed)
@@ -259,7 +260,7 @@ class LinkPump:
     # ------------------------------------------------------------------ signing
 
     def set_signing_key(self, key: bytes | None) -> None:
-        """Start (32-byte key) or stop (None) signing on every link (MAVLINK.md 5.3)."""
+        """Start (32-byte key) or stop (None) signing on every link (docs/WIRE.md §5.3)."""
         if key is not None and len(key) != 32:
             raise ValueError("a MAVLink signing key has 32 bytes")
         self.signing_key = key

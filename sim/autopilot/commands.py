@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot import telemetry as tel
 from sim.autopilot.mavconst import (
@@ -122,7 +123,7 @@ def _reposition(ap: Autopilot, msg, link: int, p: list[float]) -> int:
         return UNSUPPORTED
     if not (math.isfinite(p[1]) and int(p[1]) & 1):
         return UNSUPPORTED
-    return ap.request_mode(modes.resolve("px4", "hold"))
+    return ap.request_mode(modes.resolve(Dialect.PX4, "hold"))
 
 
 def _flight_termination(ap: Autopilot, msg, link: int, p: list[float]) -> int:
@@ -161,7 +162,7 @@ def _set_message_interval(ap: Autopilot, msg, link: int, p: list[float]) -> int:
         return FAILED
     msgid = int(p[0])
     if msgid == tel.HEARTBEAT:
-        return ACCEPTED  # constant rate, never changed (MAVLINK.md 1.4)
+        return ACCEPTED  # constant rate, never changed (docs/WIRE.md §1.4)
     if not ap.s.position_available and msgid in tel.POSITION_MESSAGES:
         return FAILED
     return ACCEPTED if table.set_interval(msgid, p[1], ap.time_usec) else FAILED

@@ -1,10 +1,10 @@
 """The stand-in's parameter table and the MAVLink parameter protocol rules (pure).
 
-PX4 (MAVLINK.md 2.9): only INT32 and REAL32; INT32 travels *bytewise* (the int32 bit pattern
+PX4 (docs/WIRE.md §2.9): only INT32 and REAL32; INT32 travels *bytewise* (the int32 bit pattern
 in the float field). A PARAM_SET whose type differs from the stored type is not applied and
 gets no reply; unknown names get no reply.
 
-ArduPilot (MAVLINK.md 3.5): native INT8/INT16/INT32/REAL32 with *C-cast* encoding (the
+ArduPilot (docs/WIRE.md §3.5): native INT8/INT16/INT32/REAL32 with *C-cast* encoding (the
 number itself in the float). The stored type never changes; a PARAM_SET is converted to it.
 
 Both: values outside a parameter's documented range, NaN or infinity are refused (no echo)
@@ -18,7 +18,8 @@ import math
 import struct
 from dataclasses import dataclass
 
-from companion.link.modes import Dialect, check_dialect
+from companion.dialect import Dialect
+from companion.link.modes import check_dialect
 
 # MAV_PARAM_TYPE
 INT8 = 2
@@ -39,7 +40,7 @@ class ParamDef:
 
 
 def px4_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
-    """PX4-flavoured parameters (MAVLINK.md 2.9); MPC_THR_HOVER reports the nominal hover."""
+    """PX4-flavoured parameters (docs/WIRE.md §2.9); MPC_THR_HOVER reports the nominal hover."""
     return [
         ParamDef("MAV_SYS_ID", INT32, sysid, 1, 250, "system id (needs a restart)"),
         ParamDef("MAV_TYPE", INT32, 2, 0, 50, "HEARTBEAT.type"),
@@ -70,7 +71,7 @@ def px4_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
 
 
 def ardupilot_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
-    """ArduPilot Copter parameters (MAVLINK.md 3.5); MOT_THST_HOVER = nominal hover."""
+    """ArduPilot Copter parameters (docs/WIRE.md §3.5); MOT_THST_HOVER = nominal hover."""
     return [
         ParamDef("SYSID_THISMAV", INT16, sysid, 1, 255, "system id"),
         ParamDef("FRAME_CLASS", INT8, 1, 0, 15, "1 quad"),
@@ -94,14 +95,14 @@ def ardupilot_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
 
 def encode_wire(dialect: Dialect, ptype: int, value: float) -> float:
     """The float that goes into PARAM_VALUE.param_value."""
-    if dialect == "px4" and ptype == INT32:
+    if dialect == Dialect.PX4 and ptype == INT32:
         return struct.unpack("<f", struct.pack("<i", int(value)))[0]
     return float(value)
 
 
 def decode_wire(dialect: Dialect, ptype: int, wire_value: float) -> float:
     """The parameter value a PARAM_SET carries (raises ValueError if not representable)."""
-    if dialect == "px4" and ptype == INT32:
+    if dialect == Dialect.PX4 and ptype == INT32:
         return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
     return float(wire_value)
 
@@ -126,7 +127,7 @@ class ParamStore:
     @classmethod
     def for_dialect(cls, dialect: str, hover_thrust: float, sysid: int,
                     overrides: dict[str, float] | None = None) -> ParamStore:
-        defs = px4_params if check_dialect(dialect) == "px4" else ardupilot_params
+        defs = px4_params if check_dialect(dialect) == Dialect.PX4 else ardupilot_params
         return cls(dialect, defs(hover_thrust, sysid), overrides)
 
     def __len__(self) -> int:
@@ -183,7 +184,7 @@ class ParamStore:
         d = self._defs.get(name)
         if d is None:
             return False, None  # unknown name: no reply (both autopilots)
-        if self.dialect == "px4" and wire_type != d.type:
+        if self.dialect == Dialect.PX4 and wire_type != d.type:
             return False, None  # PX4: type mismatch is not applied, no reply
         value = decode_wire(self.dialect, d.type, wire_value)
         err = self.set_local(name, value)
