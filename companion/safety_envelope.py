@@ -62,6 +62,8 @@ ENVELOPE: dict[str, Bound] = {
     "service.attitude_timeout_s": Bound(0.05, 1.0, "stale attitude flown for more than 1 s"),
     "service.targets_lost_timeout_s": Bound(0.05, 2.0, "lost targets flown blind for more "
                                             "than 2 s"),
+    "service.frame_timeout_s": Bound(0.05, 2.0, "a dead camera's last frame flown for more "
+                                     "than 2 s"),
     "service.failsafe_hover_s": Bound(0.0, 10.0, "a failsafe hover longer than 10 s before "
                                       "the autopilot takes over"),
     "service.q_min_eigenvalue": Bound(1e-5, None, "a singular target geometry accepted as "
@@ -110,7 +112,7 @@ def _values(cfg: Any) -> dict[str, float]:
                 "max_thrust_rate_per_s"):
         values[f"limits.{key}"] = getattr(cfg.limits, key)
     for key in ("heartbeat_timeout_s", "attitude_timeout_s", "targets_lost_timeout_s",
-                "failsafe_hover_s", "q_min_eigenvalue"):
+                "frame_timeout_s", "failsafe_hover_s", "q_min_eigenvalue"):
         values[f"service.{key}"] = getattr(cfg.service, key)
     return {k: float(v) for k, v in values.items()}
 

@@ -90,9 +90,11 @@ class ImuSample:
 
 @dataclass(frozen=True, slots=True)
 class PositionStamp:
-    """A LOCAL_POSITION_NED arrived (the service only needs its time: position valid)."""
+    """A LOCAL_POSITION_NED arrived: its time (position valid) and its height (the runtime
+    envelope's height above the engagement point, docs/SAFETY.md)."""
 
     time_s: float  # autopilot boot time
+    z_m: float | None = None  # NED down from the local origin; None: not a finite number
 
 
 @dataclass(frozen=True, slots=True)

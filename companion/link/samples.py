@@ -6,6 +6,7 @@ and time_usec / 1e6 as floats, ATTITUDE's Euler angles through `quat_from_euler`
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from companion.core.quaternion import quat_from_euler
@@ -47,7 +48,8 @@ def imu_sample(msg: Any) -> ImuSample:
 
 def position_stamp(msg: Any) -> PositionStamp:
     """LOCAL_POSITION_NED."""
-    return PositionStamp(boot_s(msg.time_boot_ms))
+    z = float(msg.z)
+    return PositionStamp(boot_s(msg.time_boot_ms), z if math.isfinite(z) else None)
 
 
 def named_int(msg: Any) -> NamedInt:

@@ -77,6 +77,14 @@ class ServiceConfig(Section):
     failsafe_hover_s: NonNegFloat = 2.0
     failsafe_action: Literal["hold", "land"] = "hold"
     failsafe_retry_s: PositiveFloat = 2.0
+    # Every input has an age limit: engaged with a newest camera frame older than this (a
+    # dead, unplugged or stalled camera) is a failsafe like lost targets (docs/SAFETY.md).
+    frame_timeout_s: PositiveFloat = 0.5
+    # The runtime envelope (docs/SAFETY.md 7): engaged above this height over the point where
+    # the servo started (LOCAL_POSITION_NED), or tilted over this (the attitude stream), is a
+    # failsafe. The depth estimate's bounds are limits.min_depth_m / limits.max_depth_m.
+    max_height_above_engagement_m: PositiveFloat = 20.0
+    max_tilt_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 40.0
     # Q's smallest eigenvalue below which the target geometry counts as singular. The depth
     # row of Q is about n (r/d)^2: 1.7e-3 for the default pattern at 12 m (the paper's run
     # reaches that), 3e-4 at about 29 m.

@@ -1,5 +1,6 @@
 """What the service's parts share for one run: configuration, clock, control loop, the
-state machine's current state, the autopilot port and the flight log (both set at start)."""
+state machine's current state, the autopilot port and the flight log (both set at start),
+and the newest frame's exposure time (the camera's input age)."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ class ServiceContext:
     link: AutopilotPort | None = None
     flight_log: FlightLog | None = None
     setpoints_sent: int = 0
+    last_frame_t: float | None = None  # exposure time of the newest frame the servo used
 
     @property
     def svc(self) -> ServiceConfig:

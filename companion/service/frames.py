@@ -148,6 +148,7 @@ class FramePipeline:
             rays = self.camera.pixels_to_rays_body(detections.centroids_px())
         engaged = ctx.machine.state == sm.State.ENGAGED
         rec = ctx.control.on_frame(t, rays, all_found, engaged)
+        ctx.last_frame_t = t  # a frame the servo used: the camera input's age restarts
         return t, detections, all_found, engaged, rec
 
     def record_frame(self, frame: FrameLike, result: tuple[float, Any, bool, bool, Any]) -> None:

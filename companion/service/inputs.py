@@ -9,6 +9,7 @@ the observation, NAMED_VALUE_INT TICK / LOCKSTEP the lockstep clock (docs/LOCKST
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -58,6 +59,7 @@ class AutopilotInputs:
         self.heartbeat_t: float | None = None
         self.attitude_t: float | None = None
         self.position_t: float | None = None
+        self.position_z_m: float | None = None  # LOCAL_POSITION_NED z (down) at position_t
         self.lockstep_joined = False
         self._last_stamp_s: float | None = None  # the newest autopilot time stamp seen
 
@@ -93,6 +95,7 @@ class AutopilotInputs:
         engaged -> waiting for the autopilot: it disengages and never re-engages by itself),
         and no timer is left waiting for a time the new clock only reaches much later."""
         self.heartbeat_t = self.attitude_t = self.position_t = None
+        self._ctx.last_frame_t = None
         self._on_clock_restart()
         ctx = self._ctx
         ctx.machine = replace(ctx.machine, targets_lost_since_s=None, failsafe_request_s=None)
@@ -130,6 +133,7 @@ class AutopilotInputs:
 
     def _on_local_position(self, stamp: PositionStamp) -> None:
         self.position_t = self._stamp(stamp.time_s)
+        self.position_z_m = stamp.z_m
 
     def _on_named_int(self, value: NamedInt) -> None:
         ctx = self._ctx
@@ -187,6 +191,9 @@ class AutopilotInputs:
         fault = ctx.control.take_fault()
         hb_age = None if self.heartbeat_t is None else max(0.0, t - self.heartbeat_t)
         att_age = None if self.attitude_t is None else max(0.0, t - self.attitude_t)
+        frame_t = ctx.last_frame_t
+        position_fresh = self.position_t is not None and t - self.position_t <= POSITION_FRESH_S
+        z = self.position_z_m if position_fresh else None
         return sm.Observation(
             t_s=t,
             link_open=bool(link is not None and link.is_open and not link.closed_reason),
@@ -196,8 +203,7 @@ class AutopilotInputs:
             mode_name=mode_name,
             dialect=dialect,
             landed=self.landed(),
-            position_valid=self.position_t is not None
-            and t - self.position_t <= POSITION_FRESH_S,
+            position_valid=position_fresh,
             system_critical=bool(hb is not None and hb.system_status in CRITICAL_STATUSES),
             attitude_age_s=att_age,
             targets_visible=ctx.control.targets_visible,
@@ -205,7 +211,18 @@ class AutopilotInputs:
             depth_estimate_m=ctx.control.adaptive.dhat
             if ctx.machine.state == sm.State.ENGAGED else None,
             engage_blocker=engage_blocker,
+            frame_age_s=None if frame_t is None else max(0.0, t - frame_t),
+            height_m=None if z is None else -z,
+            tilt_deg=self._tilt_deg(),
         )
+
+    def _tilt_deg(self) -> float | None:
+        """The vehicle's tilt (body z from the vertical) in its newest attitude sample."""
+        latest = self._ctx.control.attitude.latest()
+        if latest is None:
+            return None
+        r_zz = float(latest[0][2, 2])
+        return math.degrees(math.acos(max(-1.0, min(1.0, r_zz))))
 
 
 

@@ -48,6 +48,9 @@ class SetpointLoop:
             engage_on_mode=svc.engage_on_mode,
             min_depth_m=ctx.cfg.limits.min_depth_m,
             max_depth_m=ctx.cfg.limits.max_depth_m,
+            frame_timeout_s=svc.frame_timeout_s,
+            max_height_above_engagement_m=svc.max_height_above_engagement_m,
+            max_tilt_deg=svc.max_tilt_deg,
         )
         self.period_s = 1.0 / svc.setpoint_rate_hz
         self.watchdog = OverrunWatchdog(self.period_s)

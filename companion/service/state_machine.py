@@ -12,8 +12,10 @@ Rules (issue 4, section 5; MAVLINK.md 4.5):
 - Engaged only while armed and in that mode: leaving it disengages at once, back to ready,
   and nothing ever re-engages by itself.
 - Failsafes while engaged: targets lost longer than a configured time, attitude stream stale,
-  non-finite numbers or Q near singular (reported by the control loop), depth estimate out
-  of bounds. The companion then levels at hover thrust for a configured time and asks for
+  camera frames stale (every input has an age limit: a dead camera is a lost target), non-finite
+  numbers or Q near singular (reported by the control loop), and leaving the runtime
+  envelope: depth estimate out of bounds, height above the engagement point or measured tilt
+  over their limits (docs/SAFETY.md). The companion then levels at hover thrust for a configured time and asks for
   hold (only with a valid position) or land, retrying until the autopilot changes mode.
 - A lost autopilot heartbeat stops all commanding (waiting_for_autopilot).
 
@@ -67,6 +69,9 @@ class SafetyConfig:
     engage_on_mode: bool = False
     min_depth_m: float = 0.3
     max_depth_m: float = 30.0
+    frame_timeout_s: float = 0.5  # the newest camera frame may be this old while engaged
+    max_height_above_engagement_m: float = 20.0
+    max_tilt_deg: float = 40.0  # the vehicle's measured tilt
 
 
 @dataclass(frozen=True)
@@ -88,6 +93,9 @@ class Observation:
     fault: str | None = None  # the control loop's numeric fault this step, in words
     depth_estimate_m: float | None = None
     engage_blocker: str | None = None  # e.g. "GUID_OPTIONS bit 3 is not set"
+    frame_age_s: float | None = None  # since the newest frame's exposure; None: never had one
+    height_m: float | None = None  # up, from a fresh LOCAL_POSITION_NED; None: unknown
+    tilt_deg: float | None = None  # the vehicle's measured tilt (latest attitude)
 
 
 @dataclass(frozen=True)
@@ -101,6 +109,7 @@ class Machine:
     targets_lost_since_s: float | None = None
     failsafe_request_s: float | None = None
     failsafe_reason: str = ""
+    engagement_height_m: float | None = None  # the height the servo started from
 
 
 # ---------------------------------------------------------------------------------- actions
@@ -162,6 +171,14 @@ def _attitude_ok(obs: Observation, cfg: SafetyConfig) -> bool:
     return obs.attitude_age_s is not None and obs.attitude_age_s <= cfg.attitude_timeout_s
 
 
+def _frames_ok(obs: Observation, cfg: SafetyConfig) -> bool:
+    return obs.frame_age_s is not None and obs.frame_age_s <= cfg.frame_timeout_s
+
+
+def _frame_age_words(obs: Observation) -> str:
+    return "none received" if obs.frame_age_s is None else f"newest {obs.frame_age_s:.2f} s old"
+
+
 def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
     """Why engaging is not allowed now, in words; None when it is."""
     control_mode = "GUIDED_NOGPS" if obs.dialect == "ardupilot" else "OFFBOARD"
@@ -177,6 +194,8 @@ def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
         return "the autopilot reports a critical state"
     if not _attitude_ok(obs, cfg):
         return "the attitude stream is stale"
+    if not _frames_ok(obs, cfg):
+        return f"the camera frames are stale ({_frame_age_words(obs)})"
     if not obs.targets_visible:
         return "not all targets are in view"
     return None
@@ -187,14 +206,32 @@ def failsafe_cause(machine: Machine, obs: Observation, cfg: SafetyConfig) -> str
     if not _attitude_ok(obs, cfg):
         age = "never received" if obs.attitude_age_s is None else f"{obs.attitude_age_s:.2f} s old"
         return f"attitude stream stale ({age})"
+    if not _frames_ok(obs, cfg):
+        return f"camera stream stale ({_frame_age_words(obs)})"
     if obs.fault:
         return obs.fault
-    d = obs.depth_estimate_m
-    if d is not None and (not math.isfinite(d) or not cfg.min_depth_m <= d <= cfg.max_depth_m):
-        return f"depth estimate {d:.2f} m outside [{cfg.min_depth_m}, {cfg.max_depth_m}] m"
+    outside = envelope_breach(machine, obs, cfg)
+    if outside is not None:
+        return outside
     lost = machine.targets_lost_since_s
     if lost is not None and obs.t_s - lost > cfg.targets_lost_timeout_s:
         return f"targets lost for {obs.t_s - lost:.2f} s"
+    return None
+
+
+def envelope_breach(machine: Machine, obs: Observation, cfg: SafetyConfig) -> str | None:
+    """The runtime envelope left while engaged, in words (docs/SAFETY.md): the depth
+    estimate, the height above where the servo started, the measured tilt."""
+    d = obs.depth_estimate_m
+    if d is not None and (not math.isfinite(d) or not cfg.min_depth_m <= d <= cfg.max_depth_m):
+        return f"depth estimate {d:.2f} m outside [{cfg.min_depth_m}, {cfg.max_depth_m}] m"
+    h0, h = machine.engagement_height_m, obs.height_m
+    if h0 is not None and h is not None and h - h0 > cfg.max_height_above_engagement_m:
+        return (f"height {h - h0:.2f} m above the engagement point, over the "
+                f"{cfg.max_height_above_engagement_m:g} m limit")
+    tilt = obs.tilt_deg
+    if tilt is not None and (not math.isfinite(tilt) or tilt > cfg.max_tilt_deg):
+        return f"tilt {tilt:.1f} deg over the {cfg.max_tilt_deg:g} deg limit"
     return None
 
 
@@ -204,6 +241,7 @@ def step(
     """Advance the machine by one observation (and at most one operator request)."""
     s = _Step(machine, obs)
     _track_targets(s)
+    _track_engagement_height(s)
     _track_engage_on_mode(s, cfg)
 
     if not obs.link_open:
@@ -248,6 +286,14 @@ def _track_targets(s: _Step) -> None:
         s.machine = replace(m, targets_lost_since_s=obs.t_s)
 
 
+def _track_engagement_height(s: _Step) -> None:
+    """The height the envelope is measured from: at engagement, or the first one known
+    while engaged (a position stream that starts late)."""
+    m = s.machine
+    if m.state == State.ENGAGED and m.engagement_height_m is None and s.obs.height_m is not None:
+        s.machine = replace(m, engagement_height_m=s.obs.height_m)
+
+
 def _track_engage_on_mode(s: _Step, cfg: SafetyConfig) -> None:
     """Engage-on-mode arms on the rising edge of 'armed and in mode', once per run."""
     m, obs = s.machine, s.obs
@@ -267,7 +313,8 @@ def _reply_refused(s: _Step, request: Request | None, why: str) -> None:
 
 def _engage(s: _Step, reason: str, request: Request | None) -> None:
     s.go(State.ENGAGED, reason, SEVERITY_NOTICE, targets_lost_since_s=None,
-         failsafe_request_s=None, engage_on_mode_pending=False)
+         failsafe_request_s=None, engage_on_mode_pending=False,
+         engagement_height_m=s.obs.height_m)
     s.actions.append(ResetEstimator())
     if request is not None:
         s.actions.append(Reply(request, True, "engaged"))

@@ -7,6 +7,7 @@ from dataclasses import replace
 import pytest
 
 from companion.service.state_machine import (
+    SEVERITY_CRITICAL,
     Machine,
     Observation,
     Reply,
@@ -27,7 +28,7 @@ CFG = SafetyConfig(targets_lost_timeout_s=0.5, attitude_timeout_s=0.5, failsafe_
 GOOD = Observation(
     t_s=0.0, heartbeat_age_s=0.1, armed=True, in_control_mode=True, mode_name="OFFBOARD",
     landed=False, position_valid=True, attitude_age_s=0.01, targets_visible=True,
-    depth_estimate_m=3.0,
+    depth_estimate_m=3.0, frame_age_s=0.05, height_m=3.0, tilt_deg=2.0,
 )
 
 
@@ -97,6 +98,8 @@ def test_engage_needs_each_precondition():
         "targets": replace(GOOD, targets_visible=False),
         "GUID_OPTIONS": replace(GOOD, dialect="ardupilot", engage_blocker="GUID_OPTIONS bit 3 is not set"),
         "critical": replace(GOOD, system_critical=True),
+        "camera frames are stale": replace(GOOD, frame_age_s=0.8),
+        "none received": replace(GOOD, frame_age_s=None),
     }
     for words, obs in cases.items():
         m, actions = run(ready_machine(), obs, request=Request.ENGAGE)
@@ -201,6 +204,11 @@ def test_targets_lost_after_timeout_only():
         (dict(depth_estimate_m=45.0), "depth estimate"),
         (dict(depth_estimate_m=0.1), "depth estimate"),
         (dict(depth_estimate_m=float("nan")), "depth estimate"),
+        (dict(frame_age_s=0.8), "camera stream stale"),
+        (dict(frame_age_s=None), "camera stream stale"),
+        (dict(height_m=3.0 + 20.5), "above the engagement point"),
+        (dict(tilt_deg=41.0), "tilt"),
+        (dict(tilt_deg=float("nan")), "tilt"),
     ],
 )
 def test_each_failsafe(change, words):
@@ -213,6 +221,81 @@ def test_paper_depths_do_not_trip_the_failsafe():
     m = engaged_machine()
     m, _ = run(m, replace(GOOD, t_s=0.1, depth_estimate_m=12.5))
     assert m.state == State.ENGAGED
+
+
+# ------------------------------------------------------------------ input ages, envelope
+
+
+def test_a_camera_that_stops_fails_safe_after_the_frame_timeout_only():
+    """A dead camera leaves its last frame's targets 'visible': its age is what trips."""
+    cfg = replace(CFG, frame_timeout_s=0.5)
+    m = engaged_machine()
+    m, _ = run(m, replace(GOOD, t_s=0.4, frame_age_s=0.45), cfg)
+    assert m.state == State.ENGAGED
+    m, _ = run(m, replace(GOOD, t_s=0.5, frame_age_s=0.5), cfg)  # at the limit: still fine
+    assert m.state == State.ENGAGED
+    m, actions = run(m, replace(GOOD, t_s=0.52, frame_age_s=0.52), cfg)
+    assert m.state == State.FAILSAFE
+    (t,) = [a for a in actions if isinstance(a, Transition)]
+    assert "camera stream stale (newest 0.52 s old)" in t.reason
+    assert t.severity == SEVERITY_CRITICAL
+    # then the configured action, as for lost targets
+    m, actions = run(m, replace(GOOD, t_s=0.52 + CFG.failsafe_hover_s, frame_age_s=3.0), cfg)
+    assert [a.mode for a in actions if isinstance(a, RequestMode)] == ["hold"]
+
+
+def test_the_height_limit_counts_from_the_engagement_point():
+    cfg = replace(CFG, max_height_above_engagement_m=2.0)
+    m = engaged_machine()  # engaged at 3 m
+    assert m.engagement_height_m == 3.0
+    m, _ = run(m, replace(GOOD, t_s=0.1, height_m=4.9), cfg)
+    assert m.state == State.ENGAGED
+    m, _ = run(m, replace(GOOD, t_s=0.2, height_m=0.5), cfg)  # descending is what it should do
+    assert m.state == State.ENGAGED
+    m, actions = run(m, replace(GOOD, t_s=0.3, height_m=5.1), cfg)
+    assert m.state == State.FAILSAFE
+    assert "height 2.10 m above the engagement point, over the 2 m limit" in actions[-1].reason
+
+
+def test_the_height_reference_is_the_first_height_known_while_engaged():
+    cfg = replace(CFG, max_height_above_engagement_m=2.0)
+    m = ready_machine()
+    m, _ = run(m, replace(GOOD, height_m=None), request=Request.ENGAGE)
+    assert m.state == State.ENGAGED and m.engagement_height_m is None
+    m, _ = run(m, replace(GOOD, t_s=0.1, height_m=None), cfg)  # unknown: nothing to bound
+    assert m.state == State.ENGAGED
+    m, _ = run(m, replace(GOOD, t_s=0.2, height_m=6.0), cfg)
+    assert m.state == State.ENGAGED and m.engagement_height_m == 6.0
+    m, _ = run(m, replace(GOOD, t_s=0.3, height_m=8.5), cfg)
+    assert m.state == State.FAILSAFE
+
+
+def test_each_engagement_measures_from_its_own_start():
+    cfg = replace(CFG, max_height_above_engagement_m=2.0)
+    m = engaged_machine()
+    m, _ = run(m, replace(GOOD, t_s=0.1), cfg, request=Request.DISENGAGE)
+    assert m.state == State.READY
+    m, _ = run(m, replace(GOOD, t_s=0.2, height_m=10.0), cfg, request=Request.ENGAGE)
+    assert m.state == State.ENGAGED and m.engagement_height_m == 10.0
+    m, _ = run(m, replace(GOOD, t_s=0.3, height_m=11.5), cfg)
+    assert m.state == State.ENGAGED
+
+
+def test_the_tilt_limit_is_on_the_measured_tilt():
+    cfg = replace(CFG, max_tilt_deg=30.0)
+    m = engaged_machine()
+    m, _ = run(m, replace(GOOD, t_s=0.1, tilt_deg=30.0), cfg)
+    assert m.state == State.ENGAGED
+    m, actions = run(m, replace(GOOD, t_s=0.2, tilt_deg=31.5), cfg)
+    assert m.state == State.FAILSAFE
+    assert "tilt 31.5 deg over the 30 deg limit" in actions[-1].reason
+
+
+def test_the_envelope_is_not_checked_outside_engagement():
+    m = ready_machine()
+    m, actions = run(m, replace(GOOD, t_s=0.1, armed=False, height_m=50.0, tilt_deg=60.0,
+                                frame_age_s=None))
+    assert m.state == State.READY and not transitions(actions)
 
 
 def _into_failsafe(obs=GOOD):
