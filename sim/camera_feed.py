@@ -1,6 +1,6 @@
 """The stand-in's camera feed: exposures at the camera rate, rendered from the ground truth,
 held for the camera latency and then published (raw-frame server, MJPEG live view), with the
-frame-drop and occlusion faults (docs/STANDIN.md)."""
+frame-drop, occlusion and dead-camera faults (docs/STANDIN.md)."""
 
 from __future__ import annotations
 
@@ -90,7 +90,9 @@ class CameraFeed:
             seq = self._frame_seq
             self._frame_seq += 1
             f = self.cfg.faults
-            if f.frame_drop > 0 and self._frame_rng.random() < f.frame_drop:
+            if f.camera_stop_s is not None and t_s >= f.camera_stop_s:
+                self.counters["frames_camera_stopped_fault"] += 1
+            elif f.frame_drop > 0 and self._frame_rng.random() < f.frame_drop:
                 self.counters["frames_dropped_fault"] += 1
             else:
                 renderer = self.renderer

@@ -106,6 +106,10 @@ class FaultsConfig(Section):
     occlude_blobs: list[str] = Field(default_factory=list)
     occlude_start_s: NonNegFloat = 0.0
     occlude_end_s: NonNegFloat = 0.0
+    # A camera that dies: no frame is exposed from this simulated time on (the frame stream
+    # stays open and, in lockstep, keeps its tick records: a dead, unplugged or stalled camera
+    # behind a live connection). None: never.
+    camera_stop_s: NonNegFloat | None = None
     # A pre-arm check that fails with this text (empty: none).
     prearm_failure: str = ""
     # Wire-protocol faults for testing clients (MAVLINK.md 6.4):

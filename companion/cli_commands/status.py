@@ -58,6 +58,10 @@ def format_link(snap: dict) -> list[str]:
 
 def format_companion(comp: dict) -> list[str]:
     lines = [f"companion: {comp.get('state', '?')}"]
+    logging_ = comp.get("logging") or {}
+    if logging_.get("degraded"):
+        stopped = [v for k, v in logging_.items() if k != "degraded" and v not in ("ok", "off")]
+        lines.append("  LOGGING DEGRADED (flying goes on): " + "; ".join(stopped))
     for key, value in comp.items():
         if key != "state":
             lines.append(f"  {key}: {value}")

@@ -62,6 +62,9 @@ class ServiceConfig(Section):
     # we work on this one (about twice the speed on two cores; docs/LOCKSTEP.md).
     lockstep_pipelined: bool = True
     setpoint_rate_hz: Annotated[float, Field(ge=20, le=500, allow_inf_nan=False)] = 50.0
+    # A gap between two setpoints sent longer than this is reported (STATUSTEXT, the flight
+    # log, `ibvs status`): the watchdog of docs/SAFETY.md.
+    setpoint_gap_warn_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 0.1
     attitude_rate_hz: Annotated[float, Field(ge=20, le=1000, allow_inf_nan=False)] = 100.0
     imu_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 100.0
     # Send each new frame's command at once (real time), besides the fixed-rate stream.
@@ -110,6 +113,10 @@ class ServiceConfig(Section):
     log_dir: str = "out/companion"
     tlog: bool = True
     log_flush_s: PositiveFloat = 1.0
+    # Each log file (flight log, .tlog) is rotated when it reaches this size: NAME.1 .. NAME.N
+    # keep the older parts, the oldest beyond `log_backups` is removed (docs/SAFETY.md).
+    log_max_mb: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 256.0
+    log_backups: Annotated[int, Field(ge=0, le=100)] = 3
     seed: Annotated[int, Field(ge=0)] = 0
     # Control socket (Unix, owner-only); empty: $XDG_RUNTIME_DIR/ibvs/companion.sock.
     control_socket: str = ""

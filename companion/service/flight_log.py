@@ -11,7 +11,9 @@ when the autopilot is identified (`FlightLog.set_autopilot`). Every further line
 - "event": a state transition, a failsafe, a mode request, a refusal,
 - "autopilot": the autopilot's identity/version once known.
 Lines are buffered and flushed about every second, so a crash loses at most that much; a
-partial last line is skipped by the reader.
+partial last line is skipped by the reader. Both logs are size-capped and rotated, and a write
+error stops them, reported once, never raising into the caller (`log_files.LogFile`); a
+rotated flight log's every part starts with the header.
 
 The .tlog is the format MAVProxy and pymavlink's `mavutil.mavlink_connection(path)` read:
 each message as an 8-byte big-endian microsecond UNIX time stamp followed by the raw
@@ -26,9 +28,11 @@ import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
+
+from companion.service.log_files import LogFile
 
 LOG_FORMAT_VERSION = 1
 HEADER_RESERVE_BYTES = 4096  # room in the header line for the autopilot's identity/version
@@ -81,22 +85,30 @@ def run_stamp() -> str:
 
 
 class FlightLog:
-    """Append-only JSON-lines flight log with periodic flushing."""
+    """Append-only JSON-lines flight log with periodic flushing; writing never raises."""
 
-    def __init__(self, path: str | Path, flush_s: float = 1.0) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: TextIO | None = open(self.path, "w", encoding="utf-8")  # noqa: SIM115
+    def __init__(self, path: str | Path, flush_s: float = 1.0, *, file: LogFile | None = None
+                 ) -> None:
+        """`file`: where the lines go (a capped, rotated `LogFile`); by default an uncapped one
+        at `path`."""
+        self.file = file if file is not None else LogFile(path)
+        self.file.on_rotate = self._start_part
+        self.path = self.file.path
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
         self.records = 0
+        self.dropped = 0  # records that could not be written
         self._header: dict | None = None
         self._header_len = 0  # characters of the header line, padding included (ASCII)
+
+    @property
+    def failure(self) -> str | None:
+        return self.file.failure
 
     def header(self, *, config: dict, seed: int, autopilot: dict | None = None,
                extra: dict | None = None) -> None:
         """The first line; `autopilot` None until `set_autopilot` rewrites it in place."""
-        if self._fh is None or self.records:
+        if self.records:
             raise RuntimeError("the flight log header must be its first record")
         self._header = _plain({
             "kind": "header",
@@ -111,48 +123,55 @@ class FlightLog:
         })
         line = json.dumps(self._header, separators=(",", ":"))  # ASCII: chars == bytes
         self._header_len = len(line) + HEADER_RESERVE_BYTES
-        self._fh.write(line.ljust(self._header_len) + "\n")
+        self.file.write(line.ljust(self._header_len) + "\n", self._header_len + 1)
         self.records += 1
         self.flush()
+
+    def _start_part(self, file: LogFile) -> None:
+        """A rotated log's new part starts with the header, as the first part did."""
+        if self._header is not None:
+            line = json.dumps(self._header, separators=(",", ":")).ljust(self._header_len)
+            file.write(line + "\n", len(line) + 1)
 
     def set_autopilot(self, autopilot: dict) -> bool:
         """Put the autopilot's identity and version into the header (rewritten in place).
         False when there is no header or the reserved room is too small (then the caller's
         separate "autopilot" record is the only place it is logged)."""
-        if self._fh is None or self._header is None:
+        if not self.file.ok or self._header is None:
             return False
         header = {**self._header, "autopilot": _plain(autopilot)}
         line = json.dumps(header, separators=(",", ":"))
         if len(line) > self._header_len:
             return False
         self._header = header
-        self._fh.flush()
-        self._fh.seek(0)
-        self._fh.write(line.ljust(self._header_len))
-        self._fh.seek(0, 2)  # back to the end for the next records
+        ok = self.file.rewrite_start(line.ljust(self._header_len))
         self.flush()
-        return True
+        return ok
 
     def write(self, kind: str, record: dict) -> None:
-        if self._fh is None:
+        """One record; never raises (the setpoint and frame paths call it)."""
+        if not self.file.ok:
+            self.dropped += 1
             return
-        line = json.dumps({"kind": kind, **_plain(record)}, separators=(",", ":"))
-        self._fh.write(line + "\n")
+        try:
+            line = json.dumps({"kind": kind, **_plain(record)}, separators=(",", ":"))
+        except (TypeError, ValueError):  # a value JSON cannot hold: this record only
+            self.dropped += 1
+            return
+        if not self.file.write(line + "\n", len(line) + 1):
+            self.dropped += 1
+            return
         self.records += 1
         now = time.monotonic()
         if now - self._last_flush >= self.flush_s:
             self.flush()
 
     def flush(self) -> None:
-        if self._fh is not None:
-            self._fh.flush()
-            self._last_flush = time.monotonic()
+        self.file.flush()
+        self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
-            self._fh = None
+        self.file.close()
 
 
 def read_flight_log(path: str | Path) -> Iterator[dict]:
@@ -169,18 +188,19 @@ def read_flight_log(path: str | Path) -> Iterator[dict]:
 
 
 class TelemetryLog:
-    """A MAVLink .tlog: time-stamped raw frames, both directions."""
+    """A MAVLink .tlog: time-stamped raw frames, both directions; writing never raises."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "wb", buffering=1 << 16)  # noqa: SIM115 (open for the run)
+    def __init__(self, path: str | Path, *, file: LogFile | None = None) -> None:
+        self.file = file if file is not None else LogFile(path, binary=True)
+        self.path = self.file.path
         self._last_flush = time.monotonic()
         self.messages = 0
 
+    @property
+    def failure(self) -> str | None:
+        return self.file.failure
+
     def write_message(self, msg: Any) -> None:
-        if self._fh is None:
-            return
         try:
             buf = msg.get_msgbuf()
         except Exception:
@@ -189,19 +209,17 @@ class TelemetryLog:
 
     def write_frame(self, buf: bytes | bytearray) -> None:
         """One raw MAVLink frame (as received or sent), stamped now."""
-        if self._fh is None or not buf:
+        if not buf or not self.file.ok:
             return
         usec = int(time.time() * 1.0e6) & ~3
-        self._fh.write(_TLOG_STAMP.pack(usec))
-        self._fh.write(buf)  # bytes or bytearray as they are: no copy
+        # bytes or bytearray as they are: no copy
+        if not self.file.write(_TLOG_STAMP.pack(usec) + buf, _TLOG_STAMP.size + len(buf)):
+            return
         self.messages += 1
         now = time.monotonic()
         if now - self._last_flush >= 1.0:
-            self._fh.flush()
+            self.file.flush()
             self._last_flush = now
 
     def close(self) -> None:
-        if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
-            self._fh = None
+        self.file.close()

@@ -1,12 +1,17 @@
 """Camera frames to the control loop: blob tracker -> pixel centroids -> body rays -> control
 loop, then the frame's log record and the debug view. Free-running (a task reading the
-camera) or, in lockstep with a source that knows the stand-in's ticks, one read per tick."""
+camera) or, in lockstep with a source that knows the stand-in's ticks, one read per tick.
+
+Free-running, the vision (tracker, debug-view drawing) runs in a worker thread of its own
+(OpenCV releases the GIL), so a frame that costs 100 ms delays no setpoint; in lockstep it
+runs in the step, before it, on exactly the frames the tick brought (docs/SAFETY.md)."""
 
 from __future__ import annotations
 
 import asyncio
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Protocol
 
 import numpy as np
@@ -50,6 +55,7 @@ class FramePipeline:
         self.tracker: Any = None
         self.debug_view: Any = None  # the MJPEG live view of the detections (debug_view_port)
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
+        self._vision: ThreadPoolExecutor | None = None  # free-running: the vision's thread
 
     # ---------------------------------------------------------------- wiring
     def make_tracker(self) -> Any:
@@ -75,8 +81,10 @@ class FramePipeline:
             self._event(f"debug view not started: {exc}")
 
     def _publish_debug_view(self, image: Any, detections: Any) -> None:
-        """Draw the detections only while someone watches (the drawing costs time)."""
-        if self.debug_view is None or detections is None or self.debug_view.viewers == 0:
+        """Draw the detections only while someone watches (the drawing costs time: in the
+        vision thread when there is one)."""
+        view = self.debug_view
+        if view is None or detections is None or view.viewers == 0:
             return
         from companion.vision.debug_view import draw_detections
 
@@ -84,12 +92,27 @@ class FramePipeline:
         tel = control.telemetry
         status = (f"{self._ctx.machine.state.value} dhat {control.adaptive.dhat:.2f} "
                   f"rho {control.adaptive.rhohat:.2f} |delta| {tel.delta_norm:.3f}")
-        self.debug_view.publish(draw_detections(image, detections, status=status))
+
+        def draw() -> None:
+            view.publish(draw_detections(image, detections, status=status))
+        if self._vision is not None:
+            self._vision.submit(draw)
+        else:
+            draw()
+
+    def close(self) -> None:
+        """Stop the vision thread (after the frame task ended)."""
+        vision, self._vision = self._vision, None
+        if vision is not None:
+            vision.shutdown(wait=False, cancel_futures=True)
 
     # ---------------------------------------------------------------- free-running
     async def run(self, stop: asyncio.Event) -> None:
         source = self.source
         assert source is not None
+        if self._vision is None:
+            self._vision = ThreadPoolExecutor(1, thread_name_prefix="ibvs-vision")
+        loop = asyncio.get_running_loop()
         while not stop.is_set():
             try:
                 frame = await source.read()
@@ -104,7 +127,9 @@ class FramePipeline:
                 continue
             received = time.perf_counter()
             try:
-                result = self.servo_frame(frame)
+                t = self.exposure_s(frame)
+                detections = await loop.run_in_executor(self._vision, self.detect, frame, t)
+                result = self.servo_detections(t, detections)
                 if self._ctx.svc.setpoint_on_frame and self._ctx.machine.state == sm.State.ENGAGED:
                     self.send_control_now(received)
                 # The log record and the debug view after the setpoint: they are not on the
@@ -126,6 +151,9 @@ class FramePipeline:
         link.send_attitude_target(link.time_boot_ms(), cmd.q_wxyz,
                                   ctx.control.wire_thrust(cmd, ctx.dialect()))
         ctx.setpoints_sent += 1
+        gap = ctx.setpoint_gaps.sent(ctx.setpoint_clock_s(t))
+        if gap is not None:
+            self._event(ctx.setpoint_gaps.describe(gap), severity=sm.SEVERITY_WARNING)
         # Frame handed to the service -> its setpoint on the wire (vision + control + send).
         self.frame_to_setpoint_ms.append((time.perf_counter() - received) * 1000.0)
         if len(self.frame_to_setpoint_ms) > 2000:
@@ -139,9 +167,20 @@ class FramePipeline:
     def servo_frame(self, frame: FrameLike) -> tuple[float, Any, bool, bool, Any]:
         """Tracker -> pixel centroids -> body rays -> the control loop. Returns what the log
         record needs: (exposure time, detections, all found, engaged, frame record)."""
+        t = self.exposure_s(frame)
+        return self.servo_detections(t, self.detect(frame, t))
+
+    @staticmethod
+    def exposure_s(frame: FrameLike) -> float:
+        return int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock
+
+    def detect(self, frame: FrameLike, t: float) -> Any:
+        """The vision alone (the tracker's state only): safe in the vision thread."""
+        return self.tracker.update(frame.image, t) if self.tracker is not None else None
+
+    def servo_detections(self, t: float, detections: Any) -> tuple[float, Any, bool, bool, Any]:
+        """Detections -> body rays -> the control loop (on the event loop)."""
         ctx = self._ctx
-        t = int(frame.exposure_us) / 1e6  # exposure time, already on the autopilot clock
-        detections = self.tracker.update(frame.image, t) if self.tracker is not None else None
         rays = None
         all_found = bool(detections is not None and detections.all_found)
         if all_found and self.camera is not None:

@@ -8,7 +8,8 @@
 - `frames` (`frames`): camera frames -> blob tracker -> body rays -> control loop;
 - `setpoints` (`setpoints`): the fixed-rate step, state machine -> SET_ATTITUDE_TARGET;
 - `requests` (`requests`): engage/disengage, and the control socket;
-- `event` (`events`): events to the log, the flight log and the pilot (STATUSTEXT).
+- `event` (`events`): events to the log, the flight log and the pilot (STATUSTEXT);
+- `supervisor` (`supervisor`): runs the tasks, restarts a crashed one and reports it.
 
 The companion never arms, takes off or changes mode by itself; the only mode it asks for
 on its own is the failsafe's hold/land.
@@ -39,14 +40,20 @@ from companion.service.events import EventReporter
 from companion.service.flight_log import FlightLog, TelemetryLog, run_stamp
 from companion.service.frames import FrameLike, FramePipeline, FrameSource
 from companion.service.inputs import AutopilotInputs
+from companion.service.log_files import LogFile, Opener
 from companion.service.requests import RequestQueue, ServiceError, start_control_socket
 from companion.service.setpoints import SetpointLoop
+from companion.service.supervisor import TaskSupervisor
 
 log = logging.getLogger("companion.service")
 SHUTDOWN_STEP_S = 5.0  # each shutdown step (tasks, camera, link) gets this long at most
 
 __all__ = ["CompanionService", "FrameLike", "FrameSource", "ServiceError",
            "autopilot_version_info", "settle_heap"]
+
+
+def _ms(seconds: float | None) -> float | None:
+    return None if seconds is None else round(seconds * 1000.0, 3)
 
 
 def settle_heap() -> None:
@@ -72,7 +79,9 @@ class CompanionService:
         control_socket: bool = True,
         log_dir: str | Path | None = None,
         wall_clock: Callable[[], float] = time.perf_counter,
+        open_log_file: Opener | None = None,
     ) -> None:
+        """`open_log_file(path, mode)`: how the log files are opened (a test's failing disk)."""
         self.cfg = cfg
         self.svc = cfg.service
         self.config_path = config_path
@@ -92,6 +101,9 @@ class CompanionService:
             self.ctx, self.event, observe=self.observe, requests=self.requests,
             thrust_is_climb_rate=lambda: self.setup.thrust_is_climb_rate,
             frames_for_tick=self.frames.frames_for_tick, spawn=self._spawn)
+        self.supervisor = TaskSupervisor(self._report_crash, self._essential_task_crashed)
+        self._open_log_file = open_log_file
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._open_camera = open_camera and frame_source is None
         self._use_control_socket = control_socket
         self._control_server: Any = None
@@ -162,7 +174,9 @@ class CompanionService:
     async def start(self) -> None:
         from companion.link.mavlink_link import LinkError, MavlinkLink
 
-        flight_log = self.ctx.flight_log = FlightLog(self.log_path, self.svc.log_flush_s)
+        self._loop = asyncio.get_running_loop()
+        flight_log = self.ctx.flight_log = FlightLog(
+            self.log_path, self.svc.log_flush_s, file=self._log_file(self.log_path, binary=False))
         flight_log.header(
             config=self.cfg.model_dump(by_alias=True), seed=self.svc.seed,
             extra={"config_path": self.config_path, "goal_q_star_A": self.settings.goal.q_star_A,
@@ -205,7 +219,8 @@ class CompanionService:
                 await link.close()
                 raise
         if self.svc.tlog:
-            self.tlog = TelemetryLog(self.tlog_path)
+            self.tlog = TelemetryLog(self.tlog_path,
+                                     file=self._log_file(self.tlog_path, binary=True))
             # Raw frames both ways: the .tlog without making the link decode everything.
             self._unsubscribe.append(link.record_traffic(self.tlog.write_frame))
         self._unsubscribe += self.inputs.subscribe(link)
@@ -214,14 +229,14 @@ class CompanionService:
                                                               self.status)
         if self.svc.debug_view_port:
             self.frames.start_debug_view()
+        supervise = self.supervisor.start
         self._tasks = [
-            asyncio.create_task(self.setpoints.run(self._stop, self._wall),
-                                name="ibvs-setpoints"),
-            asyncio.create_task(self.setup.run(), name="ibvs-setup"),
+            supervise("ibvs-setpoints", lambda: self.setpoints.run(self._stop, self._wall),
+                      essential=True, restart_delay_s=0.0),
+            supervise("ibvs-setup", self.setup.run),
         ]
         if self.frames.source is not None and not self.frames.by_tick():
-            self._tasks.append(asyncio.create_task(self.frames.run(self._stop),
-                                                   name="ibvs-frames"))
+            self._tasks.append(supervise("ibvs-frames", lambda: self.frames.run(self._stop)))
         settle_heap()
         log.info("companion running: link %s, camera %s, clock %s, log %s", self.svc.link_url,
                  self.svc.camera_source, self.svc.clock, self.log_path)
@@ -250,6 +265,7 @@ class CompanionService:
                 self._send_named_int("LOCKSTEP", 0, 0)
         if self._control_server is not None:
             await self._bounded("the control socket's close", self._control_server.close())
+        self.frames.close()
         if self.frames.debug_view is not None:
             with contextlib.suppress(Exception):
                 self.frames.debug_view.close()
@@ -277,6 +293,24 @@ class CompanionService:
             log.warning("%s failed: %s", what, exc)
 
     # --------------------------------------------------------------------- wiring
+    def _log_file(self, path: Path, binary: bool) -> LogFile:
+        opener = {"opener": self._open_log_file} if self._open_log_file is not None else {}
+        return LogFile(path, binary=binary, max_bytes=int(self.svc.log_max_mb * 1e6),
+                       backups=self.svc.log_backups, on_failure=self._logging_failed, **opener)
+
+    def _logging_failed(self, text: str) -> None:
+        """A log file stopped (once per file): said on the event loop, after the write that
+        failed (it may be inside a link send recording its own traffic)."""
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self.event, f"logging degraded: {text}",
+                                            sm.SEVERITY_WARNING)
+
+    def _report_crash(self, text: str, severity: int) -> None:
+        self.event(text, severity=severity)
+
+    def _essential_task_crashed(self, text: str) -> None:
+        self.control.fault = text  # the next step's failsafe cause while engaged
+
     def _spawn(self, coro: Coroutine[Any, Any, None]) -> None:
         self._tasks.append(asyncio.create_task(coro))
 
@@ -307,6 +341,7 @@ class CompanionService:
         control = self.control
         tel = control.telemetry
         watchdog = self.setpoints.watchdog
+        gaps = self.ctx.setpoint_gaps
         latencies = self.frames.frame_to_setpoint_ms
         return {
             "state": m.state.value,
@@ -331,4 +366,20 @@ class CompanionService:
             "worst_step_ms": round(watchdog.worst_s * 1000, 3),
             "frame_to_setpoint_ms_median": float(np.median(latencies)) if latencies else None,
             "log": str(self.log_path),
+            "logging": self._logging_status(),
+            "setpoint_age_ms": _ms(gaps.age_s(self.ctx.setpoint_clock_s(self.clock.now()))),
+            "worst_setpoint_gap_ms": _ms(gaps.worst_gap_s),
+            "setpoint_gaps_over": gaps.gaps_over,
+            "frame_age_ms": _ms(None if self.ctx.last_frame_t is None
+                                else self.clock.now() - self.ctx.last_frame_t),
+            "tasks": self.supervisor.snapshot(),
         }
+
+    def _logging_status(self) -> dict[str, Any]:
+        """Each log: "ok", "off" or why it stopped; `degraded` when any stopped."""
+        flight_log, tlog = self.ctx.flight_log, self.tlog
+        logs = {
+            "flight_log": "off" if flight_log is None else flight_log.failure or "ok",
+            "tlog": "off" if tlog is None else tlog.failure or "ok",
+        }
+        return {**logs, "degraded": any(v not in ("ok", "off") for v in logs.values())}

@@ -1,6 +1,6 @@
 """The fixed-rate step: observation -> state machine -> actions (STATUSTEXT, mode requests,
 replies) -> control tick -> SET_ATTITUDE_TARGET (or the lockstep acknowledgement) ->
-telemetry, log, overrun watchdog. Paced by the service clock: wall time, or one step per
+telemetry, log, overrun watchdog and the gap between setpoints sent (`setpoint_watchdog`). Paced by the service clock: wall time, or one step per
 lockstep tick (docs/LOCKSTEP.md)."""
 
 from __future__ import annotations
@@ -146,6 +146,7 @@ class SetpointLoop:
                     sent = True
                 except ValueError as exc:
                     self._event(f"setpoint refused by the link: {exc}")
+            self._watch_gap(t, sent, kind)
             if ctx.lockstep and not sent and obs.link_open:
                 with contextlib.suppress(Exception):
                     link.send_named_value_int(int(round(t * 1000)), "TICK", 0)
@@ -161,7 +162,17 @@ class SetpointLoop:
                 "hover": control.hover_thrust, "overruns": self.watchdog.overruns,
                 "armed": obs.armed, "mode": obs.mode_name,
                 "prev_step_ms": self._last_step_s * 1000.0,
+                "setpoint_gap_ms": ctx.setpoint_gaps.last_gap_s * 1000.0,
             })
+
+    def _watch_gap(self, t: float, sent: bool, kind: sm.SetpointKind) -> None:
+        gaps = self._ctx.setpoint_gaps
+        if sent:
+            gap = gaps.sent(self._ctx.setpoint_clock_s(t))
+            if gap is not None:
+                self._event(gaps.describe(gap), severity=sm.SEVERITY_WARNING)
+        elif kind == sm.SetpointKind.NONE:
+            gaps.pause()
 
     def _apply(self, action: sm.Action, t: float, pending: PendingRequest | None) -> None:
         if isinstance(action, sm.Transition):
