@@ -17,6 +17,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 CAMERA_DIES_S = 13.5
 
 
+def _critical_events(log, words: str) -> list[dict]:
+    return [rec for rec in log.records if rec.get("kind") == "event"
+            and words in rec.get("text", "") and rec.get("severity") == 2]
+
+
 def _safe_after(truth, t0: float, t1: float) -> None:
     """No crash between t0 and t1: never on the ground fast, never tilted over."""
     w = truth.window(t0, t1)
@@ -42,8 +47,9 @@ def test_a_camera_that_dies_mid_descent_trips_the_failsafe_within_its_timeout(ca
     # the last frame exposed before the stop, then frame_timeout_s (0.5 s), then one step
     assert CAMERA_DIES_S < t_failsafe <= CAMERA_DIES_S + 0.5 + 0.06, t_failsafe
     assert log.engagements == 1  # it never re-engages by itself
-    # says so: the transition's STATUSTEXT reaches the ground station
-    assert any("camera stream stale" in text for _t, text in r.statustexts), r.statustexts
+    # says so: the transition is a critical event, logged and sent as STATUSTEXT (the demo's
+    # telemetry keeps the autopilot's texts only; test_service_survival.py sees it arrive)
+    assert _critical_events(log, "camera stream stale")
 
 
 def test_a_camera_that_dies_brings_the_vehicle_to_the_configured_hold_safely(camera_dies):
@@ -72,7 +78,7 @@ def test_leaving_the_height_envelope_fails_safe_and_holds(climbs_too_high):
     assert r.failure is None, r.failure
     log = read_companion_log(r.flight_log)
     assert any("above the engagement point" in f for f in log.failsafes), log.failsafes
-    assert any("above the engagement point" in text for _t, text in r.statustexts)
+    assert _critical_events(log, "above the engagement point")
     truth = read_truth(r.truth_csv)
     t0 = log.t_engaged
     i0 = int(np.searchsorted(truth.t, t0))
