@@ -229,13 +229,10 @@ def test_paper_depths_do_not_trip_the_failsafe():
 def test_a_camera_that_stops_fails_safe_after_the_frame_timeout_only():
     """A dead camera leaves its last frame's targets 'visible': its age is what trips."""
     cfg = replace(CFG, frame_timeout_s=0.5)
-    m = engaged_machine()
-    m, _ = run(m, replace(GOOD, t_s=0.4, frame_age_s=0.45), cfg)
-    assert m.state == State.ENGAGED
-    m, _ = run(m, replace(GOOD, t_s=0.5, frame_age_s=0.5), cfg)  # at the limit: still fine
-    assert m.state == State.ENGAGED
-    m, actions = run(m, replace(GOOD, t_s=0.52, frame_age_s=0.52), cfg)
-    assert m.state == State.FAILSAFE
+    m, actions = fly_through(
+        engaged_machine(), cfg, (0.4, dict(frame_age_s=0.45), State.ENGAGED),
+        (0.5, dict(frame_age_s=0.5), State.ENGAGED),  # at the limit: still fine
+        (0.52, dict(frame_age_s=0.52), State.FAILSAFE))
     (t,) = [a for a in actions if isinstance(a, Transition)]
     assert "camera stream stale (newest 0.52 s old)" in t.reason
     assert t.severity == SEVERITY_CRITICAL
@@ -244,16 +241,24 @@ def test_a_camera_that_stops_fails_safe_after_the_frame_timeout_only():
     assert [a.mode for a in actions if isinstance(a, RequestMode)] == ["hold"]
 
 
+def fly_through(m, cfg, *steps):
+    """Step `m` through (t, observation changes, state expected after) triples; the actions
+    of the last step."""
+    actions = []
+    for t, change, expected in steps:
+        m, actions = run(m, replace(GOOD, t_s=t, **change), cfg)
+        assert m.state == expected, (t, change, m.reason)
+    return m, actions
+
+
 def test_the_height_limit_counts_from_the_engagement_point():
     cfg = replace(CFG, max_height_above_engagement_m=2.0)
     m = engaged_machine()  # engaged at 3 m
     assert m.engagement_height_m == 3.0
-    m, _ = run(m, replace(GOOD, t_s=0.1, height_m=4.9), cfg)
-    assert m.state == State.ENGAGED
-    m, _ = run(m, replace(GOOD, t_s=0.2, height_m=0.5), cfg)  # descending is what it should do
-    assert m.state == State.ENGAGED
-    m, actions = run(m, replace(GOOD, t_s=0.3, height_m=5.1), cfg)
-    assert m.state == State.FAILSAFE
+    _, actions = fly_through(
+        m, cfg, (0.1, dict(height_m=4.9), State.ENGAGED),
+        (0.2, dict(height_m=0.5), State.ENGAGED),  # descending is what it should do
+        (0.3, dict(height_m=5.1), State.FAILSAFE))
     assert "height 2.10 m above the engagement point, over the 2 m limit" in actions[-1].reason
 
 
@@ -262,12 +267,10 @@ def test_the_height_reference_is_the_first_height_known_while_engaged():
     m = ready_machine()
     m, _ = run(m, replace(GOOD, height_m=None), request=Request.ENGAGE)
     assert m.state == State.ENGAGED and m.engagement_height_m is None
-    m, _ = run(m, replace(GOOD, t_s=0.1, height_m=None), cfg)  # unknown: nothing to bound
-    assert m.state == State.ENGAGED
-    m, _ = run(m, replace(GOOD, t_s=0.2, height_m=6.0), cfg)
-    assert m.state == State.ENGAGED and m.engagement_height_m == 6.0
-    m, _ = run(m, replace(GOOD, t_s=0.3, height_m=8.5), cfg)
-    assert m.state == State.FAILSAFE
+    m, _ = fly_through(m, cfg, (0.1, dict(height_m=None), State.ENGAGED),  # nothing to bound
+                       (0.2, dict(height_m=6.0), State.ENGAGED))
+    assert m.engagement_height_m == 6.0
+    fly_through(m, cfg, (0.3, dict(height_m=8.5), State.FAILSAFE))
 
 
 def test_each_engagement_measures_from_its_own_start():
@@ -277,17 +280,14 @@ def test_each_engagement_measures_from_its_own_start():
     assert m.state == State.READY
     m, _ = run(m, replace(GOOD, t_s=0.2, height_m=10.0), cfg, request=Request.ENGAGE)
     assert m.state == State.ENGAGED and m.engagement_height_m == 10.0
-    m, _ = run(m, replace(GOOD, t_s=0.3, height_m=11.5), cfg)
-    assert m.state == State.ENGAGED
+    fly_through(m, cfg, (0.3, dict(height_m=11.5), State.ENGAGED))
 
 
 def test_the_tilt_limit_is_on_the_measured_tilt():
     cfg = replace(CFG, max_tilt_deg=30.0)
-    m = engaged_machine()
-    m, _ = run(m, replace(GOOD, t_s=0.1, tilt_deg=30.0), cfg)
-    assert m.state == State.ENGAGED
-    m, actions = run(m, replace(GOOD, t_s=0.2, tilt_deg=31.5), cfg)
-    assert m.state == State.FAILSAFE
+    _, actions = fly_through(engaged_machine(), cfg,
+                             (0.1, dict(tilt_deg=30.0), State.ENGAGED),
+                             (0.2, dict(tilt_deg=31.5), State.FAILSAFE))
     assert "tilt 31.5 deg over the 30 deg limit" in actions[-1].reason
 
 

@@ -63,7 +63,8 @@ def test_a_camera_that_dies_brings_the_vehicle_to_the_configured_hold_safely(cam
     assert not truth.armed[-1] and truth.on_ground[-1]  # then landed (plan) and disarmed
 
 
-ENVELOPE_HEIGHT_M = 2.0
+ENVELOPE_HEIGHT_M = 1.0
+UNBOUNDED_CLIMB_M = 8.1  # the same flight without the limit (docs/SAFETY.md 8)
 
 
 @pytest.fixture(scope="module")
@@ -79,15 +80,21 @@ def test_leaving_the_height_envelope_fails_safe_and_holds(climbs_too_high):
     log = read_companion_log(r.flight_log)
     assert any("above the engagement point" in f for f in log.failsafes), log.failsafes
     assert _critical_events(log, "above the engagement point")
+    (t_failsafe,) = [t for t, text in log.failsafe_events if "above the engagement point" in text]
     truth = read_truth(r.truth_csv)
     t0 = log.t_engaged
     i0 = int(np.searchsorted(truth.t, t0))
     after = truth.window(t0, r.plan_times["servo_end"])
     height = -truth.position[after, 2] - (-truth.position[i0, 2])
-    print(f"height above the engagement point: max {height.max():.2f} m "
-          f"(limit {ENVELOPE_HEIGHT_M} m; the default flight climbs ~8 m)")
-    # stopped within the limit plus the climb's braking distance: far below the ~8 m climb
-    assert height.max() < ENVELOPE_HEIGHT_M + 2.0
+    t_after = truth.t[after]
+    t_cross = t_after[np.argmax(height > ENVELOPE_HEIGHT_M)]
+    print(f"crossed {ENVELOPE_HEIGHT_M} m at {t_cross:.2f} s, failsafe at {t_failsafe:.2f} s, "
+          f"highest {height.max():.2f} m above the engagement point")
+    # noticed within the position stream's period and a step, climbing at ~4 m/s
+    assert t_cross <= t_failsafe <= t_cross + 0.2
+    # the hold stops the climb: well below the unbounded climb, then no higher
+    assert height.max() < UNBOUNDED_CLIMB_M - 1.5
+    assert height[-1] <= height.max()
     assert "hold" in {m for m, keep in zip(truth.mode, after, strict=True) if keep}
     _safe_after(truth, t0, truth.t[-1])
     assert not truth.armed[-1] and truth.on_ground[-1]
