@@ -1,7 +1,7 @@
 """The fixed-rate step: observation -> state machine -> actions (STATUSTEXT, mode requests,
 replies) -> control tick -> SET_ATTITUDE_TARGET (or the lockstep acknowledgement) ->
-telemetry, log, overrun watchdog and the gap between setpoints sent (`setpoint_watchdog`). Paced by the service clock: wall time, or one step per
-lockstep tick (docs/LOCKSTEP.md)."""
+telemetry, log, overrun watchdog and the gap between setpoints sent (`setpoint_watchdog`).
+Paced by the service clock: wall time, or one step per lockstep tick (docs/LOCKSTEP.md)."""
 
 from __future__ import annotations
 
@@ -146,10 +146,10 @@ class SetpointLoop:
                     sent = True
                 except ValueError as exc:
                     self._event(f"setpoint refused by the link: {exc}")
-            self._watch_gap(t, sent, kind)
             if ctx.lockstep and not sent and obs.link_open:
                 with contextlib.suppress(Exception):
                     link.send_named_value_int(int(round(t * 1000)), "TICK", 0)
+        self._watch_gap(t, sent, kind)  # after the batch: its report never follows the setpoint
         if ctx.flight_log is not None:
             ctx.flight_log.write("step", {
                 "t": t, "state": ctx.machine.state.value, "setpoint": kind.value,
