@@ -18,6 +18,7 @@ class FaultKind(str, Enum):
     NON_FINITE_LAW = "non_finite_law"
     NON_FINITE_ADAPTATION = "non_finite_adaptation"
     NON_FINITE_SETPOINT = "non_finite_setpoint"
+    TASK_CRASHED = "task_crashed"  # the step that computes setpoints crashed (and restarted)
 
     __str__ = str.__str__
 

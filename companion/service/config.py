@@ -62,6 +62,9 @@ class ServiceConfig(Section):
     # we work on this one (about twice the speed on two cores; docs/LOCKSTEP.md).
     lockstep_pipelined: bool = True
     setpoint_rate_hz: Annotated[float, Field(ge=20, le=500, allow_inf_nan=False)] = 50.0
+    # A gap between two setpoints sent longer than this is reported (STATUSTEXT, the flight
+    # log, `ibvs status`): the watchdog of docs/SAFETY.md.
+    setpoint_gap_warn_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 0.1
     attitude_rate_hz: Annotated[float, Field(ge=20, le=1000, allow_inf_nan=False)] = 100.0
     imu_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 100.0
     # Send each new frame's command at once (real time), besides the fixed-rate stream.
@@ -77,6 +80,14 @@ class ServiceConfig(Section):
     failsafe_hover_s: NonNegFloat = 2.0
     failsafe_action: Literal["hold", "land"] = "hold"
     failsafe_retry_s: PositiveFloat = 2.0
+    # Every input has an age limit: engaged with a newest camera frame older than this (a
+    # dead, unplugged or stalled camera) is a failsafe like lost targets (docs/SAFETY.md).
+    frame_timeout_s: PositiveFloat = 0.5
+    # The runtime envelope (docs/SAFETY.md 7): engaged above this height over the point where
+    # the servo started (LOCAL_POSITION_NED), or tilted over this (the attitude stream), is a
+    # failsafe. The depth estimate's bounds are limits.min_depth_m / limits.max_depth_m.
+    max_height_above_engagement_m: PositiveFloat = 20.0
+    max_tilt_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 40.0
     # Q's smallest eigenvalue below which the target geometry counts as singular. The depth
     # row of Q is about n (r/d)^2: 1.7e-3 for the default pattern at 12 m (the paper's run
     # reaches that), 3e-4 at about 29 m.
@@ -102,6 +113,10 @@ class ServiceConfig(Section):
     log_dir: str = "out/companion"
     tlog: bool = True
     log_flush_s: PositiveFloat = 1.0
+    # Each log file (flight log, .tlog) is rotated when it reaches this size: NAME.1 .. NAME.N
+    # keep the older parts, the oldest beyond `log_backups` is removed (docs/SAFETY.md).
+    log_max_mb: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 256.0
+    log_backups: Annotated[int, Field(ge=0, le=100)] = 3
     seed: Annotated[int, Field(ge=0)] = 0
     # Control socket (Unix, owner-only); empty: $XDG_RUNTIME_DIR/ibvs/companion.sock.
     control_socket: str = ""

@@ -1,7 +1,8 @@
 """The fixed-rate step: observation -> state machine -> actions (STATUSTEXT, mode requests,
 replies) -> control tick -> SET_ATTITUDE_TARGET (or the lockstep acknowledgement) ->
-telemetry, log, overrun watchdog. Paced by the service's pacer (companion.service.pacing):
-wall time, or one step per lockstep tick (docs/LOCKSTEP.md)."""
+telemetry, log, overrun watchdog and the gap between setpoints sent (`setpoint_watchdog`).
+Paced by the service's pacer (companion.service.pacing): wall time, or one step per lockstep
+tick (docs/LOCKSTEP.md)."""
 
 from __future__ import annotations
 
@@ -47,6 +48,9 @@ class SetpointLoop:
             engage_on_mode=svc.engage_on_mode,
             min_depth_m=ctx.cfg.limits.min_depth_m,
             max_depth_m=ctx.cfg.limits.max_depth_m,
+            frame_timeout_s=svc.frame_timeout_s,
+            max_height_above_engagement_m=svc.max_height_above_engagement_m,
+            max_tilt_deg=svc.max_tilt_deg,
         )
         self.period_s = 1.0 / svc.setpoint_rate_hz
         self.watchdog = OverrunWatchdog(self.period_s)
@@ -136,6 +140,7 @@ class SetpointLoop:
                     self._event(f"setpoint refused by the link: {exc}")
             if obs.link_open:
                 ctx.pacer.acknowledge(link, t, sent)
+        self._watch_gap(t, sent, kind)  # after the batch: its report never follows the setpoint
         if ctx.flight_log is not None:
             ctx.flight_log.write("step", {
                 "t": t, "state": ctx.machine.state.value, "setpoint": kind.value,
@@ -148,7 +153,17 @@ class SetpointLoop:
                 "hover": control.hover_thrust, "overruns": self.watchdog.overruns,
                 "armed": obs.armed, "mode": obs.mode_name,
                 "prev_step_ms": self._last_step_s * 1000.0,
+                "setpoint_gap_ms": ctx.setpoint_gaps.last_gap_s * 1000.0,
             })
+
+    def _watch_gap(self, t: float, sent: bool, kind: sm.SetpointKind) -> None:
+        gaps = self._ctx.setpoint_gaps
+        if sent:
+            gap = gaps.sent(self._ctx.setpoint_clock_s(t))
+            if gap is not None:
+                self._event(gaps.describe(gap), severity=sm.SEVERITY_WARNING)
+        elif kind == sm.SetpointKind.NONE:
+            gaps.pause()
 
     def _apply(self, action: sm.Action, t: float, pending: PendingRequest | None) -> None:
         if isinstance(action, sm.Transition):

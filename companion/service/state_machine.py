@@ -12,8 +12,10 @@ Rules (docs/WIRE.md §4.5):
 - Engaged only while armed and in that mode: leaving it disengages at once, back to ready,
   and nothing ever re-engages by itself.
 - Failsafes while engaged: targets lost longer than a configured time, attitude stream stale,
-  non-finite numbers or Q near singular (reported by the control loop), depth estimate out
-  of bounds. The companion then levels at hover thrust for a configured time and asks for
+  camera frames stale (every input has an age limit: a dead camera is a lost target),
+  non-finite numbers or Q near singular (reported by the control loop), and leaving the
+  runtime envelope: depth estimate out of bounds, height above the engagement point or
+  measured tilt over their limits (docs/SAFETY.md). The companion then levels at hover thrust for a configured time and asks for
   hold (only with a valid position) or land, retrying until the autopilot changes mode.
 - A lost autopilot heartbeat stops all commanding (waiting_for_autopilot).
 
@@ -56,8 +58,11 @@ class FailsafeCause(str, Enum):
     """Why the companion failed safe while engaged."""
 
     ATTITUDE_STALE = "attitude_stale"  # the attitude stream stopped or was never heard
+    CAMERA_STALE = "camera_stale"  # no camera frame within the frame timeout
     SERVO_FAULT = "servo_fault"  # the servo's numbers failed (a `ServoFault`)
     DEPTH_OUT_OF_RANGE = "depth_out_of_range"  # the depth estimate left the safe band
+    TOO_HIGH = "too_high"  # the height above the engagement point over its limit
+    TOO_TILTED = "too_tilted"  # the measured tilt over its limit
     TARGETS_LOST = "targets_lost"  # not every target in view for too long
 
     __str__ = str.__str__
@@ -89,6 +94,9 @@ class SafetyConfig:
     engage_on_mode: bool = False
     min_depth_m: float = 0.3
     max_depth_m: float = 30.0
+    frame_timeout_s: float = 0.5  # the newest camera frame may be this old while engaged
+    max_height_above_engagement_m: float = 20.0
+    max_tilt_deg: float = 40.0  # the vehicle's measured tilt
 
 
 @dataclass(frozen=True)
@@ -110,6 +118,9 @@ class Observation:
     fault: ServoFault | None = None  # the control loop's numeric fault this step
     depth_estimate_m: float | None = None
     engage_blocker: str | None = None  # e.g. "GUID_OPTIONS bit 3 is not set"
+    frame_age_s: float | None = None  # since the newest frame's exposure; None: never had one
+    height_m: float | None = None  # up, from a fresh LOCAL_POSITION_NED; None: unknown
+    tilt_deg: float | None = None  # the vehicle's measured tilt (latest attitude)
 
 
 @dataclass(frozen=True)
@@ -123,6 +134,7 @@ class Machine:
     targets_lost_since_s: float | None = None
     failsafe_request_s: float | None = None
     failsafe: Failsafe | None = None  # while in FAILSAFE: why
+    engagement_height_m: float | None = None  # the height the servo started from
 
 
 # ---------------------------------------------------------------------------------- actions
@@ -184,6 +196,14 @@ def _attitude_ok(obs: Observation, cfg: SafetyConfig) -> bool:
     return obs.attitude_age_s is not None and obs.attitude_age_s <= cfg.attitude_timeout_s
 
 
+def _frames_ok(obs: Observation, cfg: SafetyConfig) -> bool:
+    return obs.frame_age_s is not None and obs.frame_age_s <= cfg.frame_timeout_s
+
+
+def _frame_age_words(obs: Observation) -> str:
+    return "none received" if obs.frame_age_s is None else f"newest {obs.frame_age_s:.2f} s old"
+
+
 def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
     """Why engaging is not allowed now, in words; None when it is."""
     control_mode = "GUIDED_NOGPS" if obs.dialect == Dialect.ARDUPILOT else "OFFBOARD"
@@ -199,6 +219,8 @@ def engage_refusal(obs: Observation, cfg: SafetyConfig) -> str | None:
         return "the autopilot reports a critical state"
     if not _attitude_ok(obs, cfg):
         return "the attitude stream is stale"
+    if not _frames_ok(obs, cfg):
+        return f"the camera frames are stale ({_frame_age_words(obs)})"
     if not obs.targets_visible:
         return "not all targets are in view"
     return None
@@ -209,15 +231,35 @@ def failsafe_cause(machine: Machine, obs: Observation, cfg: SafetyConfig) -> Fai
     if not _attitude_ok(obs, cfg):
         age = "never received" if obs.attitude_age_s is None else f"{obs.attitude_age_s:.2f} s old"
         return Failsafe(FailsafeCause.ATTITUDE_STALE, f"attitude stream stale ({age})")
+    if not _frames_ok(obs, cfg):
+        return Failsafe(FailsafeCause.CAMERA_STALE, f"camera stream stale ({_frame_age_words(obs)})")
     if obs.fault is not None:
         return Failsafe(FailsafeCause.SERVO_FAULT, obs.fault.text)
+    outside = envelope_breach(machine, obs, cfg)
+    if outside is not None:
+        return outside
+    lost = machine.targets_lost_since_s
+    if lost is not None and obs.t_s - lost > cfg.targets_lost_timeout_s:
+        return Failsafe(FailsafeCause.TARGETS_LOST, f"targets lost for {obs.t_s - lost:.2f} s")
+    return None
+
+
+def envelope_breach(machine: Machine, obs: Observation, cfg: SafetyConfig) -> Failsafe | None:
+    """The runtime envelope left while engaged (docs/SAFETY.md): the depth estimate, the
+    height above where the servo started, the measured tilt."""
     d = obs.depth_estimate_m
     if d is not None and (not math.isfinite(d) or not cfg.min_depth_m <= d <= cfg.max_depth_m):
         return Failsafe(FailsafeCause.DEPTH_OUT_OF_RANGE,
                         f"depth estimate {d:.2f} m outside [{cfg.min_depth_m}, {cfg.max_depth_m}] m")
-    lost = machine.targets_lost_since_s
-    if lost is not None and obs.t_s - lost > cfg.targets_lost_timeout_s:
-        return Failsafe(FailsafeCause.TARGETS_LOST, f"targets lost for {obs.t_s - lost:.2f} s")
+    h0, h = machine.engagement_height_m, obs.height_m
+    if h0 is not None and h is not None and h - h0 > cfg.max_height_above_engagement_m:
+        return Failsafe(FailsafeCause.TOO_HIGH,
+                        f"height {h - h0:.2f} m above the engagement point, over the "
+                        f"{cfg.max_height_above_engagement_m:g} m limit")
+    tilt = obs.tilt_deg
+    if tilt is not None and (not math.isfinite(tilt) or tilt > cfg.max_tilt_deg):
+        return Failsafe(FailsafeCause.TOO_TILTED,
+                        f"tilt {tilt:.1f} deg over the {cfg.max_tilt_deg:g} deg limit")
     return None
 
 
@@ -227,6 +269,7 @@ def step(
     """Advance the machine by one observation (and at most one operator request)."""
     s = _Step(machine, obs)
     _track_targets(s)
+    _track_engagement_height(s)
     _track_engage_on_mode(s, cfg)
 
     if not obs.link_open:
@@ -271,6 +314,14 @@ def _track_targets(s: _Step) -> None:
         s.machine = replace(m, targets_lost_since_s=obs.t_s)
 
 
+def _track_engagement_height(s: _Step) -> None:
+    """The height the envelope is measured from: at engagement, or the first one known
+    while engaged (a position stream that starts late)."""
+    m = s.machine
+    if m.state == State.ENGAGED and m.engagement_height_m is None and s.obs.height_m is not None:
+        s.machine = replace(m, engagement_height_m=s.obs.height_m)
+
+
 def _track_engage_on_mode(s: _Step, cfg: SafetyConfig) -> None:
     """Engage-on-mode arms on the rising edge of 'armed and in mode', once per run."""
     m, obs = s.machine, s.obs
@@ -290,7 +341,8 @@ def _reply_refused(s: _Step, request: Request | None, why: str) -> None:
 
 def _engage(s: _Step, reason: str, request: Request | None) -> None:
     s.go(State.ENGAGED, reason, SEVERITY_NOTICE, targets_lost_since_s=None,
-         failsafe_request_s=None, engage_on_mode_pending=False)
+         failsafe_request_s=None, engage_on_mode_pending=False,
+         engagement_height_m=s.obs.height_m)
     s.actions.append(ResetEstimator())
     if request is not None:
         s.actions.append(Reply(request, True, "engaged"))
