@@ -76,7 +76,9 @@ def read_datagram(conn: Any, wants_decoded: WantsDecoded, counters: LinkCounters
     if conn.first_byte:
         conn.auto_mavlink_version(data)
     mav = conn.mav
-    fast = split_clean_datagram(mav, data, wants_decoded)
+    # A signing link parses everything the general way: pymavlink checks the signatures.
+    fast = None if mav.signing.secret_key is not None else split_clean_datagram(
+        mav, data, wants_decoded)
     if fast is not None:
         return fast
     msgs = mav.parse_buffer(data) or []

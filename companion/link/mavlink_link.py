@@ -5,8 +5,10 @@
   datagrams read whole and repaired (`datagrams`), reopened with backoff when a TCP/serial
   link drops; sends packed into a write buffer (`batching`) so a step's output can go out as
   one datagram;
-- `router`: who the autopilot is (component 1, PX4 or ArduPilot; our system id adopted from
-  it unless configured), where each message goes, reboots and HEARTBEAT gaps;
+- `admission`: what may enter at all (the autopilot's ids from its address only, values that
+  can be true, good signatures: `signing`, `validation`); `router`: who the autopilot is
+  (the pinned ids, PX4 or ArduPilot; our system id adopted from it unless configured),
+  where each message goes, stamps, reboots and HEARTBEAT gaps;
 - `subscriptions`, `cache`, `streams`: callbacks and queues, the last message of each type
   and its rate, SET_MESSAGE_INTERVAL (re-requested after a restart) and REQUEST_MESSAGE;
 - `channel`, `vehicle`: COMMAND_LONG/ACK, modes, arm/disarm, takeoff;
@@ -31,6 +33,7 @@ from contextlib import AbstractContextManager
 from typing import Any
 
 from companion.link import samples
+from companion.link.admission import Admission
 from companion.link.autopilot_texts import AutopilotTexts
 from companion.link.clock import AutopilotClock
 from companion.link.commands import CommandChannel, VehicleCommands
@@ -53,6 +56,7 @@ from companion.link.protocol import (  # noqa: F401  (the link's names, importab
     CMD_COMPONENT_ARM_DISARM,
     CMD_DO_SET_MODE,
     LANDED_STATE_NAMES,
+    MAV_COMP_ID_AUTOPILOT1,
     MAV_COMP_ID_ONBOARD_COMPUTER,
     RESULT_ACCEPTED,
     LinkError,
@@ -67,12 +71,15 @@ from companion.link.protocol import (  # noqa: F401  (the link's names, importab
 )
 from companion.link.results import CommandResult, LinkCounters, StreamCheck
 from companion.link.routing import HEARTBEAT_GAP_S, Router
+from companion.link.signing import SigningSettings
+from companion.link.snapshot import link_snapshot
 from companion.link.streams import MessageCache, StreamRequests
 from companion.link.subscriptions import Callback, Subscriptions
 from companion.link.tick_gate import TickGate
 from companion.link.timesync import TimeSync
 from companion.link.transport import Transport
 from companion.link.typed_inputs import TypedInputs
+from companion.link.udp import Address
 from companion.link.urls import ParsedUrl, parse_connection_url
 
 log = logging.getLogger("companion.link")
@@ -87,20 +94,25 @@ class MavlinkLink:
 
     def __init__(
         self,
-        url: str = "udpin:0.0.0.0:14540",
+        url: str = "udpin:127.0.0.1:14540",
         *,
         baud: int | None = None,
         source_system: int = 0,
         source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
         autopilot_system: int = 0,
+        autopilot_component: int = MAV_COMP_ID_AUTOPILOT1,
+        autopilot_address: Address | None = None,
+        signing: SigningSettings | None = None,
         clock: Callable[[], float] = time.monotonic,
         heartbeat_period_s: float = 1.0,
         timesync_period_s: float = 1.0,
         reopen: bool = True,
         heartbeat_gap_s: float = HEARTBEAT_GAP_S,
     ) -> None:
-        """`source_system` 0 = adopt the autopilot's system id (MAVLINK.md 4.1);
-        `autopilot_system` 0 = the first autopilot heard; `reopen`: reopen a lost link."""
+        """`source_system` 0 = adopt the autopilot's system id (docs/WIRE.md 4.1);
+        `autopilot_system` 0 = the first autopilot heard; `autopilot_address`: the UDP
+        address it sends from (None: learnt from its first HEARTBEAT); `signing`: MAVLink 2
+        signing (None: off); `reopen`: reopen a lost link."""
         self.parsed: ParsedUrl = parse_connection_url(url, baud)
         self.url = url
         self._configured_source_system = source_system
@@ -116,7 +128,8 @@ class MavlinkLink:
         self.texts = AutopilotTexts()
         self.router = Router(
             counters=self.counters, now=self.now, source_component=source_component,
-            autopilot_system=autopilot_system, subscriptions=self.subscriptions,
+            autopilot_system=autopilot_system, autopilot_component=autopilot_component,
+            subscriptions=self.subscriptions,
             cache=self.cache, on_identified=self._identified, on_restart=self._restore_streams,
             on_reboot=lambda: self.timesync.forget(), heartbeat_gap_s=heartbeat_gap_s)
         self.gate = TickGate(self.router.handle, self.router.from_identified_autopilot,
@@ -125,7 +138,13 @@ class MavlinkLink:
             url, self.parsed, source_system=self.source_system,
             source_component=source_component, counters=self.counters, reopen=reopen,
             wants_decoded=self.router.wants_decoded, deliver=self._deliver,
-            on_reopened=self._reopened)
+            on_reopened=self._reopened, signing=signing)
+        self.admission = Admission(
+            self.counters, autopilot_ids=self._target_or_none,
+            claims_autopilot=self.router.claims_autopilot,
+            pinned=autopilot_address or self.transport.peer, on_pinned=self._pinned)
+        if autopilot_address is not None:
+            self.transport.pin_peer(autopilot_address)
         send = self.transport.send
         self.timesync = TimeSync(self.autopilot_clock, send)
         self.channel = CommandChannel(send, self._target, self._our_ids, self.now, self.texts)
@@ -151,7 +170,8 @@ class MavlinkLink:
             "PARAM_VALUE": self.parameters.on_param_value})
 
     # ------------------------------------------------------------------------ wiring
-    def _deliver(self, msgs: list[Any]) -> None:
+    def _deliver(self, msgs: list[Any], source: Address | None = None) -> None:
+        msgs = self.admission.admit(msgs, source)
         if self.gate.enabled:
             self.gate.feed(msgs)
             return
@@ -162,6 +182,14 @@ class MavlinkLink:
     def _identified(self, identity: AutopilotIdentity) -> None:
         if not self._configured_source_system:
             self.transport.packer.srcSystem = identity.system_id  # share the vehicle's (4.1)
+
+    def _pinned(self, address: Address) -> None:
+        self.transport.pin_peer(address)
+        log.info("autopilot at %s:%d: the link sends there only", *address)
+
+    def _target_or_none(self) -> tuple[int, int] | None:
+        ident = self.router.identity
+        return None if ident is None else (ident.system_id, ident.component_id)
 
     def _reopened(self, conn: Any) -> None:
         self.router.link_reopened()  # the peer may be a rebooted autopilot
@@ -220,7 +248,7 @@ class MavlinkLink:
         """A lockstep simulation is restarted, not rebooted: it pauses in wall time at will,
         and its time is the tick's. No pause or time jump is taken for a restart."""
         self.router.heartbeat_gap_s = float("inf")
-        self.router.detect_reboots = False
+        self.router.detect_reboots = False  # and no stamp checks: its time is the tick's
 
     def now(self) -> float:
         return self._clock()
@@ -459,27 +487,7 @@ class MavlinkLink:
     # ------------------------------------------------------------------------ status
     def snapshot(self) -> dict[str, Any]:
         """Status as plain data (for `ibvs status` and the control socket)."""
-        hb = self.heartbeat
-        ident = self.identity
-        landed = self.landed_state()
-        clock = self.autopilot_clock.estimate()
-        return {
-            "url": self.url,
-            "autopilot": None if ident is None else {
-                "system_id": ident.system_id, "component_id": ident.component_id,
-                "dialect": ident.dialect, "mav_type": ident.mav_type},
-            "heartbeat": None if hb is None else {
-                "mode": hb.mode_name, "mode_label": hb.mode_label, "armed": hb.armed,
-                "system_status": hb.system_status_name, "custom_mode": hb.custom_mode,
-                "age_s": round(self.now() - hb.received_s, 3)},
-            "landed_state": LANDED_STATE_NAMES.get(landed or 0) if landed is not None else None,
-            "rates_hz": {t: round(self.rate_hz(t), 1) for t in self.message_types()},
-            "counters": self.counters.as_dict(),
-            "clock_offset_s": None if clock is None else round(clock.offset_s, 6),
-            "link_lost": self.closed_reason,
-            "streams_requested_hz": {message_name(i): r
-                                     for i, r in self.streams.requested.items()},
-        }
+        return link_snapshot(self)
 
 
 __all__ = [

@@ -106,9 +106,16 @@ class LinkCounters:
     send_dropped: int = 0  # sends after the link was lost
     reopen_attempts: int = 0  # tries to reopen a lost link
     reopens: int = 0  # lost links reopened
-    reboots: int = 0  # autopilot reboots seen (time_boot_ms went back)
+    reboots: int = 0  # autopilot reboots believed (stamps on a new clock and a HEARTBEAT)
     stream_restores: int = 0  # times the requested streams were asked for again
     gate_overflows: int = 0  # tick gate opened because nothing released it (a bug)
+    # Refused before anything acted on them (docs/SAFETY.md "Who may speak on the link"):
+    bad_signature: int = 0  # unsigned or wrongly signed frames while signing is required
+    foreign_autopilot_ids: int = 0  # the autopilot's ids from another address
+    other_autopilots: int = 0  # HEARTBEATs of autopilots other than the pinned one
+    invalid_values: int = 0  # non-finite or impossible values (companion.link.validation)
+    stamps_ahead: int = 0  # stamps ahead of the autopilot's clock
+    stamps_behind: int = 0  # stamps from another clock (old, or a reboot not yet proven)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)

@@ -9,7 +9,9 @@ unplugged) is reopened in the background with exponential backoff; meanwhile sen
 dropped and counted, and `closed_reason` says why.
 
 Frames are packed by the transport's own pymavlink packer, writing into a `WriteBuffer`
-(`companion.link.batching`); the connection's parser only reads.
+(`companion.link.batching`); the connection's parser only reads. UDP goes through
+`companion.link.udp` (exclusive bind, one peer); with a key both the packer and the parser
+sign and check (`companion.link.signing`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import contextlib
 import logging
 import os
 import socket
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -26,6 +29,8 @@ from companion.link.batching import WriteBuffer
 from companion.link.datagrams import WantsDecoded, read_datagram
 from companion.link.protocol import LinkError, mavlink, mavutil
 from companion.link.results import LinkCounters
+from companion.link.signing import LinkSigning, SigningSettings
+from companion.link.udp import Address, PinnedUdp
 from companion.link.urls import ParsedUrl
 
 log = logging.getLogger("companion.link")
@@ -39,9 +44,12 @@ class Transport:
 
     def __init__(self, url: str, parsed: ParsedUrl, *, source_system: int,
                  source_component: int, counters: LinkCounters, reopen: bool,
-                 wants_decoded: WantsDecoded, deliver: Callable[[list[Any]], None],
-                 on_reopened: Callable[[Any], None]) -> None:
-        """`deliver(msgs)`: each read's messages; `on_reopened(conn)`: a lost link is back."""
+                 wants_decoded: WantsDecoded,
+                 deliver: Callable[[list[Any], Address | None], None],
+                 on_reopened: Callable[[Any], None],
+                 signing: SigningSettings | None = None) -> None:
+        """`deliver(msgs, source)`: each read's messages (and on UDP the datagram's source
+        address); `on_reopened(conn)`: a lost link is back."""
         self.url = url
         self.parsed = parsed
         self.source_component = source_component
@@ -61,6 +69,12 @@ class Transport:
         # Sends are packed here (sequence numbers, our ids) and written to the buffer.
         self.packer = mavlink.MAVLink(self.buffer, srcSystem=source_system,
                                       srcComponent=source_component)
+        self.signing = LinkSigning(signing or SigningSettings())
+        self.signing.sign_with(self.packer)
+        self._udp: PinnedUdp | None = None
+        self.peer: Address | None = None  # the UDP peer: given (udpout) or pinned later
+        if parsed.kind == "udpout" and parsed.host is not None and parsed.port is not None:
+            self.peer = (socket.gethostbyname(parsed.host), parsed.port)
 
     # ------------------------------------------------------------------- opening
     async def open(self) -> None:
@@ -81,6 +95,12 @@ class Transport:
         self.conn = await self._connect()
         self._attach_reader()
 
+    def pin_peer(self, peer: Address) -> None:
+        """Send to `peer` only, from now on (UDP)."""
+        self.peer = peer
+        if self._udp is not None:
+            self._udp.pin(peer)
+
     def attach(self, conn: Any) -> None:
         """Send through an already open pymavlink-like connection (it needs `write`), without
         reading from it: benches and tests that feed messages themselves."""
@@ -96,6 +116,10 @@ class Transport:
         src_system = self.packer.srcSystem
 
         def connect():
+            if p.kind in ("udpin", "udpout") and p.host is not None and p.port is not None:
+                return PinnedUdp(p.host, p.port, listen=p.kind == "udpin", peer=self.peer,
+                                 source_system=src_system,
+                                 source_component=self.source_component)
             kwargs: dict[str, Any] = dict(
                 source_system=src_system, source_component=self.source_component,
                 autoreconnect=False, robust_parsing=True)
@@ -107,11 +131,16 @@ class Transport:
 
         assert self.loop is not None
         try:
-            return await self.loop.run_in_executor(None, connect)
+            conn = await self.loop.run_in_executor(None, connect)
+        except LinkError:
+            raise
         except (OSError, ValueError) as exc:
             raise LinkError(f"cannot open {self.url}: {exc}") from None
         except Exception as exc:  # pymavlink/pyserial raise their own types
             raise LinkError(f"cannot open {self.url}: {type(exc).__name__}: {exc}") from None
+        self._udp = conn if isinstance(conn, PinnedUdp) else None
+        self.signing.check_with(conn.mav)
+        return conn
 
     def _attach_reader(self) -> None:
         assert self.loop is not None
@@ -157,6 +186,7 @@ class Transport:
         self.closing = True
         self._reopen_task = self._poll_task = None
         self._detach_reader()
+        self.signing.save(0.0, force=True)
         if self.conn is not None:
             with contextlib.suppress(Exception):
                 self.conn.close()
@@ -195,7 +225,7 @@ class Transport:
                 continue
             if not msgs or msgs[0] is None:
                 break
-            self._deliver(msgs)
+            self._deliver(msgs, None if self._udp is None else self._udp.last_source)
         else:
             if self.loop is not None:
                 self.loop.call_soon(self._on_readable)  # more may be buffered
@@ -239,6 +269,8 @@ class Transport:
             return
         fn(self.packer)
         self.counters.sent += 1
+        if self.signing.enabled:
+            self.signing.save(time.monotonic())  # at most every STATE_SAVE_PERIOD_S
 
     def _write(self, data: bytes) -> None:
         if self.conn is not None:
