@@ -15,6 +15,7 @@ from collections import Counter
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim.autopilot.core import Autopilot
+from sim.autopilot.handlers import setup_signing_refusal
 from sim.autopilot.outbox import Outgoing
 from sim.config import SimConfig
 from sim.lockstep import LOCKSTEP_NAMES, Lockstep, control_name
@@ -127,10 +128,13 @@ class LinkPump:
             self.counters["rejected_unsigned"] += 1
             return
         if mtype == "SETUP_SIGNING":
-            if msg.target_system in (0, self.sysid) and msg.target_component in (0, 1):
-                key = bytes(msg.secret_key)
-                self.set_signing_key(None if not any(key) else key)
-                self.counters["setup_signing"] += 1
+            refusal = setup_signing_refusal(self.ap, msg, self.signing_key is not None)
+            if refusal is not None:
+                self.counters[refusal] += 1
+                return
+            key = bytes(msg.secret_key)
+            self.set_signing_key(None if not any(key) else key)
+            self.counters["setup_signing"] += 1
             return
         if mtype == "NAMED_VALUE_INT" and control_name(msg) in LOCKSTEP_NAMES:
             self.lockstep.control(msg, link_id)  # never subject to the loss fault

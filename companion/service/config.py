@@ -44,12 +44,29 @@ class HoverEstimatorConfig(Section):
 
 
 class ServiceConfig(Section):
-    # MAVLink connection as users know it: udpin:0.0.0.0:14540, udpout:HOST:PORT, tcp:HOST:PORT,
-    # or a serial device (/dev/ttyAMA0) with `baud`.
-    link_url: str = "udpin:0.0.0.0:14540"
+    # MAVLink connection as users know it: udpin:127.0.0.1:14540 (loopback: only this
+    # computer can reach the port), udpin:<interface address>:14540 for a real network link,
+    # udpout:HOST:PORT, tcp:HOST:PORT, or a serial device (/dev/ttyAMA0) with `baud`.
+    link_url: str = "udpin:127.0.0.1:14540"
     baud: Annotated[int, Field(gt=0)] = 921600
     source_system: Annotated[int, Field(ge=0, le=255)] = 0  # 0: the autopilot's system id
     source_component: Annotated[int, Field(ge=1, le=255)] = 191
+    # Who the autopilot is: only these ids are ever taken for it (docs/SAFETY.md 4).
+    autopilot_system_id: Annotated[int, Field(ge=1, le=255)] = 1
+    autopilot_component_id: Annotated[int, Field(ge=1, le=255)] = 1
+    # UDP: the address the autopilot sends from, "HOST:PORT"; empty: the source of its first
+    # HEARTBEAT (signed, when signing is on). The link sends there only.
+    autopilot_address: str = ""
+    # MAVLink 2 signing (docs/SAFETY.md 5): a key file (32 bytes, owner-only) or a passphrase
+    # (key = SHA-256 of it, as MAVProxy's `signing key`). Empty both: signing off.
+    signing_key_file: str = ""
+    signing_passphrase: str = ""
+    # Refuse unsigned frames (but RADIO_STATUS, ADSB_VEHICLE, COLLISION); default: on
+    # whenever a key is configured.
+    signing_required: bool | None = None
+    # Where the last signing timestamps are kept (owner-only); empty:
+    # $XDG_STATE_HOME/ibvs/signing-state.json.
+    signing_state_file: str = ""
     # Camera: sim://HOST:PORT (the stand-in), a device index, a V4L2 path, an RTSP/HTTP URL or
     # a video file.
     camera_source: str = "sim://127.0.0.1:5610"
@@ -119,6 +136,21 @@ class ServiceConfig(Section):
             raise ValueError(f"not keys of the safe envelope: {unknown}; the keys are: "
                              f"{', '.join(ENVELOPE)}")
         return names
+
+    @field_validator("autopilot_address")
+    @classmethod
+    def _host_port(cls, text: str) -> str:
+        if text:
+            host, sep, port = text.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"{text!r}: give HOST:PORT, e.g. 127.0.0.1:14580")
+        return text
+
+    @model_validator(mode="after")
+    def _one_signing_key(self) -> ServiceConfig:
+        if self.signing_key_file and self.signing_passphrase:
+            raise ValueError("give signing_key_file or signing_passphrase, not both")
+        return self
 
     @field_validator("link_url")
     @classmethod

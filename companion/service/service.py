@@ -160,7 +160,8 @@ class CompanionService:
         return 0
 
     async def start(self) -> None:
-        from companion.link.mavlink_link import LinkError, MavlinkLink
+        from companion.link.mavlink_link import LinkError
+        from companion.service.link_factory import link_for
 
         flight_log = self.ctx.flight_log = FlightLog(self.log_path, self.svc.log_flush_s)
         flight_log.header(
@@ -171,10 +172,8 @@ class CompanionService:
         self.frames.tracker = self.frames.make_tracker()
         if self.ctx.link is None:
             try:
-                self.ctx.link = MavlinkLink(self.svc.link_url, baud=self.svc.baud,
-                                            source_system=self.svc.source_system,
-                                            source_component=self.svc.source_component)
-            except ValueError as exc:  # a malformed connection string
+                self.ctx.link = link_for(self.svc)
+            except ValueError as exc:  # a malformed connection string, an unusable key
                 flight_log.close()
                 raise ServiceError(str(exc)) from None
         link = self.ctx.link

@@ -243,3 +243,20 @@ HANDLERS: dict[str, Handler] = {
     "FILE_TRANSFER_PROTOCOL": on_ftp,
     "REQUEST_DATA_STREAM": on_request_data_stream,
 }
+
+
+def setup_signing_refusal(ap: Autopilot, msg, keyed: bool) -> str | None:
+    """Why a SETUP_SIGNING is not honoured (a counter's name), or None to install its key.
+
+    As the autopilots do (docs/WIRE.md 5.3): addressed to us; once keyed, only when it is
+    itself signed with the current key (an unsigned one is a stranger's, even where
+    MAV_SIGN_CFG = 0 lets other unsigned traffic in); never while armed (ArduPilot refuses
+    then, and a key change in flight would cut the companion off).
+    """
+    if msg.target_system not in (0, ap.sysid) or msg.target_component not in (0, ap.COMPID):
+        return "setup_signing_not_for_us"
+    if keyed and not msg.get_signed():
+        return "setup_signing_refused_unsigned"
+    if ap.armed:
+        return "setup_signing_refused_armed"
+    return None

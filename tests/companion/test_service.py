@@ -74,10 +74,13 @@ class FakeAutopilot:
     commands: list = field(default_factory=list)
     statustexts: list = field(default_factory=list)
     named_floats: dict = field(default_factory=dict)
+    key: bytes | None = None  # MAVLink 2 signing key: sign everything, check what arrives
 
     def __post_init__(self) -> None:
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.port}",
                                                source_system=1, source_component=1)
+        if self.key is not None:
+            self.conn.setup_signing(self.key, sign_outgoing=True)
         self.t0 = time.monotonic()
         self._task: asyncio.Task | None = None
 
@@ -221,10 +224,11 @@ async def wait_for(predicate, timeout_s: float = 5.0, what: str = "condition") -
 
 
 class Harness:
-    def __init__(self, tmp_path, dialect="px4", params=None, control_socket=False, **overrides):
+    def __init__(self, tmp_path, dialect="px4", params=None, control_socket=False, key=None,
+                 **overrides):
         self.port = free_udp_port()
         self.cfg = make_config(tmp_path, self.port, **overrides)
-        self.ap = FakeAutopilot(self.port, dialect=dialect, params=params or {})
+        self.ap = FakeAutopilot(self.port, dialect=dialect, params=params or {}, key=key)
         self.camera = FakeCamera(self.cfg, self.ap)
         self.service = CompanionService(self.cfg, frame_source=self.camera,
                                         control_socket=control_socket)

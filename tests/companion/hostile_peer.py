@@ -1,0 +1,131 @@
+"""A stranger on the companion computer: sends MAVLink to the companion's UDP port from its own
+sockets, posing as the autopilot (system 1, component 1) or as another autopilot. Run as a
+process by tests/companion/test_link_trust.py; every loop is bounded in count and time.
+
+    python hostile_peer.py PORT MODE [--seconds S] [--count N] [--key-hex HEX]
+
+Modes: attq (ATTITUDE_QUATERNION tilted 40 degrees), hold (HEARTBEAT: PX4 HOLD, armed),
+old-attitude (ATTITUDE stamped 5 ms after boot), nan (ATTITUDE_QUATERNION of NaN),
+rogue-heartbeat (an autopilot's HEARTBEAT, ids from --sysid), flood (--count datagrams, each
+from a new source port), bind (try to bind PORT with SO_REUSEADDR and SO_REUSEPORT).
+Prints one JSON line: what it sent and what it received back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import socket
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+PX4_HOLD = (4 << 16) | (3 << 24)  # main mode AUTO, sub mode LOITER
+TILTED_Q = (math.cos(math.radians(20)), math.sin(math.radians(20)), 0.0, 0.0)
+
+
+def packer(sysid: int, compid: int, key: bytes | None) -> mavlink.MAVLink:
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+    return mav
+
+
+def message(mode: str, sysid: int) -> mavlink.MAVLink_message:
+    if mode == "attq":
+        return mavlink.MAVLink_attitude_quaternion_message(
+            int(time.monotonic() * 1000) & 0xFFFFFFFF, *TILTED_Q, 0.0, 0.0, 0.0)
+    if mode == "hold":
+        return mavlink.MAVLink_heartbeat_message(2, 12, 129 | 28, PX4_HOLD, 4, 3)
+    if mode == "old-attitude":
+        return mavlink.MAVLink_attitude_message(5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0)
+    if mode == "nan":
+        return mavlink.MAVLink_attitude_quaternion_message(
+            int(time.monotonic() * 1000) & 0xFFFFFFFF, *[math.nan] * 4, math.nan, 0.0, 0.0)
+    if mode in ("rogue-heartbeat", "flood"):
+        return mavlink.MAVLink_heartbeat_message(2, 12, 129, 0, 3, 3)
+    raise SystemExit(f"unknown mode {mode}")
+
+
+def drain(sock: socket.socket) -> int:
+    n = 0
+    while True:
+        try:
+            sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return n
+        n += 1
+
+
+def try_bind(port: int) -> dict:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    try:
+        s.bind(("127.0.0.1", port))
+    except OSError as exc:
+        return {"bound": False, "error": exc.strerror}
+    finally:
+        s.close()
+    return {"bound": True}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("port", type=int)
+    ap.add_argument("mode")
+    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--count", type=int, default=5000)
+    ap.add_argument("--rate-hz", type=float, default=200.0)
+    ap.add_argument("--sysid", type=int, default=1)
+    ap.add_argument("--key-hex", default="")
+    args = ap.parse_args()
+    if args.mode == "bind":
+        print(json.dumps(try_bind(args.port)))
+        return 0
+    key = bytes.fromhex(args.key_hex) if args.key_hex else None
+    dest = ("127.0.0.1", args.port)
+    mav = packer(args.sysid, 1, key)
+    sent = received = 0
+    deadline = time.monotonic() + max(args.seconds, 0.1)
+    if args.mode == "flood":
+        kept: list[socket.socket] = []  # the last few stay open to see if anything answers
+        for i in range(min(args.count, 20000)):
+            if time.monotonic() > deadline:
+                break
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setblocking(False)
+            s.sendto(message(args.mode, args.sysid).pack(mav), dest)
+            sent += 1
+            if i % 100 == 0 and len(kept) < 50:
+                kept.append(s)
+            else:
+                s.close()
+        time.sleep(0.5)
+        received = sum(drain(s) for s in kept)
+        for s in kept:
+            s.close()
+    else:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setblocking(False)
+        period = 1.0 / args.rate_hz
+        while time.monotonic() < deadline and sent < args.count:
+            s.sendto(message(args.mode, args.sysid).pack(mav), dest)
+            sent += 1
+            received += drain(s)
+            time.sleep(period)
+        time.sleep(0.3)
+        received += drain(s)
+        s.close()
+    print(json.dumps({"sent": sent, "received": received}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
