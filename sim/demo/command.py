@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import secrets
 from pathlib import Path
 
 EXIT_OK = 0
@@ -59,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wall-limit", type=float, default=900.0, metavar="S",
                         help="wall-time limit of the whole flight (default 900 s)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    parser.add_argument("--signing", action="store_true",
+                        help="fly over MAVLink 2 signed links (a fresh passphrase per flight; "
+                             "unsigned frames refused)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -87,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     options = {"realtime": args.realtime, "sim_limit_s": args.sim_limit,
                "wall_limit_s": args.wall_limit,
+               "signing_passphrase": secrets.token_hex(16) if args.signing else "",
                "say": lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
                                                  soft_wrap=True)}
     title = f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}"

@@ -45,6 +45,11 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
         # Set once on a vehicle used with the companion (FLIGHT-NOTES, ArduPilot specifics):
         # the thrust field is a thrust, and no angle boost on top of the companion's thrust.
         tables["autopilot"]["params"] = {"GUID_OPTIONS": 8, "ATC_ANGLE_BOOST": 0}
+    if spec.signing_passphrase:
+        tables["signing"] = {"passphrase": spec.signing_passphrase}
+        tables["autopilot"].setdefault("params", {})["MAV_SIGN_CFG"] = 1  # PX4: required
+        tables["service"].update(signing_passphrase=spec.signing_passphrase,
+                                 signing_state_file=str(out_dir / "companion" / "signing.json"))
     for name, values in spec.tables.items():
         base = tables
         for part in name.split("."):

@@ -39,6 +39,10 @@ class Orchestrator:
         self.conn = mavutil.mavlink_connection(
             f"udpin:127.0.0.1:{ports.gcs}", source_system=ORCHESTRATOR_IDS[0],
             source_component=ORCHESTRATOR_IDS[1])
+        if spec.signing_passphrase:
+            from companion.link.signing import key_from_passphrase
+
+            self.conn.setup_signing(key_from_passphrase(spec.signing_passphrase))
         self.telemetry = Telemetry(say)
         self.lockstep = False
         self._command_started = False

@@ -71,6 +71,9 @@ class FlightSpec:
     # Lockstep at wall-clock pace while a plan command runs (None: when a MAVLink loss or
     # delay fault is configured). See Orchestrator.ack.
     pace_commands: bool | None = None
+    # Non-empty: every MAVLink link signed with the key of this passphrase, unsigned frames
+    # refused (`ibvs demo --signing`; docs/SAFETY.md 5).
+    signing_passphrase: str = ""
     say: Callable[[str], None] | None = None  # progress lines (None: silent)
 
     def link_faults(self) -> bool:
