@@ -49,6 +49,13 @@ def format_link(snap: dict) -> list[str]:
     bad = {k: c[k] for k in ("bad_crc", "garbage", "other_systems") if c.get(k)}
     if bad:
         lines.append("  link noise: " + ", ".join(f"{k} {v}" for k, v in bad.items()))
+    refused = {k: c[k] for k in ("bad_signature", "foreign_autopilot_ids", "other_autopilots",
+                                 "invalid_values", "stamps_ahead", "stamps_behind") if c.get(k)}
+    signing = snap.get("signing")
+    lines.append("  signing: " + ("off" if signing is None else (
+        "required" if signing["required"] else "on, unsigned accepted")))
+    if refused:
+        lines.append("  refused: " + ", ".join(f"{k} {v}" for k, v in refused.items()))
     if snap.get("link_lost"):
         lines.append(f"  LINK LOST: {snap['link_lost']}")
     for sev, text in snap.get("statustexts", [])[-5:]:

@@ -304,3 +304,22 @@ def test_stays_stable_under_stress(stressed):
     print(f"{name}: error over the last 5 s: mean {err.mean():.3f} m, max {err.max():.3f} m")
     # bounded near the goal: stable (measured: latency 1-2 cm; gusts 0.19-0.26 m at worst)
     assert err.max() < 0.5
+
+
+def test_a_signed_flight_converges_and_every_frame_both_ways_is_signed(tmp_path_factory):
+    """`ibvs demo --signing`: the stand-in requires signatures (MAV_SIGN_CFG 1), the
+    companion refuses unsigned frames; the .tlog holds the frames both ways."""
+    result = fly(tmp_path_factory, "signed", signing_passphrase="correct horse battery")
+    assert_tuned_flight(scores(result))
+    assert result.flight_log is not None
+    data = result.flight_log.with_suffix(".tlog").read_bytes()
+    frames = signed = 0
+    pos = 0
+    while pos + 8 + 12 <= len(data):  # each record: 8-byte time, then one frame
+        frame = data[pos + 8:]
+        assert frame[0] == 0xFD, "a MAVLink 1 frame cannot be signed"
+        size = 12 + frame[1] + (13 if frame[2] & 0x01 else 0)
+        frames += 1
+        signed += frame[2] & 0x01
+        pos += 8 + size
+    assert frames > 1000 and signed == frames
