@@ -103,6 +103,8 @@ def main() -> int:
             s.setblocking(False)
             s.sendto(message(args.mode, args.sysid).pack(mav), dest)
             sent += 1
+            if i % 20 == 19:
+                time.sleep(0.002)  # a steady flood, not a burst the kernel drops
             if i % 100 == 0 and len(kept) < 50:
                 kept.append(s)
             else:

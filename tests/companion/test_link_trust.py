@@ -33,6 +33,13 @@ KEY = bytes(range(32))
 WRONG_KEY = bytes(range(1, 33))
 
 
+def harness(tmp_path: Path, **kwargs) -> Harness:
+    """The service and its fake autopilot; the attitude may be up to 1 s old (the envelope's
+    limit) before a failsafe, so a loaded test machine does not end the flight early: these
+    tests are about strangers, not timing."""
+    return Harness(tmp_path, **{"attitude_timeout_s": 1.0, **kwargs})
+
+
 def signing_overrides(tmp_path: Path) -> dict:
     key_file = tmp_path / "mavlink.key"
     fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
@@ -99,7 +106,7 @@ async def engaged(h: Harness) -> float:
 @pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "wrong-key"])
 async def test_spoofed_attitude_with_the_autopilots_ids_is_not_obeyed(tmp_path, signed):
     overrides = signing_overrides(tmp_path) if signed else {}
-    async with Harness(tmp_path, key=KEY if signed else None, **overrides) as h:
+    async with harness(tmp_path, key=KEY if signed else None, **overrides) as h:
         start = await engaged(h)
         seen = record_attitude(h)
         args = ["--key-hex", WRONG_KEY.hex()] if signed else []
@@ -120,7 +127,7 @@ async def test_spoofed_attitude_with_the_autopilots_ids_is_not_obeyed(tmp_path, 
 
 
 async def test_spoofed_heartbeat_hold_does_not_disengage(tmp_path):
-    async with Harness(tmp_path) as h:
+    async with harness(tmp_path) as h:
         await engaged(h)
         report = await hostile(h.port, "hold", "--seconds", "1.0", "--rate-hz", "50")
         assert report["sent"] > 20
@@ -131,7 +138,7 @@ async def test_spoofed_heartbeat_hold_does_not_disengage(tmp_path):
 
 @pytest.mark.parametrize("mode", ["old-attitude", "nan"])
 async def test_a_strangers_old_stamp_or_nan_changes_nothing(tmp_path, mode):
-    async with Harness(tmp_path) as h:
+    async with harness(tmp_path) as h:
         await engaged(h)
         link = h.service.ctx.link
         offset = await clock_offset(h)
@@ -142,7 +149,7 @@ async def test_a_strangers_old_stamp_or_nan_changes_nothing(tmp_path, mode):
 
 
 async def test_the_autopilots_own_nan_and_old_stamps_are_refused_and_counted(tmp_path):
-    h = Harness(tmp_path)
+    h = harness(tmp_path)
     h.ap.t0 -= 100.0  # booted 100 s ago: a stamp of 5 ms is far behind its clock
     async with h:
         start = await engaged(h)
@@ -172,7 +179,7 @@ async def test_a_rogue_early_heartbeat_is_never_adopted(tmp_path, signed):
     """The rogue talks first: as another autopilot (7/1) on an unsigned link, or with the
     autopilot's own ids 1/1 but unsigned on a signed link."""
     overrides = signing_overrides(tmp_path) if signed else {}
-    h = Harness(tmp_path, key=KEY if signed else None, **overrides)
+    h = harness(tmp_path, key=KEY if signed else None, **overrides)
     rogue = asyncio.create_task(hostile(h.port, "rogue-heartbeat", "--seconds", "6",
                                         "--rate-hz", "20", "--sysid", "1" if signed else "7"))
     await asyncio.sleep(1.0)  # the rogue's heartbeats queue up on the port first
@@ -191,7 +198,7 @@ async def test_a_rogue_early_heartbeat_is_never_adopted(tmp_path, signed):
 
 
 async def test_a_second_bind_of_the_port_fails_and_a_taken_port_is_a_clear_error(tmp_path):
-    async with Harness(tmp_path) as h:
+    async with harness(tmp_path) as h:
         report = await hostile(h.port, "bind")
         assert report == {"bound": False, "error": "Address already in use"}
     squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -207,7 +214,7 @@ async def test_a_second_bind_of_the_port_fails_and_a_taken_port_is_a_clear_error
 
 
 async def test_a_flood_from_new_source_ports_keeps_the_step_rate(tmp_path):
-    async with Harness(tmp_path) as h:
+    async with harness(tmp_path) as h:
         await engaged(h)
 
         def rate(since: float, until: float) -> float:
