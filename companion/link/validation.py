@@ -9,7 +9,6 @@ flying multicopter reports, so a real autopilot never trips them.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 MAX_ANGLE_RAD = 2 * math.pi + 0.01  # ATTITUDE angles (yaw may be reported in 0..2 pi)
@@ -20,59 +19,36 @@ MAX_POSITION_M = 1e6
 MAX_VELOCITY_M_S = 1000.0
 
 
-def _finite_within(values: tuple[float, ...], bound: float) -> bool:
-    return all(math.isfinite(v) and abs(v) <= bound for v in values)
-
-
-def _attitude(m: Any) -> str | None:
-    if not _finite_within((m.roll, m.pitch, m.yaw), MAX_ANGLE_RAD):
-        return "angles not finite or beyond 2 pi"
-    if not _finite_within((m.rollspeed, m.pitchspeed, m.yawspeed), MAX_RATE_RAD_S):
-        return "body rates not finite or beyond 100 rad/s"
-    return None
-
-
-def _attitude_quaternion(m: Any) -> str | None:
-    q = (m.q1, m.q2, m.q3, m.q4)
-    if not all(math.isfinite(v) for v in q):
-        return "quaternion not finite"
-    if abs(math.sqrt(sum(v * v for v in q)) - 1.0) > QUATERNION_NORM_TOLERANCE:
-        return "quaternion not of unit length"
-    if not _finite_within((m.rollspeed, m.pitchspeed, m.yawspeed), MAX_RATE_RAD_S):
-        return "body rates not finite or beyond 100 rad/s"
-    return None
-
-
-def _highres_imu(m: Any) -> str | None:
-    if not _finite_within((m.xacc, m.yacc, m.zacc), MAX_SPECIFIC_FORCE_M_S2):
-        return "accelerations not finite or beyond 100 g"
-    if not _finite_within((m.xgyro, m.ygyro, m.zgyro), MAX_RATE_RAD_S):
-        return "body rates not finite or beyond 100 rad/s"
-    return None
-
-
-def _local_position(m: Any) -> str | None:
-    if not _finite_within((m.x, m.y, m.z), MAX_POSITION_M):
-        return "position not finite or beyond 1000 km"
-    if not _finite_within((m.vx, m.vy, m.vz), MAX_VELOCITY_M_S):
-        return "velocity not finite or beyond 1000 m/s"
-    return None
-
-
-def _named_value_float(m: Any) -> str | None:
-    return None if math.isfinite(m.value) else "value not finite"
-
-
-CHECKS: dict[str, Callable[[Any], str | None]] = {
-    "ATTITUDE": _attitude,
-    "ATTITUDE_QUATERNION": _attitude_quaternion,
-    "HIGHRES_IMU": _highres_imu,
-    "LOCAL_POSITION_NED": _local_position,
-    "NAMED_VALUE_FLOAT": _named_value_float,
+RATES = ("rollspeed", "pitchspeed", "yawspeed")
+# type -> (fields, largest magnitude, what they are), each group checked in turn
+RANGES: dict[str, tuple[tuple[tuple[str, ...], float, str], ...]] = {
+    "ATTITUDE": ((("roll", "pitch", "yaw"), MAX_ANGLE_RAD, "angles beyond 2 pi"),
+                 (RATES, MAX_RATE_RAD_S, "body rates beyond 100 rad/s")),
+    "ATTITUDE_QUATERNION": ((("q1", "q2", "q3", "q4"), 1.0 + QUATERNION_NORM_TOLERANCE,
+                             "quaternion components beyond 1"),
+                            (RATES, MAX_RATE_RAD_S, "body rates beyond 100 rad/s")),
+    "HIGHRES_IMU": ((("xacc", "yacc", "zacc"), MAX_SPECIFIC_FORCE_M_S2,
+                     "accelerations beyond 100 g"),
+                    (("xgyro", "ygyro", "zgyro"), MAX_RATE_RAD_S,
+                     "body rates beyond 100 rad/s")),
+    "LOCAL_POSITION_NED": ((("x", "y", "z"), MAX_POSITION_M, "position beyond 1000 km"),
+                           (("vx", "vy", "vz"), MAX_VELOCITY_M_S,
+                            "velocity beyond 1000 m/s")),
+    "NAMED_VALUE_FLOAT": ((("value",), math.inf, "value"),),
 }
 
 
 def invalid_reason(msg: Any) -> str | None:
     """Why this decoded message cannot be true, or None when its values pass."""
-    check = CHECKS.get(msg.get_type())
-    return None if check is None else check(msg)
+    mtype = msg.get_type()
+    for fields, bound, what in RANGES.get(mtype, ()):
+        values = [getattr(msg, name) for name in fields]
+        if not all(math.isfinite(v) for v in values):
+            return f"{what.split(' beyond')[0]} not finite"
+        if any(abs(v) > bound for v in values):
+            return what
+    if mtype == "ATTITUDE_QUATERNION":
+        norm = math.sqrt(msg.q1 ** 2 + msg.q2 ** 2 + msg.q3 ** 2 + msg.q4 ** 2)
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            return "quaternion not of unit length"
+    return None
