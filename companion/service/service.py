@@ -177,7 +177,8 @@ class CompanionService:
         return 0
 
     async def start(self) -> None:
-        from companion.link.mavlink_link import LinkError, MavlinkLink
+        from companion.link.mavlink_link import LinkError
+        from companion.service.link_factory import link_for
 
         self._loop = asyncio.get_running_loop()
         flight_log = self.ctx.flight_log = FlightLog(
@@ -190,10 +191,8 @@ class CompanionService:
         self.frames.tracker = self.frames.make_tracker()
         if self.ctx.link is None:
             try:
-                self.ctx.link = MavlinkLink(self.svc.link_url, baud=self.svc.baud,
-                                            source_system=self.svc.source_system,
-                                            source_component=self.svc.source_component)
-            except ValueError as exc:  # a malformed connection string
+                self.ctx.link = link_for(self.svc)
+            except ValueError as exc:  # a malformed connection string, an unusable key
                 flight_log.close()
                 raise ServiceError(str(exc)) from None
         link = self.ctx.link

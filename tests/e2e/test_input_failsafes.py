@@ -64,7 +64,7 @@ def test_a_camera_that_dies_brings_the_vehicle_to_the_configured_hold_safely(cam
 
 
 ENVELOPE_HEIGHT_M = 1.0
-UNBOUNDED_CLIMB_M = 8.1  # the same flight without the limit (docs/SAFETY.md 8)
+UNBOUNDED_CLIMB_M = 8.1  # the same flight without the limit (docs/SAFETY.md 12)
 
 
 @pytest.fixture(scope="module")
