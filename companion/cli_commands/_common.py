@@ -4,7 +4,7 @@ Routing (docs/CONVENTIONS.md §5): when a companion runs (its control socket
 answers) a command goes through it (companion/client.py), because the companion owns the
 link; a `--connect` that would bind a local port (udpin/tcpin) or open a serial port is then
 refused, since it would steal part of the companion's stream. Otherwise the command opens the
-link itself (`--connect`, default udpin:0.0.0.0:14540) and closes it on exit.
+link itself (`--connect`, default udpin:127.0.0.1:14540) and closes it on exit.
 
 Exit codes and the lines that report outcomes: companion/cli_commands/outcomes.py.
 """
@@ -34,7 +34,7 @@ from companion.link.mavlink_link import CommandResult
 T = TypeVar("T")
 Forward = Callable[[CompanionClient], Awaitable[CommandResult]]
 
-DEFAULT_URL = "udpin:0.0.0.0:14540"
+DEFAULT_URL = "udpin:127.0.0.1:14540"  # loopback, as the companion: docs/SAFETY.md 4
 
 
 def add_link_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,7 +1,7 @@
 """`ibvs status`: what the autopilot (and the running companion, if any) reports.
 
 Through a running companion: its state (idle / ready / engaged / failsafe ...) and its view of
-the link. Without one: a short listen on --connect (default udpin:0.0.0.0:14540).
+the link. Without one: a short listen on --connect (default udpin:127.0.0.1:14540).
 """
 
 from __future__ import annotations

@@ -183,10 +183,10 @@ def _numbers(node: cv2.FileNode, where: str) -> np.ndarray:
         if node.isMap():
             data = node.getNode("data")
             if data.empty():
-                mat = node.mat()
-                if mat is None:
-                    raise CalibrationError(f"{where}: a matrix needs 'data' (or !!opencv-matrix)")
-                return np.asarray(mat, dtype=np.float64)
+                # Never FileNode.mat() here: on a malformed !!opencv-matrix (no `cols`, say)
+                # OpenCV's reader corrupts the heap (found by fuzzing). A well-formed one
+                # always has `data`, read below like any other.
+                raise CalibrationError(f"{where}: a matrix needs 'data' (rows, cols, data)")
             values = _numbers(data, f"{where}.data")
             rows, cols = node.getNode("rows"), node.getNode("cols")
             if not rows.empty() and not cols.empty():

@@ -2,7 +2,7 @@
 
 Accepted forms (pymavlink's, plus MAVSDK's `scheme://` spelling, which users also type):
 
-    udpin:0.0.0.0:14540     listen on a UDP port (PX4 SITL API link; what the companion uses)
+    udpin:127.0.0.1:14540   listen on a UDP port (PX4 SITL API link; what the companion uses)
     udpout:127.0.0.1:14580  send to a UDP port first (the autopilot learns our address)
     udp:...                 pymavlink's alias of udpin
     tcp:127.0.0.1:5760      connect to a TCP server (ArduPilot SITL SERIAL0)

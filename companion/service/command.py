@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="companion config (TOML; default: configs/companion_default.toml)")
     parser.add_argument("--connect", metavar="URL",
                         help="MAVLink connection (overrides service.link_url), e.g. "
-                             "udpin:0.0.0.0:14540, udpout:127.0.0.1:14580, /dev/ttyAMA0")
+                             "udpin:127.0.0.1:14540, udpout:127.0.0.1:14580, /dev/ttyAMA0")
     parser.add_argument("--baud", type=int, help="serial baud rate (overrides service.baud)")
     parser.add_argument("--camera", metavar="SOURCE",
                         help="camera source (overrides service.camera_source): sim://HOST:PORT, "

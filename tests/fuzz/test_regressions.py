@@ -33,12 +33,16 @@ def test_an_include_of_a_fifo_does_not_block(tmp_path):
         read_toml(cfg)
 
 
+def _sparse_file(path, size: int = 64 << 20):
+    """A file of `size` bytes that costs no disk (sparse)."""
+    with open(path, "wb") as fh:
+        fh.truncate(size)
+    return path
+
+
 def test_a_huge_config_file_is_refused_unread(tmp_path):
-    big = tmp_path / "big.toml"
-    with open(big, "wb") as fh:
-        fh.truncate(64 << 20)  # sparse: costs no disk
     with pytest.raises(ConfigError, match="larger than"):
-        read_toml(big)
+        read_toml(_sparse_file(tmp_path / "big.toml"))
 
 
 def test_deeply_nested_toml_is_a_config_error(tmp_path):
@@ -56,11 +60,8 @@ def test_a_nul_byte_in_an_include_name_is_a_config_error(tmp_path):
 
 
 def test_a_calibration_file_that_is_a_device_or_huge_is_refused(tmp_path):
-    big = tmp_path / "big.yaml"
-    with open(big, "wb") as fh:
-        fh.truncate(64 << 20)
     with pytest.raises(CalibrationError, match="larger than"):
-        load_calibration(big)
+        load_calibration(_sparse_file(tmp_path / "big.yaml"))
 
 
 def test_a_header_larger_than_the_camera_is_refused_before_its_payload():
@@ -103,3 +104,17 @@ def test_a_blob_is_never_measured_outside_its_own_pixels():
             x0, y0, x1, y1 = blob.bbox
             assert x0 - 1 <= blob.x_px <= x1 + 1 and y0 - 1 <= blob.y_px <= y1 + 1, blob
     assert all(b.rejected for b in blobs if not -0.5 <= b.y_px <= 119.5)
+
+
+def test_a_malformed_opencv_matrix_is_an_error_not_heap_corruption(tmp_path):
+    """An !!opencv-matrix without `cols` and without `data`: OpenCV's FileNode.mat() on such a
+    node corrupted the heap (free(): invalid next size) within a few hundred reads, killing
+    the process; the loader must refuse it by name without asking OpenCV for the matrix."""
+    path = tmp_path / "calib.yaml"
+    path.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+                    "camera_matrix: !!opencv-matrix\n   rows: 3\n   colr: 3\n   dt: d\n"
+                    "   t:aad [ 250.0, 0.0, 319.5, 0.0, 250.0, 239.5, 0.0, 0.0, 1.0 ]\n"
+                    "distortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n")
+    for _ in range(300):  # the corruption showed up after a few hundred reads
+        with pytest.raises(CalibrationError, match="camera_matrix"):
+            load_calibration(path)
