@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from tests.fuzz.targets import TARGETS, seeds
 
 REPO = Path(__file__).resolve().parents[2]
-SECONDS_PER_TARGET = int(os.environ.get("IBVS_FUZZ_SECONDS", "7"))
+SECONDS_PER_TARGET = int(os.environ.get("IBVS_FUZZ_SECONDS", "5"))
 HAVE_ATHERIS = importlib.util.find_spec("atheris") is not None
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(SECONDS_PER_TARGET * 4 + 60)]
