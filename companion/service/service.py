@@ -163,6 +163,15 @@ class CompanionService:
     def stop(self) -> None:
         self._stop.set()
 
+    @property
+    def stopping(self) -> bool:
+        """stop() was called or shutdown began: the service's loops end at their next check."""
+        return self._stop.is_set()
+
+    def adopt_task(self, task: asyncio.Task) -> None:
+        """A task the service owns from now on: shutdown cancels it with its own."""
+        self._tasks.append(task)
+
     async def run(self, duration_s: float | None = None) -> int:
         """Run until stopped (or for `duration_s` of wall time). Returns an exit code."""
         await self.start()

@@ -110,10 +110,10 @@ async def test_shutdown_is_bounded_when_a_task_ignores_its_cancel(tmp_path, monk
 
     async with Harness(tmp_path) as h:
         rogue = asyncio.create_task(stubborn(), name="stubborn")
-        h.service._tasks.append(rogue)
+        h.service.adopt_task(rogue)
         await _iterations(2)  # it runs and waits (a task cancelled before it starts just ends)
         await h.service.shutdown()  # returns although `rogue` ignored its cancel
         assert not rogue.done()
-        assert h.service._stop.is_set()  # the service's own loops end on this flag
+        assert h.service.stopping  # the service's own loops end on this flag
         release.set()
         await wait_within(rogue, 5.0)

@@ -164,11 +164,16 @@ class FakeAutopilot:
     def start(self) -> None:
         self._task = asyncio.create_task(self.run())
 
-    async def stop(self) -> None:
+    async def fall_silent(self) -> None:
+        """Stop answering and sending (its socket stays open), as a hung autopilot would."""
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
+            self._task = None
+
+    async def stop(self) -> None:
+        await self.fall_silent()
         self.conn.close()
 
 
@@ -721,11 +726,7 @@ async def test_frame_to_setpoint_latency_is_reported(tmp_path):
 async def test_heartbeat_lost_stops_commanding(tmp_path):
     async with Harness(tmp_path, heartbeat_timeout_s=0.5) as h:
         assert (await h.engage()).accepted
-        task = h.ap._task
-        task.cancel()  # the autopilot falls silent (the fake's task stops, its socket stays)
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        h.ap._task = None
+        await h.ap.fall_silent()
         await wait_for(lambda: h.service.machine.state == sm.State.WAITING_FOR_AUTOPILOT, 3.0,
                        "heartbeat lost")
         assert "heartbeat lost" in h.service.machine.reason
@@ -831,7 +832,7 @@ async def _scripted_lockstep_run(tmp_path) -> list[str]:
                 service.stop()
         service.tick_hooks.append(script)
         try:
-            await wait_for(lambda: service._stop.is_set(), 60.0, "the scripted run")
+            await wait_for(lambda: service.stopping, 60.0, "the scripted run")
             results = [task.result() for task in tasks]
             assert results[-1].accepted, results[-1].message
         finally:
