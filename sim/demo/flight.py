@@ -54,7 +54,8 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     for sub in ("truth", "companion"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    ports, defaults = choose_ports(spec.prefer_default_ports)
+    ports, defaults = ((spec.ports, True) if spec.ports is not None
+                       else choose_ports(spec.prefer_default_ports))
     if not defaults:
         say(f"default ports busy (a SITL or ground station?): using {ports.describe()}")
     sock_dir = Path(tempfile.mkdtemp(prefix="ibvs-demo-"))

@@ -34,6 +34,9 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
                                      0.0]},
         "service": {
             "link_url": f"udpin:127.0.0.1:{ports.companion}",
+            # where the stand-in's API link sends from: nobody else is taken for it, not even
+            # a stranger who talks first (docs/SAFETY.md 4)
+            "autopilot_address": f"127.0.0.1:{ports.api_bind}",
             "camera_source": f"sim://127.0.0.1:{ports.frames}",
             "clock": "realtime" if spec.realtime else "lockstep",
             "log_dir": str(out_dir / "companion"),

@@ -69,6 +69,8 @@ class FlightSpec:
     sim_limit_s: float = 240.0
     wall_limit_s: float = 600.0
     prefer_default_ports: bool = True
+    # Exactly these ports (a test that must know them before the flight starts); None: chosen
+    ports: Ports | None = None
     # Lockstep at wall-clock pace while a plan command runs (None: when a MAVLink loss or
     # delay fault is configured). See Orchestrator.ack.
     pace_commands: bool | None = None

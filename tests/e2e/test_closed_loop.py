@@ -9,6 +9,10 @@ and its scoring rules (sim/scoring.py).
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -323,3 +327,43 @@ def test_a_signed_flight_converges_and_every_frame_both_ways_is_signed(tmp_path_
         signed += frame[2] & 0x01
         pos += 8 + size
     assert frames > 1000 and signed == frames
+
+
+# ------------------------------------------------------------ strangers on the MAVLink port
+
+HOSTILE = Path(__file__).resolve().parents[1] / "companion" / "hostile_peer.py"
+
+
+def _truth_until(path: Path, t_end: float) -> list[bytes]:
+    lines = path.read_bytes().split(b"\n")
+    return [lines[0]] + [ln for ln in lines[1:] if ln and float(ln.split(b",", 1)[0]) <= t_end]
+
+
+def test_strangers_on_the_companions_port_change_nothing(tmp_path_factory, px4_tuned):
+    """Three processes pose as the autopilot on the real `ibvs run`'s UDP port for the whole
+    flight, from take-off on (before the companion has heard its autopilot): tilted
+    ATTITUDE_QUATERNION, a HEARTBEAT in HOLD, NaN attitudes, with the autopilot's ids. The
+    companion pins the stand-in's address, so the flight is the unattacked one, row for row
+    of the ground truth up to the end of its plan."""
+    from sim.demo.ports import choose_ports
+
+    ports, _ = choose_ports(prefer_defaults=False)
+    attackers = [subprocess.Popen([sys.executable, str(HOSTILE), str(ports.companion), mode,
+                                   "--seconds", "120", "--rate-hz", "50"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                 for mode in ("attq", "hold", "nan")]
+    try:
+        attacked = fly(tmp_path_factory, "px4_attacked", dialect="px4", ports=ports)
+    finally:
+        for proc in attackers:  # ours, by PID
+            proc.terminate()
+        for proc in attackers:
+            proc.wait(timeout=10)
+    assert all(proc.returncode is not None for proc in attackers)
+    assert_tuned_flight(scores(attacked))
+    # the attack reached the companion, which refused it (and said so)
+    said = (attacked.out_dir / "companion.out").read_text(errors="replace")
+    assert "refused messages carrying the autopilot's ids" in said
+    end = max(px4_tuned.plan_times.values()) - 0.2
+    assert max(attacked.plan_times.values()) == max(px4_tuned.plan_times.values())
+    assert _truth_until(attacked.truth_csv, end) == _truth_until(px4_tuned.truth_csv, end)
