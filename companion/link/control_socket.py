@@ -361,6 +361,7 @@ def register_link_commands(server: ControlServer, link: Any,
     """Forward mode / arm / disarm / takeoff / param_get / link_status to a `MavlinkLink`.
 
     The service may register its own handlers instead (for example to disengage first).
+    Their arguments arrive checked and typed by the server (`OP_ARGS`), defaults filled in.
     """
 
     async def ready() -> None:
@@ -376,7 +377,7 @@ def register_link_commands(server: ControlServer, link: Any,
 
     async def mode(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        name = ModeArgs.model_validate(args).name
+        name = args["name"]  # checked by the server against OP_ARGS
         from companion.link.modes import ModeError
         try:
             return (await link.set_mode(name)).to_dict()
@@ -385,19 +386,18 @@ def register_link_commands(server: ControlServer, link: Any,
 
     async def arm(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        return (await link.arm(force=ForceArgs.model_validate(args).force)).to_dict()
+        return (await link.arm(force=args["force"])).to_dict()
 
     async def disarm(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        return (await link.disarm(force=ForceArgs.model_validate(args).force)).to_dict()
+        return (await link.disarm(force=args["force"])).to_dict()
 
     async def takeoff(args: dict[str, Any]) -> dict[str, Any]:
         await ready()
-        alt = TakeoffArgs.model_validate(args).alt_m
-        return (await link.takeoff(alt)).to_dict()
+        return (await link.takeoff(args["alt_m"])).to_dict()
 
     async def param_get(args: dict[str, Any]) -> dict[str, Any]:
-        name = ParamArgs.model_validate(args).name
+        name = args["name"]
         await ready()
         from companion.link.mavlink_link import ParamTimeout
         try:
