@@ -189,6 +189,19 @@ class EstimatorConfig(Section):
     input_gain_reapply_change: PositiveFloat = 0.15  # a new estimate this far off is applied
 
 
+class ApproachConfig(Section):
+    """The approach reference (an extension beyond the paper, docs/SHAPING.md): the law tracks
+    the feature of a straight flight from the engagement point to the goal, timed so that its
+    own peaks stay `margin` of these limits. Off: the paper's fixed goal q*."""
+
+    enabled: bool = False
+    max_speed_horizontal_m_s: PositiveFloat = 2.0
+    max_speed_vertical_m_s: PositiveFloat = 1.5
+    max_acceleration_m_s2: PositiveFloat = 1.5
+    margin: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.6
+    min_duration_s: PositiveFloat = 1.0
+
+
 # ---------------------------------------------------------------------------------- vehicle
 
 
@@ -234,6 +247,7 @@ class ControlConfig(Section):
     goal: GoalConfig
     gains: GainsConfig
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+    approach: ApproachConfig = Field(default_factory=ApproachConfig)
     vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
 

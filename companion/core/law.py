@@ -8,6 +8,13 @@ Modified:     eps = W - k Q0^-1 delta
               U   = sigma Q delta - W <W, eta> - k Q0^-1 Q W - c eps - k [Q0^-1, Omega_x] delta
 Both:         F = rhohat m dhat U,   dhat' = -dhat <eta, W>,   rhohat' = -lambda <U, eps>
 
+Tracking a moving reference q_r(t) instead of the fixed q* (an extension, docs/SHAPING.md):
+delta = q - R^T q_r, the planned image flow w_r enters the velocity reference, and U gains
+the reference's feed-forward (K = k for Theorem 4.1, k Q0^-1 for the modified law):
+              eps = W - K delta - w_r
+              U  += - K R^T q_r' + R^T w_r'     (everything else as above)
+With q_r constant (w_r = 0, q_r' = 0) both laws are exactly the paper's.
+
 In the modified law the eps inside U and inside the adaptation is eps_mod: only then do the
 terms of dL/dt cancel (docs/DECISIONS.md derives it). Its Lyapunov function is the paper's
 with eps_mod, and its derivative is -k sigma delta^T Q Q0^-1 delta - c |eps_mod|^2, which is
@@ -69,6 +76,15 @@ class AdaptiveState:
 
 
 @dataclass(frozen=True)
+class ReferenceRates:
+    """A moving reference's rates in the body frame: R^T q_r', R^T w_r and R^T w_r'."""
+
+    feature_rate: np.ndarray  # R^T dq_r/dt
+    flow: np.ndarray  # R^T w_r, the planned W
+    flow_rate: np.ndarray  # R^T dw_r/dt
+
+
+@dataclass(frozen=True)
 class LawTerms:
     U: np.ndarray  # the control direction; F = rhohat m dhat U
     eps: np.ndarray  # the velocity error (eps or eps_mod)
@@ -84,8 +100,10 @@ def compute_law(
     eta_body: np.ndarray,
     omega_body: np.ndarray | None = None,
     Q0_inv: np.ndarray | None = None,
+    reference: ReferenceRates | None = None,
 ) -> LawTerms:
-    """U and eps of the selected law. Omega matters only for the modified law's commutator."""
+    """U and eps of the selected law. Omega matters only for the modified law's commutator;
+    `reference` adds a moving reference's feed-forward (None: the fixed goal of the paper)."""
     delta = np.asarray(delta, float)
     W = np.asarray(W, float)
     Q = np.asarray(Q, float)
@@ -93,13 +111,19 @@ def compute_law(
     WWeta = W * float(W @ eta)
     if gains.law == "theorem41":
         eps = W - gains.k * delta
+        if reference is not None:
+            eps = eps - reference.flow
         U = gains.sigma * (Q @ delta) - WWeta - gains.k * (Q @ W) - gains.c * eps
+        if reference is not None:
+            U = U - gains.k * reference.feature_rate + reference.flow_rate
     else:
         if Q0_inv is None:
             raise CoreError("the modified law needs Q0^-1 (the goal's Q)")
         Q0i = np.asarray(Q0_inv, float)
         Q0i_delta = Q0i @ delta
         eps = W - gains.k * Q0i_delta
+        if reference is not None:
+            eps = eps - reference.flow
         # k Q0^-1 Q W + k [Q0^-1, Omega_x] delta, with the commutator expanded as
         # Q0^-1 (Omega x delta) - Omega x (Q0^-1 delta), grouped to save a product
         inner = Q @ W
@@ -109,6 +133,8 @@ def compute_law(
             U = gains.sigma * (Q @ delta) - WWeta - gains.c * eps - gains.k * (Q0i @ inner - cross3(om, Q0i_delta))
         else:
             U = gains.sigma * (Q @ delta) - WWeta - gains.c * eps - gains.k * (Q0i @ inner)
+        if reference is not None:
+            U = U - gains.k * (Q0i @ reference.feature_rate) + reference.flow_rate
     # Every input enters U (0 * inf is NaN too), so checking the outputs catches any bad input.
     if not (np.isfinite(U).all() and np.isfinite(eps).all()):
         raise NonFiniteInput(f"law inputs are not finite: delta={delta}, W={W}, Q={Q.tolist()}")

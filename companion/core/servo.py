@@ -37,6 +37,7 @@ import numpy as np
 from companion.core import features as feat
 from companion.core import input_gain as gain_id
 from companion.core import law
+from companion.core import reference as ref
 from companion.core.actuation import (
     ActuationLimits,
     AttitudeCommand,
@@ -134,6 +135,7 @@ class ServoState:
     t_integrated: float | None = None  # dhat and rhohat are integrated up to this time
     gain: gain_id.InputGainState = gain_id.InputGainState()
     input_gain_applied: float | None = None  # the a whose 1/a rhohat was set to
+    plan: ref.ApproachPlan | None = None  # the approach reference, from the first engaged frame
 
 
 @dataclass(frozen=True)
@@ -176,12 +178,19 @@ class ServoTask:
     trim_compensation: bool = False  # subtract m trim from F (the frame's trim_xy)
     input_gain: gain_id.InputGainParams | None = None  # None: no identification
     input_gain_reapply_change: float = 0.15  # relative change of a that sets rhohat again
+    # The approach reference (an extension, docs/SHAPING.md): None tracks the fixed goal q*
+    # as the paper does; otherwise the law tracks a planned straight, speed-limited approach
+    # over these targets (NED, the layout q* comes from) until the plan ends.
+    approach: ref.ApproachLimits | None = None
+    targets_ned: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         check_flow_form(self.flow)
         check_cutoff(self.flow_lowpass_hz)
         if self.yaw_mode not in YAW_MODES:
             raise CoreError(f"yaw mode must be one of {YAW_MODES}, got {self.yaw_mode!r}")
+        if self.approach is not None and self.targets_ned is None:
+            raise CoreError("the approach reference needs the targets' positions")
 
     def initial_state(self) -> ServoState:
         return ServoState(adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0))
@@ -239,6 +248,7 @@ class ServoTask:
         gain, adaptive, applied, lowpass = (state.gain, state.adaptive, state.input_gain_applied,
                                             state.lowpass)
         newly_applied = None
+        plan = state.plan
         try:
             est = flow_between(self.flow, state.latest, rec)
             if est is None:
@@ -256,8 +266,12 @@ class ServoTask:
                 # use in the body.
                 lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
                 W = rec.R.T @ W_A
-            terms = law.compute_law(self.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
-                                    self.goal.Q0_inv)
+            if self.approach is not None and plan is None:
+                plan = ref.plan_approach(self.targets_ned, x.rays_body @ rec.R.T, self.goal,
+                                         rec.t_s, self.approach)
+            delta, rates = self._tracking_error(plan, rec)
+            terms = law.compute_law(self.gains, delta, W, rec.Q, rec.eta_body, rec.omega,
+                                    self.goal.Q0_inv, rates)
             F = law.force(adaptive, terms, self.mass_kg)
             if self.trim_compensation:
                 # Cancel the thrust axis's tilt: the actual force is the commanded one plus m trim.
@@ -266,16 +280,30 @@ class ServoTask:
                                     self.limits)
         except CoreError as exc:
             state = replace(state, latest=rec, gain=gain, adaptive=adaptive,
-                            input_gain_applied=applied, lowpass=lowpass)
+                            input_gain_applied=applied, lowpass=lowpass, plan=plan)
             return state, FrameOutcome(rec, targets_visible=True, input_gain=newly_applied,
                                        fault=ServoFault(FaultKind.NON_FINITE_LAW,
                                                         f"non-finite numbers in the law ({exc})"))
         rec = replace(rec, W_body=W, terms=terms, command=cmd)
         state = replace(state, latest=rec, gain=gain, adaptive=adaptive, input_gain_applied=applied,
                         lowpass=lowpass, held_thrust_ned=cmd.thrust_ned,
-                        frame_hover_u=x.hover_thrust)
+                        frame_hover_u=x.hover_thrust, plan=plan)
         return state, FrameOutcome(rec, targets_visible=True, input_gain=newly_applied,
                                    lyapunov_measurable=law.lyapunov_measurable(self.gains, terms))
+
+    @staticmethod
+    def _tracking_error(plan: ref.ApproachPlan | None, rec: FrameRecord
+                        ) -> tuple[np.ndarray, law.ReferenceRates | None]:
+        """delta against the reference at the frame's time, and the reference's rates in the
+        body frame; once the plan is over (or without one), the paper's delta to q*."""
+        if plan is None:
+            return rec.delta, None
+        r = ref.reference_at(plan, rec.t_s)
+        if r.finished:
+            return rec.delta, None
+        RT = rec.R.T
+        return rec.q - RT @ r.q_A, law.ReferenceRates(feature_rate=RT @ r.q_rate_A,
+                                                     flow=RT @ r.W_A, flow_rate=RT @ r.W_rate_A)
 
     def _gain_to_apply(self, gain: gain_id.InputGainState, applied: float | None) -> float | None:
         """a = dhat/d once identified, unless rhohat was already set from an estimate this
@@ -307,7 +335,7 @@ class ServoTask:
         return replace(
             state, adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0),
             lowpass=LowPassState(), latest=None, held_thrust_ned=None, t_integrated=x.t_s,
-            gain=gain_id.InputGainState(), input_gain_applied=None,
+            gain=gain_id.InputGainState(), input_gain_applied=None, plan=None,
             yaw_ref=self.yaw_rad if self.yaw_mode == "fixed" else x.current_yaw,
         )
 

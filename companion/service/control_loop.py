@@ -29,6 +29,7 @@ from companion.core import features as feat
 from companion.core import hover_estimator as hover
 from companion.core import input_gain as gain_id
 from companion.core import law
+from companion.core import reference as ref
 from companion.core import trim_estimator as trim
 from companion.core.actuation import ActuationLimits, AttitudeCommand, yaw_of
 from companion.core.faults import ServoFault
@@ -120,6 +121,9 @@ class LoopSettings:
     # Input-gain identification (an extension beyond the paper, docs/GAINS.md 4a).
     input_gain: gain_id.InputGainParams | None = None
     input_gain_reapply_change: float = 0.15
+    # The approach reference (an extension beyond the paper, docs/SHAPING.md); None: off.
+    approach: ref.ApproachLimits | None = None
+    targets_ned: np.ndarray | None = None
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -167,7 +171,21 @@ class LoopSettings:
                 min_excitation=cfg.estimator.input_gain_min_excitation,
             ) if cfg.estimator.input_gain_from_imu else None,
             input_gain_reapply_change=cfg.estimator.input_gain_reapply_change,
+            approach=_approach_limits(cfg.approach),
+            targets_ned=points,
         )
+
+
+def _approach_limits(cfg) -> ref.ApproachLimits | None:
+    """The approach reference's limits from `[approach]` (None when it is off)."""
+    if not cfg.enabled:
+        return None
+    return ref.ApproachLimits(
+        max_speed_horizontal_m_s=cfg.max_speed_horizontal_m_s,
+        max_speed_vertical_m_s=cfg.max_speed_vertical_m_s,
+        max_acceleration_m_s2=cfg.max_acceleration_m_s2, margin=cfg.margin,
+        min_duration_s=cfg.min_duration_s,
+    )
 
 
 def _goal_as_measured(cfg, goal_ned: np.ndarray) -> feat.GoalFeature:
@@ -211,6 +229,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         rhohat_bounds=s.rhohat_bounds, q_min_eigenvalue=s.q_min_eigenvalue,
         yaw_mode=s.yaw_mode, yaw_rad=s.yaw_rad, trim_compensation=s.trim_compensation,
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
+        approach=s.approach, targets_ned=s.targets_ned,
     )
 
 

@@ -1,0 +1,194 @@
+"""The approach reference: the feature a direct, speed-limited flight to the goal would see.
+
+An extension beyond the paper (docs/SHAPING.md derives it). Left to itself the law drives
+the feature error straight to zero in image space, and the spherical centroid's straight
+line is not the vehicle's: off the pattern's axis the error reads "too close", and the
+vehicle climbs before it descends. Instead of detuning the law, the servo tracks a moving
+reference q_r(t): the feature seen from a virtual camera that flies a straight line from
+where the vehicle engaged to the goal, on a minimum-jerk time law whose duration keeps the
+planned speeds and acceleration a margin inside the pilot's envelope. When the plan ends
+the reference is q*_A itself and the law is the paper's, unchanged.
+
+Frames and units: NED inertial (the floor at the targets' z), metres, seconds on the
+autopilot clock; q and Q inertial here (the servo rotates them into the body frame);
+W = V / h with h the height above the floor (the paper's W, inertial).
+
+What the plan uses: the targets' layout (the same configuration that gives q*), the rays of
+the engagement frame and the attitude there. From them, the engagement position follows by
+linear least squares (the pattern's size fixes the scale). Both ends are exact: the
+reference starts at the measured feature and ends at q*_A, whatever the measurement's
+noise or the goal feature's bias (a residual, blended out linearly along the plan).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.errors import CoreError, DegenerateTargets, require_finite
+from companion.core.features import E3, GoalFeature
+
+# Minimum jerk s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5: its peak speed is 15/8 of the mean
+# and its peak acceleration 10 / sqrt(3) times D / T^2.
+MIN_JERK_PEAK_SPEED = 15.0 / 8.0
+MIN_JERK_PEAK_ACCELERATION = 10.0 / math.sqrt(3.0)
+
+
+@dataclass(frozen=True)
+class ApproachLimits:
+    """The envelope a plan is timed for (SI units). The plan's own peaks are `margin` of
+    these, leaving the rest for the tracking error and disturbances."""
+
+    max_speed_horizontal_m_s: float = 2.0
+    max_speed_vertical_m_s: float = 1.5
+    max_acceleration_m_s2: float = 1.5
+    margin: float = 0.6
+    min_duration_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("max_speed_horizontal_m_s", "max_speed_vertical_m_s",
+                     "max_acceleration_m_s2", "min_duration_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise CoreError(f"approach limit {name} must be positive and finite, got {value!r}")
+        if not (math.isfinite(self.margin) and 0 < self.margin <= 1):
+            raise CoreError(f"approach margin must be in (0, 1], got {self.margin!r}")
+
+
+@dataclass(frozen=True)
+class ApproachPlan:
+    """A straight line from `start_ned` to `goal_ned`, flown on a minimum-jerk time law."""
+
+    t0_s: float
+    duration_s: float
+    start_ned: np.ndarray  # (3,) the engagement position the frame's rays imply
+    goal_ned: np.ndarray  # (3,)
+    points_ned: np.ndarray  # (n, 3) the targets
+    start_residual_A: np.ndarray  # measured q at engagement minus the model's
+    goal_residual_A: np.ndarray  # q*_A minus the model's q at the goal
+    floor_z: float
+
+    def peak_speeds(self) -> tuple[float, float]:
+        """(horizontal, vertical) peak speeds of the plan itself, m/s."""
+        d = self.goal_ned - self.start_ned
+        scale = MIN_JERK_PEAK_SPEED / self.duration_s
+        return float(np.hypot(d[0], d[1]) * scale), float(abs(d[2]) * scale)
+
+
+@dataclass(frozen=True)
+class FeatureReference:
+    """The reference at one time: inertial frame, per second."""
+
+    q_A: np.ndarray  # q_r
+    q_rate_A: np.ndarray  # dq_r/dt
+    W_A: np.ndarray  # the planned image flow V / h
+    W_rate_A: np.ndarray  # its time derivative
+    progress: float  # s in [0, 1]; 1: the plan is over, q_r = q*_A
+
+    @property
+    def finished(self) -> bool:
+        return self.progress >= 1.0
+
+
+def min_jerk(tau: float) -> tuple[float, float, float]:
+    """s, ds/dtau, d2s/dtau2 of the minimum-jerk profile at tau (clipped to [0, 1])."""
+    if tau <= 0.0:
+        return 0.0, 0.0, 0.0
+    if tau >= 1.0:
+        return 1.0, 0.0, 0.0
+    t2 = tau * tau
+    s = t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2)
+    ds = 30.0 * t2 * (1.0 - 2.0 * tau + t2)
+    dds = 60.0 * tau * (1.0 - 3.0 * tau + 2.0 * t2)
+    return s, ds, dds
+
+
+def feature_at(points_ned: np.ndarray, position_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(q, Q) seen from a position, inertial frame (the ideal spherical camera, eqs. 9, 11)."""
+    rel = np.asarray(points_ned, float) - np.asarray(position_ned, float)
+    p = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    cos_alpha = p @ E3
+    Q = cos_alpha.sum() * np.eye(3) - (p * cos_alpha[:, None]).T @ p
+    return p.sum(axis=0), Q
+
+
+def position_from_rays(points_ned: np.ndarray, rays_A: np.ndarray) -> np.ndarray:
+    """The camera position whose rays to the (horizontal) pattern are `rays_A` (inertial unit
+    rays, one per target, same order), by linear least squares.
+
+    Each target satisfies P_i = X + h p_i / <p_i, e3> with h the height above the floor; its
+    horizontal components are linear in (X_x, X_y, h).
+    """
+    points = np.asarray(points_ned, float)
+    rays = np.asarray(rays_A, float)
+    require_finite("rays for the approach plan", rays)
+    if rays.shape != points.shape:
+        raise CoreError(f"need one ray per target: {rays.shape} rays for {points.shape} targets")
+    down = rays @ E3
+    if down.min() <= 0.0:
+        raise DegenerateTargets("a ray to a target points at or above the horizon")
+    Y = rays[:, :2] / down[:, None]
+    n = len(points)
+    A = np.zeros((2 * n, 3))
+    A[0::2, 0] = 1.0
+    A[1::2, 1] = 1.0
+    A[0::2, 2] = Y[:, 0]
+    A[1::2, 2] = Y[:, 1]
+    b = points[:, :2].reshape(-1)
+    (x, y, h), *_ = np.linalg.lstsq(A, b, rcond=None)
+    if not (math.isfinite(h) and h > 0.0):
+        raise DegenerateTargets(f"the rays put the camera {h:.3g} m above the floor")
+    return np.array([x, y, float(points[:, 2].mean()) - h])
+
+
+def plan_approach(points_ned: np.ndarray, rays_A: np.ndarray, goal: GoalFeature, t0_s: float,
+                  limits: ApproachLimits) -> ApproachPlan:
+    """The plan from the engagement frame (its inertial rays, at its exposure time t0_s)."""
+    points = np.asarray(points_ned, float)
+    if np.ptp(points[:, 2]) > 1e-9:
+        raise CoreError("the approach plan needs the targets on one horizontal floor")
+    rays = np.asarray(rays_A, float)
+    rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    start = position_from_rays(points, rays)
+    goal_ned = np.asarray(goal.position_ned, float)
+    delta = goal_ned - start
+    horizontal, vertical, length = math.hypot(delta[0], delta[1]), abs(delta[2]), float(
+        np.linalg.norm(delta))
+    m = limits.margin
+    duration = max(
+        limits.min_duration_s,
+        MIN_JERK_PEAK_SPEED * horizontal / (m * limits.max_speed_horizontal_m_s),
+        MIN_JERK_PEAK_SPEED * vertical / (m * limits.max_speed_vertical_m_s),
+        math.sqrt(MIN_JERK_PEAK_ACCELERATION * length / (m * limits.max_acceleration_m_s2)),
+    )
+    q_start, _ = feature_at(points, start)
+    q_goal, _ = feature_at(points, goal_ned)
+    return ApproachPlan(
+        t0_s=float(t0_s), duration_s=duration, start_ned=start, goal_ned=goal_ned,
+        points_ned=points, start_residual_A=rays.sum(axis=0) - q_start,
+        goal_residual_A=np.asarray(goal.q_star_A, float) - q_goal,
+        floor_z=float(points[:, 2].mean()),
+    )
+
+
+def reference_at(plan: ApproachPlan, t_s: float) -> FeatureReference:
+    """q_r, its rate, the planned W and its rate at time t_s (exact derivatives)."""
+    T = plan.duration_s
+    s, ds, dds = min_jerk((t_s - plan.t0_s) / T)
+    s_dot, s_ddot = ds / T, dds / (T * T)
+    line = plan.goal_ned - plan.start_ned
+    X = plan.start_ned + s * line
+    V = s_dot * line
+    A = s_ddot * line
+    h = plan.floor_z - X[2]
+    W = V / h
+    # d/dt (V / h) with dh/dt = -V_z
+    W_rate = A / h + V * (V[2] / (h * h))
+    q_model, Q_model = feature_at(plan.points_ned, X)
+    residual = (1.0 - s) * plan.start_residual_A + s * plan.goal_residual_A
+    # dq/dt = -Q W for fixed targets (the paper's eq. 10 in the inertial frame)
+    q_rate = -Q_model @ W + s_dot * (plan.goal_residual_A - plan.start_residual_A)
+    return FeatureReference(q_A=q_model + residual, q_rate_A=q_rate, W_A=W, W_rate_A=W_rate,
+                            progress=s)
