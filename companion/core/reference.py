@@ -70,6 +70,10 @@ class ApproachPlan:
     goal_residual_A: np.ndarray  # q*_A minus the model's q at the goal
     floor_z: float
 
+    @property
+    def start_height_m(self) -> float:
+        return self.floor_z - float(self.start_ned[2])
+
     def peak_speeds(self) -> tuple[float, float]:
         """(horizontal, vertical) peak speeds of the plan itself, m/s."""
         d = self.goal_ned - self.start_ned

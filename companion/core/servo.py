@@ -183,6 +183,10 @@ class ServoTask:
     # over these targets (NED, the layout q* comes from) until the plan ends.
     approach: ref.ApproachLimits | None = None
     targets_ned: np.ndarray | None = None
+    # With the approach reference: set rhohat = h/dhat when the plan is made, h the height the
+    # engagement frame's rays give over the configured pattern (docs/SHAPING.md 4), so a poor
+    # depth guess does not scale the loop gain while the plan is flown.
+    rhohat_from_plan: bool = False
 
     def __post_init__(self) -> None:
         check_flow_form(self.flow)
@@ -269,6 +273,10 @@ class ServoTask:
             if self.approach is not None and plan is None:
                 plan = ref.plan_approach(self.targets_ned, x.rays_body @ rec.R.T, self.goal,
                                          rec.t_s, self.approach)
+                if self.rhohat_from_plan:
+                    a = adaptive.dhat / plan.start_height_m
+                    adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
+                    applied = newly_applied = a
             delta, rates = self._tracking_error(plan, rec)
             terms = law.compute_law(self.gains, delta, W, rec.Q, rec.eta_body, rec.omega,
                                     self.goal.Q0_inv, rates)

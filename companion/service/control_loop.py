@@ -124,6 +124,7 @@ class LoopSettings:
     # The approach reference (an extension beyond the paper, docs/SHAPING.md); None: off.
     approach: ref.ApproachLimits | None = None
     targets_ned: np.ndarray | None = None
+    rhohat_from_plan: bool = False
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -173,6 +174,7 @@ class LoopSettings:
             input_gain_reapply_change=cfg.estimator.input_gain_reapply_change,
             approach=_approach_limits(cfg.approach),
             targets_ned=points,
+            rhohat_from_plan=cfg.approach.enabled and cfg.approach.rhohat_from_plan,
         )
 
 
@@ -229,7 +231,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         rhohat_bounds=s.rhohat_bounds, q_min_eigenvalue=s.q_min_eigenvalue,
         yaw_mode=s.yaw_mode, yaw_rad=s.yaw_rad, trim_compensation=s.trim_compensation,
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
-        approach=s.approach, targets_ned=s.targets_ned,
+        approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
     )
 
 
