@@ -57,6 +57,10 @@ def test_attitude_buffer_interpolates_and_extrapolates_briefly():
 
 
 def _loop(**changes) -> ControlLoop:
+    # These tests exercise the paper's law and its estimators on the fixed goal q*; the
+    # approach reference (on in the default profile) has its own tests (tests/core/test_reference.py,
+    # tests/core/test_servo.py).
+    changes = {"approach": None, "rhohat_from_plan": False, **changes}
     settings = replace(LoopSettings.from_config(CFG), **changes)
     loop = ControlLoop(settings)
     for i in range(50):
@@ -122,8 +126,9 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: floa
         dhat0_m: float | None = None, input_gain: bool = False):
     """Point mass from the paper's start (2, 1.5, -3); the motors hover 1 kg at 0.5, the
     vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
-    ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints."""
-    settings = LoopSettings.from_config(CFG)
+    ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints. The fixed goal q* (the
+    paper's), as in `_loop`."""
+    settings = replace(LoopSettings.from_config(CFG), approach=None, rhohat_from_plan=False)
     if not estimator:
         settings = replace(settings, hover_estimator=None)
     settings = replace(settings, trim_compensation=trim_compensation)

@@ -159,3 +159,57 @@ def test_bad_settings_are_refused():
     with pytest.raises(CoreError, match="yaw mode"):
         _task(yaw_mode="spin")
     assert math.isnan(_task().initial_state().frame_hover_u)
+
+
+# ------------------------------------------------------------------ the approach reference
+
+
+def _shaped(**changes) -> ServoTask:
+    from companion.core.reference import ApproachLimits
+
+    return _task(approach=ApproachLimits(), targets_ned=PTS, **changes)
+
+
+def test_the_approach_is_planned_from_the_first_engaged_frame_and_reset_by_engaging():
+    task = _shaped()
+    state = _engaged(task, 1.0)
+    assert state.plan is None
+    state, out = task.step(state, _frame(1.2, [2.0, 1.5, -3.0]))
+    assert out.fault is None and state.plan is not None
+    assert state.plan.t0_s == 1.2
+    assert np.allclose(state.plan.start_ned, [2.0, 1.5, -3.0], atol=1e-9)
+    # the reference starts at the measured feature: the tracking error is zero
+    assert np.allclose(out.record.terms.delta, 0.0, atol=1e-12)
+    assert not np.allclose(out.record.delta, 0.0)  # the goal error, as logged, is not
+    later, _ = task.step(state, _frame(1.24, [2.0, 1.5, -3.0]))
+    assert later.plan is state.plan  # planned once per engagement
+    again, _ = task.step(later, Engage(5.0, 0.3))
+    assert again.plan is None
+    again, _ = task.step(again, _frame(5.1, [1.0, 1.0, -2.5]))
+    assert again.plan.t0_s == 5.1
+
+
+def test_the_plan_sets_rhohat_to_the_height_over_dhat():
+    task = _shaped(rhohat_from_plan=True)
+    state, out = task.step(_engaged(task), _frame(0.0, [2.0, 1.5, -3.0]))
+    # dhat0 = 2 m at a 3 m height: a = 2/3, rhohat = 1.5
+    assert state.adaptive.rhohat == pytest.approx(1.5, rel=1e-9)
+    assert out.input_gain == pytest.approx(2.0 / 3.0, rel=1e-9)
+
+
+def test_once_the_plan_is_over_the_command_is_the_papers():
+    shaped, paper = _shaped(), _task()
+    s_state, _ = shaped.step(_engaged(shaped), _frame(0.0, [2.0, 1.5, -3.0]))
+    p_state, _ = paper.step(_engaged(paper), _frame(0.0, [2.0, 1.5, -3.0]))
+    end = s_state.plan.duration_s + 0.5
+    _, s_out = shaped.step(s_state, _frame(end, [0.5, 0.2, -1.5]))
+    _, p_out = paper.step(p_state, _frame(end, [0.5, 0.2, -1.5]))
+    assert np.array_equal(s_out.record.terms.U, p_out.record.terms.U)
+    assert np.array_equal(s_out.record.command.q_wxyz, p_out.record.command.q_wxyz)
+
+
+def test_the_approach_needs_the_targets():
+    from companion.core.reference import ApproachLimits
+
+    with pytest.raises(CoreError, match="targets"):
+        _task(approach=ApproachLimits())
