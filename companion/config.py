@@ -205,6 +205,15 @@ class ApproachConfig(Section):
     rhohat_from_plan: bool = False
 
 
+class IntegralConfig(Section):
+    """Integral action on the tracking error (an extension beyond the paper, docs/SHAPING.md
+    5): constant disturbances (wind, trim, mass) leave no steady offset. Off: the paper's law."""
+
+    enabled: bool = False
+    gain: PositiveFloat = 1.0  # k_I; stable below g (k + c)(sigma l^2 + c k)
+    limit: PositiveFloat = 3.0  # the largest correction of U, 1/s^2 (acceleration / height)
+
+
 # ---------------------------------------------------------------------------------- vehicle
 
 
@@ -251,6 +260,7 @@ class ControlConfig(Section):
     gains: GainsConfig
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     approach: ApproachConfig = Field(default_factory=ApproachConfig)
+    integral: IntegralConfig = Field(default_factory=IntegralConfig)
     vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
 

@@ -101,9 +101,11 @@ def compute_law(
     omega_body: np.ndarray | None = None,
     Q0_inv: np.ndarray | None = None,
     reference: ReferenceRates | None = None,
+    integral: np.ndarray | None = None,
 ) -> LawTerms:
     """U and eps of the selected law. Omega matters only for the modified law's commutator;
-    `reference` adds a moving reference's feed-forward (None: the fixed goal of the paper)."""
+    `reference` adds a moving reference's feed-forward (None: the fixed goal of the paper);
+    `integral` is added to U (companion/core/integral_action.py; None: none)."""
     delta = np.asarray(delta, float)
     W = np.asarray(W, float)
     Q = np.asarray(Q, float)
@@ -135,6 +137,8 @@ def compute_law(
             U = gains.sigma * (Q @ delta) - WWeta - gains.c * eps - gains.k * (Q0i @ inner)
         if reference is not None:
             U = U - gains.k * (Q0i @ reference.feature_rate) + reference.flow_rate
+    if integral is not None:
+        U = U + integral
     # Every input enters U (0 * inf is NaN too), so checking the outputs catches any bad input.
     if not (np.isfinite(U).all() and np.isfinite(eps).all()):
         raise NonFiniteInput(f"law inputs are not finite: delta={delta}, W={W}, Q={Q.tolist()}")

@@ -36,7 +36,7 @@ import numpy as np
 
 from companion.core import features as feat
 from companion.core import input_gain as gain_id
-from companion.core import law
+from companion.core import integral_action, law
 from companion.core import reference as ref
 from companion.core.actuation import (
     ActuationLimits,
@@ -136,6 +136,7 @@ class ServoState:
     gain: gain_id.InputGainState = gain_id.InputGainState()
     input_gain_applied: float | None = None  # the a whose 1/a rhohat was set to
     plan: ref.ApproachPlan | None = None  # the approach reference, from the first engaged frame
+    integral_A: np.ndarray = field(default_factory=lambda: np.zeros(3))  # integral action's z_A
 
 
 @dataclass(frozen=True)
@@ -187,6 +188,8 @@ class ServoTask:
     # engagement frame's rays give over the configured pattern (docs/SHAPING.md 4), so a poor
     # depth guess does not scale the loop gain while the plan is flown.
     rhohat_from_plan: bool = False
+    # Integral action on the tracking error (an extension, docs/SHAPING.md 5); None: none.
+    integral: integral_action.IntegralParams | None = None
 
     def __post_init__(self) -> None:
         check_flow_form(self.flow)
@@ -278,8 +281,11 @@ class ServoTask:
                     adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
                     applied = newly_applied = a
             delta, rates = self._tracking_error(plan, rec)
+            u_integral = (None if self.integral is None else
+                          integral_action.correction(self.integral, state.integral_A, rec.R,
+                                                     self.goal.Q0_inv))
             terms = law.compute_law(self.gains, delta, W, rec.Q, rec.eta_body, rec.omega,
-                                    self.goal.Q0_inv, rates)
+                                    self.goal.Q0_inv, rates, u_integral)
             F = law.force(adaptive, terms, self.mass_kg)
             if self.trim_compensation:
                 # Cancel the thrust axis's tilt: the actual force is the commanded one plus m trim.
@@ -344,6 +350,7 @@ class ServoTask:
             state, adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0),
             lowpass=LowPassState(), latest=None, held_thrust_ned=None, t_integrated=x.t_s,
             gain=gain_id.InputGainState(), input_gain_applied=None, plan=None,
+            integral_A=np.zeros(3),
             yaw_ref=self.yaw_rad if self.yaw_mode == "fixed" else x.current_yaw,
         )
 
@@ -356,8 +363,9 @@ class ServoTask:
             return replace(state, last_tick_t=t_s, last_command=None), TickOutcome(None)
         fault = None
         adaptive, t_integrated, yaw_ref = state.adaptive, state.t_integrated, state.yaw_ref
+        integral_A = state.integral_A
         if x.mode == SetpointMode.CONTROL:
-            t_integrated, adaptive, fault = self._integrate(state, t_s)
+            t_integrated, adaptive, integral_A, fault = self._integrate(state, t_s)
             if state.held_thrust_ned is None:
                 desired = level_command(yaw_ref, hover_u)  # no frame yet since engaging
             else:
@@ -372,20 +380,21 @@ class ServoTask:
             fault = ServoFault(FaultKind.NON_FINITE_SETPOINT, "non-finite setpoint")
             cmd = level_command(yaw_ref, hover_u)
         state = replace(state, last_tick_t=t_s, t_integrated=t_integrated, adaptive=adaptive,
-                        yaw_ref=yaw_ref, last_command=cmd)
+                        yaw_ref=yaw_ref, last_command=cmd, integral_A=integral_A)
         return state, TickOutcome(cmd, fault)
 
     def _integrate(self, state: ServoState, t_s: float
-                   ) -> tuple[float, law.AdaptiveState, ServoFault | None]:
-        """(time integrated to, dhat and rhohat there, fault): from the last integrated time
-        to t_s with the latest frame's W, eta and U held (a gap counts as MAX_FRAME_GAP_S at
-        most)."""
+                   ) -> tuple[float, law.AdaptiveState, np.ndarray, ServoFault | None]:
+        """(time integrated to, dhat and rhohat there, the integral action's z_A, fault):
+        from the last integrated time to t_s with the latest frame's W, eta, U and delta held
+        (a gap counts as MAX_FRAME_GAP_S at most)."""
         rec = state.latest
+        z_A = state.integral_A
         if state.t_integrated is None:
-            return t_s, state.adaptive, None
+            return t_s, state.adaptive, z_A, None
         dt = t_s - state.t_integrated
         if rec is None or rec.terms is None or dt <= 0.0:
-            return t_s, state.adaptive, None
+            return t_s, state.adaptive, z_A, None
         dt = min(dt, MAX_FRAME_GAP_S)
         # The tick re-derives its command from the frame's thrust vector, which the frame
         # already clipped: that re-derived command never reads as saturated again, so the
@@ -399,9 +408,13 @@ class ServoTask:
                 freeze_rhohat=freeze, rhohat_bounds=self.rhohat_bounds,
             )
         except CoreError as exc:
-            return t_s, state.adaptive, ServoFault(FaultKind.NON_FINITE_ADAPTATION,
-                                                  f"non-finite numbers in the adaptation ({exc})")
-        return t_s, adaptive, None
+            return t_s, state.adaptive, z_A, ServoFault(
+                FaultKind.NON_FINITE_ADAPTATION, f"non-finite numbers in the adaptation ({exc})")
+        # anti-wind-up: the integral holds while the demand sits on a limit
+        if self.integral is not None and not (frame_saturated or tick_limited):
+            z_A = integral_action.integrate(self.integral, z_A, rec.terms.delta, rec.R,
+                                            self.goal.Q0_inv, dt)
+        return t_s, adaptive, z_A, None
 
     def _held_command(self, state: ServoState, hover_u: float) -> AttitudeCommand:
         """The held thrust vector's command at the current yaw reference and hover thrust.

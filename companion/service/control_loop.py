@@ -28,7 +28,7 @@ from companion.core import attitude_history as history
 from companion.core import features as feat
 from companion.core import hover_estimator as hover
 from companion.core import input_gain as gain_id
-from companion.core import law
+from companion.core import integral_action, law
 from companion.core import reference as ref
 from companion.core import trim_estimator as trim
 from companion.core.actuation import ActuationLimits, AttitudeCommand, yaw_of
@@ -125,6 +125,7 @@ class LoopSettings:
     approach: ref.ApproachLimits | None = None
     targets_ned: np.ndarray | None = None
     rhohat_from_plan: bool = False
+    integral: integral_action.IntegralParams | None = None  # docs/SHAPING.md 5; None: off
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -175,6 +176,8 @@ class LoopSettings:
             approach=_approach_limits(cfg.approach),
             targets_ned=points,
             rhohat_from_plan=cfg.approach.enabled and cfg.approach.rhohat_from_plan,
+            integral=integral_action.IntegralParams(cfg.integral.gain, cfg.integral.limit)
+            if cfg.integral.enabled else None,
         )
 
 
@@ -232,6 +235,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         yaw_mode=s.yaw_mode, yaw_rad=s.yaw_rad, trim_compensation=s.trim_compensation,
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
         approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
+        integral=s.integral,
     )
 
 
