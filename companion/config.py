@@ -210,7 +210,7 @@ class IntegralConfig(Section):
     5): constant disturbances (wind, trim, mass) leave no steady offset. Off: the paper's law."""
 
     enabled: bool = False
-    gain: PositiveFloat = 1.0  # k_I; stable below g (k + c)(sigma l^2 + c k)
+    gain: PositiveFloat = 2.0  # k_I; stable below g (k + c)(sigma l^2 + c k)
     limit: PositiveFloat = 3.0  # the largest correction of U, 1/s^2 (acceleration / height)
 
 
