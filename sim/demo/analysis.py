@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.scoring import score
+from sim.scoring import DEFAULT_ENVELOPE, Envelope, path_scores, score, tilt_deg
 
 GOAL_NED_M = (0.0, 0.0, -1.0)
 
@@ -28,6 +28,7 @@ class Truth:
     armed: np.ndarray  # bool
     on_ground: np.ndarray  # bool
     failsafe: np.ndarray  # bool
+    velocity: np.ndarray | None = None  # (N, 3) NED, m/s (None: not logged)
 
     @property
     def depth(self) -> np.ndarray:
@@ -35,8 +36,7 @@ class Truth:
 
     @property
     def tilt_deg(self) -> np.ndarray:
-        qx, qy = self.quat[:, 1], self.quat[:, 2]
-        return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (qx * qx + qy * qy), -1.0, 1.0)))
+        return tilt_deg(self.quat)
 
     def window(self, t0: float, t1: float) -> np.ndarray:
         return (self.t >= t0) & (self.t <= t1)
@@ -59,6 +59,7 @@ def read_truth(path: str | Path) -> Truth:
         mode=[r["mode"] for r in rows],
         armed=col("armed") > 0.5, on_ground=col("on_ground") > 0.5,
         failsafe=col("failsafe") > 0.5,
+        velocity=np.column_stack([col("vx_m_s"), col("vy_m_s"), col("vz_m_s")]),
     )
 
 
@@ -116,8 +117,10 @@ def autopilot_failsafes(truth: Truth, t0: float, t1: float) -> list[str]:
 
 
 def summarize(truth: Truth, log: CompanionLog, *, t_end: float | None = None,
-              goal: tuple[float, float, float] = GOAL_NED_M) -> dict:
-    """summary.json: sim/scoring.py's scores plus the estimates and the safety figures."""
+              goal: tuple[float, float, float] = GOAL_NED_M,
+              envelope: Envelope = DEFAULT_ENVELOPE) -> dict:
+    """summary.json: sim/scoring.py's scores (convergence, then the path against `envelope`)
+    plus the estimates and the safety figures."""
     if log.t_engaged is None:
         raise ValueError("the companion never engaged: nothing to score")
     t0 = log.t_engaged
@@ -135,6 +138,8 @@ def summarize(truth: Truth, log: CompanionLog, *, t_end: float | None = None,
     # ground contact while the companion flew (not the landing at the end)
     contact = bool(truth.on_ground[sel].any())
     s = score(t, pos, np.asarray(goal, float), failsafes=failsafes, ground_contact=contact)
+    s.update(path_scores(pos, np.asarray(goal, float), truth.quat[sel],
+                         None if truth.velocity is None else truth.velocity[sel], envelope))
     frames = log.frames[(log.frames[:, 0] >= t0) & (log.frames[:, 0] <= t1)]
     ratio0 = ratio1 = dhat1 = rho1 = None
     ratio_range = None
@@ -151,7 +156,6 @@ def summarize(truth: Truth, log: CompanionLog, *, t_end: float | None = None,
         "initial_position_m": pos[0].tolist(),
         "initial_offset_m": float(np.linalg.norm(e0)),
         "final_position_m": pos[-1].tolist(),
-        "max_tilt_deg": float(truth.tilt_deg[sel].max()),
         "min_depth_m": float(truth.depth[sel].min()),
         "max_depth_m": float(truth.depth[sel].max()),
         "dhat_final_m": dhat1,

@@ -32,7 +32,13 @@ SUMMARY_ROWS = [
     ("final_position_error_m", "final position error", "{:.3f} m"),
     ("settling_time_s", "settling time (5 %)", "{:.2f} s"),
     ("overshoot_xy_percent", "overshoot x-y", "{:.1f} %"),
+    ("height_excursion_m", "height excursion", "{:.2f} m"),
+    ("path_length_m", "path length", "{:.2f} m"),
+    ("path_ratio", "path / straight line", "{:.2f}"),
+    ("peak_vertical_speed_m_s", "peak vertical speed", "{:.2f} m/s"),
+    ("peak_horizontal_speed_m_s", "peak horizontal speed", "{:.2f} m/s"),
     ("max_tilt_deg", "max tilt", "{:.1f} deg"),
+    ("envelope_ok", "within the pilot envelope", "{}"),
     ("min_depth_m", "min depth", "{:.2f} m"),
     ("max_depth_m", "max depth", "{:.2f} m"),
     ("rhohat_final", "rhohat (final)", "{:.3f}"),
@@ -173,8 +179,12 @@ def _table(summary: dict):
     table = Table(title="summary.json", show_header=True)
     table.add_column("score")
     table.add_column("value", justify="right")
+    limits = summary.get("envelope") or {}
+    outside = set(summary.get("envelope_violations") or ())
     for key, label, fmt in SUMMARY_ROWS:
         value = summary.get(key)
+        if key in limits:  # a path score: its envelope limit beside it, red when exceeded
+            label += " (<= " + fmt.format(limits[key]) + ")"
         if value is None:
             text = "-"
         elif isinstance(value, list):
@@ -184,5 +194,6 @@ def _table(summary: dict):
                 text = fmt.format(value)
             except (TypeError, ValueError):
                 text = str(value)
-        table.add_row(label, text)
+        bad = key in outside or (key == "envelope_ok" and value is False)
+        table.add_row(label, f"[red]{text}[/red]" if bad else text)
     return table

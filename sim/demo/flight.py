@@ -40,6 +40,7 @@ from sim.demo.spec import (
     PlanEvent,
     gains_file,
 )
+from sim.scoring import Envelope
 
 # the names callers import from here (tests, the sweep, `ibvs demo`)
 __all__ = ["FlightResult", "FlightSpec", "PlanEvent", "gains_file", "run_flight"]
@@ -129,7 +130,7 @@ def run_flight(spec: FlightSpec) -> FlightResult:
     summary = None
     if failure is None or plan.engaged_at is not None:
         try:
-            summary = _score(truth_csv, flight_log, plan)
+            summary = _score(truth_csv, flight_log, plan, spec.envelope)
         except (ValueError, OSError) as exc:
             failure = failure or f"cannot score the flight: {exc}"
     if summary is not None:
@@ -190,7 +191,7 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
                                f"phase {plan.phase}")
 
 
-def _score(truth_csv: Path, flight_log: Path | None, plan: Plan) -> dict:
+def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envelope) -> dict:
     from sim.demo.analysis import read_companion_log, read_truth, summarize
 
     if flight_log is None:
@@ -198,4 +199,4 @@ def _score(truth_csv: Path, flight_log: Path | None, plan: Plan) -> dict:
     truth = read_truth(truth_csv)
     log = read_companion_log(flight_log)
     t_end = plan.times.get("servo_end") or plan.times.get("done")
-    return summarize(truth, log, t_end=t_end)
+    return summarize(truth, log, t_end=t_end, envelope=envelope)

@@ -11,6 +11,7 @@ from pathlib import Path
 from companion.config import CONFIG_DIR
 from companion.dialect import DIALECT_NAMES, Dialect
 from sim.demo.ports import Ports
+from sim.scoring import Envelope
 
 START_NED_M = (2.0, 1.5, -3.0)
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
@@ -77,6 +78,8 @@ class FlightSpec:
     # Non-empty: every MAVLink link signed with the key of this passphrase, unsigned frames
     # refused (`ibvs demo --signing`; docs/SAFETY.md 5).
     signing_passphrase: str = ""
+    # The pilot's limits the path is scored against (docs/SCORING.md §6; never the verdict)
+    envelope: Envelope = field(default_factory=Envelope)
     say: Callable[[str], None] | None = None  # progress lines (None: silent)
 
     def link_faults(self) -> bool:
