@@ -23,6 +23,7 @@ from companion.service import state_machine as sm
 from companion.service.camera import ServiceCamera
 from companion.service.context import ServiceContext
 from companion.service.events import EventReporter
+from companion.vision.centroid_noise import perturbed_centroids
 
 
 class FrameLike(Protocol):
@@ -172,11 +173,19 @@ class FramePipeline:
         rays = None
         all_found = bool(detections is not None and detections.all_found)
         if all_found and self.camera is not None:
-            rays = self.camera.pixels_to_rays_body(detections.centroids_px())
+            rays = self.camera.pixels_to_rays_body(self._centroids(t, detections))
         engaged = ctx.machine.state == sm.State.ENGAGED
         rec = ctx.control.on_frame(t, rays, all_found, engaged)
         ctx.last_frame_t = t  # a frame the servo used: the camera input's age restarts
         return t, detections, all_found, engaged, rec
+
+    def _centroids(self, t: float, detections: Any) -> np.ndarray:
+        """The detected centroids, with `[vision] centroid_noise_px` noise when configured."""
+        centroids = detections.centroids_px()
+        std = self._ctx.cfg.vision.centroid_noise_px
+        if std == 0.0:
+            return centroids
+        return perturbed_centroids(centroids, std, self._ctx.svc.seed, round(t * 1e6))
 
     def record_frame(self, frame: FrameLike, result: tuple[float, Any, bool, bool, Any]) -> None:
         t, detections, all_found, engaged, rec = result

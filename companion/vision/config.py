@@ -81,6 +81,11 @@ class VisionConfig(Section):
     # At most this many candidate blobs are examined in a full frame (bounds the cost).
     max_candidates: Annotated[int, Field(ge=1, le=512)] = 48
 
+    # For controlled experiments only: Gaussian noise (sigma, px) added to each detected
+    # centroid before it becomes a ray, seeded from `[service] seed` (centroid_noise.py).
+    # Never set on a vehicle.
+    centroid_noise_px: Annotated[float, Field(ge=0, le=50, allow_inf_nan=False)] = 0.0
+
     @model_validator(mode="after")
     def _windows_ordered(self) -> VisionConfig:
         if self.search_min_half_px > self.search_max_half_px:

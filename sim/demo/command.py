@@ -71,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing", action="store_true",
                         help="fly over MAVLink 2 signed links (a fresh passphrase per flight; "
                              "unsigned frames refused)")
+    from sim.sweep.knobs import add_knob_arguments
+
+    add_knob_arguments(parser)  # the sweep's knobs: with --randomize, its flight K exactly
 
 
 def run(args: argparse.Namespace) -> int:
@@ -88,8 +91,13 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         console.print("ibvs demo: --seed must be >= 0")
         return EXIT_USAGE
+    from sim.sweep.knobs import fixed_tables, parse_envelope, ranges_from_args
+
     try:
         gains_file(args.gains)
+        envelope = parse_envelope(args.envelope)
+        ranges = ranges_from_args(args) if args.randomize else None
+        tables = {} if args.randomize else fixed_tables(args)
     except ValueError as exc:
         console.print(f"ibvs demo: {exc}")
         return EXIT_USAGE
@@ -100,23 +108,28 @@ def run(args: argparse.Namespace) -> int:
     options = {"realtime": args.realtime, "sim_limit_s": args.sim_limit,
                "wall_limit_s": args.wall_limit,
                "signing_passphrase": secrets.token_hex(16) if args.signing else "",
+               "envelope": envelope,
                "say": lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
                                                  soft_wrap=True)}
     title = f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}"
     if args.randomize:
         from sim.sweep.campaign import flight_spec
 
-        spec, scenario = flight_spec(args.seed, args.dialect, args.gains, out, **options)
+        spec, scenario = flight_spec(args.seed, args.dialect, args.gains, out, ranges, **options)
         title += " (randomized)"
     else:
         spec = FlightSpec(dialect=args.dialect, gains=args.gains, seed=args.seed, out_dir=out,
-                          **options)
+                          tables=tables, **options)
     console.rule(title)
     if args.randomize:
         s = scenario
         console.print(f"scenario of seed {s.seed}: start {list(s.start_ned_m)} m, dhat(0) "
                       f"{s.dhat0_m:g} m (d = {s.depth_m:g} m), mass x{s.mass_scale:g}, image "
-                      f"noise {s.noise_std:g}, gusts {s.gust_std_m_s:g} m/s")
+                      f"noise {s.noise_std:g}, gusts {s.gust_std_m_s:g} m/s"
+                      + "".join(f", {label} {value}" for label, value in (
+                          ("centroid noise (px)", s.centroid_noise_px),
+                          ("latency (ms)", s.latency_ms),
+                          ("wind (m/s NED)", s.wind_ned_m_s)) if value is not None))
     result = run_flight(spec)
     if result.summary is not None and not args.no_figures and result.flight_log is not None:
         try:

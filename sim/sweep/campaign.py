@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companion.dialect import Dialect
+from sim.scoring import DEFAULT_ENVELOPE, Envelope
+from sim.sweep.scenario import DEFAULT_RANGES, Ranges
 
 # A flight succeeds when it converged as docs/SCORING.md scores it (sim/scoring.py: settled into
 # 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact). The report also counts
@@ -47,25 +49,31 @@ class FlightJob:
     gains: str
     out_dir: str
     keep_logs: bool = False
+    ranges: Ranges = DEFAULT_RANGES
+    envelope: Envelope = DEFAULT_ENVELOPE
+    knobs: str = ""  # the knobs as command-line text (sim/sweep/knobs.py), for the replay
 
 
 def flight_spec(seed: int, dialect: Dialect = Dialect.PX4, gains: str = "tuned", out_dir: Path | str =
-                "out/demo", **overrides):
-    """The randomized FlightSpec of flight `seed` and its Scenario (shared with `ibvs demo
-    --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields (ports,
-    output, progress) that do not change what is flown up to the end of the scored hold."""
+                "out/demo", ranges: Ranges = DEFAULT_RANGES, **overrides):
+    """The randomized FlightSpec of flight `seed` within `ranges` and its Scenario (shared with
+    `ibvs demo --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields
+    (ports, output, progress, envelope) that do not change what is flown up to the end of the
+    scored hold."""
     from sim.demo.spec import FlightSpec
     from sim.sweep.scenario import randomized_spec
 
     fields = {"sim_limit_s": FLIGHT_SIM_LIMIT_S, **overrides}
     base = FlightSpec(dialect=dialect, gains=gains, seed=seed, out_dir=Path(out_dir), **fields)
-    return randomized_spec(base)
+    return randomized_spec(base, ranges)
 
 
-def replay_command(seed: int, dialect: Dialect, gains: str) -> str:
-    """The command line that flies campaign flight `seed` again, alone."""
+def replay_command(seed: int, dialect: Dialect, gains: str, knobs: str = "") -> str:
+    """The command line that flies campaign flight `seed` again, alone (`knobs`: the
+    campaign's knob options as text)."""
     extra = "" if dialect == Dialect.PX4 else f" --dialect {dialect}"
     extra += "" if gains == "tuned" else f" --gains {gains}"
+    extra += f" {knobs}" if knobs else ""
     return f"ibvs demo --seed {seed} --randomize{extra}"
 
 
@@ -85,13 +93,13 @@ def meets_final_error_goal(summary: dict | None) -> bool:
 def fly_one(job: FlightJob) -> dict:
     """Worker: fly one randomized flight; its record for sweep.json (never raises)."""
     out = Path(job.out_dir)
-    record: dict = {"seed": job.seed, "replay": replay_command(job.seed, job.dialect, job.gains),
-                    "out_dir": str(out)}
+    record: dict = {"seed": job.seed, "out_dir": str(out),
+                    "replay": replay_command(job.seed, job.dialect, job.gains, job.knobs)}
     try:
         # landing adds nothing to the scores (they end where the plan asks to land)
-        spec, scenario = flight_spec(job.seed, job.dialect, job.gains, out, land=False,
-                                     prefer_default_ports=False,
-                                     wall_limit_s=FLIGHT_WALL_LIMIT_S)
+        spec, scenario = flight_spec(job.seed, job.dialect, job.gains, out, job.ranges,
+                                     land=False, prefer_default_ports=False,
+                                     wall_limit_s=FLIGHT_WALL_LIMIT_S, envelope=job.envelope)
         record["draws"] = scenario.to_dict()
         from sim.demo.flight import run_flight
 
@@ -109,13 +117,14 @@ def fly_one(job: FlightJob) -> dict:
 
 
 def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir: Path,
-                 workers: int, keep_logs: bool = False,
+                 workers: int, keep_logs: bool = False, ranges: Ranges = DEFAULT_RANGES,
+                 envelope: Envelope = DEFAULT_ENVELOPE, knobs: str = "",
                  on_done: Callable[[dict], None] | None = None) -> list[dict]:
     """Fly every seed in `workers` processes; records sorted by seed."""
     import multiprocessing
 
-    jobs = [FlightJob(s, dialect, gains, str(out_dir / "flights" / f"seed-{s:06d}"), keep_logs)
-            for s in seeds]
+    jobs = [FlightJob(s, dialect, gains, str(out_dir / "flights" / f"seed-{s:06d}"), keep_logs,
+                      ranges, envelope, knobs) for s in seeds]
     records: list[dict] = []
     # spawn: a fresh interpreter per worker, nothing inherited from the parent's threads
     ctx = multiprocessing.get_context("spawn")
@@ -131,7 +140,7 @@ def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir:
                     except Exception as exc:  # noqa: BLE001 - a worker process died
                         rec = {"seed": job.seed, "failure": f"worker died: {exc}",
                                "summary": None, "success": False,
-                               "replay": replay_command(job.seed, dialect, gains)}
+                               "replay": replay_command(job.seed, dialect, gains, knobs)}
                     records.append(rec)
                     if on_done is not None:
                         on_done(rec)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 from companion.dialect import Dialect, dialect_argument
@@ -41,10 +42,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep every flight's logs (default: only the failed flights')")
     parser.add_argument("--report-only", action="store_true",
                         help="fly nothing: rewrite DIR/sweep.md from DIR/sweep.json and print it")
+    from sim.sweep.knobs import add_knob_arguments
+
+    add_knob_arguments(parser)
 
 
 def _check(args: argparse.Namespace) -> str | None:
     from sim.demo.flight import gains_file
+    from sim.sweep.knobs import parse_envelope, ranges_from_args
 
     if not 1 <= args.flights <= MAX_FLIGHTS:
         return f"--flights must be 1..{MAX_FLIGHTS}, got {args.flights}"
@@ -54,6 +59,8 @@ def _check(args: argparse.Namespace) -> str | None:
         return f"--seed must be >= 0, got {args.seed}"
     try:
         gains_file(args.gains)
+        ranges_from_args(args)
+        parse_envelope(args.envelope)
     except ValueError as exc:
         return str(exc)
     out = Path(args.out)
@@ -74,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     )
 
     from sim.sweep.campaign import run_campaign, write_outputs
+    from sim.sweep.knobs import knob_options, parse_envelope, ranges_from_args
 
     console = Console(highlight=False)
     problem = _check(args)
@@ -85,8 +93,9 @@ def run(args: argparse.Namespace) -> int:
         return _report_only(out, console)
     out.mkdir(parents=True, exist_ok=True)
     seeds = range(args.seed, args.seed + args.flights)
+    ranges, envelope, knobs = ranges_from_args(args), parse_envelope(args.envelope), knob_options(args)
     console.rule(f"ibvs sweep: {args.flights} flights, {args.dialect}, gains {args.gains}, "
-                 f"{args.workers} workers")
+                 f"{args.workers} workers" + (f", {knobs}" if knobs else ""))
     successes = failures = 0
     code = _code_version()  # at the start: the processes import the tree as it is now
     wall0 = time.monotonic()
@@ -111,13 +120,15 @@ def run(args: argparse.Namespace) -> int:
         try:
             records = run_campaign(seeds, dialect=args.dialect, gains=args.gains, out_dir=out,
                                    workers=args.workers, keep_logs=args.keep_logs,
+                                   ranges=ranges, envelope=envelope, knobs=knobs,
                                    on_done=on_done)
         except KeyboardInterrupt:
             console.print("ibvs sweep: interrupted (the running flights stop their processes)")
             return EXIT_INTERRUPTED
     meta = {"dialect": args.dialect, "gains": args.gains, "first_seed": args.seed,
             "workers": args.workers, "wall_s": time.monotonic() - wall0,
-            "code": code}
+            "code": code, "knobs": knobs, "ranges": asdict(ranges),
+            "envelope": asdict(envelope)}
     stats, report = write_outputs(out, meta, records)
     console.print(report, markup=False, soft_wrap=True)
     console.print(f"written: {out / 'sweep.md'}, {out / 'sweep.json'}; "

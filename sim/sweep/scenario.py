@@ -14,6 +14,12 @@ What is drawn (ranges in `Ranges`; docs/SWEEP.md "What is randomized, and how"):
   in [0.85, 1.15], a hover-thrust error of +-15 %;
 - the camera's image noise (`[frames] noise_std`, grey levels) and the Gauss-Markov gusts'
   standard deviation (`[physics] gust_std_m_s`), uniform in their ranges.
+
+Optional knobs (`ibvs sweep --centroid-noise/--latency/--wind`, sim/sweep/knobs.py), off
+unless given: the companion's centroid noise (`[vision] centroid_noise_px`) and the camera
+latency (`[camera] latency_ms`), uniform in their ranges, each from a sub-stream of its own,
+`default_rng([SCENARIO_STREAM, K, <the knob's stream>])`, so that giving a knob changes no
+other draw; a constant wind (`[physics] wind_ned_m_s`) is not drawn.
 """
 
 from __future__ import annotations
@@ -27,6 +33,9 @@ import numpy as np
 
 # Domain separation of the scenario's generator from every other consumer of the seed.
 SCENARIO_STREAM = 0x5EED_5CE7
+# The optional knobs' sub-streams (the third word of their generator's seed).
+CENTROID_NOISE_STREAM = 1
+LATENCY_STREAM = 2
 MAX_START_DRAWS = 1000  # rejection sampling of the start: bounded
 
 
@@ -41,11 +50,18 @@ class Ranges:
     mass_scale: tuple[float, float] = (0.85, 1.15)
     noise_std: tuple[float, float] = (0.5, 4.0)  # grey levels (default config: 2)
     gust_std_m_s: tuple[float, float] = (0.0, 0.25)
+    # Optional knobs, None: not drawn (the flight keeps the config's value)
+    centroid_noise_px: tuple[float, float] | None = None  # default config: 0
+    latency_ms: tuple[float, float] | None = None  # default config: 40
+    wind_ned_m_s: tuple[float, float, float] | None = None  # constant, not drawn
 
     def __post_init__(self) -> None:
         pairs = {"depth_m": self.depth_m, "dhat0_over_d": self.dhat0_over_d,
                  "mass_scale": self.mass_scale, "noise_std": self.noise_std,
                  "gust_std_m_s": self.gust_std_m_s}
+        pairs.update({name: pair for name, pair in (("centroid_noise_px", self.centroid_noise_px),
+                                                    ("latency_ms", self.latency_ms))
+                      if pair is not None})
         for name, (lo, hi) in pairs.items():
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
                 raise ValueError(f"Ranges.{name}: need 0 <= low <= high, got ({lo}, {hi})")
@@ -53,6 +69,12 @@ class Ranges:
             raise ValueError("Ranges: depth, dhat0/d and mass scale must be positive")
         if not (self.horizontal_radius_m >= 0 and self.visibility_margin_px >= 0):
             raise ValueError("Ranges: horizontal radius and margin must be >= 0")
+        wind = self.wind_ned_m_s
+        if wind is not None and not (len(wind) == 3 and all(math.isfinite(v) for v in wind)):
+            raise ValueError(f"Ranges.wind_ned_m_s: need 3 finite numbers (N, E, D), got {wind}")
+
+
+DEFAULT_RANGES = Ranges()
 
 
 @dataclass(frozen=True)
@@ -67,6 +89,10 @@ class Scenario:
     gust_std_m_s: float
     start_draws: int  # how many start positions were drawn before one saw every disc
     min_margin_px: float  # the smallest distance of a disc outline to the image border
+    # the optional knobs (None: not given, the config's value flies)
+    centroid_noise_px: float | None = None
+    latency_ms: float | None = None
+    wind_ned_m_s: tuple[float, float, float] | None = None
 
     @property
     def depth_m(self) -> float:
@@ -74,15 +100,24 @@ class Scenario:
 
     def tables(self) -> dict[str, dict]:
         """The config overrides that put this scenario into a flight (FlightSpec.tables)."""
-        return {
+        tables: dict[str, dict] = {
             "estimator": {"dhat0_m": self.dhat0_m},
             "physics": {"mass_scale": self.mass_scale, "gust_std_m_s": self.gust_std_m_s},
             "frames": {"noise_std": self.noise_std},
         }
+        if self.wind_ned_m_s is not None:
+            tables["physics"]["wind_ned_m_s"] = list(self.wind_ned_m_s)
+        if self.latency_ms is not None:
+            tables["camera"] = {"latency_ms": self.latency_ms}
+        if self.centroid_noise_px is not None:
+            tables["vision"] = {"centroid_noise_px": self.centroid_noise_px}
+        return tables
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["start_ned_m"] = list(self.start_ned_m)
+        if self.wind_ned_m_s is not None:
+            d["wind_ned_m_s"] = list(self.wind_ned_m_s)
         return d
 
 
@@ -154,7 +189,20 @@ def draw_scenario(seed: int, ranges: Ranges = Ranges(), control=None) -> Scenari
         gust_std_m_s=round(rng.uniform(*ranges.gust_std_m_s), 4),
         start_draws=draws,
         min_margin_px=round(margin, 2),
+        centroid_noise_px=_knob_draw(seed, CENTROID_NOISE_STREAM, ranges.centroid_noise_px, 4),
+        latency_ms=_knob_draw(seed, LATENCY_STREAM, ranges.latency_ms, 2),
+        wind_ned_m_s=None if ranges.wind_ned_m_s is None else tuple(
+            float(v) for v in ranges.wind_ned_m_s),
     )
+
+
+def _knob_draw(seed: int, stream: int, bounds: tuple[float, float] | None,
+               digits: int) -> float | None:
+    """An optional knob's value: uniform in `bounds` from its own sub-stream (None: off)."""
+    if bounds is None:
+        return None
+    rng = np.random.default_rng([SCENARIO_STREAM, seed, stream])
+    return round(float(rng.uniform(*bounds)), digits)
 
 
 def randomized_spec(spec, ranges: Ranges = Ranges()):
