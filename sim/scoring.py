@@ -9,7 +9,7 @@ engages (or the start of a simulation).
 - Final error: the mean |e| over the last 2 s of a 10 s hold after settling (or of the run).
 - Converged: settled within 60 s, final error <= 5 cm, no failsafe, no ground contact.
 
-The path, over the same window (docs/SCORING.md §6): the height excursion above the
+The path, over the same window (docs/SCORING.md §9): the height excursion above the
 engagement height, the path length and its ratio to the straight line from the engagement
 position to the goal, the peak vertical and horizontal speeds and the peak tilt, each held
 against a pilot's `Envelope`. The envelope is reported beside `converged`, never inside it.
@@ -90,7 +90,7 @@ MIN_STRAIGHT_LINE_M = 0.01
 
 @dataclass(frozen=True)
 class Envelope:
-    """A pilot's limits on the path (docs/SCORING.md §6); each score must stay at or below its
+    """A pilot's limits on the path (docs/SCORING.md §9); each score must stay at or below its
     limit. The field names are the summary's score keys."""
 
     height_excursion_m: float = 0.5

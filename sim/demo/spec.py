@@ -78,7 +78,7 @@ class FlightSpec:
     # Non-empty: every MAVLink link signed with the key of this passphrase, unsigned frames
     # refused (`ibvs demo --signing`; docs/SAFETY.md 5).
     signing_passphrase: str = ""
-    # The pilot's limits the path is scored against (docs/SCORING.md §6; never the verdict)
+    # The pilot's limits the path is scored against (docs/SCORING.md §9; never the verdict)
     envelope: Envelope = field(default_factory=Envelope)
     say: Callable[[str], None] | None = None  # progress lines (None: silent)
 

@@ -3,8 +3,8 @@
 Flight K (K = seed, seed + 1, ...) flies the scenario `sim.sweep.scenario.draw_scenario(K)`
 with the demo's flight plan (sim/demo/plan.py) in a worker process; each flight starts
 its own stand-in and companion on fresh ports. `ibvs demo --seed K --randomize` (plus the
-campaign's --dialect and --gains) replays flight K: it builds the same FlightSpec through
-`flight_spec` below.
+campaign's --dialect, --gains and knobs, sim/sweep/knobs.py) replays flight K: it builds the
+same FlightSpec through `flight_spec` below.
 
 Success of a flight: the summary says `converged` (docs/SCORING.md §5: settled
 into 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact) AND the final
@@ -29,6 +29,15 @@ from pathlib import Path
 from companion.dialect import Dialect
 from sim.scoring import DEFAULT_ENVELOPE, Envelope
 from sim.sweep.scenario import DEFAULT_RANGES, Ranges
+from sim.sweep.stats import (  # noqa: F401 - quantile, distribution: part of this API
+    GOAL_FINAL_ERROR_M,
+    distribution,
+    envelope_count,
+    fmt_value,
+    quantile,
+    score_distributions,
+    score_table,
+)
 
 # A flight succeeds when it converged as docs/SCORING.md scores it (sim/scoring.py: settled into
 # 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact). The report also counts
@@ -36,7 +45,6 @@ from sim.sweep.scenario import DEFAULT_RANGES, Ranges
 # these randomized flights (gusts up to 0.25 m/s std, dhat(0) d/4..4d, mass +-15 %) are not
 # held to.
 CONVERGED_FINAL_ERROR_M = 0.05
-GOAL_FINAL_ERROR_M = 0.02
 WORST_SHOWN = 10
 FLIGHT_WALL_LIMIT_S = 600.0
 FLIGHT_SIM_LIMIT_S = 240.0
@@ -154,22 +162,6 @@ def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir:
 # ------------------------------------------------------------------------------ statistics
 
 
-def quantile(values: list[float], q: float) -> float:
-    """Linear-interpolated quantile (numpy's default) of a non-empty list."""
-    xs = sorted(values)
-    pos = q * (len(xs) - 1)
-    lo = math.floor(pos)
-    hi = min(lo + 1, len(xs) - 1)
-    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
-
-
-def distribution(values: list[float]) -> dict | None:
-    if not values:
-        return None
-    return {"n": len(values), "median": quantile(values, 0.5), "p90": quantile(values, 0.9),
-            "p99": quantile(values, 0.99), "max": max(values)}
-
-
 def _dhat0_ratio(rec: dict) -> float | None:
     d = rec.get("draws")
     return d["dhat0_m"] / -d["start_ned_m"][2] if d else None
@@ -224,9 +216,6 @@ def statistics(records: list[dict]) -> dict:
     n = len(records)
     ok = [r for r in records if r.get("success")]
     summaries = [r["summary"] for r in records if r.get("summary")]
-    settle = [s["settling_time_s"] for s in summaries if s.get("settling_time_s") is not None]
-    err = [s["final_position_error_m"] for s in summaries
-           if s.get("final_position_error_m") is not None]
     return {
         "flights": n,
         "successes": len(ok),
@@ -235,12 +224,10 @@ def statistics(records: list[dict]) -> dict:
             1 for r in ok if meets_final_error_goal(r.get("summary"))),
         "not_settled": sum(1 for s in summaries if s.get("settling_time_s") is None),
         "no_summary": n - len(summaries),
-        "settling_time_s": distribution(settle),
-        "final_position_error_m": distribution(err),
-        "overshoot_xy_percent": distribution([s["overshoot_xy_percent"] for s in summaries
-                                              if s.get("overshoot_xy_percent") is not None]),
-        "max_tilt_deg": distribution([s["max_tilt_deg"] for s in summaries
-                                      if s.get("max_tilt_deg") is not None]),
+        # settling, final error (with the fraction within 2 cm), overshoot, and the path's
+        # scores with the fraction within the pilot envelope
+        **score_distributions(summaries),
+        "within_envelope": envelope_count(summaries),
         "worst": [r["seed"] for r in sorted(records, key=_badness)[:WORST_SHOWN]],
         "failure_causes": _causes(records),
         "breakdowns": {name: breakdown(records, fn, edges)
@@ -311,10 +298,6 @@ def why_failed(rec: dict) -> str:
 # ------------------------------------------------------------------------------ report
 
 
-def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
-    return "-" if value is None else f"{value * scale:.{digits}f}"
-
-
 def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
     """sweep.md: the campaign's table, distributions and worst cases."""
     by_seed = {r["seed"]: r for r in records}
@@ -336,20 +319,9 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         f"never settled: {stats['not_settled']}, "
         f"no summary (failed before or at engagement): {stats['no_summary']}.",
         "",
-        "| score | n | median | p90 | p99 | max |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        *_envelope_line(stats),
+        *score_table(stats),
     ]
-    rows = (("settling time (5 %), s", "settling_time_s", 1.0, 2),
-            ("final error, cm", "final_position_error_m", 100.0, 2),
-            ("overshoot x-y, %", "overshoot_xy_percent", 1.0, 1),
-            ("max tilt, deg", "max_tilt_deg", 1.0, 1))
-    for label, key, scale, digits in rows:
-        d = stats.get(key)
-        if d is None:
-            lines.append(f"| {label} | 0 | - | - | - | - |")
-            continue
-        lines.append(f"| {label} | {d['n']} | " + " | ".join(
-            _fmt(d[q], scale, digits) for q in ("median", "p90", "p99", "max")) + " |")
     if stats.get("failure_causes"):
         # primary cause by dhat(0)/d bin: the draw that matters most for this law
         fn, edges = BREAKDOWNS["dhat0_over_d"]
@@ -381,8 +353,8 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
             for b in bins if b["flights"])]
     lines += ["", "## Worst flights", "",
               "| seed | start (m) | dhat0/d | mass | noise | gust (m/s) | settle (s) | "
-              "error (cm) | verdict | replay |",
-              "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
+              "error (cm) | outside the envelope | verdict | replay |",
+              "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |"]
     for seed in stats["worst"]:
         r = by_seed[seed]
         d = r.get("draws") or {}
@@ -390,12 +362,23 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         start = d.get("start_ned_m")
         ratio = (d["dhat0_m"] / -start[2]) if start else None
         lines.append(
-            f"| {seed} | {[round(v, 2) for v in start] if start else '-'} | {_fmt(ratio)} | "
-            f"{_fmt(d.get('mass_scale'))} | {_fmt(d.get('noise_std'), 1, 1)} | "
-            f"{_fmt(d.get('gust_std_m_s'))} | {_fmt(s.get('settling_time_s'))} | "
-            f"{_fmt(s.get('final_position_error_m'), 100.0)} | "
+            f"| {seed} | {[round(v, 2) for v in start] if start else '-'} | {fmt_value(ratio)} | "
+            f"{fmt_value(d.get('mass_scale'))} | {fmt_value(d.get('noise_std'), 1, 1)} | "
+            f"{fmt_value(d.get('gust_std_m_s'))} | {fmt_value(s.get('settling_time_s'))} | "
+            f"{fmt_value(s.get('final_position_error_m'), 100.0)} | "
+            f"{', '.join(s.get('envelope_violations') or ()) or '-'} | "
             f"{'ok' if r.get('success') else why_failed(r)} | `{r['replay']}` |")
     return "\n".join(lines) + "\n"
+
+
+def _envelope_line(stats: dict) -> list[str]:
+    """The pilot envelope's verdict over the campaign (nothing when no flight was judged)."""
+    count = stats.get("within_envelope") or {}
+    if not count.get("judged"):
+        return []
+    return [f"Within the pilot envelope (docs/SCORING.md §9, every limit): {count['within']}/"
+            f"{count['judged']} ({count['within'] / count['judged'] * 100:.1f} %); the table's "
+            "`within` column: the fraction at or below each limit (final error: 2 cm).", ""]
 
 
 def write_outputs(out_dir: Path, meta: dict, records: list[dict]) -> tuple[dict, str]:

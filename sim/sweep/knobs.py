@@ -42,7 +42,7 @@ def add_knob_arguments(parser: argparse.ArgumentParser) -> None:
                         help="true mass drawn in 1-F..1+F of the assumed mass ([physics] "
                              "mass_scale; randomized default 0.15)")
     parser.add_argument("--envelope", metavar="KEY=V,...",
-                        help="the pilot envelope's limits (docs/SCORING.md §6), e.g. "
+                        help="the pilot envelope's limits (docs/SCORING.md §9), e.g. "
                              "height_excursion_m=1,path_ratio=1.5; keys: "
                              + ", ".join(f.name for f in fields(Envelope)))
 
