@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -113,6 +115,137 @@ def test_statistics_and_success_rule():
     assert stats["within_goal_final_error"] == 1
     assert replay_command(5, "ardupilot", "paper") == (
         "ibvs demo --seed 5 --randomize --dialect ardupilot --gains paper")
+
+
+KNOBS = replace(Ranges(), centroid_noise_px=(0.5, 2.0), latency_ms=(40.0, 80.0),
+               wind_ned_m_s=(1.0, -0.5, 0.0))
+OLD_FIELDS = ("start_ned_m", "dhat0_m", "mass_scale", "noise_std", "gust_std_m_s",
+              "start_draws", "min_margin_px")
+
+
+def test_knobs_are_drawn_in_range_reproducibly_and_change_no_other_draw(draws):
+    knobbed = [draw_scenario(k, KNOBS) for k in SEEDS]
+    assert knobbed[:5] == [draw_scenario(k, KNOBS) for k in SEEDS[:5]]
+    for plain, d in zip(draws, knobbed, strict=True):
+        # the campaign without knobs flies what it always flew: same draws, nothing added
+        assert (plain.centroid_noise_px, plain.latency_ms, plain.wind_ned_m_s) == (None,) * 3
+        assert "camera" not in plain.tables() and "vision" not in plain.tables()
+        assert all(getattr(d, f) == getattr(plain, f) for f in OLD_FIELDS), d.seed
+        assert 0.5 <= d.centroid_noise_px <= 2.0 and 40.0 <= d.latency_ms <= 80.0
+        assert d.wind_ned_m_s == (1.0, -0.5, 0.0)
+    # the ranges are used (40 uniform draws: each half of the range holds some)
+    assert min(d.latency_ms for d in knobbed) < 60.0 < max(d.latency_ms for d in knobbed)
+    assert min(d.centroid_noise_px for d in knobbed) < 1.25 < max(
+        d.centroid_noise_px for d in knobbed)
+    # each knob on a sub-stream of its own: the latency alone draws what it draws beside
+    # the centroid noise
+    alone = draw_scenario(3, replace(Ranges(), latency_ms=(40.0, 80.0)))
+    assert alone.latency_ms == knobbed[3].latency_ms and alone.centroid_noise_px is None
+    tables = knobbed[3].tables()
+    assert tables["camera"] == {"latency_ms": knobbed[3].latency_ms}
+    assert tables["vision"] == {"centroid_noise_px": knobbed[3].centroid_noise_px}
+    assert tables["physics"]["wind_ned_m_s"] == [1.0, -0.5, 0.0]
+
+
+def test_gust_and_mass_ranges_rescale_the_same_draw(draws):
+    """--gusts and --mass-spread change the bounds, not the stream: a uniform draw u in
+    [lo, hi] is lo + u (hi - lo) with the same u, so every other draw stays and the value maps
+    affinely (to the 4 decimals the scenario rounds to)."""
+    wide = replace(Ranges(), mass_scale=(0.7, 1.3), gust_std_m_s=(0.5, 1.0))
+    for plain in draws[:10]:
+        d = draw_scenario(plain.seed, wide)
+        assert (d.start_ned_m, d.dhat0_m, d.noise_std) == (
+            plain.start_ned_m, plain.dhat0_m, plain.noise_std)
+        assert d.mass_scale - 1.0 == pytest.approx(2.0 * (plain.mass_scale - 1.0), abs=2e-4)
+        assert d.gust_std_m_s == pytest.approx(0.5 + 2.0 * plain.gust_std_m_s, abs=2e-4)
+
+
+def _knob_args(*argv: str):
+    import argparse
+
+    from sim.sweep.knobs import add_knob_arguments
+
+    parser = argparse.ArgumentParser()
+    add_knob_arguments(parser)
+    return parser.parse_args(list(argv))
+
+
+def test_knob_options_parse_into_ranges_tables_and_the_replay():
+    from sim.sweep.knobs import fixed_tables, knob_options, parse_envelope, ranges_from_args
+
+    args = _knob_args("--latency", "40-80", "--centroid-noise", "1", "--wind=-1,0,0.5",
+                      "--gusts", "0.3", "--mass-spread", "0.2",
+                      "--envelope", "height_excursion_m=1,path_ratio=1.5")
+    r = ranges_from_args(args)
+    assert (r.latency_ms, r.centroid_noise_px, r.wind_ned_m_s) == (
+        (40.0, 80.0), (1.0, 1.0), (-1.0, 0.0, 0.5))
+    assert r.gust_std_m_s == (0.3, 0.3) and r.mass_scale == pytest.approx((0.8, 1.2))
+    env = parse_envelope(args.envelope)
+    assert (env.height_excursion_m, env.path_ratio, env.max_tilt_deg) == (1.0, 1.5, 20.0)
+    text = knob_options(args)
+    assert replay_command(4, "px4", "tuned", text) == (
+        "ibvs demo --seed 4 --randomize --centroid-noise 1 --latency 40-80 --gusts 0.3 "
+        "--wind=-1,0,0.5 --mass-spread 0.2 --envelope height_excursion_m=1,path_ratio=1.5")
+    # the replay's options parse back into the same campaign
+    again = _knob_args(*shlex.split(text))
+    assert ranges_from_args(again) == r and parse_envelope(again.envelope) == env
+    # not randomized: single values become the flight's tables; a range is refused
+    fixed = _knob_args("--latency", "80", "--centroid-noise", "0.5", "--wind", "1,0,0")
+    assert fixed_tables(fixed) == {"camera": {"latency_ms": 80.0},
+                                   "vision": {"centroid_noise_px": 0.5},
+                                   "physics": {"wind_ned_m_s": [1.0, 0.0, 0.0]}}
+    for argv, message in ((("--latency", "40-80"), "needs --randomize"),
+                          (("--mass-spread", "0.1"), "needs --randomize")):
+        with pytest.raises(ValueError, match=message):
+            fixed_tables(_knob_args(*argv))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (("--latency", "80-40"), "--latency: need finite 0 <= LO <= HI"),
+    (("--centroid-noise", "lots"), "--centroid-noise: expected a number or a range"),
+    (("--wind", "1,2"), "--wind: expected three numbers"),
+    (("--gusts", "nan"), "--gusts: need finite"),
+    (("--mass-spread", "0.9"), "--mass-spread must be 0..0.75"),
+    (("--envelope", "speed=3"), "--envelope: 'speed=3' is not KEY=VALUE"),
+    (("--envelope", "path_ratio=0.5"), "path_ratio must be >= 1"),
+])
+def test_bad_knobs_are_usage_errors_of_both_commands(argv, message, capsys):
+    from companion.cli import main
+
+    assert main(["sweep", *argv]) == 2
+    assert main(["demo", "--randomize", *argv]) == 2
+    out = capsys.readouterr().out
+    assert out.count(message) == 2, out
+    assert "Traceback" not in out
+
+
+def test_path_statistics_and_the_envelope_fraction():
+    from sim.sweep.campaign import report_markdown
+
+    env = {"height_excursion_m": 0.5, "path_ratio": 1.3, "peak_vertical_speed_m_s": 1.5,
+           "peak_horizontal_speed_m_s": 2.0, "max_tilt_deg": 20.0}
+    inside = {"converged": True, "final_position_error_m": 0.01, "settling_time_s": 8.0,
+              "height_excursion_m": 0.2, "path_ratio": 1.1, "peak_vertical_speed_m_s": 1.0,
+              "peak_horizontal_speed_m_s": 1.0, "max_tilt_deg": 15.0, "envelope": env,
+              "envelope_ok": True, "envelope_violations": []}
+    climb = {**inside, "final_position_error_m": 0.03, "height_excursion_m": 8.0,
+             "peak_vertical_speed_m_s": 6.0, "envelope_ok": False,
+             "envelope_violations": ["height_excursion_m", "peak_vertical_speed_m_s"]}
+    records = [{"seed": k, "success": True, "summary": s, "replay": f"r{k}"}
+               for k, s in enumerate([inside, inside, inside, climb])]
+    stats = statistics(records)
+    h = stats["height_excursion_m"]
+    assert (h["median"], h["max"], h["limit"], h["within"]) == (0.2, 8.0, 0.5, 0.75)
+    assert h["p95"] == pytest.approx(np.quantile([0.2, 0.2, 0.2, 8.0], 0.95))
+    assert stats["path_ratio"]["within"] == 1.0
+    assert stats["final_position_error_m"]["within"] == 0.75  # 3 of 4 within 2 cm
+    assert stats["settling_time_s"].get("within") is None  # no limit
+    assert stats["within_envelope"] == {"judged": 4, "within": 3}
+    meta = {"dialect": "px4", "gains": "tuned", "first_seed": 0, "workers": 1, "wall_s": 1.0}
+    report = report_markdown(meta, stats, records)
+    assert "Within the pilot envelope (docs/SCORING.md §9, every limit): 3/4 (75.0 %)" in report
+    assert "| height excursion, m | 4 | 0.20 |" in report and "| 0.50 | 75 % |" in report
+    assert "height_excursion_m, peak_vertical_speed_m_s" in report  # the worst flight's row
 
 
 @pytest.mark.slow
