@@ -53,6 +53,10 @@ class FramePipeline:
         except ImportError:
             return None
         cfg = self._ctx.cfg
+        if cfg.vision.centroid_noise_px > 0:
+            self._event(f"vision: {cfg.vision.centroid_noise_px:g} px of noise added to every "
+                        "centroid (vision.centroid_noise_px, a controlled experiment)",
+                        severity=sm.SEVERITY_WARNING)
         return BlobTracker(cfg.targets, width_px=cfg.camera.width_px,
                            height_px=cfg.camera.height_px, vision=cfg.vision)
 

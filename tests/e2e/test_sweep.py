@@ -251,27 +251,33 @@ def test_path_statistics_and_the_envelope_fraction():
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_tiny_campaign_runs_and_its_flight_replays(tmp_path):
-    """Two flights in two workers write the report; flight 0 flown again by `ibvs demo
-    --seed 0 --randomize` (which also lands) scores the same to 1e-9: lockstep flights are
-    deterministic, and the replay builds the same spec."""
+    """Two flights in two workers, with knobs (latency range, centroid noise, wind), write the
+    report; flight 0 flown again by its replay command (`ibvs demo --seed 0 --randomize` and
+    the knobs, which also lands) scores the same to 1e-9: lockstep flights are deterministic,
+    the centroid noise is seeded per frame, and the replay builds the same spec."""
     from companion.cli import main
 
     out = tmp_path / "sweep"
+    knobs = ["--latency", "40-80", "--centroid-noise", "0.1", "--wind", "0.2,0,0"]
     assert main(["sweep", "--flights", "2", "--workers", "2", "--seed", "0",
-                 "--out", str(out)]) == 0
+                 "--out", str(out), *knobs]) == 0
     report = json.loads((out / "sweep.json").read_text())
     assert [f["seed"] for f in report["flights"]] == [0, 1]
     assert report["statistics"]["flights"] == 2
-    assert "Success rate" in (out / "sweep.md").read_text()
+    md = (out / "sweep.md").read_text()
+    assert "Success rate" in md and "| height excursion, m | 2 |" in md
     flight = report["flights"][0]
     assert flight["summary"] is not None, flight.get("failure")
-    assert flight["replay"] == "ibvs demo --seed 0 --randomize"
+    assert flight["replay"] == ("ibvs demo --seed 0 --randomize --centroid-noise 0.1 "
+                                "--latency 40-80 --wind 0.2,0,0")
+    assert 40.0 <= flight["draws"]["latency_ms"] <= 80.0
 
     replay = tmp_path / "replay"
-    main(["demo", "--seed", "0", "--randomize", "--out", str(replay), "--no-figures"])
+    main([*shlex.split(flight["replay"])[1:], "--out", str(replay), "--no-figures"])
     again = json.loads((replay / "summary.json").read_text())
     for key in ("final_position_error_m", "settling_time_s", "max_tilt_deg",
-                "dhat_over_d_initial"):
+                "dhat_over_d_initial", "height_excursion_m", "path_ratio",
+                "peak_vertical_speed_m_s", "peak_horizontal_speed_m_s"):
         assert again[key] == pytest.approx(flight["summary"][key], abs=1e-9), key
     assert again["initial_position_m"] == pytest.approx(flight["draws"]["start_ned_m"],
                                                         abs=0.15)
