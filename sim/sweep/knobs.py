@@ -15,11 +15,11 @@ from dataclasses import fields, replace
 from sim.scoring import Envelope
 from sim.sweep.scenario import Ranges
 
-# option -> (argparse dest, the Ranges field it sets)
+# option -> (argparse dest, the Ranges field it sets = the config key, the key's table)
 RANGE_OPTIONS = {
-    "--centroid-noise": ("centroid_noise", "centroid_noise_px"),
-    "--latency": ("latency", "latency_ms"),
-    "--gusts": ("gusts", "gust_std_m_s"),
+    "--centroid-noise": ("centroid_noise", "centroid_noise_px", "vision"),
+    "--latency": ("latency", "latency_ms", "camera"),
+    "--gusts": ("gusts", "gust_std_m_s", "physics"),
 }
 MAX_MASS_SPREAD = 0.75  # true mass 0.25..1.75 of the assumed: inside PhysicsConfig's bounds
 
@@ -92,7 +92,7 @@ def parse_envelope(text: str | None) -> Envelope:
 def ranges_from_args(args: argparse.Namespace) -> Ranges:
     """The campaign's Ranges: the defaults with each knob given on the command line."""
     changes: dict = {}
-    for option, (dest, name) in RANGE_OPTIONS.items():
+    for option, (dest, name, _) in RANGE_OPTIONS.items():
         if getattr(args, dest) is not None:
             changes[name] = parse_range(option, getattr(args, dest))
     if args.wind is not None:
@@ -111,16 +111,13 @@ def fixed_tables(args: argparse.Namespace) -> dict[str, dict]:
     if args.mass_spread is not None:
         raise ValueError("--mass-spread draws the mass per flight: it needs --randomize")
     tables: dict[str, dict] = {}
-    keys = {"--centroid-noise": ("vision", "centroid_noise_px"),
-            "--latency": ("camera", "latency_ms"), "--gusts": ("physics", "gust_std_m_s")}
-    for option, (dest, _) in RANGE_OPTIONS.items():
+    for option, (dest, key, table) in RANGE_OPTIONS.items():
         text = getattr(args, dest)
         if text is None:
             continue
         lo, hi = parse_range(option, text)
         if lo != hi:
             raise ValueError(f"{option} {text}: a range is drawn per flight: it needs --randomize")
-        table, key = keys[option]
         tables.setdefault(table, {})[key] = lo
     if args.wind is not None:
         tables.setdefault("physics", {})["wind_ned_m_s"] = list(parse_wind(args.wind))
