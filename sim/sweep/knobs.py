@@ -21,30 +21,30 @@ RANGE_OPTIONS = {
     "--latency": ("latency", "latency_ms", "camera"),
     "--gusts": ("gusts", "gust_std_m_s", "physics"),
 }
+MAX_CENTROID_NOISE_PX = 50.0  # VisionConfig's bound on centroid_noise_px
 MAX_MASS_SPREAD = 0.75  # true mass 0.25..1.75 of the assumed: inside PhysicsConfig's bounds
 
 
+# every knob option: (option, metavar, help); each is read as text and parsed below
+KNOB_OPTIONS = (
+    ("--centroid-noise", "PX", "Gaussian noise (sigma, px) on each centroid the companion "
+     "detects ([vision] centroid_noise_px), a value or a range LO-HI"),
+    ("--latency", "MS", "camera exposure-to-arrival latency ([camera] latency_ms, default 40), "
+     "a value or a range LO-HI, e.g. 40-80"),
+    ("--wind", "N,E,D", "constant wind, m/s NED ([physics] wind_ned_m_s); a negative first "
+     "component as --wind=-1,0,0"),
+    ("--gusts", "STD", "Gauss-Markov gust std per axis, m/s ([physics] gust_std_m_s, 2 s time "
+     "constant), a value or a range LO-HI (randomized default 0-0.25)"),
+    ("--mass-spread", "F", "true mass drawn in 1-F..1+F of the assumed mass ([physics] "
+     "mass_scale; randomized default 0.15)"),
+    ("--envelope", "KEY=V,...", "the pilot envelope's limits (docs/SCORING.md §9), e.g. "
+     "height_excursion_m=1,path_ratio=1.5; keys: " + ", ".join(f.name for f in fields(Envelope))),
+)
+
+
 def add_knob_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--centroid-noise", metavar="PX",
-                        help="Gaussian noise (sigma, px) on each centroid the companion detects "
-                             "([vision] centroid_noise_px), a value or a range LO-HI")
-    parser.add_argument("--latency", metavar="MS",
-                        help="camera exposure-to-arrival latency ([camera] latency_ms, default "
-                             "40), a value or a range LO-HI, e.g. 40-80")
-    parser.add_argument("--wind", metavar="N,E,D",
-                        help="constant wind, m/s NED ([physics] wind_ned_m_s); a negative first "
-                             "component as --wind=-1,0,0")
-    parser.add_argument("--gusts", metavar="STD",
-                        help="Gauss-Markov gust std per axis, m/s ([physics] gust_std_m_s, 2 s "
-                             "time constant), a value or a range LO-HI (randomized default "
-                             "0-0.25)")
-    parser.add_argument("--mass-spread", metavar="F",
-                        help="true mass drawn in 1-F..1+F of the assumed mass ([physics] "
-                             "mass_scale; randomized default 0.15)")
-    parser.add_argument("--envelope", metavar="KEY=V,...",
-                        help="the pilot envelope's limits (docs/SCORING.md §9), e.g. "
-                             "height_excursion_m=1,path_ratio=1.5; keys: "
-                             + ", ".join(f.name for f in fields(Envelope)))
+    for option, metavar, text in KNOB_OPTIONS:
+        parser.add_argument(option, metavar=metavar, help=text)
 
 
 def parse_range(option: str, text: str) -> tuple[float, float]:
@@ -95,6 +95,10 @@ def ranges_from_args(args: argparse.Namespace) -> Ranges:
     for option, (dest, name, _) in RANGE_OPTIONS.items():
         if getattr(args, dest) is not None:
             changes[name] = parse_range(option, getattr(args, dest))
+    noise = changes.get("centroid_noise_px")
+    if noise is not None and noise[1] > MAX_CENTROID_NOISE_PX:
+        raise ValueError(f"--centroid-noise must be at most {MAX_CENTROID_NOISE_PX:g} px "
+                         f"([vision] centroid_noise_px), got {args.centroid_noise}")
     if args.wind is not None:
         changes["wind_ned_m_s"] = parse_wind(args.wind)
     if args.mass_spread is not None:
@@ -108,6 +112,7 @@ def ranges_from_args(args: argparse.Namespace) -> Ranges:
 def fixed_tables(args: argparse.Namespace) -> dict[str, dict]:
     """The knobs of a flight that is not randomized, as config tables: each must be one
     value (a range or a mass spread is drawn, which only --randomize does)."""
+    ranges_from_args(args)  # the same checks as a campaign's
     if args.mass_spread is not None:
         raise ValueError("--mass-spread draws the mass per flight: it needs --randomize")
     tables: dict[str, dict] = {}
@@ -127,7 +132,7 @@ def fixed_tables(args: argparse.Namespace) -> dict[str, dict]:
 def knob_options(args: argparse.Namespace) -> str:
     """The knobs given, as command-line text (for the replay command), in a fixed order."""
     words = []
-    for option in (*RANGE_OPTIONS, "--wind", "--mass-spread", "--envelope"):
+    for option, _, _ in KNOB_OPTIONS:
         value = getattr(args, option[2:].replace("-", "_"))
         if value is not None:
             value = value.strip()

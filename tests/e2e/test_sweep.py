@@ -184,8 +184,8 @@ def test_knob_options_parse_into_ranges_tables_and_the_replay():
     assert (env.height_excursion_m, env.path_ratio, env.max_tilt_deg) == (1.0, 1.5, 20.0)
     text = knob_options(args)
     assert replay_command(4, "px4", "tuned", text) == (
-        "ibvs demo --seed 4 --randomize --centroid-noise 1 --latency 40-80 --gusts 0.3 "
-        "--wind=-1,0,0.5 --mass-spread 0.2 --envelope height_excursion_m=1,path_ratio=1.5")
+        "ibvs demo --seed 4 --randomize --centroid-noise 1 --latency 40-80 --wind=-1,0,0.5 "
+        "--gusts 0.3 --mass-spread 0.2 --envelope height_excursion_m=1,path_ratio=1.5")
     # the replay's options parse back into the same campaign
     again = _knob_args(*shlex.split(text))
     assert ranges_from_args(again) == r and parse_envelope(again.envelope) == env
@@ -204,6 +204,7 @@ def test_knob_options_parse_into_ranges_tables_and_the_replay():
     (("--latency", "80-40"), "--latency: need finite 0 <= LO <= HI"),
     (("--centroid-noise", "lots"), "--centroid-noise: expected a number or a range"),
     (("--wind", "1,2"), "--wind: expected three numbers"),
+    (("--centroid-noise", "0-80"), "--centroid-noise must be at most 50 px"),
     (("--gusts", "nan"), "--gusts: need finite"),
     (("--mass-spread", "0.9"), "--mass-spread must be 0..0.75"),
     (("--envelope", "speed=3"), "--envelope: 'speed=3' is not KEY=VALUE"),
@@ -214,8 +215,9 @@ def test_bad_knobs_are_usage_errors_of_both_commands(argv, message, capsys):
 
     assert main(["sweep", *argv]) == 2
     assert main(["demo", "--randomize", *argv]) == 2
+    assert main(["demo", *argv]) == 2  # a fixed-value flight checks its knobs the same way
     out = capsys.readouterr().out
-    assert out.count(message) == 2, out
+    assert out.count(message) == 3, out
     assert "Traceback" not in out
 
 
