@@ -3,8 +3,8 @@
 Flight K (K = seed, seed + 1, ...) flies the scenario `sim.sweep.scenario.draw_scenario(K)`
 with the demo's flight plan (sim/demo/plan.py) in a worker process; each flight starts
 its own stand-in and companion on fresh ports. `ibvs demo --seed K --randomize` (plus the
-campaign's --dialect and --gains) replays flight K: it builds the same FlightSpec through
-`flight_spec` below.
+campaign's --dialect, --gains and knobs, sim/sweep/knobs.py) replays flight K: it builds the
+same FlightSpec through `flight_spec` below.
 
 Success of a flight: the summary says `converged` (docs/SCORING.md §5: settled
 into 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact) AND the final
@@ -27,6 +27,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companion.dialect import Dialect
+from sim.scoring import DEFAULT_ENVELOPE, Envelope
+from sim.sweep.scenario import DEFAULT_RANGES, Ranges
+from sim.sweep.stats import (  # noqa: F401 - quantile, distribution: part of this API
+    GOAL_FINAL_ERROR_M,
+    distribution,
+    envelope_count,
+    fmt_value,
+    quantile,
+    score_distributions,
+    score_table,
+)
 
 # A flight succeeds when it converged as docs/SCORING.md scores it (sim/scoring.py: settled into
 # 5 % within 60 s, final error <= 5 cm, no failsafe, no ground contact). The report also counts
@@ -34,7 +45,6 @@ from companion.dialect import Dialect
 # these randomized flights (gusts up to 0.25 m/s std, dhat(0) d/4..4d, mass +-15 %) are not
 # held to.
 CONVERGED_FINAL_ERROR_M = 0.05
-GOAL_FINAL_ERROR_M = 0.02
 WORST_SHOWN = 10
 FLIGHT_WALL_LIMIT_S = 600.0
 FLIGHT_SIM_LIMIT_S = 240.0
@@ -47,25 +57,31 @@ class FlightJob:
     gains: str
     out_dir: str
     keep_logs: bool = False
+    ranges: Ranges = DEFAULT_RANGES
+    envelope: Envelope = DEFAULT_ENVELOPE
+    knobs: str = ""  # the knobs as command-line text (sim/sweep/knobs.py), for the replay
 
 
 def flight_spec(seed: int, dialect: Dialect = Dialect.PX4, gains: str = "tuned", out_dir: Path | str =
-                "out/demo", **overrides):
-    """The randomized FlightSpec of flight `seed` and its Scenario (shared with `ibvs demo
-    --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields (ports,
-    output, progress) that do not change what is flown up to the end of the scored hold."""
+                "out/demo", ranges: Ranges = DEFAULT_RANGES, **overrides):
+    """The randomized FlightSpec of flight `seed` within `ranges` and its Scenario (shared with
+    `ibvs demo --randomize`, so both fly the same thing). `overrides`: other FlightSpec fields
+    (ports, output, progress, envelope) that do not change what is flown up to the end of the
+    scored hold."""
     from sim.demo.spec import FlightSpec
     from sim.sweep.scenario import randomized_spec
 
     fields = {"sim_limit_s": FLIGHT_SIM_LIMIT_S, **overrides}
     base = FlightSpec(dialect=dialect, gains=gains, seed=seed, out_dir=Path(out_dir), **fields)
-    return randomized_spec(base)
+    return randomized_spec(base, ranges)
 
 
-def replay_command(seed: int, dialect: Dialect, gains: str) -> str:
-    """The command line that flies campaign flight `seed` again, alone."""
+def replay_command(seed: int, dialect: Dialect, gains: str, knobs: str = "") -> str:
+    """The command line that flies campaign flight `seed` again, alone (`knobs`: the
+    campaign's knob options as text)."""
     extra = "" if dialect == Dialect.PX4 else f" --dialect {dialect}"
     extra += "" if gains == "tuned" else f" --gains {gains}"
+    extra += f" {knobs}" if knobs else ""
     return f"ibvs demo --seed {seed} --randomize{extra}"
 
 
@@ -85,13 +101,13 @@ def meets_final_error_goal(summary: dict | None) -> bool:
 def fly_one(job: FlightJob) -> dict:
     """Worker: fly one randomized flight; its record for sweep.json (never raises)."""
     out = Path(job.out_dir)
-    record: dict = {"seed": job.seed, "replay": replay_command(job.seed, job.dialect, job.gains),
-                    "out_dir": str(out)}
+    record: dict = {"seed": job.seed, "out_dir": str(out),
+                    "replay": replay_command(job.seed, job.dialect, job.gains, job.knobs)}
     try:
         # landing adds nothing to the scores (they end where the plan asks to land)
-        spec, scenario = flight_spec(job.seed, job.dialect, job.gains, out, land=False,
-                                     prefer_default_ports=False,
-                                     wall_limit_s=FLIGHT_WALL_LIMIT_S)
+        spec, scenario = flight_spec(job.seed, job.dialect, job.gains, out, job.ranges,
+                                     land=False, prefer_default_ports=False,
+                                     wall_limit_s=FLIGHT_WALL_LIMIT_S, envelope=job.envelope)
         record["draws"] = scenario.to_dict()
         from sim.demo.flight import run_flight
 
@@ -109,13 +125,14 @@ def fly_one(job: FlightJob) -> dict:
 
 
 def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir: Path,
-                 workers: int, keep_logs: bool = False,
+                 workers: int, keep_logs: bool = False, ranges: Ranges = DEFAULT_RANGES,
+                 envelope: Envelope = DEFAULT_ENVELOPE, knobs: str = "",
                  on_done: Callable[[dict], None] | None = None) -> list[dict]:
     """Fly every seed in `workers` processes; records sorted by seed."""
     import multiprocessing
 
-    jobs = [FlightJob(s, dialect, gains, str(out_dir / "flights" / f"seed-{s:06d}"), keep_logs)
-            for s in seeds]
+    jobs = [FlightJob(s, dialect, gains, str(out_dir / "flights" / f"seed-{s:06d}"), keep_logs,
+                      ranges, envelope, knobs) for s in seeds]
     records: list[dict] = []
     # spawn: a fresh interpreter per worker, nothing inherited from the parent's threads
     ctx = multiprocessing.get_context("spawn")
@@ -131,7 +148,7 @@ def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir:
                     except Exception as exc:  # noqa: BLE001 - a worker process died
                         rec = {"seed": job.seed, "failure": f"worker died: {exc}",
                                "summary": None, "success": False,
-                               "replay": replay_command(job.seed, dialect, gains)}
+                               "replay": replay_command(job.seed, dialect, gains, knobs)}
                     records.append(rec)
                     if on_done is not None:
                         on_done(rec)
@@ -143,22 +160,6 @@ def run_campaign(seeds: Iterable[int], *, dialect: Dialect, gains: str, out_dir:
 
 
 # ------------------------------------------------------------------------------ statistics
-
-
-def quantile(values: list[float], q: float) -> float:
-    """Linear-interpolated quantile (numpy's default) of a non-empty list."""
-    xs = sorted(values)
-    pos = q * (len(xs) - 1)
-    lo = math.floor(pos)
-    hi = min(lo + 1, len(xs) - 1)
-    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
-
-
-def distribution(values: list[float]) -> dict | None:
-    if not values:
-        return None
-    return {"n": len(values), "median": quantile(values, 0.5), "p90": quantile(values, 0.9),
-            "p99": quantile(values, 0.99), "max": max(values)}
 
 
 def _dhat0_ratio(rec: dict) -> float | None:
@@ -215,9 +216,6 @@ def statistics(records: list[dict]) -> dict:
     n = len(records)
     ok = [r for r in records if r.get("success")]
     summaries = [r["summary"] for r in records if r.get("summary")]
-    settle = [s["settling_time_s"] for s in summaries if s.get("settling_time_s") is not None]
-    err = [s["final_position_error_m"] for s in summaries
-           if s.get("final_position_error_m") is not None]
     return {
         "flights": n,
         "successes": len(ok),
@@ -226,12 +224,10 @@ def statistics(records: list[dict]) -> dict:
             1 for r in ok if meets_final_error_goal(r.get("summary"))),
         "not_settled": sum(1 for s in summaries if s.get("settling_time_s") is None),
         "no_summary": n - len(summaries),
-        "settling_time_s": distribution(settle),
-        "final_position_error_m": distribution(err),
-        "overshoot_xy_percent": distribution([s["overshoot_xy_percent"] for s in summaries
-                                              if s.get("overshoot_xy_percent") is not None]),
-        "max_tilt_deg": distribution([s["max_tilt_deg"] for s in summaries
-                                      if s.get("max_tilt_deg") is not None]),
+        # settling, final error (with the fraction within 2 cm), overshoot, and the path's
+        # scores with the fraction within the pilot envelope
+        **score_distributions(summaries),
+        "within_envelope": envelope_count(summaries),
         "worst": [r["seed"] for r in sorted(records, key=_badness)[:WORST_SHOWN]],
         "failure_causes": _causes(records),
         "breakdowns": {name: breakdown(records, fn, edges)
@@ -302,10 +298,6 @@ def why_failed(rec: dict) -> str:
 # ------------------------------------------------------------------------------ report
 
 
-def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
-    return "-" if value is None else f"{value * scale:.{digits}f}"
-
-
 def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
     """sweep.md: the campaign's table, distributions and worst cases."""
     by_seed = {r["seed"]: r for r in records}
@@ -327,20 +319,9 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         f"never settled: {stats['not_settled']}, "
         f"no summary (failed before or at engagement): {stats['no_summary']}.",
         "",
-        "| score | n | median | p90 | p99 | max |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        *_envelope_line(stats),
+        *score_table(stats),
     ]
-    rows = (("settling time (5 %), s", "settling_time_s", 1.0, 2),
-            ("final error, cm", "final_position_error_m", 100.0, 2),
-            ("overshoot x-y, %", "overshoot_xy_percent", 1.0, 1),
-            ("max tilt, deg", "max_tilt_deg", 1.0, 1))
-    for label, key, scale, digits in rows:
-        d = stats.get(key)
-        if d is None:
-            lines.append(f"| {label} | 0 | - | - | - | - |")
-            continue
-        lines.append(f"| {label} | {d['n']} | " + " | ".join(
-            _fmt(d[q], scale, digits) for q in ("median", "p90", "p99", "max")) + " |")
     if stats.get("failure_causes"):
         # primary cause by dhat(0)/d bin: the draw that matters most for this law
         fn, edges = BREAKDOWNS["dhat0_over_d"]
@@ -372,8 +353,8 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
             for b in bins if b["flights"])]
     lines += ["", "## Worst flights", "",
               "| seed | start (m) | dhat0/d | mass | noise | gust (m/s) | settle (s) | "
-              "error (cm) | verdict | replay |",
-              "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- |"]
+              "error (cm) | outside the envelope | verdict | replay |",
+              "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | --- |"]
     for seed in stats["worst"]:
         r = by_seed[seed]
         d = r.get("draws") or {}
@@ -381,12 +362,23 @@ def report_markdown(meta: dict, stats: dict, records: list[dict]) -> str:
         start = d.get("start_ned_m")
         ratio = (d["dhat0_m"] / -start[2]) if start else None
         lines.append(
-            f"| {seed} | {[round(v, 2) for v in start] if start else '-'} | {_fmt(ratio)} | "
-            f"{_fmt(d.get('mass_scale'))} | {_fmt(d.get('noise_std'), 1, 1)} | "
-            f"{_fmt(d.get('gust_std_m_s'))} | {_fmt(s.get('settling_time_s'))} | "
-            f"{_fmt(s.get('final_position_error_m'), 100.0)} | "
+            f"| {seed} | {[round(v, 2) for v in start] if start else '-'} | {fmt_value(ratio)} | "
+            f"{fmt_value(d.get('mass_scale'))} | {fmt_value(d.get('noise_std'), 1, 1)} | "
+            f"{fmt_value(d.get('gust_std_m_s'))} | {fmt_value(s.get('settling_time_s'))} | "
+            f"{fmt_value(s.get('final_position_error_m'), 100.0)} | "
+            f"{', '.join(s.get('envelope_violations') or ()) or '-'} | "
             f"{'ok' if r.get('success') else why_failed(r)} | `{r['replay']}` |")
     return "\n".join(lines) + "\n"
+
+
+def _envelope_line(stats: dict) -> list[str]:
+    """The pilot envelope's verdict over the campaign (nothing when no flight was judged)."""
+    count = stats.get("within_envelope") or {}
+    if not count.get("judged"):
+        return []
+    return [f"Within the pilot envelope (docs/SCORING.md §9, every limit): {count['within']}/"
+            f"{count['judged']} ({count['within'] / count['judged'] * 100:.1f} %); the table's "
+            "`within` column: the fraction at or below each limit (final error: 2 cm).", ""]
 
 
 def write_outputs(out_dir: Path, meta: dict, records: list[dict]) -> tuple[dict, str]:
