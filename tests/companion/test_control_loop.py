@@ -57,10 +57,11 @@ def test_attitude_buffer_interpolates_and_extrapolates_briefly():
 
 
 def _loop(**changes) -> ControlLoop:
-    # These tests exercise the paper's law and its estimators on the fixed goal q*; the
-    # approach reference (on in the default profile) has its own tests (tests/core/test_reference.py,
+    # These tests exercise the paper's law and its estimators on the fixed goal q*, without
+    # integral action; the approach reference and the integral (on in the default profile)
+    # have their own tests (tests/core/test_reference.py,
     # tests/core/test_servo.py).
-    changes = {"approach": None, "rhohat_from_plan": False, **changes}
+    changes = {"approach": None, "rhohat_from_plan": False, "integral": None, **changes}
     settings = replace(LoopSettings.from_config(CFG), **changes)
     loop = ControlLoop(settings)
     for i in range(50):
@@ -128,7 +129,8 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: floa
     vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
     ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints. The fixed goal q* (the
     paper's), as in `_loop`."""
-    settings = replace(LoopSettings.from_config(CFG), approach=None, rhohat_from_plan=False)
+    settings = replace(LoopSettings.from_config(CFG), approach=None, rhohat_from_plan=False,
+                       integral=None)
     if not estimator:
         settings = replace(settings, hover_estimator=None)
     settings = replace(settings, trim_compensation=trim_compensation)
