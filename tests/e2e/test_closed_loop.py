@@ -80,6 +80,33 @@ def test_px4_tuned_meets_the_gain_targets(px4_tuned):
     assert s["final_position_error_m"] <= 0.02
 
 
+def assert_in_the_pilots_envelope(s: dict) -> None:
+    """docs/SCORING.md §9 with its default limits, over the whole scored window: no climb
+    over 0.5 m above the engagement point, a path at most 1.3 x the straight line, 1.5 m/s
+    vertical, 2 m/s horizontal, 20 degrees of tilt."""
+    assert s["envelope_ok"], s["envelope_violations"]
+    assert s["height_excursion_m"] <= 0.5
+    assert s["path_ratio"] <= 1.3
+    assert s["peak_vertical_speed_m_s"] <= 1.5 and s["peak_horizontal_speed_m_s"] <= 2.0
+    assert s["max_tilt_deg"] <= 20.0
+
+
+def test_px4_tuned_flies_a_path_a_pilot_accepts(px4_tuned):
+    """The shaped approach (docs/SHAPING.md): inside the envelope, and faster than the
+    unshaped law's 9 s: the 5 % band within 8 s, x-y overshoot <= 5 %, <= 1 cm at the end."""
+    s = scores(px4_tuned)
+    assert_in_the_pilots_envelope(s)
+    assert s["settling_time_s"] <= 8.0 and s["overshoot_xy_percent"] <= 5.0
+    assert s["final_position_error_m"] <= 0.01
+
+
+def test_ardupilot_tuned_flies_a_path_a_pilot_accepts(ardupilot_tuned):
+    s = scores(ardupilot_tuned)
+    assert_in_the_pilots_envelope(s)
+    assert s["settling_time_s"] <= 8.0 and s["overshoot_xy_percent"] <= 5.0
+    assert s["final_position_error_m"] <= 0.01
+
+
 def test_px4_engages_at_the_papers_initial_position(px4_tuned):
     s = scores(px4_tuned)
     assert np.allclose(s["initial_position_m"], [2.0, 1.5, -3.0], atol=0.15)
