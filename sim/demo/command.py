@@ -55,7 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the stand-in's autopilot personality (default px4)")
     parser.add_argument("--gains", default="tuned",
                         help="tuned (configs/gains_tuned.toml, default), paper "
-                             "(configs/gains_paper.toml) or a TOML file with a [gains] table")
+                             "(configs/gains_paper.toml), unshaped (the tuned gains without "
+                             "the approach reference and integral, configs/gains_unshaped.toml) "
+                             "or a TOML file with a [gains] table")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
     parser.add_argument("--randomize", action="store_true",
                         help="fly the randomized scenario of this seed (start, dhat(0), mass, "

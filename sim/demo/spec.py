@@ -14,7 +14,8 @@ from sim.demo.ports import Ports
 from sim.scoring import Envelope
 
 START_NED_M = (2.0, 1.5, -3.0)
-GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml"}
+GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml",
+               "unshaped": CONFIG_DIR / "gains_unshaped.toml"}
 
 
 class FlightFailed(Exception):
@@ -23,10 +24,12 @@ class FlightFailed(Exception):
 
 
 def gains_file(gains: str) -> Path:
-    """The gains TOML of "tuned", "paper" or a file path; ValueError when there is none."""
+    """The gains TOML of "tuned", "paper", "unshaped" or a file path; ValueError when there
+    is none."""
     path = GAINS_FILES.get(gains, Path(gains))
     if not path.is_file():
-        raise ValueError(f"--gains: {gains!r} is neither 'tuned', 'paper' nor a TOML file")
+        raise ValueError(f"--gains: {gains!r} is neither 'tuned', 'paper', 'unshaped' nor a "
+                         "TOML file")
     return path.resolve()
 
 

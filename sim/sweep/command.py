@@ -35,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
     parser.add_argument("--gains", default="tuned",
-                        help="tuned (default), paper or a TOML file with a [gains] table")
+                        help="tuned (default), paper, unshaped or a TOML file with a [gains] "
+                             "table")
     parser.add_argument("--out", default="out/sweep", metavar="DIR",
                         help="output folder (default out/sweep)")
     parser.add_argument("--keep-logs", action="store_true",

@@ -66,7 +66,7 @@ def test_spec_tables_merge_into_the_generated_tables(tmp_path):
 
 
 def test_unknown_gains_are_a_clear_error():
-    with pytest.raises(ValueError, match="neither 'tuned', 'paper' nor a TOML file"):
+    with pytest.raises(ValueError, match="neither 'tuned', 'paper', 'unshaped' nor a "):
         gains_file("fast")
 
 
