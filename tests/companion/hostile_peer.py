@@ -1,13 +1,17 @@
 """A stranger on the companion computer: sends MAVLink to the companion's UDP port from its own
 sockets, posing as the autopilot (system 1, component 1) or as another autopilot. Run as a
-process by tests/companion/test_link_trust.py; every loop is bounded in count and time.
+process by tests/companion/test_link_trust.py and tests/e2e/test_wire_attacks.py; every loop
+is bounded in count and time.
 
-    python hostile_peer.py PORT MODE [--seconds S] [--count N] [--key-hex HEX]
+    python hostile_peer.py PORT MODE [--seconds S] [--count N] [--key-hex HEX] [--wait-go]
 
-Modes: attq (ATTITUDE_QUATERNION tilted 40 degrees), hold (HEARTBEAT: PX4 HOLD, armed),
-old-attitude (ATTITUDE stamped 5 ms after boot), nan (ATTITUDE_QUATERNION of NaN),
-rogue-heartbeat (an autopilot's HEARTBEAT, ids from --sysid), flood (--count datagrams, each
-from a new source port), bind (try to bind PORT with SO_REUSEADDR and SO_REUSEPORT).
+Modes: attq (ATTITUDE_QUATERNION tilted --tilt-deg, 40 degrees by default), hold (HEARTBEAT:
+PX4 HOLD, armed), old-attitude (ATTITUDE stamped 5 ms after boot), nan (ATTITUDE_QUATERNION
+of NaN), rogue-heartbeat (an autopilot's HEARTBEAT, ids from --sysid), flood (--count
+datagrams, each from a new source port; --watch of those sockets stay open to see whether
+anything answers), bind (try to bind PORT with SO_REUSEADDR and SO_REUSEPORT).
+With --wait-go it starts (its imports done) and attacks once a line arrives on stdin, so a
+test can time the attack itself; end of input ends it without attacking.
 Prints one JSON line: what it sent and what it received back.
 """
 
@@ -17,6 +21,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import socket
 import sys
 import time
@@ -25,7 +30,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 PX4_HOLD = (4 << 16) | (3 << 24)  # main mode AUTO, sub mode LOITER
-TILTED_Q = (math.cos(math.radians(20)), math.sin(math.radians(20)), 0.0, 0.0)
+FD_RESERVE = 64  # file descriptors left for the interpreter itself
+
+
+def tilted_q(tilt_deg: float) -> tuple[float, float, float, float]:
+    """A roll of `tilt_deg` as a quaternion [w, x, y, z]."""
+    half = math.radians(tilt_deg) / 2
+    return (math.cos(half), math.sin(half), 0.0, 0.0)
 
 
 def packer(sysid: int, compid: int, key: bytes | None) -> mavlink.MAVLink:
@@ -37,10 +48,10 @@ def packer(sysid: int, compid: int, key: bytes | None) -> mavlink.MAVLink:
     return mav
 
 
-def message(mode: str, sysid: int) -> mavlink.MAVLink_message:
+def message(mode: str, sysid: int, tilt_deg: float = 40.0) -> mavlink.MAVLink_message:
     if mode == "attq":
         return mavlink.MAVLink_attitude_quaternion_message(
-            int(time.monotonic() * 1000) & 0xFFFFFFFF, *TILTED_Q, 0.0, 0.0, 0.0)
+            int(time.monotonic() * 1000) & 0xFFFFFFFF, *tilted_q(tilt_deg), 0.0, 0.0, 0.0)
     if mode == "hold":
         return mavlink.MAVLink_heartbeat_message(2, 12, 129 | 28, PX4_HOLD, 4, 3)
     if mode == "old-attitude":
@@ -85,7 +96,14 @@ def main() -> int:
     ap.add_argument("--rate-hz", type=float, default=200.0)
     ap.add_argument("--sysid", type=int, default=1)
     ap.add_argument("--key-hex", default="")
+    ap.add_argument("--tilt-deg", type=float, default=40.0)
+    ap.add_argument("--watch", type=int, default=50,
+                    help="flood: how many of its sockets stay open (bounded by the fd limit)")
+    ap.add_argument("--wait-go", action="store_true")
     args = ap.parse_args()
+    if args.wait_go and not sys.stdin.readline():
+        print(json.dumps({"sent": 0, "received": 0, "cancelled": True}))
+        return 0
     if args.mode == "bind":
         print(json.dumps(try_bind(args.port)))
         return 0
@@ -95,8 +113,12 @@ def main() -> int:
     sent = received = 0
     deadline = time.monotonic() + max(args.seconds, 0.1)
     if args.mode == "flood":
-        kept: list[socket.socket] = []  # the last few stay open to see if anything answers
-        for i in range(min(args.count, 20000)):
+        count = min(args.count, 20000)
+        soft_fds = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+        watch = max(1, min(args.watch, count, soft_fds - FD_RESERVE))
+        every = max(1, count // watch)
+        kept: list[socket.socket] = []  # spread over the flood, to see if anything answers
+        for i in range(count):
             if time.monotonic() > deadline:
                 break
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -105,7 +127,7 @@ def main() -> int:
             sent += 1
             if i % 20 == 19:
                 time.sleep(0.002)  # a steady flood, not a burst the kernel drops
-            if i % 100 == 0 and len(kept) < 50:
+            if i % every == 0 and len(kept) < watch:
                 kept.append(s)
             else:
                 s.close()
@@ -113,12 +135,14 @@ def main() -> int:
         received = sum(drain(s) for s in kept)
         for s in kept:
             s.close()
+        print(json.dumps({"sent": sent, "received": received, "watched": len(kept)}))
+        return 0
     else:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.setblocking(False)
         period = 1.0 / args.rate_hz
         while time.monotonic() < deadline and sent < args.count:
-            s.sendto(message(args.mode, args.sysid).pack(mav), dest)
+            s.sendto(message(args.mode, args.sysid, args.tilt_deg).pack(mav), dest)
             sent += 1
             received += drain(s)
             time.sleep(period)

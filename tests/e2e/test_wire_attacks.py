@@ -1,0 +1,493 @@
+"""Attacks on the wire against the real companion: stranger processes
+(tests/companion/hostile_peer.py) on the UDP port of a separate `ibvs run` flying the real
+stand-in (`ibvs sim`), each attack timed while the companion is engaged and judged on what the
+autopilot receives (the stand-in's truth log), what the companion says (its control socket,
+companion/client.py) and what it logged (docs/SAFETY.md 4-7, 9).
+
+Two lockstep flights share one seed and one plan: an unsigned one (a second bind of the port,
+an old-stamped ATTITUDE, NaN attitudes, a HEARTBEAT in HOLD, 5000 datagrams from new source
+ports, in turn) and a signed one (ATTITUDE_QUATERNION with a wrong signature, then unsigned).
+A lockstep flight is deterministic, so two flights of which no attack changed anything are
+identical row for row; attacks that acted would have to act identically, at other times and
+by other messages, to keep them so. The lockstep's time stands still while the companion
+works, so its setpoint rate and the autopilot's clock are judged where they can suffer, in a
+real-time run of both programs on the ground (the companion streams setpoints once it has
+found the autopilot). A companion started on a port already taken is the last check.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from companion.client import CompanionClient, CompanionError, CompanionStatus
+from companion.service.command import EXIT_LINK
+from companion.service.config import load_companion_config
+from sim.demo.analysis import read_companion_log
+from sim.demo.child_env import companion_cli_env
+from sim.demo.flight import FlightResult, FlightSpec, run_flight
+from sim.demo.flight_config import flight_config
+from sim.demo.ports import Ports, choose_ports
+from sim.demo.processes import Process, wait_for_tcp
+from tests.e2e.test_closed_loop import WALL_LIMIT_S, _truth_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+HOSTILE = Path(__file__).resolve().parents[1] / "companion" / "hostile_peer.py"
+# docs/WIRE.md 2.7: PX4 leaves OFFBOARD when the stream is older than COM_OF_LOSS_T, 0.5 s in
+# older releases (1.0 s now): the stricter one.
+OFFBOARD_TIMEOUT_S = 0.5
+LOG_FLUSH_S = 1.0  # docs/SAFETY.md 9: a log loses at most its last log_flush_s
+# Long enough for every attack of a flight while engaged: the unsigned flight's take ~7 s of
+# wall time, the lockstep runs at up to ~3x real time here (more would end the servo first,
+# which the campaign reports).
+SERVO_S = 35.0
+SIGNING_PASSPHRASE = "wire attacks"
+WRONG_KEY = bytes(range(1, 33))
+LOOK_TIMEOUT_S = 5.0
+FLOOD = 5000
+
+
+# ------------------------------------------------------------------ strangers and looks
+
+
+class Stranger:
+    """hostile_peer.py started now (its imports done) and attacking on `attack()`."""
+
+    def __init__(self, port: int, mode: str, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, str(HOSTILE), str(port), mode,
+                                      "--wait-go", *args], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    def attack(self, timeout_s: float = 60.0) -> dict:
+        out, err = self.proc.communicate(b"go\n", timeout=timeout_s)
+        assert self.proc.returncode == 0, err.decode(errors="replace")
+        return json.loads(out.decode().strip().splitlines()[-1])
+
+    def stop(self) -> None:
+        """By our own PID, if it still runs."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+
+
+def look(socket_path: Path) -> CompanionStatus:
+    """`ibvs status` of the running companion, through its control socket."""
+    async def ask() -> CompanionStatus:
+        async with CompanionClient(socket_path) as client:
+            return await client.status(timeout_s=LOOK_TIMEOUT_S)
+    return asyncio.run(ask())
+
+
+def wait_look(socket_path: Path, done, timeout_s: float, what: str) -> CompanionStatus:
+    """Look until `done(status)`; AssertionError naming `what` after `timeout_s` of wall time."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            status = look(socket_path)
+            if done(status):
+                return status
+        except CompanionError:
+            pass  # not listening yet
+        time.sleep(0.1)
+    raise AssertionError(f"the companion was not {what} within {timeout_s:g} s")
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One attack: the stranger's report and the companion's status before and after it."""
+
+    report: dict
+    before: CompanionStatus
+    after: CompanionStatus
+
+    def counted(self, name: str) -> int:
+        return self.after.link["counters"][name] - self.before.link["counters"][name]
+
+    @property
+    def window(self) -> tuple[float, float]:
+        """Autopilot time (s) of the companion's last step before and after the attack."""
+        return (float(self.before.companion["last_step_t"]),
+                float(self.after.companion["last_step_t"]))
+
+
+def run_attacks(socket_path: Path, strangers: dict[str, Stranger]) -> dict[str, Outcome]:
+    outcomes = {}
+    for name, stranger in strangers.items():
+        before = look(socket_path)
+        report = stranger.attack()
+        outcomes[name] = Outcome(report, before, look(socket_path))
+    return outcomes
+
+
+@dataclass
+class Campaign:
+    """In a thread beside a flight: once its companion is engaged, each attack in turn."""
+
+    out_dir: Path
+    strangers: dict[str, Stranger]
+    outcomes: dict[str, Outcome] = field(default_factory=dict)
+    error: str | None = None
+
+    def socket_path(self, timeout_s: float = 60.0) -> Path:
+        """The control socket named in the flight's config (written when the flight starts)."""
+        cfg = self.out_dir / "flight.toml"
+        deadline = time.monotonic() + timeout_s
+        while not cfg.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return Path(tomllib.loads(cfg.read_text())["service"]["control_socket"])
+
+    def run(self) -> None:
+        try:
+            path = self.socket_path()
+            wait_look(path, lambda s: s.state == "engaged", WALL_LIMIT_S, "engaged")
+            self.outcomes = run_attacks(path, self.strangers)
+        except (AssertionError, CompanionError, OSError, ValueError,
+                subprocess.TimeoutExpired) as exc:
+            self.error = f"{type(exc).__name__}: {exc} (did the servo end before the attacks?)"
+
+
+@dataclass(frozen=True)
+class AttackedFlight:
+    result: FlightResult
+    outcomes: dict[str, Outcome]
+
+
+def attacked_flight(tmp_path_factory, name: str, attacks: dict[str, list[str]],
+                    **spec) -> AttackedFlight:
+    """A lockstep PX4 flight (engage, servo SERVO_S, no landing) with `attacks` (name ->
+    hostile_peer.py MODE ARGS...) run in turn while engaged."""
+    ports, _ = choose_ports(prefer_defaults=False)
+    out = tmp_path_factory.mktemp(name)
+    strangers = {label: Stranger(ports.companion, *argv) for label, argv in attacks.items()}
+    campaign = Campaign(out, strangers)
+    thread = threading.Thread(target=campaign.run, name=f"attacks-{name}", daemon=True)
+    thread.start()
+    try:
+        result = run_flight(FlightSpec(out_dir=out, ports=ports, wall_limit_s=WALL_LIMIT_S,
+                                       sim_limit_s=120.0, servo_s=SERVO_S, land=False, **spec))
+        thread.join(60.0)
+    finally:
+        for stranger in strangers.values():
+            stranger.stop()
+    print(f"{name}: ok={result.ok} failure={result.failure} wall {result.wall_s:.1f} s; "
+          f"attack windows {[(k, o.window) for k, o in campaign.outcomes.items()]}")
+    assert not thread.is_alive(), "the attacks did not finish"
+    assert campaign.error is None, campaign.error
+    assert result.ok, result.failure
+    return AttackedFlight(result, campaign.outcomes)
+
+
+# ------------------------------------------------------------------ what the autopilot got
+
+
+@dataclass(frozen=True)
+class Received:
+    """The setpoints as the stand-in saw them (its truth log, one row per 10 ms)."""
+
+    t: np.ndarray  # s, autopilot clock
+    age: np.ndarray  # s since the last SET_ATTITUDE_TARGET (nan: none yet)
+    q: np.ndarray  # (N, 4) its attitude
+    thrust: np.ndarray
+
+    def window(self, t0: float, t1: float) -> np.ndarray:
+        return (self.t >= t0) & (self.t <= t1)
+
+    def tilt_deg(self) -> np.ndarray:
+        qx, qy = self.q[:, 1], self.q[:, 2]
+        return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (qx * qx + qy * qy), -1.0, 1.0)))
+
+    def arrivals(self, t0: float, t1: float) -> np.ndarray:
+        """Arrival times of the setpoints received in [t0, t1] (at the log's 10 ms grain)."""
+        w = self.window(t0, t1) & np.isfinite(self.age)
+        return np.unique(np.round(self.t[w] - self.age[w], 4))
+
+    def rate_hz(self, t0: float, t1: float) -> float:
+        """Setpoints per second: the median over whole seconds of [t0, t1], so one stall of
+        the loaded test machine does not decide it."""
+        counts = [len(self.arrivals(a, a + 1.0 - 1e-6)) for a in np.arange(t0, t1 - 1.0 + 1e-9)]
+        return float(np.median(counts))
+
+
+def received(truth_csv: Path) -> Received:
+    def num(text: str) -> float:
+        return float(text) if text else math.nan
+
+    with open(truth_csv, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return Received(t=np.array([num(r["t_s"]) for r in rows]),
+                    age=np.array([num(r["sp_age_s"]) for r in rows]),
+                    q=np.array([[num(r[k]) for k in ("sp_qw", "sp_qx", "sp_qy", "sp_qz")]
+                                for r in rows]),
+                    thrust=np.array([num(r["sp_thrust"]) for r in rows]))
+
+
+def tlog_setpoint_times(tlog: Path) -> np.ndarray:
+    """time_boot_ms / 1000 of every SET_ATTITUDE_TARGET the companion's .tlog holds."""
+    conn = mavutil.mavlink_connection(str(tlog))
+    times = []
+    while (msg := conn.recv_match(type="SET_ATTITUDE_TARGET")) is not None:
+        times.append(msg.time_boot_ms / 1000.0)
+    conn.close()
+    return np.array(times)
+
+
+def assert_flight_unharmed(flight: AttackedFlight) -> None:
+    """Engaged throughout, every setpoint inside the limits, no gap the autopilot would
+    notice, and both logs complete to within their flush period of the end."""
+    r = flight.result
+    log = read_companion_log(r.flight_log)
+    t_end = r.plan_times["servo_end"]
+    assert log.engagements == 1 and log.t_disengaged is None, log.transitions()
+    assert log.failsafes == []
+    first, last = min(o.window[0] for o in flight.outcomes.values()), max(
+        o.window[1] for o in flight.outcomes.values())
+    assert log.t_engaged < first and last < t_end  # every attack while engaged
+    sp = received(r.truth_csv)
+    engaged = sp.window(log.t_engaged + 0.1, t_end)
+    limits = load_companion_config(r.out_dir / "flight.toml").limits
+    assert np.nanmax(sp.age[engaged]) <= OFFBOARD_TIMEOUT_S
+    assert np.all(sp.thrust[engaged] <= limits.max_thrust + 1e-6)
+    assert np.all(sp.thrust[engaged] >= 0.0)
+    assert np.all(sp.tilt_deg()[engaged] <= limits.max_tilt_deg + 1e-3)
+    steps = np.array([rec["t"] for rec in log.records if rec.get("kind") == "step"])
+    truth_end = float(sp.t[-1])
+    assert steps[-1] >= truth_end - LOG_FLUSH_S
+    assert np.diff(steps[steps >= log.t_engaged]).max() <= OFFBOARD_TIMEOUT_S
+    sent = tlog_setpoint_times(r.flight_log.with_suffix(".tlog"))
+    assert sent[-1] >= truth_end - LOG_FLUSH_S
+    assert np.diff(sent[sent >= log.t_engaged]).max() <= OFFBOARD_TIMEOUT_S
+    assert not flight.outcomes[list(flight.outcomes)[-1]].after.companion["logging"]["degraded"]
+
+
+def assert_refused_while_engaged(outcome: Outcome, counter: str) -> None:
+    """The attack reached the companion, was refused message by message (`counter`), got no
+    answer, and the companion stayed engaged with its autopilot in OFFBOARD."""
+    report = outcome.report
+    assert report["sent"] > 0 and report["received"] == 0, report
+    assert outcome.counted(counter) >= 0.9 * report["sent"], (counter, report)
+    after = outcome.after
+    assert after.state == "engaged", after.companion
+    assert after.link["heartbeat"]["mode"] == "offboard"
+    assert after.link["counters"]["reboots"] == 0
+
+
+# ------------------------------------------------------------------ the flights
+
+
+@pytest.fixture(scope="module")
+def unsigned(tmp_path_factory) -> AttackedFlight:
+    return attacked_flight(tmp_path_factory, "attacked_unsigned", {
+        "bind": ["bind"],
+        "old_attitude": ["old-attitude", "--seconds", "1.0", "--rate-hz", "50"],
+        "nan": ["nan", "--seconds", "1.0", "--rate-hz", "50"],
+        "hold": ["hold", "--seconds", "1.0", "--rate-hz", "50"],
+        "flood": ["flood", "--count", str(FLOOD), "--seconds", "30", "--watch", str(FLOOD)],
+    })
+
+
+@pytest.fixture(scope="module")
+def signed(tmp_path_factory) -> AttackedFlight:
+    # a tilt beyond the runtime envelope's 40 degrees (docs/SAFETY.md 12): believed, it
+    # would end the servo in a failsafe
+    return attacked_flight(tmp_path_factory, "attacked_signed", {
+        "wrong_key": ["attq", "--seconds", "1.5", "--tilt-deg", "60",
+                      "--key-hex", WRONG_KEY.hex()],
+        "unsigned": ["attq", "--seconds", "1.5", "--tilt-deg", "60"],
+    }, signing_passphrase=SIGNING_PASSPHRASE)
+
+
+def test_a_second_bind_of_the_running_companions_port_fails(unsigned):
+    """SO_REUSEADDR and SO_REUSEPORT do not share the port the companion bound."""
+    assert unsigned.outcomes["bind"].report == {"bound": False,
+                                                "error": "Address already in use"}
+
+
+def test_a_strangers_old_stamp_and_nan_change_nothing(unsigned):
+    for name in ("old_attitude", "nan"):
+        assert_refused_while_engaged(unsigned.outcomes[name], "foreign_autopilot_ids")
+
+
+def test_a_spoofed_heartbeat_hold_does_not_disengage(unsigned):
+    outcome = unsigned.outcomes["hold"]
+    assert_refused_while_engaged(outcome, "foreign_autopilot_ids")
+    t0, t1 = outcome.window
+    log = read_companion_log(unsigned.result.flight_log)
+    during = [rec for rec in log.records if rec.get("kind") == "step" and t0 <= rec["t"] <= t1]
+    assert len(during) >= 40  # 1 s of attack at the 50 Hz step, in simulated time
+    assert {(rec["state"], rec["mode"]) for rec in during} == {("engaged", "offboard")}
+
+
+def test_a_flood_from_new_source_ports_is_refused_and_never_answered(unsigned):
+    outcome = unsigned.outcomes["flood"]
+    report = outcome.report
+    assert report["sent"] == FLOOD
+    assert report["watched"] >= min(FLOOD, 500), report  # at least every tenth source
+    assert_refused_while_engaged(outcome, "foreign_autopilot_ids")
+
+
+def test_the_unsigned_flight_is_unharmed(unsigned):
+    assert_flight_unharmed(unsigned)
+
+
+def test_wrongly_signed_and_unsigned_attitudes_are_refused_and_counted(signed):
+    for name in ("wrong_key", "unsigned"):
+        outcome = signed.outcomes[name]
+        assert_refused_while_engaged(outcome, "bad_signature")
+        signing = outcome.after.link["signing"]
+        assert signing["required"]
+        assert signing["good"] > outcome.before.link["signing"]["good"]  # the autopilot's
+
+
+def test_the_signed_flight_is_unharmed(signed):
+    assert_flight_unharmed(signed)
+
+
+def test_both_attacked_flights_are_the_same_flight(unsigned, signed):
+    a, b = unsigned.result, signed.result
+    assert a.plan_times == b.plan_times
+    end = a.plan_times["servo_end"] - 0.2
+    assert _truth_until(a.truth_csv, end) == _truth_until(b.truth_csv, end)
+
+
+# ------------------------------------------------------------------ real time, on the ground
+
+
+READY_S = 2.0  # of autopilot time after the companion is ready, before the first attack
+RATE_WINDOW_S = 4.0  # seconds of setpoints counted before and after the flood
+
+
+@dataclass(frozen=True)
+class GroundRun:
+    outcomes: dict[str, Outcome]
+    truth_csv: Path
+
+
+def _ground_processes(out: Path, ports: Ports, socket_path: Path,
+                      strangers: dict[str, Stranger]) -> dict[str, Outcome]:
+    spec = FlightSpec(realtime=True, out_dir=out, ports=ports)
+    cfg = out / "flight.toml"
+    cfg.write_text(flight_config(spec, ports, out, socket_path))
+    env = {**os.environ, "IBVS_CONTROL_SOCKET": str(socket_path), "MAVLINK20": "1"}
+    procs: list[Process] = []
+    try:
+        procs.append(Process("stand-in", ["sim", "--config", str(cfg), "--seed", "0", "--log",
+                                          str(out / "truth"), "--duration", "120"],
+                             out / "standin.out", env))
+        wait_for_tcp(ports.frames, procs[0], 60.0)
+        procs.append(Process("companion", ["run", "--config", str(cfg)],
+                             out / "companion.out", env))
+
+        def at(t: float) -> CompanionStatus:
+            return wait_look(socket_path, lambda s: s.state == "ready" and float(
+                s.companion["autopilot_time_s"]) >= t, 60.0, f"ready at t = {t:.1f} s")
+
+        ready = at(0.0)
+        at(float(ready.companion["autopilot_time_s"]) + READY_S)
+        clock = {name: strangers.pop(name) for name in ("old_attitude", "nan")}
+        outcomes = run_attacks(socket_path, clock)
+        at(outcomes["nan"].window[1] + RATE_WINDOW_S)
+        outcomes |= run_attacks(socket_path, strangers)
+        at(outcomes["flood"].window[1] + RATE_WINDOW_S + 0.5)
+        for p in procs:
+            assert p.exited() is None, f"the {p.name} exited:\n{p.tail()}"
+        return outcomes
+    finally:
+        for p in reversed(procs):  # the companion first, as the demo does
+            p.stop()
+
+
+@pytest.fixture(scope="module")
+def ground(tmp_path_factory) -> GroundRun:
+    out = tmp_path_factory.mktemp("ground_realtime")
+    ports, _ = choose_ports(prefer_defaults=False)
+    sock_dir = Path(tempfile.mkdtemp(prefix="ibvs-attacks-"))  # a short path for the socket
+    strangers = {
+        "old_attitude": Stranger(ports.companion, "old-attitude", "--seconds", "1.0",
+                                 "--rate-hz", "50"),
+        "nan": Stranger(ports.companion, "nan", "--seconds", "1.0", "--rate-hz", "50"),
+        "flood": Stranger(ports.companion, "flood", "--count", str(FLOOD), "--seconds", "30",
+                          "--watch", str(FLOOD)),
+    }
+    everyone = list(strangers.values())
+    try:
+        outcomes = _ground_processes(out, ports, sock_dir / "companion.sock", strangers)
+    finally:
+        for stranger in everyone:
+            stranger.stop()
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    print(f"ground: attack windows {[(k, o.window) for k, o in outcomes.items()]}")
+    return GroundRun(outcomes, out / "truth" / "truth.csv")
+
+
+def test_a_strangers_old_stamp_is_no_reboot_and_no_clock_jump(ground):
+    """In real time the stamps are checked (in lockstep time is the tick's, docs/SAFETY.md
+    7). Taken for the autopilot's, a stamp 5 ms after boot would move the clock mapping by
+    the autopilot's whole time since boot; it stays put to well within half of that."""
+    for name in ("old_attitude", "nan"):
+        outcome = ground.outcomes[name]
+        report = outcome.report
+        assert report["sent"] > 0 and report["received"] == 0, report
+        assert outcome.counted("foreign_autopilot_ids") >= 0.9 * report["sent"]
+        assert outcome.after.link["counters"]["reboots"] == 0
+        assert outcome.after.state == "ready"
+        t_boot = float(outcome.before.companion["autopilot_time_s"])
+        assert t_boot >= READY_S
+        jump = outcome.after.link["clock_offset_s"] - outcome.before.link["clock_offset_s"]
+        assert abs(jump) < t_boot / 2, (jump, t_boot)
+
+
+def test_a_flood_leaves_the_setpoint_rate_and_is_never_answered(ground):
+    outcome = ground.outcomes["flood"]
+    report = outcome.report
+    assert report["sent"] == FLOOD and report["received"] == 0, report
+    assert report["watched"] >= min(FLOOD, 500), report
+    assert outcome.counted("foreign_autopilot_ids") >= 0.9 * FLOOD
+    t0, t1 = outcome.window
+    sp = received(ground.truth_csv)
+    before = sp.rate_hz(t0 - RATE_WINDOW_S, t0)
+    after = sp.rate_hz(t1, t1 + RATE_WINDOW_S)
+    print(f"setpoints before the flood {before:.0f}/s, after {after:.0f}/s; oldest setpoint "
+          f"during it {np.nanmax(sp.age[sp.window(t0, t1)]):.3f} s")
+    assert before >= 40  # the 50 Hz stream (docs/WIRE.md 4.2) arrives at all
+    assert after >= 0.8 * before
+
+
+# ------------------------------------------------------------------ a port already taken
+
+
+def test_ibvs_run_on_a_taken_port_exits_with_a_clear_error(tmp_path):
+    squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    squatter.bind(("127.0.0.1", 0))
+    port = squatter.getsockname()[1]
+    sock_dir = Path(tempfile.mkdtemp(prefix="ibvs-attacks-"))
+    env = companion_cli_env({**os.environ, "IBVS_CONTROL_SOCKET": str(sock_dir / "c.sock")})
+    try:
+        proc = subprocess.run([sys.executable, "-m", "companion.cli", "run", "--connect",
+                               f"udpin:127.0.0.1:{port}", "--log-dir", str(tmp_path / "logs"),
+                               "--duration", "20"], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=60)
+    finally:
+        squatter.close()
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    said = proc.stdout + proc.stderr
+    assert proc.returncode == EXIT_LINK, said
+    assert f"UDP port 127.0.0.1:{port} is already taken" in said
+    assert "Traceback" not in said
