@@ -12,7 +12,8 @@ datagrams, each from a new source port; --watch of those sockets stay open to se
 anything answers), bind (try to bind PORT with SO_REUSEADDR and SO_REUSEPORT).
 With --wait-go it starts (its imports done) and attacks once a line arrives on stdin, so a
 test can time the attack itself; end of input ends it without attacking.
-Prints one JSON line: what it sent and what it received back.
+Prints one JSON line: what it sent, what it received back, and from which source ports
+(`received_from`: another program on the host may send to a port the flood happens to hold).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import resource
 import socket
 import sys
 import time
+from collections import Counter
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
@@ -64,13 +66,15 @@ def message(mode: str, sysid: int, tilt_deg: float = 40.0) -> mavlink.MAVLink_me
     raise SystemExit(f"unknown mode {mode}")
 
 
-def drain(sock: socket.socket) -> int:
+def drain(sock: socket.socket, sources: Counter[int]) -> int:
+    """Read what is waiting; count it by source port."""
     n = 0
     while True:
         try:
-            sock.recvfrom(65535)
+            _, (_, port) = sock.recvfrom(65535)
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
             return n
+        sources[port] += 1
         n += 1
 
 
@@ -111,6 +115,7 @@ def main() -> int:
     dest = ("127.0.0.1", args.port)
     mav = packer(args.sysid, 1, key)
     sent = received = 0
+    sources: Counter[int] = Counter()
     deadline = time.monotonic() + max(args.seconds, 0.1)
     if args.mode == "flood":
         count = min(args.count, 20000)
@@ -132,10 +137,11 @@ def main() -> int:
             else:
                 s.close()
         time.sleep(0.5)
-        received = sum(drain(s) for s in kept)
+        received = sum(drain(s, sources) for s in kept)
         for s in kept:
             s.close()
-        print(json.dumps({"sent": sent, "received": received, "watched": len(kept)}))
+        print(json.dumps({"sent": sent, "received": received, "watched": len(kept),
+                          "received_from": sources}))
         return 0
     else:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -144,12 +150,12 @@ def main() -> int:
         while time.monotonic() < deadline and sent < args.count:
             s.sendto(message(args.mode, args.sysid, args.tilt_deg).pack(mav), dest)
             sent += 1
-            received += drain(s)
+            received += drain(s, sources)
             time.sleep(period)
         time.sleep(0.3)
-        received += drain(s)
+        received += drain(s, sources)
         s.close()
-    print(json.dumps({"sent": sent, "received": received}))
+    print(json.dumps({"sent": sent, "received": received, "received_from": sources}))
     return 0
 
 
