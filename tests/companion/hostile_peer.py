@@ -9,7 +9,7 @@ Modes: attq (ATTITUDE_QUATERNION tilted --tilt-deg, 40 degrees by default), hold
 PX4 HOLD, armed), old-attitude (ATTITUDE stamped 5 ms after boot), nan (ATTITUDE_QUATERNION
 of NaN), rogue-heartbeat (an autopilot's HEARTBEAT, ids from --sysid), flood (--count
 datagrams, each from a new source port; --watch of those sockets stay open to see whether
-anything answers), bind (try to bind PORT with SO_REUSEADDR and SO_REUSEPORT).
+anything answers), bind (try to bind --host:PORT with SO_REUSEADDR and SO_REUSEPORT).
 With --wait-go it starts (its imports done) and attacks once a line arrives on stdin, so a
 test can time the attack itself; end of input ends it without attacking.
 Prints one JSON line: what it sent, what it received back, and from which source ports
@@ -78,12 +78,12 @@ def drain(sock: socket.socket, sources: Counter[int]) -> int:
         n += 1
 
 
-def try_bind(port: int) -> dict:
+def try_bind(host: str, port: int) -> dict:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     try:
-        s.bind(("127.0.0.1", port))
+        s.bind((host, port))
     except OSError as exc:
         return {"bound": False, "error": exc.strerror}
     finally:
@@ -104,12 +104,13 @@ def main() -> int:
     ap.add_argument("--watch", type=int, default=50,
                     help="flood: how many of its sockets stay open (bounded by the fd limit)")
     ap.add_argument("--wait-go", action="store_true")
+    ap.add_argument("--host", default="127.0.0.1", help="bind: the address to bind")
     args = ap.parse_args()
     if args.wait_go and not sys.stdin.readline():
         print(json.dumps({"sent": 0, "received": 0, "cancelled": True}))
         return 0
     if args.mode == "bind":
-        print(json.dumps(try_bind(args.port)))
+        print(json.dumps(try_bind(args.host, args.port)))
         return 0
     key = bytes.fromhex(args.key_hex) if args.key_hex else None
     dest = ("127.0.0.1", args.port)

@@ -314,6 +314,7 @@ def assert_refused_while_engaged(outcome: Outcome, counter: str) -> None:
 def unsigned(tmp_path_factory) -> AttackedFlight:
     return attacked_flight(tmp_path_factory, "attacked_unsigned", {
         "bind": ["bind"],
+        "bind_any": ["bind", "--host", "0.0.0.0"],
         "old_attitude": ["old-attitude", "--seconds", "1.0", "--rate-hz", "50"],
         "nan": ["nan", "--seconds", "1.0", "--rate-hz", "50"],
         "hold": ["hold", "--seconds", "1.0", "--rate-hz", "50"],
@@ -333,9 +334,11 @@ def signed(tmp_path_factory) -> AttackedFlight:
 
 
 def test_a_second_bind_of_the_running_companions_port_fails(unsigned):
-    """SO_REUSEADDR and SO_REUSEPORT do not share the port the companion bound."""
-    assert unsigned.outcomes["bind"].report == {"bound": False,
-                                                "error": "Address already in use"}
+    """SO_REUSEADDR and SO_REUSEPORT share neither the port the companion bound nor the
+    wildcard address's."""
+    for name in ("bind", "bind_any"):
+        assert unsigned.outcomes[name].report == {"bound": False,
+                                                  "error": "Address already in use"}
 
 
 def test_a_strangers_old_stamp_and_nan_change_nothing(unsigned):
