@@ -17,10 +17,6 @@ found the autopilot). A companion started on a port already taken is the last ch
 
 from __future__ import annotations
 
-import asyncio
-import csv
-import json
-import math
 import os
 import shutil
 import socket
@@ -28,16 +24,13 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
 
-from companion.client import CompanionClient, CompanionError, CompanionStatus
-from companion.config import ConfigError
+from companion.client import CompanionStatus
 from companion.service.command import EXIT_LINK
 from companion.service.config import load_companion_config
 from sim.demo.analysis import read_companion_log
@@ -47,10 +40,18 @@ from sim.demo.flight_config import flight_config
 from sim.demo.ports import Ports, choose_ports
 from sim.demo.processes import Process, wait_for_tcp
 from tests.e2e.test_closed_loop import WALL_LIMIT_S, _truth_until
+from tests.e2e.wire_attack_parts import (
+    Campaign,
+    Outcome,
+    Stranger,
+    received,
+    run_attacks,
+    tlog_setpoint_times,
+    wait_look,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
-HOSTILE = Path(__file__).resolve().parents[1] / "companion" / "hostile_peer.py"
 # docs/WIRE.md 2.7: PX4 leaves OFFBOARD when the stream is older than COM_OF_LOSS_T, 0.5 s in
 # older releases (1.0 s now): the stricter one.
 OFFBOARD_TIMEOUT_S = 0.5
@@ -61,118 +62,7 @@ LOG_FLUSH_S = 1.0  # docs/SAFETY.md 9: a log loses at most its last log_flush_s
 SERVO_S = 35.0
 SIGNING_PASSPHRASE = "wire attacks"
 WRONG_KEY = bytes(range(1, 33))
-LOOK_TIMEOUT_S = 5.0
 FLOOD = 5000
-
-
-# ------------------------------------------------------------------ strangers and looks
-
-
-class Stranger:
-    """hostile_peer.py started now (its imports done) and attacking on `attack()`."""
-
-    def __init__(self, port: int, mode: str, *args: str) -> None:
-        self.port = port  # the companion's
-        self.proc = subprocess.Popen([sys.executable, str(HOSTILE), str(port), mode,
-                                      "--wait-go", *args], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-
-    def attack(self, timeout_s: float = 60.0) -> dict:
-        out, err = self.proc.communicate(b"go\n", timeout=timeout_s)
-        assert self.proc.returncode == 0, err.decode(errors="replace")
-        return json.loads(out.decode().strip().splitlines()[-1])
-
-    def stop(self) -> None:
-        """By our own PID, if it still runs."""
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(10)
-
-
-def look(socket_path: Path) -> CompanionStatus:
-    """`ibvs status` of the running companion, through its control socket."""
-    async def ask() -> CompanionStatus:
-        async with CompanionClient(socket_path) as client:
-            return await client.status(timeout_s=LOOK_TIMEOUT_S)
-    return asyncio.run(ask())
-
-
-def wait_look(socket_path: Path, done, timeout_s: float, what: str) -> CompanionStatus:
-    """Look until `done(status)`; AssertionError naming `what` after `timeout_s` of wall time."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            status = look(socket_path)
-            if done(status):
-                return status
-        except CompanionError:
-            pass  # not listening yet
-        time.sleep(0.1)
-    raise AssertionError(f"the companion was not {what} within {timeout_s:g} s")
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """One attack: the stranger's report and the companion's status before and after it."""
-
-    report: dict
-    before: CompanionStatus
-    after: CompanionStatus
-    companion_port: int
-
-    def answers(self) -> int:
-        """Datagrams the stranger's sockets got from the companion's port (the companion
-        sends from no other; another program may send to a port a stranger holds)."""
-        return self.report["received_from"].get(str(self.companion_port), 0)
-
-    def counted(self, name: str) -> int:
-        return self.after.link["counters"][name] - self.before.link["counters"][name]
-
-    @property
-    def window(self) -> tuple[float, float]:
-        """Autopilot time (s) of the companion's last step before and after the attack."""
-        return (float(self.before.companion["last_step_t"]),
-                float(self.after.companion["last_step_t"]))
-
-
-def run_attacks(socket_path: Path, strangers: dict[str, Stranger]) -> dict[str, Outcome]:
-    outcomes = {}
-    for name, stranger in strangers.items():
-        before = look(socket_path)
-        report = stranger.attack()
-        outcomes[name] = Outcome(report, before, look(socket_path), stranger.port)
-    return outcomes
-
-
-@dataclass
-class Campaign:
-    """In a thread beside a flight: once its companion is engaged, each attack in turn."""
-
-    out_dir: Path
-    strangers: dict[str, Stranger]
-    outcomes: dict[str, Outcome] = field(default_factory=dict)
-    error: str | None = None
-
-    def socket_path(self, timeout_s: float = 60.0) -> Path:
-        """The control socket named in the flight's config (written when the flight starts)."""
-        cfg = self.out_dir / "flight.toml"
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                return Path(load_companion_config(cfg).service.control_socket)
-            except ConfigError:  # not there yet, or half written
-                if time.monotonic() > deadline:
-                    raise
-            time.sleep(0.1)
-
-    def run(self) -> None:
-        try:
-            path = self.socket_path()
-            wait_look(path, lambda s: s.state == "engaged", WALL_LIMIT_S, "engaged")
-            self.outcomes = run_attacks(path, self.strangers)
-        except (AssertionError, CompanionError, ConfigError, OSError, ValueError,
-                subprocess.TimeoutExpired) as exc:
-            self.error = f"{type(exc).__name__}: {exc} (did the servo end before the attacks?)"
 
 
 @dataclass(frozen=True)
@@ -188,82 +78,23 @@ def attacked_flight(tmp_path_factory, name: str, attacks: dict[str, list[str]],
     ports, _ = choose_ports(prefer_defaults=False)
     out = tmp_path_factory.mktemp(name)
     strangers = {label: Stranger(ports.companion, *argv) for label, argv in attacks.items()}
-    campaign = Campaign(out, strangers)
+    campaign = Campaign(out, strangers, engage_limit_s=WALL_LIMIT_S)
     thread = threading.Thread(target=campaign.run, name=f"attacks-{name}", daemon=True)
     thread.start()
     try:
         result = run_flight(FlightSpec(out_dir=out, ports=ports, wall_limit_s=WALL_LIMIT_S,
                                        sim_limit_s=120.0, servo_s=SERVO_S, land=False, **spec))
-        thread.join(60.0)
+        campaign.ended.set()
+        thread.join(60.0)  # an attack under way ends within its own bound
     finally:
         for stranger in strangers.values():
             stranger.stop()
     print(f"{name}: ok={result.ok} failure={result.failure} wall {result.wall_s:.1f} s; "
           f"attack windows {[(k, o.window) for k, o in campaign.outcomes.items()]}")
+    assert result.ok, result.failure
     assert not thread.is_alive(), "the attacks did not finish"
     assert campaign.error is None, campaign.error
-    assert result.ok, result.failure
     return AttackedFlight(result, campaign.outcomes)
-
-
-# ------------------------------------------------------------------ what the autopilot got
-
-
-@dataclass(frozen=True)
-class Received:
-    """The setpoints as the stand-in saw them (its truth log, one row per 10 ms)."""
-
-    t: np.ndarray  # s, autopilot clock
-    age: np.ndarray  # s since the last SET_ATTITUDE_TARGET (nan: none yet)
-    q: np.ndarray  # (N, 4) its attitude
-    thrust: np.ndarray
-
-    def window(self, t0: float, t1: float) -> np.ndarray:
-        return (self.t >= t0) & (self.t <= t1)
-
-    def tilt_deg(self) -> np.ndarray:
-        qx, qy = self.q[:, 1], self.q[:, 2]
-        return np.degrees(np.arccos(np.clip(1.0 - 2.0 * (qx * qx + qy * qy), -1.0, 1.0)))
-
-    def arrivals(self, t0: float, t1: float) -> np.ndarray:
-        """Arrival times of the setpoints received in [t0, t1] (at the log's 10 ms grain)."""
-        w = self.window(t0, t1) & np.isfinite(self.age)
-        return np.unique(np.round(self.t[w] - self.age[w], 4))
-
-    def per_second(self, t0: float, t1: float) -> list[int]:
-        """Setpoints received in each whole second from t0 on."""
-        return [len(self.arrivals(a, a + 1.0 - 1e-6)) for a in np.arange(t0, t1 - 1.0 + 1e-9)]
-
-    def sustained_rate_hz(self, t0: float, t1: float, span_s: int) -> float:
-        """The best rate held over `span_s` seconds running within [t0, t1] (the median of
-        those whole seconds): what the companion delivers when the shared test machine lets
-        it, so that a few busy seconds do not decide it."""
-        counts = self.per_second(t0, t1)
-        return float(max(np.median(counts[k:k + span_s])
-                         for k in range(len(counts) - span_s + 1)))
-
-
-def received(truth_csv: Path) -> Received:
-    def num(text: str) -> float:
-        return float(text) if text else math.nan
-
-    with open(truth_csv, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    return Received(t=np.array([num(r["t_s"]) for r in rows]),
-                    age=np.array([num(r["sp_age_s"]) for r in rows]),
-                    q=np.array([[num(r[k]) for k in ("sp_qw", "sp_qx", "sp_qy", "sp_qz")]
-                                for r in rows]),
-                    thrust=np.array([num(r["sp_thrust"]) for r in rows]))
-
-
-def tlog_setpoint_times(tlog: Path) -> np.ndarray:
-    """time_boot_ms / 1000 of every SET_ATTITUDE_TARGET the companion's .tlog holds."""
-    conn = mavutil.mavlink_connection(str(tlog))
-    times = []
-    while (msg := conn.recv_match(type="SET_ATTITUDE_TARGET")) is not None:
-        times.append(msg.time_boot_ms / 1000.0)
-    conn.close()
-    return np.array(times)
 
 
 def assert_flight_unharmed(flight: AttackedFlight) -> None:
