@@ -84,9 +84,9 @@ def attacked_flight(tmp_path_factory, name: str, attacks: dict[str, list[str]],
     try:
         result = run_flight(FlightSpec(out_dir=out, ports=ports, wall_limit_s=WALL_LIMIT_S,
                                        sim_limit_s=120.0, servo_s=SERVO_S, land=False, **spec))
+    finally:
         campaign.ended.set()
         thread.join(60.0)  # an attack under way ends within its own bound
-    finally:
         for stranger in strangers.values():
             stranger.stop()
     print(f"{name}: ok={result.ok} failure={result.failure} wall {result.wall_s:.1f} s; "
@@ -155,8 +155,8 @@ def unsigned(tmp_path_factory) -> AttackedFlight:
 
 @pytest.fixture(scope="module")
 def signed(tmp_path_factory) -> AttackedFlight:
-    # a tilt beyond the runtime envelope's 40 degrees (docs/SAFETY.md 12): believed, it
-    # would end the servo in a failsafe
+    # a tilt beyond the runtime envelope's 40 degrees (docs/SAFETY.md 12): believed, the
+    # attitude would end the servo in a failsafe
     return attacked_flight(tmp_path_factory, "attacked_signed", {
         "wrong_key": ["attq", "--seconds", "1.5", "--tilt-deg", "60",
                       "--key-hex", WRONG_KEY.hex()],
