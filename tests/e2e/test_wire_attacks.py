@@ -74,10 +74,13 @@ class AttackedFlight:
 def attacked_flight(tmp_path_factory, name: str, attacks: dict[str, list[str]],
                     **spec) -> AttackedFlight:
     """A lockstep PX4 flight (engage, servo SERVO_S, no landing) with `attacks` (name ->
-    hostile_peer.py MODE ARGS...) run in turn while engaged."""
+    hostile_peer.py MODE ARGS...) run in turn while engaged. A name ending in "@autopilot"
+    attacks the stand-in's port (the companion's pinned autopilot address) instead."""
     ports, _ = choose_ports(prefer_defaults=False)
     out = tmp_path_factory.mktemp(name)
-    strangers = {label: Stranger(ports.companion, *argv) for label, argv in attacks.items()}
+    strangers = {label: Stranger(ports.companion, *argv, target=ports.api_bind
+                                 if label.endswith("@autopilot") else None)
+                 for label, argv in attacks.items()}
     campaign = Campaign(out, strangers, engage_limit_s=WALL_LIMIT_S)
     thread = threading.Thread(target=campaign.run, name=f"attacks-{name}", daemon=True)
     thread.start()
@@ -146,6 +149,7 @@ def unsigned(tmp_path_factory) -> AttackedFlight:
     return attacked_flight(tmp_path_factory, "attacked_unsigned", {
         "bind": ["bind"],
         "bind_any": ["bind", "--host", "0.0.0.0"],
+        "bind@autopilot": ["bind"],
         "old_attitude": ["old-attitude", "--seconds", "1.0", "--rate-hz", "50"],
         "nan": ["nan", "--seconds", "1.0", "--rate-hz", "50"],
         "hold": ["hold", "--seconds", "1.0", "--rate-hz", "50"],
@@ -166,8 +170,9 @@ def signed(tmp_path_factory) -> AttackedFlight:
 
 def test_a_second_bind_of_the_running_companions_port_fails(unsigned):
     """SO_REUSEADDR and SO_REUSEPORT share neither the port the companion bound nor the
-    wildcard address's."""
-    for name in ("bind", "bind_any"):
+    wildcard address's, nor the stand-in's (so no stranger sends from the autopilot's
+    pinned address)."""
+    for name in ("bind", "bind_any", "bind@autopilot"):
         assert unsigned.outcomes[name].report == {"bound": False,
                                                   "error": "Address already in use"}
 

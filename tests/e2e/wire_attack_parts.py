@@ -30,9 +30,10 @@ LOOK_TIMEOUT_S = 5.0
 class Stranger:
     """hostile_peer.py started now (its imports done) and attacking on `attack()`."""
 
-    def __init__(self, port: int, mode: str, *args: str) -> None:
-        self.port = port  # the companion's
-        self.proc = subprocess.Popen([sys.executable, str(HOSTILE), str(port), mode,
+    def __init__(self, port: int, mode: str, *args: str, target: int | None = None) -> None:
+        """`port`: the companion's; `target`: the port attacked, if another."""
+        self.port = port
+        self.proc = subprocess.Popen([sys.executable, str(HOSTILE), str(target or port), mode,
                                       "--wait-go", *args], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
