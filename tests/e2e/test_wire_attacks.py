@@ -4,9 +4,9 @@ stand-in (`ibvs sim`), each attack timed while the companion is engaged and judg
 autopilot receives (the stand-in's truth log), what the companion says (its control socket,
 companion/client.py) and what it logged (docs/SAFETY.md 4-7, 9).
 
-Two lockstep flights share one seed and one plan: an unsigned one (a second bind of the port,
-an old-stamped ATTITUDE, NaN attitudes, a HEARTBEAT in HOLD, 5000 datagrams from new source
-ports, in turn) and a signed one (ATTITUDE_QUATERNION with a wrong signature, then unsigned).
+Two lockstep flights share one seed and one plan: an unsigned one (a second bind of the port
+and of the stand-in's, an old-stamped ATTITUDE, NaN attitudes, a HEARTBEAT in HOLD, 5000
+datagrams from new source ports, in turn) and a signed one (ATTITUDE_QUATERNION with a wrong signature, then unsigned).
 A lockstep flight is deterministic, so two flights of which no attack changed anything are
 identical row for row; attacks that acted would have to act identically, at other times and
 by other messages, to keep them so. The lockstep's time stands still while the companion
