@@ -68,6 +68,12 @@ ENVELOPE: dict[str, Bound] = {
                                       "the autopilot takes over"),
     "service.q_min_eigenvalue": Bound(1e-5, None, "a singular target geometry accepted as "
                                       "servoable"),
+    # The runtime envelope (docs/SAFETY.md 12): the defaults, 1 m and 2.5 m/s, stop a
+    # flight-away within 2 m; beyond these a flight-away is caught metres up, at full speed.
+    "service.max_height_above_engagement_m": Bound(None, 5.0, "a flight-away climbs more "
+                                                   "than 5 m before the envelope trips"),
+    "service.max_climb_rate_m_s": Bound(None, 4.0, "a climb faster than 4 m/s flown on"),
+    "service.max_descent_rate_m_s": Bound(None, 4.0, "a descent faster than 4 m/s flown on"),
     # The vehicle model the companion's thrust mapping assumes.
     "vehicle.hover_thrust": Bound(0.1, 0.8, "a hover thrust outside 0.1..0.8 is another vehicle"),
     "vehicle.mass_kg": Bound(0.05, 30.0, "a mass outside 0.05..30 kg"),
@@ -112,7 +118,8 @@ def _values(cfg: Any) -> dict[str, float]:
                 "max_thrust_rate_per_s"):
         values[f"limits.{key}"] = getattr(cfg.limits, key)
     for key in ("heartbeat_timeout_s", "attitude_timeout_s", "targets_lost_timeout_s",
-                "frame_timeout_s", "failsafe_hover_s", "q_min_eigenvalue"):
+                "frame_timeout_s", "failsafe_hover_s", "q_min_eigenvalue",
+                "max_height_above_engagement_m", "max_climb_rate_m_s", "max_descent_rate_m_s"):
         values[f"service.{key}"] = getattr(cfg.service, key)
     return {k: float(v) for k, v in values.items()}
 

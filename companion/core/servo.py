@@ -18,7 +18,8 @@ Inputs:
   and F turned into a limited thrust vector fixed in NED from then on.
 - `SetpointTick` (>= 20 Hz and >= the camera rate): dhat and rhohat integrated with the
   latest frame's W, eta and U held; the held thrust vector re-sent (the attitude re-derived)
-  through the tilt/thrust rate limiter; or the neutral / failsafe setpoint.
+  through the tilt/thrust rate limiter; or the neutral / failsafe setpoint (level, the
+  thrust braking the tick's measured climb rate: `braking_thrust`).
 - `ImuSample` (the IMU's true acceleration): the input-gain identification's samples.
 - `Engage`: start the servo (dhat and rhohat from their configured start).
 
@@ -50,9 +51,23 @@ from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, 
 from companion.core.faults import FaultKind, ServoFault
 from companion.core.flow import LowPassState, check_cutoff, low_pass
 from companion.core.flow_differencing import MAX_FRAME_GAP_S, check_flow_form, flow_between
+from companion.core.thrust_model import GRAVITY, inverse_thrust_curve, thrust_curve
 
 E3 = np.array([0.0, 0.0, 1.0])
 YAW_MODES = ("hold", "fixed")
+
+# The failsafe setpoint brakes the vertical speed (docs/SAFETY.md 12): a level hover at hover
+# thrust keeps a flight-away's climb going until the autopilot's hold takes over. Its force is
+# the weight less m v_up / BRAKE_TIME_CONSTANT_S, kept within BRAKE_FORCE_RATIO of the weight:
+# 0.5 g of braking from 2 m/s up (the thrust stays well above zero, so the attitude loop
+# keeps its authority), and at most 1.5 g of thrust against a descent.
+BRAKE_TIME_CONSTANT_S = 0.4
+BRAKE_FORCE_RATIO = (0.5, 1.5)
+# The failsafe's thrust may change this fast (normalized per s): the flight limit
+# (limits.max_thrust_rate_per_s, 2/s) would take 0.3 s to come down from a climb's thrust,
+# in which a 4 m/s climb rises another metre. 10/s is 0.2 per 20 ms tick, about the motors'
+# own time constant (30 ms); the attitude is still limited at the flight's tilt rate.
+FAILSAFE_THRUST_RATE_PER_S = 10.0
 
 
 class SetpointMode(str, Enum):
@@ -61,7 +76,7 @@ class SetpointMode(str, Enum):
     NONE = "none"  # nothing
     NEUTRAL = "neutral"  # level at the current yaw: 0 thrust on the ground, hover in the air
     CONTROL = "control"  # the servo's command
-    FAILSAFE_LEVEL = "failsafe_level"  # level at the yaw reference, hover thrust
+    FAILSAFE_LEVEL = "failsafe_level"  # level at the yaw reference, braking thrust
 
 
 # ------------------------------------------------------------------------------- inputs
@@ -85,6 +100,7 @@ class SetpointTick:
     landed: bool | None  # None: unknown
     hover_thrust: float
     current_yaw: float  # rad, of the newest attitude sample (0 without one)
+    climb_rate_m_s: float | None = None  # up, measured (LOCAL_POSITION_NED); None: unknown
 
 
 @dataclass(frozen=True)
@@ -354,7 +370,7 @@ class ServoTask:
         dt = 0.0 if state.last_tick_t is None else max(0.0, t_s - state.last_tick_t)
         if x.mode == SetpointMode.NONE:
             return replace(state, last_tick_t=t_s, last_command=None), TickOutcome(None)
-        fault = None
+        fault, limits = None, self.limits
         adaptive, t_integrated, yaw_ref = state.adaptive, state.t_integrated, state.yaw_ref
         if x.mode == SetpointMode.CONTROL:
             t_integrated, adaptive, fault = self._integrate(state, t_s)
@@ -363,11 +379,14 @@ class ServoTask:
             else:
                 desired = self._held_command(state, hover_u)
         elif x.mode == SetpointMode.FAILSAFE_LEVEL:
-            desired = level_command(yaw_ref, hover_u)
+            desired = level_command(yaw_ref, braking_thrust(hover_u, x.climb_rate_m_s,
+                                                            self.limits))
+            limits = replace(limits, max_thrust_rate_per_s=max(
+                limits.max_thrust_rate_per_s, FAILSAFE_THRUST_RATE_PER_S))
         else:  # neutral: level, the current yaw, 0 on the ground and hover in the air
             yaw_ref = x.current_yaw if self.yaw_mode == "hold" else self.yaw_rad
             desired = level_command(yaw_ref, hover_u if x.landed is False else 0.0)
-        cmd = rate_limit(state.last_command, desired, dt, self.mass_kg, hover_u, self.limits)
+        cmd = rate_limit(state.last_command, desired, dt, self.mass_kg, hover_u, limits)
         if not (np.all(np.isfinite(cmd.q_wxyz)) and math.isfinite(cmd.thrust)):
             fault = ServoFault(FaultKind.NON_FINITE_SETPOINT, "non-finite setpoint")
             cmd = level_command(yaw_ref, hover_u)
@@ -419,3 +438,17 @@ class ServoTask:
             return frame_cmd
         return thrust_vector_to_attitude(state.held_thrust_ned, state.yaw_ref, self.mass_kg,
                                          hover_u, self.limits)
+
+
+def braking_thrust(hover_u: float, climb_rate_m_s: float | None, limits: ActuationLimits
+                   ) -> float:
+    """The failsafe's normalized thrust, level: hover thrust less what brakes the measured
+    climb rate (m/s up) in BRAKE_TIME_CONSTANT_S, within BRAKE_FORCE_RATIO of the weight and
+    the thrust limits; hover thrust when the climb rate is unknown or zero."""
+    if climb_rate_m_s is None or not math.isfinite(climb_rate_m_s) or climb_rate_m_s == 0.0:
+        return hover_u
+    lo, hi = BRAKE_FORCE_RATIO
+    ratio = min(max(1.0 - climb_rate_m_s / (GRAVITY * BRAKE_TIME_CONSTANT_S), lo), hi)
+    f = limits.motor_curve_factor
+    u = inverse_thrust_curve(ratio * thrust_curve(hover_u, f), f)
+    return min(max(u, limits.min_thrust), limits.max_thrust)

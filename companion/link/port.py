@@ -91,11 +91,13 @@ class ImuSample:
 
 @dataclass(frozen=True, slots=True)
 class PositionStamp:
-    """A LOCAL_POSITION_NED arrived: its time (position valid) and its height (the runtime
-    envelope's height above the engagement point, docs/SAFETY.md)."""
+    """A LOCAL_POSITION_NED arrived: its time (position valid), its height and vertical
+    speed (the runtime envelope's height above the engagement point and climb rate,
+    docs/SAFETY.md 12)."""
 
     time_s: float  # autopilot boot time
     z_m: float | None = None  # NED down from the local origin; None: not a finite number
+    vz_m_s: float | None = None  # NED down; None: not a finite number
 
 
 @dataclass(frozen=True, slots=True)

@@ -48,8 +48,9 @@ def imu_sample(msg: Any) -> ImuSample:
 
 def position_stamp(msg: Any) -> PositionStamp:
     """LOCAL_POSITION_NED."""
-    z = float(msg.z)
-    return PositionStamp(boot_s(msg.time_boot_ms), z if math.isfinite(z) else None)
+    z, vz = float(msg.z), float(msg.vz)
+    return PositionStamp(boot_s(msg.time_boot_ms), z if math.isfinite(z) else None,
+                         vz if math.isfinite(vz) else None)
 
 
 def named_int(msg: Any, from_autopilot: bool = True) -> NamedInt:

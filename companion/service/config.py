@@ -100,10 +100,15 @@ class ServiceConfig(Section):
     # Every input has an age limit: engaged with a newest camera frame older than this (a
     # dead, unplugged or stalled camera) is a failsafe like lost targets (docs/SAFETY.md).
     frame_timeout_s: PositiveFloat = 0.5
-    # The runtime envelope (docs/SAFETY.md 7): engaged above this height over the point where
-    # the servo started (LOCAL_POSITION_NED), or tilted over this (the attitude stream), is a
-    # failsafe. The depth estimate's bounds are limits.min_depth_m / limits.max_depth_m.
-    max_height_above_engagement_m: PositiveFloat = 20.0
+    # The runtime envelope (docs/SAFETY.md 12): engaged above this height over the point
+    # where the servo started, climbing or descending faster than these (LOCAL_POSITION_NED),
+    # or tilted over this (the attitude stream), is a failsafe. The approach never climbs
+    # above its start (it flies down to a goal 1 m above the pattern) nor moves vertically
+    # faster than approach.max_speed_vertical_m_s (1.5 m/s): these defaults stop a flight-away
+    # within 2 m. The depth estimate's bounds are limits.min_depth_m / limits.max_depth_m.
+    max_height_above_engagement_m: PositiveFloat = 1.0
+    max_climb_rate_m_s: PositiveFloat = 2.5
+    max_descent_rate_m_s: PositiveFloat = 2.5
     max_tilt_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 40.0
     # Q's smallest eigenvalue below which the target geometry counts as singular. The depth
     # row of Q is about n (r/d)^2: 1.7e-3 for the default pattern at 12 m (the paper's run

@@ -416,10 +416,12 @@ class ControlLoop:
 
     # --------------------------------------------------------------------------- ticks
 
-    def tick(self, t_s: float, kind: SetpointKind, landed: bool | None) -> AttitudeCommand | None:
-        """One setpoint period: the command to send now (None: send nothing)."""
+    def tick(self, t_s: float, kind: SetpointKind, landed: bool | None,
+             climb_rate_m_s: float | None = None) -> AttitudeCommand | None:
+        """One setpoint period: the command to send now (None: send nothing). The climb rate
+        (m/s up, None: unknown) is what a failsafe setpoint brakes."""
         tick = SetpointTick(t_s, SetpointMode(kind.value), landed, self.hover_thrust,
-                            self._current_yaw())
+                            self._current_yaw(), climb_rate_m_s)
         self.state, out = self.task.step(self.state, tick)
         if out.fault is not None:
             self.fault = out.fault

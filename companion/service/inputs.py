@@ -59,6 +59,7 @@ class AutopilotInputs:
         self.attitude_t: float | None = None
         self.position_t: float | None = None
         self.position_z_m: float | None = None  # LOCAL_POSITION_NED z (down) at position_t
+        self.position_vz_m_s: float | None = None  # and its vz (down)
         self._last_stamp_s: float | None = None  # the newest autopilot time stamp seen
 
     def subscribe(self, link: AutopilotPort) -> list[Unsubscribe]:
@@ -132,6 +133,7 @@ class AutopilotInputs:
     def _on_local_position(self, stamp: PositionStamp) -> None:
         self.position_t = self._stamp(stamp.time_s)
         self.position_z_m = stamp.z_m
+        self.position_vz_m_s = stamp.vz_m_s
 
     def _on_named_int(self, value: NamedInt) -> None:
         self._ctx.pacer.on_named_int(value)
@@ -185,6 +187,7 @@ class AutopilotInputs:
         frame_t = ctx.last_frame_t
         position_fresh = self.position_t is not None and t - self.position_t <= POSITION_FRESH_S
         z = self.position_z_m if position_fresh else None
+        vz = self.position_vz_m_s if position_fresh else None
         return sm.Observation(
             t_s=t,
             link_open=bool(link is not None and link.is_open and not link.closed_reason),
@@ -204,6 +207,7 @@ class AutopilotInputs:
             engage_blocker=engage_blocker,
             frame_age_s=None if frame_t is None else max(0.0, t - frame_t),
             height_m=None if z is None else -z,
+            climb_rate_m_s=None if vz is None else -vz,
             tilt_deg=self._tilt_deg(),
         )
 

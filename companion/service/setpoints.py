@@ -50,6 +50,8 @@ class SetpointLoop:
             max_depth_m=ctx.cfg.limits.max_depth_m,
             frame_timeout_s=svc.frame_timeout_s,
             max_height_above_engagement_m=svc.max_height_above_engagement_m,
+            max_climb_rate_m_s=svc.max_climb_rate_m_s,
+            max_descent_rate_m_s=svc.max_descent_rate_m_s,
             max_tilt_deg=svc.max_tilt_deg,
         )
         self.period_s = 1.0 / svc.setpoint_rate_hz
@@ -119,7 +121,7 @@ class SetpointLoop:
         if pending is not None and not pending.future.done():
             pending.future.set_result(sm.Reply(pending.request, False, "not handled"))
         kind = sm.setpoint_kind(ctx.machine, obs)
-        cmd = control.tick(t, kind, obs.landed)
+        cmd = control.tick(t, kind, obs.landed, obs.climb_rate_m_s)
         link = ctx.link
         assert link is not None
         ms = ctx.pacer.stamp_ms(t, link)

@@ -1,8 +1,8 @@
 """The companion's safety state machine (pure): it never fights the pilot.
 
 States: idle (link not open), waiting_for_autopilot, ready (streaming neutral setpoints),
-engaged (the visual servo flies), failsafe (level hover at hover thrust, then ask the
-autopilot for hold or land).
+engaged (the visual servo flies), failsafe (level, the thrust braking the measured vertical
+speed around hover, then ask the autopilot for hold or land).
 
 Rules (docs/WIRE.md §4.5):
 - Engaging needs the autopilot armed, in the attitude-control mode (PX4 OFFBOARD, ArduPilot
@@ -14,9 +14,11 @@ Rules (docs/WIRE.md §4.5):
 - Failsafes while engaged: targets lost longer than a configured time, attitude stream stale,
   camera frames stale (every input has an age limit: a dead camera is a lost target),
   non-finite numbers or Q near singular (reported by the control loop), and leaving the
-  runtime envelope: depth estimate out of bounds, height above the engagement point or
-  measured tilt over their limits (docs/SAFETY.md). The companion then levels at hover thrust for a configured time and asks for
-  hold (only with a valid position) or land, retrying until the autopilot changes mode.
+  runtime envelope: depth estimate out of bounds, height above the engagement point, climb
+  or descent rate, or measured tilt over their limits (docs/SAFETY.md 12). The companion
+  then levels and brakes the vertical speed for a configured time (companion/core/servo.py)
+  and asks for hold (only with a valid position) or land, retrying until the autopilot
+  changes mode.
 - A lost autopilot heartbeat stops all commanding (waiting_for_autopilot).
 
 `step(machine, observation, config, request)` returns the next machine and a list of
@@ -46,7 +48,7 @@ class SetpointKind(str, Enum):
     NONE = "none"  # send nothing (ArduPilot outside GUIDED_NOGPS, no autopilot)
     NEUTRAL = "neutral"  # level, yaw held, thrust 0 on the ground / hover in the air
     CONTROL = "control"  # the visual servo's command
-    FAILSAFE_LEVEL = "failsafe_level"  # level, yaw held, hover thrust
+    FAILSAFE_LEVEL = "failsafe_level"  # level, yaw held, thrust braking the vertical speed
 
 
 class Request(str, Enum):
@@ -62,6 +64,8 @@ class FailsafeCause(str, Enum):
     SERVO_FAULT = "servo_fault"  # the servo's numbers failed (a `ServoFault`)
     DEPTH_OUT_OF_RANGE = "depth_out_of_range"  # the depth estimate left the safe band
     TOO_HIGH = "too_high"  # the height above the engagement point over its limit
+    CLIMBING_TOO_FAST = "climbing_too_fast"  # the measured climb rate over its limit
+    DESCENDING_TOO_FAST = "descending_too_fast"  # the measured descent rate over its limit
     TOO_TILTED = "too_tilted"  # the measured tilt over its limit
     TARGETS_LOST = "targets_lost"  # not every target in view for too long
 
@@ -95,7 +99,9 @@ class SafetyConfig:
     min_depth_m: float = 0.3
     max_depth_m: float = 30.0
     frame_timeout_s: float = 0.5  # the newest camera frame may be this old while engaged
-    max_height_above_engagement_m: float = 20.0
+    max_height_above_engagement_m: float = 1.0
+    max_climb_rate_m_s: float = 2.5  # LOCAL_POSITION_NED -vz
+    max_descent_rate_m_s: float = 2.5  # LOCAL_POSITION_NED vz
     max_tilt_deg: float = 40.0  # the vehicle's measured tilt
 
 
@@ -120,6 +126,7 @@ class Observation:
     engage_blocker: str | None = None  # e.g. "GUID_OPTIONS bit 3 is not set"
     frame_age_s: float | None = None  # since the newest frame's exposure; None: never had one
     height_m: float | None = None  # up, from a fresh LOCAL_POSITION_NED; None: unknown
+    climb_rate_m_s: float | None = None  # up, the same sample's -vz; None: unknown
     tilt_deg: float | None = None  # the vehicle's measured tilt (latest attitude)
 
 
@@ -245,8 +252,8 @@ def failsafe_cause(machine: Machine, obs: Observation, cfg: SafetyConfig) -> Fai
 
 
 def envelope_breach(machine: Machine, obs: Observation, cfg: SafetyConfig) -> Failsafe | None:
-    """The runtime envelope left while engaged (docs/SAFETY.md): the depth estimate, the
-    height above where the servo started, the measured tilt."""
+    """The runtime envelope left while engaged (docs/SAFETY.md 12): the depth estimate, the
+    height above where the servo started, the climb and descent rates, the measured tilt."""
     d = obs.depth_estimate_m
     if d is not None and (not math.isfinite(d) or not cfg.min_depth_m <= d <= cfg.max_depth_m):
         return Failsafe(FailsafeCause.DEPTH_OUT_OF_RANGE,
@@ -256,6 +263,15 @@ def envelope_breach(machine: Machine, obs: Observation, cfg: SafetyConfig) -> Fa
         return Failsafe(FailsafeCause.TOO_HIGH,
                         f"height {h - h0:.2f} m above the engagement point, over the "
                         f"{cfg.max_height_above_engagement_m:g} m limit")
+    vz_up = obs.climb_rate_m_s
+    if vz_up is not None and vz_up > cfg.max_climb_rate_m_s:
+        return Failsafe(FailsafeCause.CLIMBING_TOO_FAST,
+                        f"climbing at {vz_up:.2f} m/s, over the {cfg.max_climb_rate_m_s:g} m/s "
+                        "limit")
+    if vz_up is not None and -vz_up > cfg.max_descent_rate_m_s:
+        return Failsafe(FailsafeCause.DESCENDING_TOO_FAST,
+                        f"descending at {-vz_up:.2f} m/s, over the "
+                        f"{cfg.max_descent_rate_m_s:g} m/s limit")
     tilt = obs.tilt_deg
     if tilt is not None and (not math.isfinite(tilt) or tilt > cfg.max_tilt_deg):
         return Failsafe(FailsafeCause.TOO_TILTED,
