@@ -291,6 +291,41 @@ def test_each_engagement_measures_from_its_own_start():
     fly_through(m, cfg, (0.3, dict(height_m=11.5), State.ENGAGED))
 
 
+def test_the_default_envelope_stops_a_flight_away_not_the_approach():
+    # The defaults (docs/SAFETY.md 12): the shaped approach flies down from its start at up
+    # to approach.max_speed_vertical_m_s (1.5 m/s) and never above it.
+    cfg = SafetyConfig()
+    assert cfg.max_height_above_engagement_m == 1.0
+    assert cfg.max_climb_rate_m_s == cfg.max_descent_rate_m_s == 2.5
+    fly_through(engaged_machine(), cfg,
+                (0.1, dict(height_m=3.05, climb_rate_m_s=0.3), State.ENGAGED),
+                (0.2, dict(height_m=2.0, climb_rate_m_s=-1.5), State.ENGAGED),
+                (0.3, dict(height_m=3.9, climb_rate_m_s=1.5), State.ENGAGED))
+    _, actions = fly_through(engaged_machine(), cfg,
+                             (0.1, dict(height_m=4.01, climb_rate_m_s=0.0), State.FAILSAFE))
+    assert "height 1.01 m above the engagement point, over the 1 m limit" in actions[-1].reason
+
+
+def test_the_vertical_speed_limits_are_on_the_measured_climb_rate():
+    cfg = replace(CFG, max_climb_rate_m_s=2.5, max_descent_rate_m_s=2.0)
+    m, actions = fly_through(engaged_machine(), cfg,
+                             (0.1, dict(climb_rate_m_s=2.5), State.ENGAGED),  # at the limit
+                             (0.2, dict(climb_rate_m_s=2.6), State.FAILSAFE))
+    assert m.failsafe.cause == FailsafeCause.CLIMBING_TOO_FAST
+    assert "climbing at 2.60 m/s, over the 2.5 m/s limit" in actions[-1].reason
+    assert actions[-1].severity == SEVERITY_CRITICAL
+    m, actions = fly_through(engaged_machine(), cfg,
+                             (0.1, dict(climb_rate_m_s=-2.0), State.ENGAGED),
+                             (0.2, dict(climb_rate_m_s=-2.1), State.FAILSAFE))
+    assert m.failsafe.cause == FailsafeCause.DESCENDING_TOO_FAST
+    assert "descending at 2.10 m/s, over the 2 m/s limit" in actions[-1].reason
+    # without a fresh position there is no climb rate to bound (documented, not refused)
+    fly_through(engaged_machine(), cfg, (0.1, dict(climb_rate_m_s=None), State.ENGAGED))
+    # then the configured action, as for every failsafe
+    m, actions = run(m, replace(GOOD, t_s=0.2 + CFG.failsafe_hover_s, climb_rate_m_s=0.0), cfg)
+    assert [a.mode for a in actions if isinstance(a, RequestMode)] == ["hold"]
+
+
 def test_the_tilt_limit_is_on_the_measured_tilt():
     cfg = replace(CFG, max_tilt_deg=30.0)
     _, actions = fly_through(engaged_machine(), cfg,
@@ -302,7 +337,7 @@ def test_the_tilt_limit_is_on_the_measured_tilt():
 def test_the_envelope_is_not_checked_outside_engagement():
     m = ready_machine()
     m, actions = run(m, replace(GOOD, t_s=0.1, armed=False, height_m=50.0, tilt_deg=60.0,
-                                frame_age_s=None))
+                                climb_rate_m_s=9.0, frame_age_s=None))
     assert m.state == State.READY and not transitions(actions)
 
 

@@ -4,6 +4,7 @@ result), the first frame's rest assumption, the held thrust vector, engage, faul
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 import math
 import pickle
 
@@ -20,12 +21,17 @@ from companion.core.errors import CoreError
 from companion.core.faults import FaultKind
 from companion.core.features import true_rays_body
 from companion.core.servo import (
+    BRAKE_FORCE_RATIO,
+    BRAKE_TIME_CONSTANT_S,
+    FAILSAFE_THRUST_RATE_PER_S,
     Engage,
     FrameInput,
     ServoTask,
     SetpointMode,
     SetpointTick,
+    braking_thrust,
 )
+from companion.core.thrust_model import GRAVITY, thrust_to_newtons
 from companion.service.config import load_companion_config
 
 CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
@@ -130,6 +136,64 @@ def test_setpoint_modes():
     state, out = task.step(state, _tick(0.08))  # no frame since engaging: level, hover
     assert out.command.thrust == HOVER and out.command.tilt_rad == 0.0
     assert state.last_command is out.command
+
+
+LIMITS = ActuationLimits.from_config(CFG.limits)
+
+
+def test_the_failsafe_brakes_a_climb_and_a_descent_in_proportion_to_their_speed():
+    # Below saturation the force is the weight less m v / tau: a thrust linear in the command
+    # (motor_curve_factor 0) gives hover (1 - v / (g tau)).
+    for v in (0.5, -0.5, 1.0, -1.0):
+        expected = HOVER * (1.0 - v / (GRAVITY * BRAKE_TIME_CONSTANT_S))
+        assert braking_thrust(HOVER, v, LIMITS) == pytest.approx(expected, rel=1e-12)
+    assert braking_thrust(HOVER, 0.0, LIMITS) == HOVER  # back to hover as the climb stops
+    assert braking_thrust(HOVER, None, LIMITS) == HOVER  # unknown: the level hover
+    assert braking_thrust(HOVER, math.nan, LIMITS) == HOVER
+    lo, hi = BRAKE_FORCE_RATIO
+    assert braking_thrust(HOVER, 8.0, LIMITS) == pytest.approx(lo * HOVER)  # 0.5 g at most
+    assert braking_thrust(HOVER, -8.0, LIMITS) == pytest.approx(hi * HOVER)
+    # never outside the configured thrust limits
+    low = ActuationLimits(min_thrust=0.3)
+    assert braking_thrust(HOVER, 8.0, low) == 0.3
+    high = ActuationLimits(max_thrust=0.6)
+    assert braking_thrust(HOVER, -8.0, high) == 0.6
+
+
+@settings(max_examples=60, deadline=None)
+@given(v=st.floats(-20.0, 20.0), hover=st.floats(0.2, 0.7), curve=st.floats(0.0, 1.0))
+def test_the_braking_force_opposes_the_vertical_speed_within_its_bounds(v, hover, curve):
+    limits = ActuationLimits(motor_curve_factor=curve)
+    u = braking_thrust(hover, v, limits)
+    force = thrust_to_newtons(u, 1.0, hover, curve) / GRAVITY  # in weights (1 kg)
+    lo, hi = BRAKE_FORCE_RATIO
+    assert limits.min_thrust <= u <= limits.max_thrust
+    if limits.min_thrust < u < limits.max_thrust:
+        assert lo - 1e-9 <= force <= hi + 1e-9
+    # climbing: less than the weight; descending: more (it decelerates either way)
+    assert (force - 1.0) * v <= 1e-9
+
+
+def test_the_failsafe_setpoint_is_level_and_cuts_the_thrust_faster_than_the_flight_limit():
+    task = _task()
+    state = _engaged(task)
+    state, _ = task.step(state, _frame(0.0, [0.5, 0.2, -2.0]))
+    state, out = task.step(state, _tick(0.01))
+    climb = SetpointTick(0.03, SetpointMode.FAILSAFE_LEVEL, False, HOVER, 0.0, 4.0)
+    start = out.command.thrust
+    state, out = task.step(state, climb)
+    # one 20 ms tick: the failsafe's rate (10/s), five times the flight's 2/s
+    step = min(FAILSAFE_THRUST_RATE_PER_S * 0.02, start - BRAKE_FORCE_RATIO[0] * HOVER)
+    assert out.command.thrust == pytest.approx(start - step)
+    assert FAILSAFE_THRUST_RATE_PER_S * 0.02 > task.limits.max_thrust_rate_per_s * 0.02
+    for k in range(2, 12):  # then level, at the braking thrust
+        state, out = task.step(state, replace(climb, t_s=0.01 + 0.02 * k))
+    assert out.command.tilt_rad == 0.0
+    assert out.command.thrust == pytest.approx(BRAKE_FORCE_RATIO[0] * HOVER)
+    # the climb stopped: back to hover
+    for k in range(12, 16):
+        state, out = task.step(state, replace(climb, t_s=0.01 + 0.02 * k, climb_rate_m_s=0.0))
+    assert out.command.thrust == HOVER
 
 
 def test_faults_only_when_engaged():
