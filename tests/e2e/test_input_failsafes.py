@@ -1,5 +1,5 @@
 """Closed-loop failsafes on the companion's own inputs and envelope (docs/SAFETY.md): a camera
-that dies mid-descent, and a climb over a configured height above the engagement point.
+that dies mid-descent, and a flight-away stopped by the default envelope.
 Both programs as separate processes in lockstep, as in test_closed_loop.py."""
 
 from __future__ import annotations
@@ -63,38 +63,47 @@ def test_a_camera_that_dies_brings_the_vehicle_to_the_configured_hold_safely(cam
     assert not truth.armed[-1] and truth.on_ground[-1]  # then landed (plan) and disarmed
 
 
-ENVELOPE_HEIGHT_M = 1.0
-UNBOUNDED_CLIMB_M = 8.1  # the same flight without the limit (docs/SAFETY.md 12)
+# A flight-away: the tuned law without its approach reference jumps at the goal and climbs
+# 8.6 m above the engagement point at up to 6.4 m/s (7 m/s^2 at first) before it comes down
+# (docs/SAFETY.md 12). The companion's default envelope must stop it within 2 m.
+FLIGHT_AWAY = {"approach": {"enabled": False}}
+STOPPED_WITHIN_M = 2.0  # the requirement (docs/SAFETY.md 12)
+CLIMB_LIMIT_M_S = 2.5  # service.max_climb_rate_m_s's default
+HOLD = {"px4": "hold", "ardupilot": "loiter"}  # what failsafe_action "hold" asks for
 
 
-@pytest.fixture(scope="module")
-def climbs_too_high(tmp_path_factory):
-    return fly(tmp_path_factory, "climbs_too_high",
-               tables={"service": {"max_height_above_engagement_m": ENVELOPE_HEIGHT_M}},
-               servo_s=10.0, allow_mode_change=True)
+@pytest.fixture(scope="module", params=["px4", "ardupilot"])
+def flies_away(request, tmp_path_factory):
+    return request.param, fly(tmp_path_factory, f"flies_away_{request.param}",
+                              dialect=request.param, tables=FLIGHT_AWAY, servo_s=10.0,
+                              allow_mode_change=True)
 
 
-def test_leaving_the_height_envelope_fails_safe_and_holds(climbs_too_high):
-    r = climbs_too_high
+def test_the_default_envelope_stops_a_flight_away_within_2_m_and_holds(flies_away):
+    dialect, r = flies_away
     assert r.failure is None, r.failure
     log = read_companion_log(r.flight_log)
-    assert any("above the engagement point" in f for f in log.failsafes), log.failsafes
-    assert _critical_events(log, "above the engagement point")
-    (t_failsafe,) = [t for t, text in log.failsafe_events if "above the engagement point" in text]
+    (t_failsafe,) = [t for t, text in log.failsafe_events if "climbing at" in text]
+    assert _critical_events(log, "climbing at")
     truth = read_truth(r.truth_csv)
     t0 = log.t_engaged
     i0 = int(np.searchsorted(truth.t, t0))
     after = truth.window(t0, r.plan_times["servo_end"])
-    height = -truth.position[after, 2] - (-truth.position[i0, 2])
     t_after = truth.t[after]
-    t_cross = t_after[np.argmax(height > ENVELOPE_HEIGHT_M)]
-    print(f"crossed {ENVELOPE_HEIGHT_M} m at {t_cross:.2f} s, failsafe at {t_failsafe:.2f} s, "
-          f"highest {height.max():.2f} m above the engagement point")
-    # noticed within the position stream's period and a step, climbing at ~4 m/s
-    assert t_cross <= t_failsafe <= t_cross + 0.2
-    # the hold stops the climb: well below the unbounded climb, then no higher
-    assert height.max() < UNBOUNDED_CLIMB_M - 1.5
-    assert height[-1] <= height.max()
-    assert "hold" in {m for m, keep in zip(truth.mode, after, strict=True) if keep}
+    height = -truth.position[after, 2] - (-truth.position[i0, 2])
+    climb = -np.gradient(truth.position[after, 2], t_after)
+    t_cross = t_after[np.argmax(climb > CLIMB_LIMIT_M_S)]
+    print(f"{dialect}: climbing past {CLIMB_LIMIT_M_S} m/s at {t_cross:.2f} s, failsafe at "
+          f"{t_failsafe:.2f} s, fastest climb {climb.max():.2f} m/s, highest "
+          f"{height.max():.2f} m above the engagement point")
+    # noticed within the position stream's period (25 Hz), a step and the pipelined tick
+    # (docs/LOCKSTEP.md), from the truth's speed (its central difference: half a row early)
+    assert t_cross - 0.02 <= t_failsafe <= t_cross + 0.04 + 0.02 + 0.02 + 0.02
+    assert height.max() <= STOPPED_WITHIN_M
+    # then the autopilot's hold, which keeps it there: no higher, and slowing to a stop
+    modes = [m for m, keep in zip(truth.mode, after, strict=True) if keep]
+    held = np.array([m == HOLD[dialect] for m in modes])
+    assert held.any(), set(modes)
+    assert abs(climb[held][-10:]).max() < 0.3  # about still at the end of the window
     _safe_after(truth, t0, truth.t[-1])
     assert not truth.armed[-1] and truth.on_ground[-1]
