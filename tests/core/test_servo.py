@@ -4,9 +4,9 @@ result), the first frame's rest assumption, the held thrust vector, engage, faul
 from __future__ import annotations
 
 import copy
-from dataclasses import replace
 import math
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -185,7 +185,7 @@ def test_the_failsafe_setpoint_is_level_and_cuts_the_thrust_faster_than_the_flig
     # one 20 ms tick: the failsafe's rate (10/s), five times the flight's 2/s
     step = min(FAILSAFE_THRUST_RATE_PER_S * 0.02, start - BRAKE_FORCE_RATIO[0] * HOVER)
     assert out.command.thrust == pytest.approx(start - step)
-    assert FAILSAFE_THRUST_RATE_PER_S * 0.02 > task.limits.max_thrust_rate_per_s * 0.02
+    assert start - out.command.thrust > task.limits.max_thrust_rate_per_s * 0.02
     for k in range(2, 12):  # then level, at the braking thrust
         state, out = task.step(state, replace(climb, t_s=0.01 + 0.02 * k))
     assert out.command.tilt_rad == 0.0

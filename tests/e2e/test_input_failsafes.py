@@ -100,10 +100,11 @@ def test_the_default_envelope_stops_a_flight_away_within_2_m_and_holds(flies_awa
     # (docs/LOCKSTEP.md), from the truth's speed (its central difference: half a row early)
     assert t_cross - 0.02 <= t_failsafe <= t_cross + 0.04 + 0.02 + 0.02 + 0.02
     assert height.max() <= STOPPED_WITHIN_M
-    # then the autopilot's hold, which keeps it there: no higher, and slowing to a stop
+    # then the autopilot's hold: in the air, and still by the end of the servo window
     modes = [m for m, keep in zip(truth.mode, after, strict=True) if keep]
     held = np.array([m == HOLD[dialect] for m in modes])
     assert held.any(), set(modes)
-    assert abs(climb[held][-10:]).max() < 0.3  # about still at the end of the window
+    assert abs(climb[held][-10:]).max() < 0.3
+    assert not truth.on_ground[after].any()
     _safe_after(truth, t0, truth.t[-1])
     assert not truth.armed[-1] and truth.on_ground[-1]
