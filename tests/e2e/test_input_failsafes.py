@@ -12,8 +12,8 @@ from tests.e2e.test_closed_loop import fly
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
-# The default flight engages at t ~ 10.0 s at 3 m, climbs to ~10.5 m by t ~ 12 s and descends
-# at up to ~4 m/s until t ~ 16 s: at 13.5 s it is coming down through ~8 m.
+# The default flight engages at t ~ 10.0 s at 3 m and flies its planned approach down to the
+# goal 1 m above the pattern, settling within ~4 s: at 13.5 s it is finishing the approach.
 CAMERA_DIES_S = 13.5
 
 
@@ -57,7 +57,7 @@ def test_a_camera_that_dies_brings_the_vehicle_to_the_configured_hold_safely(cam
     truth = read_truth(r.truth_csv)
     after = truth.window(CAMERA_DIES_S, r.plan_times["servo_end"])
     assert "hold" in {m for m, keep in zip(truth.mode, after, strict=True) if keep}
-    # descending at up to 4 m/s when it died: the hold stops it in the air
+    # the failsafe's brake, then the hold, keep it in the air
     assert not truth.on_ground[after].any() and truth.depth[after].min() > 0.5
     _safe_after(truth, CAMERA_DIES_S, truth.t[-1])
     assert not truth.armed[-1] and truth.on_ground[-1]  # then landed (plan) and disarmed
