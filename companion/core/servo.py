@@ -60,7 +60,7 @@ YAW_MODES = ("hold", "fixed")
 # thrust keeps a flight-away's climb going until the autopilot's hold takes over. Its force is
 # the weight less m v_up / BRAKE_TIME_CONSTANT_S, kept within BRAKE_FORCE_RATIO of the weight:
 # 0.5 g of braking from 1.5 m/s up (the thrust stays well above zero, so the attitude loop
-# keeps its authority), and at most 1.5 g of thrust against a descent.
+# keeps its authority), and at most 1.5 times the weight against a descent.
 BRAKE_TIME_CONSTANT_S = 0.3
 BRAKE_FORCE_RATIO = (0.5, 1.5)
 # The failsafe's thrust may change this fast (normalized per s): the flight limit

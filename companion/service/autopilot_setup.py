@@ -95,8 +95,8 @@ class AutopilotSetup:
             "ATTITUDE_QUATERNION": svc.attitude_rate_hz,
             "HIGHRES_IMU": svc.imu_rate_hz,
             "EXTENDED_SYS_STATE": 5.0,
-            # 25 Hz: the runtime envelope's climb rate is at most 40 ms old (a flight-away
-            # climbs 0.3 m in that time at 7 m/s^2; docs/SAFETY.md 12)
+            # 25 Hz: the runtime envelope's climb rate is at most 40 ms old (0.12 m of a
+            # flight-away's 3 m/s climb; docs/SAFETY.md 12)
             "LOCAL_POSITION_NED": 25.0,
         }
         if self._ctx.lockstep:
