@@ -187,6 +187,14 @@ class EstimatorConfig(Section):
     input_gain_window_s: PositiveFloat = 0.4
     input_gain_min_excitation: PositiveFloat = 0.05
     input_gain_reapply_change: PositiveFloat = 0.15  # a new estimate this far off is applied
+    # Where W comes from: "differenced" (two frames' features, then the low-pass above) or
+    # "imu" (an extension: a filter predicting W from the accelerometer between frames and
+    # correcting it with each frame's features at its exposure time, docs/GAINS.md 7).
+    flow_estimator: Literal["differenced", "imu"] = "differenced"
+    # The filter's measurement noise: per ray and axis, rad (1 px is 1/f_px near the axis).
+    flow_filter_ray_noise_rad: PositiveFloat = 0.004
+    # The filter's trust in the accelerometer: A's uncertainty density, m/s^2 sqrt(s).
+    flow_filter_accel_noise_m_s2: PositiveFloat = 0.5
 
 
 # ---------------------------------------------------------------------------------- vehicle

@@ -142,6 +142,8 @@ def add_imu(state: FlowFilterState, params: FlowFilterParams, t_s: float,
     """One accelerometer sample. Samples must come in time order; a repeat is ignored."""
     require_finite("IMU sample", np.asarray(R_ned_body, float),
                    np.asarray(specific_force_body, float), np.array([t_s], float))
+    if state.imu and t_s < state.imu[-1].t_s - params.history_s:
+        state = FlowFilterState(rho_prior=state.rho_prior)  # the clock went back: a reboot
     if state.imu and t_s <= state.imu[-1].t_s:
         return state
     if state.anchor is not None and t_s <= state.anchor.t_s:

@@ -15,11 +15,14 @@ Inputs:
 - `FrameInput` (rays at the exposure time, with R and Omega interpolated there): eta = R^T e3,
   q and Q (eq. 9, 11), delta = q - R^T q*_A (eq. 12); when engaged, W by differencing against
   the previous frame (`flow_differencing`), optionally low-passed, the law's U and F (eq. 22),
-  and F turned into a limited thrust vector fixed in NED from then on.
+  and F turned into a limited thrust vector fixed in NED from then on. With
+  `flow_estimator = "imu"` W is instead the IMU-driven filter's at the exposure time
+  (`flow_estimator.py`), the differenced W only while the filter has none.
 - `SetpointTick` (>= 20 Hz and >= the camera rate): dhat and rhohat integrated with the
   latest frame's W, eta and U held; the held thrust vector re-sent (the attitude re-derived)
   through the tilt/thrust rate limiter; or the neutral / failsafe setpoint.
-- `ImuSample` (the IMU's true acceleration): the input-gain identification's samples.
+- `ImuSample` (the IMU's specific force and attitude): the input-gain identification's
+  samples, and the flow filter's prediction (`flow_estimator = "imu"`).
 - `Engage`: start the servo (dhat and rhohat from their configured start).
 
 Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (a `ServoFault`).
@@ -27,6 +30,7 @@ Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (a `Ser
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -35,6 +39,7 @@ from typing import overload
 import numpy as np
 
 from companion.core import features as feat
+from companion.core import flow_estimator as imu_flow
 from companion.core import input_gain as gain_id
 from companion.core import law
 from companion.core.actuation import (
@@ -52,6 +57,7 @@ from companion.core.flow_differencing import MAX_FRAME_GAP_S, check_flow_form, f
 
 E3 = np.array([0.0, 0.0, 1.0])
 YAW_MODES = ("hold", "fixed")
+FLOW_ESTIMATORS = ("differenced", "imu")  # W by differencing frames, or the IMU-driven filter
 
 
 class SetpointMode(str, Enum):
@@ -134,6 +140,7 @@ class ServoState:
     t_integrated: float | None = None  # dhat and rhohat are integrated up to this time
     gain: gain_id.InputGainState = gain_id.InputGainState()
     input_gain_applied: float | None = None  # the a whose 1/a rhohat was set to
+    flow_filter: imu_flow.FlowFilterState | None = None  # flow_estimator "imu" only
 
 
 @dataclass(frozen=True)
@@ -176,15 +183,26 @@ class ServoTask:
     trim_compensation: bool = False  # subtract m trim from F (the frame's trim_xy)
     input_gain: gain_id.InputGainParams | None = None  # None: no identification
     input_gain_reapply_change: float = 0.15  # relative change of a that sets rhohat again
+    flow_estimator: str = "differenced"  # `FLOW_ESTIMATORS`
+    flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
 
     def __post_init__(self) -> None:
         check_flow_form(self.flow)
+        if self.flow_estimator not in FLOW_ESTIMATORS:
+            raise CoreError(f"flow estimator must be one of {FLOW_ESTIMATORS}, got "
+                            f"{self.flow_estimator!r}")
         check_cutoff(self.flow_lowpass_hz)
         if self.yaw_mode not in YAW_MODES:
             raise CoreError(f"yaw mode must be one of {YAW_MODES}, got {self.yaw_mode!r}")
 
+    @property
+    def needs_imu(self) -> bool:
+        """Whether the flow filter wants every IMU sample in flight, engaged or not."""
+        return self.flow_estimator == "imu"
+
     def initial_state(self) -> ServoState:
-        return ServoState(adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0))
+        return ServoState(adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0),
+                          flow_filter=self._fresh_filter(None))
 
     @overload
     def step(self, state: ServoState, inputs: FrameInput) -> tuple[ServoState, FrameOutcome]: ...
@@ -256,6 +274,12 @@ class ServoTask:
                 # use in the body.
                 lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
                 W = rec.R.T @ W_A
+            if self.flow_estimator == "imu":
+                filt, W_filtered = self._filtered_flow(state.flow_filter, rec,
+                                                       len(x.rays_body))
+                state = replace(state, flow_filter=filt)
+                if W_filtered is not None:
+                    W = rec.R.T @ W_filtered
             terms = law.compute_law(self.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
                                     self.goal.Q0_inv)
             F = law.force(adaptive, terms, self.mass_kg)
@@ -295,12 +319,43 @@ class ServoTask:
             rhohat = min(max(rhohat, lo), hi)
         return rhohat
 
+    def _filtered_flow(self, filt: imu_flow.FlowFilterState | None, rec: FrameRecord,
+                       n_targets: int) -> tuple[imu_flow.FlowFilterState, np.ndarray | None]:
+        """(the filter after this frame, its W_A at the exposure time, or None: use the
+        differenced W). A frame older than the filter's record is skipped; any other
+        trouble restarts the filter, keeping its IMU record."""
+        filt = self._fresh_filter(None) if filt is None else filt
+        try:
+            filt, est = imu_flow.add_frame(filt, self.flow_filter, rec.t_s, rec.q, rec.Q,
+                                              rec.R, n_targets)
+        except imu_flow.StaleFrame:
+            return filt, None
+        except CoreError:
+            return self._fresh_filter(filt), None
+        return filt, est.W_A
+
+    def _fresh_filter(self, old: imu_flow.FlowFilterState | None
+                      ) -> imu_flow.FlowFilterState | None:
+        """The flow filter with no frame yet (the IMU record of `old` kept), or None when
+        W is differenced."""
+        if self.flow_estimator != "imu":
+            return None
+        fresh = imu_flow.initial_state(self.dhat0_m)
+        return fresh if old is None else replace(fresh, imu=old.imu)
+
     def _imu(self, state: ServoState, x: ImuSample) -> ServoState:
-        if self.input_gain is None:
-            return state
-        A = gain_id.acceleration_ned(x.R, x.specific_force_body)
-        return replace(state, gain=gain_id.add_imu(state.gain, self.input_gain, x.t_s, A,
-                                                   state.adaptive.dhat))
+        if self.input_gain is not None:
+            A = gain_id.acceleration_ned(x.R, x.specific_force_body)
+            state = replace(state, gain=gain_id.add_imu(state.gain, self.input_gain, x.t_s, A,
+                                                        state.adaptive.dhat))
+        if self.flow_estimator == "imu":
+            filt = state.flow_filter if state.flow_filter is not None else self._fresh_filter(None)
+            # a non-finite sample is left out: the filter propagates over it as a dropout
+            with contextlib.suppress(CoreError):
+                filt = imu_flow.add_imu(filt, self.flow_filter, x.t_s, x.R,
+                                        x.specific_force_body)
+            state = replace(state, flow_filter=filt)
+        return state
 
     def _engage(self, state: ServoState, x: Engage) -> ServoState:
         """dhat and rhohat from their start, no frame, no held vector, the yaw reference set."""
@@ -308,6 +363,7 @@ class ServoTask:
             state, adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0),
             lowpass=LowPassState(), latest=None, held_thrust_ned=None, t_integrated=x.t_s,
             gain=gain_id.InputGainState(), input_gain_applied=None,
+            flow_filter=self._fresh_filter(state.flow_filter),
             yaw_ref=self.yaw_rad if self.yaw_mode == "fixed" else x.current_yaw,
         )
 

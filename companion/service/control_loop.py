@@ -26,6 +26,7 @@ import numpy as np
 
 from companion.core import attitude_history as history
 from companion.core import features as feat
+from companion.core import flow_estimator as imu_flow
 from companion.core import hover_estimator as hover
 from companion.core import input_gain as gain_id
 from companion.core import law
@@ -120,6 +121,9 @@ class LoopSettings:
     # Input-gain identification (an extension beyond the paper, docs/GAINS.md 4a).
     input_gain: gain_id.InputGainParams | None = None
     input_gain_reapply_change: float = 0.15
+    # W from the IMU-driven filter instead of differencing (docs/GAINS.md 7).
+    flow_estimator: str = "differenced"
+    flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -167,6 +171,10 @@ class LoopSettings:
                 min_excitation=cfg.estimator.input_gain_min_excitation,
             ) if cfg.estimator.input_gain_from_imu else None,
             input_gain_reapply_change=cfg.estimator.input_gain_reapply_change,
+            flow_estimator=cfg.estimator.flow_estimator,
+            flow_filter=imu_flow.FlowFilterParams(
+                ray_noise_rad=cfg.estimator.flow_filter_ray_noise_rad,
+                accel_noise_m_s2=cfg.estimator.flow_filter_accel_noise_m_s2),
         )
 
 
@@ -211,6 +219,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         rhohat_bounds=s.rhohat_bounds, q_min_eigenvalue=s.q_min_eigenvalue,
         yaw_mode=s.yaw_mode, yaw_rad=s.yaw_rad, trim_compensation=s.trim_compensation,
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
+        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter,
     )
 
 
@@ -331,7 +340,10 @@ class ControlLoop:
             rec = self.state.latest
             self.trim = trim.update_trim(self.trim, self._trim_params, t_s, fxy - bias.xy,
                                          rec.W_body if rec is not None else None)
-        if self.s.input_gain is not None and fxy is not None and flying:
+        # The identification takes the engaged flight's samples; the flow filter every
+        # airborne one (its record must cover a frame's exposure before the engagement).
+        wanted = flying if not self.task.needs_imu else airborne
+        if (self.s.input_gain is not None or self.task.needs_imu) and fxy is not None and wanted:
             pose = self.attitude.at(t_s)
             if pose is not None:
                 f = np.array([fxy[0] - bias.xy[0], fxy[1] - bias.xy[1],
