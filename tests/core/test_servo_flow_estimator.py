@@ -1,0 +1,89 @@
+"""The servo's `flow_estimator` option: "differenced" leaves the servo as it was (no filter
+state, IMU samples change nothing without the identification), "imu" feeds the flow filter
+from the IMU samples and flies the law on its W at each frame's exposure time."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from companion.config import CONFIG_DIR
+from companion.core import features as feat
+from companion.core import law
+from companion.core.actuation import ActuationLimits
+from companion.core.errors import CoreError
+from companion.core.servo import Engage, FrameInput, ImuSample, ServoTask
+from companion.service.config import load_companion_config
+from tests.core.flow_trajectory import PIXEL_RAD, POINTS, Sinusoids, noisy_rays
+
+CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
+MOVING = Sinusoids()
+
+
+def _task(**changes) -> ServoTask:
+    base = dict(gains=law.Gains.from_config(CFG.gains),
+                goal=feat.goal_feature(POINTS, np.array([0.0, 0.0, -1.0])), mass_kg=1.0,
+                limits=ActuationLimits.from_config(CFG.limits),
+                dhat0_m=-MOVING.position(0.0)[2], rhohat0=1.0, rhohat_bounds=(0.1, 10.0))
+    return ServoTask(**{**base, **changes})
+
+
+def _flight_errors(task: ServoTask, duration_s: float = 12.0, latency_s: float = 0.08,
+                   noise_px: float = 1.0, seed: int = 0) -> np.ndarray:
+    """The frames' W_body minus the exact body-frame V/d, from 3 s on."""
+    rng = np.random.default_rng(seed)
+    state, _ = task.step(task.initial_state(), Engage(0.0, 0.0))
+    n = round(duration_s / 0.01)
+    events = [(k * 0.01, 0, k * 0.01) for k in range(n)]
+    events += [(k * 0.01 + latency_s, 1, k * 0.01) for k in range(4, n, 4)]
+    errors = []
+    for _, kind, t in sorted(events):
+        R = MOVING.attitude(t)
+        if kind == 0:
+            state, _ = task.step(state, ImuSample(t, R, MOVING.specific_force_body(t)))
+            continue
+        rays = noisy_rays(MOVING.rays(t), noise_px * PIXEL_RAD, rng)
+        state, out = task.step(state, FrameInput(t, rays, R, np.zeros(3), True, 0.5))
+        if t >= 3.0:
+            errors.append(out.record.W_body - R.T @ MOVING.flow_ned(t))
+    return np.array(errors)
+
+
+def test_an_unknown_flow_estimator_is_refused():
+    with pytest.raises(CoreError, match="flow estimator"):
+        _task(flow_estimator="kalman")
+
+
+def test_the_differenced_default_keeps_no_filter_and_ignores_imu_samples():
+    task = _task(flow_lowpass_hz=5.0)
+    assert not task.needs_imu
+    state = task.initial_state()
+    assert state.flow_filter is None
+    after, _ = task.step(state, ImuSample(0.1, np.eye(3), np.array([0.0, 0.0, -9.8])))
+    assert pickle.dumps(after) == pickle.dumps(state)
+
+
+def test_the_imu_estimator_gives_the_law_a_better_w_under_noise_and_latency():
+    rms_imu = np.sqrt(np.mean(np.sum(_flight_errors(_task(flow_estimator="imu")) ** 2, 1)))
+    rms_diff = np.sqrt(np.mean(np.sum(_flight_errors(_task(flow_lowpass_hz=5.0)) ** 2, 1)))
+    # 1 px centroid noise, 80 ms latency (measured ~0.04 against ~0.5 1/s, as the filter's
+    # own tests on the same trajectory): "well below" is a third at most.
+    assert rms_imu < rms_diff / 3.0, (rms_imu, rms_diff)
+
+
+def test_a_bad_imu_sample_is_left_out_and_engaging_restarts_the_filter():
+    task = _task(flow_estimator="imu")
+    state, _ = task.step(task.initial_state(), Engage(0.0, 0.0))
+    f_hover = np.array([0.0, 0.0, -9.80665])
+    state, _ = task.step(state, ImuSample(0.01, np.eye(3), f_hover))
+    bad, _ = task.step(state, ImuSample(0.02, np.eye(3), np.array([np.nan, 0.0, -9.8])))
+    assert pickle.dumps(bad.flow_filter) == pickle.dumps(state.flow_filter)
+    rays = MOVING.rays(0.02)
+    state, out = task.step(state, FrameInput(0.02, rays, MOVING.attitude(0.02), np.zeros(3),
+                                             True, 0.5))
+    assert state.flow_filter.t_frame == 0.02 and out.record.W_body is not None
+    state, _ = task.step(state, Engage(0.03, 0.0))
+    assert state.flow_filter.anchor is None  # no frame since engaging
+    assert [r.t_s for r in state.flow_filter.imu] == [0.01]  # the IMU record is kept
