@@ -69,7 +69,7 @@ class FlowFilterParams:
     dropout_accel_m_s2: float = 5.0  # A's uncertainty density while it is unknown
     rho_walk_per_m: float = 0.01  # rho's random walk density, 1/m / sqrt(s)
     initial_flow_std: float = 0.3  # W's prior std at the first frame (1/s), mean 0 (rest)
-    initial_rho_rel_std: float = 0.5  # rho's prior std relative to its prior mean
+    initial_rho_rel_std: float = 1.0  # rho's prior std relative to its prior mean (a 2x guess)
     depth_band_m: tuple[float, float] = (0.1, 150.0)  # an estimate outside is reset
 
     def __post_init__(self) -> None:
