@@ -78,3 +78,14 @@ def test_non_finite_values_are_rejected(tmp_path):
     p = write(tmp_path, BASE + "[gains]\nk = nan\nsigma = 1\nc = 1\nlambda = 1\n")
     with pytest.raises(ConfigError, match="gains.k"):
         load(ControlConfig, p)
+
+
+def test_the_flow_estimator_is_differenced_unless_asked_and_named_when_wrong(tmp_path):
+    gains = "[gains]\nk = 1\nsigma = 1\nc = 1\nlambda = 1\n"
+    assert load(ControlConfig, write(tmp_path, BASE + gains)).estimator.flow_estimator == \
+        "differenced"
+    p = write(tmp_path, BASE + gains + '[estimator]\nflow_estimator = "imu"\n')
+    assert load(ControlConfig, p).estimator.flow_estimator == "imu"
+    p = write(tmp_path, BASE + gains + '[estimator]\nflow_estimator = "kalman"\n')
+    with pytest.raises(ConfigError, match=r"estimator\.flow_estimator"):
+        load(ControlConfig, p)

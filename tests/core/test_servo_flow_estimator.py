@@ -16,6 +16,7 @@ from companion.core.actuation import ActuationLimits
 from companion.core.errors import CoreError
 from companion.core.servo import Engage, FrameInput, ImuSample, ServoTask
 from companion.service.config import load_companion_config
+from companion.service.state_machine import SetpointKind
 from tests.core.flow_trajectory import PIXEL_RAD, POINTS, Sinusoids, noisy_rays
 
 CFG = load_companion_config(CONFIG_DIR / "companion_default.toml")
@@ -87,3 +88,23 @@ def test_a_bad_imu_sample_is_left_out_and_engaging_restarts_the_filter():
     state, _ = task.step(state, Engage(0.03, 0.0))
     assert state.flow_filter.anchor is None  # no frame since engaging
     assert [r.t_s for r in state.flow_filter.imu] == [0.01]  # the IMU record is kept
+
+
+def test_the_companion_feeds_the_filter_every_airborne_imu_sample():
+    from dataclasses import replace
+
+    from companion.service.control_loop import ControlLoop, LoopSettings
+
+    cfg = CFG.model_copy(update={"estimator": CFG.estimator.model_copy(
+        update={"flow_estimator": "imu", "flow_filter_ray_noise_rad": 0.002})})
+    settings = replace(LoopSettings.from_config(cfg), hover_estimator=None)
+    loop = ControlLoop(settings)
+    assert loop.task.needs_imu and loop.task.flow_filter.ray_noise_rad == 0.002
+    loop.on_attitude(0.0, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+    loop.on_attitude(1.0, np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3))
+    loop.tick(0.1, SetpointKind.NEUTRAL, landed=False)  # a thrust in effect
+    # airborne, not engaged: the filter's record must cover the exposure before engaging
+    loop.on_imu(0.5, -9.8, airborne=True, engaged=False, specific_force_xy=(0.0, 0.0))
+    assert [r.t_s for r in loop.state.flow_filter.imu] == [0.5]
+    loop.on_imu(0.6, -9.8, airborne=False, engaged=False, specific_force_xy=(0.0, 0.0))
+    assert [r.t_s for r in loop.state.flow_filter.imu] == [0.5]  # on the ground: not
