@@ -46,9 +46,9 @@ from itertools import pairwise
 import numpy as np
 
 from companion.core.errors import CoreError, NonFiniteInput, require_finite
+from companion.core.features import E3
+from companion.core.input_gain import acceleration_ned
 
-GRAVITY = 9.80665
-E3 = np.array([0.0, 0.0, 1.0])
 IQ, IW, IR = slice(0, 3), slice(3, 6), 6  # where q_A, W_A and rho sit in the state
 
 
@@ -125,13 +125,6 @@ def initial_state(depth_guess_m: float) -> FlowFilterState:
     if not (math.isfinite(depth_guess_m) and depth_guess_m > 0):
         raise CoreError(f"flow filter depth guess must be > 0 m, got {depth_guess_m!r}")
     return FlowFilterState(rho_prior=1.0 / depth_guess_m)
-
-
-def acceleration_ned(R_ned_body: np.ndarray, specific_force_body: np.ndarray) -> np.ndarray:
-    """The true acceleration in NED from an accelerometer sample: R f_sp + g e3."""
-    A = np.asarray(R_ned_body, float) @ np.asarray(specific_force_body, float)
-    A[2] += GRAVITY
-    return A
 
 
 # ---------------------------------------------------------------------------- IMU input

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.features import E3, features_at, true_rays_body
+from companion.core.input_gain import GRAVITY
 from companion.core.quaternion import quat_from_euler, quat_to_matrix
 
-GRAVITY = 9.80665
 # The default pattern (configs/targets_default.toml): four targets at 0.25 m about the origin.
 POINTS = np.array([[0.25, 0.0, 0.0], [0.0, 0.25, 0.0], [-0.25, 0.0, 0.0], [0.0, -0.25, 0.0]])
 # The default camera's focal length (configs/camera_default.toml, fx = fy = 250 px): one pixel

@@ -17,7 +17,7 @@ from companion.core.errors import CoreError, NonFiniteInput
 from companion.core.features import E3, rays_to_features
 from companion.core.flow import LowPassState, flow_inertial, low_pass
 from companion.core.quaternion import quat_from_euler, quat_to_matrix
-from tests.core.flow_trajectory import PIXEL_RAD, Sinusoids, hover, noisy_rays
+from tests.core.flow_trajectory import GRAVITY, PIXEL_RAD, Sinusoids, hover, noisy_rays
 
 IMU_DT = 0.01  # HIGHRES_IMU at 100 Hz
 FRAME_EVERY = 4  # a frame every 4th IMU sample: 25 Hz, as the default camera
@@ -217,7 +217,7 @@ def test_bad_numbers_are_refused_in_words():
 
 def test_the_clock_going_back_restarts_the_imu_record():
     state = fe.initial_state(2.0)
-    f_hover = np.array([0.0, 0.0, -fe.GRAVITY])
+    f_hover = np.array([0.0, 0.0, -GRAVITY])
     for k in range(100):
         state = fe.add_imu(state, PARAMS, 100.0 + k * IMU_DT, np.eye(3), f_hover)
     state = fe.add_imu(state, PARAMS, 1.0, np.eye(3), f_hover)  # an autopilot reboot
@@ -232,7 +232,7 @@ def test_the_clock_going_back_restarts_the_imu_record():
        pitch=st.floats(-0.2, 0.2))
 def test_no_motion_stays_exactly_at_rest(height, yaw, roll, pitch):
     R = quat_to_matrix(quat_from_euler(roll, pitch, yaw))
-    f_sp = R.T @ (-fe.GRAVITY * E3)  # at rest the accelerometer reads -g along the floor normal
+    f_sp = R.T @ (-GRAVITY * E3)  # at rest the accelerometer reads -g along the floor normal
     traj = hover(height, yaw)
     rays = traj.rays(0.0) @ traj.attitude(0.0) @ R  # the same targets seen with this tilt
     feats = rays_to_features(rays, R.T @ E3)
