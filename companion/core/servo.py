@@ -270,16 +270,19 @@ class ServoTask:
                     if a is not None:
                         adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
                         applied = newly_applied = a
-                # Low-pass in the inertial frame (the body frame turns between frames),
-                # use in the body.
-                lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
-                W = rec.R.T @ W_A
+            W_in = None if est is None else (est.W_A, est.t_s)
             if self.flow_estimator == "imu":
                 filt, W_filtered = self._filtered_flow(state.flow_filter, rec,
                                                        len(x.rays_body))
                 state = replace(state, flow_filter=filt)
-                if W_filtered is not None:
-                    W = rec.R.T @ W_filtered
+                if W_filtered is not None:  # else the differenced W, for this frame
+                    W_in = (W_filtered, rec.t_s)
+            if W_in is not None:
+                # Low-pass in the inertial frame (the body frame turns between frames),
+                # use in the body. The filter's W goes through it too: its lag is part of
+                # the tuned gains' design (docs/GAINS.md 7).
+                lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, *W_in)
+                W = rec.R.T @ W_A
             terms = law.compute_law(self.gains, rec.delta, W, rec.Q, rec.eta_body, rec.omega,
                                     self.goal.Q0_inv)
             F = law.force(adaptive, terms, self.mass_kg)
