@@ -66,11 +66,13 @@ def test_the_differenced_default_keeps_no_filter_and_ignores_imu_samples():
     assert pickle.dumps(after) == pickle.dumps(state)
 
 
-def test_the_imu_estimator_gives_the_law_a_better_w_under_noise_and_latency():
-    rms_imu = np.sqrt(np.mean(np.sum(_flight_errors(_task(flow_estimator="imu")) ** 2, 1)))
+@pytest.mark.parametrize("lowpass_hz", [0.0, 5.0])
+def test_the_imu_estimator_gives_the_law_a_better_w_under_noise_and_latency(lowpass_hz):
+    imu = _task(flow_estimator="imu", flow_lowpass_hz=lowpass_hz)  # the low-pass filters it too
+    rms_imu = np.sqrt(np.mean(np.sum(_flight_errors(imu) ** 2, 1)))
     rms_diff = np.sqrt(np.mean(np.sum(_flight_errors(_task(flow_lowpass_hz=5.0)) ** 2, 1)))
-    # 1 px centroid noise, 80 ms latency (measured ~0.04 against ~0.5 1/s, as the filter's
-    # own tests on the same trajectory): "well below" is a third at most.
+    # 1 px centroid noise, 80 ms latency (measured 0.049 and, low-passed, 0.037 against 0.46
+    # 1/s, as the filter's own tests on the same trajectory): "well below" is a third at most.
     assert rms_imu < rms_diff / 3.0, (rms_imu, rms_diff)
 
 
