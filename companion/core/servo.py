@@ -17,7 +17,8 @@ Inputs:
   the previous frame (`flow_differencing`), optionally low-passed, the law's U and F (eq. 22),
   and F turned into a limited thrust vector fixed in NED from then on. With
   `flow_estimator = "imu"` W is instead the IMU-driven filter's at the exposure time
-  (`flow_estimator.py`), the differenced W only while the filter has none.
+  (`flow_estimator.py`; the differenced W only when the filter has none), through the same
+  low-pass.
 - `SetpointTick` (>= 20 Hz and >= the camera rate): dhat and rhohat integrated with the
   latest frame's W, eta and U held; the held thrust vector re-sent (the attitude re-derived)
   through the tilt/thrust rate limiter; or the neutral / failsafe setpoint.
