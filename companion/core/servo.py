@@ -15,12 +15,16 @@ Inputs:
 - `FrameInput` (rays at the exposure time, with R and Omega interpolated there): eta = R^T e3,
   q and Q (eq. 9, 11), delta = q - R^T q*_A (eq. 12); when engaged, W by differencing against
   the previous frame (`flow_differencing`), optionally low-passed, the law's U and F (eq. 22),
-  and F turned into a limited thrust vector fixed in NED from then on.
+  and F turned into a limited thrust vector fixed in NED from then on. With
+  `flow_estimator = "imu"` W is instead the IMU-driven filter's at the exposure time
+  (`flow_estimator.py`; the differenced W only when the filter has none), through the same
+  low-pass.
 - `SetpointTick` (>= 20 Hz and >= the camera rate): dhat and rhohat integrated with the
   latest frame's W, eta and U held; the held thrust vector re-sent (the attitude re-derived)
   through the tilt/thrust rate limiter; or the neutral / failsafe setpoint (level, the
   thrust braking the tick's measured climb rate: `braking_thrust`).
-- `ImuSample` (the IMU's true acceleration): the input-gain identification's samples.
+- `ImuSample` (the IMU's specific force and attitude): the input-gain identification's
+  samples, and the flow filter's prediction (`flow_estimator = "imu"`).
 - `Engage`: start the servo (dhat and rhohat from their configured start).
 
 Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (a `ServoFault`).
@@ -28,6 +32,7 @@ Numerical trouble is never a NaN on the wire: it is an outcome's `fault` (a `Ser
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -36,6 +41,7 @@ from typing import overload
 import numpy as np
 
 from companion.core import features as feat
+from companion.core import flow_estimator as imu_flow
 from companion.core import input_gain as gain_id
 from companion.core import integral_action, law
 from companion.core import reference as ref
@@ -55,6 +61,7 @@ from companion.core.thrust_model import GRAVITY, inverse_thrust_curve, thrust_cu
 
 E3 = np.array([0.0, 0.0, 1.0])
 YAW_MODES = ("hold", "fixed")
+FLOW_ESTIMATORS = ("differenced", "imu")  # W by differencing frames, or the IMU-driven filter
 
 # The failsafe setpoint brakes the vertical speed (docs/SAFETY.md 12): a level hover at hover
 # thrust keeps a flight-away's climb going until the autopilot's hold takes over. Its force is
@@ -153,6 +160,7 @@ class ServoState:
     input_gain_applied: float | None = None  # the a whose 1/a rhohat was set to
     plan: ref.ApproachPlan | None = None  # the approach reference, from the first engaged frame
     integral_A: np.ndarray = field(default_factory=lambda: np.zeros(3))  # integral action's z_A
+    flow_filter: imu_flow.FlowFilterState | None = None  # flow_estimator "imu" only
 
 
 @dataclass(frozen=True)
@@ -206,17 +214,28 @@ class ServoTask:
     rhohat_from_plan: bool = False
     # Integral action on the tracking error (an extension, docs/SHAPING.md 5); None: none.
     integral: integral_action.IntegralParams | None = None
+    flow_estimator: str = "differenced"  # `FLOW_ESTIMATORS`
+    flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
 
     def __post_init__(self) -> None:
         check_flow_form(self.flow)
+        if self.flow_estimator not in FLOW_ESTIMATORS:
+            raise CoreError(f"flow estimator must be one of {FLOW_ESTIMATORS}, got "
+                            f"{self.flow_estimator!r}")
         check_cutoff(self.flow_lowpass_hz)
         if self.yaw_mode not in YAW_MODES:
             raise CoreError(f"yaw mode must be one of {YAW_MODES}, got {self.yaw_mode!r}")
         if self.approach is not None and self.targets_ned is None:
             raise CoreError("the approach reference needs the targets' positions")
 
+    @property
+    def needs_imu(self) -> bool:
+        """Whether the flow filter wants every IMU sample in flight, engaged or not."""
+        return self.flow_estimator == "imu"
+
     def initial_state(self) -> ServoState:
-        return ServoState(adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0))
+        return ServoState(adaptive=law.AdaptiveState(self.dhat0_m, self.rhohat0),
+                          flow_filter=self._fresh_filter(None))
 
     @overload
     def step(self, state: ServoState, inputs: FrameInput) -> tuple[ServoState, FrameOutcome]: ...
@@ -285,9 +304,18 @@ class ServoTask:
                     if a is not None:
                         adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
                         applied = newly_applied = a
+            W_in = None if est is None else (est.W_A, est.t_s)
+            if self.flow_estimator == "imu":
+                filt, W_filtered = self._filtered_flow(state.flow_filter, rec,
+                                                       len(x.rays_body))
+                state = replace(state, flow_filter=filt)
+                if W_filtered is not None:  # else the differenced W, for this frame
+                    W_in = (W_filtered, rec.t_s)
+            if W_in is not None:
                 # Low-pass in the inertial frame (the body frame turns between frames),
-                # use in the body.
-                lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, est.W_A, est.t_s)
+                # use in the body. The filter's W goes through it too: its lag is part of
+                # the tuned gains' design (docs/GAINS.md 7).
+                lowpass, W_A = low_pass(lowpass, self.flow_lowpass_hz, *W_in)
                 W = rec.R.T @ W_A
             if self.approach is not None and plan is None:
                 plan = ref.plan_approach(self.targets_ned, x.rays_body @ rec.R.T, self.goal,
@@ -353,12 +381,43 @@ class ServoTask:
             rhohat = min(max(rhohat, lo), hi)
         return rhohat
 
+    def _filtered_flow(self, filt: imu_flow.FlowFilterState | None, rec: FrameRecord,
+                       n_targets: int) -> tuple[imu_flow.FlowFilterState, np.ndarray | None]:
+        """(the filter after this frame, its W_A at the exposure time, or None: use the
+        differenced W). A frame older than the filter's record is skipped; any other
+        trouble restarts the filter, keeping its IMU record."""
+        filt = self._fresh_filter(None) if filt is None else filt
+        try:
+            filt, est = imu_flow.add_frame(filt, self.flow_filter, rec.t_s, rec.q, rec.Q,
+                                              rec.R, n_targets)
+        except imu_flow.StaleFrame:
+            return filt, None
+        except CoreError:
+            return self._fresh_filter(filt), None
+        return filt, est.W_A
+
+    def _fresh_filter(self, old: imu_flow.FlowFilterState | None
+                      ) -> imu_flow.FlowFilterState | None:
+        """The flow filter with no frame yet (the IMU record of `old` kept), or None when
+        W is differenced."""
+        if self.flow_estimator != "imu":
+            return None
+        fresh = imu_flow.initial_state(self.dhat0_m)
+        return fresh if old is None else replace(fresh, imu=old.imu)
+
     def _imu(self, state: ServoState, x: ImuSample) -> ServoState:
-        if self.input_gain is None:
-            return state
-        A = gain_id.acceleration_ned(x.R, x.specific_force_body)
-        return replace(state, gain=gain_id.add_imu(state.gain, self.input_gain, x.t_s, A,
-                                                   state.adaptive.dhat))
+        if self.input_gain is not None:
+            A = gain_id.acceleration_ned(x.R, x.specific_force_body)
+            state = replace(state, gain=gain_id.add_imu(state.gain, self.input_gain, x.t_s, A,
+                                                        state.adaptive.dhat))
+        if self.flow_estimator == "imu":
+            filt = state.flow_filter if state.flow_filter is not None else self._fresh_filter(None)
+            # a non-finite sample is left out: the filter propagates over it as a dropout
+            with contextlib.suppress(CoreError):
+                filt = imu_flow.add_imu(filt, self.flow_filter, x.t_s, x.R,
+                                        x.specific_force_body)
+            state = replace(state, flow_filter=filt)
+        return state
 
     def _engage(self, state: ServoState, x: Engage) -> ServoState:
         """dhat and rhohat from their start, no frame, no held vector, the yaw reference set."""
@@ -367,6 +426,7 @@ class ServoTask:
             lowpass=LowPassState(), latest=None, held_thrust_ned=None, t_integrated=x.t_s,
             gain=gain_id.InputGainState(), input_gain_applied=None, plan=None,
             integral_A=np.zeros(3),
+            flow_filter=self._fresh_filter(state.flow_filter),
             yaw_ref=self.yaw_rad if self.yaw_mode == "fixed" else x.current_yaw,
         )
 
