@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.core import quaternion
+from sim.physics import rotations
 
-euler_from_quat = quaternion.quat_to_euler
+euler_from_quat = rotations.quat_to_euler
 
 
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """Body->NED quaternion [w, x, y, z] as an array, for MAVLink fields."""
-    return np.array(quaternion.quat_from_euler(roll, pitch, yaw))
+    return np.array(rotations.quat_from_euler(roll, pitch, yaw))
 
 
 def yaw_from_quat(q) -> float:

@@ -17,7 +17,6 @@ import math
 import numpy as np
 
 from companion.config import LimitsConfig, VehicleConfig
-from companion.core.thrust_model import inverse_thrust_curve, thrust_curve
 from sim.flight.attitude import (
     RateController,
     attitude_error_rates,
@@ -28,6 +27,7 @@ from sim.flight.attitude import (
 )
 from sim.flight.mixer import QuadXMixer
 from sim.physics.config import FlightControlConfig
+from sim.physics.motor_curve import command_for_relative_thrust, relative_thrust
 from sim.physics.multicopter import G_NOMINAL
 from sim.physics.state import TruthState
 
@@ -67,7 +67,7 @@ class FlightController:
         self.dt_s = dt_s
         self.hover_thrust = vehicle.hover_thrust
         self.curve = gains.thrust_curve_factor
-        self._c_hover = thrust_curve(vehicle.hover_thrust, self.curve)
+        self._c_hover = relative_thrust(vehicle.hover_thrust, self.curve)
         # The autopilot's model of its motors: 4 F_max c(T_h) = m g (nominal mass).
         if vehicle.max_thrust_per_motor_n is not None:
             f_max = vehicle.max_thrust_per_motor_n
@@ -186,7 +186,7 @@ class FlightController:
         if not (0.0 < h < 1.0):
             raise ValueError(f"hover thrust must be between 0 and 1, got {hover_thrust!r}")
         self.hover_thrust = h
-        self._c_hover = thrust_curve(h, self.curve)
+        self._c_hover = relative_thrust(h, self.curve)
 
     def _enter_outer(self, mode: str) -> None:
         if self.mode not in ("position", "velocity", "land"):
@@ -250,7 +250,7 @@ class FlightController:
             j[1] * acc[1] + (j[0] - j[2]) * p * r,
             j[2] * acc[2] + (j[1] - j[0]) * p * qr,
         )
-        collective = thrust_curve(self.thrust_target, self.curve)
+        collective = relative_thrust(self.thrust_target, self.curve)
         return self.mixer.mix(collective, torque)
 
     def _update_land_detector(self, truth: TruthState, v: tuple[float, ...]) -> None:
@@ -358,7 +358,7 @@ class FlightController:
         specific = math.sqrt(fx * fx + fy * fy + fz * fz)
         # Normalized thrust with the hover semantics: c(T) = c(T_h) |f| / g.
         rel = min(1.0, specific / G_NOMINAL * self._c_hover)
-        thrust = inverse_thrust_curve(rel, self.curve)
+        thrust = command_for_relative_thrust(rel, self.curve)
         limited = max(self.limits.min_thrust, min(self.limits.max_thrust, thrust))
         self._outer_clamped = clamped or limited != thrust or rel >= 1.0
         self.thrust_target = limited

@@ -14,30 +14,31 @@ from __future__ import annotations
 
 import math
 
-from companion.core.thrust_model import (
-    newtons_to_thrust,
-    thrust_curve,
-    thrust_to_newtons,
+from sim.physics.motor_curve import (
+    collective_for_force,
+    collective_force_n,
+    command_for_relative_thrust,
+    relative_thrust,
 )
 from sim.physics.multicopter import MOTOR_DIRECTIONS
 
 
 def hover_relative_thrust(hover_thrust: float, curve_factor: float) -> float:
-    return thrust_curve(hover_thrust, curve_factor)
+    return relative_thrust(hover_thrust, curve_factor)
 
 
 def thrust_norm_to_force(thrust_norm: float, mass_kg: float, hover_thrust: float,
                          curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
     """Total force (N) the autopilot intends for a normalized thrust (docs/WIRE.md §2.8)."""
-    return thrust_to_newtons(min(1.0, max(0.0, thrust_norm)), mass_kg, hover_thrust, curve_factor,
-                             gravity)
+    return collective_force_n(min(1.0, max(0.0, thrust_norm)), mass_kg, hover_thrust,
+                              curve_factor, gravity)
 
 
 def force_to_thrust_norm(force_n: float, mass_kg: float, hover_thrust: float,
                          curve_factor: float = 0.0, gravity: float = 9.80665) -> float:
     """Inverse of `thrust_norm_to_force`, clipped to [0, 1]."""
-    return min(1.0, max(0.0, newtons_to_thrust(max(0.0, force_n), mass_kg, hover_thrust,
-                                                curve_factor, gravity)))
+    return min(1.0, max(0.0, collective_for_force(max(0.0, force_n), mass_kg, hover_thrust,
+                                                  curve_factor, gravity)))
 
 
 class QuadXMixer:
@@ -121,10 +122,6 @@ class QuadXMixer:
         m3 = 0.0 if m3 < 0.0 else (1.0 if m3 > 1.0 else m3)
         f = self.curve
         if f > 1e-9:
-            # inverse_thrust_curve written out (f > 1e-12 here): the same operations
-            b = 1.0 - f
-            bb, f4, f2 = b * b, 4.0 * f, 2.0 * f
-            sqrt = math.sqrt
-            return [(-b + sqrt(bb + f4 * m0)) / f2, (-b + sqrt(bb + f4 * m1)) / f2,
-                    (-b + sqrt(bb + f4 * m2)) / f2, (-b + sqrt(bb + f4 * m3)) / f2]
+            inverse = command_for_relative_thrust
+            return [inverse(m0, f), inverse(m1, f), inverse(m2, f), inverse(m3, f)]
         return [m0, m1, m2, m3]

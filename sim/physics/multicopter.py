@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import VehicleConfig
-from companion.core.quaternion import quat_from_euler
-from companion.core.thrust_model import inverse_thrust_curve, thrust_curve
 from sim.physics.config import PhysicsConfig
 from sim.physics.imu import ImuModel
+from sim.physics.motor_curve import command_for_relative_thrust, relative_thrust
+from sim.physics.rotations import quat_from_euler
 from sim.physics.state import ImuSample, TruthState
 
 # JSBSim prints a banner and model notes on stdout unless told otherwise.
@@ -176,7 +176,7 @@ class Multicopter:
         if vehicle.max_thrust_per_motor_n is None:
             # F_max = m g / c(T_h) (docs/WIRE.md §2.8) with the motors' own curve, so the
             # configured hover thrust is right up to max_thrust_scale and the run spread.
-            nominal_total_max = vehicle.mass_kg * G_NOMINAL / thrust_curve(
+            nominal_total_max = vehicle.mass_kg * G_NOMINAL / relative_thrust(
                 vehicle.hover_thrust, f_true)
         spread = 1.0 + physics.max_thrust_run_std * float(run_rng.standard_normal())
         self._fmax0 = nominal_total_max / 4.0 * physics.max_thrust_scale * spread
@@ -288,7 +288,7 @@ class Multicopter:
         u2 = 0.0 if not u2 > 0.0 else (1.0 if u2 > 1.0 else u2)
         u3 = 0.0 if not u3 > 0.0 else (1.0 if u3 > 1.0 else u3)
         cmd[0], cmd[1], cmd[2], cmd[3] = u0, u1, u2, u3
-        # thrust_curve(u, f) and the motor lag written out per motor (the same operations)
+        # relative_thrust(u, f) and the motor lag written out per motor (the same operations)
         if f_curve == 0.0:
             r0, r1, r2, r3 = u0, u1, u2, u3
         else:
@@ -358,7 +358,7 @@ class Multicopter:
             u = float(motor_commands[i])
             u = 0.0 if not u > 0.0 else (1.0 if u > 1.0 else u)
             self._command[i] = u
-            self._thrust[i] = self.max_thrust_per_motor_n * thrust_curve(
+            self._thrust[i] = self.max_thrust_per_motor_n * relative_thrust(
                 u, self.physics.thrust_curve_factor)
         self._apply_forces()
         if self._steps == 0:
@@ -477,7 +477,7 @@ class Multicopter:
         relative = needed / (4.0 * self.max_thrust_per_motor_n)
         if relative >= 1.0:
             return 1.0
-        return inverse_thrust_curve(relative, self.physics.thrust_curve_factor)
+        return command_for_relative_thrust(relative, self.physics.thrust_curve_factor)
 
     # ---------------------------------------------------------------- IMU
 

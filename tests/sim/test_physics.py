@@ -15,7 +15,7 @@ import pytest
 from companion.config import ConfigError, VehicleConfig, validate
 from sim.flight.attitude import quat_from_euler
 from sim.physics import Multicopter, PhysicsConfig
-from sim.physics.multicopter import inverse_thrust_curve, thrust_curve
+from sim.physics.motor_curve import command_for_relative_thrust, relative_thrust
 from sim.physics.quad import SimulatedQuad
 
 QUIET = {"gust_std_m_s": 0.0, "trim_bias_m_s2": [0.0, 0.0]}
@@ -178,7 +178,7 @@ def test_seeded_runs_are_bit_identical():
 def test_thrust_curve_inverse_roundtrip():
     for f in (0.0, 0.3, 1.0):
         for u in np.linspace(0, 1, 11):
-            assert inverse_thrust_curve(thrust_curve(u, f), f) == pytest.approx(u, abs=1e-12)
+            assert command_for_relative_thrust(relative_thrust(u, f), f) == pytest.approx(u, abs=1e-12)
 
 
 def test_bad_inputs_are_clear_errors():
