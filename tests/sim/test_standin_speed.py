@@ -153,9 +153,10 @@ def test_rate_controller_equals_the_per_axis_loop():
         assert ctl.update(sp, rate, integrate) == tuple(want)
 
 
-def test_mixer_inverse_curve_equals_thrust_model():
-    from companion.core.thrust_model import inverse_thrust_curve, thrust_curve
+def test_mixer_inverse_curve_equals_the_motor_curve():
     from sim.flight.mixer import QuadXMixer
+    from sim.physics.motor_curve import command_for_relative_thrust as inverse_thrust_curve
+    from sim.physics.motor_curve import relative_thrust as thrust_curve
 
     curved = QuadXMixer(4.0, 0.17, 0.016, 0.4)
     linear = QuadXMixer(4.0, 0.17, 0.016, 0.0)
