@@ -3,9 +3,10 @@
 Rendering has a budget of about 1 ms per 640x480 frame on one core, so it never touches the
 whole frame with anything expensive:
 
-- Lens distortion is applied to the disc *outlines* (a `companion.core.disc_projection`
-  `DiscProjector`, prepared once per camera and layout, projects sampled rims through the
-  camera model), never to the image: a plain floor looks the same distorted or not, so no
+- Lens distortion is applied to the disc *outlines* (`sim.camera.disc_outlines`, prepared
+  once per camera and layout, projects finely sampled rims through the stand-in's own lens,
+  `sim.camera.lens`: OpenCV straight from the calibration, never the companion's camera
+  model), never to the image: a plain floor looks the same distorted or not, so no
   full-frame remap is needed.
 - Each disc is filled only inside its bounding box, supersampled (up to 8x8 per pixel) and
   box-filtered down, so edge pixels carry their true area coverage and the rendered blob's
@@ -21,8 +22,8 @@ whole frame with anything expensive:
   frame is identical, byte for byte, to copy + paint + add + subtract over the whole frame.
 - Frames in which every disc is certainly outside the lens's field (e.g. sitting on the
   floor) skip the outline projection: a bounding-sphere test on the disc centres. Frames in
-  which every disc is wholly in view are painted from the projector's stacked outlines
-  alone; the per-disc projections (`last_projections`) are made only if someone asks.
+  which every disc is wholly in view are painted from the stacked outlines alone; the
+  per-disc areas and centroids (`last_projections`) are made only if someone asks.
 
 Output: (H, W, 3) uint8 BGR, a new array every frame (callers may keep it, e.g. a frame
 server sending it in the background).
@@ -36,14 +37,9 @@ import cv2
 import numpy as np
 
 from companion.config import CameraConfig, TargetsConfig
-from companion.core.camera_model import CameraModel
-from companion.core.disc_projection import (
-    DiscProjection,
-    DiscProjector,
-    OutlineStack,
-    field_limit_cos,
-)
-from companion.core.quaternion import quat_to_matrix
+from sim.camera.disc_outlines import DiscOutlines, DiscView, FrameOutlines
+from sim.camera.lens import Lens
+from sim.physics.rotations import quat_to_matrix
 
 # Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
 # large in pixels, so their centroid needs less help).
@@ -66,7 +62,7 @@ _ALPHA *= 1.0 / 255.0
 _BETA = 1.0 - _ALPHA
 
 
-quat_wxyz_to_matrix = quat_to_matrix  # the renderer's historical name
+quat_wxyz_to_matrix = quat_to_matrix  # the renderer's name for it (docs/CONVENTIONS.md §2)
 
 
 def _lighting_gain(width: int, height: int, vignette: float, gradient: float) -> np.ndarray:
@@ -81,7 +77,7 @@ def _lighting_gain(width: int, height: int, vignette: float, gradient: float) ->
 class CameraRenderer:
     """Renders the configured floor pattern through the configured camera from a pose.
 
-    camera: a CameraConfig or a ready CameraModel (intrinsics, distortion, mount).
+    camera: the calibration (intrinsics, distortion, mount), projected by `sim.camera.lens`.
     targets: the disc layout and colours (RGB in the config; rendered as BGR).
     rng: the stand-in's seeded generator; the noise bank and every per-frame offset come
         from it, so the same seed gives the same frames.
@@ -90,7 +86,7 @@ class CameraRenderer:
 
     def __init__(
         self,
-        camera: CameraConfig | CameraModel,
+        camera: CameraConfig,
         targets: TargetsConfig,
         rng: np.random.Generator,
         noise_std: float = 2.0,
@@ -101,9 +97,7 @@ class CameraRenderer:
         supersample: int = 8,
         tol_px: float = 0.02,
     ) -> None:
-        self.camera = camera if isinstance(camera, CameraModel) else CameraModel.from_config(camera)
-        if self.camera.kind == "sphere":
-            raise ValueError("the ideal spherical camera has no pixels: nothing to render")
+        self.lens = Lens(camera)
         if not (noise_std >= 0 and math.isfinite(noise_std)):
             raise ValueError(f"noise_std must be >= 0 grey levels, got {noise_std!r}")
         if not 1 <= int(supersample) <= 16:
@@ -113,15 +107,13 @@ class CameraRenderer:
         self.noise_std = float(noise_std)
         self.supersample = int(supersample)
         self.tol_px = float(tol_px)
-        self.width, self.height = self.camera.width, self.camera.height
-        self._cos_limit = field_limit_cos(self.camera)
+        self.width, self.height = self.lens.width, self.lens.height
         self._centres = targets.points_inertial()
         self._radii = np.array([b.radius_m for b in targets.blobs])
         self._names = [b.name for b in targets.blobs]
-        # what project_discs would compute every frame, prepared once for this camera and layout
-        self._projector = DiscProjector(self.camera, self._centres, self._radii,
-                                        names=self._names, tol_px=self.tol_px,
-                                        cos_limit=self._cos_limit)
+        # the discs' rims, prepared once for this camera and layout
+        self._projector = DiscOutlines(self.lens, self._centres, self._radii, self._names,
+                                       tol_px=self.tol_px)
 
         self._gain = _lighting_gain(self.width, self.height, vignette, gradient)
         floor = np.asarray(floor_bgr, dtype=np.float32)
@@ -146,27 +138,27 @@ class CameraRenderer:
         # A clean floor to paint discs on (restored after each frame, never handed out).
         self._canvas = self._floor.copy()
         self._empty_projections = [
-            DiscProjection(name, np.zeros((0, 2)), np.zeros((0, 2)), None, 0.0, 0.0, False)
+            DiscView(name, np.zeros((0, 2)), np.zeros((0, 2)), None, 0.0, 0.0, False)
             for name in self._names
         ]
-        self._last_projections: list[DiscProjection] | None = []
-        self._last_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_projections: list[DiscView] | None = []
+        self._last_outlines: FrameOutlines | None = None
         self._saw_nothing = True
 
     @property
-    def projector(self) -> DiscProjector:
-        """The prepared projection every frame is rendered with (discs, field cone, tol_px)."""
+    def projector(self) -> DiscOutlines:
+        """The prepared projection every frame is rendered with (discs, lens, tol_px)."""
         return self._projector
 
     @property
-    def last_projections(self) -> list[DiscProjection]:
-        """Every disc as projected for the last frame (outline, visible part, area centroid).
+    def last_projections(self) -> list[DiscView]:
+        """Every disc as seen in the last frame (outline, visible part, area centroid).
 
         Made on first use when the frame did not need them (every disc wholly in view: it
-        was painted from the outlines alone), from the same pose: the same numbers."""
+        was painted from the outlines alone), from the same outlines: the same numbers."""
         if self._last_projections is None:
-            assert self._last_pose is not None
-            self._last_projections = self._projector.project(*self._last_pose)
+            assert self._last_outlines is not None
+            self._last_projections = self._projector.views(self._last_outlines)
         return self._last_projections
 
     @property
@@ -196,23 +188,21 @@ class CameraRenderer:
         # The cull test only pays on the floor: skip it while the last frame saw an outline.
         stack = None
         if self._saw_nothing and self._all_outside_field(position_ned, R_ned_body):
-            projections = self._empty_projections
+            self._last_projections = self._empty_projections
+            painted = []
         else:
-            projections, stack = self._projector.project_outlines(position_ned, R_ned_body)
-        if projections is None:  # every disc wholly in view: the stack is all it takes
-            assert stack is not None
-            self._last_pose = (np.array(position_ned, dtype=np.float64),
-                               np.array(R_ned_body, dtype=np.float64))
-            self._last_projections = None
-            self._saw_nothing = False
-            painted = list(zip(stack.outlines, self._lit_discs, strict=True))
-        else:
-            self._last_projections = projections
-            self._saw_nothing = not any(len(proj.outline_px) for proj in projections)
-            painted = [(proj.visible_px, lit) for proj, lit in zip(
-                projections, self._lit_discs, strict=True) if proj.visible]
-            if stack is not None and len(stack.discs) != len(painted):
-                stack = None  # some disc is cut by the image border: painted one by one
+            outlines = self._projector.outlines(position_ned, R_ned_body)
+            self._saw_nothing = not any(len(outline) for outline in outlines.outlines)
+            stack = outlines.stacked
+            if stack is not None:  # every disc wholly in view: the stack is all it takes
+                self._last_outlines = outlines
+                self._last_projections = None
+                painted = list(zip(stack, self._lit_discs, strict=True))
+            else:  # some disc is cut by the image border or the field: painted one by one
+                projections = self._projector.views(outlines)
+                self._last_projections = projections
+                painted = [(proj.visible_px, lit) for proj, lit in zip(
+                    projections, self._lit_discs, strict=True) if proj.visible]
         if self._noise_pos is None:
             frame = self._floor.copy()
             self._paint_discs(frame, painted, stack)
@@ -266,22 +256,22 @@ class CameraRenderer:
         A rim point p = c + r (cos t e_n + sin t e_e) of a horizontal disc (centre c, radius
         r) has, in the optical frame, depth p_z <= c_z + r |(A_nz, A_ez)| and range |p| >=
         |c| - r; when the first bound is below cos_limit times the second, every rim sample
-        fails project_discs' cone test, which then reports the disc empty. Sitting on the
+        fails the projection's cone test, which then reports the disc empty. Sitting on the
         floor (discs edge-on) is the case this catches. Non-finite input answers False, so
-        project_discs reports it.
+        the projection reports it.
         """
-        cam = self.camera
         position = np.asarray(position_ned, dtype=np.float64).reshape(-1)
         R = np.asarray(R_ned_body, dtype=np.float64)
-        if position.shape != (3,) or R.shape != (3, 3) or not self._cos_limit > 0:
+        cos_field = self.lens.cos_field
+        if position.shape != (3,) or R.shape != (3, 3) or not cos_field > 0:
             return False
-        A = R @ cam.R_body_cam  # p_cam = (p_ned - position) @ A - t_body_cam @ R_body_cam
-        rel = (self._centres - position) @ A - cam.t_body_cam @ cam.R_body_cam
+        pose = self.lens.pose(position, R)
+        rel = pose.to_cam(self._centres)
         rng = np.sqrt(np.einsum("ij,ij->i", rel, rel))
         radii = self._radii
-        depth_max = rel[:, 2] + radii * math.hypot(A[0, 2], A[1, 2])
-        # 1 um of margin for the rounding in project_discs' own samples
-        return bool(np.all(depth_max + 1e-6 < self._cos_limit * (rng - radii)))
+        depth_max = rel[:, 2] + radii * math.hypot(pose.A[0, 2], pose.A[1, 2])
+        # 1 um of margin for the rounding in the projection's own samples
+        return bool(np.all(depth_max + 1e-6 < cos_field * (rng - radii)))
 
     def noise_free(self, position_ned, quat_wxyz) -> np.ndarray:
         """The same frame without sensor noise (draws nothing from the generator)."""
@@ -308,26 +298,18 @@ class CameraRenderer:
             return None
         return x0, y0, x1, y1, span_px
 
-    def _paint_discs(self, frame: np.ndarray, painted, stack: OutlineStack | None = None) -> list:
+    def _paint_discs(self, frame: np.ndarray, painted, stack: np.ndarray | None = None) -> list:
         """Paint every (polygon, lit) in `painted` into `frame`; returns the boxes painted.
 
         Outlines of one length (the common case: project_discs gives every fully visible
         disc the same vertex count) are prepared together, the same operations on a stacked
-        array; the rest one by one. `stack`: the same polygons, already stacked with their
-        bounds by the projector (every painted disc wholly in view).
+        array; the rest one by one. `stack`: the same polygons, already stacked (k, n, 2) by
+        the projection (every painted disc wholly in view).
         """
         boxes = []
-        if stack is not None and len(painted) > 1:
-            lo, hi = stack.lo, stack.hi
-            spans = [(h[0] - lo_[0]) + (h[1] - lo_[1]) for lo_, h in zip(lo, hi, strict=True)]
-            fixed = self._fixed_outlines(stack.outlines, lo, hi, spans)
-            for (box, s, pts), (_, lit) in zip(fixed, painted, strict=True):
-                if box is not None:
-                    self._fill_and_blend(frame, pts, s, lit, box)
-                    boxes.append(box)
-            return boxes
-        if len(painted) > 1 and len({len(poly) for poly, _ in painted}) == 1:
-            polys = np.stack([poly for poly, _ in painted])
+        if len(painted) > 1 and (stack is not None
+                                 or len({len(poly) for poly, _ in painted}) == 1):
+            polys = stack if stack is not None else np.stack([poly for poly, _ in painted])
             lo = polys.min(axis=1)
             hi = polys.max(axis=1)
             spans = (hi - lo).sum(axis=1).tolist()
