@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.physics import rotations
+from sim import rotations
 
 euler_from_quat = rotations.quat_to_euler
 

@@ -39,7 +39,7 @@ import numpy as np
 from companion.config import CameraConfig, TargetsConfig
 from sim.camera.disc_outlines import DiscOutlines, DiscView, FrameOutlines
 from sim.camera.lens import Lens
-from sim.physics.rotations import quat_to_matrix
+from sim.rotations import quat_to_matrix
 
 # Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
 # large in pixels, so their centroid needs less help).

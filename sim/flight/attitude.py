@@ -1,7 +1,7 @@
 """The attitude and rate loops' geometry, in plain floats (they run every step).
 
 Quaternions are (w, x, y, z), Hamilton, body(FRD) -> NED, as everywhere in the project
-(docs/CONVENTIONS.md §2); the quaternion algebra is the stand-in's own, sim.physics.rotations
+(docs/CONVENTIONS.md §2); the quaternion algebra is the stand-in's own, sim.rotations
 (re-exported here for the flight code).
 """
 
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from sim.physics.rotations import (  # noqa: F401  (re-exported for sim.flight)
+from sim.rotations import (  # noqa: F401  (re-exported for sim.flight)
     Quat,
     Vec3,
     quat_conj,

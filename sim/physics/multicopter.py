@@ -32,8 +32,8 @@ from companion.config import VehicleConfig
 from sim.physics.config import PhysicsConfig
 from sim.physics.imu import ImuModel
 from sim.physics.motor_curve import command_for_relative_thrust, relative_thrust
-from sim.physics.rotations import quat_from_euler
 from sim.physics.state import ImuSample, TruthState
+from sim.rotations import quat_from_euler
 
 # JSBSim prints a banner and model notes on stdout unless told otherwise.
 os.environ.setdefault("JSBSIM_DEBUG", "0")

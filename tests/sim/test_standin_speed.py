@@ -13,17 +13,21 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from companion.config import TargetsConfig, validate
-from companion.core.disc_projection import project_discs
-from companion.core.quaternion import quat_to_matrix
+from sim.camera.disc_outlines import DiscOutlines
 from sim.camera.renderer import _NOISE_BANK_EXTRA, CameraRenderer
+from sim.rotations import quat_to_matrix
+
+
+def _fresh_projection(r: CameraRenderer, position, R):
+    """Every disc projected by a newly built projection of the renderer's lens and discs."""
+    p = r.projector
+    return DiscOutlines(r.lens, p.centers_ned, p.radii_m, p.names, tol_px=p.tol_px).project(
+        position, R)
 
 
 def _reference_frame(r: CameraRenderer, rng: np.random.Generator, position, quat) -> np.ndarray:
     """The plain algorithm, every pass over the whole frame (what the renderer must equal)."""
-    R = quat_to_matrix(quat)
-    p = r.projector
-    projections = project_discs(r.camera, p.centers_ned, p.radii_m, position, R, names=p.names,
-                                tol_px=p.tol_px, cos_limit=p.cos_limit)
+    projections = _fresh_projection(r, position, quat_to_matrix(quat))
     frame = r.floor_image.copy()
     for i, proj in enumerate(projections):
         if proj.visible:
@@ -93,16 +97,14 @@ def test_bright_floor_takes_the_general_path_and_still_matches(camera_cfg, targe
     assert _check_equal(renderer, seed=6, n=10) > 10
 
 
-def test_floor_cull_reports_what_project_discs_reports(camera_cfg, targets):
+def test_floor_cull_reports_what_the_projection_reports(camera_cfg, targets):
     renderer = CameraRenderer(camera_cfg, targets, np.random.default_rng(0), 0.0)
     culled = 0
     for position, quat in _poses(40, seed=11):
         R = quat_to_matrix(quat)
         if renderer._all_outside_field(position, R):
             culled += 1
-            p = renderer.projector
-            for proj in project_discs(renderer.camera, p.centers_ned, p.radii_m, position, R,
-                                      cos_limit=p.cos_limit):
+            for proj in _fresh_projection(renderer, position, R):
                 assert len(proj.outline_px) == 0 and not proj.visible
     assert culled >= 30  # every pose on the floor is culled
     assert not renderer._all_outside_field([math.nan, 0.0, -1.0], np.eye(3))
