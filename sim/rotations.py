@@ -2,8 +2,9 @@
 
 Hamilton quaternions, scalar first (w, x, y, z), rotating body (FRD) vectors into NED; Euler
 angles intrinsic Z-Y-X (yaw, then pitch, then roll), as MAVLink's ATTITUDE. The physics, the
-flight controller and the autopilot call the scalar helpers every step, so they work on plain
-float tuples; conversions that are not in a loop go through scipy's Rotation.
+flight controller, the autopilot and the renderer call them every step or frame, so they work
+on plain floats (numpy's and scipy's per-call overheads would dominate); the tests check them
+against scipy's Rotation.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 Quat = tuple[float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -76,14 +76,35 @@ def quat_to_euler(q) -> Vec3:
 
 
 def quat_from_matrix_columns(c0: Vec3, c1: Vec3, c2: Vec3) -> Quat:
-    """Unit quaternion (w >= 0) of the rotation matrix whose columns are c0, c1, c2."""
-    x, y, z, w = Rotation.from_matrix(np.column_stack((c0, c1, c2))).as_quat()
-    if w < 0.0:
-        return (-float(w), -float(x), -float(y), -float(z))
-    return (float(w), float(x), float(y), float(z))
+    """Unit quaternion (w >= 0) of the rotation matrix whose columns are c0, c1, c2.
+
+    The diagonal gives four times each squared component (4 w^2 = 1 + tr R,
+    4 x^2 = 1 + R11 - R22 - R33, ...); the largest is taken from it, the other three from the
+    off-diagonal sums and differences divided by it (4 w x = R32 - R23, 4 x y = R12 + R21,
+    ...), which keeps full precision at every angle, half turns included.
+    """
+    r11, r21, r31 = c0
+    r12, r22, r32 = c1
+    r13, r23, r33 = c2
+    sizes = (1.0 + r11 + r22 + r33, 1.0 + r11 - r22 - r33, 1.0 - r11 + r22 - r33,
+             1.0 - r11 - r22 + r33)
+    k = max(range(4), key=sizes.__getitem__)
+    s = 2.0 * math.sqrt(max(sizes[k], 1e-300))  # 4 times the largest component
+    wx, wy, wz = r32 - r23, r13 - r31, r21 - r12
+    xy, xz, yz = r12 + r21, r13 + r31, r23 + r32
+    q = ((0.25 * s, wx / s, wy / s, wz / s), (wx / s, 0.25 * s, xy / s, xz / s),
+         (wy / s, xy / s, 0.25 * s, yz / s), (wz / s, xz / s, yz / s, 0.25 * s))[k]
+    w, x, y, z = quat_normalize(q)
+    return (w, x, y, z) if w >= 0.0 else (-w, -x, -y, -z)
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    """The body->NED rotation matrix (3, 3) of a quaternion [w, x, y, z] (normalized first)."""
+    """The body->NED rotation matrix (3, 3) of a quaternion [w, x, y, z] (normalized first):
+    R = (w^2 - |v|^2) I + 2 v v^T + 2 w [v]x."""
     w, x, y, z = quat_normalize(tuple(float(v) for v in q))
-    return Rotation.from_quat((x, y, z, w)).as_matrix()
+    d = w * w - (x * x + y * y + z * z)
+    return np.array([
+        [d + 2 * x * x, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), d + 2 * y * y, 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), d + 2 * z * z],
+    ])

@@ -12,7 +12,7 @@ only caches of what never changes (rim samples per vertex count).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -56,13 +56,16 @@ class FrameOutlines:
     outlines[i]: disc i's projected outline (n_i, 2), empty when outside the field;
     in_field[i]: its whole rim is inside the field cone; inside[i]: ... and the outline is
     inside the image. stacked: (k, n, 2) all outlines when every disc is inside the image
-    (one array for the painter), else None.
+    (one array for the painter), else None; lo, hi: then each outline's smallest and largest
+    (x, y), else empty.
     """
 
     outlines: list[np.ndarray]
     in_field: list[bool]
     inside: list[bool]
-    stacked: np.ndarray | None
+    stacked: np.ndarray | None = None
+    lo: list[list[float]] = field(default_factory=list)
+    hi: list[list[float]] = field(default_factory=list)
 
 
 def area_and_centroid(polygon: np.ndarray) -> tuple[float, np.ndarray | None]:
@@ -149,13 +152,14 @@ class DiscOutlines:
         R = np.asarray(R_ned_body, dtype=np.float64)
         if position.shape != (3,) or R.shape != (3, 3):
             raise LensError("the pose needs a 3-vector position (NED, m) and a 3x3 attitude")
-        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(R))):
+        # a sum of finite numbers is finite (one call each instead of isfinite + all)
+        if not math.isfinite(float(position.sum()) + float(R.sum())):
             raise LensError(f"the pose is not finite: position {position.tolist()}")
         lens = self.lens
         pose = lens.pose(position, R)
         count = len(self.names)
         if count == 0:
-            return FrameOutlines([], [], [], None)
+            return FrameOutlines([], [], [])
         n, surely_in_field = self._vertex_count(pose.to_cam(self.centers_ned))
         rims = pose.to_cam(self.rims_ned(n))  # (k, n, 3), optical frame
         cos_field = lens.cos_field
@@ -166,11 +170,18 @@ class DiscOutlines:
             margin = rims[..., 2] - cos_field * np.linalg.norm(rims, axis=2)
             in_field = (margin.min(axis=1) >= 0.0).tolist()
         outlines: list[np.ndarray] = [_NO_PIXELS] * count
+        inside = [False] * count
         whole = [i for i in range(count) if in_field[i]]
-        if whole:  # one lens call for every ring wholly in the field
-            projected = lens.project(rims[whole])
+        x0, y0, x1, y1 = lens.image_bounds
+        lo: list[list[float]] = []
+        hi: list[list[float]] = []
+        if whole:  # one lens call (and one bounds pass) for every ring wholly in the field
+            projected = lens.project(rims if len(whole) == count else rims[whole])
+            lo, hi = projected.min(axis=1).tolist(), projected.max(axis=1).tolist()
             for k, i in enumerate(whole):
                 outlines[i] = projected[k]
+                inside[i] = lo[k][0] >= x0 and lo[k][1] >= y0 and hi[k][0] <= x1 and \
+                    hi[k][1] <= y1
         for i in range(count):
             if not in_field[i]:
                 assert margin is not None
@@ -178,16 +189,9 @@ class DiscOutlines:
                 ring = ring[ring[:, 2] > 0.0] if len(ring) else ring  # rounding at the cone
                 if len(ring) >= 3:
                     outlines[i] = lens.project(ring)
-        x0, y0, x1, y1 = lens.image_bounds
-        inside = []
-        for i, outline in enumerate(outlines):
-            if in_field[i]:
-                lo, hi = outline.min(axis=0), outline.max(axis=0)
-                inside.append(bool(lo[0] >= x0 and lo[1] >= y0 and hi[0] <= x1 and hi[1] <= y1))
-            else:
-                inside.append(False)
-        stacked = projected if len(whole) == count and all(inside) else None
-        return FrameOutlines(outlines, in_field, inside, stacked)
+        if len(whole) == count and all(inside):
+            return FrameOutlines(outlines, in_field, inside, projected, lo, hi)
+        return FrameOutlines(outlines, in_field, inside)
 
     def views(self, frame: FrameOutlines) -> list[DiscView]:
         """Each disc's visible part, area and area centroid, from its outline."""

@@ -193,11 +193,11 @@ class CameraRenderer:
         else:
             outlines = self._projector.outlines(position_ned, R_ned_body)
             self._saw_nothing = not any(len(outline) for outline in outlines.outlines)
-            stack = outlines.stacked
-            if stack is not None:  # every disc wholly in view: the stack is all it takes
+            if outlines.stacked is not None:
+                stack = outlines  # every disc wholly in view: the stack is all it takes
                 self._last_outlines = outlines
                 self._last_projections = None
-                painted = list(zip(stack, self._lit_discs, strict=True))
+                painted = list(zip(outlines.stacked, self._lit_discs, strict=True))
             else:  # some disc is cut by the image border or the field: painted one by one
                 projections = self._projector.views(outlines)
                 self._last_projections = projections
@@ -298,18 +298,27 @@ class CameraRenderer:
             return None
         return x0, y0, x1, y1, span_px
 
-    def _paint_discs(self, frame: np.ndarray, painted, stack: np.ndarray | None = None) -> list:
+    def _paint_discs(self, frame: np.ndarray, painted,
+                     stack: FrameOutlines | None = None) -> list:
         """Paint every (polygon, lit) in `painted` into `frame`; returns the boxes painted.
 
         Outlines of one length (the common case: project_discs gives every fully visible
         disc the same vertex count) are prepared together, the same operations on a stacked
-        array; the rest one by one. `stack`: the same polygons, already stacked (k, n, 2) by
-        the projection (every painted disc wholly in view).
+        array; the rest one by one. `stack`: the same polygons, already stacked with their
+        bounds by the projection (every painted disc wholly in view).
         """
         boxes = []
-        if len(painted) > 1 and (stack is not None
-                                 or len({len(poly) for poly, _ in painted}) == 1):
-            polys = stack if stack is not None else np.stack([poly for poly, _ in painted])
+        if stack is not None and stack.stacked is not None and len(painted) > 1:
+            lo, hi = stack.lo, stack.hi
+            spans = [(h[0] - lo_[0]) + (h[1] - lo_[1]) for lo_, h in zip(lo, hi, strict=True)]
+            fixed = self._fixed_outlines(stack.stacked, lo, hi, spans)
+            for (box, s, pts), (_, lit) in zip(fixed, painted, strict=True):
+                if box is not None:
+                    self._fill_and_blend(frame, pts, s, lit, box)
+                    boxes.append(box)
+            return boxes
+        if len(painted) > 1 and len({len(poly) for poly, _ in painted}) == 1:
+            polys = np.stack([poly for poly, _ in painted])
             lo = polys.min(axis=1)
             hi = polys.max(axis=1)
             spans = (hi - lo).sum(axis=1).tolist()

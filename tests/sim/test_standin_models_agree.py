@@ -134,4 +134,19 @@ def test_the_stand_ins_rotations_are_the_companions_quaternions():
         assert np.allclose(rotations.quat_mul(a, b), quaternion.quat_mul(a, b), atol=1e-12)
         R = quaternion.quat_to_matrix(q)
         assert np.allclose(rotations.quat_from_matrix_columns(*R.T),
-                           quaternion.quat_from_matrix_columns(*map(tuple, R.T)), atol=1e-9)
+                           quaternion.quat_from_matrix_columns(*map(tuple, R.T)), atol=1e-12)
+
+
+def test_the_stand_ins_matrix_to_quaternion_holds_at_half_turns_and_near_identity():
+    """The largest component comes from the diagonal, the others from the off-diagonal terms
+    divided by it: rounding-level error (1e-12) at half turns (w = 0), near the identity and
+    between."""
+    g = np.random.default_rng(8)
+    axes = g.normal(size=(600, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([np.full(200, math.pi), np.full(200, 1e-9),
+                             g.uniform(0, math.pi, 200)])
+    for R in Rotation.from_rotvec(axes * angles[:, None]).as_matrix():
+        q = rotations.quat_from_matrix_columns(*R.T)
+        assert q[0] >= 0.0
+        assert np.abs(rotations.quat_to_matrix(q) - R).max() < 1e-12
