@@ -23,6 +23,7 @@ MAX_VERTICES = 720
 # A visible sliver smaller than this (px^2) counts as not seen.
 MIN_VISIBLE_AREA_PX2 = 1e-3
 _NO_PIXELS = np.zeros((0, 2))
+_NO_PIXELS.flags.writeable = False  # shared by every empty view
 
 
 @dataclass(frozen=True)
