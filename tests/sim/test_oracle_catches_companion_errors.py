@@ -3,11 +3,14 @@ flight fail, because the stand-in renders with its own lens (sim/camera/lens.py)
 the companion's model, in which the error would cancel out.
 
 Two short lockstep flights of `ibvs demo`'s plan (both programs as processes, seed 0), a few
-seconds of servo each: the companion as shipped, and the companion with its straight-down
-mount turned by 180 degrees about the optical axis (image right = body -y, image down =
-body +x: the sign of both horizontal axes wrong), injected into the companion process only
-by a `sitecustomize` module on the children's import path that acts when the program is
-`ibvs run`. The stand-in is the same program in both flights."""
+seconds of servo each: the companion as shipped, and with the straight-down mount of
+companion/core/camera_model.py turned by 180 degrees about the optical axis (image right =
+body -y, image down = body +x: the sign of both horizontal axes wrong). The error is
+injected by a `sitecustomize` module on the children's import path into every process the
+flight starts, the stand-in included, exactly as an edit of that file would be: a stand-in
+that projected through the companion's model would render with the same wrong mount, and
+the flight would converge as if nothing were wrong. The stand-in's code is the same in both
+flights."""
 
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ GOAL_NED = np.array([0.0, 0.0, -1.0])  # docs/CONVENTIONS.md §6
 FLIP_MOUNT = textwrap.dedent("""\
     import sys
 
-    if sys.argv[1:2] == ["run"]:  # the companion only, never the stand-in
+    if sys.argv[1:2] in (["run"], ["sim"]):  # the companion and the stand-in alike
         import numpy as np
 
         import companion.core.camera_model as camera_model
@@ -38,7 +41,7 @@ FLIP_MOUNT = textwrap.dedent("""\
         # the default mount with both horizontal optical axes' signs wrong
         camera_model.R_BODY_FROM_CAM_DOWN = np.array(
             [[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-        print("test: companion camera mount flipped", file=sys.stderr)
+        print(f"test: camera mount flipped in ibvs {sys.argv[1]}", file=sys.stderr)
 """)
 
 
@@ -75,8 +78,9 @@ def test_a_flipped_camera_sign_in_the_companion_makes_the_flight_diverge(tmp_pat
     assert h1 < h0, (h0, h1)  # the shipped companion is closing in within the window
 
     flipped = _fly(tmp_path / "flipped", monkeypatch, FLIP_MOUNT)
-    log = (tmp_path / "flipped" / "flight" / "companion.out").read_text()
-    assert "companion camera mount flipped" in log  # the error really was in the companion
+    for program, log in (("run", "companion.out"), ("sim", "standin.out")):
+        text = (tmp_path / "flipped" / "flight" / log).read_text()
+        assert f"camera mount flipped in ibvs {program}" in text  # the error was everywhere
     f0, f1 = _errors(flipped)
     assert f0 == pytest.approx(initial, abs=0.3)
     # the error grows instead, to several times the start's (24 m at 4.5 s, seed 0)
