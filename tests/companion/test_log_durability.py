@@ -61,12 +61,16 @@ def test_a_killed_companion_loses_at_most_the_last_second_of_its_logs(tmp_path, 
                              env={**os.environ, "PYTHONPATH": str(REPO)})
     written: list[float] = []
     try:
-        start = time.monotonic()
-        while time.monotonic() - start < run_s:
+        # the run is timed from the child's first record: its imports take a while on a
+        # loaded host, and a kill before its first flush would test nothing
+        start = None
+        while start is None or time.monotonic() - start < run_s:
             line = child.stdout.readline()
             if not line:
                 break
             written.append(float(line))
+            if start is None:
+                start = time.monotonic()
         child.send_signal(signal.SIGKILL)
         rest, _ = child.communicate(timeout=10)
         written += [float(x) for x in rest.split()]  # reported before the kill landed
