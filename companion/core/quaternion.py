@@ -1,9 +1,9 @@
-"""Quaternions and rotation matrices, one implementation for the companion and the stand-in.
+"""Quaternions and rotation matrices of the companion (the stand-in has its own, sim/rotations.py).
 
 Hamilton quaternions, scalar first (w, x, y, z), rotating body (FRD) to NED, as in
 SET_ATTITUDE_TARGET.q and ATTITUDE_QUATERNION. Euler angles are Z-Y-X (yaw, pitch, roll), as
-in the ATTITUDE message. The scalar helpers work on plain float tuples because the stand-in's
-inner loop and the companion's setpoint tick call them hundreds of times a second, where
+in the ATTITUDE message. The scalar helpers work on plain float tuples because the
+companion's setpoint tick and attitude stream call them hundreds of times a second, where
 numpy's per-call overhead would dominate; the matrix helpers return numpy arrays.
 """
 

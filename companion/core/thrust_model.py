@@ -2,8 +2,9 @@
 
 A motor command u in [0, 1] gives a relative thrust c(u) = f u^2 + (1 - f) u (PX4's
 THR_MDL_FAC f; 0 is linear). A normalized collective thrust T means the total force
-m g c(T) / c(T_h), with T_h the hover thrust. One implementation serves the companion's
-actuation and hover-thrust estimate and the stand-in's motors and mixer.
+m g c(T) / c(T_h), with T_h the hover thrust. The companion's actuation and hover-thrust
+estimate use it; the stand-in has its own implementation (sim/physics/motor_curve.py), so a
+convention error cannot cancel out between them.
 """
 
 from __future__ import annotations
