@@ -46,7 +46,11 @@ def test_tuned_gains_file_is_the_default_and_loads(tmp_path):
     cfg = load_companion_config(path)
     assert (cfg.gains.k, cfg.gains.sigma, cfg.gains.c, cfg.gains.lambda_) == (0.9, 0.03, 3.0,
                                                                              0.05)
-    assert cfg.estimator.freeze_adaptation_when_saturated and cfg.estimator.input_gain_from_imu
+    # the extensions of the tuned profile (docs/SHAPING.md, docs/GAINS.md 7)
+    assert cfg.estimator.freeze_adaptation_when_saturated
+    assert cfg.estimator.flow_estimator == "imu" and not cfg.estimator.input_gain_from_imu
+    assert cfg.approach.enabled and cfg.approach.rhohat_from_plan and cfg.integral.enabled
+    assert cfg.limits.max_tilt_deg == 20.0
 
 
 def test_spec_tables_merge_into_the_generated_tables(tmp_path):

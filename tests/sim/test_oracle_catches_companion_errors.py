@@ -25,9 +25,9 @@ from sim.demo.spec import START_NED_M
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
-# s of servo: the shipped companion first climbs (the adaptive depth estimate) and is back
-# below its starting error to the goal about 4.5 s after engagement (seed 0)
-SERVO_S = 5.0
+# s of servo: the shipped companion settles into 5 % of its starting error about 4 s after
+# engagement (seed 0; its approach is planned to take 4.5 s)
+SERVO_S = 8.0
 GOAL_NED = np.array([0.0, 0.0, -1.0])  # docs/CONVENTIONS.md §6
 
 FLIP_MOUNT = textwrap.dedent("""\
@@ -57,32 +57,36 @@ def _fly(out_dir, monkeypatch, sitecustomize: str | None) -> FlightResult:
     return run_flight(spec)
 
 
-def _errors(result: FlightResult) -> tuple[float, float]:
-    """Distance (m) from the goal at engagement and at the end of the servo window (or of
-    the flight, if it ended sooner: a failsafe on a diverging flight)."""
+def _errors(result: FlightResult) -> tuple[float, float, float]:
+    """Distance (m) from the goal at engagement, at the end of the servo window (or of the
+    flight, if it ended sooner: a failsafe on a diverging flight) and the closest over it."""
     assert result.truth_csv is not None and "engage" in result.plan_times, result.failure
     truth = read_truth(result.truth_csv)
     t_engage = result.plan_times["engage"]
     at = np.minimum(np.searchsorted(truth.t, [t_engage, t_engage + SERVO_S]), len(truth.t) - 1)
     assert truth.t[at[1]] >= t_engage + 2.0, "the flight ended too soon to tell"
     start, end = (float(np.linalg.norm(truth.position[i] - GOAL_NED)) for i in at)
-    return start, end
+    window = np.linalg.norm(truth.position[at[0]:at[1] + 1] - GOAL_NED, axis=1)
+    return start, end, float(window.min())
 
 
 def test_a_flipped_camera_sign_in_the_companion_makes_the_flight_diverge(tmp_path,
                                                                           monkeypatch):
     initial = float(np.linalg.norm(np.array(START_NED_M) - GOAL_NED))
     healthy = _fly(tmp_path / "healthy", monkeypatch, None)
-    h0, h1 = _errors(healthy)
+    h0, h1, _ = _errors(healthy)
     assert h0 == pytest.approx(initial, abs=0.3)  # engaged at the start pose
-    assert h1 < h0, (h0, h1)  # the shipped companion is closing in within the window
+    assert h1 < 0.1 * h0, (h0, h1)  # the shipped companion has arrived within the window
 
     flipped = _fly(tmp_path / "flipped", monkeypatch, FLIP_MOUNT)
     for program, log in (("run", "companion.out"), ("sim", "standin.out")):
         text = (tmp_path / "flipped" / "flight" / log).read_text()
         assert f"camera mount flipped in ibvs {program}" in text  # the error was everywhere
-    f0, f1 = _errors(flipped)
+    f0, f1, closest = _errors(flipped)
     assert f0 == pytest.approx(initial, abs=0.3)
-    # the error grows instead, to several times the start's (24 m at 4.5 s, seed 0)
-    assert f1 > 2.0 * f0, (f0, f1)
+    # it never arrives: over the whole window it gets no closer than half its starting
+    # error (seed 0: it never gets closer than where it started, 3.21 m)
+    print(f"healthy {h0:.2f} -> {h1:.2f} m, flipped {f0:.2f} -> {f1:.2f} m "
+          f"(closest {closest:.2f} m)")
+    assert closest > 0.5 * f0, (f0, closest)  # not even half way, where the healthy one arrives
     assert not (flipped.summary or {}).get("converged", False)
