@@ -208,6 +208,9 @@ class ApproachConfig(Section):
     max_acceleration_m_s2: PositiveFloat = 1.5
     margin: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.6
     min_duration_s: PositiveFloat = 1.0
+    # The plan's peak tilt uses at most this fraction of the angle between the engagement
+    # frame's outermost target and the image's edge (docs/SHAPING.md 2).
+    field_fraction: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.6
     # rhohat = h / dhat when the plan is made, h the engagement height the rays give over the
     # configured pattern: the loop gain is then right from the start (docs/SHAPING.md 4).
     rhohat_from_plan: bool = False

@@ -46,6 +46,13 @@ class ApproachLimits:
     max_acceleration_m_s2: float = 1.5
     margin: float = 0.6
     min_duration_s: float = 1.0
+    # Visibility: accelerating towards the pattern tilts the camera away from it. With the
+    # half-angle of the cone inscribed in the image (about the camera's axis, body frame),
+    # the plan's peak acceleration tilts the vehicle by at most `field_fraction` of the
+    # angle between the engagement frame's outermost ray and that cone (docs/SHAPING.md 2).
+    field_half_angle_rad: float | None = None
+    camera_axis_body: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    field_fraction: float = 0.6
 
     def __post_init__(self) -> None:
         for name in ("max_speed_horizontal_m_s", "max_speed_vertical_m_s",
@@ -55,6 +62,12 @@ class ApproachLimits:
                 raise CoreError(f"approach limit {name} must be positive and finite, got {value!r}")
         if not (math.isfinite(self.margin) and 0 < self.margin <= 1):
             raise CoreError(f"approach margin must be in (0, 1], got {self.margin!r}")
+        if self.field_half_angle_rad is not None and not (
+                math.isfinite(self.field_half_angle_rad) and 0 < self.field_half_angle_rad < math.pi):
+            raise CoreError("approach field half-angle must be in (0, pi) rad, got "
+                            f"{self.field_half_angle_rad!r}")
+        if not (math.isfinite(self.field_fraction) and 0 < self.field_fraction <= 1):
+            raise CoreError(f"approach field fraction must be in (0, 1], got {self.field_fraction!r}")
 
 
 @dataclass(frozen=True)
@@ -147,9 +160,29 @@ def position_from_rays(points_ned: np.ndarray, rays_A: np.ndarray) -> np.ndarray
     return np.array([x, y, float(points[:, 2].mean()) - h])
 
 
+# The smallest tilt the visibility bound allows (a pattern at the very edge of the image
+# still gets a plan, slow: 1 degree is 0.17 m/s^2)
+MIN_VISIBLE_TILT_RAD = math.radians(1.0)
+GRAVITY = 9.80665
+
+
+def visible_acceleration(rays_A: np.ndarray, R: np.ndarray, limits: ApproachLimits
+                         ) -> float | None:
+    """The largest acceleration whose tilt keeps the engagement frame's rays inside the
+    image's inscribed cone by the limits' field fraction (None: no field given)."""
+    if limits.field_half_angle_rad is None:
+        return None
+    axis_A = np.asarray(R, float) @ np.asarray(limits.camera_axis_body, float)
+    cos_off = np.clip(np.asarray(rays_A, float) @ axis_A, -1.0, 1.0)
+    room = limits.field_half_angle_rad - float(np.arccos(cos_off.min()))
+    tilt = max(limits.field_fraction * room, MIN_VISIBLE_TILT_RAD)
+    return GRAVITY * math.tan(tilt)
+
+
 def plan_approach(points_ned: np.ndarray, rays_A: np.ndarray, goal: GoalFeature, t0_s: float,
-                  limits: ApproachLimits) -> ApproachPlan:
-    """The plan from the engagement frame (its inertial rays, at its exposure time t0_s)."""
+                  limits: ApproachLimits, R: np.ndarray | None = None) -> ApproachPlan:
+    """The plan from the engagement frame (its inertial rays and attitude R, at its exposure
+    time t0_s; R only matters with a field half-angle, None: level)."""
     points = np.asarray(points_ned, float)
     if np.ptp(points[:, 2]) > 1e-9:
         raise CoreError("the approach plan needs the targets on one horizontal floor")
@@ -167,6 +200,9 @@ def plan_approach(points_ned: np.ndarray, rays_A: np.ndarray, goal: GoalFeature,
         MIN_JERK_PEAK_SPEED * vertical / (m * limits.max_speed_vertical_m_s),
         math.sqrt(MIN_JERK_PEAK_ACCELERATION * length / (m * limits.max_acceleration_m_s2)),
     )
+    visible = visible_acceleration(rays, np.eye(3) if R is None else R, limits)
+    if visible is not None:
+        duration = max(duration, math.sqrt(MIN_JERK_PEAK_ACCELERATION * length / visible))
     q_start, _ = feature_at(points, start)
     q_goal, _ = feature_at(points, goal_ned)
     return ApproachPlan(

@@ -319,7 +319,7 @@ class ServoTask:
                 W = rec.R.T @ W_A
             if self.approach is not None and plan is None:
                 plan = ref.plan_approach(self.targets_ned, x.rays_body @ rec.R.T, self.goal,
-                                         rec.t_s, self.approach)
+                                         rec.t_s, self.approach, rec.R)
                 if self.rhohat_from_plan:
                     a = adaptive.dhat / plan.start_height_m
                     adaptive = replace(adaptive, rhohat=self._rhohat_for(a))

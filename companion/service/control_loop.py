@@ -177,7 +177,7 @@ class LoopSettings:
                 min_excitation=cfg.estimator.input_gain_min_excitation,
             ) if cfg.estimator.input_gain_from_imu else None,
             input_gain_reapply_change=cfg.estimator.input_gain_reapply_change,
-            approach=_approach_limits(cfg.approach),
+            approach=_approach_limits(cfg.approach, cfg.camera),
             targets_ned=points,
             rhohat_from_plan=cfg.approach.enabled and cfg.approach.rhohat_from_plan,
             integral=integral_action.IntegralParams(cfg.integral.gain, cfg.integral.limit)
@@ -189,16 +189,35 @@ class LoopSettings:
         )
 
 
-def _approach_limits(cfg) -> ref.ApproachLimits | None:
-    """The approach reference's limits from `[approach]` (None when it is off)."""
+def _approach_limits(cfg, camera_cfg) -> ref.ApproachLimits | None:
+    """The approach reference's limits from `[approach]` (None when it is off), with the
+    camera's inscribed field for the visibility bound (none for the spherical camera)."""
     if not cfg.enabled:
         return None
+    half_angle, axis = _inscribed_field(camera_cfg)
     return ref.ApproachLimits(
         max_speed_horizontal_m_s=cfg.max_speed_horizontal_m_s,
         max_speed_vertical_m_s=cfg.max_speed_vertical_m_s,
         max_acceleration_m_s2=cfg.max_acceleration_m_s2, margin=cfg.margin,
-        min_duration_s=cfg.min_duration_s,
+        min_duration_s=cfg.min_duration_s, field_half_angle_rad=half_angle,
+        camera_axis_body=axis, field_fraction=cfg.field_fraction,
     )
+
+
+def _inscribed_field(camera_cfg) -> tuple[float | None, tuple[float, float, float]]:
+    """The half-angle of the largest cone about the optical axis inside the image (the angle
+    to the nearest edge's midpoint) and that axis in the body frame."""
+    from companion.core.camera_model import CameraModel
+
+    if camera_cfg.model == "sphere":
+        return None, (0.0, 0.0, 1.0)
+    camera = CameraModel.from_config(camera_cfg)
+    cx, cy = camera.K[0, 2], camera.K[1, 2]
+    edges = np.array([[0.0, cy], [camera.width - 1.0, cy], [cx, 0.0], [cx, camera.height - 1.0]])
+    axis = camera.R_body_cam @ np.array([0.0, 0.0, 1.0])
+    rays = camera.pixels_to_rays_body(edges)
+    half = float(np.arccos(np.clip(rays @ axis, -1.0, 1.0)).min())
+    return half, (float(axis[0]), float(axis[1]), float(axis[2]))
 
 
 def _goal_as_measured(cfg, goal_ned: np.ndarray) -> feat.GoalFeature:

@@ -226,3 +226,27 @@ def test_after_the_plan_the_law_is_the_papers():
     zero = law.ReferenceRates(np.zeros(3), np.zeros(3), np.zeros(3))
     tracked = law.compute_law(TUNED, delta, W, f.Q, E3, np.array([0.1, 0, 0.2]), GOAL.Q0_inv, zero)
     assert np.array_equal(paper.U, tracked.U) and np.array_equal(paper.eps, tracked.eps)
+
+
+def test_a_pattern_near_the_edge_of_the_image_gets_a_gentler_plan():
+    """Accelerating towards the pattern tilts the camera away from it: the plan's peak tilt
+    stays within the field fraction of the room between the outermost ray and the field."""
+    from companion.core.reference import GRAVITY, visible_acceleration
+
+    far = np.array([3.2, 0.0, -3.0])  # the outermost target ~48 degrees off the axis
+    rays = _rays_A(far)
+    outermost = math.degrees(np.arccos((rays @ E3).min()))
+    field = math.radians(outermost + 5.0)  # 5 degrees of room
+    limits = ApproachLimits(field_half_angle_rad=field)
+    a = visible_acceleration(rays, np.eye(3), limits)
+    assert math.degrees(math.atan(a / GRAVITY)) == pytest.approx(0.6 * 5.0, rel=1e-9)
+    gentle, free = _plan(position=far, limits=limits), _plan(position=far)
+    assert gentle.duration_s > free.duration_s
+    length = np.linalg.norm(GOAL.position_ned - far)
+    assert MIN_JERK_PEAK_ACCELERATION * length / gentle.duration_s**2 == pytest.approx(a)
+    # with the pattern already at the field's edge the plan still exists, at a 1 degree tilt
+    edge = visible_acceleration(rays, np.eye(3), ApproachLimits(
+        field_half_angle_rad=math.radians(outermost - 1.0)))
+    assert edge == pytest.approx(GRAVITY * math.tan(math.radians(1.0)))
+    with pytest.raises(CoreError, match="half-angle"):
+        ApproachLimits(field_half_angle_rad=4.0)
