@@ -53,28 +53,16 @@ from companion.core.actuation import (
     rate_limit,
     thrust_vector_to_attitude,
 )
+from companion.core.braking import FAILSAFE_THRUST_RATE_PER_S, braking_thrust
 from companion.core.errors import CoreError, DegenerateTargets, NonFiniteInput, TargetAboveHorizon
 from companion.core.faults import FaultKind, ServoFault
 from companion.core.flow import LowPassState, check_cutoff, low_pass
 from companion.core.flow_differencing import MAX_FRAME_GAP_S, check_flow_form, flow_between
-from companion.core.thrust_model import GRAVITY, inverse_thrust_curve, thrust_curve
 
 E3 = np.array([0.0, 0.0, 1.0])
 YAW_MODES = ("hold", "fixed")
 FLOW_ESTIMATORS = ("differenced", "imu")  # W by differencing frames, or the IMU-driven filter
 
-# The failsafe setpoint brakes the vertical speed (docs/SAFETY.md 12): a level hover at hover
-# thrust keeps a flight-away's climb going until the autopilot's hold takes over. Its force is
-# the weight less m v_up / BRAKE_TIME_CONSTANT_S, kept within BRAKE_FORCE_RATIO of the weight:
-# 0.5 g of braking from 1.5 m/s up (the thrust stays well above zero, so the attitude loop
-# keeps its authority), and at most 1.5 times the weight against a descent.
-BRAKE_TIME_CONSTANT_S = 0.3
-BRAKE_FORCE_RATIO = (0.5, 1.5)
-# The failsafe's thrust may change this fast (normalized per s): the flight limit
-# (limits.max_thrust_rate_per_s, 2/s) would take 0.3 s to come down from a climb's thrust,
-# in which a 4 m/s climb rises another metre. 10/s is 0.2 per 20 ms tick, about the motors'
-# own time constant (30 ms); the attitude is still limited at the flight's tilt rate.
-FAILSAFE_THRUST_RATE_PER_S = 10.0
 
 
 class SetpointMode(str, Enum):
@@ -512,16 +500,3 @@ class ServoTask:
         return thrust_vector_to_attitude(state.held_thrust_ned, state.yaw_ref, self.mass_kg,
                                          hover_u, self.limits)
 
-
-def braking_thrust(hover_u: float, climb_rate_m_s: float | None, limits: ActuationLimits
-                   ) -> float:
-    """The failsafe's normalized thrust, level: hover thrust less what brakes the measured
-    climb rate (m/s up) in BRAKE_TIME_CONSTANT_S, within BRAKE_FORCE_RATIO of the weight and
-    the thrust limits; hover thrust when the climb rate is unknown or zero."""
-    if climb_rate_m_s is None or not math.isfinite(climb_rate_m_s) or climb_rate_m_s == 0.0:
-        return hover_u
-    lo, hi = BRAKE_FORCE_RATIO
-    ratio = min(max(1.0 - climb_rate_m_s / (GRAVITY * BRAKE_TIME_CONSTANT_S), lo), hi)
-    f = limits.motor_curve_factor
-    u = inverse_thrust_curve(ratio * thrust_curve(hover_u, f), f)
-    return min(max(u, limits.min_thrust), limits.max_thrust)

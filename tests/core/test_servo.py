@@ -17,19 +17,21 @@ from companion.config import CONFIG_DIR
 from companion.core import features as feat
 from companion.core import law
 from companion.core.actuation import ActuationLimits, thrust_vector_to_attitude
+from companion.core.braking import (
+    BRAKE_FORCE_RATIO,
+    BRAKE_TIME_CONSTANT_S,
+    FAILSAFE_THRUST_RATE_PER_S,
+    braking_thrust,
+)
 from companion.core.errors import CoreError
 from companion.core.faults import FaultKind
 from companion.core.features import true_rays_body
 from companion.core.servo import (
-    BRAKE_FORCE_RATIO,
-    BRAKE_TIME_CONSTANT_S,
-    FAILSAFE_THRUST_RATE_PER_S,
     Engage,
     FrameInput,
     ServoTask,
     SetpointMode,
     SetpointTick,
-    braking_thrust,
 )
 from companion.core.thrust_model import GRAVITY, thrust_to_newtons
 from companion.service.config import load_companion_config
