@@ -186,9 +186,23 @@ BREAKDOWNS = {
 }
 
 
+def covering(edges: tuple[float, ...], values: list[float]) -> tuple[float, ...]:
+    """The edges, extended in their last bin's width until they hold every value (a campaign's
+    knobs can draw beyond the default ranges the edges were chosen for)."""
+    out = list(edges)
+    step = out[-1] - out[-2]
+    while values and max(values) > out[-1] and len(out) < 100:
+        out.append(round(out[-1] + step, 10))
+    while values and min(values) < out[0] and len(out) < 100:
+        out.insert(0, round(out[0] - step, 10))
+    return tuple(out)
+
+
 def breakdown(records: list[dict], value: Callable[[dict], float | None],
               edges: tuple[float, ...]) -> list[dict]:
-    """Successes per bin [edges[i], edges[i+1]) of one drawn quantity (last bin closed)."""
+    """Successes per bin [edges[i], edges[i+1]) of one drawn quantity (last bin closed),
+    the edges extended to hold every flight's value."""
+    edges = covering(edges, [v for v in map(value, records) if v is not None])
     bins = [{"low": lo, "high": hi, "flights": 0, "successes": 0}
             for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
     for rec in records:

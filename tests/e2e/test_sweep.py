@@ -333,3 +333,15 @@ def test_each_failure_has_one_primary_cause(tmp_path, capsys):
     assert "**Success rate: 1/2 (50.0 %)**" in report
     assert "| IBVS failsafe: depth estimate | 0 | 0 | 0 | 0 | 1 | 1 |" in report
     assert "`r4`" in report
+
+
+def test_the_breakdown_bins_hold_values_beyond_the_default_ranges():
+    """Gusts drawn up to 0.5 m/s (`--gusts 0-0.5`) still land in a bin of the report."""
+    from sim.sweep.campaign import breakdown
+
+    records = [{"draws": {"gust_std_m_s": g}, "success": g < 0.45} for g in (0.05, 0.25, 0.44, 0.5)]
+    bins = breakdown(records, lambda r: r["draws"]["gust_std_m_s"], (0.0, 0.1, 0.2, 0.3))
+    assert sum(b["flights"] for b in bins) == 4
+    assert bins[-1]["high"] == 0.5 and bins[-1]["flights"] == 2 and bins[-1]["successes"] == 1
+    default = breakdown(records[:2], lambda r: r["draws"]["gust_std_m_s"], (0.0, 0.1, 0.2, 0.3))
+    assert [(b["low"], b["high"]) for b in default] == [(0.0, 0.1), (0.1, 0.2), (0.2, 0.3)]
