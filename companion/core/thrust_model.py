@@ -24,7 +24,9 @@ def inverse_thrust_curve(c: float, f: float) -> float:
     if f <= 1e-12:
         return c
     b = 1.0 - f
-    return (-b + math.sqrt(b * b + 4.0 * f * c)) / (2.0 * f)
+    # the positive root (-b + sqrt(b^2 + 4 f c)) / (2 f), written without its cancellation
+    # (for a small f the textbook form loses most of its digits)
+    return 2.0 * c / (b + math.sqrt(b * b + 4.0 * f * c))
 
 
 def thrust_to_newtons(u: float, mass_kg: float, hover_thrust: float, f: float = 0.0,

@@ -18,6 +18,9 @@ Every error is a `CalibrationError` (a ConfigError) naming the file and the key.
 
 from __future__ import annotations
 
+import os
+import signal
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,6 +161,7 @@ def _open_storage(path: Path) -> cv2.FileStorage:
     # ROS writes plain YAML without OpenCV's "%YAML" directive, which OpenCV's parser needs.
     if is_yaml and not text.lstrip().startswith("%YAML"):
         text = "%YAML:1.0\n" + text
+    _refuse_a_parse_that_hangs_or_crashes(path, text)
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     except (cv2.error, SystemError) as exc:  # OpenCV's parser errors surface as either
@@ -167,6 +171,38 @@ def _open_storage(path: Path) -> cv2.FileStorage:
     if not fs.isOpened() or not fs.root().isMap():
         raise CalibrationError(f"{path}: not a calibration file (no key/value mapping at the top)")
     return fs
+
+
+PARSE_TIMEOUT_S = 5.0  # OpenCV parses a real calibration file in well under a millisecond
+
+
+def _refuse_a_parse_that_hangs_or_crashes(path: Path, text: str) -> None:
+    """OpenCV's FileStorage parser loops forever on some malformed YAML (found by fuzzing),
+    and it runs in C++, where no timeout reaches it. So it first parses the text in a forked
+    child, killed after PARSE_TIMEOUT_S; a child that hangs or dies by a signal means the file
+    is refused, never parsed here. (Without fork, as on Windows, the parse runs unguarded.)"""
+    if not hasattr(os, "fork"):
+        return
+    pid = os.fork()
+    if pid == 0:  # the child: parse, then leave without running any of the parent's cleanup
+        try:
+            cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        finally:
+            os._exit(0)
+    deadline = time.monotonic() + PARSE_TIMEOUT_S
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            raise CalibrationError(f"{path}: not a readable calibration file: OpenCV's parser "
+                                   f"did not finish within {PARSE_TIMEOUT_S:g} s (malformed YAML?)")
+        time.sleep(0.0005)
+    if os.WIFSIGNALED(status):
+        raise CalibrationError(f"{path}: not a readable calibration file: OpenCV's parser "
+                               f"crashed on it (signal {os.WTERMSIG(status)})")
 
 
 def _node(fs: cv2.FileStorage, keys: tuple[str, ...]) -> tuple[str | None, cv2.FileNode | None]:

@@ -118,3 +118,28 @@ def test_a_malformed_opencv_matrix_is_an_error_not_heap_corruption(tmp_path):
     for _ in range(300):  # the corruption showed up after a few hundred reads
         with pytest.raises(CalibrationError, match="camera_matrix"):
             load_calibration(path)
+
+
+def test_a_calibration_file_that_hangs_opencvs_parser_is_refused_in_bounded_time(tmp_path):
+    """Found by fuzzing: OpenCV's FileStorage loops forever on this malformed YAML (an
+    indentation that falls back by uneven steps before a stray bracket), in C++ where no
+    timeout reaches. The loader parses it first in a forked child and refuses the file when
+    the child does not finish within PARSE_TIMEOUT_S."""
+    import time
+
+    from companion.io.calibration import PARSE_TIMEOUT_S
+
+    path = tmp_path / "calib.yaml"
+    path.write_text("%YAML:1.0\n   dt: d\n  ncv-matrix\ndi 0.0 ]")
+    t0 = time.monotonic()
+    with pytest.raises(CalibrationError, match="did not finish"):
+        load_calibration(path)
+    assert time.monotonic() - t0 < PARSE_TIMEOUT_S + 2.0  # the kill and the wait, no more
+
+
+def test_the_default_calibration_still_loads_through_the_guarded_parse():
+    from pathlib import Path
+
+    calib = load_calibration(Path(__file__).resolve().parents[2] / "deploy" /
+                             "camera_calibration.yaml")
+    assert calib.width > 0 and calib.K[0, 0] > 0
