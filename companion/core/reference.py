@@ -28,7 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.errors import CoreError, DegenerateTargets, require_finite
-from companion.core.features import E3, GoalFeature
+from companion.core.features import E3, GoalFeature, features_at
+from companion.core.thrust_model import GRAVITY
 
 # Minimum jerk s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5: its peak speed is 15/8 of the mean
 # and its peak acceleration 10 / sqrt(3) times D / T^2.
@@ -124,11 +125,8 @@ def min_jerk(tau: float) -> tuple[float, float, float]:
 
 def feature_at(points_ned: np.ndarray, position_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(q, Q) seen from a position, inertial frame (the ideal spherical camera, eqs. 9, 11)."""
-    rel = np.asarray(points_ned, float) - np.asarray(position_ned, float)
-    p = rel / np.linalg.norm(rel, axis=1, keepdims=True)
-    cos_alpha = p @ E3
-    Q = cos_alpha.sum() * np.eye(3) - (p * cos_alpha[:, None]).T @ p
-    return p.sum(axis=0), Q
+    f = features_at(points_ned, position_ned, np.eye(3))
+    return f.q, f.Q
 
 
 def position_from_rays(points_ned: np.ndarray, rays_A: np.ndarray) -> np.ndarray:
@@ -163,7 +161,6 @@ def position_from_rays(points_ned: np.ndarray, rays_A: np.ndarray) -> np.ndarray
 # The smallest tilt the visibility bound allows (a pattern at the very edge of the image
 # still gets a plan, slow: 1 degree is 0.17 m/s^2)
 MIN_VISIBLE_TILT_RAD = math.radians(1.0)
-GRAVITY = 9.80665
 
 
 def visible_acceleration(rays_A: np.ndarray, R: np.ndarray, limits: ApproachLimits
