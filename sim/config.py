@@ -3,7 +3,7 @@
 Shared tables come from `companion.config` (targets, camera, vehicle, limits), the physics
 and flight-control tables from `sim.physics.config`; the tables defined here are the
 stand-in's own: `[autopilot]`, `[links]`, `[telemetry]`, `[faults]`, `[lockstep]`, `[log]`,
-`[scenario]`, `[frames]`. Defaults: `configs/sim_default.toml`.
+`[scenario]`, `[frames]`, `[camera_realism]`. Defaults: `configs/sim_default.toml`.
 """
 
 from __future__ import annotations
@@ -191,6 +191,83 @@ class FramesConfig(Section):
     enabled: bool = True
 
 
+class DistractorConfig(Section):
+    """A patch on the floor in one of the targets' colours, away from the pattern: a round
+    blob (`length_m` 0) or a strip of tape from (x_m, y_m) `length_m` long at `yaw_deg`."""
+
+    # the colour of `[targets] blobs[colour_of]` (modulo their count: any layout has one)
+    colour_of: Annotated[int, Field(ge=0)] = 0
+    x_m: FiniteFloat
+    y_m: FiniteFloat
+    radius_m: PositiveFloat = 0.1  # a blob's radius, or half a strip's width
+    length_m: NonNegFloat = 0.0
+    yaw_deg: FiniteFloat = 0.0
+
+
+class ShadowConfig(Section):
+    """A soft shadow on the floor (and whatever lies on it): a disc of `radius_m` about
+    (x_m, y_m) whose light falls to 1 - `depth`, over an edge `softness_m` wide."""
+
+    x_m: FiniteFloat
+    y_m: FiniteFloat
+    radius_m: PositiveFloat
+    depth: Annotated[float, Field(ge=0, le=0.95, allow_inf_nan=False)] = 0.4
+    softness_m: PositiveFloat = 0.05
+
+
+def _default_distractors() -> list[DistractorConfig]:
+    return [DistractorConfig(colour_of=0, x_m=0.9, y_m=-0.7, radius_m=0.1),
+            DistractorConfig(colour_of=3, x_m=-0.8, y_m=0.55, radius_m=0.025,
+                             length_m=0.45, yaw_deg=30.0)]
+
+
+class CameraRealismConfig(Section):
+    """What a real USB camera over a real floor adds to the ideal render (docs/CAMERA.md).
+
+    `enabled` false: the ideal camera, exactly as rendered without this table. Each defect
+    switches off by its own key (0, "plain" or an empty list)."""
+
+    enabled: bool = True
+    # exposure: the scene integrated over this long while the vehicle moves (motion blur);
+    # the frame's exposure_us is the middle of it (of the middle row, rolling shutter)
+    exposure_ms: Annotated[float, Field(ge=0, le=40, allow_inf_nan=False)] = 8.0
+    # rolling shutter: each row starts this much after the one above (0: global shutter)
+    line_time_us: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 25.0
+    # sub-exposures: one per `blur_step_px` of motion, at most `max_subframes`
+    blur_step_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5
+    max_subframes: Annotated[int, Field(ge=1, le=64)] = 16
+    # optics: defocus (Gaussian sigma, px), vignetting (fall-off at the corners), a lighting
+    # gradient across the image, a white-balance cast (RGB gains)
+    defocus_px: Annotated[float, Field(ge=0, le=5, allow_inf_nan=False)] = 0.7
+    vignette: Annotated[float, Field(ge=0, le=0.9, allow_inf_nan=False)] = 0.35
+    gradient: Annotated[float, Field(ge=0, le=0.5, allow_inf_nan=False)] = 0.1
+    white_balance_rgb: Vec3 = Field(default_factory=lambda: [1.05, 1.0, 0.93])
+    # sensor noise in output grey levels: signal-independent (read) and shot noise at
+    # mid-grey (it grows as the square root of the light)
+    read_noise_dn: Annotated[float, Field(ge=0, le=20, allow_inf_nan=False)] = 1.5
+    shot_noise_dn: Annotated[float, Field(ge=0, le=20, allow_inf_nan=False)] = 2.0
+    # the floor: "concrete", "wood", "carpet" or "plain"; texel size (m); its own seed
+    floor: Literal["plain", "concrete", "wood", "carpet"] = "concrete"
+    floor_texel_m: Annotated[float, Field(ge=0.001, le=0.05, allow_inf_nan=False)] = 0.005
+    floor_seed: Annotated[int, Field(ge=0)] = 0
+    distractors: list[DistractorConfig] = Field(default_factory=_default_distractors)
+    shadows: list[ShadowConfig] = Field(default_factory=list)
+    # timing, from the exposure's middle to arrival: camera.latency_ms plus a uniform jitter
+    # of +-latency_jitter_ms; a frame is late by late_frame_ms with late_frame_probability,
+    # lost with drop_probability (the stand-in's USB; faults.frame_drop comes on top)
+    latency_jitter_ms: NonNegFloat = 3.0
+    late_frame_probability: Probability = 0.02
+    late_frame_ms: NonNegFloat = 25.0
+    drop_probability: Probability = 0.005
+
+    @field_validator("white_balance_rgb")
+    @classmethod
+    def _gains(cls, v: list[float]) -> list[float]:
+        if not all(0.5 <= g <= 2.0 for g in v):
+            raise ValueError(f"camera_realism.white_balance_rgb gains must be 0.5-2, got {v}")
+        return v
+
+
 class SigningConfig(Section):
     """MAVLink 2 signing (docs/WIRE.md §5): off unless a key is given here or by SETUP_SIGNING.
 
@@ -241,6 +318,7 @@ class SimConfig(Section):
     log: LogConfig = Field(default_factory=LogConfig)
     scenario: ScenarioConfig = Field(default_factory=ScenarioConfig)
     frames: FramesConfig = Field(default_factory=FramesConfig)
+    camera_realism: CameraRealismConfig = Field(default_factory=CameraRealismConfig)
     signing: SigningConfig = Field(default_factory=SigningConfig)
 
 

@@ -37,20 +37,19 @@ import cv2
 import numpy as np
 
 from companion.config import CameraConfig, TargetsConfig
+from sim.camera.coverage import (
+    FILL_GROWTH_PX,
+    FILL_GROWTH_PX2,
+    FIX_ONE,
+    box_from_extent,
+    fill_coverage,
+    fixed_outline,
+    supersample_factor,
+)
 from sim.camera.disc_outlines import DiscOutlines, DiscView, FrameOutlines
 from sim.camera.lens import Lens
 from sim.rotations import quat_to_matrix
 
-# Supersampled pixels one disc may cost at most; beyond it the factor drops (large discs are
-# large in pixels, so their centroid needs less help).
-_MAX_SUPERSAMPLED_PX = 25_000
-# fillPoly's fixed-point vertices: 8 fractional bits.
-_FIX_SHIFT = 8
-_FIX_ONE = float(1 << _FIX_SHIFT)
-# How far cv2.fillPoly's filled area reaches beyond a smooth outline (in the pixels it fills):
-# 0.45 + 0.9 / radius, measured on ellipses of radius 3-120 px.
-_FILL_GROWTH_PX = 0.45
-_FILL_GROWTH_PX2 = 0.9
 # Extra bank length beyond one frame: the number of distinct noise offsets.
 _NOISE_BANK_EXTRA = 1 << 20
 # Pixels a shared box around all discs may add beyond twice their own boxes (each box costs
@@ -291,12 +290,7 @@ class CameraRenderer:
         return self._box_from_extent(lo[0], lo[1], hi[0], hi[1], float((hi - lo).sum()))
 
     def _box_from_extent(self, lox, loy, hix, hiy, span_px: float):
-        # Pixel i spans [i - 0.5, i + 0.5].
-        x0, y0 = max(int(lox + 0.5), 0), max(int(loy + 0.5), 0)
-        x1, y1 = min(int(hix + 0.5) + 1, self.width), min(int(hiy + 0.5) + 1, self.height)
-        if x1 <= x0 or y1 <= y0:
-            return None
-        return x0, y0, x1, y1, span_px
+        return box_from_extent(lox, loy, hix, hiy, span_px, self.width, self.height)
 
     def _paint_discs(self, frame: np.ndarray, painted,
                      stack: FrameOutlines | None = None) -> list:
@@ -336,10 +330,7 @@ class CameraRenderer:
         return boxes
 
     def _factor(self, w: int, h: int) -> int:
-        s = self.supersample
-        if w * h * s * s > _MAX_SUPERSAMPLED_PX:
-            s = max(1, int(math.sqrt(_MAX_SUPERSAMPLED_PX / (w * h))))
-        return s
+        return supersample_factor(w, h, self.supersample)
 
     def _fixed_outlines(self, polys: np.ndarray, lo, hi, spans) -> list:
         """(box, factor, fixed-point sub-pixel outline) per stacked outline (k, n, 2); the
@@ -362,7 +353,7 @@ class CameraRenderer:
             big = radius > 2.0
             shrink.append(big)
             params.append((x0 - 0.5, y0 - 0.5, float(s),
-                           1.0 - (_FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius) / radius
+                           1.0 - (FILL_GROWTH_PX + FILL_GROWTH_PX2 / radius) / radius
                            if big else 1.0))
         table = np.array(params).reshape(k, 1, 4)
         pts = (polys - table[:, :, 0:2]) * table[:, :, 2:3] - 0.5
@@ -371,7 +362,7 @@ class CameraRenderer:
             shrunk = centre + (pts - centre) * table[:, :, 3:4]
             pts = shrunk if all(shrink) else np.where(
                 np.array(shrink).reshape(k, 1, 1), shrunk, pts)
-        fixed = (pts * _FIX_ONE).astype(np.int32)
+        fixed = (pts * FIX_ONE).astype(np.int32)
         return [(boxes[i], ss[i], fixed[i]) for i in range(k)]
 
     def _paint_disc(self, frame: np.ndarray, polygon: np.ndarray, lit: np.ndarray,
@@ -380,19 +371,9 @@ class CameraRenderer:
 
         lit: the disc's colour under the lighting, a full frame (only its ROI is read).
         """
-        x0, y0, x1, y1, span_px = box
+        x0, y0, x1, y1, _ = box
         s = self._factor(x1 - x0, y1 - y0)
-        # Sub-pixel i at factor s has its centre at x = (i + 0.5) / s - 0.5 in the ROI.
-        pts = (polygon - (x0 - 0.5, y0 - 0.5)) * s - 0.5
-        # cv2.fillPoly also fills the pixels its edges cross, which grows a filled disc of
-        # radius r (in sub-pixels) by about 0.45 + 0.9 / r of rim on average (measured):
-        # shrink the outline by that much about its centre first (keeps the centroid).
-        centre = pts.sum(axis=0) / len(pts)  # = pts.mean(axis=0), bit for bit, cheaper
-        radius = span_px * s * 0.25
-        if radius > 2.0:
-            growth = _FILL_GROWTH_PX + _FILL_GROWTH_PX2 / radius
-            pts = centre + (pts - centre) * (1.0 - growth / radius)
-        self._fill_and_blend(frame, (pts * _FIX_ONE).astype(np.int32), s, lit, box)
+        self._fill_and_blend(frame, fixed_outline(polygon, box, s), s, lit, box)
 
     def _fill_and_blend(self, frame: np.ndarray, fixed_pts: np.ndarray, s: int,
                         lit: np.ndarray, box) -> None:
@@ -400,10 +381,7 @@ class CameraRenderer:
         coverage and blend the lit colour into the frame's box by it."""
         x0, y0, x1, y1, _ = box
         w, h = x1 - x0, y1 - y0
-        mask = np.zeros((h * s, w * s), dtype=np.uint8)
-        cv2.fillPoly(mask, [fixed_pts], 255, cv2.LINE_8, _FIX_SHIFT)
-        if s > 1:
-            mask = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)
+        mask = fill_coverage(fixed_pts, w, h, s)
         # coverage / 255 and its complement, by table (the same float32 values as computing)
         roi = frame[y0:y1, x0:x1]
         cv2.blendLinear(lit[y0:y1, x0:x1], roi, _ALPHA[mask], _BETA[mask], dst=roi)
