@@ -30,7 +30,7 @@ from sim.link_pump import API_LINK, GCS_LINK, TCP_LINK, LinkPump
 from sim.lockstep import Lockstep
 from sim.pacing import RealTimePacer
 from sim.plant import Plant
-from sim.truth_log import TruthLog
+from sim.truth_log import CentroidLog, TruthLog
 
 
 @dataclass
@@ -80,6 +80,7 @@ class Simulation:
                                np.random.default_rng(seeds[1]))
         self.sync.frames = self.feed
         self.truth_log: TruthLog | None = None
+        self.centroid_log: CentroidLog | None = None
         if open_links:
             self.pump.open()
         self.pump.attach()
@@ -95,6 +96,8 @@ class Simulation:
         if log_dir is not None and cfg.log.enabled:
             self.log_dir = Path(log_dir)
             self.truth_log = TruthLog(self.log_dir / "truth.csv")
+            self.centroid_log = CentroidLog(self.log_dir / "centroids.csv")
+            self.feed.centroid_log = self.centroid_log
         self._log_every = cfg.log.truth_every_steps
 
     # ------------------------------------------------------------------ the parts
@@ -148,6 +151,8 @@ class Simulation:
         self.feed.close()
         if self.truth_log is not None:
             self.truth_log.close()
+        if self.centroid_log is not None:
+            self.centroid_log.close()
 
     def stop(self) -> None:
         """Ask a running `run()` to return at the next step (thread-safe enough: a flag)."""
@@ -227,6 +232,8 @@ class Simulation:
                 self.pump.send_batches()  # the end of a real-time loop iteration
         if self.truth_log is not None:
             self.truth_log.flush()
+        if self.centroid_log is not None:
+            self.centroid_log.flush()
         return self.summary(time.monotonic() - wall0)
 
     def summary(self, wall_s: float) -> RunSummary:

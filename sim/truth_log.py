@@ -23,6 +23,19 @@ Columns (NED pattern frame, body FRD, SI units):
 | sp_p, sp_q, sp_r | its body rates, rad/s |
 
 Numbers are written with fixed formats so that identical runs give identical bytes.
+
+Beside it, `centroids.csv` (`CentroidLog`): for every published camera frame, one row per
+disc of `[targets]`, what a perfect centroid detector measures (docs/CAMERA.md "Centroid
+truth"), from the stand-in's own disc outlines:
+
+| column | meaning |
+| --- | --- |
+| seq | the frame's sequence number (the frame header's) |
+| exposure_us | its exposure time, us on the autopilot clock (the exposure's middle) |
+| target | the disc's name |
+| u_px, v_px | its exposure-averaged area centroid, px (empty: not seen) |
+| radius_px | sqrt(its projected area / pi), px |
+| visible_fraction | the part of its projected area inside the image, 0..1 |
 """
 
 from __future__ import annotations
@@ -34,6 +47,7 @@ from sim.physics.state import TruthState
 
 if TYPE_CHECKING:
     from sim.autopilot.core import Autopilot
+    from sim.camera.disc_exposure import DiscTruth
 
 COLUMNS = [
     "t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "vx_m_s", "vy_m_s", "vz_m_s",
@@ -91,6 +105,44 @@ class TruthLog:
     @property
     def rows(self) -> int:
         return self._rows
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+CENTROID_COLUMNS = ["seq", "exposure_us", "target", "u_px", "v_px", "radius_px",
+                    "visible_fraction"]
+
+
+class CentroidLog:
+    """Appends each published frame's disc centroid truth to `<dir>/centroids.csv`."""
+
+    def __init__(self, path: str | Path, flush_every_frames: int = 25):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "w", encoding="ascii", newline="")  # noqa: SIM115
+        self._fh.write(",".join(CENTROID_COLUMNS) + "\n")
+        self._frames = 0
+        self._flush_every = flush_every_frames
+
+    def write(self, seq: int, exposure_us: int, truths: list[DiscTruth]) -> None:
+        lines = []
+        for t in truths:
+            if t.centroid_px is None:
+                lines.append(f"{seq},{exposure_us},{t.name},,,{t.radius_px:.4f},0.0000\n")
+            else:
+                lines.append(f"{seq},{exposure_us},{t.name},{t.centroid_px[0]:.4f},"
+                             f"{t.centroid_px[1]:.4f},{t.radius_px:.4f},"
+                             f"{t.visible_fraction:.4f}\n")
+        self._fh.write("".join(lines))
+        self._frames += 1
+        if self._frames % self._flush_every == 0:
+            self._fh.flush()
+
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
 
     def close(self) -> None:
         if not self._fh.closed:

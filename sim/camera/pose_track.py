@@ -36,6 +36,7 @@ class PoseTrack:
 
     def __init__(self, capacity: int = 64) -> None:
         self._samples: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=capacity)
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self._samples)
@@ -49,18 +50,25 @@ class PoseTrack:
         if self._samples and float(np.dot(q, self._samples[-1][2])) < 0.0:
             q = -q  # the same attitude, on the side of the last sample (for interpolation)
         self._samples.append((float(t_s), pos, q))
+        self._arrays = None
 
     def clear(self) -> None:
         self._samples.clear()
+        self._arrays = None
+
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._arrays is None:
+            samples = self._samples
+            self._arrays = (np.fromiter((s[0] for s in samples), np.float64, len(samples)),
+                            np.stack([s[1] for s in samples]), np.stack([s[2] for s in samples]))
+        return self._arrays
 
     def at(self, times_s) -> tuple[np.ndarray, np.ndarray]:
         """Positions (m, 3) NED and attitudes (m, 3, 3) body -> NED at the times (m,)."""
         if not self._samples:
             raise ValueError("no pose sample to interpolate")
         t = np.asarray(times_s, dtype=np.float64).reshape(-1)
-        ts = np.fromiter((s[0] for s in self._samples), np.float64, len(self._samples))
-        pos = np.stack([s[1] for s in self._samples])
-        quat = np.stack([s[2] for s in self._samples])
+        ts, pos, quat = self._stacked()
         if len(ts) == 1:
             idx = np.zeros(len(t), dtype=np.intp)
             frac = np.zeros(len(t))

@@ -175,7 +175,8 @@ def test_lockstep_without_peers_runs_free_and_deterministic(tmp_path):
     logs = []
     for name in ("a", "b"):
         rs = RunningSim("px4", lockstep=True, seed=7, log_dir=tmp_path / name, max_sim_s=2.0,
-                        frames={"enabled": True, "port": 0, "mjpeg_port": 0})
+                        frames={"enabled": True, "port": 0, "mjpeg_port": 0},
+                        camera_realism={"enabled": False})  # the ideal camera: no losses
         rs.start()
         rs._thread.join(timeout=60)
         rs.stop()

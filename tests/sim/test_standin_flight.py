@@ -142,7 +142,8 @@ def test_prearm_failure_fault():
 def test_camera_rate_latency_drops_and_occlusion():
     sim = make_sim(camera=True, seed=3,
                    faults={"frame_drop": 0.3, "occlude_blobs": ["red"],
-                           "occlude_start_s": 1.0, "occlude_end_s": 2.0})
+                           "occlude_start_s": 1.0, "occlude_end_s": 2.0},
+                   camera_realism={"enabled": False})  # the ideal camera: no losses of its own
     sim.run(4.0)
     dropped = sim.counters["frames_dropped_fault"]
     # 25 Hz for 4 s, both ends included

@@ -1,0 +1,146 @@
+"""The floor discs over one exposure: their coverage of the pixels, and the centroid truth.
+
+An exposure is K sub-exposures at times t_j (given by the caller); in each, every disc's
+outline comes from the stand-in's own outlines (`sim.camera.disc_outlines`), projected from the
+true pose at t_j, and with a rolling shutter each outline vertex from the pose at its own row's
+time (t_j + (row - middle row) * line time: two fixed-point passes, since the row depends on
+the pose; the second moves a vertex by well under 0.01 px at flight speeds). The sub-exposures'
+area coverages (`sim.camera.coverage`, supersampled) are averaged: light is additive, so that
+is the blurred blob in linear light. Defocus then blurs the averaged coverage (a Gaussian).
+
+The truth per disc is the area-weighted mean of the sub-exposures' visible area centroids,
+which is exactly the centroid of the averaged coverage, i.e. the intensity centroid of the
+blurred blob over a uniform floor (defocus, being symmetric, keeps it); its radius
+sqrt(mean full area / pi) px and its visible fraction (mean visible area / mean full area).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim.camera.coverage import (
+    box_from_extent,
+    fill_coverage,
+    fixed_outline,
+    supersample_factor,
+)
+from sim.camera.disc_outlines import DiscOutlines, DiscView, FrameOutlines
+from sim.camera.pose_track import PoseTrack
+
+
+@dataclass(frozen=True)
+class DiscTruth:
+    """What a perfect centroid detector measures of one disc in one frame."""
+
+    name: str
+    centroid_px: np.ndarray | None  # None: not seen in this frame
+    radius_px: float
+    visible_fraction: float
+
+
+@dataclass(frozen=True)
+class DiscCoverage:
+    """A disc's exposure-averaged coverage 0..1 (float32) over the box [x0, x1) x [y0, y1)."""
+
+    index: int
+    x0: int
+    y0: int
+    coverage: np.ndarray
+
+
+class DiscExposure:
+    """Discs prepared for one lens: outlines per sub-exposure, coverage and truth."""
+
+    def __init__(self, projector: DiscOutlines, supersample: int = 8) -> None:
+        self.projector = projector
+        self.lens = projector.lens
+        self.supersample = int(supersample)
+
+    def outlines_at(self, track: PoseTrack, t_s: float, line_time_s: float) -> FrameOutlines:
+        """Every disc's outline for the sub-exposure at t_s (the middle row's time)."""
+        pos, R = track.at([t_s])
+        base = self.projector.outlines(pos[0], R[0])
+        if line_time_s <= 0.0:
+            return base
+        lens = self.lens
+        rolled = [i for i, (ok, o) in enumerate(zip(base.in_field, base.outlines, strict=True))
+                  if ok and len(o)]
+        sizes = {len(base.outlines[i]) for i in rolled}
+        if not rolled or len(sizes) != 1:
+            return base  # nothing wholly in the field (or mixed sampling): global shutter
+        n = sizes.pop()
+        rims = self.projector.rims_ned(n)[rolled].reshape(-1, 3)
+        px = np.stack([base.outlines[i] for i in rolled]).reshape(-1, 2)
+        middle_row = (lens.height - 1) / 2.0
+        for _ in range(2):
+            pos_v, R_v = track.at(t_s + (px[:, 1] - middle_row) * line_time_s)
+            A = R_v @ lens.mount
+            centres = pos_v + R_v @ lens.offset_body
+            cam = np.einsum("pi,pij->pj", rims - centres, A)
+            px = lens.project(cam)
+        px = px.reshape(len(rolled), n, 2)
+        outlines = list(base.outlines)
+        inside = list(base.inside)
+        x0, y0, x1, y1 = lens.image_bounds
+        for k, i in enumerate(rolled):
+            outlines[i] = px[k]
+            lo, hi = px[k].min(axis=0), px[k].max(axis=0)
+            inside[i] = bool(lo[0] >= x0 and lo[1] >= y0 and hi[0] <= x1 and hi[1] <= y1)
+        return FrameOutlines(outlines, base.in_field, inside)
+
+    def expose(self, track: PoseTrack, times_s, line_time_s: float,
+               defocus_px: float) -> tuple[list[DiscCoverage], list[DiscTruth]]:
+        """Coverage and truth of every disc over sub-exposures at `times_s` (middle rows)."""
+        subs: list[list[DiscView]] = [
+            self.projector.views(self.outlines_at(track, float(t), line_time_s))
+            for t in times_s]
+        k = len(subs)
+        margin = int(math.ceil(3.0 * defocus_px)) + 1 if defocus_px > 0 else 0
+        width, height = self.lens.width, self.lens.height
+        coverages: list[DiscCoverage] = []
+        truths: list[DiscTruth] = []
+        for i, name in enumerate(self.projector.names):
+            views = [sub[i] for sub in subs]
+            truths.append(_truth(name, views))
+            seen = [v for v in views if v.visible]
+            if not seen:
+                continue
+            lo = np.min([v.visible_px.min(axis=0) for v in seen], axis=0)
+            hi = np.max([v.visible_px.max(axis=0) for v in seen], axis=0)
+            box = box_from_extent(lo[0] - margin, lo[1] - margin, hi[0] + margin,
+                                  hi[1] + margin, 0.0, width, height)
+            if box is None:
+                continue
+            bx0, by0, bx1, by1, _ = box
+            acc = np.zeros((by1 - by0, bx1 - bx0), np.float32)
+            for view in seen:
+                own = box_from_extent(*view.visible_px.min(axis=0), *view.visible_px.max(axis=0),
+                                      float(np.ptp(view.visible_px, axis=0).sum()),
+                                      width, height)
+                if own is None:
+                    continue
+                x0, y0, x1, y1, _ = own
+                s = supersample_factor(x1 - x0, y1 - y0, self.supersample)
+                mask = fill_coverage(fixed_outline(view.visible_px, own, s), x1 - x0, y1 - y0, s)
+                acc[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0] += mask
+            acc *= 1.0 / (255.0 * k)
+            if defocus_px > 0:
+                acc = cv2.GaussianBlur(acc, (0, 0), defocus_px, borderType=cv2.BORDER_CONSTANT)
+            coverages.append(DiscCoverage(i, bx0, by0, acc))
+        return coverages, truths
+
+
+def _truth(name: str, views: list[DiscView]) -> DiscTruth:
+    """Area-weighted mean centroid, radius and visible fraction over the sub-exposures."""
+    area = sum(v.area_px for v in views if v.visible)
+    full = sum(v.full_area_px for v in views) / len(views)
+    radius = math.sqrt(full / math.pi) if full > 0 else 0.0
+    if area <= 0:
+        return DiscTruth(name, None, radius, 0.0)
+    moment = sum(v.area_px * v.centroid_px for v in views if v.visible)
+    fraction = min(area / len(views) / full, 1.0) if full > 0 else 0.0
+    return DiscTruth(name, moment / area, radius, fraction)

@@ -1,0 +1,233 @@
+"""The stand-in's camera as a real USB camera over a real floor (`[camera_realism]`).
+
+One frame integrates the scene over its exposure, from the vehicle's true poses (a
+`PoseTrack`), and its timestamp is the exposure's middle (of the middle row, with a rolling
+shutter). Per frame, with each step's module:
+
+1. motion: how far the scene moves in the image over one row's exposure (floor samples and
+   disc centres between the poses at its start and end) sets the sub-exposure count K,
+   one per `blur_step_px` of motion (at most `max_subframes`); the floor takes at most
+   `_FLOOR_SUBFRAMES`, one per pixel of motion (it is soft);
+2. the floor (`sim.camera.floor_view`): the textured floor and its distractors at half
+   resolution, each grid row at its own time, summed over the floor's sub-exposures;
+   averaged, lit (vignette, gradient, white balance, shadows) and upsampled;
+3. the discs (`sim.camera.disc_exposure`): their exposure-averaged, defocused coverage,
+   blended over the floor in linear light (`sim.camera.tone`), lit by the same light;
+4. sensor noise: read plus shot noise, its std per clean output level from a table, from a
+   seeded bank of normal samples read at a fresh offset every frame (three cheap passes).
+
+The floor is averaged and lit in output levels (gains as g^0.45, the tone curve's power):
+its contrast is a few percent, where averaging output levels instead of light differs by
+under 0.05 grey levels. Same generator, same frames.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.config import CameraConfig, TargetsConfig
+from sim.camera.disc_exposure import DiscExposure, DiscTruth
+from sim.camera.disc_outlines import DiscOutlines
+from sim.camera.floor_texture import base_colour, floor_pyramid
+from sim.camera.floor_view import GRID_STEP, FloorView
+from sim.camera.lens import Lens
+from sim.camera.pose_track import PoseTrack
+from sim.camera.tone import LINEAR_TABLE, noise_std_table, to_linear, to_output
+
+_FLOOR_SUBFRAMES = 4
+_FLOOR_STEP_PX = 1.0
+_NOISE_BANK_EXTRA = 1 << 20
+_NOISE_UNIT = 16.0  # noise tables and banks in 1/16 grey level: products scaled by 1/256
+_ENCODED_POWER = 0.45
+
+
+@dataclass(frozen=True)
+class RenderedFrame:
+    """One exposure: the image (H, W, 3) uint8 BGR, each disc's truth, the sub-exposures."""
+
+    image: np.ndarray
+    truths: list[DiscTruth]
+    subframes: int
+
+
+def lighting_gain(width: int, height: int, vignette: float, gradient: float,
+                  wb_rgb) -> np.ndarray:
+    """(H, W, 3) float32 gain on the light: radial fall-off (`vignette` at the corners), a
+    diagonal gradient and the white balance (RGB gains, applied to B, G, R)."""
+    xs = (np.arange(width, dtype=np.float32) - (width - 1) / 2) / (width / 2)
+    ys = (np.arange(height, dtype=np.float32) - (height - 1) / 2) / (height / 2)
+    xx, yy = np.meshgrid(xs, ys)
+    r2 = (xx * xx + yy * yy) / 2.0  # 1 at the corners
+    light = 1.0 - vignette * r2 + gradient * 0.5 * (xx - yy)
+    wb = np.asarray(wb_rgb, np.float32)[::-1]
+    return (light[..., None] * wb).astype(np.float32)
+
+
+class RealisticRenderer:
+    """Frames of an exposure from a pose track, with the defects of `realism` (a
+    `sim.config.CameraRealismConfig`); rng: the stand-in's seeded generator (noise)."""
+
+    def __init__(self, camera: CameraConfig, targets: TargetsConfig, realism,
+                 rng: np.random.Generator, *, supersample: int = 8, tol_px: float = 0.02) -> None:
+        self.lens = Lens(camera)
+        self.cfg = realism
+        self.rng = rng
+        self.width, self.height = self.lens.width, self.lens.height
+        self.exposure_s = realism.exposure_ms / 1000.0
+        self.line_time_s = realism.line_time_us / 1e6
+        names = [b.name for b in targets.blobs]
+        projector = DiscOutlines(self.lens, targets.points_inertial(),
+                                 np.array([b.radius_m for b in targets.blobs]), names,
+                                 tol_px=tol_px)
+        self.discs = DiscExposure(projector, supersample)
+        self._disc_light = [to_linear(np.array(b.rgb[::-1], np.float64)).astype(np.float32)
+                            for b in targets.blobs]
+        self._centres = targets.points_inertial()
+        gain = lighting_gain(self.width, self.height, realism.vignette, realism.gradient,
+                             realism.white_balance_rgb)
+        self._gain = gain
+        blobs = targets.blobs
+        distractors = tuple(
+            (tuple(blobs[d.colour_of % len(blobs)].rgb[::-1]), d.x_m, d.y_m, d.radius_m,
+             d.length_m, d.yaw_deg) for d in realism.distractors)
+        self._textured = realism.floor != "plain" or bool(distractors) or bool(realism.shadows)
+        pyramid = floor_pyramid(realism.floor, realism.floor_texel_m, realism.floor_seed,
+                                distractors)
+        self.floor = FloorView(self.lens, pyramid, realism.floor_texel_m)
+        h2, w2 = self.floor.half_h, self.floor.half_w
+        half_gain = cv2.resize(gain, (w2, h2), interpolation=cv2.INTER_AREA)
+        self._half_gain_out = np.power(half_gain, _ENCODED_POWER).astype(np.float32)
+        self._plain = np.clip(np.asarray(base_colour(realism.floor), np.float32)
+                              * np.power(gain, _ENCODED_POWER) + 0.5, 0, 255).astype(np.uint8)
+        self._shadows = [(s.x_m, s.y_m, s.radius_m, s.depth, s.softness_m)
+                         for s in realism.shadows]
+        std = noise_std_table(realism.read_noise_dn, realism.shot_noise_dn)
+        self._noisy = bool(std.max() > 0)
+        self._std_table = np.clip(np.rint(std * _NOISE_UNIT), 0, 255).astype(np.uint8)
+        n = self.width * self.height * 3
+        if self._noisy:
+            z = np.rint(rng.standard_normal(n + _NOISE_BANK_EXTRA) * _NOISE_UNIT)
+            self._z_pos = np.clip(z, 0, 255).astype(np.uint8)
+            self._z_neg = np.clip(-z, 0, 255).astype(np.uint8)
+        # samples for the motion estimate: a 5 x 5 grid of rays over the image
+        ny, nx = self.floor.grid_shape
+        pick = np.ix_(np.linspace(1, ny - 2, 5).astype(int), np.linspace(1, nx - 2, 5).astype(int))
+        self._motion_rays = self.floor.rays[pick].reshape(-1, 3)
+
+    # ------------------------------------------------------------------------------ frames
+
+    def render(self, track: PoseTrack, mid_s: float) -> RenderedFrame:
+        """The frame whose exposure's middle (middle row) is at `mid_s` on the track."""
+        half_t = self.exposure_s / 2.0
+        motion = self.motion_px(track, mid_s - half_t, mid_s + half_t) if half_t > 0 else 0.0
+        cfg = self.cfg
+        k = min(max(math.ceil(motion / cfg.blur_step_px), 1), cfg.max_subframes)
+        offsets = ((np.arange(k) + 0.5) / k - 0.5) * self.exposure_s
+        shade = self._shadow_factor(track, mid_s)
+        frame = self._floor_image(track, mid_s, motion, shade)
+        coverages, truths = self.discs.expose(track, mid_s + offsets, self.line_time_s,
+                                              cfg.defocus_px)
+        full_shade = None
+        if shade is not None:
+            ny, nx = shade.shape
+            step = 2 * GRID_STEP
+            full_shade = cv2.resize(shade, (nx * step, ny * step),
+                                    interpolation=cv2.INTER_LINEAR)[
+                step:step + self.height, step:step + self.width]
+        for cov in coverages:
+            self._blend(frame, cov, full_shade)
+        if self._noisy:
+            self._add_noise(frame)
+        return RenderedFrame(frame, truths, k)
+
+    def motion_px(self, track: PoseTrack, t0_s: float, t1_s: float) -> float:
+        """The largest image motion (px) of the floor samples and disc centres from t0 to t1."""
+        pos, R = track.at([t0_s, t1_s])
+        lens = self.lens
+        pose0, pose1 = lens.pose(pos[0], R[0]), lens.pose(pos[1], R[1])
+        d = self._motion_rays @ pose0.A.T  # the sample rays in NED at t0
+        c0 = pose0.centre_ned
+        s = np.maximum(-c0[2], 0.0) / np.maximum(d[:, 2], 0.05)
+        points = np.vstack([c0 + s[:, None] * d, self._centres])
+        cam0, cam1 = pose0.to_cam(points), pose1.to_cam(points)
+        front = (cam0[:, 2] > 1e-3) & (cam1[:, 2] > 1e-3)
+        if not front.any():
+            return 0.0
+        moved = lens.project(cam1[front]) - lens.project(cam0[front])
+        return float(np.max(np.linalg.norm(moved, axis=1)))
+
+    # ------------------------------------------------------------------------------ parts
+
+    def _floor_image(self, track: PoseTrack, mid_s: float, motion: float,
+                     shade: np.ndarray | None) -> np.ndarray:
+        """The lit floor (H, W, 3) uint8, averaged over the floor's sub-exposures."""
+        if not self._textured:
+            return self._plain.copy()
+        view = self.floor
+        k = min(max(math.ceil(motion / _FLOOR_STEP_PX), 1), _FLOOR_SUBFRAMES)
+        row_offsets = (view.row_y - (self.height - 1) / 2.0) * self.line_time_s
+        pos_mid, _ = track.at([mid_s])
+        level = view.level(-float(pos_mid[0, 2]))
+        acc = np.zeros((view.half_h, view.half_w, 3), np.float32)
+        for j in range(k):
+            t_j = mid_s + ((j + 0.5) / k - 0.5) * self.exposure_s
+            pos, R = track.at(t_j + row_offsets)
+            view.sample(pos, R, level, acc)
+        gain = self._half_gain_out
+        if shade is not None:
+            ny, nx = shade.shape
+            half = cv2.resize(shade, (nx * GRID_STEP, ny * GRID_STEP),
+                              interpolation=cv2.INTER_LINEAR)[
+                GRID_STEP:GRID_STEP + view.half_h, GRID_STEP:GRID_STEP + view.half_w]
+            gain = gain * np.power(half, _ENCODED_POWER)[..., None]
+        lit = cv2.convertScaleAbs(cv2.multiply(acc, gain, scale=1.0 / k))
+        full = cv2.resize(lit, (2 * view.half_w, 2 * view.half_h),
+                          interpolation=cv2.INTER_LINEAR)
+        if full.shape[0] != self.height or full.shape[1] != self.width:
+            full = np.ascontiguousarray(full[:self.height, :self.width])
+        return full
+
+    def _shadow_factor(self, track: PoseTrack, mid_s: float) -> np.ndarray | None:
+        """(ny, nx) float32 light factor on the floor grid from the mid-exposure pose."""
+        if not self._shadows:
+            return None
+        view = self.floor
+        ny = view.grid_shape[0]
+        pos, R = track.at(np.full(ny, mid_s))
+        pts = view.floor_points(pos, R)
+        factor = np.ones(pts.shape[:2])
+        for x_m, y_m, radius, depth, soft in self._shadows:
+            dist = np.hypot(pts[..., 0] - x_m, pts[..., 1] - y_m)
+            edge = np.clip((dist - radius) / soft + 0.5, 0.0, 1.0)
+            edge = edge * edge * (3.0 - 2.0 * edge)  # smoothstep: lit outside, shade inside
+            factor *= 1.0 - depth * (1.0 - edge)
+        return factor.astype(np.float32)
+
+    def _blend(self, frame: np.ndarray, cov, shade: np.ndarray | None) -> None:
+        """Blend a disc's coverage over the frame in linear light (its colour lit)."""
+        h, w = cov.coverage.shape
+        y0, x0 = cov.y0, cov.x0
+        roi = frame[y0:y0 + h, x0:x0 + w]
+        floor_light = cv2.LUT(roi, LINEAR_TABLE)
+        disc_light = self._gain[y0:y0 + h, x0:x0 + w] * self._disc_light[cov.index]
+        if shade is not None:
+            disc_light = disc_light * shade[y0:y0 + h, x0:x0 + w, None]
+        c = cov.coverage[..., None]
+        light = floor_light + c * (disc_light - floor_light)
+        roi[...] = np.clip(np.rint(to_output(light)), 0, 255).astype(np.uint8)
+
+    def _add_noise(self, frame: np.ndarray) -> None:
+        """Read + shot noise: std per clean level (table) times a seeded normal bank."""
+        offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
+        end = offset + frame.size
+        shape = frame.shape
+        std = cv2.LUT(frame, self._std_table)
+        scale = 1.0 / (_NOISE_UNIT * _NOISE_UNIT)
+        pos = cv2.multiply(std, self._z_pos[offset:end].reshape(shape), scale=scale)
+        neg = cv2.multiply(std, self._z_neg[offset:end].reshape(shape), scale=scale)
+        cv2.add(frame, pos, dst=frame)
+        cv2.subtract(frame, neg, dst=frame)
