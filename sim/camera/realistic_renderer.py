@@ -125,7 +125,7 @@ class RealisticRenderer:
         half_t = self.exposure_s / 2.0
         motion = self.motion_px(track, mid_s - half_t, mid_s + half_t) if half_t > 0 else 0.0
         cfg = self.cfg
-        k = min(max(math.ceil(motion / cfg.blur_step_px), 1), cfg.max_subframes)
+        k = min(max(math.ceil(motion / cfg.blur_step_px - 1e-6), 1), cfg.max_subframes)
         offsets = ((np.arange(k) + 0.5) / k - 0.5) * self.exposure_s
         shade = self._shadow_factor(track, mid_s)
         frame = self._floor_image(track, mid_s, motion, shade)
@@ -168,7 +168,7 @@ class RealisticRenderer:
         if not self._textured:
             return self._plain.copy()
         view = self.floor
-        k = min(max(math.ceil(motion / _FLOOR_STEP_PX), 1), _FLOOR_SUBFRAMES)
+        k = min(max(math.ceil(motion / _FLOOR_STEP_PX - 1e-6), 1), _FLOOR_SUBFRAMES)
         row_offsets = (view.row_y - (self.height - 1) / 2.0) * self.line_time_s
         pos_mid, _ = track.at([mid_s])
         level = view.level(-float(pos_mid[0, 2]))
