@@ -28,6 +28,7 @@ from companion.vision.detector import (
     validate_frame,
     window_around,
 )
+from companion.vision.pattern_fit import MAX_CANDIDATES, Candidate, best_assignment
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,7 @@ class BlobTracker:
         self.required = req if req is not None else n
         self._radius_m = {b.name: b.radius_m for b in self.targets.blobs}
         pts = self.targets.points_inertial()[:, :2]
+        self._layout = {n: tuple(p) for n, p in zip(self.names, pts, strict=True)}
         spread = float(np.max(np.linalg.norm(pts[:, None] - pts[None, :], axis=2)))
         # Largest target-to-target distance in units of the smallest radius: bounds how far a
         # reacquired blob may be from the others (times vision.acquire_spread_factor).
@@ -188,6 +190,9 @@ class BlobTracker:
                 results[name] = self._accept(name, blob, t, "window", rect)
             else:
                 reasons[name] = why
+        for name in self._misfits(results):
+            del results[name]
+            reasons[name] = "does not fit the pattern with the other targets"
         lost = [n for n in self.names if n not in results]
         full = bool(lost)
         if lost:
@@ -273,6 +278,23 @@ class BlobTracker:
             return True
         return 1.0 / ratio <= area / ref <= ratio
 
+    def _candidate(self, name: str, x: float, y: float, area: float, size_cost: float = 0.0
+                   ) -> Candidate:
+        scale = math.sqrt(max(area, 0.0) / math.pi) / self._radius_m[name]
+        return Candidate(x, y, size_cost, scale)
+
+    def _misfits(self, found: dict[str, TargetDetection]) -> list[str]:
+        """Tracked targets that do not fit the layout with the others (a track that slid
+        onto a look-alike while the pattern was out of view): the largest subset that fits
+        stays. One fit per frame when all is well."""
+        if len(found) < 2:
+            return []
+        cands = {n: self._candidate(n, d.x_px, d.y_px, d.area_px2) for n, d in found.items()}
+        if best_assignment(self._layout, {}, cands).residual <= 1.0:
+            return []
+        fit = best_assignment(self._layout, {n: [c] for n, c in cands.items()})
+        return [n for n in found if n not in fit.picks]
+
     def _acquire(self, frame: np.ndarray, lost: list[str], found: dict[str, TargetDetection]
                  ) -> tuple[dict[str, Blob], dict[str, str]]:
         """Full-frame search for the lost targets, consistent with those already found."""
@@ -300,6 +322,7 @@ class BlobTracker:
         if not ref_norm:
             return picked, why
         ref = float(np.median(ref_norm))
+        sized: dict[str, list[tuple[float, Blob]]] = {}
         for n in lost:
             scored = []
             tr = self._tracks[n]
@@ -318,7 +341,19 @@ class BlobTracker:
                     why[n] = "no blob of its colour with the size of the other targets"
                 continue
             scored.sort(key=lambda sb: sb[0])
-            picked[n] = scored[0][1]
+            sized[n] = scored[:MAX_CANDIDATES]
+        # Of the blobs of the right colour and size, those the layout explains: a look-alike
+        # away from the pattern leaves a residual no plane map of the floor takes up.
+        fit = best_assignment(
+            self._layout,
+            {n: [self._candidate(n, b.x_px, b.y_px, b.area_px2, cost) for cost, b in sized[n]]
+             for n in sized},
+            {n: self._candidate(n, d.x_px, d.y_px, d.area_px2) for n, d in found.items()})
+        for n in sized:
+            if n in fit.picks:
+                picked[n] = sized[n][fit.picks[n]][1]
+            else:
+                why[n] = "no blob of its colour where the pattern puts it"
         # Position consistency: every pick must lie within the pattern's extent (in radii) of
         # the other targets; drop the worst offender until the set agrees.
         while picked:
