@@ -62,8 +62,10 @@ class CameraFeed:
         if serve and self.cfg.frames.port:
             from sim.camera.frame_server import FrameServer
 
-            self.frame_server = FrameServer("127.0.0.1", self.cfg.frames.port,
-                                            lockstep=lockstep).start()
+            frames = self.cfg.frames
+            self.frame_server = FrameServer("127.0.0.1", frames.port, lockstep=lockstep,
+                                            encoding=frames.encoding,
+                                            jpeg_quality=frames.jpeg_quality).start()
         if serve and self.cfg.frames.mjpeg_port:
             from companion.io.mjpeg import MjpegServer
 

@@ -37,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds of simulated time")
     parser.add_argument("--no-camera", action="store_true", help="do not render frames")
+    parser.add_argument("--frames-encoding", choices=("raw", "mjpeg"),
+                        help="how frames are sent: raw pixels, or one JPEG each at "
+                             "frames.jpeg_quality as a USB camera sends MJPEG (default from "
+                             "the config: mjpeg; docs/FRAME_PROTOCOL.md)")
     parser.add_argument("--follow", metavar="URL",
                         help="no physics or autopilot: render the camera from the pose of "
                              "another MAVLink vehicle (e.g. udpin:0.0.0.0:14550 or "
@@ -62,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
             cfg = updated(cfg, autopilot=changes_ap)
         if args.lockstep_peers is not None:
             cfg = updated(cfg, lockstep={"wait_for_peers": args.lockstep_peers})
+        if args.frames_encoding is not None:
+            cfg = updated(cfg, frames={"encoding": args.frames_encoding})
         if args.set:
             cfg = apply_overrides(cfg, args.set)
     except ConfigError as exc:

@@ -183,12 +183,16 @@ class ScenarioConfig(Section):
 
 
 class FramesConfig(Section):
-    """Where camera frames go: the raw-frame server and the MJPEG live view (0 disables)."""
+    """Where camera frames go: the frame server and the MJPEG live view (0 disables), and how
+    the frame server sends them: "raw" pixels, or "mjpeg", one JPEG per frame at
+    `jpeg_quality` as a USB camera delivers them (docs/FRAME_PROTOCOL.md)."""
 
     port: Port = 5610
     mjpeg_port: Port = 8090
     noise_std: NonNegFloat = 2.0
     enabled: bool = True
+    encoding: Literal["raw", "mjpeg"] = "raw"
+    jpeg_quality: Annotated[int, Field(ge=1, le=100)] = 80
 
 
 class SigningConfig(Section):

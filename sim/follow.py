@@ -133,7 +133,9 @@ class Follower:
             if serve and cfg.frames.port:
                 from sim.camera.frame_server import FrameServer
 
-                self.frame_server = FrameServer("127.0.0.1", cfg.frames.port).start()
+                self.frame_server = FrameServer(
+                    "127.0.0.1", cfg.frames.port, encoding=cfg.frames.encoding,
+                    jpeg_quality=cfg.frames.jpeg_quality).start()
             if serve and cfg.frames.mjpeg_port:
                 from companion.io.mjpeg import MjpegServer
 

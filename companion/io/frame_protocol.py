@@ -1,9 +1,10 @@
-"""Raw camera frames on a byte stream: a fixed, versioned little-endian header + the pixels.
+"""Camera frames on a byte stream: a fixed, versioned little-endian header + the image.
 
 The stand-in sends its rendered frames to the companion with this framing on a loopback TCP
-stream (default 127.0.0.1:5610). Raw pixels, never a lossy re-encode: the control path must
-see exactly what was rendered. docs/FRAME_PROTOCOL.md is the reference; in short, every frame
-is a 44-byte header followed by `payload_len` bytes of pixels, rows top to bottom, no padding:
+stream (default 127.0.0.1:5610), either as raw pixels (exactly what was rendered) or, as a USB
+camera delivers MJPEG, as one baseline JPEG per frame. docs/FRAME_PROTOCOL.md is the
+reference; in short, every frame is a 44-byte header followed by `payload_len` bytes of image,
+raw rows top to bottom with no padding, or a JPEG (`companion.io.jpeg_codec`):
 
     offset size type  field
     0      4    bytes magic          b"IBVF"
@@ -14,9 +15,11 @@ is a 44-byte header followed by `payload_len` bytes of pixels, rows top to botto
     24     4    u32   width          pixels
     28     4    u32   height         pixels
     32     2    u16   pixel_format   1 = BGR8 (3 bytes/pixel), 2 = GRAY8 (1 byte/pixel),
+                                     3 = JPEG (one baseline JPEG of width x height),
                                      0 = NONE (tick records only)
     34     2    u16   flags          bit 0: sent by a lockstep stand-in; bit 1: tick record
-    36     4    u32   payload_len    width * height * bytes per pixel
+    36     4    u32   payload_len    width * height * bytes per pixel; JPEG: its length,
+                                     at most jpeg_payload_limit(width, height)
     40     4    u32   header_crc32   zlib.crc32 of bytes 0..39
 
 A tick record (flag bit 1, pixel_format 0, width = height = payload_len = 0) carries no image:
@@ -31,10 +34,13 @@ magic and accepts a header only if its CRC, version and sizes check out. Pure: n
 from __future__ import annotations
 
 import struct
+import time
 import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from companion.io.jpeg_codec import JpegError, decode_jpeg
 
 MAGIC = b"IBVF"
 VERSION = 1
@@ -45,8 +51,13 @@ HEADER_SIZE = _HEAD.size + _CRC.size  # 44
 PIXEL_NONE = 0  # tick records
 PIXEL_BGR8 = 1
 PIXEL_GRAY8 = 2
+PIXEL_JPEG = 3  # compressed: payload_len is the JPEG's length, not implied by the size
 BYTES_PER_PIXEL = {PIXEL_BGR8: 3, PIXEL_GRAY8: 1}
-PIXEL_FORMAT_NAMES = {PIXEL_BGR8: "BGR8", PIXEL_GRAY8: "GRAY8"}
+PIXEL_FORMAT_NAMES = {PIXEL_BGR8: "BGR8", PIXEL_GRAY8: "GRAY8", PIXEL_JPEG: "JPEG"}
+# A JPEG may exceed the raw image by its markers and tables (a tiny frame's JPEG is larger
+# than its pixels); one maximal marker segment (64 KiB) covers any metadata a camera adds.
+JPEG_OVERHEAD_BYTES = 1 << 16
+JPEG_MIN_BYTES = 4  # start-of-image + end-of-image markers
 
 FLAG_LOCKSTEP = 0x0001
 FLAG_TICK = 0x0002
@@ -100,11 +111,34 @@ def pixel_format_of(image: np.ndarray) -> int:
     raise FrameProtocolError(f"frames must be (H, W, 3) BGR or (H, W) grey, got {image.shape}")
 
 
+def jpeg_payload_limit(width: int, height: int) -> int:
+    """The largest JPEG payload a width x height record may carry: its raw BGR8 size plus
+    JPEG_OVERHEAD_BYTES (an encoder whose output is larger sends the frame raw)."""
+    return width * height * BYTES_PER_PIXEL[PIXEL_BGR8] + JPEG_OVERHEAD_BYTES
+
+
+def _payload_problem(fmt: int, width: int, height: int, payload_len: int) -> str | None:
+    """Why `payload_len` is wrong for this format and size, or None if it is right."""
+    if fmt == PIXEL_JPEG:
+        limit = jpeg_payload_limit(width, height)
+        if JPEG_MIN_BYTES <= payload_len <= limit:
+            return None
+        return (f"payload_len {payload_len} outside {JPEG_MIN_BYTES}..{limit} bytes for a "
+                f"{width}x{height} JPEG")
+    expected = width * height * BYTES_PER_PIXEL[fmt]
+    if payload_len == expected:
+        return None
+    return (f"payload_len {payload_len} does not match {width}x{height} "
+            f"{PIXEL_FORMAT_NAMES[fmt]} ({expected} bytes)")
+
+
 def pack_header(
-    seq: int, exposure_us: int, width: int, height: int, pixel_format: int, flags: int = 0
+    seq: int, exposure_us: int, width: int, height: int, pixel_format: int, flags: int = 0,
+    payload_len: int | None = None,
 ) -> bytes:
-    """The 44-byte header of a frame (send the pixels right after it)."""
-    if pixel_format not in BYTES_PER_PIXEL:
+    """The 44-byte header of a frame (send the payload right after it). `payload_len` is
+    implied by the size for raw formats and required for JPEG (the JPEG's length)."""
+    if pixel_format not in PIXEL_FORMAT_NAMES:
         raise FrameProtocolError(f"unknown pixel format code {pixel_format}")
     if not (0 < width <= MAX_DIMENSION and 0 < height <= MAX_DIMENSION):
         raise FrameProtocolError(f"frame size {width}x{height} outside 1..{MAX_DIMENSION}")
@@ -112,7 +146,13 @@ def pack_header(
         raise FrameProtocolError(f"seq and exposure_us must fit u64, got {seq}, {exposure_us}")
     if not 0 <= flags < 1 << 16:
         raise FrameProtocolError(f"flags must fit u16, got {flags}")
-    payload_len = width * height * BYTES_PER_PIXEL[pixel_format]
+    if payload_len is None:
+        if pixel_format == PIXEL_JPEG:
+            raise FrameProtocolError("a JPEG header needs the JPEG's payload_len")
+        payload_len = width * height * BYTES_PER_PIXEL[pixel_format]
+    problem = _payload_problem(pixel_format, width, height, payload_len)
+    if problem is not None:
+        raise FrameProtocolError(problem)
     head = _HEAD.pack(
         MAGIC, VERSION, HEADER_SIZE, seq, exposure_us, width, height, pixel_format, flags,
         payload_len,
@@ -134,6 +174,13 @@ def pack_frame(seq: int, exposure_us: int, image: np.ndarray, flags: int = 0) ->
     fmt = pixel_format_of(image)
     header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
     return header + np.ascontiguousarray(image).tobytes()
+
+
+def pack_jpeg_frame(seq: int, exposure_us: int, width: int, height: int, jpeg: bytes,
+                    flags: int = 0) -> bytes:
+    """Header + one JPEG of a width x height image as one bytes object."""
+    return pack_header(int(seq), int(exposure_us), width, height, PIXEL_JPEG, flags,
+                       len(jpeg)) + bytes(jpeg)
 
 
 @dataclass(frozen=True)
@@ -169,16 +216,13 @@ def parse_header(data: bytes | bytearray | memoryview) -> FrameHeader:
         if fmt != PIXEL_NONE or width or height or payload_len:
             raise FrameProtocolError("a tick record must have no pixels (format 0, size 0x0)")
         return FrameHeader(seq, exposure_us, 0, 0, PIXEL_NONE, flags, 0, header_size)
-    if fmt not in BYTES_PER_PIXEL:
+    if fmt not in PIXEL_FORMAT_NAMES:
         raise FrameProtocolError(f"unknown pixel format code {fmt}")
     if not (0 < width <= MAX_DIMENSION and 0 < height <= MAX_DIMENSION):
         raise FrameProtocolError(f"bad frame size {width}x{height} (1..{MAX_DIMENSION})")
-    expected = width * height * BYTES_PER_PIXEL[fmt]
-    if payload_len != expected:
-        raise FrameProtocolError(
-            f"payload_len {payload_len} does not match {width}x{height} "
-            f"{PIXEL_FORMAT_NAMES[fmt]} ({expected} bytes)"
-        )
+    problem = _payload_problem(fmt, width, height, payload_len)
+    if problem is not None:
+        raise FrameProtocolError(problem)
     return FrameHeader(seq, exposure_us, width, height, fmt, flags, payload_len, header_size)
 
 
@@ -193,7 +237,10 @@ class FrameDecoder:
     header it either raises FrameProtocolError (strict=True: the caller drops the
     connection) or counts the error, skips to the next valid header and carries on
     (strict=False, the default). `errors` counts the corrupt headers seen, `last_error` says
-    what the latest one was, `skipped_bytes` how much garbage was thrown away.
+    what the latest one was, `skipped_bytes` how much garbage was thrown away. A JPEG record
+    whose payload does not decode to the announced image is dropped and counted apart
+    (`decode_errors`, `last_decode_error`; strict: FrameProtocolError): its framing was
+    right, so the stream stays in step.
 
     `max_size` (width, height): a header announcing a larger frame than this is refused like
     a corrupt one, before a byte of its payload is read or allocated (a camera source passes
@@ -219,6 +266,11 @@ class FrameDecoder:
         self.last_error: str | None = None
         self.skipped_bytes = 0
         self.frames = 0
+        # JPEG records: how many decoded, how many would not (each dropped), the time spent.
+        self.decoded = 0
+        self.decode_errors = 0
+        self.last_decode_error: str | None = None
+        self.decode_s = 0.0
 
     @property
     def buffered(self) -> int:
@@ -237,7 +289,7 @@ class FrameDecoder:
                 pos = self._fill_payload(view, pos)
                 if self._filled < len(self._payload):
                     return out  # every byte taken: the rest of the pixels comes later
-                out.append(self._finish_payload())
+                out += self._finish_payload()
                 continue
             if self._header is None:
                 self._take_header()
@@ -272,7 +324,7 @@ class FrameDecoder:
         if payload is None or not 0 <= n <= len(payload) - self._filled:
             raise ValueError(f"payload_received({n}) without that much payload_space()")
         self._filled += n
-        return [self._finish_payload()] if self._filled == len(payload) else []
+        return self._finish_payload() if self._filled == len(payload) else []
 
     def _fill_payload(self, view: memoryview, pos: int) -> int:
         """Copy what is staged, then what `view` holds from `pos`, into the pixels."""
@@ -290,16 +342,39 @@ class FrameDecoder:
             pos += take
         return pos
 
-    def _finish_payload(self) -> Frame:
+    def _finish_payload(self) -> list[Frame]:
+        """The completed record as a frame ([] if its JPEG would not decode)."""
         header, payload = self._header, self._payload
         assert header is not None and payload is not None
         self._header, self._payload, self._filled = None, None, 0
-        shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 else (
-            header.height, header.width,
-        )
-        image = np.asarray(payload.obj).reshape(shape)  # the array received into: writable
+        if header.pixel_format == PIXEL_JPEG:
+            image = self._decode_jpeg(header, payload)
+            if image is None:
+                return []
+        else:
+            shape = (header.height, header.width, 3) if header.pixel_format == PIXEL_BGR8 \
+                else (header.height, header.width)
+            image = np.asarray(payload.obj).reshape(shape)  # the array received into: writable
         self.frames += 1
-        return Frame(header.seq, header.exposure_us, image, header.flags)
+        return [Frame(header.seq, header.exposure_us, image, header.flags)]
+
+    def _decode_jpeg(self, header: FrameHeader, payload: memoryview) -> np.ndarray | None:
+        """The record's JPEG decoded, timed and counted; None (counted, named in
+        `last_decode_error`) if it is not the announced image: the stream itself is intact,
+        so decoding goes on with the next record."""
+        t0 = time.perf_counter()
+        try:
+            image = decode_jpeg(payload, header.width, header.height)
+        except JpegError as exc:
+            self.decode_errors += 1
+            self.last_decode_error = f"frame {header.seq}: undecodable JPEG: {exc}"
+            if self.strict:
+                raise FrameProtocolError(self.last_decode_error) from None
+            return None
+        finally:
+            self.decode_s += time.perf_counter() - t0
+        self.decoded += 1
+        return image
 
     def _take_header(self) -> bool:
         """Parse a header at the buffer's start, resynchronising past garbage. True if found."""

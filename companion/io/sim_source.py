@@ -1,9 +1,12 @@
-"""The stand-in's raw-frame stream (`sim://HOST:PORT`, docs/FRAME_PROTOCOL.md) as a
+"""The stand-in's frame stream (`sim://HOST:PORT`, docs/FRAME_PROTOCOL.md) as a
 `FrameSource`.
 
 Frames carry their exposure time on the autopilot clock already. A background thread reads
-the socket continuously and keeps only the newest frame (`LatestSlot`), so a slow consumer
-drops stale frames instead of falling behind; it reconnects if the stand-in restarts. In
+the socket continuously, decodes JPEG records (a USB camera's MJPEG, `[frames] encoding`)
+to the same BGR arrays raw records carry, and keeps only the newest frame (`LatestSlot`), so
+a slow consumer drops stale frames instead of falling behind, and the event loop never
+decodes; it reconnects if the stand-in restarts. A JPEG that does not decode is counted and
+dropped (`stats()`: decode_errors, last_error), the stream goes on. In
 lockstep the stream's tick records file every frame under the tick that published it
 (`frame_at_tick`).
 """
@@ -31,8 +34,8 @@ HEADER_READ_BYTES = 4096  # a read outside a frame's pixels: headers, tick recor
 
 
 class SimSource(SourceBase):
-    """The stand-in's raw-frame stream over TCP (sim://host:port), paced by its tick records
-    in lockstep."""
+    """The stand-in's frame stream over TCP (sim://host:port), raw or JPEG records, paced by
+    its tick records in lockstep."""
 
     tick_paced = True
 
@@ -58,6 +61,10 @@ class SimSource(SourceBase):
         self._sock: socket.socket | None = None
         self._errors_seen = 0
         self.reconnects = 0
+        # JPEG records over every connection: decoded, undecodable (dropped), decode time.
+        self.decoded = 0
+        self.decode_errors = 0
+        self.decode_s = 0.0
         self._sock = self._connect(connect_timeout_s)
         self._thread = threading.Thread(target=self._run, name=f"camera {self.name}", daemon=True)
         self._thread.start()
@@ -147,11 +154,13 @@ class SimSource(SourceBase):
         """Decode received bytes into the slot (`data` None: `n` bytes were received into
         the decoder's payload space). True if a good record came out."""
         errors_before = decoder.errors
+        decode_before = (decoder.decoded, decoder.decode_errors, decoder.decode_s)
         records = decoder.feed(data) if data is not None else decoder.payload_received(n)
         now = local_now_s()
         if decoder.errors > errors_before:
             self.errors += decoder.errors - errors_before
             self.last_error = decoder.last_error
+        self._count_decoding(decoder, *decode_before)
         for record in records:
             if record.is_tick:
                 self._slot.advance(record.exposure_us)
@@ -167,6 +176,23 @@ class SimSource(SourceBase):
             self.received += 1
             self._slot.put(frame)
         return bool(records)
+
+    def _count_decoding(self, decoder: FrameDecoder, decoded: int, failed: int,
+                        decode_s: float) -> None:
+        """Add what the decoder's last call decoded (and failed to) to the source's counts."""
+        self.decoded += decoder.decoded - decoded
+        self.decode_s += decoder.decode_s - decode_s
+        if decoder.decode_errors > failed:
+            self.decode_errors += decoder.decode_errors - failed
+            self.errors += decoder.decode_errors - failed
+            self.last_error = f"{self.name}: {decoder.last_decode_error}"
+
+    def stats(self) -> dict:
+        """The shared counters, the reconnects and the JPEG decoding (count, failures, mean
+        milliseconds per decoded frame)."""
+        mean_ms = 1e3 * self.decode_s / self.decoded if self.decoded else 0.0
+        return {**super().stats(), "reconnects": self.reconnects, "decoded": self.decoded,
+                "decode_errors": self.decode_errors, "decode_mean_ms": round(mean_ms, 3)}
 
     def read(self, timeout_s: float = 1.0) -> Frame:
         frame = self._slot.take(timeout_s, self.name, lambda: self._closed)

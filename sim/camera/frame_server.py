@@ -1,4 +1,5 @@
-"""Serves the stand-in's raw frames to the companion over loopback TCP (default 127.0.0.1:5610).
+"""Serves the stand-in's frames to the companion over loopback TCP (default 127.0.0.1:5610),
+raw or, as a USB camera sends MJPEG, one JPEG per frame (`encoding`, `[frames]` in the config).
 
 Framing: `companion.io.frame_protocol` (docs/FRAME_PROTOCOL.md). Every connected client gets
 every frame it can keep up with; a slow client gets the newest frame and the ones it could not
@@ -8,7 +9,9 @@ and a newer publish overwrites the slot.
 Threading: the stand-in's loop is synchronous, so `publish()` never blocks. It stores the frame
 in each client's slot and makes one non-blocking send attempt right away (on loopback a whole
 frame usually fits in the socket buffer, so it is delivered before publish returns); whatever
-does not fit is finished by a background thread that also accepts and drops clients.
+does not fit is finished by a background thread that also accepts and drops clients. JPEG
+frames are encoded once for all clients by an encoder thread (`frame_encoder.FrameEncoder`),
+not in publish(): a client's frame is sent, and the tick records after it, once it is encoded.
 
 Lockstep (docs/LOCKSTEP.md): call `publish()` for the tick's frame (it returns the seq the tick
 marker names), then `publish_tick(t_us)`, optionally `flush()` (a bounded wait until every
@@ -32,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.io.frame_protocol import FLAG_LOCKSTEP, pack_header, pack_tick, pixel_format_of
+from sim.camera.frame_encoder import ENCODINGS, EncodeJob, FrameEncoder
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 5610
@@ -44,8 +48,17 @@ class FrameServerError(RuntimeError):
 @dataclass
 class _Outgoing:
     seq: int
-    parts: list[memoryview]
+    parts: list[memoryview] | None  # None: its JPEG is still being encoded (`job`)
     remaining: int
+    job: EncodeJob | None = None
+
+    @property
+    def ready(self) -> bool:
+        """Its bytes exist: it can be sent (a JPEG frame waits for its encoder)."""
+        if self.parts is None and self.job is not None and self.job.parts is not None:
+            self.parts = list(self.job.parts)
+            self.remaining = sum(len(p) for p in self.parts)
+        return self.parts is not None
 
 
 @dataclass
@@ -74,12 +87,22 @@ class FrameServer:
     """TCP server sending each published frame to every client (newest-frame-wins).
 
     host/port: where to listen (127.0.0.1 only, by design; port 0 picks a free one, see
-    `.port`). lockstep: mark frames with the lockstep flag.
+    `.port`). lockstep: mark frames with the lockstep flag. encoding: "raw" pixels or
+    "mjpeg" (one JPEG per frame at `jpeg_quality`, 1-100).
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, lockstep: bool = False):
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
+                 lockstep: bool = False, encoding: str = "raw", jpeg_quality: int = 80):
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise FrameServerError(f"the frame server listens on loopback only, not {host!r}")
+        if encoding not in ENCODINGS:
+            raise FrameServerError(f"unknown frame encoding {encoding!r} (one of {ENCODINGS})")
+        if not 1 <= jpeg_quality <= 100:
+            raise FrameServerError(f"jpeg_quality must be 1..100, got {jpeg_quality}")
+        self.encoding = encoding
+        self._encoder: FrameEncoder | None = None
+        if encoding == "mjpeg":
+            self._encoder = FrameEncoder(jpeg_quality, wanted=self._wanted, done=self._encoded)
         self.host = host
         self.port = int(port)
         self.lockstep = lockstep
@@ -122,12 +145,16 @@ class FrameServer:
         self._running = True
         self._thread = threading.Thread(target=self._run, name="frame-server", daemon=True)
         self._thread.start()
+        if self._encoder is not None:
+            self._encoder.start()
         return self
 
     def close(self) -> None:
         if not self._running:
             return
         self._running = False
+        if self._encoder is not None:
+            self._encoder.close()
         self._wake()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
@@ -161,8 +188,8 @@ class FrameServer:
     def publish(self, image: np.ndarray, exposure_us: int, seq: int | None = None) -> int:
         """Queue a frame for every client without blocking; returns its sequence number.
 
-        The image is sent from memory as it is (no copy): do not modify it afterwards (the
-        renderer returns a fresh array per frame).
+        The image is sent (or encoded) from memory as it is (no copy): do not modify it
+        afterwards (the renderer returns a fresh array per frame).
         """
         if not self._running:
             raise FrameServerError("publish() before start() or after close()")
@@ -172,16 +199,22 @@ class FrameServer:
             seq = self._seq
         self._seq = int(seq) + 1
         flags = FLAG_LOCKSTEP if self.lockstep else 0
-        header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
         with self._lock:
             self.published += 1
             if not self._clients:  # nobody connected: counted, nothing to queue or wake
                 return int(seq)
-            payload = memoryview(image).cast("B")
+            job, parts = None, None
+            if self._encoder is not None:
+                job = EncodeJob(int(seq), int(exposure_us), image, flags)
+            else:
+                header = pack_header(int(seq), int(exposure_us), image.shape[1],
+                                     image.shape[0], fmt, flags)
+                parts = [memoryview(header), memoryview(image).cast("B")]
             for client in list(self._clients.values()):
                 if client.dead:
                     continue
-                out = _Outgoing(int(seq), [memoryview(header), payload], len(header) + len(payload))
+                out = _Outgoing(int(seq), None if parts is None else list(parts),
+                                sum(len(p) for p in parts or ()), job)
                 if client.current is None:
                     client.current = out
                     self._send_some(client)
@@ -191,6 +224,8 @@ class FrameServer:
                         self.dropped += 1
                     client.latest = out
             busy = any(c.current is not None for c in self._clients.values())
+        if job is not None:
+            self._encoder.submit(job)  # type: ignore[union-attr]
         if busy:
             self._wake()
         return int(seq)
@@ -248,6 +283,8 @@ class FrameServer:
     def stats(self) -> dict:
         with self._lock:
             return {
+                "encoding": self.encoding,
+                **(self._encoder.stats() if self._encoder is not None else {}),
                 "clients": len(self._clients),
                 "published": self.published,
                 "dropped": self.dropped,
@@ -313,7 +350,7 @@ class FrameServer:
                     self._drop(client)
                     continue
                 want = selectors.EVENT_READ
-                if client.current is not None:
+                if client.current is not None and client.current.ready:
                     want |= selectors.EVENT_WRITE
                 try:
                     self._selector.modify(client.sock, want, "client")  # type: ignore[union-attr]
@@ -324,6 +361,9 @@ class FrameServer:
         """Non-blocking: send what the socket takes; move on to the latest frame when done."""
         while client.current is not None:
             out = client.current
+            if not out.ready:
+                return  # the encoder sends it when its JPEG is done (`_encoded`)
+            assert out.parts is not None
             try:
                 n = client.sock.sendmsg(out.parts)
             except BlockingIOError:
@@ -352,6 +392,22 @@ class FrameServer:
             else:
                 client.current, client.tick = client.tick, None
         self._idle.notify_all()
+
+    def _wanted(self, job: EncodeJob) -> bool:
+        """Whether a client still waits for this frame (else it was superseded everywhere
+        before it was encoded, and the encoder skips it)."""
+        with self._lock:
+            return any(out is not None and out.job is job for c in self._clients.values()
+                       for out in (c.current, c.latest))
+
+    def _encoded(self, job: EncodeJob) -> None:
+        """The encoder finished `job`: send it to the clients whose next frame it is."""
+        with self._lock:
+            for client in list(self._clients.values()):
+                if client.current is not None and client.current.job is job and not client.dead:
+                    self._send_some(client)
+            self._idle.notify_all()
+        self._wake()  # the I/O thread updates what it waits for
 
     def _drop(self, client: _Client) -> None:
         """Forget a client (with the lock held, from the I/O thread or close())."""

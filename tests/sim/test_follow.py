@@ -205,7 +205,9 @@ def test_ibvs_sim_follow_renders_the_followed_vehicles_pose(tmp_path):
             follower = subprocess.Popen(
                 [sys.executable, "-m", "companion.cli", "sim", "--follow",
                  f"udpin:127.0.0.1:{vehicle.gcs_port}", "--duration", "40",
-                 "--set", f"frames.port={frame_port}", "--set", "frames.mjpeg_port=0"],
+                 "--set", f"frames.port={frame_port}", "--set", "frames.mjpeg_port=0",
+                 # the rendered pixels themselves: this measures the pose, not JPEG's effect
+                 "--set", "frames.encoding=raw"],
                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
             assert wait_for(api, "HEARTBEAT", 5.0) is not None
