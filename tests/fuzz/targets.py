@@ -92,6 +92,31 @@ def frame_stream_in_frame(data: bytes) -> None:
     frame_stream(b"\0\0\0\0\0\0" + _framed(data))
 
 
+def _jpeg_of(width: int, height: int) -> bytes:
+    from companion.io.jpeg_codec import encode_jpeg
+
+    return encode_jpeg(np.full((height, width, 3), (40, 90, 200), np.uint8), 80)
+
+
+def frame_stream_jpeg(data: bytes) -> None:
+    """A JPEG record whose payload is fuzzed (a real JPEG, overwritten in part): it comes
+    out as the announced image or is dropped and counted as undecodable, the next record
+    still decodes, and nothing raises."""
+    src = _Bytes(data)
+    w, h = 1 + src.uint() % CAMERA_SIZE[0], 1 + src.uint() % CAMERA_SIZE[1]
+    jpeg = bytearray(_jpeg_of(16, 8) if src.uint() % 2 else _jpeg_of(w, h))
+    at = src.uint(2) % len(jpeg)
+    patch = src.rest()[:len(jpeg) - at]
+    jpeg[at:at + len(patch)] = patch
+    good = fp.pack_frame(9, 1, np.zeros((8, 16, 3), np.uint8))
+    dec = fp.FrameDecoder(max_size=CAMERA_SIZE)
+    frames = dec.feed(fp.pack_jpeg_frame(1, 0, w, h, bytes(jpeg)) + good)
+    assert frames[-1].seq == 9 and dec.errors == 0
+    for f in frames[:-1]:
+        assert f.image.shape[:2] == (h, w) and f.image.dtype == np.uint8
+    assert len(frames) - 1 + dec.decode_errors == 1
+
+
 # -------------------------------------------------------------- decoded frames into vision
 
 _DTYPES = (np.uint8, np.uint8, np.uint8, np.float32, np.float64, np.int16, np.uint16, np.bool_)
@@ -218,6 +243,7 @@ def cli_args(data: bytes) -> None:
 TARGETS: dict[str, Callable[[bytes], None]] = {
     "frame_stream": frame_stream,
     "frame_stream_in_frame": frame_stream_in_frame,
+    "frame_stream_jpeg": frame_stream_jpeg,
     "vision_frame": vision_frame,
     "config_file": config_file,
     "config_over_defaults": config_over_defaults,
@@ -240,6 +266,7 @@ def seeds(name: str) -> list[bytes]:
     return {
         "frame_stream": [b"\0" * 6 + frame + tick, b"\0" * 6 + b"junk" + tick + crc_bad],
         "frame_stream_in_frame": [bytes(8) + bytes(100)],
+        "frame_stream_jpeg": [bytes([15, 7, 0, 0, 0]), bytes([15, 7, 1, 200, 0]) + b"\xff\xc2"],
         "vision_frame": [bytes([3, 0, 1]) + os.urandom(64), bytes([0, 3, 1])],
         "config_file": [defaults, b'include = ["nope.toml"]\n'],
         "config_over_defaults": [b"[gains]\nk = 0.5\n", b'[service]\nclock = "lockstep"\n'],
