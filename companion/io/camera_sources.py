@@ -8,7 +8,8 @@ Sources, by the string (or int) naming them:
 - a device index (`0`, `"0"`) or a V4L2 path (`/dev/video0`), an `rtsp://` / `http(s)://` URL,
   or a video file (`flight.mp4`, `file:///...`, replayed):
   `companion.io.capture_source.CaptureSource` (cv2.VideoCapture), stamped on arrival and
-  mapped to the autopilot clock with the supplied `to_autopilot_s`.
+  mapped to the autopilot clock with the supplied `to_autopilot_s`. A camera (index or
+  /dev path) takes `?fourcc=MJPG` to ask for a pixel format: `/dev/video0?fourcc=MJPG`.
 
 Errors are `CameraSourceError` subclasses with messages that name the source: an unreadable
 camera (CameraOpenError), a frame of the wrong size (FrameSizeError), a corrupt stream
@@ -20,9 +21,9 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from urllib.parse import urlparse
+from urllib.parse import parse_qs, urlparse
 
-from companion.io.capture_source import CaptureSource, ToAutopilot
+from companion.io.capture_source import CaptureSource, ToAutopilot, check_fourcc
 from companion.io.frame_source import (
     FLAG_CLOCK_UNSYNCED,
     CameraOpenError,
@@ -60,6 +61,9 @@ def open_source(
     """
     if isinstance(source, bool) or not isinstance(source, (int, str)):
         raise CameraOpenError(f"camera source must be a URL, path or device index, got {source!r}")
+    fourcc = None
+    if isinstance(source, str) and _is_device(source.strip().partition("?")[0]):
+        source, fourcc = _device_options(source.strip())
     if isinstance(source, int) or source.strip().isdigit():
         index = int(source)
         if index < 0:
@@ -71,7 +75,7 @@ def open_source(
             )
         return CaptureSource(
             index, is_file=False, expected_size=expected_size, to_autopilot_s=to_autopilot_s,
-            latency_ms=latency_ms, open_timeout_s=connect_timeout_s,
+            latency_ms=latency_ms, open_timeout_s=connect_timeout_s, fourcc=fourcc,
         )
     text = source.strip()
     if not text:
@@ -97,7 +101,7 @@ def open_source(
             raise CameraOpenError(f"camera {path}: permission denied (add the user to 'video')")
         return CaptureSource(
             path, is_file=False, expected_size=expected_size, to_autopilot_s=to_autopilot_s,
-            latency_ms=latency_ms, open_timeout_s=connect_timeout_s,
+            latency_ms=latency_ms, open_timeout_s=connect_timeout_s, fourcc=fourcc,
         )
     file = Path(path)
     if not file.is_file():
@@ -108,3 +112,24 @@ def open_source(
         str(file), is_file=True, expected_size=expected_size, to_autopilot_s=to_autopilot_s,
         latency_ms=latency_ms, replay_realtime=replay_realtime, open_timeout_s=connect_timeout_s,
     )
+
+
+def _is_device(text: str) -> bool:
+    return text.isdigit() or text.startswith("/dev/")
+
+
+def _device_options(text: str) -> tuple[str, str | None]:
+    """A camera name and its options: "/dev/video0?fourcc=MJPG" -> ("/dev/video0", "MJPG");
+    CameraOpenError naming an unknown option or a bad value."""
+    base, _, query = text.partition("?")
+    options = parse_qs(query, keep_blank_values=True)
+    unknown = sorted(set(options) - {"fourcc"})
+    if unknown or (query and not options):
+        raise CameraOpenError(f"{text}: unknown camera option {unknown or query!r} (known: "
+                              "fourcc, e.g. /dev/video0?fourcc=MJPG)")
+    if "fourcc" not in options:
+        return base, None
+    try:
+        return base, check_fourcc(options["fourcc"][-1])
+    except ValueError as exc:
+        raise CameraOpenError(f"{text}: {exc}") from None

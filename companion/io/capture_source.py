@@ -8,6 +8,10 @@ arrival with the local monotonic clock and mapped to the autopilot clock in `rea
 caller's thread (the clock estimator is never touched from the reader thread), minus the
 configured latency; before the clock is known it is stamped on the local clock and flagged
 FLAG_CLOCK_UNSYNCED.
+
+`fourcc` asks a live camera for a pixel format, e.g. "MJPG": a USB 2 camera sends 640x480 at
+30 Hz and more only as MJPEG, which OpenCV decodes to BGR (docs/CAMERA.md "Transport: MJPEG").
+A camera that does not switch to it is an error naming what it delivers instead.
 """
 
 from __future__ import annotations
@@ -53,16 +57,21 @@ class CaptureSource(SourceBase):
         latency_ms: float = 0.0,
         replay_realtime: bool = False,
         open_timeout_s: float = 5.0,
+        fourcc: str | None = None,
     ) -> None:
         super().__init__(f"camera {target}", expected_size)
         if latency_ms < 0:
             raise ValueError(f"latency_ms must be >= 0, got {latency_ms}")
+        if fourcc is not None:
+            check_fourcc(fourcc)
         self.is_file = is_file
         self.to_autopilot_s = to_autopilot_s
         self.latency_s = latency_ms / 1000.0
         self._closed = False
         self._seq = 0
         self._cap = _open_capture(target, self.name, open_timeout_s)
+        if fourcc is not None:
+            _request_fourcc(self._cap, fourcc, self.name)
         self._threaded = not is_file or replay_realtime
         self._fps = float(self._cap.get(cv2.CAP_PROP_FPS) or 0.0)
         self._lock = threading.Lock()
@@ -169,3 +178,28 @@ def _open_capture(target: int | str, name: str, timeout_s: float) -> cv2.VideoCa
         raise CameraOpenError(f"{name}: cannot be opened (no such device, no permission, "
                               "unsupported format, or the stream does not answer)")
     return cap
+
+
+def check_fourcc(fourcc: str) -> str:
+    """`fourcc` if it is a four-character code (letters, digits, spaces), else ValueError."""
+    if len(fourcc) != 4 or not all(c.isascii() and (c.isalnum() or c == " ") for c in fourcc):
+        raise ValueError(f"fourcc must be 4 letters or digits, e.g. MJPG or YUYV, got {fourcc!r}")
+    return fourcc
+
+
+def fourcc_text(code: int) -> str:
+    """The four characters of an OpenCV FOURCC code (CAP_PROP_FOURCC), "" for none."""
+    text = int(code).to_bytes(4, "little").decode("ascii", "replace")
+    return "" if code == 0 else text
+
+
+def _request_fourcc(cap: cv2.VideoCapture, fourcc: str, name: str) -> None:
+    """Ask the capture for `fourcc` frames; CameraOpenError (capture released) if it
+    delivers another format."""
+    cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+    got = fourcc_text(int(cap.get(cv2.CAP_PROP_FOURCC)))
+    if got != fourcc:
+        cap.release()
+        raise CameraOpenError(
+            f"{name}: asked for {fourcc} frames but it delivers {got or 'an unknown format'} "
+            "(`v4l2-ctl --list-formats-ext` lists what a camera offers)")
