@@ -55,6 +55,7 @@ def test_ibvs_sim_runs_prints_where_to_connect_and_logs(tmp_path):
     (["--config", "/nonexistent/sim.toml"], "no such config file"),
     (["--speed", "-2"], "--speed must be a positive number"),
     (["--duration", "0"], "--duration must be a positive number"),
+    (["--frames-encoding", "h264"], "argument --frames-encoding: invalid choice: 'h264'"),
 ])
 def test_ibvs_sim_bad_input_is_a_clear_error(args, message):
     proc = _ibvs("sim", *args)
