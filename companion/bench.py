@@ -29,7 +29,7 @@ EXTRA_BENCHES = [
      "<= 2 ms median, <= 5 ms p99 at 640x480"),
     ("MAVLink link (companion)", "companion.link.bench", "bench_link", ""),
     ("frame transport (stand-in -> companion)", "sim.camera.bench", "bench_frame_transport", ""),
-    ("MJPEG transport: JPEG quality vs centroids, codec cost 640x480", "sim.camera.jpeg_bench",
+    ("MJPEG transport: JPEG quality vs centroids, codec cost 640x480", "companion.vision.jpeg_bench",
      "bench_jpeg_transport", ""),
     ("stand-in real-time factor", "sim.bench", "bench_standin", ">= 30x alone"),
     ("closed loop real-time factor, with each process's CPU per simulated second",

@@ -1,7 +1,7 @@
-"""One frame as one baseline JPEG image: the codec of the frame protocol's JPEG pixel format
-(docs/FRAME_PROTOCOL.md, "JPEG records"), OpenCV's libjpeg on both sides.
+"""One frame as one baseline JPEG image: the decoder of the frame protocol's JPEG pixel format
+(docs/FRAME_PROTOCOL.md, "JPEG records"), OpenCV's libjpeg. The stand-in, like a camera,
+has its own encoder (`sim/camera/frame_encoder.py`).
 
-`encode_jpeg` is what the stand-in sends (as a USB camera's MJPEG stream carries each frame);
 `decode_jpeg` turns a received record back into the BGR (or grey) array a raw record would
 have carried. Before decoding it reads the JPEG's own frame header (SOF) and refuses an image
 whose size differs from the record header's, which is not baseline, or whose data is cut
@@ -26,19 +26,6 @@ _SOS = 0xDA
 
 class JpegError(ValueError):
     """A payload that is not the baseline JPEG image its record header announced."""
-
-
-def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
-    """A BGR (H, W, 3) or grey (H, W) uint8 image as one baseline JPEG at `quality` (1-100).
-
-    Deterministic: the same pixels and quality give the same bytes (libjpeg's integer DCT).
-    """
-    if not 1 <= quality <= 100:
-        raise ValueError(f"JPEG quality must be 1..100, got {quality}")
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise JpegError(f"OpenCV could not encode a {image.shape} {image.dtype} image as JPEG")
-    return buf.tobytes()
 
 
 def jpeg_geometry(data: bytes | bytearray | memoryview) -> tuple[int, int, int, int]:

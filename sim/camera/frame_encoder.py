@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from companion.io.frame_protocol import (
@@ -26,9 +27,20 @@ from companion.io.frame_protocol import (
     pack_header,
     pixel_format_of,
 )
-from companion.io.jpeg_codec import JpegError, encode_jpeg
 
 ENCODINGS = ("raw", "mjpeg")
+
+
+def encode_jpeg(image: np.ndarray, quality: int) -> bytes | None:
+    """A BGR (H, W, 3) or grey (H, W) uint8 image as one baseline JPEG at `quality` (1-100),
+    as a camera's MJPEG encoder makes it; None if OpenCV cannot encode it.
+
+    Deterministic: the same pixels and quality give the same bytes (libjpeg's integer DCT).
+    """
+    if not 1 <= quality <= 100:
+        raise ValueError(f"JPEG quality must be 1..100, got {quality}")
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return buf.tobytes() if ok else None
 
 
 @dataclass(eq=False)
@@ -48,10 +60,7 @@ def jpeg_record(job: EncodeJob, quality: int) -> tuple[list[memoryview], bool]:
     which every reader accepts too."""
     image = job.image
     height, width = image.shape[:2]
-    try:
-        jpeg = encode_jpeg(image, quality)
-    except JpegError:
-        jpeg = None
+    jpeg = encode_jpeg(image, quality)
     if jpeg is not None and len(jpeg) <= jpeg_payload_limit(width, height):
         header = pack_header(job.seq, job.exposure_us, width, height, PIXEL_JPEG, job.flags,
                              len(jpeg))

@@ -15,8 +15,8 @@ import pytest
 from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
 from companion.io import frame_protocol as fp
 from companion.io.camera_sources import open_source
-from companion.io.jpeg_codec import JpegError, decode_jpeg, encode_jpeg
-from sim.camera.frame_encoder import EncodeJob, jpeg_record
+from companion.io.jpeg_codec import JpegError, decode_jpeg
+from sim.camera.frame_encoder import EncodeJob, encode_jpeg, jpeg_record
 from sim.camera.frame_server import FrameServer, FrameServerError
 from sim.camera.renderer import CameraRenderer
 from sim.config import FramesConfig, load_sim_config

@@ -93,7 +93,7 @@ def frame_stream_in_frame(data: bytes) -> None:
 
 
 def _jpeg_of(width: int, height: int) -> bytes:
-    from companion.io.jpeg_codec import encode_jpeg
+    from sim.camera.frame_encoder import encode_jpeg
 
     return encode_jpeg(np.full((height, width, 3), (40, 90, 200), np.uint8), 80)
 

@@ -18,11 +18,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from companion.io.jpeg_codec import decode_jpeg, encode_jpeg
+from companion.io.jpeg_codec import decode_jpeg
 from companion.vision.config import VisionConfig
 from companion.vision.tracker import BlobTracker
-from sim.camera.renderer import CameraRenderer
-from sim.config import load_sim_config
 
 QUALITIES = (70, 80, 85, 95)
 
@@ -53,6 +51,11 @@ def bench_jpeg_transport(n_poses: int = 24, seed: int = 0) -> dict:
     """{"q70": {...}, ...}: centroid_rms_vs_raw_px, centroid_rms_vs_truth_px, raw frames'
     raw_rms_vs_truth_px, kbytes_median, encode_median_ms, decode_median_ms, found (targets
     found in the decoded frames / in the raw ones)."""
+    # the stand-in's camera and encoder make the frames, as in a flight
+    from sim.camera.frame_encoder import encode_jpeg
+    from sim.camera.renderer import CameraRenderer
+    from sim.config import load_sim_config
+
     cfg = load_sim_config()
     cam, targets = cfg.camera, cfg.targets
     threads = cv2.getNumThreads()
@@ -75,6 +78,7 @@ def bench_jpeg_transport(n_poses: int = 24, seed: int = 0) -> dict:
             for image in frames:
                 t0 = time.perf_counter()
                 jpeg = encode_jpeg(image, quality)
+                assert jpeg is not None, "OpenCV encodes every rendered frame"
                 t1 = time.perf_counter()
                 decoded = decode_jpeg(jpeg, cam.width_px, cam.height_px)
                 t2 = time.perf_counter()
