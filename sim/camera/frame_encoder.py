@@ -21,12 +21,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from companion.io.frame_protocol import (
-    PIXEL_JPEG,
-    jpeg_payload_limit,
-    pack_header,
-    pixel_format_of,
-)
+from companion.io.frame_protocol import PIXEL_JPEG, jpeg_payload_limit, pack_header
 
 ENCODINGS = ("raw", "mjpeg")
 
@@ -45,12 +40,14 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes | None:
 
 @dataclass(eq=False)
 class EncodeJob:
-    """One published frame waiting for its record; `parts` (header, payload) once encoded."""
+    """One published frame waiting for its record; `parts` (header, payload) once encoded.
+    raw_header: its header as a raw frame (checked by `publish()`), should it be sent raw."""
 
     seq: int
     exposure_us: int
     image: np.ndarray = field(repr=False)
     flags: int
+    raw_header: bytes = field(repr=False)
     parts: list[memoryview] | None = None
 
 
@@ -65,9 +62,7 @@ def jpeg_record(job: EncodeJob, quality: int) -> tuple[list[memoryview], bool]:
         header = pack_header(job.seq, job.exposure_us, width, height, PIXEL_JPEG, job.flags,
                              len(jpeg))
         return [memoryview(header), memoryview(jpeg)], True
-    header = pack_header(job.seq, job.exposure_us, width, height, pixel_format_of(image),
-                         job.flags)
-    return [memoryview(header), memoryview(image).cast("B")], False
+    return [memoryview(job.raw_header), memoryview(image).cast("B")], False
 
 
 class FrameEncoder:

@@ -199,16 +199,15 @@ class FrameServer:
             seq = self._seq
         self._seq = int(seq) + 1
         flags = FLAG_LOCKSTEP if self.lockstep else 0
+        header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
         with self._lock:
             self.published += 1
             if not self._clients:  # nobody connected: counted, nothing to queue or wake
                 return int(seq)
             job, parts = None, None
             if self._encoder is not None:
-                job = EncodeJob(int(seq), int(exposure_us), image, flags)
+                job = EncodeJob(int(seq), int(exposure_us), image, flags, header)
             else:
-                header = pack_header(int(seq), int(exposure_us), image.shape[1],
-                                     image.shape[0], fmt, flags)
                 parts = [memoryview(header), memoryview(image).cast("B")]
             for client in list(self._clients.values()):
                 if client.dead:

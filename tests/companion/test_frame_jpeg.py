@@ -94,7 +94,8 @@ def test_the_same_seed_gives_the_same_bytes_on_the_wire():
     received = []
     for _ in range(2):
         image = _rendered(seed=7)
-        parts, is_jpeg = jpeg_record(EncodeJob(5, 1000, image, fp.FLAG_LOCKSTEP), 80)
+        raw_header = fp.pack_header(5, 1000, 640, 480, fp.PIXEL_BGR8, fp.FLAG_LOCKSTEP)
+        parts, is_jpeg = jpeg_record(EncodeJob(5, 1000, image, fp.FLAG_LOCKSTEP, raw_header), 80)
         assert is_jpeg
         expected = b"".join(bytes(p) for p in parts)
         with FrameServer(port=0, lockstep=True, encoding="mjpeg", jpeg_quality=80) as server:
