@@ -28,7 +28,7 @@ from companion.vision.detector import (
     validate_frame,
     window_around,
 )
-from companion.vision.pattern_fit import MAX_CANDIDATES, Candidate, best_assignment
+from companion.vision.pattern_fit import MAX_CANDIDATES, Assignment, Candidate, best_assignment
 
 
 @dataclass(frozen=True)
@@ -349,9 +349,16 @@ class BlobTracker:
             {n: [self._candidate(n, b.x_px, b.y_px, b.area_px2, cost) for cost, b in sized[n]]
              for n in sized},
             {n: self._candidate(n, d.x_px, d.y_px, d.area_px2) for n, d in found.items()})
+        alone = len(self.names) > 1 and len(fit.picks) + len(found) < 2
+        if alone:
+            # A lone blob of a target's colour may be anything: a target is taken from a full
+            # frame only beside another that confirms the pattern's scale and place.
+            fit = Assignment({}, fit.residual)
         for n in sized:
             if n in fit.picks:
                 picked[n] = sized[n][fit.picks[n]][1]
+            elif alone:
+                why[n] = "alone in view: no other target confirms it is the pattern"
             else:
                 why[n] = "no blob of its colour where the pattern puts it"
         # Position consistency: every pick must lie within the pattern's extent (in radii) of
