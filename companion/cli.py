@@ -25,6 +25,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "engage": ("companion.cli_commands.engage", "engage the visual servo in the running companion"),
     "disengage": ("companion.cli_commands.disengage", "disengage the visual servo"),
     "check": ("companion.cli_commands.check", "pre-flight check of link, streams, params, camera"),
+    "calibrate-colours": ("companion.cli_commands.calibrate_colours",
+                          "fit the targets' colour ranges from a camera or an image"),
     "signing": ("companion.cli_commands.signing", "MAVLink 2 signing: make a key, install it"),
     "plot": ("companion.plotting.command", "draw the paper's figures from a flight log"),
     "demo": ("sim.demo.command", "one-command demo: stand-in + companion, closed loop"),
