@@ -1,8 +1,9 @@
 """Pre-flight checks as pure functions: measurements in, findings in a pilot's words out.
 
 `ibvs check` (companion/cli_commands/check.py) gathers the measurements: the autopilot link,
-the stream rates, the parameters the companion depends on, the camera, its calibration and
-the blobs; these functions judge them. Nothing here does I/O, so every rule is unit-tested.
+the stream rates, the parameters the companion depends on, the camera, its calibration,
+the blobs and the margin of each target's colour range to its surroundings; these functions
+judge them. Nothing here does I/O, so every rule is unit-tested.
 
 Parameters and why they matter (see deploy/README.md for the values to set):
 
@@ -38,6 +39,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from companion.dialect import Dialect
+from companion.vision.colour_calibration import TargetMargin, assess, describe_margin
 
 Severity = Literal["ok", "warn", "fail"]
 
@@ -56,7 +58,7 @@ PX4_OBL_ACTIONS = {0: "Position", 1: "Altitude", 2: "Manual/Stabilized", 3: "Ret
 
 @dataclass(frozen=True)
 class Finding:
-    area: str  # "link", "streams", "params", "camera", "calibration", "blobs"
+    area: str  # "link", "streams", "params", "camera", "calibration", "blobs", "colours"
     severity: Severity
     message: str  # what is the case, in words a pilot understands
     fix: str = ""  # what to do about it
@@ -342,3 +344,26 @@ def check_blobs(best_found: int, n_targets: int, required: int, summary: str) ->
     return [Finding("blobs", "fail", f"{summary}; {required} needed to fly",
                     "put the pattern in view, check the lighting and vision colour ranges")]
 
+
+
+COLOUR_FIX = ("run `ibvs calibrate-colours --out FILE` with the pattern in view under this "
+              "light and include FILE in the companion config (docs/CAMERA.md)")
+
+
+def check_colours(margins: Sequence[TargetMargin],
+                  not_located: Mapping[str, str]) -> list[Finding]:
+    """One line per target: its colour range's margin to its own pixels, the floor and the
+    other blobs in view (judged by companion.vision.colour_calibration.assess)."""
+    out = []
+    for m in margins:
+        verdict = assess(m)
+        if verdict.severity == "ok":
+            out.append(Finding("colours", "ok", describe_margin(m)))
+        else:
+            out.append(Finding("colours", verdict.severity, "; ".join(verdict.problems),
+                               COLOUR_FIX))
+    for name, why in not_located.items():
+        out.append(Finding("colours", "warn",
+                           f"{name}: not located in view{f' ({why})' if why else ''}, its "
+                           "colour margin is not measured", "put the whole pattern in view"))
+    return out

@@ -199,12 +199,21 @@ def print_table(margins: list[Any], verdicts: dict[str, Any]) -> None:
                       f"{r.val_min:.0f}", f"{m.own_inside:.1%}",
                       f"{m.floor.fraction_inside:.3%}", gap(m.floor.hue_gap_deg, ""),
                       gap(m.floor.sat_gap, ""), verdicts[m.name].severity.upper())
-    Console(soft_wrap=True).print(table)
+    console = Console()
+    if not console.is_terminal:  # a pipe or a log: wide enough for every column
+        console = Console(width=110)
+    console.print(table)
 
 
 def calibrate(args: argparse.Namespace) -> int:
     from companion.vision.colour_calibration import ColourFitError, assess
-    from companion.vision.colour_survey import expected_hues, fit_ranges, measure, pool, survey_frame
+    from companion.vision.colour_survey import (
+        expected_hues,
+        fit_ranges,
+        measure,
+        pool,
+        survey_frame,
+    )
 
     if args.frames < 1 or not args.timeout > 0 or not 0.0 < args.coverage < 1.0:
         raise CalibrationFailed(EXIT_USAGE, "--frames must be >= 1, --timeout > 0 and "

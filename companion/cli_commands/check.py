@@ -1,6 +1,6 @@
 """`ibvs check`: the pre-flight check. Link, streams and their rates, the autopilot parameters
-the companion depends on, the camera, its calibration and the blobs; prints what is wrong in
-words a pilot understands (the judging rules are in companion/preflight.py).
+the companion depends on, the camera, its calibration, the blobs and the margin of each
+target's colour range to what surrounds it; prints what is wrong in words a pilot understands (the judging rules are in companion/preflight.py).
 
 With a companion running (and no --connect) the link part goes through its control socket:
 its measured stream rates and parameter reads. The camera part always opens the camera
@@ -209,6 +209,7 @@ def camera_checks(cfg: Any, config_path: str | None, source: str, frames_wanted:
                                        camera.rate_hz)
     if images:
         findings += blob_checks(cfg, images, expected)
+        findings += colour_checks(cfg, images)
     return findings
 
 
@@ -228,6 +229,42 @@ def blob_checks(cfg: Any, images: list, size: tuple[int, int]) -> list[Finding]:
         return [Finding("blobs", "fail", f"blob detection failed: {exc}")]
     assert best is not None
     return preflight.check_blobs(best.n_found, len(best.targets), best.required, best.summary())
+
+
+def colour_checks(cfg: Any, images: list) -> list[Finding]:
+    """The configured colour ranges' margins to the targets' own pixels, the floor and other
+    blobs in these frames (companion/vision/colour_calibration.py, as calibrate-colours)."""
+    try:
+        import cv2
+
+        from companion.vision.colour_calibration import ColourRange
+        from companion.vision.colour_survey import (
+            HUE_SCALE,
+            expected_hues,
+            measure,
+            pool,
+            survey_frame,
+        )
+        from companion.vision.detector import colour_specs
+    except ImportError as exc:
+        return [Finding("colours", "fail", f"vision support missing ({exc})")]
+    try:
+        specs = colour_specs(cfg.targets, cfg.vision)
+    except Exception as exc:  # ConfigError names the target and key
+        return [Finding("colours", "fail", f"colour ranges: {exc}")]
+    rgb = cfg.vision.channel_order == "rgb"
+    frames = [cv2.cvtColor(im, cv2.COLOR_RGB2BGR) if rgb else im
+              for im in images if im.ndim == 3 and im.shape[2] == 3]
+    if not frames:
+        return [Finding("colours", "fail", "the camera gives grey frames: no colours to check")]
+    names = [s.name for s in specs]
+    hues = expected_hues(cfg.targets)
+    pooled = pool([survey_frame(f, cfg.targets, hues, cfg.vision.acquire_area_ratio)
+                   for f in frames], names)
+    ranges = {s.name: ColourRange(s.hue * HUE_SCALE, s.hue_tol * HUE_SCALE,
+                                  s.sat_min, s.val_min) for s in specs}
+    not_located = {n: pooled.missing.get(n, "") for n in names if n not in pooled.targets}
+    return preflight.check_colours(measure(pooled, ranges), not_located)
 
 
 # ------------------------------------------------------------------------------- main
