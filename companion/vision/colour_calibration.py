@@ -16,10 +16,10 @@ range holds at least `coverage` of the pixels it was fitted on; then the margins
 (`FitMargins`) widen it for what one set of frames does not show (noise in other frames, a
 slightly different distance or angle, the detector's 1.4-degree hue steps).
 
-The margin (`clearance`): how far the range's edge is from the pixels around it, after leaving
-out the nearest 0.1 % of them (a few noisy pixels never make a blob): in hue, among those
-bright enough and (nearly) saturated enough to be inside but for their hue; in saturation,
-among those bright enough and of (nearly) the range's hue. `assess` turns a target's margins into ok / warn / fail
+The margin (`clearance`): how far the range's edges are from the pixels around it, after
+leaving out the nearest 0.1 % of them (a few noisy pixels never make a blob): the nearest
+remaining pixel's distance outside the hue edge and below `sat_min`, each measured in its
+warning band (`Thresholds`), the larger of the two deciding which pixel is nearest. `assess` turns a target's margins into ok / warn / fail
 with the reasons, the one judgement both commands print.
 """
 
@@ -131,7 +131,7 @@ def fit_range(pixels: np.ndarray, coverage: float = 0.99,
             "this is not one colour (a grey or mixed target?)")
     dev = np.sort(hue_difference_deg(p[:, 0], mean))
     lo, hi = _low_quantile(dev, part / 2), -_low_quantile(np.sort(-dev), part / 2)
-    spread = (hi - lo) / 2.0
+    spread = (hi - lo) / 2.0 + 1e-7  # + float slack: the extreme pixels stay on the edge
     tol = spread + margins.hue_deg
     if tol > MAX_HUE_TOL_DEG:
         raise ColourFitError(
@@ -173,40 +173,39 @@ def separate(fits: dict[str, FittedRange], min_gap_deg: float = 0.5) -> dict[str
 
 @dataclass(frozen=True)
 class Clearance:
-    """How far a range's edge is from a set of surrounding pixels (inf: none near at all)."""
+    """How far a range's edge is from a set of surrounding pixels: the nearest of them after
+    leaving out the nearest 0.1 %, its distance outside the hue edge and below `sat_min`
+    (negative: within the range along that axis), and that distance in warning bands
+    (`nearness` < 1: within `hue_band_deg` and `sat_band` of the range at once). inf: no
+    pixel bright enough to matter."""
 
     pixels: int
     fraction_inside: float  # of the surrounding pixels, inside the range
-    hue_gap_deg: float  # to the nearest 99.9 % of those saturated and bright enough
-    sat_gap: float  # levels, to the nearest 99.9 % of those of the range's hue and bright enough
-
-
-def _gap(distances: np.ndarray, total: int, ignored: float) -> float:
-    """The distance beyond which all but `ignored` of `total` pixels lie (inf if fewer than
-    that many are candidates at all)."""
-    k = int(math.floor(ignored * total))
-    if len(distances) <= k:
-        return math.inf
-    return float(np.partition(distances, k)[k])
+    hue_gap_deg: float
+    sat_gap: float
+    nearness: float
 
 
 def clearance(rng: ColourRange, pixels: np.ndarray, hue_band_deg: float = 8.0,
               sat_band: float = 30.0, ignored: float = IGNORED_FRACTION) -> Clearance:
-    """The margin between `rng` and the surrounding `pixels` (module doc). A pixel counts
-    towards the hue gap when its saturation is within `sat_band` of the range (or above),
-    and towards the saturation gap when its hue is within `hue_band_deg` of the range, so a
-    pixel just outside both edges (a corner) is not overlooked."""
+    """The margin between `rng` and the surrounding `pixels` (module doc). A pixel's distance
+    to the range is the larger of its hue and saturation distances outside the edges, each in
+    its band, so a pixel just outside both edges (a corner) counts as near."""
     p = _as_pixels(pixels)
     n = len(p)
-    if n == 0:
-        return Clearance(0, 0.0, math.inf, math.inf)
     hue_out = np.abs(hue_difference_deg(p[:, 0], rng.hue_deg)) - rng.hue_tol_deg
-    bright = p[:, 2] >= rng.val_min
     sat_out = rng.sat_min - p[:, 1]
+    bright = p[:, 2] >= rng.val_min
     inside = (hue_out <= 0) & (sat_out <= 0) & bright
-    return Clearance(n, float(np.count_nonzero(inside)) / n,
-                     _gap(hue_out[bright & (sat_out <= sat_band)], n, ignored),
-                     _gap(sat_out[bright & (hue_out <= hue_band_deg)], n, ignored))
+    dist = np.maximum(hue_out / hue_band_deg, sat_out / sat_band)[bright]
+    k = int(math.floor(ignored * n))
+    if len(dist) <= k:
+        return Clearance(n, float(np.count_nonzero(inside)) / max(n, 1), math.inf, math.inf,
+                         math.inf)
+    nearest = int(np.argpartition(dist, k)[k])
+    i = int(np.flatnonzero(bright)[nearest])
+    return Clearance(n, float(np.count_nonzero(inside)) / n, float(hue_out[i]),
+                     float(sat_out[i]), float(dist[nearest]))
 
 
 # ------------------------------------------------------------------------------ judgement
@@ -216,9 +215,11 @@ def clearance(rng: ColourRange, pixels: np.ndarray, hue_band_deg: float = 8.0,
 class Thresholds:
     """Where a margin becomes a warning or a failure.
 
-    hue_gap_deg: 8 degrees: a change of light from daylight to warm indoor lamps moves a
-        saturated colour's hue by about that much (docs/CAMERA.md "Colour calibration").
-    sat_gap: 30 levels: the same change of light lifts a grey floor's saturation by more.
+    hue_gap_deg, sat_gap: the warning bands. Surrounding pixels within 8 degrees of hue and
+        30 levels of saturation of a range's edges at once are too close: a change of light
+        from daylight to warm indoor lamps moves a saturated colour's hue by about 8 degrees
+        and lifts a grey floor's saturation by more than 30 levels (docs/CAMERA.md "Colour
+        calibration").
     floor_inside: more than 0.1 % of the floor inside a range is no longer noise: the
         detector segments floor as target.
     own_warn, own_fail: the fraction of a target's own pixels inside its range below which the
@@ -278,8 +279,15 @@ class Verdict:
     problems: tuple[str, ...]  # what is too close, in words, naming the target
 
 
-def _fmt_gap(gap: float, unit: str) -> str:
-    return "none near" if math.isinf(gap) else f"{gap:.0f}{unit}"
+def _where(c: Clearance) -> str:
+    """Where the nearest surrounding pixels are, in words."""
+    if math.isinf(c.nearness):
+        return "none near"
+    hue = (f"{c.hue_gap_deg:.1f} deg outside the hue range" if c.hue_gap_deg > 0
+           else "inside the hue range")
+    sat = (f"{c.sat_gap:.0f} levels below sat_min" if c.sat_gap > 0
+           else "saturated enough")
+    return f"{hue}, {sat}"
 
 
 def assess(m: TargetMargin, th: Thresholds | None = None) -> Verdict:
@@ -294,24 +302,17 @@ def assess(m: TargetMargin, th: Thresholds | None = None) -> Verdict:
     if m.floor.fraction_inside > th.floor_inside:
         fails.append(f"{m.name}: {m.floor.fraction_inside:.2%} of the floor falls in its range "
                      "(the floor is seen as the target)")
-    else:
-        if m.floor.hue_gap_deg < th.hue_gap_deg:
-            warns.append(f"{m.name}: the floor is too close in hue "
-                         f"({m.floor.hue_gap_deg:.1f} deg from the range's edge, "
-                         f"< {th.hue_gap_deg:g})")
-        if m.floor.sat_gap < th.sat_gap:
-            warns.append(f"{m.name}: the floor is too close in saturation "
-                         f"({m.floor.sat_gap:.0f} levels below sat_min, < {th.sat_gap:g})")
+    elif m.floor.nearness < 1.0:
+        warns.append(f"{m.name}: the floor is too close to its range (the nearest 99.9 % of it: "
+                     f"{_where(m.floor)})")
     for b in m.lookalikes:
         c = b.clearance
         where = f"a look-alike blob at ({b.x_px:.0f}, {b.y_px:.0f}) ({b.area_px} px)"
         if c.fraction_inside >= th.lookalike_inside:
             warns.append(f"{m.name}: {where} has {c.fraction_inside:.0%} of its pixels in "
                          "the target's range")
-        elif c.hue_gap_deg < th.hue_gap_deg or c.sat_gap < th.sat_gap:
-            warns.append(f"{m.name}: {where} is close to the target's colour (hue "
-                         f"{_fmt_gap(c.hue_gap_deg, ' deg')}, saturation "
-                         f"{_fmt_gap(c.sat_gap, ' levels')} from the range)")
+        elif c.nearness < 1.0:
+            warns.append(f"{m.name}: {where} is close to the target's colour ({_where(c)})")
     if fails:
         return Verdict("fail", tuple(fails + warns))
     return Verdict("warn" if warns else "ok", tuple(warns))
@@ -321,7 +322,5 @@ def describe_margin(m: TargetMargin) -> str:
     """One line: the range and its margins to the floor."""
     r = m.range
     return (f"{m.name}: hue {r.hue_deg:.1f}+-{r.hue_tol_deg:.1f} deg, sat >= {r.sat_min:.0f}, "
-            f"val >= {r.val_min:.0f}; {m.own_inside:.0%} of its pixels inside; floor "
-            f"{_fmt_gap(m.floor.hue_gap_deg, ' deg')} of hue, "
-            f"{_fmt_gap(m.floor.sat_gap, ' levels')} of saturation clear, "
-            f"{m.floor.fraction_inside:.3%} inside")
+            f"val >= {r.val_min:.0f}; {m.own_inside:.0%} of its pixels inside; nearest floor: "
+            f"{_where(m.floor)}; {m.floor.fraction_inside:.3%} of the floor inside")
