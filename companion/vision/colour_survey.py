@@ -162,6 +162,8 @@ def _assign(blobs: list[BlobPixels], targets: TargetsConfig, hues: dict[str, flo
         if near:
             eligible[name] = [i for _, _, i in near[:_MAX_CANDIDATES_PER_TARGET]]
     found = [n for n in names if n in eligible]
+    if not found:
+        return {}
     pattern = targets.points_inertial()[[names.index(n) for n in found], :2]
     best, best_cost = {}, (math.inf, math.inf)
     for combo in itertools.product(*(eligible[n] for n in found)):
