@@ -1,6 +1,7 @@
 """`ibvs check`: the pre-flight check. Link, streams and their rates, the autopilot parameters
 the companion depends on, the camera, its calibration, the blobs and the margin of each
-target's colour range to what surrounds it; prints what is wrong in words a pilot understands (the judging rules are in companion/preflight.py).
+target's colour range to what surrounds it; prints what is wrong in words a pilot
+understands (the judging rules are in companion/preflight.py).
 
 With a companion running (and no --connect) the link part goes through its control socket:
 its measured stream rates and parameter reads. The camera part always opens the camera
