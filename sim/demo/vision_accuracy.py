@@ -39,10 +39,14 @@ MIN_VISIBLE_FRACTION = 0.999
 class TruthCentroid:
     seq: int
     target: str
-    u_px: float
-    v_px: float
+    u_px: float | None  # None: the disc is not in this frame
+    v_px: float | None
     radius_px: float
     visible_fraction: float
+
+
+def _optional(text: str) -> float | None:
+    return float(text) if text.strip() else None
 
 
 def read_centroid_truth(path: str | Path) -> list[TruthCentroid]:
@@ -50,8 +54,9 @@ def read_centroid_truth(path: str | Path) -> list[TruthCentroid]:
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     try:
-        return [TruthCentroid(int(r["seq"]), r["target"], float(r["u_px"]), float(r["v_px"]),
-                              float(r["radius_px"]), float(r["visible_fraction"]))
+        return [TruthCentroid(int(r["seq"]), r["target"], _optional(r["u_px"]),
+                              _optional(r["v_px"]), float(r["radius_px"]),
+                              float(r["visible_fraction"]))
                 for r in rows]
     except (KeyError, ValueError) as exc:
         raise ValueError(f"{path}: not a centroid-truth file ({exc})") from exc
@@ -122,18 +127,27 @@ def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid
         every = True
         for i, name in enumerate(target_names):
             disc = discs.get(name)
-            if disc is None or disc.visible_fraction < MIN_VISIBLE_FRACTION:
+            if disc is None:
+                continue
+            u, v = (centroids[i] if centroids is not None else (None, None))
+            seen = u is not None and v is not None and math.isfinite(u) and math.isfinite(v)
+            if disc.u_px is None or disc.v_px is None:
+                wrong += seen  # found where the stand-in showed no such disc
+                continue
+            error = math.hypot(u - disc.u_px, v - disc.v_px) if seen else math.nan
+            if seen and error > WRONG_ASSOCIATION_PX:
+                wrong += 1  # counted whether or not the disc was wholly in view
+                if disc.visible_fraction >= MIN_VISIBLE_FRACTION:
+                    shown += 1
+                    every = False
+                continue
+            if disc.visible_fraction < MIN_VISIBLE_FRACTION:
                 continue
             shown += 1
-            u, v = (centroids[i] if centroids is not None else (None, None))
-            if u is None or v is None or not (math.isfinite(u) and math.isfinite(v)):
+            if not seen:
                 every = False
                 continue
             found += 1
-            error = math.hypot(u - disc.u_px, v - disc.v_px)
-            if error > WRONG_ASSOCIATION_PX:
-                wrong += 1
-                continue
             (large if disc.radius_px >= SMALL_RADIUS_PX else small).append(error)
         all_found += every
     errors = large + small

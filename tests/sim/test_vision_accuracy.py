@@ -33,7 +33,7 @@ def test_a_missing_disc_and_a_far_detection_are_counted_not_averaged():
     truth = _truth(5)
     records = [{"kind": "frame", "seq": 5, "centroids_px": [[None, None], [210.0, 50.0]]}]
     acc = vision_accuracy(records, truth, NAMES)
-    assert acc.discs_shown == 2 and acc.discs_found == 1 and acc.frames_all_found == 0
+    assert acc.discs_shown == 2 and acc.discs_found == 0 and acc.frames_all_found == 0
     assert acc.wrong_associations == 1  # 10 px from its disc: another blob
     assert math.isnan(acc.rms_small_px) and acc.as_dict()["rms_px_radius_lt_4"] is None
 
@@ -44,6 +44,15 @@ def test_discs_cut_by_the_border_and_frames_without_truth_are_not_scored():
                {"kind": "frame", "seq": 4, "centroids_px": [[0.0, 0.0], [0.0, 0.0]]}]
     acc = vision_accuracy(records, truth, NAMES)
     assert acc.frames == 1 and acc.discs_shown == 1 and acc.frames_all_found == 1
+
+
+def test_a_detection_where_the_stand_in_showed_no_disc_is_a_wrong_association(tmp_path):
+    path = tmp_path / "centroids.csv"
+    path.write_text("seq,exposure_us,target,u_px,v_px,radius_px,visible_fraction\n"
+                    "7,280000,red,,,5.0,0.0\n7,280000,green,210.0,50.0,5.0,1.0\n")
+    records = [{"kind": "frame", "seq": 7, "centroids_px": [[30.0, 40.0], [210.1, 50.0]]}]
+    acc = vision_accuracy(records, read_centroid_truth(path), NAMES)
+    assert acc.wrong_associations == 1 and acc.discs_shown == 1 and acc.discs_found == 1
 
 
 def test_a_record_with_the_wrong_number_of_targets_is_refused():
