@@ -199,4 +199,12 @@ def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envel
     truth = read_truth(truth_csv)
     log = read_companion_log(flight_log)
     t_end = plan.times.get("servo_end") or plan.times.get("done")
-    return summarize(truth, log, t_end=t_end, envelope=envelope)
+    summary = summarize(truth, log, t_end=t_end, envelope=envelope)
+    centroids_csv = truth_csv.parent / "centroids.csv"
+    if centroids_csv.exists():
+        from sim.demo.vision_accuracy import read_centroid_truth, target_order, vision_accuracy
+
+        rows = read_centroid_truth(centroids_csv)
+        frames = (r for r in log.records if r.get("kind") == "frame")
+        summary["vision"] = vision_accuracy(frames, rows, target_order(rows)).as_dict()
+    return summary

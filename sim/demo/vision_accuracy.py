@@ -62,6 +62,20 @@ def read_centroid_truth(path: str | Path) -> list[TruthCentroid]:
         raise ValueError(f"{path}: not a centroid-truth file ({exc})") from exc
 
 
+def target_order(truth: Iterable[TruthCentroid]) -> list[str]:
+    """The targets in the order of the truth's first frame: the stand-in writes them in
+    `[targets]` order, the order of the companion's `centroids_px` in the same flight."""
+    names: list[str] = []
+    first = None
+    for row in truth:
+        if first is None:
+            first = row.seq
+        if row.seq != first:
+            break
+        names.append(row.target)
+    return names
+
+
 @dataclass(frozen=True)
 class VisionAccuracy:
     frames: int  # frames the companion processed that have a truth row

@@ -6,7 +6,12 @@ import math
 
 import pytest
 
-from sim.demo.vision_accuracy import TruthCentroid, read_centroid_truth, vision_accuracy
+from sim.demo.vision_accuracy import (
+    TruthCentroid,
+    read_centroid_truth,
+    target_order,
+    vision_accuracy,
+)
 
 NAMES = ("red", "green")
 
@@ -51,7 +56,9 @@ def test_a_detection_where_the_stand_in_showed_no_disc_is_a_wrong_association(tm
     path.write_text("seq,exposure_us,target,u_px,v_px,radius_px,visible_fraction\n"
                     "7,280000,red,,,5.0,0.0\n7,280000,green,210.0,50.0,5.0,1.0\n")
     records = [{"kind": "frame", "seq": 7, "centroids_px": [[30.0, 40.0], [210.1, 50.0]]}]
-    acc = vision_accuracy(records, read_centroid_truth(path), NAMES)
+    rows = read_centroid_truth(path)
+    assert target_order(rows) == list(NAMES)
+    acc = vision_accuracy(records, rows, NAMES)
     assert acc.wrong_associations == 1 and acc.discs_shown == 1 and acc.discs_found == 1
 
 
