@@ -33,10 +33,13 @@ import numpy as np
 AFFINE_TOLERANCE = 0.06
 SIMILARITY_TOLERANCE = 0.3
 # Two points fit any similarity: they are judged by scale instead. The image distance over
-# the floor distance must agree with the scale the blobs' sizes give (px per floor unit)
-# within this factor; a fisheye compresses distances and sizes alike near a point, so the
-# true pair stays within ~1.2 over the sweep's views, while a look-alike a metre away from a
-# 0.35 m pair is off by three or more.
+# the floor distance must lie within the range of scales the blobs' shapes give (a disc's
+# image is an ellipse whose axes are the local scales of the floor-to-image map, each over
+# the disc's radius on the floor), widened by this factor for the map's change between the
+# two blobs; a blob too small to have a measured shape gets its size's scale widened by
+# PAIR_SCALE_TOLERANCE instead. A look-alike a metre from a pair 0.35 m apart is off by
+# about three.
+PAIR_SHAPE_MARGIN = 1.3
 PAIR_SCALE_TOLERANCE = 1.6
 # At most this many candidates per target are combined (the best by size): 4 targets x
 # (3 candidates + none) is 256 assignments, a few milliseconds, only on reacquisition.
@@ -46,13 +49,27 @@ MAX_CANDIDATES = 3
 @dataclass(frozen=True)
 class Candidate:
     """A blob that may be one target: its centroid (px), how far its size is from the
-    expected one (0 = as expected; |log| of the area ratio) and the image scale its size
-    implies (its radius in px over the target's radius on the floor; nan: unknown)."""
+    expected one (0 = as expected; |log| of the area ratio) and the range of image scales
+    its shape implies (px per floor unit along its ellipse's minor and major axes; nan:
+    unknown)."""
 
     x_px: float
     y_px: float
     size_cost: float = 0.0
-    scale_px_per_m: float = math.nan
+    scale_lo: float = math.nan
+    scale_hi: float = math.nan
+
+    @classmethod
+    def of_blob(cls, x_px: float, y_px: float, radius_px: float, aspect: float | None,
+                radius_floor: float, size_cost: float = 0.0) -> Candidate:
+        """From a blob's centroid, its equivalent radius and its axis ratio (None: too small
+        to measure), for a target of `radius_floor` on the floor."""
+        scale = radius_px / radius_floor
+        if aspect is None or not aspect >= 1.0:
+            spread = PAIR_SCALE_TOLERANCE
+        else:
+            spread = math.sqrt(aspect) * PAIR_SHAPE_MARGIN
+        return cls(x_px, y_px, size_cost, scale / spread, scale * spread)
 
 
 @dataclass(frozen=True)
@@ -86,18 +103,20 @@ def assignment_residual(floor_xy: np.ndarray, image_xy: np.ndarray, extent: floa
                         scales: np.ndarray | None = None) -> float:
     """How far the points are from fitting the layout, in units of the tolerance (accepted
     up to 1): three points or more, the fit's largest residual over the layout's extent in
-    the image; two, the log of their distance's scale against their sizes' (`scales`, px per
-    floor unit; not judged without them); one, 0. inf for a degenerate (collapsed) fit."""
+    the image; two, how far their distance's scale is outside the range their shapes give
+    (`scales`: (2, 2) lo, hi per point in px per floor unit; not judged without them), as a
+    log over the log of PAIR_SCALE_TOLERANCE; one, 0. inf for a degenerate (collapsed) fit."""
     n = len(floor_xy)
     if n == 2:
         floor_d = float(np.linalg.norm(floor_xy[1] - floor_xy[0]))
         if scales is None or not np.all(np.isfinite(scales)) or floor_d <= 0:
             return 0.0
-        size_scale = float(np.mean(scales))
-        image_d = float(np.linalg.norm(image_xy[1] - image_xy[0]))
-        if not (size_scale > 0 and image_d > 0):
+        lo, hi = float(np.min(scales[:, 0])), float(np.max(scales[:, 1]))
+        image_scale = float(np.linalg.norm(image_xy[1] - image_xy[0])) / floor_d
+        if not (lo > 0 and image_scale > 0):
             return math.inf
-        return abs(math.log(image_d / floor_d / size_scale)) / math.log(PAIR_SCALE_TOLERANCE)
+        outside = max(math.log(lo / image_scale), math.log(image_scale / hi), 0.0)
+        return outside / math.log(PAIR_SCALE_TOLERANCE) + (0.0 if outside == 0.0 else 1.0)
     if n < 3:
         return 0.0
     residuals, scale = _fit_residuals(floor_xy, image_xy)
@@ -138,7 +157,8 @@ def best_assignment(layout: Mapping[str, Sequence[float]],
         residual = assignment_residual(
             np.asarray([layout[n] for n in chosen], np.float64).reshape(-1, 2),
             np.asarray([(c.x_px, c.y_px) for c in chosen.values()], np.float64).reshape(-1, 2),
-            extent, np.asarray([c.scale_px_per_m for c in chosen.values()], np.float64))
+            extent, np.asarray([(c.scale_lo, c.scale_hi) for c in chosen.values()],
+                               np.float64).reshape(-1, 2))
         if residual > 1.0:
             continue
         cost = residual + sum(candidates[n][i].size_cost for n, i in picks.items())

@@ -44,6 +44,7 @@ class TargetDetection:
     source: str = "none"  # "window" (tracked), "full" (full-frame search) or "none"
     reason: str = ""  # why it is missing (empty when found)
     window: Rect | None = None  # the search window used this frame, if any
+    aspect: float | None = None  # the blob's axis ratio (None: too small to measure)
 
     @property
     def centroid_px(self) -> tuple[float, float] | None:
@@ -278,10 +279,10 @@ class BlobTracker:
             return True
         return 1.0 / ratio <= area / ref <= ratio
 
-    def _candidate(self, name: str, x: float, y: float, area: float, size_cost: float = 0.0
-                   ) -> Candidate:
-        scale = math.sqrt(max(area, 0.0) / math.pi) / self._radius_m[name]
-        return Candidate(x, y, size_cost, scale)
+    def _candidate(self, name: str, x: float, y: float, area: float, aspect: float | None,
+                   size_cost: float = 0.0) -> Candidate:
+        return Candidate.of_blob(x, y, math.sqrt(max(area, 0.0) / math.pi), aspect,
+                                 self._radius_m[name], size_cost)
 
     def _misfits(self, found: dict[str, TargetDetection]) -> list[str]:
         """Tracked targets that do not fit the layout with the others (a track that slid
@@ -289,7 +290,8 @@ class BlobTracker:
         stays. One fit per frame when all is well."""
         if len(found) < 2:
             return []
-        cands = {n: self._candidate(n, d.x_px, d.y_px, d.area_px2) for n, d in found.items()}
+        cands = {n: self._candidate(n, d.x_px, d.y_px, d.area_px2, d.aspect)
+                 for n, d in found.items()}
         if best_assignment(self._layout, {}, cands).residual <= 1.0:
             return []
         fit = best_assignment(self._layout, {n: [c] for n, c in cands.items()})
@@ -346,9 +348,11 @@ class BlobTracker:
         # away from the pattern leaves a residual no plane map of the floor takes up.
         fit = best_assignment(
             self._layout,
-            {n: [self._candidate(n, b.x_px, b.y_px, b.area_px2, cost) for cost, b in sized[n]]
+            {n: [self._candidate(n, b.x_px, b.y_px, b.area_px2, b.aspect, cost)
+                 for cost, b in sized[n]]
              for n in sized},
-            {n: self._candidate(n, d.x_px, d.y_px, d.area_px2) for n, d in found.items()})
+            {n: self._candidate(n, d.x_px, d.y_px, d.area_px2, d.aspect)
+             for n, d in found.items()})
         alone = len(self.names) > 1 and len(fit.picks) + len(found) < 2
         if alone:
             # A lone blob of a target's colour may be anything: a target is taken from a full
@@ -392,7 +396,7 @@ class BlobTracker:
         tr.x, tr.y, tr.area, tr.t = blob.x_px, blob.y_px, blob.area_px2, t
         tr.misses, tr.alive = 0, True
         return TargetDetection(name, True, blob.x_px, blob.y_px, blob.area_px2, blob.confidence,
-                               source, "", window)
+                               source, "", window, blob.aspect)
 
     def _miss(self, name: str) -> None:
         tr = self._tracks[name]

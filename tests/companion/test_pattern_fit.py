@@ -15,6 +15,7 @@ from companion.core.disc_projection import project_targets
 from companion.vision.pattern_fit import (
     AFFINE_TOLERANCE,
     PAIR_SCALE_TOLERANCE,
+    PAIR_SHAPE_MARGIN,
     Candidate,
     assignment_residual,
     best_assignment,
@@ -89,15 +90,20 @@ def test_a_collapsed_fit_is_refused():
     assert assignment_residual(floor, np.zeros((3, 2)), 1.0) == math.inf
 
 
-@given(st.floats(20, 2000), st.floats(0.2, 5.0), st.floats(-math.pi, math.pi))
-def test_two_points_are_judged_by_the_scale_their_sizes_give(scale, stretch, angle):
-    """Two discs 0.35 m apart; their sizes say `scale` px/m; the image distance is `stretch`
-    times what that scale implies: accepted within PAIR_SCALE_TOLERANCE, refused beyond."""
+@given(st.floats(20, 2000), st.floats(0.2, 5.0), st.floats(-math.pi, math.pi),
+       st.one_of(st.none(), st.floats(1.0, 4.0)))
+def test_two_points_are_judged_by_the_scales_their_shapes_give(scale, stretch, angle, aspect):
+    """Two discs 0.35 m apart whose sizes say `scale` px/m (and their shapes `aspect`); the
+    image distance is `stretch` times what that scale implies: accepted within the range of
+    scales the shapes allow, refused beyond it."""
     floor = np.array([[0.25, 0.0], [0.0, 0.25]])
     d = math.dist(floor[0], floor[1]) * scale * stretch
     image = np.array([[100.0, 100.0], [100.0 + d * math.cos(angle), 100.0 + d * math.sin(angle)]])
-    residual = assignment_residual(floor, image, 0.5, np.array([scale, scale]))
-    assert (residual <= 1.0) == (1 / PAIR_SCALE_TOLERANCE <= stretch <= PAIR_SCALE_TOLERANCE) \
-        or abs(abs(math.log(stretch)) - math.log(PAIR_SCALE_TOLERANCE)) < 1e-9
+    a, b = (Candidate.of_blob(*p, scale * 0.06, aspect, 0.06) for p in image)
+    residual = assignment_residual(floor, image, 0.5,
+                                   np.array([[a.scale_lo, a.scale_hi], [b.scale_lo, b.scale_hi]]))
+    spread = PAIR_SCALE_TOLERANCE if aspect is None else math.sqrt(aspect) * PAIR_SHAPE_MARGIN
+    if abs(abs(math.log(stretch)) - math.log(spread)) > 1e-9:
+        assert (residual <= 1.0) == (1 / spread < stretch < spread)
     # without sizes, two points are not judged
     assert assignment_residual(floor, image, 0.5) == 0.0
