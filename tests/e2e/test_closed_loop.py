@@ -138,7 +138,8 @@ PAPER_LIKE = {
     "vehicle": {"rotor_drag_per_s": 0.0},
     "physics": {"rotor_drag_per_s": 0.0, "vertical_drag_per_s": 0.0, "max_thrust_scale": 1.0,
                 "max_thrust_run_std": 0.0, "trim_bias_m_s2": [0.0, 0.0]},
-    "frames": {"noise_std": 0.0},
+    # the paper's ideal camera: no sensor noise, and the rendered pixels themselves (no JPEG)
+    "frames": {"noise_std": 0.0, "encoding": "raw"},
     "targets": {"blobs": _PAPER_DISCS},
     "camera": {"latency_ms": 0.0, "width_px": 1280, "height_px": 960, "fx_px": 500.0,
                "fy_px": 500.0, "cx_px": 639.5, "cy_px": 479.5},
