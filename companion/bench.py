@@ -24,6 +24,8 @@ from companion.core.law import AdaptiveState, Gains, compute_law, force, integra
 EXTRA_BENCHES = [
     ("physics step (JSBSim + inner loop)", "sim.physics.bench", "bench_physics", ""),
     ("camera render 640x480 / 1280x720", "sim.camera.bench", "bench_render", "<= 1 ms median at 640x480"),
+    ("realistic camera render 640x480, and each defect off", "sim.camera.bench",
+     "bench_realistic", "<= 4 ms median"),
     ("vision detect+track", "companion.vision.bench", "bench_vision", ""),
     ("frame to setpoint (companion)", "companion.service.bench", "bench_frame_to_setpoint",
      "<= 2 ms median, <= 5 ms p99 at 640x480"),

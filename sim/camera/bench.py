@@ -3,7 +3,10 @@
 Renders a flight-like sequence (from the paper's start pose towards the goal, tilting by up to
 10 degrees) with noise and distortion on, and reports the median and 99th percentile per frame
 for the default fisheye at 640x480, the same lens scaled to 1280x720, and a distorted wide
-pinhole at 640x480. Single-threaded OpenCV, as on one core of the stand-in's machine.
+pinhole at 640x480: the ideal camera. Then the realistic camera (`[camera_realism]` defaults,
+frames of 25 Hz along the same path, poses sampled every 2.5 ms as the physics does), and the
+same with one defect off at a time: what each costs. Single-threaded OpenCV, as on one core
+of the stand-in's machine.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from companion.config import CONFIG_DIR, CameraConfig, TargetsConfig, read_toml, validate
+from sim.camera.pose_track import PoseTrack
 from sim.camera.renderer import CameraRenderer
 
 
@@ -45,16 +49,80 @@ def _wide_pinhole() -> CameraConfig:
     )
 
 
-def _poses(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _pose_at(s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The path's pose at s in [0, 1]: position NED and attitude [w, x, y, z]."""
     start, goal = np.array([2.0, 1.5, -3.0]), np.array([0.0, 0.0, -1.0])
-    poses = []
+    pos = start + (goal - start) * (1 - math.cos(math.pi * s)) / 2
+    tilt = np.radians(10.0) * np.array([math.sin(7.0 * s), math.cos(5.0 * s), 0.0])
+    return pos, np.roll(Rotation.from_rotvec(tilt).as_quat(), 1)
+
+
+def _poses(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    return [_pose_at(i / max(n - 1, 1)) for i in range(n)]
+
+
+# Realistic frames: the path flown in this long (about the demo's approach), 25 Hz frames.
+_PATH_S = 4.0
+_FRAME_S = 0.04
+_PHYSICS_S = 0.0025
+
+
+def _tracks(n: int) -> list[tuple[PoseTrack, float]]:
+    """(track of the physics samples around the exposure, its middle time) per frame."""
+    out = []
     for i in range(n):
-        s = i / max(n - 1, 1)
-        pos = start + (goal - start) * (1 - math.cos(math.pi * s)) / 2
-        tilt = np.radians(10.0) * np.array([math.sin(7.0 * s), math.cos(5.0 * s), 0.0])
-        quat_xyzw = Rotation.from_rotvec(tilt).as_quat()
-        poses.append((pos, np.roll(quat_xyzw, 1)))
-    return poses
+        mid = i * _PATH_S / max(n - 1, 1)
+        track = PoseTrack()
+        for k in range(-8, 9):  # +-20 ms: the exposure and the rolling readout
+            t = mid + k * _PHYSICS_S
+            track.add(t, *_pose_at(min(max(t / _PATH_S, 0.0), 1.0)))
+        out.append((track, mid))
+    return out
+
+
+# One defect off at a time: the `[camera_realism]` keys that switch it off.
+DEFECTS_OFF = {
+    "exposure": {"exposure_ms": 0.0},
+    "rolling_shutter": {"line_time_us": 0.0},
+    "floor_texture": {"floor": "plain", "distractors": []},
+    "defocus": {"defocus_px": 0.0},
+    "noise": {"read_noise_dn": 0.0, "shot_noise_dn": 0.0},
+}
+
+
+def bench_realistic(n_frames: int = 200, repeats: int = 2, seed: int = 0) -> dict:
+    """Median / p99 ms per realistic frame (default fisheye 640x480), and the median with each
+    defect off; also the median sub-exposure count."""
+    from sim.camera.realistic_renderer import RealisticRenderer
+    from sim.config import CameraRealismConfig
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        cam, targets = _default_camera(), _default_targets()
+        tracks = _tracks(n_frames)
+        out: dict = {}
+        cases = {"realistic": {}, **{f"realistic_no_{k}": v for k, v in DEFECTS_OFF.items()}}
+        for name, off in cases.items():
+            realism = CameraRealismConfig(**off)
+            renderer = RealisticRenderer(cam, targets, realism, np.random.default_rng(seed))
+            for track, mid in tracks[:10]:
+                renderer.render(track, mid)
+            times, subframes = [], []
+            for _ in range(repeats):
+                for track, mid in tracks:
+                    t0 = time.perf_counter()
+                    frame = renderer.render(track, mid)
+                    times.append(time.perf_counter() - t0)
+                    subframes.append(frame.subframes)
+            ms = np.array(times) * 1e3
+            out[f"render_{name}_640x480_median_ms"] = round(float(np.median(ms)), 3)
+            if name == "realistic":
+                out["render_realistic_640x480_p99_ms"] = round(float(np.percentile(ms, 99)), 3)
+                out["realistic_subexposures_median"] = float(np.median(subframes))
+        return out
+    finally:
+        cv2.setNumThreads(threads)
 
 
 def _time_renderer(renderer: CameraRenderer, poses, repeats: int) -> tuple[float, float]:
@@ -124,5 +192,6 @@ def bench_frame_transport(n_frames: int = 100) -> dict:
 
 
 if __name__ == "__main__":  # pragma: no cover - manual use
-    for key, value in {**bench_render(), **bench_frame_transport()}.items():
+    for key, value in {**bench_render(), **bench_realistic(),
+                       **bench_frame_transport()}.items():
         print(f"{key}: {value}")

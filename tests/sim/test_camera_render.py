@@ -176,6 +176,13 @@ def test_bench_functions_report_their_figures():
     for case in ("fisheye_640x480", "fisheye_1280x720", "pinhole_640x480"):
         assert figures[f"render_{case}_median_ms"] > 0
         assert figures[f"render_{case}_p99_ms"] >= figures[f"render_{case}_median_ms"]
+    from sim.camera.bench import DEFECTS_OFF, bench_realistic
+
+    realistic = bench_realistic(n_frames=5, repeats=1)
+    assert realistic["render_realistic_640x480_p99_ms"] >= realistic[
+        "render_realistic_640x480_median_ms"] > 0
+    for defect in DEFECTS_OFF:
+        assert realistic[f"render_realistic_no_{defect}_640x480_median_ms"] > 0
     transport = bench_frame_transport(n_frames=5)
     assert transport["delivery_640x480_median_ms"] >= transport["publish_640x480_median_ms"] > 0
 
