@@ -234,7 +234,7 @@ class CameraRealismConfig(Section):
     # rolling shutter: each row starts this much after the one above (0: global shutter)
     line_time_us: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 25.0
     # sub-exposures: one per `blur_step_px` of motion, at most `max_subframes`
-    blur_step_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5
+    blur_step_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 1.0
     max_subframes: Annotated[int, Field(ge=1, le=64)] = 16
     # optics: defocus (Gaussian sigma, px), vignetting (fall-off at the corners), a lighting
     # gradient across the image, a white-balance cast (RGB gains)

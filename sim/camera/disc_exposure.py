@@ -3,8 +3,10 @@
 An exposure is K sub-exposures at times t_j (given by the caller); in each, every disc's
 outline comes from the stand-in's own outlines (`sim.camera.disc_outlines`), projected from the
 true pose at t_j, and with a rolling shutter each outline vertex from the pose at its own row's
-time (t_j + (row - middle row) * line time: two fixed-point passes, since the row depends on
-the pose; the second moves a vertex by well under 0.01 px at flight speeds). The sub-exposures'
+time (t_j + (row - middle row) * line time): the outline is projected exactly at the first,
+middle and last rows' times and each vertex moves along the parabola through its three
+positions (exact for a constant image acceleration; the remaining error is below 0.001 px
+at flight rates), with two fixed-point passes since the row decides the time. The sub-exposures'
 area coverages (`sim.camera.coverage`, supersampled) are averaged: light is additive, so that
 is the blurred blob in linear light. Defocus then blurs the averaged coverage (a Gaussian).
 
@@ -60,9 +62,11 @@ class DiscExposure:
         self.lens = projector.lens
         self.supersample = int(supersample)
 
-    def outlines_at(self, track: PoseTrack, t_s: float, line_time_s: float) -> FrameOutlines:
-        """Every disc's outline for the sub-exposure at t_s (the middle row's time)."""
-        pos, R = track.at([t_s])
+    def outlines_at(self, poses, line_time_s: float) -> FrameOutlines:
+        """Every disc's outline for one sub-exposure: `poses` (positions (m, 3), attitudes
+        (m, 3, 3)) at its middle row's time and, with a rolling shutter (line_time_s > 0),
+        at its first and last rows' times."""
+        pos, R = poses
         base = self.projector.outlines(pos[0], R[0])
         if line_time_s <= 0.0:
             return base
@@ -73,16 +77,19 @@ class DiscExposure:
         if not rolled or len(sizes) != 1:
             return base  # nothing wholly in the field (or mixed sampling): global shutter
         n = sizes.pop()
-        rims = self.projector.rims_ned(n)[rolled].reshape(-1, 3)
-        px = np.stack([base.outlines[i] for i in rolled]).reshape(-1, 2)
+        rims = self.projector.rims_ned(n)[rolled]
+        mid = np.stack([base.outlines[i] for i in rolled])
+        # the outline at the first and last rows' times too: each vertex then moves along
+        # the parabola through the three (exact at a constant image acceleration)
+        half_s = (lens.height - 1) / 2.0 * line_time_s
+        early, late = (lens.project(lens.pose(pos[j], R[j]).to_cam(rims)) for j in (1, 2))
+        velocity = (late - early) / (2.0 * half_s)
+        accel = (late - 2.0 * mid + early) / (half_s * half_s)
         middle_row = (lens.height - 1) / 2.0
-        for _ in range(2):
-            pos_v, R_v = track.at(t_s + (px[:, 1] - middle_row) * line_time_s)
-            A = R_v @ lens.mount
-            centres = pos_v + R_v @ lens.offset_body
-            cam = np.einsum("pi,pij->pj", rims - centres, A)
-            px = lens.project(cam)
-        px = px.reshape(len(rolled), n, 2)
+        px = mid
+        for _ in range(2):  # the row decides the time, the time the row
+            tau = ((px[..., 1] - middle_row) * line_time_s)[..., None]
+            px = mid + tau * (velocity + 0.5 * tau * accel)
         outlines = list(base.outlines)
         inside = list(base.inside)
         x0, y0, x1, y1 = lens.image_bounds
@@ -95,10 +102,17 @@ class DiscExposure:
     def expose(self, track: PoseTrack, times_s, line_time_s: float,
                defocus_px: float) -> tuple[list[DiscCoverage], list[DiscTruth]]:
         """Coverage and truth of every disc over sub-exposures at `times_s` (middle rows)."""
+        times = np.asarray(times_s, dtype=np.float64).reshape(-1)
+        k = len(times)
+        if line_time_s > 0:  # each sub-exposure's middle, first and last rows' times
+            half_s = (self.lens.height - 1) / 2.0 * line_time_s
+            times = np.concatenate([times, times - half_s, times + half_s])
+        pos, R = track.at(times)
+        rows = [j for j in range(0, len(times), k)]
         subs: list[list[DiscView]] = [
-            self.projector.views(self.outlines_at(track, float(t), line_time_s))
-            for t in times_s]
-        k = len(subs)
+            self.projector.views(self.outlines_at(
+                (pos[[j + r for r in rows]], R[[j + r for r in rows]]), line_time_s))
+            for j in range(k)]
         margin = int(math.ceil(3.0 * defocus_px)) + 1 if defocus_px > 0 else 0
         width, height = self.lens.width, self.lens.height
         coverages: list[DiscCoverage] = []
@@ -109,18 +123,18 @@ class DiscExposure:
             seen = [v for v in views if v.visible]
             if not seen:
                 continue
-            lo = np.min([v.visible_px.min(axis=0) for v in seen], axis=0)
-            hi = np.max([v.visible_px.max(axis=0) for v in seen], axis=0)
+            extents = [(v.visible_px.min(axis=0), v.visible_px.max(axis=0)) for v in seen]
+            lo = np.min([e[0] for e in extents], axis=0)
+            hi = np.max([e[1] for e in extents], axis=0)
             box = box_from_extent(lo[0] - margin, lo[1] - margin, hi[0] + margin,
                                   hi[1] + margin, 0.0, width, height)
             if box is None:
                 continue
             bx0, by0, bx1, by1, _ = box
             acc = np.zeros((by1 - by0, bx1 - bx0), np.float32)
-            for view in seen:
-                own = box_from_extent(*view.visible_px.min(axis=0), *view.visible_px.max(axis=0),
-                                      float(np.ptp(view.visible_px, axis=0).sum()),
-                                      width, height)
+            for view, (vlo, vhi) in zip(seen, extents, strict=True):
+                own = box_from_extent(vlo[0], vlo[1], vhi[0], vhi[1],
+                                      float(vhi[0] - vlo[0] + vhi[1] - vlo[1]), width, height)
                 if own is None:
                     continue
                 x0, y0, x1, y1, _ = own

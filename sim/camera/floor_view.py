@@ -4,8 +4,8 @@ The floor is the plane z = 0, so the floor point each pixel sees is its lens ray
 calibration) cut with the plane at the pose: no depth, no occlusion. That is evaluated on a
 coarse grid (every `GRID_STEP` half-resolution pixels, each grid row at its own time for a
 rolling shutter), bilinearly resized to a half-resolution map of texel coordinates, and the
-texture is sampled through it with one `cv2.remap` (texture wrapping around). Sub-exposures
-are accumulated; the caller averages, shades and upsamples them. Half resolution: the floor
+texture is sampled through it with one `cv2.remap` (texture wrapping around), once per
+sub-exposure; the caller averages, shades and upsamples them. Half resolution: the floor
 is soft (texture, defocus) and a full-resolution colour remap alone costs several ms.
 
 Rays that miss the floor (at or above the horizon, with a wide fisheye tilted far) are bent
@@ -98,10 +98,9 @@ class FloorView:
         s = np.maximum(-centres[:, 2:3], 0.0) / down  # along the ray to the floor
         return centres[:, None, :2] + s[..., None] * d[..., :2]
 
-    def sample(self, positions: np.ndarray, R: np.ndarray, level: int,
-               acc: np.ndarray) -> None:
-        """Add the floor seen from the grid's poses (one per grid row) to `acc` (half-res
-        float32 BGR), sampled at pyramid `level`."""
+    def sample(self, positions: np.ndarray, R: np.ndarray, level: int) -> np.ndarray:
+        """The floor (half-res uint8 BGR) seen from the grid's poses (one per grid row),
+        sampled at pyramid `level`."""
         pts = self.floor_points(positions, R)
         scale = 1.0 / (self.texel_m * (1 << level))
         size = self.pyramid[level].shape[0]
@@ -123,9 +122,10 @@ class FloorView:
         np.floor(turns, out=turns)
         turns *= np.float32(size)
         mapping = mapping - turns
-        patch = cv2.remap(self.pyramid[level], mapping, None, cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_WRAP)
-        cv2.accumulate(patch, acc)
+        # fixed-point maps (1/32 texel): converting costs less than remap saves with them
+        xy, frac = cv2.convertMaps(mapping, None, cv2.CV_16SC2)
+        return cv2.remap(self.pyramid[level], xy, frac, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_WRAP)
 
 
 assert TILE % (1 << 5) == 0  # the pyramid halves the tile exactly

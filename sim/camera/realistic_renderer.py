@@ -13,8 +13,9 @@ shutter). Per frame, with each step's module:
    averaged, lit (vignette, gradient, white balance, shadows) and upsampled;
 3. the discs (`sim.camera.disc_exposure`): their exposure-averaged, defocused coverage,
    blended over the floor in linear light (`sim.camera.tone`), lit by the same light;
-4. sensor noise: read plus shot noise, its std per clean output level from a table, from a
-   seeded bank of normal samples read at a fresh offset every frame (three cheap passes).
+4. sensor noise: read plus shot noise from a seeded bank of normal samples read at a fresh
+   offset every frame: in each disc's box at each pixel's std (a table by clean output
+   level), on the floor at the std of its mean level (two saturating adds).
 
 The floor is averaged and lit in output levels (gains as g^0.45, the tone curve's power):
 its contrast is a few percent, where averaging output levels instead of light differs by
@@ -38,11 +39,12 @@ from sim.camera.lens import Lens
 from sim.camera.pose_track import PoseTrack
 from sim.camera.tone import LINEAR_TABLE, noise_std_table, to_linear, to_output
 
-_FLOOR_SUBFRAMES = 4
-_FLOOR_STEP_PX = 1.0
+_FLOOR_SUBFRAMES = 3
+_FLOOR_STEP_PX = 2.0
 _NOISE_BANK_EXTRA = 1 << 20
 _NOISE_UNIT = 16.0  # noise tables and banks in 1/16 grey level: products scaled by 1/256
 _ENCODED_POWER = 0.45
+_GAIN_ONE = 128.0  # 8-bit gains: 128 is 1 (gains up to 1.99)
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,8 @@ class RealisticRenderer:
         h2, w2 = self.floor.half_h, self.floor.half_w
         half_gain = cv2.resize(gain, (w2, h2), interpolation=cv2.INTER_AREA)
         self._half_gain_out = np.power(half_gain, _ENCODED_POWER).astype(np.float32)
+        self._half_gain_u8 = np.clip(np.rint(self._half_gain_out * _GAIN_ONE), 0, 255).astype(
+            np.uint8)
         self._plain = np.clip(np.asarray(base_colour(realism.floor), np.float32)
                               * np.power(gain, _ENCODED_POWER) + 0.5, 0, 255).astype(np.uint8)
         self._shadows = [(s.x_m, s.y_m, s.radius_m, s.depth, s.softness_m)
@@ -110,7 +114,13 @@ class RealisticRenderer:
         self._std_table = np.clip(np.rint(std * _NOISE_UNIT), 0, 255).astype(np.uint8)
         n = self.width * self.height * 3
         if self._noisy:
-            z = np.rint(rng.standard_normal(n + _NOISE_BANK_EXTRA) * _NOISE_UNIT)
+            z = rng.standard_normal(n + _NOISE_BANK_EXTRA)
+            # the floor's: at the std of its mean level, in grey levels
+            floor_std = float(std[int(round(float(self._plain.mean())))])
+            floor_noise = np.rint(z * floor_std)
+            self._floor_pos = np.clip(floor_noise, 0, 255).astype(np.uint8)
+            self._floor_neg = np.clip(-floor_noise, 0, 255).astype(np.uint8)
+            z = np.rint(z * _NOISE_UNIT)  # the discs': unit normal in 1/16, times the table
             self._z_pos = np.clip(z, 0, 255).astype(np.uint8)
             self._z_neg = np.clip(-z, 0, 255).astype(np.uint8)
         # samples for the motion estimate: a 5 x 5 grid of rays over the image
@@ -138,10 +148,11 @@ class RealisticRenderer:
             full_shade = cv2.resize(shade, (nx * step, ny * step),
                                     interpolation=cv2.INTER_LINEAR)[
                 step:step + self.height, step:step + self.width]
+        boxes = []
         for cov in coverages:
-            self._blend(frame, cov, full_shade)
+            boxes.append(self._blend(frame, cov, full_shade))
         if self._noisy:
-            self._add_noise(frame)
+            self._add_noise(frame, boxes)
         return RenderedFrame(frame, truths, k)
 
     def motion_px(self, track: PoseTrack, t0_s: float, t1_s: float) -> float:
@@ -172,11 +183,11 @@ class RealisticRenderer:
         row_offsets = (view.row_y - (self.height - 1) / 2.0) * self.line_time_s
         pos_mid, _ = track.at([mid_s])
         level = view.level(-float(pos_mid[0, 2]))
-        acc = np.zeros((view.half_h, view.half_w, 3), np.float32)
-        for j in range(k):
-            t_j = mid_s + ((j + 0.5) / k - 0.5) * self.exposure_s
-            pos, R = track.at(t_j + row_offsets)
-            view.sample(pos, R, level, acc)
+        offsets = ((np.arange(k) + 0.5) / k - 0.5) * self.exposure_s
+        pos, R = track.at((mid_s + offsets[:, None] + row_offsets[None, :]).ravel())
+        rows = len(row_offsets)
+        patches = [view.sample(pos[j * rows:(j + 1) * rows], R[j * rows:(j + 1) * rows], level)
+                   for j in range(k)]
         gain = self._half_gain_out
         if shade is not None:
             ny, nx = shade.shape
@@ -184,7 +195,13 @@ class RealisticRenderer:
                               interpolation=cv2.INTER_LINEAR)[
                 GRID_STEP:GRID_STEP + view.half_h, GRID_STEP:GRID_STEP + view.half_w]
             gain = gain * np.power(half, _ENCODED_POWER)[..., None]
-        lit = cv2.convertScaleAbs(cv2.multiply(acc, gain, scale=1.0 / k))
+        if k == 1 and shade is None:  # one sample: lit in 8 bits (gain in 1/128 steps)
+            lit = cv2.multiply(patches[0], self._half_gain_u8, scale=1.0 / _GAIN_ONE)
+        else:
+            acc = np.zeros((view.half_h, view.half_w, 3), np.float32)
+            for patch in patches:
+                cv2.accumulate(patch, acc)
+            lit = cv2.convertScaleAbs(cv2.multiply(acc, gain, scale=1.0 / k))
         full = cv2.resize(lit, (2 * view.half_w, 2 * view.half_h),
                           interpolation=cv2.INTER_LINEAR)
         if full.shape[0] != self.height or full.shape[1] != self.width:
@@ -207,8 +224,9 @@ class RealisticRenderer:
             factor *= 1.0 - depth * (1.0 - edge)
         return factor.astype(np.float32)
 
-    def _blend(self, frame: np.ndarray, cov, shade: np.ndarray | None) -> None:
-        """Blend a disc's coverage over the frame in linear light (its colour lit)."""
+    def _blend(self, frame: np.ndarray, cov, shade: np.ndarray | None) -> tuple:
+        """Blend a disc's coverage over the frame in linear light (its colour lit); returns
+        the box (x0, y0, x1, y1)."""
         h, w = cov.coverage.shape
         y0, x0 = cov.y0, cov.x0
         roi = frame[y0:y0 + h, x0:x0 + w]
@@ -219,15 +237,27 @@ class RealisticRenderer:
         c = cov.coverage[..., None]
         light = floor_light + c * (disc_light - floor_light)
         roi[...] = np.clip(np.rint(to_output(light)), 0, 255).astype(np.uint8)
+        return x0, y0, x0 + w, y0 + h
 
-    def _add_noise(self, frame: np.ndarray) -> None:
-        """Read + shot noise: std per clean level (table) times a seeded normal bank."""
+    def _add_noise(self, frame: np.ndarray, boxes) -> None:
+        """Read + shot noise from a seeded normal bank read at a fresh offset: the floor at
+        the std of its mean level (over its few percent of contrast and the vignette the
+        std changes by under 5 %: the tone curve nearly evens out shot noise), each disc's
+        box at every pixel's own std (table by clean level)."""
         offset = int(self.rng.integers(0, _NOISE_BANK_EXTRA))
         end = offset + frame.size
         shape = frame.shape
-        std = cv2.LUT(frame, self._std_table)
+        z_pos = self._z_pos[offset:end].reshape(shape)
+        z_neg = self._z_neg[offset:end].reshape(shape)
         scale = 1.0 / (_NOISE_UNIT * _NOISE_UNIT)
-        pos = cv2.multiply(std, self._z_pos[offset:end].reshape(shape), scale=scale)
-        neg = cv2.multiply(std, self._z_neg[offset:end].reshape(shape), scale=scale)
-        cv2.add(frame, pos, dst=frame)
-        cv2.subtract(frame, neg, dst=frame)
+        patches = []
+        for x0, y0, x1, y1 in boxes:  # boxes may overlap: all from the clean frame first
+            clean = frame[y0:y1, x0:x1]
+            std = cv2.LUT(clean, self._std_table)
+            patch = cv2.add(clean, cv2.multiply(std, z_pos[y0:y1, x0:x1], scale=scale))
+            cv2.subtract(patch, cv2.multiply(std, z_neg[y0:y1, x0:x1], scale=scale), dst=patch)
+            patches.append((x0, y0, x1, y1, patch))
+        cv2.add(frame, self._floor_pos[offset:end].reshape(shape), dst=frame)
+        cv2.subtract(frame, self._floor_neg[offset:end].reshape(shape), dst=frame)
+        for x0, y0, x1, y1, patch in patches:
+            frame[y0:y1, x0:x1] = patch

@@ -77,7 +77,8 @@ def test_blur_length_is_the_motion_over_the_exposure():
     smear), times (1 - 1/K^2) for K evenly spaced sub-exposures; b = f v T / h."""
     h, v, exposure_ms = 1.0, 4.0, 8.0
     small = TargetsConfig(blobs=[ONE_DISC.blobs[0].model_copy(update={"radius_m": 0.02})])
-    renderer = _renderer(_realism(exposure_ms=exposure_ms, max_subframes=64), targets=small)
+    renderer = _renderer(_realism(exposure_ms=exposure_ms, max_subframes=64, blur_step_px=0.5),
+                         targets=small)
     still = renderer.render(_moving_track([0.0, 0.0, -h], [0.0, 0.0, 0.0]), 0.0)
     moving = renderer.render(_moving_track([0.0, 0.0, -h], [0.0, v, 0.0]), 0.0)  # east
     b = F_PX * v * exposure_ms / 1000.0 / h  # 8 px, on a disc of radius 5 px
