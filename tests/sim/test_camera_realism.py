@@ -166,22 +166,35 @@ def test_the_lighting_and_cast_are_on_the_floor_and_the_discs():
 
 
 def test_noise_grows_with_the_shot_noise_and_is_seeded():
-    quiet = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=0.0, exposure_ms=0.0))
-    loud = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0, exposure_ms=0.0))
-    clean = _renderer(_realism(exposure_ms=0.0))
     track = _moving_track([3.0, 3.0, -1.0], [0, 0, 0])
-    base = clean.render(track, 0.0).image.astype(np.float64)
-    std_quiet = float((quiet.render(track, 0.0).image - base).std())
-    std_loud = float((loud.render(track, 0.0).image - base).std())
-    # mid-grey shows read noise through the curve's slope (~0.4 DN) and the shot noise
-    assert 0.2 < std_quiet < 0.8 and std_loud == pytest.approx(4.0, rel=0.1)
-    again = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0, exposure_ms=0.0))
-    assert np.array_equal(again.render(track, 0.0).image, loud.render(
-        track, 0.0).image) is False  # the next frame draws fresh noise...
-    first = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0, exposure_ms=0.0))
-    assert np.array_equal(first.render(track, 0.0).image,
-                          _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0,
-                                             exposure_ms=0.0)).render(track, 0.0).image)
+    base = _renderer(_realism(exposure_ms=0.0)).render(track, 0.0).image.astype(np.float64)
+
+    def noise_std(shot_dn: float) -> float:
+        r = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=shot_dn, exposure_ms=0.0))
+        return float((r.render(track, 0.0).image - base).std())
+
+    # mid-grey shows the read noise through the curve's slope (~0.4 DN) and the shot noise
+    assert 0.2 < noise_std(0.0) < 0.8 and noise_std(4.0) == pytest.approx(4.0, rel=0.1)
+    a, b = (_renderer(_realism(shot_noise_dn=4.0, exposure_ms=0.0), seed=9) for _ in range(2))
+    first = a.render(track, 0.0).image
+    assert np.array_equal(first, b.render(track, 0.0).image)  # the same seed, the same draw
+    assert not np.array_equal(first, a.render(track, 0.0).image)  # a fresh draw per frame
+
+
+def test_a_shadow_darkens_the_part_of_the_disc_it_covers():
+    """A shadow edge through the disc's middle (east half shaded): the shaded half has half
+    the light (the shadow's depth), the other half is as bright as without the shadow."""
+    shadow = {"x_m": 0.0, "y_m": 0.5, "radius_m": 0.5, "depth": 0.5, "softness_m": 0.005}
+    lit = _renderer(_realism(exposure_ms=0.0))
+    shaded = _renderer(_realism(exposure_ms=0.0, shadows=[shadow]))
+    track = _moving_track([0.0, 0.0, -0.5], [0, 0, 0])
+    a = to_linear(lit.render(track, 0.0).image[..., 2].astype(np.float64))
+    b = to_linear(shaded.render(track, 0.0).image[..., 2].astype(np.float64))
+    # the disc (30 px radius) about the centre (319.5, 239.5); east is image right; the
+    # shadow is evaluated on the floor grid (every 16 px), so its edge is soft over 311-328
+    west, east = (slice(230, 250), slice(294, 308)), (slice(230, 250), slice(331, 345))
+    assert np.allclose(b[west], a[west], rtol=0.02)
+    assert np.allclose(b[east] / a[east], 0.5, atol=0.03)
 
 
 def test_default_realism_is_deterministic_for_a_seed(camera_cfg, targets):
