@@ -248,7 +248,7 @@ class CameraRealismConfig(Section):
     shot_noise_dn: Annotated[float, Field(ge=0, le=20, allow_inf_nan=False)] = 2.0
     # the floor: "concrete", "wood", "carpet" or "plain"; texel size (m); its own seed
     floor: Literal["plain", "concrete", "wood", "carpet"] = "concrete"
-    floor_texel_m: Annotated[float, Field(ge=0.001, le=0.05, allow_inf_nan=False)] = 0.005
+    floor_texel_m: Annotated[float, Field(ge=0.001, le=0.05, allow_inf_nan=False)] = 0.01
     floor_seed: Annotated[int, Field(ge=0)] = 0
     distractors: list[DistractorConfig] = Field(default_factory=_default_distractors)
     shadows: list[ShadowConfig] = Field(default_factory=list)

@@ -93,10 +93,12 @@ class DiscExposure:
         outlines = list(base.outlines)
         inside = list(base.inside)
         x0, y0, x1, y1 = lens.image_bounds
+        lo, hi = px.min(axis=1).tolist(), px.max(axis=1).tolist()
         for k, i in enumerate(rolled):
             outlines[i] = px[k]
-            lo, hi = px[k].min(axis=0), px[k].max(axis=0)
-            inside[i] = bool(lo[0] >= x0 and lo[1] >= y0 and hi[0] <= x1 and hi[1] <= y1)
+            inside[i] = lo[k][0] >= x0 and lo[k][1] >= y0 and hi[k][0] <= x1 and hi[k][1] <= y1
+        if len(rolled) == len(outlines) and all(inside):
+            return FrameOutlines(outlines, base.in_field, inside, px, lo, hi)
         return FrameOutlines(outlines, base.in_field, inside)
 
     def expose(self, track: PoseTrack, times_s, line_time_s: float,
@@ -108,44 +110,72 @@ class DiscExposure:
             half_s = (self.lens.height - 1) / 2.0 * line_time_s
             times = np.concatenate([times, times - half_s, times + half_s])
         pos, R = track.at(times)
-        rows = [j for j in range(0, len(times), k)]
-        subs: list[list[DiscView]] = [
-            self.projector.views(self.outlines_at(
-                (pos[[j + r for r in rows]], R[[j + r for r in rows]]), line_time_s))
-            for j in range(k)]
+        rows = list(range(0, len(times), k))
+        frames = [self.outlines_at((pos[[j + r for r in rows]], R[[j + r for r in rows]]),
+                                   line_time_s) for j in range(k)]
         margin = int(math.ceil(3.0 * defocus_px)) + 1 if defocus_px > 0 else 0
-        width, height = self.lens.width, self.lens.height
+        if all(f.stacked is not None for f in frames) and len(
+                {f.stacked.shape for f in frames}) == 1:  # every disc in view, alike: stacked
+            polys = np.stack([f.stacked for f in frames], axis=1)  # (discs, k, n, 2)
+            areas, centroids = stacked_area_centroids(polys)
+            truths = [DiscTruth(name, (areas[i, :, None] * centroids[i]).sum(axis=0)
+                                / areas[i].sum(), math.sqrt(areas[i].mean() / math.pi), 1.0)
+                      for i, name in enumerate(self.projector.names)]
+            return [self._coverage(i, list(polys[i]), k, margin, defocus_px)
+                    for i in range(len(polys))], truths
+        subs: list[list[DiscView]] = [self.projector.views(f) for f in frames]
         coverages: list[DiscCoverage] = []
-        truths: list[DiscTruth] = []
+        truths = []
         for i, name in enumerate(self.projector.names):
             views = [sub[i] for sub in subs]
             truths.append(_truth(name, views))
-            seen = [v for v in views if v.visible]
-            if not seen:
+            seen = [v.visible_px for v in views if v.visible]
+            if seen:
+                cov = self._coverage(i, seen, k, margin, defocus_px)
+                if cov is not None:
+                    coverages.append(cov)
+        return [c for c in coverages if c is not None], truths
+
+    def _coverage(self, index: int, polygons: list[np.ndarray], k: int, margin: int,
+                  defocus_px: float) -> DiscCoverage | None:
+        """Disc `index`'s coverage averaged over the k sub-exposures' visible `polygons`
+        (those it was seen in), in one box around them all, defocused."""
+        width, height = self.lens.width, self.lens.height
+        extents = [(p.min(axis=0).tolist(), p.max(axis=0).tolist()) for p in polygons]
+        lox = min(e[0][0] for e in extents) - margin
+        loy = min(e[0][1] for e in extents) - margin
+        hix = max(e[1][0] for e in extents) + margin
+        hiy = max(e[1][1] for e in extents) + margin
+        box = box_from_extent(lox, loy, hix, hiy, 0.0, width, height)
+        if box is None:
+            return None
+        bx0, by0, bx1, by1, _ = box
+        acc = np.zeros((by1 - by0, bx1 - bx0), np.float32)
+        for polygon, (lo, hi) in zip(polygons, extents, strict=True):
+            own = box_from_extent(lo[0], lo[1], hi[0], hi[1], hi[0] - lo[0] + hi[1] - lo[1],
+                                  width, height)
+            if own is None:
                 continue
-            extents = [(v.visible_px.min(axis=0), v.visible_px.max(axis=0)) for v in seen]
-            lo = np.min([e[0] for e in extents], axis=0)
-            hi = np.max([e[1] for e in extents], axis=0)
-            box = box_from_extent(lo[0] - margin, lo[1] - margin, hi[0] + margin,
-                                  hi[1] + margin, 0.0, width, height)
-            if box is None:
-                continue
-            bx0, by0, bx1, by1, _ = box
-            acc = np.zeros((by1 - by0, bx1 - bx0), np.float32)
-            for view, (vlo, vhi) in zip(seen, extents, strict=True):
-                own = box_from_extent(vlo[0], vlo[1], vhi[0], vhi[1],
-                                      float(vhi[0] - vlo[0] + vhi[1] - vlo[1]), width, height)
-                if own is None:
-                    continue
-                x0, y0, x1, y1, _ = own
-                s = supersample_factor(x1 - x0, y1 - y0, self.supersample)
-                mask = fill_coverage(fixed_outline(view.visible_px, own, s), x1 - x0, y1 - y0, s)
-                acc[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0] += mask
-            acc *= 1.0 / (255.0 * k)
-            if defocus_px > 0:
-                acc = cv2.GaussianBlur(acc, (0, 0), defocus_px, borderType=cv2.BORDER_CONSTANT)
-            coverages.append(DiscCoverage(i, bx0, by0, acc))
-        return coverages, truths
+            x0, y0, x1, y1, _ = own
+            s = supersample_factor(x1 - x0, y1 - y0, self.supersample)
+            mask = fill_coverage(fixed_outline(polygon, own, s), x1 - x0, y1 - y0, s)
+            acc[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0] += mask
+        acc *= 1.0 / (255.0 * k)
+        if defocus_px > 0:
+            acc = cv2.GaussianBlur(acc, (0, 0), defocus_px, borderType=cv2.BORDER_CONSTANT)
+        return DiscCoverage(index, bx0, by0, acc)
+
+
+def stacked_area_centroids(polys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`disc_outlines.area_and_centroid` over stacked polygons (..., n, 2): areas (...) and
+    area centroids (..., 2), the same shoelace sums about each first vertex."""
+    origin = polys[..., :1, :]
+    p = polys - origin
+    q = np.roll(p, -1, axis=-2)
+    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
+    twice = cross.sum(axis=-1)
+    moment = (cross[..., None] * (p + q)).sum(axis=-2)
+    return 0.5 * np.abs(twice), origin[..., 0, :] + moment / (3.0 * twice[..., None])
 
 
 def _truth(name: str, views: list[DiscView]) -> DiscTruth:

@@ -83,9 +83,10 @@ class FloorView:
         self._centre_ray = pixel_rays(lens, np.array(lens.K[0, 2]), np.array(lens.K[1, 2]))
 
     def level(self, height_m: float) -> int:
-        """The pyramid level whose texels are about one half-res pixel at the image centre."""
+        """The pyramid level whose texels are nearest one half-res pixel at the image centre
+        (in octaves; the periphery of a wide lens sees them smaller)."""
         footprint = 2.0 * max(height_m, 1e-3) / (self.lens.focal_px * self.texel_m)
-        level = int(math.floor(math.log2(footprint))) if footprint > 1 else 0
+        level = int(round(math.log2(footprint))) if footprint > 1 else 0
         return min(level, len(self.pyramid) - 1)
 
     def floor_points(self, positions: np.ndarray, R: np.ndarray) -> np.ndarray:

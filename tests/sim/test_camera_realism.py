@@ -148,7 +148,7 @@ def test_floor_texture_moves_with_the_pose():
     crop = (slice(140, 340), slice(220, 420))
     ga = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)[crop].astype(np.float32)
     gb = cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)[crop].astype(np.float32)
-    assert float(ga.std()) > 2.0  # there is a texture to see
+    assert float(ga.std()) > 1.0  # there is a texture to see (a plain floor: 0)
     (sx, sy), _ = cv2.phaseCorrelate(ga, gb)
     # 0.2 px: phase correlation of a smooth texture, and the floor's half-resolution grid
     assert sy == pytest.approx(F_PX * dx / h, abs=0.2) and abs(sx) < 0.2
