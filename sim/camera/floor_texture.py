@@ -25,7 +25,7 @@ import math
 import cv2
 import numpy as np
 
-TILE = 2048
+TILE = 1024
 _SMALLEST_LEVEL = 64
 # Output levels (BGR) of each kind's mean colour; concrete is the ideal renderer's floor.
 _BASE_BGR = {"concrete": (118, 124, 128), "wood": (78, 118, 156), "carpet": (112, 104, 98),

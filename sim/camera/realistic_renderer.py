@@ -123,9 +123,10 @@ class RealisticRenderer:
             z = np.rint(z * _NOISE_UNIT)  # the discs': unit normal in 1/16, times the table
             self._z_pos = np.clip(z, 0, 255).astype(np.uint8)
             self._z_neg = np.clip(-z, 0, 255).astype(np.uint8)
-        # samples for the motion estimate: a 5 x 5 grid of rays over the image
+        # samples for the motion estimate: a 3 x 3 grid of rays over the image (the corners
+        # move most under rotation), and the disc centres
         ny, nx = self.floor.grid_shape
-        pick = np.ix_(np.linspace(1, ny - 2, 5).astype(int), np.linspace(1, nx - 2, 5).astype(int))
+        pick = np.ix_(np.linspace(1, ny - 2, 3).astype(int), np.linspace(1, nx - 2, 3).astype(int))
         self._motion_rays = self.floor.rays[pick].reshape(-1, 3)
 
     # ------------------------------------------------------------------------------ frames
