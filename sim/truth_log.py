@@ -81,14 +81,29 @@ def format_row(t_s: float, truth: TruthState, autopilot: Autopilot) -> str:
         sp.rates[0], sp.rates[1], sp.rates[2])
 
 
-class TruthLog:
-    """Appends rows to `<dir>/truth.csv`; flushed about once per simulated second."""
+class _CsvLog:
+    """A CSV file written as the run goes: the header at once, rows appended."""
 
-    def __init__(self, path: str | Path, flush_every_rows: int = 100):
+    def __init__(self, path: str | Path, columns: list[str]):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "w", encoding="ascii", newline="")  # noqa: SIM115
-        self._fh.write(",".join(COLUMNS) + "\n")
+        self._fh.write(",".join(columns) + "\n")
+
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+class TruthLog(_CsvLog):
+    """Appends rows to `<dir>/truth.csv`; flushed about once per simulated second."""
+
+    def __init__(self, path: str | Path, flush_every_rows: int = 100):
+        super().__init__(path, COLUMNS)
         self._rows = 0
         self._flush_every = flush_every_rows
 
@@ -98,31 +113,20 @@ class TruthLog:
         if self._rows % self._flush_every == 0:
             self._fh.flush()
 
-    def flush(self) -> None:
-        if not self._fh.closed:
-            self._fh.flush()
-
     @property
     def rows(self) -> int:
         return self._rows
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
 
 
 CENTROID_COLUMNS = ["seq", "exposure_us", "target", "u_px", "v_px", "radius_px",
                     "visible_fraction"]
 
 
-class CentroidLog:
+class CentroidLog(_CsvLog):
     """Appends each published frame's disc centroid truth to `<dir>/centroids.csv`."""
 
     def __init__(self, path: str | Path, flush_every_frames: int = 25):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "w", encoding="ascii", newline="")  # noqa: SIM115
-        self._fh.write(",".join(CENTROID_COLUMNS) + "\n")
+        super().__init__(path, CENTROID_COLUMNS)
         self._frames = 0
         self._flush_every = flush_every_frames
 
@@ -139,11 +143,3 @@ class CentroidLog:
         self._frames += 1
         if self._frames % self._flush_every == 0:
             self._fh.flush()
-
-    def flush(self) -> None:
-        if not self._fh.closed:
-            self._fh.flush()
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()

@@ -223,6 +223,8 @@ def test_lockstep_frames_reach_the_peer_stamped_and_in_order():
     frame_port = free_port(socket.SOCK_STREAM)
     rs = RunningSim("px4", lockstep=True, seed=5, max_sim_s=1.2,
                     frames={"enabled": True, "port": frame_port, "mjpeg_port": 0},
+                    # the ideal camera: exactly the latency (no jitter, late or lost frames)
+                    camera_realism={"enabled": False},
                     tables={"lockstep": {"wait_for_peers": 1, "join_timeout_s": 20.0,
                                          "peer_timeout_s": 2.0}})
     peer = FramePeer(rs.api_port, frame_port)
