@@ -238,7 +238,7 @@ class CameraRealismConfig(Section):
     # rolling shutter: each row starts this much after the one above (0: global shutter)
     line_time_us: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 25.0
     # sub-exposures: one per `blur_step_px` of motion, at most `max_subframes`
-    blur_step_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5
+    blur_step_px: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 1.0
     max_subframes: Annotated[int, Field(ge=1, le=64)] = 16
     # optics: defocus (Gaussian sigma, px), vignetting (fall-off at the corners), a lighting
     # gradient across the image, a white-balance cast (RGB gains)
@@ -252,7 +252,7 @@ class CameraRealismConfig(Section):
     shot_noise_dn: Annotated[float, Field(ge=0, le=20, allow_inf_nan=False)] = 2.0
     # the floor: "concrete", "wood", "carpet" or "plain"; texel size (m); its own seed
     floor: Literal["plain", "concrete", "wood", "carpet"] = "concrete"
-    floor_texel_m: Annotated[float, Field(ge=0.001, le=0.05, allow_inf_nan=False)] = 0.005
+    floor_texel_m: Annotated[float, Field(ge=0.001, le=0.05, allow_inf_nan=False)] = 0.01
     floor_seed: Annotated[int, Field(ge=0)] = 0
     distractors: list[DistractorConfig] = Field(default_factory=_default_distractors)
     shadows: list[ShadowConfig] = Field(default_factory=list)

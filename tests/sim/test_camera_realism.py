@@ -77,7 +77,8 @@ def test_blur_length_is_the_motion_over_the_exposure():
     smear), times (1 - 1/K^2) for K evenly spaced sub-exposures; b = f v T / h."""
     h, v, exposure_ms = 1.0, 4.0, 8.0
     small = TargetsConfig(blobs=[ONE_DISC.blobs[0].model_copy(update={"radius_m": 0.02})])
-    renderer = _renderer(_realism(exposure_ms=exposure_ms, max_subframes=64), targets=small)
+    renderer = _renderer(_realism(exposure_ms=exposure_ms, max_subframes=64, blur_step_px=0.5),
+                         targets=small)
     still = renderer.render(_moving_track([0.0, 0.0, -h], [0.0, 0.0, 0.0]), 0.0)
     moving = renderer.render(_moving_track([0.0, 0.0, -h], [0.0, v, 0.0]), 0.0)  # east
     b = F_PX * v * exposure_ms / 1000.0 / h  # 8 px, on a disc of radius 5 px
@@ -147,7 +148,7 @@ def test_floor_texture_moves_with_the_pose():
     crop = (slice(140, 340), slice(220, 420))
     ga = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)[crop].astype(np.float32)
     gb = cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)[crop].astype(np.float32)
-    assert float(ga.std()) > 2.0  # there is a texture to see
+    assert float(ga.std()) > 1.0  # there is a texture to see (a plain floor: 0)
     (sx, sy), _ = cv2.phaseCorrelate(ga, gb)
     # 0.2 px: phase correlation of a smooth texture, and the floor's half-resolution grid
     assert sy == pytest.approx(F_PX * dx / h, abs=0.2) and abs(sx) < 0.2
@@ -165,22 +166,35 @@ def test_the_lighting_and_cast_are_on_the_floor_and_the_discs():
 
 
 def test_noise_grows_with_the_shot_noise_and_is_seeded():
-    quiet = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=0.0, exposure_ms=0.0))
-    loud = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0, exposure_ms=0.0))
-    clean = _renderer(_realism(exposure_ms=0.0))
     track = _moving_track([3.0, 3.0, -1.0], [0, 0, 0])
-    base = clean.render(track, 0.0).image.astype(np.float64)
-    std_quiet = float((quiet.render(track, 0.0).image - base).std())
-    std_loud = float((loud.render(track, 0.0).image - base).std())
-    # mid-grey shows read noise through the curve's slope (~0.4 DN) and the shot noise
-    assert 0.2 < std_quiet < 0.8 and std_loud == pytest.approx(4.0, rel=0.1)
-    again = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0, exposure_ms=0.0))
-    assert np.array_equal(again.render(track, 0.0).image, loud.render(
-        track, 0.0).image) is False  # the next frame draws fresh noise...
-    first = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0, exposure_ms=0.0))
-    assert np.array_equal(first.render(track, 0.0).image,
-                          _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=4.0,
-                                             exposure_ms=0.0)).render(track, 0.0).image)
+    base = _renderer(_realism(exposure_ms=0.0)).render(track, 0.0).image.astype(np.float64)
+
+    def noise_std(shot_dn: float) -> float:
+        r = _renderer(_realism(read_noise_dn=1.5, shot_noise_dn=shot_dn, exposure_ms=0.0))
+        return float((r.render(track, 0.0).image - base).std())
+
+    # mid-grey shows the read noise through the curve's slope (~0.4 DN) and the shot noise
+    assert 0.2 < noise_std(0.0) < 0.8 and noise_std(4.0) == pytest.approx(4.0, rel=0.1)
+    a, b = (_renderer(_realism(shot_noise_dn=4.0, exposure_ms=0.0), seed=9) for _ in range(2))
+    first = a.render(track, 0.0).image
+    assert np.array_equal(first, b.render(track, 0.0).image)  # the same seed, the same draw
+    assert not np.array_equal(first, a.render(track, 0.0).image)  # a fresh draw per frame
+
+
+def test_a_shadow_darkens_the_part_of_the_disc_it_covers():
+    """A shadow edge through the disc's middle (east half shaded): the shaded half has half
+    the light (the shadow's depth), the other half is as bright as without the shadow."""
+    shadow = {"x_m": 0.0, "y_m": 0.5, "radius_m": 0.5, "depth": 0.5, "softness_m": 0.005}
+    lit = _renderer(_realism(exposure_ms=0.0))
+    shaded = _renderer(_realism(exposure_ms=0.0, shadows=[shadow]))
+    track = _moving_track([0.0, 0.0, -0.5], [0, 0, 0])
+    a = to_linear(lit.render(track, 0.0).image[..., 2].astype(np.float64))
+    b = to_linear(shaded.render(track, 0.0).image[..., 2].astype(np.float64))
+    # the disc (30 px radius) about the centre (319.5, 239.5); east is image right; the
+    # shadow is evaluated on the floor grid (every 16 px), so its edge is soft over 311-328
+    west, east = (slice(230, 250), slice(294, 308)), (slice(230, 250), slice(331, 345))
+    assert np.allclose(b[west], a[west], rtol=0.02)
+    assert np.allclose(b[east] / a[east], 0.5, atol=0.03)
 
 
 def test_default_realism_is_deterministic_for_a_seed(camera_cfg, targets):
