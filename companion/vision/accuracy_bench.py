@@ -15,7 +15,7 @@ wholly in view and clear of the border (the detector refuses a disc touching it)
 association counts in every frame. `per_defect` repeats a few cases on the ideal camera with
 one defect at a time, and on the realistic one without it: which defect costs what.
 
-Measurements, never pass/fail here; tests/companion/test_vision_accuracy.py holds the
+Measurements, never pass/fail here; tests/companion/test_vision_realistic_camera.py holds the
 requirement on a subset of the cases.
 """
 
