@@ -166,7 +166,10 @@ class RealisticRenderer:
         s = np.maximum(-c0[2], 0.0) / np.maximum(d[:, 2], 0.05)
         points = np.vstack([c0 + s[:, None] * d, self._centres])
         cam0, cam1 = pose0.to_cam(points), pose1.to_cam(points)
-        front = (cam0[:, 2] > 1e-3) & (cam1[:, 2] > 1e-3)
+        # only points in the lens's field at both ends (a disc far out of view moves nothing)
+        cos_field = lens.cos_field
+        front = ((cam0[:, 2] > cos_field * np.linalg.norm(cam0, axis=1))
+                 & (cam1[:, 2] > cos_field * np.linalg.norm(cam1, axis=1)))
         if not front.any():
             return 0.0
         moved = lens.project(cam1[front]) - lens.project(cam0[front])

@@ -264,7 +264,10 @@ def test_bench_standin_reports_its_figures():
     from sim.bench import bench_standin
 
     figures = bench_standin(sim_seconds=1.0)
-    assert figures["frames"] == 25  # the camera really rendered at 25 Hz
+    # the camera really rendered at 25 Hz: 25 exposures in the second, the last arriving
+    # 40 +- 3 ms after its exposure (the realistic camera's jitter may carry it past the end)
+    # and one in 50 late or one in 200 lost (seeded)
+    assert 23 <= figures["frames"] <= 25
     assert figures["realtime_factor_with_camera_25hz"] > 0
     assert figures["realtime_factor_without_camera"] > 0
 
