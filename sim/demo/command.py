@@ -51,6 +51,8 @@ SUMMARY_ROWS = [
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from sim.demo.spec import CAMERAS
+
     parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
     parser.add_argument("--gains", default="tuned",
@@ -58,6 +60,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(configs/gains_paper.toml), unshaped (the tuned gains without "
                              "the approach reference and integral, configs/gains_unshaped.toml) "
                              "or a TOML file with a [gains] table")
+    parser.add_argument("--camera", choices=CAMERAS, default="realistic",
+                        help="the stand-in's camera: realistic (default: motion blur, rolling "
+                             "shutter, lens and sensor defects, a textured floor with "
+                             "look-alikes, MJPEG) or ideal (sensor noise only, raw frames); "
+                             "docs/CAMERA.md")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
     parser.add_argument("--randomize", action="store_true",
                         help="fly the randomized scenario of this seed (start, dhat(0), mass, "
@@ -110,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     options = {"realtime": args.realtime, "sim_limit_s": args.sim_limit,
                "wall_limit_s": args.wall_limit,
                "signing_passphrase": secrets.token_hex(16) if args.signing else "",
+               "camera": args.camera,
                "envelope": envelope,
                "say": lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
                                                  soft_wrap=True)}

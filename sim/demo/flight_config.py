@@ -11,7 +11,7 @@ import tomli_w
 from companion.config import CONFIG_DIR
 from companion.dialect import Dialect
 from sim.demo.ports import Ports
-from sim.demo.spec import FlightSpec, gains_file
+from sim.demo.spec import IDEAL_CAMERA_TABLES, FlightSpec, gains_file
 
 HEADER = "# Written by `ibvs demo`: both processes read this file.\n"
 
@@ -54,7 +54,8 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
         tables["autopilot"].setdefault("params", {})["MAV_SIGN_CFG"] = 1  # PX4: required
         tables["service"].update(signing_passphrase=spec.signing_passphrase,
                                  signing_state_file=str(out_dir / "companion" / "signing.json"))
-    for name, values in spec.tables.items():
+    camera_tables = IDEAL_CAMERA_TABLES if spec.camera == "ideal" else {}
+    for name, values in [*camera_tables.items(), *spec.tables.items()]:
         base = tables
         for part in name.split("."):
             base = base.setdefault(part, {})

@@ -14,6 +14,11 @@ from sim.demo.ports import Ports
 from sim.scoring import Envelope
 
 START_NED_M = (2.0, 1.5, -3.0)
+# The stand-in's camera a flight is flown with: its default (the realistic camera, frames
+# sent as MJPEG) or the ideal one (no defects but the sensor noise, raw frames), for tests
+# of what the camera does not touch (docs/CAMERA.md).
+CAMERAS = ("realistic", "ideal")
+IDEAL_CAMERA_TABLES = {"camera_realism": {"enabled": False}, "frames": {"encoding": "raw"}}
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml",
                "unshaped": CONFIG_DIR / "gains_unshaped.toml"}
 
@@ -51,6 +56,7 @@ class PlanEvent:
 class FlightSpec:
     dialect: Dialect = Dialect.PX4
     gains: str = "tuned"  # "tuned", "paper" or a TOML file with a [gains] table
+    camera: str = "realistic"  # one of CAMERAS
     seed: int = 0
     realtime: bool = False
     out_dir: Path = Path("out/demo")
@@ -102,6 +108,8 @@ class FlightSpec:
         if self.dialect not in DIALECT_NAMES:
             raise ValueError(f"dialect must be px4 or ardupilot, got {self.dialect!r}")
         gains_file(self.gains)
+        if self.camera not in CAMERAS:
+            raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {self.camera!r}")
         start = tuple(self.start_ned_m)
         if len(start) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v)
                                       for v in start):

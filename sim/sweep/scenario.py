@@ -12,7 +12,8 @@ What is drawn (ranges in `Ranges`; docs/SWEEP.md "What is randomized, and how"):
 - dhat(0): log-uniform in [d/4, 4 d], d the start depth (`[estimator] dhat0_m`);
 - the true mass against the mass the hover thrust assumes (`[physics] mass_scale`): uniform
   in [0.85, 1.15], a hover-thrust error of +-15 %;
-- the camera's image noise (`[frames] noise_std`, grey levels) and the Gauss-Markov gusts'
+- the camera's image noise (grey levels: `[frames] noise_std` of the ideal camera, the
+  realistic camera's `[camera_realism] shot_noise_dn`) and the Gauss-Markov gusts'
   standard deviation (`[physics] gust_std_m_s`), uniform in their ranges.
 
 Optional knobs (`ibvs sweep --centroid-noise/--latency/--wind`, sim/sweep/knobs.py), off
@@ -103,7 +104,10 @@ class Scenario:
         tables: dict[str, dict] = {
             "estimator": {"dhat0_m": self.dhat0_m},
             "physics": {"mass_scale": self.mass_scale, "gust_std_m_s": self.gust_std_m_s},
+            # grey levels of sensor noise: the ideal camera's, and the realistic camera's shot
+            # noise at mid-grey (docs/CAMERA.md)
             "frames": {"noise_std": self.noise_std},
+            "camera_realism": {"shot_noise_dn": self.noise_std},
         }
         if self.wind_ned_m_s is not None:
             tables["physics"]["wind_ned_m_s"] = list(self.wind_ned_m_s)

@@ -69,6 +69,25 @@ def test_spec_tables_merge_into_the_generated_tables(tmp_path):
     assert path.read_text().startswith("# Written by `ibvs demo`")
 
 
+def test_a_flight_flies_the_realistic_camera_unless_asked_for_the_ideal_one(tmp_path):
+    """The demo's default is the stand-in's realistic camera over MJPEG; `camera="ideal"`
+    switches the defects off and sends raw frames, and a spec's own tables still win."""
+    from sim.config import load_sim_config
+
+    def frames_of(spec: FlightSpec):
+        path = tmp_path / f"{spec.camera}.toml"
+        path.write_text(flight_config(spec, Ports(), tmp_path, tmp_path / "c.sock"))
+        cfg = load_sim_config(path)
+        return cfg.camera_realism.enabled, cfg.frames.encoding
+
+    assert frames_of(FlightSpec(out_dir=tmp_path)) == (True, "mjpeg")
+    assert frames_of(FlightSpec(out_dir=tmp_path, camera="ideal")) == (False, "raw")
+    assert frames_of(FlightSpec(out_dir=tmp_path, camera="ideal",
+                                tables={"frames": {"encoding": "mjpeg"}})) == (False, "mjpeg")
+    with pytest.raises(ValueError, match="camera must be one of realistic, ideal"):
+        FlightSpec(out_dir=tmp_path, camera="fisheye").check()
+
+
 def test_unknown_gains_are_a_clear_error():
     with pytest.raises(ValueError, match="neither 'tuned', 'paper', 'unshaped' nor a "):
         gains_file("fast")
