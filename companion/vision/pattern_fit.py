@@ -41,6 +41,10 @@ SIMILARITY_TOLERANCE = 0.3
 # about three.
 PAIR_SHAPE_MARGIN = 1.3
 PAIR_SCALE_TOLERANCE = 1.6
+# ... and the two blobs' own scales (size over the target's radius) must agree within this
+# ratio: neighbouring targets are seen at nearly one scale, while a look-alike of another
+# size (a larger blob of a target's colour) is not.
+PAIR_SIZE_RATIO = 1.35
 # At most this many candidates per target are combined (the best by size): 4 targets x
 # (3 candidates + none) is 256 assignments, a few milliseconds, only on reacquisition.
 MAX_CANDIDATES = 3
@@ -105,12 +109,16 @@ def assignment_residual(floor_xy: np.ndarray, image_xy: np.ndarray, extent: floa
     up to 1): three points or more, the fit's largest residual over the layout's extent in
     the image; two, how far their distance's scale is outside the range their shapes give
     (`scales`: (2, 2) lo, hi per point in px per floor unit; not judged without them), as a
-    log over the log of PAIR_SCALE_TOLERANCE; one, 0. inf for a degenerate (collapsed) fit."""
+    log over the log of PAIR_SCALE_TOLERANCE, inf when their sizes disagree; one, 0. inf for
+    a degenerate (collapsed) fit."""
     n = len(floor_xy)
     if n == 2:
         floor_d = float(np.linalg.norm(floor_xy[1] - floor_xy[0]))
         if scales is None or not np.all(np.isfinite(scales)) or floor_d <= 0:
             return 0.0
+        sizes = np.sqrt(scales[:, 0] * scales[:, 1])
+        if not np.all(sizes > 0) or float(sizes.max() / sizes.min()) > PAIR_SIZE_RATIO:
+            return math.inf
         lo, hi = float(np.min(scales[:, 0])), float(np.max(scales[:, 1]))
         image_scale = float(np.linalg.norm(image_xy[1] - image_xy[0])) / floor_d
         if not (lo > 0 and image_scale > 0):

@@ -97,6 +97,10 @@ class Detections:
         return f"{head} found, missing {gone}"
 
 
+# Targets a full-frame acquisition must see together (fewer when fewer are configured).
+PICKS_TO_CONFIRM = 3
+
+
 @dataclass
 class _Track:
     x: float = math.nan
@@ -353,16 +357,20 @@ class BlobTracker:
              for n in sized},
             {n: self._candidate(n, d.x_px, d.y_px, d.area_px2, d.aspect)
              for n, d in found.items()})
-        alone = len(self.names) > 1 and len(fit.picks) + len(found) < 2
-        if alone:
-            # A lone blob of a target's colour may be anything: a target is taken from a full
-            # frame only beside another that confirms the pattern's scale and place.
+        # Blobs of the targets' colours may be anything: a target is taken from a full frame
+        # only with enough others (three, or all of a smaller layout) for their places to
+        # confirm the pattern. Two look-alikes can pass for a pair (a blob and a strip of
+        # tape seen from 10 m, the discs too small to see); two points fit any similarity.
+        confirm = min(PICKS_TO_CONFIRM, len(self.names))
+        too_few = len(fit.picks) + len(found) < confirm
+        if too_few:
             fit = Assignment({}, fit.residual)
         for n in sized:
             if n in fit.picks:
                 picked[n] = sized[n][fit.picks[n]][1]
-            elif alone:
-                why[n] = "alone in view: no other target confirms it is the pattern"
+            elif too_few:
+                why[n] = (f"too few targets in view to confirm the pattern (fewer than "
+                          f"{confirm})")
             else:
                 why[n] = "no blob of its colour where the pattern puts it"
         # Position consistency: every pick must lie within the pattern's extent (in radii) of

@@ -107,3 +107,32 @@ def test_two_points_are_judged_by_the_scales_their_shapes_give(scale, stretch, a
         assert (residual <= 1.0) == (1 / spread < stretch < spread)
     # without sizes, two points are not judged
     assert assignment_residual(floor, image, 0.5) == 0.0
+
+
+def test_the_tracker_takes_no_pair_of_look_alikes_and_no_look_alike_beside_the_pattern():
+    """A red blob and a strip of yellow tape, both larger than the targets, with the discs out
+    of sight (too small to see from 10 m): two blobs of the targets' colours fit any
+    similarity, so nothing is taken. With the pattern in view beside a larger red blob, the
+    pattern's red disc is taken, never the blob."""
+    from companion.vision.synthetic import SyntheticBlob, pattern_blobs, render_frame
+    from companion.vision.tracker import BlobTracker
+
+    targets = validate(TargetsConfig, read_toml(CONFIG_DIR / "targets_default.toml")["targets"])
+    red, yellow = (tuple(b.rgb) for b in targets.blobs if b.name in ("red", "yellow"))
+    look_alikes = [SyntheticBlob(200.0, 300.0, red, 9.0), SyntheticBlob(260.0, 330.0, yellow, 8.0)]
+    tracker = BlobTracker(targets, width_px=640, height_px=480)
+    for k in range(5):
+        detections = tracker.update(render_frame(640, 480, look_alikes, seed=k), 0.04 * k)
+        assert detections.n_found == 0, detections.summary()
+    assert "too few targets in view" in detections.targets[0].reason
+
+    pattern = pattern_blobs(targets, (420.0, 240.0), 240.0)
+    tracker.reset()
+    for k in range(5):
+        detections = tracker.update(render_frame(640, 480, pattern + look_alikes[:1], seed=k),
+                                    0.04 * k)
+        assert detections.all_found, detections.summary()
+        truth = {b.rgb: (b.x_px, b.y_px) for b in pattern}
+        for d in detections.targets:
+            colour = tuple(next(b.rgb for b in targets.blobs if b.name == d.name))
+            assert math.dist((d.x_px, d.y_px), truth[colour]) < 1.0, d
