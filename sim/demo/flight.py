@@ -191,6 +191,17 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
                                f"phase {plan.phase}")
 
 
+def _image_size(out_dir: Path) -> tuple[int, int] | None:
+    """The camera's image size from the flight's config (None when it cannot be read)."""
+    from companion.config import ConfigError, read_toml
+
+    try:
+        camera = read_toml(out_dir / "flight.toml")["camera"]
+        return int(camera["width_px"]), int(camera["height_px"])
+    except (OSError, KeyError, ValueError, TypeError, ConfigError):
+        return None
+
+
 def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envelope) -> dict:
     from sim.demo.analysis import read_companion_log, read_truth, summarize
 
@@ -206,5 +217,6 @@ def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envel
 
         rows = read_centroid_truth(centroids_csv)
         frames = (r for r in log.records if r.get("kind") == "frame")
-        summary["vision"] = vision_accuracy(frames, rows, target_order(rows)).as_dict()
+        summary["vision"] = vision_accuracy(frames, rows, target_order(rows),
+                                            _image_size(truth_csv.parent.parent)).as_dict()
     return summary

@@ -33,6 +33,9 @@ SMALL_RADIUS_PX = 4.0
 # A disc counts as shown only when this much of it is inside the image: a disc cut by the
 # image border has a truth centroid the detector cannot be asked to reproduce.
 MIN_VISIBLE_FRACTION = 0.999
+# ... and its centroid this many px beyond its radius from every edge of the image (the
+# detector refuses a blob that touches the border: its centroid would be biased).
+BORDER_CLEARANCE_PX = 4.0
 
 
 @dataclass(frozen=True)
@@ -115,12 +118,23 @@ def _rms(errors: Sequence[float]) -> float:
     return float(np.sqrt(np.mean(np.square(errors)))) if errors else math.nan
 
 
+def _clear_of_border(disc: TruthCentroid, image_size: tuple[int, int] | None) -> bool:
+    if image_size is None:
+        return True
+    width, height = image_size
+    clear = disc.radius_px + BORDER_CLEARANCE_PX
+    return (clear <= disc.u_px <= width - 1 - clear) and (clear <= disc.v_px <= height - 1 - clear)
+
+
 def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid],
-                    target_names: Sequence[str]) -> VisionAccuracy:
+                    target_names: Sequence[str], image_size: tuple[int, int] | None = None
+                    ) -> VisionAccuracy:
     """Join the companion's `frame` records with the truth on the frame sequence number.
 
     `target_names`: the configured targets in configuration order (the order of a record's
     `centroids_px`); a record whose list has another length is a malformed log (ValueError).
+    `image_size` (width, height): discs are scored only clear of the border (None: all
+    discs wholly in view).
     """
     by_seq: dict[int, dict[str, TruthCentroid]] = {}
     for row in truth:
@@ -155,7 +169,8 @@ def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid
                     shown += 1
                     every = False
                 continue
-            if disc.visible_fraction < MIN_VISIBLE_FRACTION:
+            if disc.visible_fraction < MIN_VISIBLE_FRACTION or not _clear_of_border(disc,
+                                                                                image_size):
                 continue
             shown += 1
             if not seen:
