@@ -1,13 +1,17 @@
-"""The campaign's score distributions (pure, from the flights' summaries alone, so that
-sweep.json can be re-reported without flying): quantiles of each score and, for the scores
-with a limit, the fraction of flights within it (the pilot envelope of docs/SCORING.md §9 as
-each summary recorded it; the final error's 2 cm of §6)."""
+"""A campaign's statistics (pure, from the flights' records alone, so that a campaign can be
+re-reported at any time without flying): quantiles of each score and, for the scores with a
+limit, the fraction of flights within it (the pilot envelope of docs/SCORING.md §9 as each
+summary recorded it; the final error's 2 cm of §6), the success counts, the failures' causes
+and the success per bin of the drawn quantities."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
-GOAL_FINAL_ERROR_M = 0.02
+from sim.sweep.outcome import GOAL_FINAL_ERROR_M, meets_final_error_goal, primary_cause
+
+WORST_SHOWN = 10
 
 # (label, summary key, scale for display, digits); the table's rows in order
 SCORE_ROWS = (
@@ -87,3 +91,100 @@ def score_table(stats: dict) -> list[str]:
                      + " | ".join(fmt_value(d[q], scale, digits) for q in QUANTILES)
                      + f" | {fmt_value(d.get('limit'), scale, digits)} | {within} |")
     return lines
+
+
+def _dhat0_ratio(rec: dict) -> float | None:
+    d = rec.get("draws")
+    return d["dhat0_m"] / -d["start_ned_m"][2] if d else None
+
+
+def _off_axis_deg(rec: dict) -> float | None:
+    """How far off the pattern's vertical the start is, seen from the pattern centre."""
+    d = rec.get("draws")
+    if not d:
+        return None
+    x, y, z = d["start_ned_m"]
+    return math.degrees(math.atan2(math.hypot(x, y), -z))
+
+
+BREAKDOWNS = {
+    # name: (what, edges of the bins)
+    "dhat0_over_d": (_dhat0_ratio, (0.25, 0.5, 0.8, 1.25, 2.0, 4.0)),
+    "off_axis_deg": (_off_axis_deg, (0.0, 15.0, 30.0, 45.0, 60.0)),
+    "mass_scale": (lambda r: (r.get("draws") or {}).get("mass_scale"), (0.85, 0.95, 1.05, 1.15)),
+    "gust_std_m_s": (lambda r: (r.get("draws") or {}).get("gust_std_m_s"),
+                     (0.0, 0.1, 0.2, 0.3)),
+}
+
+
+def covering(edges: tuple[float, ...], values: list[float]) -> tuple[float, ...]:
+    """The edges, extended in their last bin's width until they hold every value (a campaign's
+    knobs can draw beyond the default ranges the edges were chosen for)."""
+    out = list(edges)
+    step = out[-1] - out[-2]
+    while values and max(values) > out[-1] and len(out) < 100:
+        out.append(round(out[-1] + step, 10))
+    while values and min(values) < out[0] and len(out) < 100:
+        out.insert(0, round(out[0] - step, 10))
+    return tuple(out)
+
+
+def breakdown(records: list[dict], value: Callable[[dict], float | None],
+              edges: tuple[float, ...]) -> list[dict]:
+    """Successes per bin [edges[i], edges[i+1]) of one drawn quantity (last bin closed),
+    the edges extended to hold every flight's value."""
+    edges = covering(edges, [v for v in map(value, records) if v is not None])
+    bins = [{"low": lo, "high": hi, "flights": 0, "successes": 0}
+            for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    for rec in records:
+        v = value(rec)
+        if v is None:
+            continue
+        for i, b in enumerate(bins):
+            if b["low"] <= v < b["high"] or (i == len(bins) - 1 and v == b["high"]):
+                b["flights"] += 1
+                b["successes"] += bool(rec.get("success"))
+                break
+    return bins
+
+
+def _badness(rec: dict) -> tuple:
+    """Sort key, worst first: failures, then the largest final error, then the slowest."""
+    s = rec.get("summary") or {}
+    err = s.get("final_position_error_m")
+    settle = s.get("settling_time_s")
+    return (rec.get("success", False), -(err if err is not None else math.inf),
+            -(settle if settle is not None else math.inf))
+
+
+def statistics(records: list[dict]) -> dict:
+    n = len(records)
+    ok = [r for r in records if r.get("success")]
+    summaries = [r["summary"] for r in records if r.get("summary")]
+    return {
+        "flights": n,
+        "successes": len(ok),
+        "success_rate": len(ok) / n if n else 0.0,
+        "within_goal_final_error": sum(
+            1 for r in ok if meets_final_error_goal(r.get("summary"))),
+        "not_settled": sum(1 for s in summaries if s.get("settling_time_s") is None),
+        "no_summary": n - len(summaries),
+        # settling, final error (with the fraction within 2 cm), overshoot, and the path's
+        # scores with the fraction within the pilot envelope
+        **score_distributions(summaries),
+        "within_envelope": envelope_count(summaries),
+        "worst": [r["seed"] for r in sorted(records, key=_badness)[:WORST_SHOWN]],
+        "failure_causes": _causes(records),
+        "breakdowns": {name: breakdown(records, fn, edges)
+                       for name, (fn, edges) in BREAKDOWNS.items()},
+    }
+
+
+def _causes(records: list[dict]) -> dict[str, int]:
+    """How many failed flights each primary cause accounts for, most frequent first."""
+    counts: dict[str, int] = {}
+    for rec in records:
+        if not rec.get("success"):
+            cause = primary_cause(rec)
+            counts[cause] = counts.get(cause, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))

@@ -1,0 +1,68 @@
+"""The campaign's flights as dask.distributed tasks: on a LocalCluster of W worker processes,
+or on a running cluster (`dask scheduler` + `dask worker`, docs/SWEEP.md "On a cluster").
+One code path for both: a Client, one task per flight, records as they finish.
+
+Each worker runs one flight at a time (one thread): a flight is already two busy processes,
+the stand-in and the companion, which the task starts with subprocess.Popen (that works in
+the workers' daemonic processes; only multiprocessing children are barred there). When a
+worker dies, the scheduler runs its flights again elsewhere; a flight's task is idempotent
+(sim/sweep/campaign.py fly_one), and a flight whose workers died
+`distributed.scheduler.allowed-failures` times is recorded as lost.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+import uuid
+from collections.abc import Callable, Iterator
+
+from sim.sweep.campaign import FlightJob, fly_one, lost_flight
+
+CONNECT_TIMEOUT_S = 30
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None, workers: int) -> Iterator:
+    """A distributed.Client: to `scheduler` (an address, tcp://HOST:PORT) when given, else to
+    a LocalCluster of `workers` single-threaded worker processes on 127.0.0.1."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        with Client(scheduler, timeout=CONNECT_TIMEOUT_S) as client:
+            yield client
+        return
+    # the dashboard needs bokeh; without it dask would only warn that it is missing
+    dashboard = "127.0.0.1:0" if importlib.util.find_spec("bokeh") else None
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      host="127.0.0.1", dashboard_address=dashboard,
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        yield client
+
+
+def dashboard_link(client) -> str | None:
+    """The dask dashboard's address, when the scheduler serves one."""
+    services = client.scheduler_info().get("services", {})
+    return client.dashboard_link if "dashboard" in services else None
+
+
+def run_flights(client, jobs: list[FlightJob], on_record: Callable[[dict], None]) -> None:
+    """Fly every job as a task; `on_record` gets each record as its flight finishes (in the
+    order they finish). Returns when all are done; KeyboardInterrupt cancels the rest."""
+    from distributed import as_completed
+
+    run = uuid.uuid4().hex[:8]  # task keys of this run only: a rerun submits new tasks
+    futures = {client.submit(fly_one, job, key=f"flight-{run}-{i}", pure=False): job
+               for i, job in enumerate(jobs)}
+    try:
+        for future in as_completed(futures):
+            job = futures[future]
+            try:
+                record = future.result()
+            except Exception as exc:  # noqa: BLE001 - the task's workers died (KilledWorker)
+                record = lost_flight(job, f"lost: {type(exc).__name__}: {exc}")
+            on_record(record)
+    except KeyboardInterrupt:
+        client.cancel(list(futures))
+        raise
