@@ -33,18 +33,23 @@ def dask_client(scheduler: str | None, workers: int) -> Iterator:
         with Client(scheduler, timeout=CONNECT_TIMEOUT_S) as client:
             yield client
         return
-    # the dashboard needs bokeh; without it dask would only warn that it is missing
-    dashboard = "127.0.0.1:0" if importlib.util.find_spec("bokeh") else None
+    # a free port: another campaign's dashboard may hold dask's default 8787
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      host="127.0.0.1", dashboard_address=dashboard,
+                      host="127.0.0.1", dashboard_address="127.0.0.1:0",
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         yield client
 
 
+def _has_bokeh() -> bool:
+    return importlib.util.find_spec("bokeh") is not None
+
+
 def dashboard_link(client) -> str | None:
-    """The dask dashboard's address, when the scheduler serves one."""
-    services = client.scheduler_info().get("services", {})
-    return client.dashboard_link if "dashboard" in services else None
+    """The dask dashboard's address, when the scheduler serves one (its pages need bokeh
+    where the scheduler runs; without it the port serves only health and metrics)."""
+    if "dashboard" not in client.scheduler_info().get("services", {}):
+        return None
+    return client.dashboard_link if client.run_on_scheduler(_has_bokeh) else None
 
 
 def run_flights(client, jobs: list[FlightJob], on_record: Callable[[dict], None]) -> None:

@@ -11,14 +11,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim.sweep.campaign import (
-    distribution,
-    is_success,
-    meets_final_error_goal,
-    quantile,
-    replay_command,
-    statistics,
-)
+from sim.sweep.campaign import replay_command
+from sim.sweep.outcome import is_success, meets_final_error_goal
 from sim.sweep.scenario import (
     Ranges,
     default_control_config,
@@ -26,6 +20,7 @@ from sim.sweep.scenario import (
     image_margin_px,
     randomized_spec,
 )
+from sim.sweep.stats import distribution, quantile, statistics
 
 SEEDS = range(40)
 
@@ -222,7 +217,7 @@ def test_bad_knobs_are_usage_errors_of_both_commands(argv, message, capsys):
 
 
 def test_path_statistics_and_the_envelope_fraction():
-    from sim.sweep.campaign import report_markdown
+    from sim.sweep.report import report_markdown
 
     env = {"height_excursion_m": 0.5, "path_ratio": 1.3, "peak_vertical_speed_m_s": 1.5,
            "peak_horizontal_speed_m_s": 2.0, "max_tilt_deg": 20.0}
@@ -265,7 +260,7 @@ def test_a_tiny_campaign_runs_and_its_flight_replays(tmp_path):
                  "--out", str(out), *knobs]) == 0
     report = json.loads((out / "sweep.json").read_text())
     assert [f["seed"] for f in report["flights"]] == [0, 1]
-    assert report["statistics"]["flights"] == 2
+    assert report["variants"][0]["statistics"]["flights"] == 2
     md = (out / "sweep.md").read_text()
     assert "Success rate" in md and "| height excursion, m | 2 |" in md
     flight = report["flights"][0]
@@ -302,7 +297,8 @@ def test_sweep_rejects_bad_options(capsys, tmp_path):
 
 def test_each_failure_has_one_primary_cause(tmp_path, capsys):
     from companion.cli import main
-    from sim.sweep.campaign import primary_cause, write_outputs
+    from sim.sweep.outcome import primary_cause
+    from sim.sweep.records import RecordWriter
 
     ok = {"converged": True, "final_position_error_m": 0.01, "settling_time_s": 8.0,
           "failsafes": [], "ground_contact": False}
@@ -325,10 +321,12 @@ def test_each_failure_has_one_primary_cause(tmp_path, capsys):
                {"seed": 4, "success": False, "summary": depth, "replay": "r4",
                 "draws": {"start_ned_m": [1.0, 0.0, -3.0], "dhat0_m": 9.0, "mass_scale": 1.0,
                           "noise_std": 2.0, "gust_std_m_s": 0.1}}]
-    meta = {"dialect": "px4", "gains": "tuned", "first_seed": 3, "workers": 1, "wall_s": 1.0}
-    write_outputs(tmp_path, meta, records)
-    (tmp_path / "sweep.md").unlink()
-    assert main(["sweep", "--report-only", "--out", str(tmp_path)]) == 0
+    meta = {"dialect": "px4", "gains": "tuned", "knobs": "", "variants": [{"name": ""}]}
+    (tmp_path / "campaign.json").write_text(json.dumps(meta))
+    with RecordWriter(tmp_path) as writer:
+        for record in records:
+            writer.write(record)
+    assert main(["sweep", "report", str(tmp_path)]) == 0
     report = (tmp_path / "sweep.md").read_text()
     assert "**Success rate: 1/2 (50.0 %)**" in report
     assert "| IBVS failsafe: depth estimate | 0 | 0 | 0 | 0 | 1 | 1 |" in report
@@ -337,7 +335,7 @@ def test_each_failure_has_one_primary_cause(tmp_path, capsys):
 
 def test_the_breakdown_bins_hold_values_beyond_the_default_ranges():
     """Gusts drawn up to 0.5 m/s (`--gusts 0-0.5`) still land in a bin of the report."""
-    from sim.sweep.campaign import breakdown
+    from sim.sweep.stats import breakdown
 
     records = [{"draws": {"gust_std_m_s": g}, "success": g < 0.45} for g in (0.05, 0.25, 0.44, 0.5)]
     bins = breakdown(records, lambda r: r["draws"]["gust_std_m_s"], (0.0, 0.1, 0.2, 0.3))

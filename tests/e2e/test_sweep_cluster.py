@@ -1,0 +1,195 @@
+"""`ibvs sweep` on dask.distributed, flown for real: a campaign on a running cluster (a
+`dask scheduler` and two `dask worker` processes on 127.0.0.1, one of them SIGKILLed in the
+middle of a flight) records every flight, each equal to the same seed flown on the default
+LocalCluster; a campaign resumed after losing a record flies that flight alone, and again
+equally. Flights are lockstep, so a seed's record is the same wherever and whenever it flies,
+up to the wall-clock fields."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from companion.cli import main
+from sim.demo.child_env import companion_cli_env
+from sim.sweep.records import RECORDS_FILE
+
+pytestmark = [pytest.mark.slow]
+
+SEEDS = 2  # the shortest campaign that keeps both workers busy
+WALL_FIELDS = {"wall_s", "real_time_factor", "out_dir", "host", "finished_unix_s"}
+START_TIMEOUT_S = 90.0
+
+
+def _records(folder: Path) -> list[dict]:
+    return [json.loads(line) for line in (folder / RECORDS_FILE).read_text().splitlines()]
+
+
+def _flown(record: dict) -> dict:
+    """A record without what depends on the wall clock or the folder it flew in."""
+    out = {k: v for k, v in record.items() if k not in WALL_FIELDS}
+    if out.get("summary"):
+        out["summary"] = {k: v for k, v in out["summary"].items() if k not in WALL_FIELDS}
+    return out
+
+
+def _by_seed(records: list[dict]) -> dict[int, dict]:
+    return {r["seed"]: _flown(r) for r in records}
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM (a nanny closes its worker on it), then SIGKILL; by our own PID only."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+def _kill_tree(pids: list[int]) -> None:
+    for pid in pids:
+        with contextlib.suppress(psutil.NoSuchProcess):
+            psutil.Process(pid).kill()
+
+
+@pytest.fixture(scope="module")
+def local_campaign(tmp_path_factory) -> Path:
+    """The campaign on the default LocalCluster (2 workers)."""
+    out = tmp_path_factory.mktemp("local") / "sweep"
+    assert main(["sweep", "--flights", str(SEEDS), "--seed", "0", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    """A scheduler and two workers started with dask's own commands, on 127.0.0.1; the
+    scheduler's address read from its scheduler file."""
+    env = companion_cli_env(os.environ)  # the workers import this checkout's code
+    scheduler_file = tmp_path / "scheduler.json"
+    logs = tmp_path / "dask-logs"
+    logs.mkdir()
+    procs: list[subprocess.Popen] = []
+
+    def start(name: str, *argv: str) -> None:
+        log = open(logs / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
+        procs.append(subprocess.Popen([sys.executable, "-m", "dask", *argv], cwd=tmp_path,
+                                      env=env, stdout=log, stderr=subprocess.STDOUT))
+
+    start("scheduler", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+          "--scheduler-file", str(scheduler_file), "--idle-timeout", "900")
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not scheduler_file.exists() and time.monotonic() < deadline:
+        assert procs[0].poll() is None, (logs / "scheduler.log").read_text()
+        time.sleep(0.2)
+    address = json.loads(scheduler_file.read_text())["address"]
+    for i in range(2):
+        start(f"worker{i}", "worker", "--scheduler-file", str(scheduler_file), "--host",
+              "127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
+              "--name", f"w{i}", "--local-directory", str(tmp_path / f"w{i}"),
+              "--death-timeout", "60")
+    from distributed import Client
+
+    client = Client(address, timeout=30)
+    try:
+        client.wait_for_workers(2, timeout=START_TIMEOUT_S)
+        yield address, client
+    finally:
+        client.close()
+        for proc in reversed(procs):
+            _stop(proc)
+
+
+def _kill_a_worker_mid_flight(client, sweep: subprocess.Popen) -> str:
+    """SIGKILL the process of a worker that is flying a flight (its stand-in running); then
+    the flight's own two processes, which the kill orphans. The key of the task it ran."""
+    deadline = time.monotonic() + 300.0
+    while time.monotonic() < deadline and sweep.poll() is None:
+        workers = client.scheduler_info()["workers"]
+        for address, keys in client.processing().items():
+            if not keys or address not in workers:
+                continue
+            worker = psutil.Process(workers[address]["pid"])
+            children = worker.children(recursive=True)
+            if any("sim" in c.cmdline() for c in children):  # mid-flight
+                pids = [c.pid for c in children]
+                os.kill(worker.pid, signal.SIGKILL)
+                _kill_tree(pids)
+                return keys[0]
+        time.sleep(0.5)
+    raise AssertionError("no worker was seen flying a flight")
+
+
+def test_a_cluster_flies_the_local_clusters_records_and_survives_a_killed_worker(
+        cluster, local_campaign, tmp_path):
+    address, client = cluster
+    out = tmp_path / "sweep"
+    sweep = subprocess.Popen(
+        [sys.executable, "-m", "companion.cli", "sweep", "--flights", str(SEEDS), "--seed",
+         "0", "--scheduler", address, "--out", str(out)],
+        env=companion_cli_env(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True)
+    try:
+        killed = _kill_a_worker_mid_flight(client, sweep)
+        output, _ = sweep.communicate(timeout=600)
+    finally:
+        if sweep.poll() is None:
+            sweep.kill()
+            sweep.wait(10)
+    assert sweep.returncode == 0, output
+    assert killed.startswith("flight-")
+    records = _records(out)
+    # every flight recorded once: the killed worker's flight was flown again, not lost
+    assert sorted(r["seed"] for r in records) == list(range(SEEDS))
+    assert all(r["summary"] is not None for r in records), records
+    assert _by_seed(records) == _by_seed(_records(local_campaign))
+    assert "flying on the cluster at " + address in output
+
+
+def test_resume_flies_only_the_flights_without_a_record(local_campaign, tmp_path):
+    out = tmp_path / "sweep"
+    shutil.copytree(local_campaign, out)
+    before = (out / RECORDS_FILE).read_text().splitlines()
+    kept = [line for line in before if json.loads(line)["seed"] != 1]
+    (out / RECORDS_FILE).write_text("\n".join(kept) + "\n")
+    seed0 = out / "flights" / "seed-000000"
+    seed0_files = {p.name: p.stat().st_mtime_ns for p in seed0.iterdir()}
+    resumed_at = time.time()
+
+    assert main(["sweep", "--flights", str(SEEDS), "--seed", "0", "--out", str(out),
+                 "--resume"]) == 0
+    after = (out / RECORDS_FILE).read_text().splitlines()
+    assert after[:len(kept)] == kept  # the recorded flights' lines untouched ...
+    new = [json.loads(line) for line in after[len(kept):]]
+    assert [r["seed"] for r in new] == [1]  # ... and only the missing one flown
+    assert new[0]["finished_unix_s"] >= resumed_at
+    assert {p.name: p.stat().st_mtime_ns for p in seed0.iterdir()} == seed0_files
+    assert _by_seed(new)[1] == _by_seed([json.loads(line) for line in before])[1]
+    report = json.loads((out / "sweep.json").read_text())
+    assert [f["seed"] for f in report["flights"]] == list(range(SEEDS))
+
+
+def test_resume_refuses_another_campaign_and_a_fresh_run_refuses_records(
+        local_campaign, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    shutil.copytree(local_campaign, out)
+    records = (out / RECORDS_FILE).read_text()
+    assert main(["sweep", "--flights", "1", "--out", str(out), "--resume",
+                 "--latency", "80"]) == 2
+    assert main(["sweep", "--flights", "1", "--out", str(out)]) == 2
+    text = capsys.readouterr().out
+    assert "holds another campaign (knobs, variants differ)" in text
+    assert "already holds a campaign's records: --resume" in text
+    assert (out / RECORDS_FILE).read_text() == records  # nothing flown, nothing written
+    assert "Traceback" not in text
