@@ -24,7 +24,7 @@ from companion.cli import main
 from sim.demo.child_env import companion_cli_env
 from sim.sweep.records import RECORDS_FILE
 
-pytestmark = [pytest.mark.slow]
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 SEEDS = 2  # the shortest campaign that keeps both workers busy
 WALL_FIELDS = {"wall_s", "real_time_factor", "out_dir", "host", "finished_unix_s"}
@@ -116,16 +116,15 @@ def _kill_a_worker_mid_flight(client, sweep: subprocess.Popen) -> str:
     the flight's own two processes, which the kill orphans. The key of the task it ran."""
     deadline = time.monotonic() + 300.0
     while time.monotonic() < deadline and sweep.poll() is None:
-        workers = client.scheduler_info()["workers"]
+        pids = client.run(os.getpid)  # each worker process's PID, by its address
         for address, keys in client.processing().items():
-            if not keys or address not in workers:
+            if not keys or address not in pids:
                 continue
-            worker = psutil.Process(workers[address]["pid"])
+            worker = psutil.Process(pids[address])
             children = worker.children(recursive=True)
             if any("sim" in c.cmdline() for c in children):  # mid-flight
-                pids = [c.pid for c in children]
                 os.kill(worker.pid, signal.SIGKILL)
-                _kill_tree(pids)
+                _kill_tree([c.pid for c in children])
                 return keys[0]
         time.sleep(0.5)
     raise AssertionError("no worker was seen flying a flight")
