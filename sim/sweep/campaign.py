@@ -10,8 +10,13 @@ sim/sweep/knobs.py) replays flight K: it builds the same FlightSpec through `fli
 
 from __future__ import annotations
 
+import json
+import os
+import pickle
 import shutil
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -19,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.dialect import Dialect
+from sim.demo.child_env import companion_cli_env
 from sim.scoring import DEFAULT_ENVELOPE, Envelope
 from sim.sweep.outcome import is_success
 from sim.sweep.scenario import DEFAULT_RANGES, Ranges
@@ -26,7 +32,9 @@ from sim.sweep.variants import VariantPlan, write_gains
 
 FLIGHT_WALL_LIMIT_S = 600.0
 FLIGHT_SIM_LIMIT_S = 240.0
+PROCESS_MARGIN_S = 60.0  # start-up and scoring around the flight's own wall-time limit
 FLIGHTS_DIR = "flights"
+JOB_FILE, RECORD_FILE = "job.pickle", "record.json"
 
 
 @dataclass(frozen=True)
@@ -87,11 +95,39 @@ def flight_jobs(plans: list[VariantPlan], seeds: Iterable[int], *, dialect: Dial
 
 
 def fly_one(job: FlightJob) -> dict:
-    """The task: fly one randomized flight; its record (never raises). Idempotent: the
-    flight's folder is emptied first, so a flight rerun (its worker died) starts afresh."""
+    """The task: fly one randomized flight in a process of its own; its record (never
+    raises). Its own process: the flight's lockstep peer (sim/demo/orchestrator.py) then
+    shares no interpreter with the dask worker's threads, as it shared none with anything in
+    a pool worker. Idempotent: the flight's folder is emptied first, so a flight flown again
+    (its worker died) starts afresh."""
     out = Path(job.out_dir)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
+    job_file, record_file = out / JOB_FILE, out / RECORD_FILE
+    job_file.write_bytes(pickle.dumps(job))
+    log = out / "flight_process.out"
+    try:
+        with open(log, "w") as output:
+            child = subprocess.Popen([sys.executable, "-m", "sim.sweep.flight_process",
+                                      str(job_file), str(record_file)], cwd=out,
+                                     stdout=output, stderr=subprocess.STDOUT,
+                                     env=companion_cli_env(os.environ))
+            try:
+                child.wait(FLIGHT_WALL_LIMIT_S + PROCESS_MARGIN_S)
+            finally:
+                if child.poll() is None:  # by its own PID; its flight stops its children
+                    child.kill()
+                    child.wait(10)
+        return json.loads(record_file.read_text())
+    except (OSError, ValueError, subprocess.SubprocessError) as exc:
+        tail = log.read_text(errors="replace").splitlines()[-6:] if log.exists() else []
+        return lost_flight(job, f"the flight's process failed ({type(exc).__name__}: {exc})"
+                           + ("\n" + "\n".join(tail) if tail else ""))
+
+
+def fly(job: FlightJob) -> dict:
+    """Fly one randomized flight here; its record (never raises)."""
+    out = Path(job.out_dir)
     record: dict = {"variant": job.variant, "seed": job.seed, "out_dir": str(out),
                     "replay": job.replay}
     try:

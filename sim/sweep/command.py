@@ -131,7 +131,7 @@ def _fly(args: argparse.Namespace, console) -> int:
     from sim.sweep.cluster import dashboard_link, dask_client, run_flights
     from sim.sweep.knobs import knob_options
     from sim.sweep.progress import Progress
-    from sim.sweep.records import RecordWriter, open_campaign, record_key
+    from sim.sweep.records import RecordWriter, flown, open_campaign
     from sim.sweep.variants import write_replay_files
 
     plans = _plans(args)
@@ -139,7 +139,7 @@ def _fly(args: argparse.Namespace, console) -> int:
     knobs = knob_options(args)
     spec = {"dialect": str(args.dialect), "gains": args.gains, "knobs": knobs,
             "variants": [p.identity() for p in plans]}
-    done = {record_key(r) for r in open_campaign(out, spec, args.resume)}
+    done = flown(open_campaign(out, spec, args.resume))
     write_replay_files(plans, out)
     seeds = range(args.seed, args.seed + args.flights)
     jobs = [j for j in flight_jobs(plans, seeds, dialect=args.dialect, out_dir=out,

@@ -5,7 +5,8 @@ variants: everything that decides what flight K of a variant is, the seeds aside
 DIR/records.jsonl holds one JSON line per finished flight, appended and fsynced as it
 arrives. A campaign resumed into DIR must name the same campaign, and flies only the
 (variant, seed) pairs without a record, so an interrupted campaign loses at most the flights
-that were in the air. A line torn by a crash mid-write (no newline at its end) is dropped.
+that were in the air. A line torn by a crash mid-write (no newline at its end) is dropped, and a flight recorded as
+interrupted flies again.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 SPEC_FILE = "campaign.json"
 RECORDS_FILE = "records.jsonl"
 FORMAT = 1
+INTERRUPTED = "interrupted"  # run_flight's failure for a flight stopped by Ctrl-C
 
 
 class CampaignMismatch(ValueError):
@@ -26,6 +28,12 @@ class CampaignMismatch(ValueError):
 def record_key(record: dict) -> tuple[str, int]:
     """(variant name, seed): what identifies a flight within a campaign."""
     return record.get("variant", ""), int(record["seed"])
+
+
+def flown(records: list[dict]) -> set[tuple[str, int]]:
+    """The flights a resumed campaign need not fly again: those with a result (a flight
+    stopped by an interrupt has none)."""
+    return {record_key(r) for r in records if r.get("failure") != INTERRUPTED}
 
 
 def differences(old: dict, new: dict) -> list[str]:

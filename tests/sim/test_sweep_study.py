@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from sim.sweep.records import (
     CampaignMismatch,
     RecordWriter,
+    flown,
     open_campaign,
     read_records,
 )
@@ -137,6 +138,10 @@ def test_records_stream_and_resume(tmp_path):
         writer.write({"variant": "", "seed": 3, "success": False})
     records = open_campaign(tmp_path, SPEC, resume=True)
     assert sorted((r["seed"], r["success"]) for r in records) == [(1, True), (3, False)]
+    assert flown(records) == {("", 1), ("", 3)}
+    # a flight stopped by Ctrl-C has no result: a resumed campaign flies it again
+    assert flown([*records, {"variant": "v", "seed": 2, "failure": "interrupted"}]) == {
+        ("", 1), ("", 3)}
     with pytest.raises(CampaignMismatch, match="already holds a campaign's records"):
         open_campaign(tmp_path, SPEC, resume=False)
     with pytest.raises(CampaignMismatch, match=r"another campaign \(gains differ\)"):
