@@ -58,10 +58,10 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait(10)
 
 
-def _kill_tree(pids: list[int]) -> None:
-    for pid in pids:
+def _kill(procs: list[psutil.Process]) -> None:
+    for proc in procs:
         with contextlib.suppress(psutil.NoSuchProcess):
-            psutil.Process(pid).kill()
+            proc.kill()
 
 
 @pytest.fixture(scope="module")
@@ -111,9 +111,9 @@ def cluster(tmp_path):
             _stop(proc)
 
 
-def _kill_a_worker_mid_flight(client, sweep: subprocess.Popen) -> str:
-    """SIGKILL the process of a worker that is flying a flight (its stand-in running); then
-    the flight's own two processes, which the kill orphans. The key of the task it ran."""
+def _kill_a_worker_mid_flight(client, sweep: subprocess.Popen) -> list[psutil.Process]:
+    """SIGKILL the process of a worker that is flying a flight (its stand-in running); the
+    processes it had started (the flight's process, its stand-in and companion)."""
     deadline = time.monotonic() + 300.0
     while time.monotonic() < deadline and sweep.poll() is None:
         pids = client.run(os.getpid)  # each worker process's PID, by its address
@@ -124,8 +124,7 @@ def _kill_a_worker_mid_flight(client, sweep: subprocess.Popen) -> str:
             children = worker.children(recursive=True)
             if any("sim" in c.cmdline() for c in children):  # mid-flight
                 os.kill(worker.pid, signal.SIGKILL)
-                _kill_tree([c.pid for c in children])
-                return keys[0]
+                return children
         time.sleep(0.5)
     raise AssertionError("no worker was seen flying a flight")
 
@@ -139,15 +138,20 @@ def test_a_cluster_flies_the_local_clusters_records_and_survives_a_killed_worker
          "0", "--scheduler", address, "--out", str(out)],
         env=companion_cli_env(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
         text=True)
+    orphans: list[psutil.Process] = []
     try:
-        killed = _kill_a_worker_mid_flight(client, sweep)
+        orphans = _kill_a_worker_mid_flight(client, sweep)
+        # the killed worker's flight stops its own processes (sim/sweep/flight_process.py:
+        # 1 s to notice, then SIGINT and at most 10 s before SIGKILL per process)
+        _, alive = psutil.wait_procs(orphans, timeout=60)
+        assert not alive, [p.cmdline() for p in alive]
         output, _ = sweep.communicate(timeout=600)
     finally:
+        _kill(orphans)
         if sweep.poll() is None:
             sweep.kill()
             sweep.wait(10)
     assert sweep.returncode == 0, output
-    assert killed.startswith("flight-")
     records = _records(out)
     # every flight recorded once: the killed worker's flight was flown again, not lost
     assert sorted(r["seed"] for r in records) == list(range(SEEDS))
