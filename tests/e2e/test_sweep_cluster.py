@@ -196,3 +196,29 @@ def test_resume_refuses_another_campaign_and_a_fresh_run_refuses_records(
     assert "already holds a campaign's records: --resume" in text
     assert (out / RECORDS_FILE).read_text() == records  # nothing flown, nothing written
     assert "Traceback" not in text
+
+
+def test_a_study_flies_each_variant_and_reports_them_side_by_side(local_campaign, tmp_path):
+    """Two variants on seed 0: `gains.k=0.9` is the tuned profile's own k, so its flight (with
+    a gains file of its own, the profile's tables with k set) is the default campaign's seed 0
+    exactly; k=1.2 flies differently and both sit in the report's comparison."""
+    out = tmp_path / "study"
+    assert main(["sweep", "--flights", "1", "--seed", "0", "--out", str(out),
+                 "--grid", "gains.k=0.9,1.2"]) == 0
+    records = {r["variant"]: r for r in _records(out)}
+    assert set(records) == {"gains.k=0.9", "gains.k=1.2"}
+    same, other = records["gains.k=0.9"], records["gains.k=1.2"]
+    base = _by_seed(_records(local_campaign))[0]
+
+    def scores(record: dict) -> dict:  # the summary names the gains file flown: not a score
+        return {k: v for k, v in record["summary"].items() if k != "gains"}
+
+    assert scores(_flown(same)) == scores(base) and same["draws"] == base["draws"]
+    assert scores(_flown(other)) != scores(base)
+    assert same["replay"] == (f"ibvs demo --seed 0 --randomize --gains "
+                              f"{out / 'variants' / 'v01-gains.k=0.9.toml'}")
+    assert (out / "variants" / "v01-gains.k=0.9.toml").is_file()
+    md = (out / "sweep.md").read_text()
+    assert "# ibvs sweep: 2 variants, 2 flights" in md
+    assert "| gains.k=0.9 | 1 |" in md and "| gains.k=1.2 | 1 |" in md
+    assert "## variant gains.k=1.2" in md
