@@ -49,13 +49,7 @@ def open_campaign(out_dir: Path, spec: dict, resume: bool) -> list[dict]:
     spec = {"format": FORMAT, **spec}
     spec_path, records_path = out_dir / SPEC_FILE, out_dir / RECORDS_FILE
     if resume and spec_path.exists():
-        try:
-            old = json.loads(spec_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise CampaignMismatch(f"cannot read {spec_path}: {exc}") from None
-        if not isinstance(old, dict):
-            raise CampaignMismatch(f"{spec_path} is not a campaign description")
-        changed = differences(old, json.loads(json.dumps(spec)))
+        changed = differences(read_spec(out_dir), json.loads(json.dumps(spec)))
         if changed:
             raise CampaignMismatch(
                 f"{out_dir} holds another campaign ({', '.join(changed)} differ): resume it "
@@ -71,6 +65,7 @@ def open_campaign(out_dir: Path, spec: dict, resume: bool) -> list[dict]:
 
 
 def read_spec(out_dir: Path) -> dict:
+    """DIR's campaign description (CampaignMismatch when there is none to read)."""
     path = out_dir / SPEC_FILE
     try:
         spec = json.loads(path.read_text())
