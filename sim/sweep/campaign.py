@@ -142,8 +142,11 @@ def fly(job: FlightJob) -> dict:
         from sim.demo.flight import run_flight
 
         result = run_flight(spec)
+        # probe timeouts: plan commands timed by the wall clock, on a host too loaded for
+        # the companion to answer in time; such a flight may differ from another run by a tick
         record.update({"failure": result.failure, "summary": result.summary,
-                       "wall_s": round(result.wall_s, 2), "sim_s": round(result.sim_s, 2)})
+                       "wall_s": round(result.wall_s, 2), "sim_s": round(result.sim_s, 2),
+                       "probe_timeouts": result.probe_timeouts})
     except Exception as exc:  # noqa: BLE001 - one broken flight must not end the campaign
         record.update({"failure": f"{type(exc).__name__}: {exc}", "summary": None})
     record["success"] = is_success(record.get("summary"))

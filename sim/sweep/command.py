@@ -115,14 +115,14 @@ def run(args: argparse.Namespace) -> int:
     console = Console(highlight=False)
     problem = _check(args)
     if problem:
-        console.print(f"ibvs sweep: {problem}", markup=False)
+        console.print(f"ibvs sweep: {problem}", markup=False, soft_wrap=True)
         return EXIT_USAGE
     try:
         if args.action == "report":
             return _report(Path(args.folder or args.out).resolve(), console)
         return _fly(args, console)
     except (ValueError, CampaignMismatch) as exc:
-        console.print(f"ibvs sweep: {exc}", markup=False)
+        console.print(f"ibvs sweep: {exc}", markup=False, soft_wrap=True)
         return EXIT_USAGE
 
 
@@ -159,7 +159,7 @@ def _fly(args: argparse.Namespace, console) -> int:
             client = stack.enter_context(dask_client(args.scheduler, workers))
         except OSError as exc:  # distributed's connection timeout
             console.print(f"ibvs sweep: cannot reach the scheduler {args.scheduler}: {exc}",
-                          markup=False)
+                          markup=False, soft_wrap=True)
             return EXIT_NO_CLUSTER
         link = dashboard_link(client)
         console.print(f"flying on {where}" + (f"; dashboard: {link}" if link else ""),

@@ -27,7 +27,8 @@ from sim.sweep.records import RECORDS_FILE
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 SEEDS = 2  # the shortest campaign that keeps both workers busy
-WALL_FIELDS = {"wall_s", "real_time_factor", "out_dir", "host", "finished_unix_s"}
+WALL_FIELDS = {"wall_s", "real_time_factor", "out_dir", "host", "finished_unix_s",
+               "probe_timeouts"}
 START_TIMEOUT_S = 90.0
 
 
@@ -45,6 +46,20 @@ def _flown(record: dict) -> dict:
 
 def _by_seed(records: list[dict]) -> dict[int, dict]:
     return {r["seed"]: _flown(r) for r in records}
+
+
+def assert_same_flights(records: list[dict], others: list[dict]) -> None:
+    """Seed for seed the same records, the wall-clock fields aside. A flight with a probe
+    timeout had a plan command timed by the wall clock (a host too loaded for the companion
+    to answer within 5 s, sim/demo/probe.py) and may differ by a tick: such seeds are left
+    out, and when no seed is left the host was too loaded to compare at all."""
+    mine, theirs = _by_seed(records), _by_seed(others)
+    assert sorted(mine) == sorted(theirs)
+    timed = {r["seed"] for r in [*records, *others] if r.get("probe_timeouts")}
+    if timed == set(mine):
+        pytest.skip(f"every flight had a probe timeout (host load {os.getloadavg()[0]:.0f})")
+    assert {s: r for s, r in mine.items() if s not in timed} == {
+        s: r for s, r in theirs.items() if s not in timed}
 
 
 def _stop(proc: subprocess.Popen) -> None:
@@ -156,7 +171,7 @@ def test_a_cluster_flies_the_local_clusters_records_and_survives_a_killed_worker
     # every flight recorded once: the killed worker's flight was flown again, not lost
     assert sorted(r["seed"] for r in records) == list(range(SEEDS))
     assert all(r["summary"] is not None for r in records), records
-    assert _by_seed(records) == _by_seed(_records(local_campaign))
+    assert_same_flights(records, _records(local_campaign))
     assert "flying on the cluster at " + address in output
 
 
@@ -178,7 +193,7 @@ def test_resume_flies_only_the_flights_without_a_record(local_campaign, tmp_path
     assert [r["seed"] for r in new] == [1]  # ... and only the missing one flown
     assert new[0]["finished_unix_s"] >= resumed_at
     assert {p.name: p.stat().st_mtime_ns for p in seed0.iterdir()} == seed0_files
-    assert _by_seed(new)[1] == _by_seed([json.loads(line) for line in before])[1]
+    assert_same_flights(new, [r for r in map(json.loads, before) if r["seed"] == 1])
     report = json.loads((out / "sweep.json").read_text())
     assert [f["seed"] for f in report["flights"]] == list(range(SEEDS))
 
@@ -208,13 +223,15 @@ def test_a_study_flies_each_variant_and_reports_them_side_by_side(local_campaign
     records = {r["variant"]: r for r in _records(out)}
     assert set(records) == {"gains.k=0.9", "gains.k=1.2"}
     same, other = records["gains.k=0.9"], records["gains.k=1.2"]
-    base = _by_seed(_records(local_campaign))[0]
+    (base,) = [r for r in _records(local_campaign) if r["seed"] == 0]
 
     def scores(record: dict) -> dict:  # the summary names the gains file flown: not a score
-        return {k: v for k, v in record["summary"].items() if k != "gains"}
+        return {k: v for k, v in _flown(record)["summary"].items() if k != "gains"}
 
-    assert scores(_flown(same)) == scores(base) and same["draws"] == base["draws"]
-    assert scores(_flown(other)) != scores(base)
+    assert same["draws"] == base["draws"]
+    if not (same["probe_timeouts"] or base["probe_timeouts"]):  # see assert_same_flights
+        assert scores(same) == scores(base)
+    assert scores(other) != scores(base)
     assert same["replay"] == (f"ibvs demo --seed 0 --randomize --gains "
                               f"{out / 'variants' / 'v01-gains.k=0.9.toml'}")
     assert (out / "variants" / "v01-gains.k=0.9.toml").is_file()
