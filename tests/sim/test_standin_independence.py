@@ -44,6 +44,8 @@ EXCEPTIONS = {
         "the campaign draws start poses the companion's camera can see the pattern from "
         "(planning the scenarios, not simulating them)",
     ("sim/sweep/scenario.py", "companion.core.disc_projection"): "the same draw",
+    ("sim/sweep/variants.py", "companion.service.config"):
+        "a study's variant is loaded by the companion's own config schema before it flies",
     ("sim/camera/__init__.py", "companion.io.mjpeg"):
         "the live view for people (MJPEG over HTTP): a transport, no companion maths",
     ("sim/camera_feed.py", "companion.io.mjpeg"): "the same live view",
