@@ -287,10 +287,16 @@ def test_sweep_rejects_bad_options(capsys, tmp_path):
     assert main(["sweep", "--workers", "0"]) == 2
     assert main(["sweep", "--seed", "-3"]) == 2
     assert main(["sweep", "--gains", "nonsense"]) == 2
+    assert main(["sweep", "--scheduler", "127.0.0.1:8786"]) == 2
+    assert main(["sweep", "--scheduler", "tcp://127.0.0.1:8786", "--workers", "2"]) == 2
+    assert main(["sweep", "--grid", "gains.k"]) == 2
+    assert main(["sweep", "report", str(tmp_path / "none")]) == 2
     (tmp_path / "file").write_text("")
     assert main(["sweep", "--out", str(tmp_path / "file")]) == 2
     out = capsys.readouterr().out
-    for text in ("--flights", "--workers", "--seed", "nonsense", "not a folder"):
+    for text in ("--flights", "--workers", "--seed", "nonsense", "not a folder",
+                 "expected an address like tcp://HOST:PORT", "a --scheduler's workers",
+                 "--grid 'gains.k': expected KEY=V1,V2", "campaign.json"):
         assert text in out
     assert "Traceback" not in out
 

@@ -239,3 +239,14 @@ def test_a_study_flies_each_variant_and_reports_them_side_by_side(local_campaign
     assert "# ibvs sweep: 2 variants, 2 flights" in md
     assert "| gains.k=0.9 | 1 |" in md and "| gains.k=1.2 | 1 |" in md
     assert "## variant gains.k=1.2" in md
+
+
+def test_a_scheduler_that_cannot_be_reached_is_named(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on: bound, never listening
+        s.bind(("127.0.0.1", 0))
+        address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+        assert main(["sweep", "--flights", "1", "--scheduler", address,
+                     "--out", str(tmp_path / "sweep")]) == 3
+    assert f"cannot reach the scheduler {address}" in capsys.readouterr().out
