@@ -21,12 +21,25 @@ from collections.abc import Callable, Iterator
 from sim.sweep.campaign import FlightJob, fly_one, lost_flight
 
 CONNECT_TIMEOUT_S = 30
+# The local cluster's dask settings. A flight is latency-bound (each lockstep datagram wakes
+# another process) on a machine whose cores it fills, so the cluster keeps its own wake-ups
+# few: no statistical profiler sampling every 10 ms, event-loop health checks every 0.5 s
+# instead of 20 ms (measured: an idle LocalCluster of 2 workers took 14 % of a core, 5 % so);
+# and no thread-count variables in the workers' environment, which the flights' programs
+# would inherit: they run as they do outside dask. docs/SWEEP.md gives a cluster's equivalent.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.nanny.pre-spawn-environ": {},
+}
 
 
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, workers: int) -> Iterator:
     """A distributed.Client: to `scheduler` (an address, tcp://HOST:PORT) when given, else to
     a LocalCluster of `workers` single-threaded worker processes on 127.0.0.1."""
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -34,9 +47,10 @@ def dask_client(scheduler: str | None, workers: int) -> Iterator:
             yield client
         return
     # a free port: another campaign's dashboard may hold dask's default 8787
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                      host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    with dask.config.set(LOCAL_CLUSTER_CONFIG), LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR) as cluster, \
+            Client(cluster) as client:
         yield client
 
 
