@@ -11,12 +11,10 @@ sim/sweep/knobs.py) replays flight K: it builds the same FlightSpec through `fli
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import shutil
 import socket
-import subprocess
-import sys
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -24,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from companion.dialect import Dialect
-from sim.demo.child_env import companion_cli_env
 from sim.scoring import DEFAULT_ENVELOPE, Envelope
+from sim.sweep.flight_process import FlightHost
 from sim.sweep.outcome import is_success
 from sim.sweep.scenario import DEFAULT_RANGES, Ranges
 from sim.sweep.variants import VariantPlan, write_gains
@@ -94,35 +92,26 @@ def flight_jobs(plans: list[VariantPlan], seeds: Iterable[int], *, dialect: Dial
     return jobs
 
 
+_HOSTS: dict[int, FlightHost] = {}  # each worker thread's flight process, by thread
+
+
 def fly_one(job: FlightJob) -> dict:
-    """The task: fly one randomized flight in a process of its own; its record (never
-    raises). Its own process: the flight's lockstep peer (sim/demo/orchestrator.py) then
-    shares no interpreter with the dask worker's threads, as it shared none with anything in
-    a pool worker. Idempotent: the flight's folder is emptied first, so a flight flown again
-    (its worker died) starts afresh."""
+    """The task: fly one randomized flight in the worker thread's flight process
+    (sim/sweep/flight_process.py); its record (never raises). Idempotent: the flight's folder
+    is emptied first, so a flight flown again (its worker died) starts afresh."""
     out = Path(job.out_dir)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     job_file, record_file = out / JOB_FILE, out / RECORD_FILE
     job_file.write_bytes(pickle.dumps(job))
-    log = out / "flight_process.out"
+    host = _HOSTS.setdefault(threading.get_ident(), FlightHost())
+    problem = host.fly(job_file, record_file, FLIGHT_WALL_LIMIT_S + PROCESS_MARGIN_S)
     try:
-        with open(log, "w") as output:
-            child = subprocess.Popen([sys.executable, "-m", "sim.sweep.flight_process",
-                                      str(job_file), str(record_file)], cwd=out,
-                                     stdout=output, stderr=subprocess.STDOUT,
-                                     env=companion_cli_env(os.environ))
-            try:
-                child.wait(FLIGHT_WALL_LIMIT_S + PROCESS_MARGIN_S)
-            finally:
-                if child.poll() is None:  # by its own PID; its flight stops its children
-                    child.kill()
-                    child.wait(10)
-        return json.loads(record_file.read_text())
-    except (OSError, ValueError, subprocess.SubprocessError) as exc:
-        tail = log.read_text(errors="replace").splitlines()[-6:] if log.exists() else []
-        return lost_flight(job, f"the flight's process failed ({type(exc).__name__}: {exc})"
-                           + ("\n" + "\n".join(tail) if tail else ""))
+        if problem is None:
+            return json.loads(record_file.read_text())
+    except (OSError, ValueError) as exc:
+        problem = f"its record is unreadable: {exc}"
+    return lost_flight(job, f"the flight's process failed: {problem}")
 
 
 def fly(job: FlightJob) -> dict:
