@@ -28,7 +28,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 SEEDS = 2  # the shortest campaign that keeps both workers busy
 WALL_FIELDS = {"wall_s", "real_time_factor", "out_dir", "host", "finished_unix_s",
-               "probe_timeouts"}
+               "probe_timeouts",
+               # the companion's last estimate in the scored window: measured to differ in its
+               # 4th digit between two runs of the same seed on a loaded host, on the process
+               # pool as on dask (the path, the scores and the other estimates did not)
+               "dhat_final_m", "rhohat_final", "dhat_over_d_final"}
 START_TIMEOUT_S = 90.0
 
 
