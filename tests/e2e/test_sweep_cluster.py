@@ -52,16 +52,27 @@ def _by_seed(records: list[dict]) -> dict[int, dict]:
     return {r["seed"]: _flown(r) for r in records}
 
 
+def _plan_times(record: dict) -> dict | None:
+    return (record.get("summary") or {}).get("plan_times_s")
+
+
 def assert_same_flights(records: list[dict], others: list[dict]) -> None:
-    """Seed for seed the same records, the wall-clock fields aside. A flight with a probe
-    timeout had a plan command timed by the wall clock (a host too loaded for the companion
-    to answer within 5 s, sim/demo/probe.py) and may differ by a tick: such seeds are left
-    out, and when no seed is left the host was too loaded to compare at all."""
+    """Seed for seed the same records, the wall-clock fields aside. Two causes make a flight
+    depend on the host's load, both wall-clock waits of the flight plan (sim/demo/) that run
+    out on an overloaded host: a probe timeout (the companion did not answer within 5 s,
+    sim/demo/probe.py; the record counts them) and the 0.5 s wait for a command's thread
+    (sim/demo/plan.py CONFIRM_WAIT_S; measured at a real-time factor of 0.25: the takeoff one
+    simulated second late, so the plan's times differ). Such seeds are left out; when no seed
+    is left the host was too loaded to compare at all."""
     mine, theirs = _by_seed(records), _by_seed(others)
     assert sorted(mine) == sorted(theirs)
-    timed = {r["seed"] for r in [*records, *others] if r.get("probe_timeouts")}
+    raw = {r["seed"]: r for r in others}
+    timed = {r["seed"] for r in records
+             if r.get("probe_timeouts") or raw[r["seed"]].get("probe_timeouts")
+             or _plan_times(r) != _plan_times(raw[r["seed"]])}
     if timed == set(mine):
-        pytest.skip(f"every flight had a probe timeout (host load {os.getloadavg()[0]:.0f})")
+        pytest.skip(f"every flight waited out the wall clock (host load "
+                    f"{os.getloadavg()[0]:.0f})")
     assert {s: r for s, r in mine.items() if s not in timed} == {
         s: r for s, r in theirs.items() if s not in timed}
 
@@ -233,7 +244,8 @@ def test_a_study_flies_each_variant_and_reports_them_side_by_side(local_campaign
         return {k: v for k, v in _flown(record)["summary"].items() if k != "gains"}
 
     assert same["draws"] == base["draws"]
-    if not (same["probe_timeouts"] or base["probe_timeouts"]):  # see assert_same_flights
+    if not (same["probe_timeouts"] or base["probe_timeouts"]) and (
+            _plan_times(same) == _plan_times(base)):  # see assert_same_flights
         assert scores(same) == scores(base)
     assert scores(other) != scores(base)
     assert same["replay"] == (f"ibvs demo --seed 0 --randomize --gains "
