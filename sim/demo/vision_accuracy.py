@@ -81,7 +81,7 @@ def target_order(truth: Iterable[TruthCentroid]) -> list[str]:
 
 @dataclass(frozen=True)
 class VisionAccuracy:
-    frames: int  # frames the companion processed that have a truth row
+    frames: int  # frames scored: the companion processed them and they show the whole pattern
     discs_shown: int  # disc-frames wholly in view
     discs_found: int
     frames_all_found: int  # frames in which every disc shown was found
@@ -126,15 +126,24 @@ def _clear_of_border(disc: TruthCentroid, image_size: tuple[int, int] | None) ->
     return (clear <= disc.u_px <= width - 1 - clear) and (clear <= disc.v_px <= height - 1 - clear)
 
 
+def _in_view(disc: TruthCentroid | None, image_size: tuple[int, int] | None) -> bool:
+    return (disc is not None and disc.u_px is not None
+            and disc.visible_fraction >= MIN_VISIBLE_FRACTION and _clear_of_border(disc,
+                                                                               image_size))
+
+
 def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid],
                     target_names: Sequence[str], image_size: tuple[int, int] | None = None
                     ) -> VisionAccuracy:
     """Join the companion's `frame` records with the truth on the frame sequence number.
 
-    `target_names`: the configured targets in configuration order (the order of a record's
-    `centroids_px`); a record whose list has another length is a malformed log (ValueError).
-    `image_size` (width, height): discs are scored only clear of the border (None: all
-    discs wholly in view).
+    A frame is scored (`frames`, found, centroid errors) when it shows the whole pattern:
+    every disc wholly in view and, given `image_size` (width, height), clear of the border.
+    A frame with part of the pattern in view is not asked for it (the tracker takes targets
+    only with enough others in view to confirm them). Wrong associations count in every
+    frame. `target_names`: the configured targets in configuration order (the order of a
+    record's `centroids_px`); a record whose list has another length is a malformed log
+    (ValueError).
     """
     by_seq: dict[int, dict[str, TruthCentroid]] = {}
     for row in truth:
@@ -148,10 +157,11 @@ def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid
             continue
         centroids = rec.get("centroids_px")
         discs = by_seq[int(seq)]
-        frames += 1
         if centroids is not None and len(centroids) != len(target_names):
             raise ValueError(f"frame {seq}: {len(centroids)} centroids for "
                              f"{len(target_names)} targets")
+        scored = all(_in_view(discs.get(name), image_size) for name in target_names)
+        frames += scored
         every = True
         for i, name in enumerate(target_names):
             disc = discs.get(name)
@@ -164,13 +174,9 @@ def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid
                 continue
             error = math.hypot(u - disc.u_px, v - disc.v_px) if seen else math.nan
             if seen and error > WRONG_ASSOCIATION_PX:
-                wrong += 1  # counted whether or not the disc was wholly in view
-                if disc.visible_fraction >= MIN_VISIBLE_FRACTION:
-                    shown += 1
-                    every = False
-                continue
-            if disc.visible_fraction < MIN_VISIBLE_FRACTION or not _clear_of_border(disc,
-                                                                                image_size):
+                wrong += 1  # counted whether or not the frame is scored
+                seen = False  # and it is not the disc found
+            if not scored:
                 continue
             shown += 1
             if not seen:
@@ -178,7 +184,7 @@ def vision_accuracy(frame_records: Iterable[dict], truth: Iterable[TruthCentroid
                 continue
             found += 1
             (large if disc.radius_px >= SMALL_RADIUS_PX else small).append(error)
-        all_found += every
+        all_found += scored and every
     errors = large + small
     return VisionAccuracy(frames, shown, found, all_found, wrong, _rms(large), _rms(small),
                           len(large), len(small), max(errors) if errors else math.nan)

@@ -43,12 +43,16 @@ def test_a_missing_disc_and_a_far_detection_are_counted_not_averaged():
     assert math.isnan(acc.rms_small_px) and acc.as_dict()["rms_px_radius_lt_4"] is None
 
 
-def test_discs_cut_by_the_border_and_frames_without_truth_are_not_scored():
-    truth = _truth(3, green=(639.0, 50.0, 3.0, 0.6))
+def test_only_frames_showing_the_whole_pattern_are_scored(tmp_path):
+    """A frame with a disc cut by the border (or too close to it, given the image size) is not
+    asked for any disc; a frame without truth is not scored at all."""
     records = [{"kind": "frame", "seq": 3, "centroids_px": [[100.0, 50.0], [None, None]]},
                {"kind": "frame", "seq": 4, "centroids_px": [[0.0, 0.0], [0.0, 0.0]]}]
-    acc = vision_accuracy(records, truth, NAMES)
-    assert acc.frames == 1 and acc.discs_shown == 1 and acc.frames_all_found == 1
+    cut = vision_accuracy(records, _truth(3, green=(639.0, 50.0, 3.0, 0.6)), NAMES)
+    assert cut.frames == 0 and cut.discs_shown == 0 and cut.wrong_associations == 0
+    near = _truth(3, green=(634.0, 50.0, 3.0, 1.0))  # 5 px from the edge: radius + 2 px
+    assert vision_accuracy(records, near, NAMES).frames == 1
+    assert vision_accuracy(records, near, NAMES, image_size=(640, 480)).frames == 0
 
 
 def test_a_detection_where_the_stand_in_showed_no_disc_is_a_wrong_association(tmp_path):
@@ -59,7 +63,7 @@ def test_a_detection_where_the_stand_in_showed_no_disc_is_a_wrong_association(tm
     rows = read_centroid_truth(path)
     assert target_order(rows) == list(NAMES)
     acc = vision_accuracy(records, rows, NAMES)
-    assert acc.wrong_associations == 1 and acc.discs_shown == 1 and acc.discs_found == 1
+    assert acc.wrong_associations == 1 and acc.frames == 0  # part of the pattern only
 
 
 def test_a_record_with_the_wrong_number_of_targets_is_refused():
