@@ -102,6 +102,18 @@ class FrameEncoder:
                 "encode_skipped": self.skipped, "sent_raw": self.sent_raw,
                 "encode_mean_ms": round(mean_ms, 3)}
 
+    def encode_now(self, job: EncodeJob) -> list[memoryview]:
+        """Encode `job` on the caller's thread (a lockstep stand-in: the frame's record is
+        ready when it is published, so what a client receives by a tick never depends on
+        how the threads were scheduled); returns its parts."""
+        t0 = time.perf_counter()
+        parts, is_jpeg = jpeg_record(job, self.quality)
+        self.encode_s += time.perf_counter() - t0
+        self.encoded += 1
+        self.sent_raw += not is_jpeg
+        job.parts = parts
+        return parts
+
     def _run(self) -> None:
         while True:
             job = self._jobs.get()

@@ -10,8 +10,10 @@ Threading: the stand-in's loop is synchronous, so `publish()` never blocks. It s
 in each client's slot and makes one non-blocking send attempt right away (on loopback a whole
 frame usually fits in the socket buffer, so it is delivered before publish returns); whatever
 does not fit is finished by a background thread that also accepts and drops clients. JPEG
-frames are encoded once for all clients by an encoder thread (`frame_encoder.FrameEncoder`),
-not in publish(): a client's frame is sent, and the tick records after it, once it is encoded.
+frames are encoded once for all clients: in real time by an encoder thread
+(`frame_encoder.FrameEncoder`), not in publish(), a client's frame being sent, and the tick
+records after it, once it is encoded; in lockstep by publish() itself (~1 ms), so a tick's
+frames are whole records before its tick record, however the threads are scheduled.
 
 Lockstep (docs/LOCKSTEP.md): call `publish()` for the tick's frame (it returns the seq the tick
 marker names), then `publish_tick(t_us)`, optionally `flush()` (a bounded wait until every
@@ -145,8 +147,8 @@ class FrameServer:
         self._running = True
         self._thread = threading.Thread(target=self._run, name="frame-server", daemon=True)
         self._thread.start()
-        if self._encoder is not None:
-            self._encoder.start()
+        if self._encoder is not None and not self.lockstep:
+            self._encoder.start()  # in lockstep, publish() encodes (see there)
         return self
 
     def close(self) -> None:
@@ -200,12 +202,22 @@ class FrameServer:
         self._seq = int(seq) + 1
         flags = FLAG_LOCKSTEP if self.lockstep else 0
         header = pack_header(int(seq), int(exposure_us), image.shape[1], image.shape[0], fmt, flags)
+        inline = None
+        if self._encoder is not None and self.lockstep and self._clients:
+            # Lockstep: encoded here, before the tick's record can follow it. On the encoder
+            # thread, a frame still encoding holds back the tick records behind it, and which
+            # of them a late frame's successor then replaces depends on the scheduling: the
+            # companion would file frames under other ticks from one run to the next.
+            inline = self._encoder.encode_now(
+                EncodeJob(int(seq), int(exposure_us), image, flags, header))
         with self._lock:
             self.published += 1
             if not self._clients:  # nobody connected: counted, nothing to queue or wake
                 return int(seq)
             job, parts = None, None
-            if self._encoder is not None:
+            if inline is not None:
+                parts = inline
+            elif self._encoder is not None:
                 job = EncodeJob(int(seq), int(exposure_us), image, flags, header)
             else:
                 parts = [memoryview(header), memoryview(image).cast("B")]
