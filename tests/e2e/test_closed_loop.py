@@ -154,8 +154,9 @@ PAPER_LIKE = {
 
 @pytest.fixture(scope="module")
 def paper_gains(tmp_path_factory):
+    # the paper's ideal camera: none of the realistic camera's defects (docs/CAMERA.md)
     return fly(tmp_path_factory, "paper", gains="paper", tables=PAPER_LIKE, servo_s=60.0,
-               land=False, allow_mode_change=True)
+               land=False, allow_mode_change=True, camera="ideal")
 
 
 def _paper_reference_error(paper_gains, horizon_s: float) -> np.ndarray:

@@ -85,8 +85,10 @@ def attacked_flight(tmp_path_factory, name: str, attacks: dict[str, list[str]],
     thread = threading.Thread(target=campaign.run, name=f"attacks-{name}", daemon=True)
     thread.start()
     try:
+        # the ideal camera: the attacks are on the MAVLink port, and its frames cost less
         result = run_flight(FlightSpec(out_dir=out, ports=ports, wall_limit_s=WALL_LIMIT_S,
-                                       sim_limit_s=120.0, servo_s=SERVO_S, land=False, **spec))
+                                       sim_limit_s=120.0, servo_s=SERVO_S, land=False,
+                                       camera="ideal", **spec))
     finally:
         campaign.ended.set()
         thread.join(60.0)  # an attack under way ends within its own bound
@@ -242,7 +244,7 @@ class GroundRun:
 
 def _ground_processes(out: Path, ports: Ports, socket_path: Path,
                       strangers: dict[str, Stranger]) -> dict[str, Outcome]:
-    spec = FlightSpec(realtime=True, out_dir=out, ports=ports)
+    spec = FlightSpec(realtime=True, out_dir=out, ports=ports, camera="ideal")
     cfg = out / "flight.toml"
     cfg.write_text(flight_config(spec, ports, out, socket_path))
     env = {**os.environ, "IBVS_CONTROL_SOCKET": str(socket_path), "MAVLINK20": "1"}
