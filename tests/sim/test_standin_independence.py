@@ -24,7 +24,7 @@ ALLOWED = {
     "companion.link.modes": "the autopilots' flight-mode numbers, as HEARTBEAT.custom_mode "
                             "carries them (docs/WIRE.md)",
     "companion.wire.lockstep": "the lockstep protocol's messages (docs/LOCKSTEP.md)",
-    "companion.io.frame_protocol": "the raw-frame wire format (docs/FRAME_PROTOCOL.md)",
+    "companion.io.frame_protocol": "the frame wire format, raw or JPEG (docs/FRAME_PROTOCOL.md)",
 }
 
 # (file or folder under sim/, companion module or package) -> why it may import it.
