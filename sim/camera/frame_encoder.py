@@ -103,9 +103,9 @@ class FrameEncoder:
                 "encode_mean_ms": round(mean_ms, 3)}
 
     def encode_now(self, job: EncodeJob) -> list[memoryview]:
-        """Encode `job` on the caller's thread (a lockstep stand-in: the frame's record is
-        ready when it is published, so what a client receives by a tick never depends on
-        how the threads were scheduled); returns its parts."""
+        """Encode `job` on the caller's thread (the encoder thread, or a lockstep stand-in's
+        publish(): the frame's record is then ready when it is published, so what a client
+        receives by a tick never depends on how the threads were scheduled); its parts."""
         t0 = time.perf_counter()
         parts, is_jpeg = jpeg_record(job, self.quality)
         self.encode_s += time.perf_counter() - t0
@@ -122,10 +122,5 @@ class FrameEncoder:
             if not self._wanted(job):
                 self.skipped += 1
                 continue
-            t0 = time.perf_counter()
-            parts, is_jpeg = jpeg_record(job, self.quality)
-            self.encode_s += time.perf_counter() - t0
-            self.encoded += 1
-            self.sent_raw += not is_jpeg
-            job.parts = parts
+            self.encode_now(job)
             self._done(job)
