@@ -216,7 +216,10 @@ def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envel
         from sim.demo.vision_accuracy import read_centroid_truth, target_order, vision_accuracy
 
         rows = read_centroid_truth(centroids_csv)
-        frames = (r for r in log.records if r.get("kind") == "frame")
+        # up to the end of the scored window: after it the flight's tail depends on when the
+        # processes are stopped (wall clock), and a seed must score the same every run
+        frames = (r for r in log.records if r.get("kind") == "frame"
+                  and (t_end is None or float(r.get("t", 0.0)) <= t_end))
         summary["vision"] = vision_accuracy(frames, rows, target_order(rows),
                                             _image_size(truth_csv.parent.parent)).as_dict()
     return summary
