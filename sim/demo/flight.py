@@ -191,6 +191,14 @@ def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], 
                                f"phase {plan.phase}")
 
 
+_VISION_END_MARGIN_S = 0.5  # ten ticks: more than the camera latency and the plan's stop
+
+
+def _processed_at(record: dict) -> float:
+    """When the companion processed a frame record: its exposure time plus its age."""
+    return float(record.get("t", 0.0)) + float(record.get("age_ms") or 0.0) / 1000.0
+
+
 def _image_size(out_dir: Path) -> tuple[int, int] | None:
     """The camera's image size from the flight's config (None when it cannot be read)."""
     from companion.config import ConfigError, read_toml
@@ -216,10 +224,12 @@ def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envel
         from sim.demo.vision_accuracy import read_centroid_truth, target_order, vision_accuracy
 
         rows = read_centroid_truth(centroids_csv)
-        # up to the end of the scored window: after it the flight's tail depends on when the
-        # processes are stopped (wall clock), and a seed must score the same every run
+        # frames processed well before the end of the scored window: after it the flight's
+        # tail depends on when the processes are stopped (wall clock), and the records of its
+        # last ticks may or may not be written by then; a seed must score the same every run
+        last = None if t_end is None else t_end - _VISION_END_MARGIN_S
         frames = (r for r in log.records if r.get("kind") == "frame"
-                  and (t_end is None or float(r.get("t", 0.0)) <= t_end))
+                  and (last is None or _processed_at(r) <= last))
         summary["vision"] = vision_accuracy(frames, rows, target_order(rows),
                                             _image_size(truth_csv.parent.parent)).as_dict()
     return summary
