@@ -14,8 +14,8 @@ lockstep the stream's tick records file every frame under the tick that publishe
 from __future__ import annotations
 
 import contextlib
-import select
 import socket
+import struct
 import threading
 import time
 from dataclasses import replace
@@ -31,6 +31,8 @@ from companion.io.frame_source import (
 from companion.io.latest_slot import LatestSlot
 
 HEADER_READ_BYTES = 4096  # a read outside a frame's pixels: headers, tick records, garbage
+READ_TIMEOUT_S = 0.2  # the longest a read blocks: how soon the reader notices a close
+_RECEIVE_TIMEOUT = struct.pack("ll", 0, int(READ_TIMEOUT_S * 1e6))  # struct timeval
 
 
 class SimSource(SourceBase):
@@ -76,7 +78,11 @@ class SimSource(SourceBase):
             try:
                 sock = socket.create_connection((self.host, self.port), timeout=1.0)
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-                sock.settimeout(0.2)
+                # Blocking reads bounded by the kernel's receive timeout (a read that waited
+                # READ_TIMEOUT_S returns what it has, or raises BlockingIOError): no poll
+                # before every read, and a frame's pixels arrive in one MSG_WAITALL read.
+                sock.settimeout(None)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _RECEIVE_TIMEOUT)
                 return sock
             except OSError as exc:
                 last = exc
@@ -105,19 +111,15 @@ class SimSource(SourceBase):
             bad_in_a_row = 0
             garbage_mark = 0
             while not self._closed:
-                try:
-                    readable, _, _ = select.select([sock], [], [], 0.2)
-                except (OSError, ValueError):
-                    break
-                if not readable:
-                    continue
-                # A frame's pixels go straight from the socket into its array: headers (and
-                # tick records) are read in small gulps through `view`, so the pixels after
-                # them are not copied twice (0.9 MB per 640x480 frame).
+                # A frame's pixels go straight from the socket into its array, in one read
+                # that waits for all of them: headers (and tick records) are read in small
+                # gulps through `view`, so the pixels after them are not copied twice (0.9 MB
+                # per 640x480 frame), and the reader wakes about once per record.
                 space = decoder.payload_space()
                 try:
-                    n = sock.recv_into(view[:HEADER_READ_BYTES] if space is None else space)
-                except (BlockingIOError, TimeoutError):
+                    n = (sock.recv_into(view[:HEADER_READ_BYTES]) if space is None
+                         else sock.recv_into(space, 0, socket.MSG_WAITALL))
+                except (BlockingIOError, InterruptedError, TimeoutError):
                     continue
                 except OSError:
                     n = 0
