@@ -6,6 +6,7 @@ inertial frame). `eta_body` is the floor normal in the body frame, R^T e3 (docs/
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from companion.core.errors import (
 )
 
 E3 = np.array([0.0, 0.0, 1.0])
+_I3 = np.eye(3)
 
 # det/(trace/3)^3 of the rays' Gram matrix and of Q below which the geometry is degenerate:
 # exactly 0 for collinear or coincident targets, while the paper's 0.25 m pattern seen from
@@ -32,6 +34,22 @@ def _flatness(M: np.ndarray) -> float:
         return 0.0
     det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
     return det / (trace / 3.0) ** 3
+
+
+def _unit_rays_checked(p: np.ndarray, eta: np.ndarray, rays_body: np.ndarray,
+                       eta_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rays and cos(alpha) for input that may hold a NaN, an infinity, a zero length or
+    squares past the float range; a typed error when cos(alpha) is not finite."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        p = p / np.sqrt((p * p).sum(axis=1))[:, None]
+        eta = eta / np.sqrt(eta @ eta)
+        cos_alpha = p @ eta
+    # A NaN, an infinity or a zero-length vector anywhere makes cos_alpha non-finite.
+    if not np.isfinite(cos_alpha).all():
+        require_finite("target rays", rays_body)
+        require_finite("floor normal eta", eta_body)
+        raise NonFiniteInput("a target ray or the floor normal has zero length")
+    return p, cos_alpha
 
 
 @dataclass(frozen=True)
@@ -60,15 +78,17 @@ def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
     n = p.shape[0]
     if n < 3:
         raise DegenerateTargets(f"need at least 3 targets, got {n}")
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        p = p / np.sqrt((p * p).sum(axis=1))[:, None]
-        eta = eta / np.sqrt(eta @ eta)
-        cos_alpha = p @ eta
-    # A NaN, an infinity or a zero-length vector anywhere makes cos_alpha non-finite.
-    if not np.isfinite(cos_alpha).all():
-        require_finite("target rays", rays_body)
-        require_finite("floor normal eta", eta_body)
-        raise NonFiniteInput("a target ray or the floor normal has zero length")
+    lengths2 = (p * p).sum(axis=1)  # (past 1e154 numpy warns of the overflow: checked path)
+    eta2 = eta @ eta
+    # Every squared length finite and positive (a NaN makes the sum NaN): then nothing below
+    # can divide by zero or overflow, checked on Python floats (numpy's errstate costs more
+    # than the arithmetic here).
+    values = lengths2.tolist()
+    if math.isfinite(sum(values) + float(eta2)) and min(values) > 0.0 and eta2 > 0.0:
+        p = p / np.sqrt(lengths2)[:, None]
+        cos_alpha = p @ (eta / np.sqrt(eta2))
+    else:
+        p, cos_alpha = _unit_rays_checked(p, eta, rays_body, eta_body)
     if cos_alpha.min() <= 0.0:
         bad = np.flatnonzero(cos_alpha <= 0.0).tolist()
         raise TargetAboveHorizon(
@@ -77,7 +97,7 @@ def rays_to_features(rays_body: np.ndarray, eta_body: np.ndarray) -> Features:
         )
     q = p.sum(axis=0)
     # sum_i c_i (I - p_i p_i^T) = (sum c_i) I - P^T diag(c) P
-    Q = cos_alpha.sum() * np.eye(3) - (p * cos_alpha[:, None]).T @ p
+    Q = cos_alpha.sum() * _I3 - (p * cos_alpha[:, None]).T @ p
     # Collinear targets put every ray in one plane through the camera, so the rays' Gram
     # matrix loses rank (the paper needs >= 3 non-collinear targets for Q > 0 everywhere);
     # Q itself must be positive definite. Both are symmetric positive semi-definite, so the

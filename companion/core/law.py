@@ -140,7 +140,7 @@ def compute_law(
     if integral is not None:
         U = U + integral
     # Every input enters U (0 * inf is NaN too), so checking the outputs catches any bad input.
-    if not (np.isfinite(U).all() and np.isfinite(eps).all()):
+    if not all(map(math.isfinite, U.tolist() + eps.tolist())):  # cheaper than np.isfinite here
         raise NonFiniteInput(f"law inputs are not finite: delta={delta}, W={W}, Q={Q.tolist()}")
     return LawTerms(U=U, eps=eps, delta=delta, W=W)
 

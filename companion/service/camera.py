@@ -35,9 +35,13 @@ class ServiceCamera:
 
     async def read(self, timeout_s: float = 0.5) -> Frame | None:
         """The next new frame, or None when none arrived within the timeout."""
+        return await asyncio.get_running_loop().run_in_executor(None, self.read_blocking,
+                                                                timeout_s)
+
+    def read_blocking(self, timeout_s: float = 0.5) -> Frame | None:
+        """`read` in the calling thread (a worker thread: it blocks up to `timeout_s`)."""
         try:
-            return await asyncio.get_running_loop().run_in_executor(
-                None, self.source.read, timeout_s)
+            return self.source.read(timeout_s)
         except SourceTimeout:
             return None
         except CameraSourceError as exc:

@@ -20,7 +20,7 @@ import numpy as np
 
 from companion.core.camera_model import CameraModel
 from companion.service import state_machine as sm
-from companion.service.camera import ServiceCamera
+from companion.service.camera import CameraError, ServiceCamera
 from companion.service.context import ServiceContext
 from companion.service.events import EventReporter
 from companion.vision.centroid_noise import perturbed_centroids
@@ -30,6 +30,10 @@ class FrameLike(Protocol):
     seq: int
     exposure_us: int
     image: np.ndarray
+
+
+class FrameRejected(Exception):
+    """The vision refused a frame; the message names it and says why."""
 
 
 class FramePipeline:
@@ -107,21 +111,25 @@ class FramePipeline:
             self._vision = ThreadPoolExecutor(1, thread_name_prefix="ibvs-vision")
         loop = asyncio.get_running_loop()
         while not stop.is_set():
+            # One hand-off per frame: the vision thread waits for the frame and tracks it,
+            # then the event loop wakes once with both.
             try:
-                frame = await source.read()
+                frame, detections, received = await loop.run_in_executor(
+                    self._vision, self._read_and_detect, source)
             except asyncio.CancelledError:
                 raise
-            except Exception as exc:
+            except CameraError as exc:
                 self._event(f"camera read failed: {exc}")
                 await asyncio.sleep(0.1)
                 continue
-            if frame is None:
-                await asyncio.sleep(0.005)
+            except FrameRejected as exc:  # a bad frame is a logged rejection
+                self._event(str(exc))
                 continue
-            received = time.perf_counter()
+            if frame is None:
+                await asyncio.sleep(0.005)  # none within the read's timeout
+                continue
             try:
                 t = self.exposure_s(frame)
-                detections = await loop.run_in_executor(self._vision, self.detect, frame, t)
                 result = self.servo_detections(t, detections)
                 if self._ctx.svc.setpoint_on_frame and self._ctx.machine.state == sm.State.ENGAGED:
                     self.send_control_now(received)
@@ -130,6 +138,18 @@ class FramePipeline:
                 self.record_frame(frame, result)
             except Exception as exc:  # a bad frame is a logged rejection
                 self._event(f"frame {frame.seq} rejected: {exc}")
+
+    def _read_and_detect(self, source: ServiceCamera) -> tuple[Any, Any, float]:
+        """In the vision thread: the next frame (None after the read's timeout), its
+        detections and when it was received (perf_counter)."""
+        frame = source.read_blocking()
+        if frame is None:
+            return None, None, 0.0
+        received = time.perf_counter()
+        try:
+            return frame, self.detect(frame, self.exposure_s(frame)), received
+        except Exception as exc:
+            raise FrameRejected(f"frame {frame.seq} rejected: {exc}") from exc
 
     def send_control_now(self, received: float) -> None:
         """Send the new frame's command at once instead of at the next tick (latency)."""
