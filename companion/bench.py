@@ -16,10 +16,6 @@ import time
 
 import numpy as np
 
-from companion.core.features import E3, goal_feature, image_error, rays_to_features, true_rays_body
-from companion.core.flow import flow_inertial
-from companion.core.law import AdaptiveState, Gains, compute_law, force, integrate_adaptation
-
 # (title, module, function, target text)
 EXTRA_BENCHES = [
     ("physics step (JSBSim + inner loop)", "sim.physics.bench", "bench_physics", ""),
@@ -39,6 +35,13 @@ EXTRA_BENCHES = [
     ("stand-in real-time factor", "sim.bench", "bench_standin", ">= 30x alone"),
     ("closed loop real-time factor, with each process's CPU per simulated second",
      "companion.service.bench", "bench_closed_loop_cpu", ">= 10x"),
+    ("control step vs the same arithmetic in plain numpy, timed interleaved",
+     "companion.control_bench", "bench_control_vs_numpy", "ratio <= 0.5"),
+    ("tracking four discs vs a textbook full-frame OpenCV pipeline, timed interleaved",
+     "companion.vision.bench", "bench_tracking_vs_full_frame", "ratio <= 0.2"),
+    ("companion CPU per second of a real flight (ms/s), by stage and thread",
+     "companion.service.flight_cpu_bench", "bench_flight_cpu",
+     "real time: <= 30 at 25 Hz 640x480, <= 80 at 60 Hz 1280x720"),
 ]
 
 
@@ -53,32 +56,17 @@ def percentiles_us(samples_s: list[float]) -> dict:
     return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": len(a)}
 
 
-def ring_layout(n: int, radius: float = 0.25) -> np.ndarray:
-    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    return np.column_stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros(n)])
-
-
 def bench_control_step(n_targets: int, repeats: int) -> dict:
-    """One control step as the service runs it: rays -> q, Q -> delta, W -> law -> F, dhat, rhohat."""
-    pts = ring_layout(n_targets)
-    goal = goal_feature(pts, np.array([0.0, 0.0, -1.0]))
-    gains = Gains(k=0.4, sigma=0.05, c=2.0, lam=0.05, law="modified")
-    R = np.eye(3)
-    rays_prev = true_rays_body(pts, np.array([2.0, 1.5, -3.0]), R)
-    rays_curr = true_rays_body(pts, np.array([1.99, 1.49, -3.0]), R)
-    prev = rays_to_features(rays_prev, E3)
-    state = AdaptiveState(2.0, 1.0)
-    omega = np.array([0.01, -0.02, 0.0])
+    """One control step as the service runs it: rays -> q, Q -> delta, W -> law -> F, dhat,
+    rhohat (`companion.control_bench.companion_step`)."""
+    from companion.control_bench import companion_step, previous_features, scene
+
+    s = scene(n_targets)
+    prev = previous_features(s)
     samples = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        eta = R.T @ E3
-        f = rays_to_features(rays_curr, eta)
-        flow = flow_inertial(prev.q, R, prev.Q, f.q, R, f.Q, 0.04)
-        delta = image_error(f.q, goal.q_star_A, R)
-        terms = compute_law(gains, delta, flow.W_body, f.Q, eta, omega, goal.Q0_inv)
-        force(state, terms, 1.0)
-        integrate_adaptation(state, gains, flow.W_body, eta, terms, 0.02)
+        companion_step(s, prev)
         samples.append(time.perf_counter() - t0)
     return percentiles_us(samples)
 

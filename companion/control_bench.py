@@ -28,11 +28,12 @@ MASS_KG = 1.0
 
 
 def ring_layout(n: int, radius: float = 0.25) -> np.ndarray:
+    """n targets on a circle on the floor (NED, z = 0)."""
     ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
     return np.column_stack([radius * np.cos(ang), radius * np.sin(ang), np.zeros(n)])
 
 
-def _scene(n_targets: int) -> dict[str, Any]:
+def scene(n_targets: int) -> dict[str, Any]:
     """A hovering view of a ring of targets, two frames 1 cm apart, a small body rate."""
     pts = ring_layout(n_targets)
     R = np.eye(3)
@@ -45,6 +46,11 @@ def _scene(n_targets: int) -> dict[str, Any]:
         "omega": np.array([0.01, -0.02, 0.0]),
         "state": AdaptiveState(2.0, 1.0),
     }
+
+
+def previous_features(s: dict[str, Any]) -> Any:
+    """The previous frame's features (computed once: the step differences against them)."""
+    return rays_to_features(s["rays_prev"], s["R_prev"].T @ E3)
 
 
 def companion_step(s: dict[str, Any], prev: Any) -> tuple[np.ndarray, float, float]:
@@ -65,7 +71,7 @@ def _textbook_features(rays: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, n
     cos_alpha = p @ (eta / np.linalg.norm(eta))
     q = np.sum(p, axis=0)
     Q = np.zeros((3, 3))
-    for p_i, c_i in zip(p, cos_alpha):
+    for p_i, c_i in zip(p, cos_alpha, strict=True):
         Q += c_i * (np.eye(3) - np.outer(p_i, p_i))
     return q, Q
 
@@ -99,8 +105,8 @@ def bench_control_vs_numpy(n_targets: int = 4, repeats: int = 4000) -> dict[str,
     """Median microseconds of the companion's step and of the textbook one, timed
     interleaved, their ratio (target <= 0.5), and the largest relative difference of F,
     dhat and rhohat between them."""
-    s = _scene(n_targets)
-    prev = rays_to_features(s["rays_prev"], s["R_prev"].T @ E3)
+    s = scene(n_targets)
+    prev = previous_features(s)
     prev_rays_eta = (s["rays_prev"], s["R_prev"].T @ E3)
     ours_out, ref_out = companion_step(s, prev), textbook_step(s, prev_rays_eta)
     ours, ref = [], []

@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import cv2
 import numpy as np
 
 from companion.config import TargetsConfig
 from companion.vision.config import VisionConfig
+from companion.vision.detector import colour_specs
 from companion.vision.synthetic import pattern_blobs, render_frame, textured_floor
 from companion.vision.tracker import BlobTracker
 
@@ -100,6 +102,79 @@ def bench_vision(n_frames: int = 120, repeats: int = 2, seed: int = 1,
     return results
 
 
+class TextbookPipeline:
+    """The full-frame pipeline as a textbook writes it, on the same colour ranges as the
+    tracker: the frame to HSV, per target inRange (twice for a hue range that wraps),
+    a morphological opening, connected components with their statistics, the largest
+    component's centroid."""
+
+    def __init__(self, targets: TargetsConfig, vision: VisionConfig) -> None:
+        self.specs = colour_specs(targets, vision)
+        self.to_hsv = (cv2.COLOR_BGR2HSV_FULL if vision.channel_order == "bgr"
+                       else cv2.COLOR_RGB2HSV_FULL)
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+
+    def centroids(self, frame: np.ndarray) -> dict[str, tuple[float, float] | None]:
+        hsv = cv2.cvtColor(frame, self.to_hsv)
+        out: dict[str, tuple[float, float] | None] = {}
+        for spec in self.specs:
+            mask = None
+            for lo, hi in spec.hue_ranges():
+                part = cv2.inRange(hsv, (lo, spec.sat_min, spec.val_min), (hi, 255, 255))
+                mask = part if mask is None else cv2.bitwise_or(mask, part)
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self.kernel)
+            n, _labels, stats, centres = cv2.connectedComponentsWithStats(mask)
+            if n < 2:
+                out[spec.name] = None
+                continue
+            best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+            out[spec.name] = (float(centres[best, 0]), float(centres[best, 1]))
+        return out
+
+
+def bench_tracking_vs_full_frame(n_frames: int = 120, seed: int = 1) -> dict[str, Any]:
+    """Steady tracking of the four discs against `TextbookPipeline` on the same frames,
+    timed interleaved per frame on one OpenCV thread: {"640x480": {...}, "1280x720": {...}},
+    each with track_median_ms, textbook_median_ms, ratio (target <= 0.2) and the largest
+    distance between the two centroids of a disc (px; the textbook's is the hard mask's
+    centroid, the tracker's the coverage-weighted one: they differ by a fraction of a
+    pixel)."""
+    targets = TargetsConfig.model_validate(_DEFAULT_TARGETS)
+    vision = VisionConfig()
+    textbook = TextbookPipeline(targets, vision)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    results: dict[str, Any] = {}
+    try:
+        for width, height in ((640, 480), (1280, 720)):
+            frames = _frames(targets, width, height, n_frames, seed)
+            tracker = BlobTracker(targets, vision, width, height)
+            tracker.update(frames[0], 0.0)
+            ours, ref, worst = [], [], 0.0
+            for k, frame in enumerate(frames[1:], start=1):
+                t0 = time.perf_counter()
+                det = tracker.update(frame, k * 0.04)
+                t1 = time.perf_counter()
+                found = textbook.centroids(frame)
+                t2 = time.perf_counter()
+                ours.append(t1 - t0)
+                ref.append(t2 - t1)
+                for d in det.targets:
+                    c = found.get(d.name)
+                    if d.found and c is not None:
+                        worst = max(worst, math.hypot(d.x_px - c[0], d.y_px - c[1]))
+            o, r = float(np.median(ours)) * 1e3, float(np.median(ref)) * 1e3
+            results[f"{width}x{height}"] = {
+                "track_median_ms": round(o, 3), "textbook_median_ms": round(r, 3),
+                "ratio": round(o / r, 3) if r > 0 else math.nan,
+                "max_centroid_difference_px": round(worst, 3), "frames": len(ours)}
+    finally:
+        cv2.setNumThreads(threads)
+    return results
+
+
 if __name__ == "__main__":  # pragma: no cover - a manual run
     for size, figures in bench_vision().items():
+        print(size, figures)
+    for size, figures in bench_tracking_vs_full_frame().items():
         print(size, figures)
