@@ -26,6 +26,7 @@ import bisect
 import contextlib
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -103,7 +104,7 @@ class CompanionWatch(threading.Thread):
             if cpu is None:
                 break  # it exited
             self.readings.append((now, cpu, _threads_cpu(self.pid)))
-            if self.servo_started.is_set() and self._profiler is None:
+            if self.servo_started.is_set() and self._profiler is None and self.servo_cut is None:
                 self._start_profiler()
         self._stop_profiler()
 
@@ -118,6 +119,12 @@ class CompanionWatch(threading.Thread):
             argv += ["--duration", f"{max(1, int(self._profile_s))}"]
         self._profiler = subprocess.Popen(argv, stdout=subprocess.DEVNULL,
                                           stderr=subprocess.DEVNULL)
+
+    def end_profile(self) -> None:
+        """Stop the profiler now (it writes what it has): the servo ended early."""
+        proc = self._profiler
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGINT)  # our own child, by its handle
 
     def _stop_profiler(self) -> None:
         proc = self._profiler
@@ -164,6 +171,7 @@ def fly_and_measure(realtime: bool, width: int, height: int, rate_hz: float, foc
                 # the flight is failing (on a starved host, a stale camera or setpoint
                 # stream): the servo's figures end here
                 watch.servo_cut = (time.monotonic(), _sim_time_of(line))
+                watch.end_profile()
 
         spec = FlightSpec(out_dir=Path(tmp) / "flight", servo_s=servo_s, land=False, seed=seed,
                           realtime=realtime, camera="ideal", tables={"camera": camera},
