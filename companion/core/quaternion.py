@@ -72,7 +72,9 @@ def quat_to_euler(q) -> Vec3:
 
 def quat_to_matrix(q) -> np.ndarray:
     """The body->NED rotation matrix of a quaternion (normalized first)."""
-    w, x, y, z = quat_normalize(tuple(float(v) for v in q))
+    # an attitude sample's float64 array converts at once (the same floats as one by one)
+    values = q.tolist() if isinstance(q, np.ndarray) and q.dtype == np.float64 else q
+    w, x, y, z = quat_normalize(tuple(float(v) for v in values))
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

@@ -289,7 +289,7 @@ class BlobDetector:
         if dd < 100.0:  # the floor looks like the target: coverage is not measurable here
             return []
         # alpha = (P - floor) . d / |d|^2 as one affine colour transform.
-        coeff = np.append(d / dd, -float(floor @ d) / dd).astype(np.float32).reshape(1, 4)
+        coeff = np.array([*(d / dd).tolist(), -float(floor @ d) / dd], np.float32).reshape(1, 4)
         return [self._measure_component(spec, c, mask, crop, coeff, (x0, y0, x1, y1), (W, H))
                 for c in contours]
 
