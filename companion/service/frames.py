@@ -20,7 +20,7 @@ import numpy as np
 
 from companion.core.camera_model import CameraModel
 from companion.service import state_machine as sm
-from companion.service.camera import CameraError, ServiceCamera
+from companion.service.camera import ServiceCamera
 from companion.service.context import ServiceContext
 from companion.service.events import EventReporter
 from companion.vision.centroid_noise import perturbed_centroids
@@ -118,12 +118,12 @@ class FramePipeline:
                     self._vision, self._read_and_detect, source)
             except asyncio.CancelledError:
                 raise
-            except CameraError as exc:
-                self._event(f"camera read failed: {exc}")
-                await asyncio.sleep(0.1)
-                continue
             except FrameRejected as exc:  # a bad frame is a logged rejection
                 self._event(str(exc))
+                continue
+            except Exception as exc:  # the camera's (CameraError) or its source's own
+                self._event(f"camera read failed: {exc}")
+                await asyncio.sleep(0.1)
                 continue
             if frame is None:
                 await asyncio.sleep(0.005)  # none within the read's timeout
