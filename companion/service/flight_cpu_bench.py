@@ -159,6 +159,9 @@ def fly_and_measure(realtime: bool, width: int, height: int, rate_hz: float, foc
 
     camera = {"width_px": width, "height_px": height, "fx_px": focal_px, "fy_px": focal_px,
               "cx_px": (width - 1) / 2.0, "cy_px": (height - 1) / 2.0, "rate_hz": rate_hz}
+    tables: dict[str, dict[str, Any]] = {"camera": camera}
+    if rate_hz > 50.0:  # the setpoints come at least as often as the frames (config rule)
+        tables["service"] = {"setpoint_rate_hz": rate_hz}
     with tempfile.TemporaryDirectory(prefix="ibvs-cpu-") as tmp:
         watch = CompanionWatch(Path(tmp), servo_s if realtime else None)
 
@@ -174,7 +177,7 @@ def fly_and_measure(realtime: bool, width: int, height: int, rate_hz: float, foc
                 watch.end_profile()
 
         spec = FlightSpec(out_dir=Path(tmp) / "flight", servo_s=servo_s, land=False, seed=seed,
-                          realtime=realtime, camera="ideal", tables={"camera": camera},
+                          realtime=realtime, camera="ideal", tables=tables,
                           prefer_default_ports=False, wall_limit_s=300.0, say=say)
         watch.start()
         try:
