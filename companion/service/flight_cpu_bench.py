@@ -159,9 +159,11 @@ def fly_and_measure(realtime: bool, width: int, height: int, rate_hz: float, foc
 
     camera = {"width_px": width, "height_px": height, "fx_px": focal_px, "fy_px": focal_px,
               "cx_px": (width - 1) / 2.0, "cy_px": (height - 1) / 2.0, "rate_hz": rate_hz}
-    tables: dict[str, dict[str, Any]] = {"camera": camera}
+    # the live views off (a deployment runs without them): the stand-in's and the companion's
+    tables: dict[str, dict[str, Any]] = {"camera": camera, "frames": {"mjpeg_port": 0},
+                                         "service": {"debug_view_port": 0}}
     if rate_hz > 50.0:  # the setpoints come at least as often as the frames (config rule)
-        tables["service"] = {"setpoint_rate_hz": rate_hz}
+        tables["service"]["setpoint_rate_hz"] = rate_hz
     with tempfile.TemporaryDirectory(prefix="ibvs-cpu-") as tmp:
         watch = CompanionWatch(Path(tmp), servo_s if realtime else None)
 
