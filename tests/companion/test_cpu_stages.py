@@ -43,3 +43,15 @@ def test_the_split_shares_out_the_whole_cpu_time(counts, cpu_ms):
     expected = cpu_ms if sum(counts) else 0.0
     assert abs(sum(split.values()) - expected) <= 0.005 * len(cs.STAGES) + 1e-9
     assert all(v >= 0.0 for v in split.values())
+
+
+def test_the_flight_cpu_watch_interpolates_between_readings_and_keeps_ended_threads(tmp_path):
+    from companion.service.flight_cpu_bench import CompanionWatch
+
+    watch = CompanionWatch(tmp_path, None)
+    # (monotonic s, process CPU s, {tid: CPU s}); thread 12 ended between the readings
+    watch.readings = [(10.0, 1.0, {11: 0.8, 12: 0.2}), (10.5, 2.0, {11: 1.6})]
+    cpu, threads = watch.cpu_at(10.25)
+    assert abs(cpu - 1.5) < 1e-12
+    assert abs(threads[11] - 1.2) < 1e-12 and abs(threads[12] - 0.2) < 1e-12
+    assert watch.cpu_at(9.0) is None and watch.cpu_at(11.0) is None  # outside: not read
