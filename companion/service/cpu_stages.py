@@ -59,6 +59,7 @@ class StageProfile:
 
     samples: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
     threads: dict[int, tuple[str, int]] = field(default_factory=dict)
+    by_thread: dict[int, dict[str, int]] = field(default_factory=dict)  # tid -> stage samples
 
     @property
     def total(self) -> int:
@@ -111,9 +112,29 @@ def profile(samples: Iterable[Sample]) -> StageProfile:
         prof.samples[stage] += s.count
         name, n = prof.threads.get(s.tid, (s.thread_name, 0))
         prof.threads[s.tid] = (name or s.thread_name, n + s.count)
+        per = prof.by_thread.setdefault(s.tid, dict.fromkeys(STAGES, 0))
+        per[stage] += s.count
     return prof
 
 
 def split_cpu_ms(cpu_ms: float, prof: StageProfile) -> dict[str, float]:
     """A measured CPU time shared out over the stages in proportion to their samples."""
     return {stage: round(cpu_ms * share, 2) for stage, share in prof.fractions().items()}
+
+
+def split_threads_ms(threads_ms: dict[int, float], total_ms: float, prof: StageProfile
+                     ) -> dict[str, float]:
+    """Each thread's measured CPU (tid -> ms) shared out over the stages of its own samples
+    (a thread the profile never saw busy, and the process's CPU outside the threads read,
+    go to "other")."""
+    out = dict.fromkeys(STAGES, 0.0)
+    for tid, ms in threads_ms.items():
+        per = prof.by_thread.get(tid)
+        seen = sum(per.values()) if per else 0
+        if not seen:
+            out["other"] += ms
+            continue
+        for stage, n in per.items():
+            out[stage] += ms * n / seen
+    out["other"] += max(0.0, total_ms - sum(threads_ms.values()))
+    return {stage: round(ms, 2) for stage, ms in out.items()}

@@ -13,9 +13,11 @@ Measured from outside the companion, so the measurement costs it nothing:
   time they are wall seconds) over the servo and hold alone;
 - the stage breakdown from py-spy (a sampling profiler reading the process's memory from
   its own process, non-blocking, 100 Hz, idle threads left out) attached while the servo
-  runs: each busy sample is charged to a stage by `companion.service.cpu_stages`, and the
-  measured CPU is shared out over the stages in proportion. Without py-spy on PATH (or next
-  to the interpreter; `pip install py-spy`) the breakdown is missing and says so.
+  runs: each busy sample is charged to a stage by `companion.service.cpu_stages`, and each
+  thread's measured CPU is shared out over the stages of its own samples (the sampler's
+  notion of a busy thread is not the kernel's, so shares are taken within a thread only).
+  Without py-spy on PATH (or next to the interpreter; `pip install py-spy`) the breakdown
+  is missing and says so.
 
 Timing figures only: never pass/fail (Linux only).
 """
@@ -216,11 +218,12 @@ def _figures(result: Any, watch: CompanionWatch, raw: list[str]) -> dict[str, An
         return {"flight_ok": result.ok, "failure": "the companion's CPU was not read"}
     ms_per_s = 1000.0 * (end[0] - start[0]) / flight_s
     prof = cpu_stages.profile(cpu_stages.parse_raw(raw))
-    threads = {}
-    for tid, seconds in end[1].items():
+    per_tid = {tid: 1000.0 * (seconds - start[1].get(tid, 0.0)) / flight_s
+               for tid, seconds in end[1].items()}
+    threads: dict[str, float] = {}
+    for tid, ms in per_tid.items():
         name = prof.threads.get(tid, ("", 0))[0] or f"tid {tid}"
-        threads[name] = round(threads.get(name, 0.0)
-                              + 1000.0 * (seconds - start[1].get(tid, 0.0)) / flight_s, 1)
+        threads[name] = round(threads.get(name, 0.0) + ms, 1)
     out: dict[str, Any] = {
         "companion_ms_per_s": round(ms_per_s, 1),
         "flight_s": round(flight_s, 2),
@@ -229,7 +232,7 @@ def _figures(result: Any, watch: CompanionWatch, raw: list[str]) -> dict[str, An
         "threads_ms_per_s": dict(sorted(threads.items(), key=lambda kv: -kv[1])),
     }
     if prof.total:
-        out["stages_ms_per_s"] = cpu_stages.split_cpu_ms(ms_per_s, prof)
+        out["stages_ms_per_s"] = cpu_stages.split_threads_ms(per_tid, ms_per_s, prof)
         out["profile_samples"] = prof.total
     else:
         out["stages_ms_per_s"] = watch.profiler_note or "no profile samples"

@@ -55,3 +55,12 @@ def test_the_flight_cpu_watch_interpolates_between_readings_and_keeps_ended_thre
     assert abs(cpu - 1.5) < 1e-12
     assert abs(threads[11] - 1.2) < 1e-12 and abs(threads[12] - 0.2) < 1e-12
     assert watch.cpu_at(9.0) is None and watch.cpu_at(11.0) is None  # outside: not read
+
+
+def test_each_thread_s_cpu_goes_to_the_stages_of_its_own_samples():
+    prof = cs.profile(cs.parse_raw(RAW.splitlines()))
+    # thread 101: 26 samples (7 event loop, 5 MAVLink, 11 control, 3 logging); 303: vision;
+    # 999 never sampled; 10 ms of the process outside the threads read
+    split = cs.split_threads_ms({101: 26.0, 303: 9.0, 999: 4.0}, 49.0, prof)
+    assert split == {"mavlink": 5.0, "vision": 9.0, "control": 11.0, "logging": 3.0,
+                     "frame_transport": 0.0, "event_loop": 7.0, "other": 14.0}
