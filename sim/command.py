@@ -46,6 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "another MAVLink vehicle (e.g. udpin:0.0.0.0:14550 or "
                              "tcp:127.0.0.1:5760; its LOCAL_POSITION_NED and attitude "
                              "streams); --duration is then in wall seconds")
+    parser.add_argument("--follow-truth", action="store_true",
+                        help="with --follow: render from the simulator's true state "
+                             "(ArduPilot SITL's SIM_STATE, PX4 SIH's HIL_STATE_QUATERNION), "
+                             "the vehicle's rest point at scenario.spawn_ned_m, and write it "
+                             "to --log DIR/truth.csv (docs/SITL.md)")
     parser.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                         help="override one config value, e.g. faults.mavlink_loss=0.1, "
                              "physics.mass_scale=1.3, faults.occlude_blobs='[\"red\"]' "
@@ -81,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         print("ibvs sim: --duration must be a positive number of seconds", file=sys.stderr)
+        return 2
+    if args.follow_truth and args.follow is None:
+        print("ibvs sim: --follow-truth needs --follow URL", file=sys.stderr)
         return 2
     if args.follow is not None:
         return _follow(args, cfg)
@@ -122,7 +130,7 @@ def _follow(args: argparse.Namespace, cfg) -> int:
     unused = [name for name, given in (
         ("--lockstep", args.lockstep), ("--speed", args.speed != 1.0),
         ("--lockstep-peers", args.lockstep_peers is not None), ("--dialect", args.dialect),
-        ("--no-position", args.no_position), ("--log", args.log),
+        ("--no-position", args.no_position), ("--log", args.log and not args.follow_truth),
         ("--no-camera", args.no_camera)) if given]
     if unused:
         print(f"ibvs sim: {', '.join(unused)} cannot be used with --follow (the followed "
@@ -136,7 +144,9 @@ def _follow(args: argparse.Namespace, cfg) -> int:
     from sim.follow import run_follow
 
     _single_threaded_opencv()
-    return run_follow(args.follow.strip(), cfg, seed=args.seed, duration_s=args.duration)
+    truth_csv = Path(args.log) / "truth.csv" if args.log else None
+    return run_follow(args.follow.strip(), cfg, seed=args.seed, duration_s=args.duration,
+                      true_state=args.follow_truth, truth_csv=truth_csv)
 
 
 def _single_threaded_opencv() -> None:

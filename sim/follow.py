@@ -15,6 +15,12 @@ at or after its exposure time, so no pose is ever extrapolated (the price: a fra
 about one position-message period after its exposure, like a camera's readout latency).
 Frames carry that exposure time, on the followed vehicle's clock, as the protocol requires.
 
+With `true_state` the pose is the simulator's own, not the autopilot's estimate: ArduPilot
+SITL's SIM_STATE or PX4 SIH's HIL_STATE_QUATERNION, in the pattern frame of
+sim/sitl/true_state.py (the vehicle's rest point at `[scenario] spawn_ned_m`), and every
+sample is also written to a truth.csv in the stand-in's columns (sim/sitl/truth_csv.py), so
+the camera and the flight's scores see the same pose.
+
 `PoseInterpolator` (sim/pose_interpolation.py) is the pure part, tested alone; `Follower`
 here is the shell (sockets, wall clock, stream requests, rendering, serving).
 """
@@ -27,6 +33,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -38,6 +45,8 @@ from sim.pose_interpolation import (
     exposure_grid_start,
     quat_from_euler,
 )
+from sim.sitl.true_state import TruePoseTracker, from_hil_state_quaternion, from_sim_state
+from sim.sitl.truth_csv import TruthCsv
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 
@@ -45,6 +54,9 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported
 ATTITUDE = 30
 ATTITUDE_QUATERNION = 31
 LOCAL_POSITION_NED = 32
+SIM_STATE = 108  # ArduPilot SITL's physics
+HIL_STATE_QUATERNION = 115  # PX4 SIH's ground truth
+EXTENDED_SYS_STATE = 245
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_TYPE_GCS = 6
 MAV_TYPE_CAMERA = 30
@@ -80,12 +92,14 @@ class Follower:
     without opening the frame server and live view (tests, benchmarks).
     position_rate_hz / attitude_rate_hz: what the follower asks the vehicle for.
     stale_s: wall seconds without a stream before the follower says so (and re-requests).
+    true_state: render from the simulator's true state (module docstring); truth_csv: where
+    to write it (None: not written).
     """
 
     def __init__(self, url: str, cfg, *, seed: int = 0, serve: bool = True,
                  position_rate_hz: float = 50.0, attitude_rate_hz: float = 100.0,
-                 max_gap_s: float = 0.25, stale_s: float = 1.0,
-                 log: Callable[[str], None] = print) -> None:
+                 max_gap_s: float = 0.25, stale_s: float = 1.0, true_state: bool = False,
+                 truth_csv: Path | None = None, log: Callable[[str], None] = print) -> None:
         from pymavlink import mavutil
 
         from sim.camera.renderer import CameraRenderer
@@ -97,6 +111,10 @@ class Follower:
         self.attitude_rate_hz = float(attitude_rate_hz)
         self.stale_s = float(stale_s)
         self.interp = PoseInterpolator(max_gap_s=max_gap_s)
+        spawn = cfg.scenario.spawn_ned_m
+        self.tracker = TruePoseTracker((spawn[0], spawn[1])) if true_state else None
+        self.truth_csv = TruthCsv(truth_csv) if truth_csv is not None else None
+        self._newest_boot_s: float | None = None  # the link's newest time_boot_ms
         seeds = np.random.SeedSequence(int(seed)).spawn(3)
         self.renderer = CameraRenderer(cfg.camera, cfg.targets, np.random.default_rng(seeds[2]),
                                        cfg.frames.noise_std)
@@ -154,6 +172,9 @@ class Follower:
         if self.mjpeg is not None:
             self.mjpeg.close()
             self.mjpeg = None
+        if self.truth_csv is not None:
+            self.truth_csv.close()
+            self.truth_csv = None
         if self.conn is not None:
             with contextlib.suppress(Exception):  # pymavlink's tcp close after a lost link
                 self.conn.close()
@@ -230,7 +251,9 @@ class Follower:
             return
         if self.target is None or src != self.target:
             return
-        if mtype == "LOCAL_POSITION_NED":
+        if self.tracker is not None:
+            self._on_true_state_message(msg, mtype, now)
+        elif mtype == "LOCAL_POSITION_NED":
             self._sample(LOCAL_POSITION_NED, msg.time_boot_ms / 1000.0,
                          (msg.x, msg.y, msg.z), now)
         elif mtype == "ATTITUDE_QUATERNION":
@@ -241,6 +264,32 @@ class Follower:
             self._sample(ATTITUDE, msg.time_boot_ms / 1000.0,
                          quat_from_euler(msg.roll, msg.pitch, msg.yaw), now)
 
+    def _on_true_state_message(self, msg, mtype: str, now: float) -> None:
+        if mtype == "ATTITUDE":  # asked at SIM_STATE's rate: its time stamps
+            self._newest_boot_s = msg.time_boot_ms / 1000.0
+        sample = None
+        if mtype == "SIM_STATE" and self._newest_boot_s is not None:
+            sample = from_sim_state(msg, self._newest_boot_s)
+        elif mtype == "HIL_STATE_QUATERNION":
+            sample = from_hil_state_quaternion(msg)
+        elif mtype == "HEARTBEAT" and self.truth_csv is not None:
+            from companion.link import modes
+
+            info = modes.from_heartbeat(msg.autopilot, msg.custom_mode)
+            self.truth_csv.status(info.name if info is not None else f"custom{msg.custom_mode}",
+                                  bool(msg.base_mode & 128), msg.system_status)
+        elif mtype == "EXTENDED_SYS_STATE" and self.truth_csv is not None:
+            self.truth_csv.landed_state = msg.landed_state
+        if sample is None:
+            return
+        state = self.tracker.update(sample)
+        if state is None:
+            return
+        self._sample(LOCAL_POSITION_NED, state.t_s, state.position_ned, now)
+        self._sample(ATTITUDE, state.t_s, state.quat_wxyz, now)
+        if self.truth_csv is not None:
+            self.truth_csv.write(state)
+
     def _sample(self, stream: int, t_s: float, value, now: float) -> None:
         s = self.interp.position if stream == LOCAL_POSITION_NED else self.interp.attitude
         if s.last_t is not None and t_s < s.last_t - 1.0:
@@ -248,6 +297,8 @@ class Follower:
             self.log(f"{s.name} time went back from {s.last_t:.3f} s to {t_s:.3f} s: "
                      "vehicle rebooted? starting again")
             self.interp.reset()
+            if self.tracker is not None:
+                self.tracker.reset()
             self.next_exposure_us = None
             self._count("clock_resets")
         if stream == LOCAL_POSITION_NED:
@@ -288,6 +339,14 @@ class Follower:
         sysid, compid = self.target
         mav = self._link().mav
         self._count("stream_requests")
+        if self.tracker is not None:
+            # the truth, ATTITUDE at its rate for SIM_STATE's time stamps, the landed state
+            truth = SIM_STATE if self._ardupilot else HIL_STATE_QUATERNION
+            for msgid, hz in ((truth, self.position_rate_hz), (ATTITUDE, self.position_rate_hz),
+                              (EXTENDED_SYS_STATE, 5.0)):
+                mav.command_long_send(sysid, compid, MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                      msgid, 1e6 / hz, 0, 0, 0, 0, 0)
+            return
         for msgid, hz in ((LOCAL_POSITION_NED, self.position_rate_hz),
                           (ATTITUDE_QUATERNION, self.attitude_rate_hz),
                           (ATTITUDE, self.attitude_rate_hz)):
@@ -338,12 +397,14 @@ class Follower:
         self.last_frame = (seq, exposure_us, image)
 
 
-def run_follow(url: str, cfg, *, seed: int = 0, duration_s: float | None = None) -> int:
+def run_follow(url: str, cfg, *, seed: int = 0, duration_s: float | None = None,
+               true_state: bool = False, truth_csv: Path | None = None) -> int:
     """`ibvs sim --follow URL`: follow until Ctrl-C (or `duration_s` wall seconds)."""
     import sys
 
     try:
-        follower = Follower(url, cfg, seed=seed, log=lambda s: print(s, flush=True))
+        follower = Follower(url, cfg, seed=seed, true_state=true_state, truth_csv=truth_csv,
+                            log=lambda s: print(s, flush=True))
     except FollowError as exc:
         print(f"ibvs sim: {exc}", file=sys.stderr)
         return 2

@@ -7,6 +7,10 @@ disarm) and writes to `--out` (default out/demo): the companion's flight log and
 stand-in's ground truth, the paper's four figures of this flight, the 3-D trajectory and
 summary.json. Lockstep (deterministic, faster than real time) unless `--realtime`.
 
+`--autopilot ardupilot-sitl|px4-sitl --sitl-binary PATH` flies the same plan against a real
+autopilot's SITL instead of the stand-in, in real time, the camera rendered from the
+simulator's true pose and the scores computed from it (sim/sitl/, docs/SITL.md).
+
 `--randomize` flies the scenario that `ibvs sweep` draws from the same seed (random start,
 dhat(0), mass, image noise, gusts; sim/sweep/scenario.py) instead of the paper's.
 
@@ -51,10 +55,26 @@ SUMMARY_ROWS = [
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from sim.demo.spec import CAMERAS
+    from sim.demo.spec import AUTOPILOTS, CAMERAS
 
     parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
+    parser.add_argument("--autopilot", choices=AUTOPILOTS, default="standin",
+                        help="who flies the vehicle: the stand-in (default), or a real "
+                             "ArduCopter or PX4 SIH SITL (real time; docs/SITL.md)")
+    parser.add_argument("--sitl-binary", metavar="PATH",
+                        help="the SITL's binary (default $IBVS_ARDUPILOT_SITL or "
+                             "$IBVS_PX4_SITL)")
+    parser.add_argument("--sitl-instance", type=int, default=0, metavar="I",
+                        help="the SITL's instance number, 0 or 1: its ports and the "
+                             "demo's move with it (docs/SITL.md §6)")
+    parser.add_argument("--sitl-defaults", metavar="PATH",
+                        help="ArduCopter: the autotest's copter.parm (default: beside the "
+                             "binary's tree, or $IBVS_ARDUPILOT_DEFAULTS)")
+    parser.add_argument("--pilot-switch", type=float, metavar="S", default=None,
+                        help="the pilot switches the autopilot to hold S seconds after the "
+                             "engagement (from the ground station's link); the scores end "
+                             "there and summary.json times the companion's disengagement")
     parser.add_argument("--gains", default="tuned",
                         help="tuned (configs/gains_tuned.toml, default), paper "
                              "(configs/gains_paper.toml), unshaped (the tuned gains without "
@@ -100,6 +120,15 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         console.print("ibvs demo: --seed must be >= 0")
         return EXIT_USAGE
+    if args.pilot_switch is not None and not (math.isfinite(args.pilot_switch)
+                                              and args.pilot_switch > 0):
+        console.print("ibvs demo: --pilot-switch must be a positive number of seconds")
+        return EXIT_USAGE
+    sitl = args.autopilot != "standin"
+    if sitl and args.signing:
+        console.print("ibvs demo: --signing cannot be used with a SITL (its key would have "
+                      "to be installed first; docs/SITL.md)")
+        return EXIT_USAGE
     from sim.sweep.knobs import fixed_tables, parse_envelope, ranges_from_args
 
     try:
@@ -122,13 +151,25 @@ def run(args: argparse.Namespace) -> int:
                "say": lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
                                                  soft_wrap=True)}
     title = f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}"
+    if sitl:
+        try:
+            sitl_options = sitl_spec_options(args)
+        except ValueError as exc:
+            console.print(f"ibvs demo: {exc}")
+            return EXIT_USAGE
+        options.update(sitl_options)
+        title = (f"ibvs demo: {args.autopilot} ({sitl_options['sitl_binary']}), gains "
+                 f"{args.gains}, seed {args.seed}")
+    if args.pilot_switch is not None:
+        options.update(pilot_switch_options(args.pilot_switch))
+    dialect = options.pop("dialect", args.dialect)  # a SITL's is its autopilot's
     if args.randomize:
         from sim.sweep.campaign import flight_spec
 
-        spec, scenario = flight_spec(args.seed, args.dialect, args.gains, out, ranges, **options)
+        spec, scenario = flight_spec(args.seed, dialect, args.gains, out, ranges, **options)
         title += " (randomized)"
     else:
-        spec = FlightSpec(dialect=args.dialect, gains=args.gains, seed=args.seed, out_dir=out,
+        spec = FlightSpec(dialect=dialect, gains=args.gains, seed=args.seed, out_dir=out,
                           tables=tables, **options)
     console.rule(title)
     if args.randomize:
@@ -148,6 +189,12 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"[yellow]figures not drawn: {exc}[/yellow]")
     if result.summary is not None:
         console.print(_table(result.summary))
+        switch = result.summary.get("pilot_switch")
+        if switch:
+            console.print(f"pilot switch to {switch['mode']}: companion disengaged "
+                          f"{switch.get('latency_from_accept_ms')} ms after the autopilot "
+                          f"accepted it, {switch.get('latency_from_heartbeat_ms')} ms after "
+                          f"its HEARTBEAT; engagements {switch.get('engagements')}")
     console.print(f"outputs in {out}/: summary.json, flight.toml, truth/truth.csv, "
                   "companion/flight-*.jsonl (+ .tlog), fig1..fig5 .png, standin.out, "
                   "companion.out")
@@ -163,6 +210,33 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_OK
     console.print(f"[red]FAILED[/red]: {verdict}")
     return EXIT_FAILED
+
+
+# A real autopilot's position hold sits where its estimator says: PX4 SIH's wanders by
+# 0.1-0.3 m (docs/SITL.md §5.2), so the plan takes the start within 0.3 m
+SITL_START_TOLERANCE_M = 0.3
+SITL_ARM_TRIES = 60  # ArduCopter refuses to arm for ~20-30 s, until its EKF has converged
+
+
+def sitl_spec_options(args: argparse.Namespace) -> dict:
+    """FlightSpec fields of a SITL flight (ValueError naming what is missing)."""
+    from sim.sitl.launch import Autopilot, find_sitl
+
+    autopilot = Autopilot(args.autopilot)
+    found = find_sitl(autopilot, args.sitl_binary, args.sitl_instance, args.sitl_defaults)
+    return {"autopilot": autopilot.value, "sitl_binary": found.binary,
+            "sitl_instance": found.instance, "sitl_defaults": found.copter_defaults,
+            "dialect": autopilot.dialect, "realtime": True, "camera": "ideal",
+            "start_tolerance_m": SITL_START_TOLERANCE_M, "arm_tries": SITL_ARM_TRIES}
+
+
+def pilot_switch_options(after_s: float) -> dict:
+    """The pilot's switch to hold `after_s` s after engagement; the scores end there and the
+    companion is watched 5 s more."""
+    from sim.demo.spec import PlanEvent
+
+    return {"events": [PlanEvent(after_s, "pilot_mode", "hold")], "servo_s": after_s + 5.0,
+            "score_until_pilot": True}
 
 
 def _verdict(result) -> str | None:

@@ -30,7 +30,7 @@ from pathlib import Path
 from sim.demo.flight_config import flight_config
 from sim.demo.orchestrator import Orchestrator
 from sim.demo.plan import Plan
-from sim.demo.ports import choose_ports
+from sim.demo.ports import Ports, choose_ports
 from sim.demo.probe import CompanionProbe
 from sim.demo.processes import Process, wait_for_tcp
 from sim.demo.spec import (
@@ -40,6 +40,7 @@ from sim.demo.spec import (
     PlanEvent,
     gains_file,
 )
+from sim.demo.telemetry import Telemetry
 from sim.scoring import Envelope
 
 # the names callers import from here (tests, the sweep, `ibvs demo`)
@@ -49,6 +50,10 @@ __all__ = ["FlightResult", "FlightSpec", "PlanEvent", "gains_file", "run_flight"
 def run_flight(spec: FlightSpec) -> FlightResult:
     """Fly `spec`: start both processes, run the plan, stop both, score. Never raises for a
     failed flight (FlightResult.failure says what happened); raises ValueError for bad specs."""
+    if spec.autopilot != "standin":
+        from sim.sitl.flight import run_sitl_flight
+
+        return run_sitl_flight(spec)
     say = spec.say or (lambda _text: None)
     out_dir = Path(spec.out_dir).resolve()  # the processes run in this folder
     spec.check()  # a clear error before anything starts
@@ -123,37 +128,47 @@ def run_flight(spec: FlightSpec) -> FlightResult:
             if p is not None:
                 p.stop()
         shutil.rmtree(sock_dir, ignore_errors=True)
-    wall_s = time.monotonic() - wall0
+    return finish_flight(spec, out_dir, plan, tel, ports, orch.lockstep, (sim, companion),
+                         failure, time.monotonic() - wall0, loop_sim, loop_wall,
+                         orch.probe.timeouts if orch.probe is not None else 0)
+
+
+def finish_flight(spec: FlightSpec, out_dir: Path, plan: Plan, tel: Telemetry, ports: Ports,
+                  lockstep: bool, processes: tuple[Process | None, ...], failure: str | None,
+                  wall_s: float, loop_sim: float, loop_wall: float, probe_timeouts: int = 0,
+                  extra: Callable[[dict], dict] | None = None) -> FlightResult:
+    """Score a finished flight (both processes stopped) and write summary.json; `extra`
+    gives more summary entries from the summary (a SITL flight's own)."""
     truth_csv = out_dir / "truth" / "truth.csv"
     logs = sorted((out_dir / "companion").glob("flight-*.jsonl"))
     flight_log = logs[-1] if logs else None
     summary = None
     if failure is None or plan.engaged_at is not None:
         try:
-            summary = _score(truth_csv, flight_log, plan, spec.envelope)
+            summary = score_flight(truth_csv, flight_log, plan, spec.envelope)
         except (ValueError, OSError) as exc:
             failure = failure or f"cannot score the flight: {exc}"
     if summary is not None:
         summary.update({"dialect": spec.dialect, "gains": spec.gains, "seed": spec.seed,
-                        "lockstep": orch.lockstep, "wall_s": round(wall_s, 2),
+                        "lockstep": lockstep, "wall_s": round(wall_s, 2),
                         "sim_s": round(tel.t, 2),
                         "real_time_factor": round(loop_sim / loop_wall, 2) if loop_wall else None,
                         "plan_times_s": plan.times, "failure": failure,
                         "outcome": plan.outcome})
+        if extra is not None:
+            summary.update(extra(summary))
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if failure is None and plan.outcome is not None:
         failure = plan.outcome
     return FlightResult(ok=failure is None, failure=failure, summary=summary, out_dir=out_dir,
                         truth_csv=truth_csv if truth_csv.exists() else None,
-                        flight_log=flight_log, ports=ports, lockstep=orch.lockstep,
+                        flight_log=flight_log, ports=ports, lockstep=lockstep,
                         wall_s=wall_s, sim_s=tel.t, loop_wall_s=loop_wall,
                         loop_sim_s=loop_sim, plan_times=plan.times,
                         plan_wall_times=plan.wall_times,
                         statustexts=tel.statustexts, mode_log=tel.mode_log,
-                        exit_codes={p.name: p.exited() for p in (sim, companion)
-                                    if p is not None},
-                        commands=plan.commands,
-                        probe_timeouts=orch.probe.timeouts if orch.probe is not None else 0)
+                        exit_codes={p.name: p.exited() for p in processes if p is not None},
+                        commands=plan.commands, probe_timeouts=probe_timeouts)
 
 
 def _loop(orch: Orchestrator, plan: Plan, spec: FlightSpec, alive: Callable[[], None]) -> None:
@@ -210,14 +225,16 @@ def _image_size(out_dir: Path) -> tuple[int, int] | None:
         return None
 
 
-def _score(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envelope) -> dict:
+def score_flight(truth_csv: Path, flight_log: Path | None, plan: Plan, envelope: Envelope) -> dict:
     from sim.demo.analysis import read_companion_log, read_truth, summarize
 
     if flight_log is None:
         raise ValueError("no companion flight log")
     truth = read_truth(truth_csv)
     log = read_companion_log(flight_log)
-    t_end = plan.times.get("servo_end") or plan.times.get("done")
+    # the scores end where the pilot took over, when the plan scores until then
+    t_end = (plan.times.get("event_pilot_mode") if plan.spec.score_until_pilot else None) \
+        or plan.times.get("servo_end") or plan.times.get("done")
     summary = summarize(truth, log, t_end=t_end, envelope=envelope)
     centroids_csv = truth_csv.parent / "centroids.csv"
     if centroids_csv.exists():

@@ -38,6 +38,7 @@ STEPPED_WAIT_S = 5.0  # generous: a timeout costs the flight its determinism
 LOOK_AHEAD_S = 0.2
 # Wall time we wait for a command's thread once the telemetry shows its effect.
 CONFIRM_WAIT_S = 0.5  # below the companion's 1 s lockstep stall fallback
+BOOT_LIMIT_S = 120.0  # the autopilot's position estimate by then
 
 
 class PlanPeer(Protocol):
@@ -194,13 +195,18 @@ class Plan:
     def on_tick(self, t: float) -> None:
         o, spec = self.peer.telemetry, self.spec
         if self.phase == "boot":
-            if t >= 2.0:
+            # a real autopilot first needs its position estimate (the stand-in has one)
+            if t >= 2.0 and o.estimate_ready:
                 self._enter("guided" if spec.dialect == Dialect.ARDUPILOT else "arm", t)
+            elif t > BOOT_LIMIT_S:
+                raise FlightFailed(f"the autopilot had no position estimate {BOOT_LIMIT_S:g} s "
+                                   "after its start")
         elif self.phase == "guided":
             self._step_cmd(t, cmd.mode("guided"), "arm", "ibvs mode guided",
                            done=lambda: o.mode == "guided")
         elif self.phase == "arm":
-            self._step_cmd(t, cmd.arm(), "takeoff", "ibvs arm", tries=10, done=lambda: o.armed)
+            self._step_cmd(t, cmd.arm(), "takeoff", "ibvs arm", tries=spec.arm_tries,
+                           done=lambda: o.armed)
         elif self.phase == "takeoff":
             self._step_cmd(t, cmd.takeoff(spec.takeoff_altitude_m()), "climb", "ibvs takeoff",
                            done=lambda: o.airborne())

@@ -1,5 +1,6 @@
-"""The flight's two programs as child processes (`python -m companion.cli sim|run ...`),
-each with its output in a file, started and stopped by their own PIDs only."""
+"""The flight's programs as child processes (`python -m companion.cli sim|run ...`, or a
+SITL's own binary), each with its output in a file, started and stopped by their own PIDs
+only."""
 
 from __future__ import annotations
 
@@ -19,15 +20,19 @@ from sim.demo.spec import FlightFailed
 class Process:
     """A child process (`python -m companion.cli ...`) with its output in a file."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str], *,
+                 program: bool = False, cwd: Path | None = None) -> None:
+        """`argv`: the `ibvs` command's arguments, or with `program` a whole command line
+        (a SITL binary), run in `cwd` (default: the log's folder)."""
         self.name = name
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
         # run in the output folder (there is no source tree in a wheel install), with this
         # process's import root first on the path, so a checkout runs its own code
-        self.proc = subprocess.Popen([sys.executable, "-m", "companion.cli", *argv],
-                                     cwd=log_path.parent, stdout=self._log,
-                                     stderr=subprocess.STDOUT, env=companion_cli_env(env))
+        command = argv if program else [sys.executable, "-m", "companion.cli", *argv]
+        self.proc = subprocess.Popen(command, cwd=cwd or log_path.parent, stdout=self._log,
+                                     stderr=subprocess.STDOUT,
+                                     env=env if program else companion_cli_env(env))
         self.pid = self.proc.pid
 
     def exited(self) -> int | None:
@@ -60,16 +65,17 @@ class Process:
 
 
 def wait_for_tcp(port: int, proc: Process, timeout_s: float) -> None:
-    """Until the stand-in's frame server accepts connections (it is then fully up)."""
+    """Until the stand-in's (or the follow camera's) frame server accepts connections (it
+    is then fully up)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.exited() is not None:
-            raise FlightFailed(f"the stand-in exited at start (code {proc.exited()}):\n"
+            raise FlightFailed(f"the {proc.name} exited at start (code {proc.exited()}):\n"
                                f"{proc.tail()}")
         with socket.socket() as s:
             s.settimeout(0.2)
             if s.connect_ex(("127.0.0.1", port)) == 0:
                 return
         time.sleep(0.1)
-    raise FlightFailed(f"the stand-in's frame server did not open port {port} in "
+    raise FlightFailed(f"the {proc.name}'s frame server did not open port {port} in "
                        f"{timeout_s:g} s")

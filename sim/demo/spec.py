@@ -52,9 +52,19 @@ class PlanEvent:
     arg: str = ""
 
 
+AUTOPILOTS = ("standin", "ardupilot-sitl", "px4-sitl")  # sim/sitl/launch.py's Autopilot
+
+
 @dataclass
 class FlightSpec:
     dialect: Dialect = Dialect.PX4
+    # Who flies the vehicle: the stand-in (lockstep or real time), or a real autopilot's
+    # SITL (real time, docs/SITL.md): its binary, instance number (ports) and, for
+    # ArduCopter, the autotest's copter.parm (None: found beside the binary's tree)
+    autopilot: str = "standin"
+    sitl_binary: Path | None = None
+    sitl_instance: int = 0
+    sitl_defaults: Path | None = None
     gains: str = "tuned"  # "tuned", "paper" or a TOML file with a [gains] table
     camera: str = "realistic"  # one of CAMERAS
     seed: int = 0
@@ -68,12 +78,14 @@ class FlightSpec:
     start_ned_m: tuple[float, float, float] = START_NED_M
     takeoff_alt_m: float | None = None  # None: the start's height above the floor
     start_tolerance_m: float = 0.15
+    arm_tries: int = 10  # a SITL refuses to arm until its estimator has converged
     hold_s: float = 10.0  # hold after settling (5 % band) before landing
     servo_s: float | None = None  # fly exactly this long after engagement instead
     max_servo_s: float = 60.0  # give up on settling after this long
     events: list[PlanEvent] = field(default_factory=list)
     # A mode change while the companion flies is a failure unless expected (a failsafe test)
     allow_mode_change: bool = False
+    score_until_pilot: bool = False  # the scored window ends at the pilot's mode switch
     observe_after_event_s: float = 15.0  # after a kill: watch the autopilot this long
     land: bool = True
     sim_limit_s: float = 240.0
@@ -108,6 +120,9 @@ class FlightSpec:
         if self.dialect not in DIALECT_NAMES:
             raise ValueError(f"dialect must be px4 or ardupilot, got {self.dialect!r}")
         gains_file(self.gains)
+        if self.autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got "
+                             f"{self.autopilot!r}")
         if self.camera not in CAMERAS:
             raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {self.camera!r}")
         start = tuple(self.start_ned_m)

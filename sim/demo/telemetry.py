@@ -1,6 +1,10 @@
 """What the stand-in's ground-station link shows of the vehicle, on simulated time: position
 history, flight mode (and when each HEARTBEAT showed it), armed and landed state, the
-autopilot's STATUSTEXTs. The flight plan decides from these alone."""
+autopilot's STATUSTEXTs. The flight plan decides from these alone.
+
+Against a real SITL (sim/sitl/peer.py) the positions are the simulator's true ones
+(`add_position`), not LOCAL_POSITION_NED, whose arrival only says that the autopilot has a
+position estimate (`estimate_ready`); the stand-in always has one."""
 
 from __future__ import annotations
 
@@ -15,8 +19,13 @@ AUTOPILOT_IDS = (1, 1)  # the stand-in's system and component
 
 
 class Telemetry:
-    def __init__(self, say: Callable[[str], None]) -> None:
+    def __init__(self, say: Callable[[str], None],
+                 autopilot_ids: tuple[int, int] = AUTOPILOT_IDS,
+                 estimate_positions: bool = True) -> None:
         self.say = say
+        self.autopilot_ids = autopilot_ids
+        self.estimate_positions = estimate_positions  # LOCAL_POSITION_NED is the position
+        self.estimate_ready = estimate_positions
         self.t = 0.0  # the latest simulated time seen (tick markers, position reports)
         self.position: np.ndarray | None = None
         self.history: list[tuple[float, np.ndarray]] = []
@@ -56,11 +65,18 @@ class Telemetry:
             return self.mode_seen_t, self.mode  # unchanged since before t, seen again
         return next(((tm, m) for tm, m in self.mode_log if tm > t and m not in exclude), None)
 
+    def add_position(self, t: float, position: np.ndarray) -> None:
+        """A position (NED pattern frame, m) at time `t` (s, the autopilot's clock)."""
+        self.t = max(self.t, t)
+        self.position = position
+        self.history.append((self.t, self.position))
+        del self.history[:-100]
+
     def absorb(self, msg: Any) -> None:
         """One MAVLink message from the link (pymavlink); only the autopilot's count."""
         from companion.link import modes
 
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != AUTOPILOT_IDS:
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != self.autopilot_ids:
             return
         mtype = msg.get_type()
         if mtype == "HEARTBEAT":
@@ -74,10 +90,9 @@ class Telemetry:
             self.mode_seen_t = self.t
             self.armed = bool(msg.base_mode & 128)
         elif mtype == "LOCAL_POSITION_NED":
-            self.t = max(self.t, msg.time_boot_ms / 1000.0)
-            self.position = np.array([msg.x, msg.y, msg.z])
-            self.history.append((self.t, self.position))
-            del self.history[:-100]
+            self.estimate_ready = True
+            if self.estimate_positions:
+                self.add_position(msg.time_boot_ms / 1000.0, np.array([msg.x, msg.y, msg.z]))
         elif mtype == "EXTENDED_SYS_STATE":
             self.landed = msg.landed_state == 1
         elif mtype == "STATUSTEXT":

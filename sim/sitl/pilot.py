@@ -1,0 +1,38 @@
+"""How the companion answered the pilot's mode switch in a SITL flight (pure apart from
+reading its flight log): summary.json's `pilot_switch`.
+
+The switch is timed on the autopilot's clock when the autopilot accepted it (its COMMAND_ACK
+on the demo's link) and when its HEARTBEAT first showed the new mode there; the companion's
+disengagement is the first transition out of "engaged" in its own log, on the same clock.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from sim.demo.analysis import read_companion_log
+
+
+def disengage_summary(out_dir: Path, switches: Sequence, mode_log: Sequence[tuple[float, str]]
+                      ) -> dict:
+    """{"pilot_switch": {...}} for the first switch (empty when the pilot never switched)."""
+    if not switches:
+        return {}
+    sw = switches[0]
+    entry: dict = {"mode": sw.mode, "sent_s": round(sw.sent_t, 3),
+                   "accepted_s": None if sw.accepted_t is None else round(sw.accepted_t, 3),
+                   "result": sw.result}
+    seen = next((t for t, m in mode_log if t >= sw.sent_t and m == sw.mode), None)
+    entry["heartbeat_s"] = None if seen is None else round(seen, 3)
+    logs = sorted((out_dir / "companion").glob("flight-*.jsonl"))
+    if logs:
+        log = read_companion_log(logs[-1])
+        dis = log.t_disengaged
+        entry["companion_disengaged_s"] = None if dis is None else round(dis, 3)
+        entry["engagements"] = log.engagements
+        if dis is not None and sw.accepted_t is not None:
+            entry["latency_from_accept_ms"] = round((dis - sw.accepted_t) * 1000.0, 1)
+        if dis is not None and seen is not None:
+            entry["latency_from_heartbeat_ms"] = round((dis - seen) * 1000.0, 1)
+    return {"pilot_switch": entry}
