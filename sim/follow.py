@@ -248,6 +248,8 @@ class Follower:
                 self._request_streams()  # once now, once more shortly (a command may be lost)
                 self._next_request_wall = now + 2.0
                 self._second_request = True
+            if src == self.target and self.truth_csv is not None:
+                self._truth_status(msg)
             return
         if self.target is None or src != self.target:
             return
@@ -264,6 +266,13 @@ class Follower:
             self._sample(ATTITUDE, msg.time_boot_ms / 1000.0,
                          quat_from_euler(msg.roll, msg.pitch, msg.yaw), now)
 
+    def _truth_status(self, heartbeat) -> None:
+        from companion.link import modes
+
+        info = modes.from_heartbeat(heartbeat.autopilot, heartbeat.custom_mode)
+        name = info.name if info is not None else f"custom{heartbeat.custom_mode}"
+        self.truth_csv.status(name, bool(heartbeat.base_mode & 128), heartbeat.system_status)
+
     def _on_true_state_message(self, msg, mtype: str, now: float) -> None:
         if mtype == "ATTITUDE":  # asked at SIM_STATE's rate: its time stamps
             self._newest_boot_s = msg.time_boot_ms / 1000.0
@@ -272,12 +281,6 @@ class Follower:
             sample = from_sim_state(msg, self._newest_boot_s)
         elif mtype == "HIL_STATE_QUATERNION":
             sample = from_hil_state_quaternion(msg)
-        elif mtype == "HEARTBEAT" and self.truth_csv is not None:
-            from companion.link import modes
-
-            info = modes.from_heartbeat(msg.autopilot, msg.custom_mode)
-            self.truth_csv.status(info.name if info is not None else f"custom{msg.custom_mode}",
-                                  bool(msg.base_mode & 128), msg.system_status)
         elif mtype == "EXTENDED_SYS_STATE" and self.truth_csv is not None:
             self.truth_csv.landed_state = msg.landed_state
         if sample is None:

@@ -29,6 +29,7 @@ from sim.sitl.peer import SitlPeer
 from sim.sitl.pilot import disengage_summary
 
 SILENT_LIMIT_S = 5.0  # nothing from the SITL for this long: it is gone
+START_LIMIT_S = 30.0  # ... or, before its first message, it never came up
 
 
 def sitl_of(spec: FlightSpec) -> SitlSetup:
@@ -118,11 +119,12 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
             if time.monotonic() - wall0 > spec.wall_limit_s:
                 raise FlightFailed(f"wall-time limit of {spec.wall_limit_s:g} s reached in "
                                    f"phase {plan.phase}")
-            if time.monotonic() - peer.last_rx_wall > SILENT_LIMIT_S:
-                raise FlightFailed(f"nothing from the {sitl.autopilot} for "
-                                   f"{SILENT_LIMIT_S:g} s (phase {plan.phase})")
+            limit = SILENT_LIMIT_S if peer.heard else START_LIMIT_S
+            if time.monotonic() - peer.last_rx_wall > limit:
+                raise FlightFailed(f"nothing from the {sitl.autopilot} on "
+                                   f"{sitl.demo_url} for {limit:g} s (phase {plan.phase})")
 
-        loop_wall0 = time.monotonic()
+        loop_wall0 = peer.last_rx_wall = time.monotonic()
         last_t = -1.0
         while not plan.done:
             alive()

@@ -70,6 +70,7 @@ class SitlPeer:
         self.sitl_process: Process | None = None
         self.pilot_switches: list[PilotSwitch] = []
         self.last_rx_wall = time.monotonic()
+        self.heard = False  # anything from the SITL yet
         self._clock: tuple[float, float] | None = None  # (boot time, wall) of the newest stamp
         self._newest_boot_s: float | None = None
         self._truth_wall: float | None = None
@@ -97,6 +98,7 @@ class SitlPeer:
         msg = self.conn.recv_match(blocking=True, timeout=timeout_s)
         while msg is not None:
             self.last_rx_wall = time.monotonic()
+            self.heard = True
             self._absorb(msg)
             msg = self.conn.recv_match(blocking=False)
         self._housekeeping(time.monotonic())
