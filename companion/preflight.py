@@ -29,6 +29,16 @@ ArduPilot
   the tilt, so boost must be off (0), unless the companion is configured to compensate it
   (service.ardupilot_compensate_angle_boost).
 - MOT_THST_HOVER: as MPC_THR_HOVER.
+
+Both: the autopilot's system id (PX4 `MAV_SYS_ID`, ArduCopter 4.7 `MAV_SYSID`, until 4.6
+`SYSID_THISMAV`) must be the one `service.autopilot_system_id` pins, or the companion never
+takes it for its autopilot. With `service.hover_thrust_source = "autopilot"` the companion
+flies with the autopilot's hover value, so only its plausibility is checked.
+
+The blobs: on the ground the camera looks at the floor from its mounting height, and the
+pattern is seldom in view (the vehicle rests beside it, or on top of it where a SITL's
+local origin is the pattern's); missing blobs on the ground are a warning, in the air a
+failure.
 """
 
 from __future__ import annotations
@@ -99,6 +109,21 @@ def check_heartbeat(dialect: Dialect | None, system_id: int | None, mode_label: 
     if armed:
         out.append(Finding("link", "warn", "the vehicle is ARMED during the pre-flight check"))
     return out
+
+
+SYSTEM_ID_PARAM = {Dialect.PX4: "MAV_SYS_ID", Dialect.ARDUPILOT: "MAV_SYSID"}
+
+
+def check_system_id(dialect: Dialect, found: int, pinned: int) -> list[Finding]:
+    """The autopilot's system id against the one the companion pins."""
+    name = SYSTEM_ID_PARAM[dialect]
+    if found == pinned:
+        return [Finding("params", "ok", f"{name} = {found} (service.autopilot_system_id)")]
+    return [Finding("params", "fail",
+                    f"the autopilot is system {found} ({name}) but the companion takes only "
+                    f"system {pinned} for its autopilot (service.autopilot_system_id)",
+                    f"set {name} = {pinned} on the autopilot, or service.autopilot_system_id "
+                    f"= {found}")]
 
 
 def check_link_quality(counters: Mapping[str, int]) -> list[Finding]:
@@ -335,12 +360,19 @@ def check_calibration(error: str | None, description: str) -> list[Finding]:
     return [Finding("calibration", "ok", description)]
 
 
-def check_blobs(best_found: int, n_targets: int, required: int, summary: str) -> list[Finding]:
+def check_blobs(best_found: int, n_targets: int, required: int, summary: str,
+                on_ground: bool = False) -> list[Finding]:
+    """`on_ground`: the autopilot reports the vehicle landed (module docstring)."""
     if best_found >= n_targets:
         return [Finding("blobs", "ok", f"all {n_targets} targets detected")]
     if best_found >= required:
         return [Finding("blobs", "warn", f"{summary} (enough to fly: {required} needed)",
                         "check the lighting and the colour settings")]
+    if on_ground:
+        return [Finding("blobs", "warn", f"{summary}; {required} needed to fly, and the "
+                        "vehicle is on the ground, where the pattern is seldom in view",
+                        "the companion refuses to engage until it sees them; check again "
+                        "with the pattern in view to test the detection")]
     return [Finding("blobs", "fail", f"{summary}; {required} needed to fly",
                     "put the pattern in view, check the lighting and vision colour ranges")]
 

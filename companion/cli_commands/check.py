@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from companion import preflight
@@ -31,9 +32,11 @@ from companion.cli_commands._common import (
 from companion.cli_commands.outcomes import EXIT_LINK, EXIT_OK, EXIT_REFUSED, EXIT_USAGE
 from companion.config import CONFIG_DIR
 from companion.dialect import Dialect
+from companion.link.protocol import LANDED_STATE_NAMES
 from companion.preflight import Finding, StreamSample
 
 DEFAULT_CONFIG = CONFIG_DIR / "companion_default.toml"
+MAV_LANDED_STATE_ON_GROUND = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,7 +76,16 @@ def required_streams(cfg: Any) -> dict[str, float]:
 # ------------------------------------------------------------------------------- link
 
 
-async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[Finding], int]:
+@dataclass
+class LinkPart:
+    """What the link checks found, and whether the autopilot reports the vehicle landed."""
+
+    findings: list[Finding]
+    code: int
+    on_ground: bool = False
+
+
+async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> LinkPart:
     from companion.link.mavlink_link import LinkError, MavlinkLink, ParamTimeout
     from companion.link.urls import ConnectionUrlError
     url = args.connect or cfg.service.link_url
@@ -81,10 +93,10 @@ async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[
         link = MavlinkLink(url, baud=args.baud or cfg.service.baud,
                            autopilot_system=args.sysid)
     except ConnectionUrlError as exc:
-        return [Finding("link", "fail", f"bad connection string: {exc}")], EXIT_USAGE
+        return LinkPart([Finding("link", "fail", f"bad connection string: {exc}")], EXIT_USAGE)
     taken = port_taken_message(link.parsed)
     if taken:
-        return [Finding("link", "fail", taken)], EXIT_LINK
+        return LinkPart([Finding("link", "fail", taken)], EXIT_LINK)
     try:
         await link.open()
         ident = await link.wait_autopilot(args.wait, progress=err)
@@ -93,6 +105,7 @@ async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[
             ident.dialect, ident.system_id, hb.mode_label if hb else None,
             hb.armed if hb else None, hb.system_status_name if hb else None,
             link.heartbeat_age_s())
+        findings += _system_id_findings(args, ident.dialect, ident.system_id, cfg)
         wanted = required_streams(cfg)
         checks = await link.configure_streams(wanted, measure_s=args.measure)
         findings += preflight.check_streams([
@@ -107,16 +120,15 @@ async def _link_checks_direct(args: argparse.Namespace, cfg: Any) -> tuple[list[
         findings += _param_findings(ident.dialect, values, cfg,
                                     position=link.rate_hz("LOCAL_POSITION_NED") > 0)
         findings += preflight.check_link_quality(link.counters.as_dict())
-        return findings, EXIT_OK
+        return LinkPart(findings, EXIT_OK, link.landed_state() == MAV_LANDED_STATE_ON_GROUND)
     except LinkError as exc:
-        return [Finding("link", "fail", str(exc),
-                        "check the connection string, cable and baud rate")], EXIT_LINK
+        return LinkPart([Finding("link", "fail", str(exc),
+                                 "check the connection string, cable and baud rate")], EXIT_LINK)
     finally:
         await link.close()
 
 
-async def _link_checks_companion(args: argparse.Namespace,
-                                 cfg: Any) -> tuple[list[Finding], int]:
+async def _link_checks_companion(args: argparse.Namespace, cfg: Any) -> LinkPart:
     from companion.client import CompanionClient, CompanionError
     try:
         async with CompanionClient(args.socket) as companion:
@@ -124,13 +136,14 @@ async def _link_checks_companion(args: argparse.Namespace,
             ap = snap.get("autopilot")
             hb = snap.get("heartbeat") or {}
             if ap is None:
-                return preflight.check_heartbeat(None, None, None, None, None,
-                                                 float("inf")), EXIT_LINK
+                return LinkPart(preflight.check_heartbeat(None, None, None, None, None,
+                                                          float("inf")), EXIT_LINK)
             findings = [Finding("link", "ok", "checked through the running companion")]
             dialect = Dialect(ap["dialect"])
             findings += preflight.check_heartbeat(
                 dialect, ap["system_id"], hb.get("mode_label"), hb.get("armed"),
                 hb.get("system_status"), float(hb.get("age_s", float("inf"))))
+            findings += _system_id_findings(args, dialect, int(ap["system_id"]), cfg)
             rates = snap.get("rates_hz") or {}
             findings += preflight.check_streams([
                 StreamSample(name, hz, float(rates.get(name, 0.0)))
@@ -144,15 +157,28 @@ async def _link_checks_companion(args: argparse.Namespace,
             findings += _param_findings(dialect, values, cfg,
                                         position=float(rates.get("LOCAL_POSITION_NED", 0)) > 0)
             findings += preflight.check_link_quality(snap.get("counters") or {})
-            return findings, EXIT_OK
+            return LinkPart(findings, EXIT_OK,
+                            snap.get("landed_state") == LANDED_STATE_NAMES[
+                                MAV_LANDED_STATE_ON_GROUND])
     except CompanionError as exc:
-        return [Finding("link", "fail", f"the companion did not answer: {exc}")], EXIT_LINK
+        return LinkPart([Finding("link", "fail", f"the companion did not answer: {exc}")],
+                        EXIT_LINK)
+
+
+def _system_id_findings(args: argparse.Namespace, dialect: Dialect, found: int,
+                        cfg: Any) -> list[Finding]:
+    """--sysid pins the id on the command line; else the config's."""
+    return preflight.check_system_id(dialect, found,
+                                     args.sysid or int(cfg.service.autopilot_system_id))
 
 
 def _param_findings(dialect: Dialect, values: dict[str, Any], cfg: Any,
                     position: bool) -> list[Finding]:
+    # flying with the autopilot's hover value, there is no second one to compare it with
+    from_autopilot = cfg.service.hover_thrust_source == "autopilot"
     return preflight.check_params(
-        dialect, values, config_hover=float(cfg.vehicle.hover_thrust),
+        dialect, values,
+        config_hover=None if from_autopilot else float(cfg.vehicle.hover_thrust),
         position_available=position,
         compensate_angle_boost=bool(cfg.service.ardupilot_compensate_angle_boost))
 
@@ -160,9 +186,10 @@ def _param_findings(dialect: Dialect, values: dict[str, Any], cfg: Any,
 # ----------------------------------------------------------------------------- camera
 
 
-def camera_checks(cfg: Any, config_path: str | None, source: str, frames_wanted: int
-                  ) -> list[Finding]:
-    """Calibration, then camera frames, then blobs (each only if the previous one worked)."""
+def camera_checks(cfg: Any, config_path: str | None, source: str, frames_wanted: int,
+                  on_ground: bool = False) -> list[Finding]:
+    """Calibration, then camera frames, then blobs (each only if the previous one worked);
+    `on_ground`: the autopilot reports the vehicle landed."""
     findings: list[Finding] = []
     camera = cfg.camera
     try:
@@ -209,12 +236,13 @@ def camera_checks(cfg: Any, config_path: str | None, source: str, frames_wanted:
     findings += preflight.check_camera(source, error, len(images), t_last - t0, size, expected,
                                        camera.rate_hz)
     if images:
-        findings += blob_checks(cfg, images, expected)
+        findings += blob_checks(cfg, images, expected, on_ground)
         findings += colour_checks(cfg, images)
     return findings
 
 
-def blob_checks(cfg: Any, images: list, size: tuple[int, int]) -> list[Finding]:
+def blob_checks(cfg: Any, images: list, size: tuple[int, int],
+                on_ground: bool = False) -> list[Finding]:
     try:
         from companion.vision.tracker import BlobTracker
     except ImportError as exc:
@@ -229,7 +257,8 @@ def blob_checks(cfg: Any, images: list, size: tuple[int, int]) -> list[Finding]:
     except Exception as exc:  # VisionError / ConfigError name what is wrong
         return [Finding("blobs", "fail", f"blob detection failed: {exc}")]
     assert best is not None
-    return preflight.check_blobs(best.n_found, len(best.targets), best.required, best.summary())
+    return preflight.check_blobs(best.n_found, len(best.targets), best.required, best.summary(),
+                                 on_ground)
 
 
 def colour_checks(cfg: Any, images: list) -> list[Finding]:
@@ -280,20 +309,22 @@ def run(args: argparse.Namespace) -> int:
     async def go() -> int:
         findings: list[Finding] = []
         link_code = EXIT_OK
+        on_ground = False
         if not args.no_link:
             running = await companion_running(args)
             why = direct_link_allowed(args.connect) if running and args.connect else None
             if why:
-                part, link_code = [Finding("link", "fail", why)], EXIT_LINK
+                part = LinkPart([Finding("link", "fail", why)], EXIT_LINK)
             elif running and not args.connect:
-                part, link_code = await _link_checks_companion(args, cfg)
+                part = await _link_checks_companion(args, cfg)
             else:
-                part, link_code = await _link_checks_direct(args, cfg)
-            findings += part
+                part = await _link_checks_direct(args, cfg)
+            findings += part.findings
+            link_code, on_ground = part.code, part.on_ground
         if not args.no_camera:
             source = args.camera or cfg.service.camera_source
             findings += await asyncio.get_running_loop().run_in_executor(
-                None, camera_checks, cfg, args.config, source, args.frames)
+                None, camera_checks, cfg, args.config, source, args.frames, on_ground)
         for f in findings:
             say(f.line())
         if link_code != EXIT_OK:
