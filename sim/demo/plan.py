@@ -269,11 +269,13 @@ class Plan:
                 return
             else:
                 raise FlightFailed(f"unknown plan event {ev.action!r}")
-        scripted = bool(spec.events) or spec.allow_mode_change
-        # Judged from HEARTBEATs that came after the engagement only: on a lossy link the
-        # last one we got may be older than the switch to offboard.
+        # A scripted event may change the mode (a pilot's switch, a failsafe); before the
+        # first one nothing may. Judged from HEARTBEATs that came after the engagement only:
+        # on a lossy link the last one we got may be older than the switch to offboard.
+        scripted_from = (self.engaged_at + min(e.after_s for e in spec.events)
+                         if spec.events else math.inf)
         left = o.first_mode_since(self.engaged_at, exclude=OFFBOARD_MODES)
-        if not scripted and left is not None:
+        if not spec.allow_mode_change and left is not None and left[0] < scripted_from:
             raise FlightFailed(f"the autopilot left offboard control (mode {left[1]}) at "
                                f"t = {left[0]:.2f} s")
         err = o.goal_error()

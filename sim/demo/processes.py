@@ -21,9 +21,12 @@ class Process:
     """A child process (`python -m companion.cli ...`) with its output in a file."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str], *,
-                 program: bool = False, cwd: Path | None = None) -> None:
+                 program: bool = False, cwd: Path | None = None,
+                 own_session: bool = False) -> None:
         """`argv`: the `ibvs` command's arguments, or with `program` a whole command line
-        (a SITL binary), run in `cwd` (default: the log's folder)."""
+        (a SITL binary), run in `cwd` (default: the log's folder). `own_session`: in a
+        session of its own, which Linux's autogroup scheduling gives a CPU share of its own
+        (a real-time flight's processes must not share one with the terminal's other work)."""
         self.name = name
         self.log_path = log_path
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
@@ -32,7 +35,8 @@ class Process:
         command = argv if program else [sys.executable, "-m", "companion.cli", *argv]
         self.proc = subprocess.Popen(command, cwd=cwd or log_path.parent, stdout=self._log,
                                      stderr=subprocess.STDOUT,
-                                     env=env if program else companion_cli_env(env))
+                                     env=env if program else companion_cli_env(env),
+                                     start_new_session=own_session)
         self.pid = self.proc.pid
 
     def exited(self) -> int | None:

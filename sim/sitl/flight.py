@@ -17,6 +17,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from sim.demo.flight import finish_flight
@@ -63,6 +64,17 @@ def tree_version(binary: Path) -> str:
     return out.stdout.strip()
 
 
+def _wait_for_socket(path: Path, alive: Callable[[], None], timeout_s: float = 60.0) -> None:
+    """Until the companion's control socket exists (it is up): the plan talks to it."""
+    deadline = time.monotonic() + timeout_s
+    while not path.exists():
+        alive()
+        if time.monotonic() > deadline:
+            raise FlightFailed(f"the companion did not open its control socket in "
+                               f"{timeout_s:g} s")
+        time.sleep(0.2)
+
+
 def run_sitl_flight(spec: FlightSpec) -> FlightResult:
     """Fly `spec` against its SITL; never raises for a failed flight (FlightResult.failure),
     ValueError for a bad spec or a SITL that cannot be found."""
@@ -92,7 +104,7 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
     version = tree_version(sitl.binary)
     try:
         autopilot = Process(sitl.autopilot.value, sitl.argv(sitl_dir), out_dir / "sitl.out",
-                            sitl.env(env), program=True, cwd=sitl_dir)
+                            sitl.env(env), program=True, cwd=sitl_dir, own_session=True)
         processes.append(autopilot)
         peer.sitl_process = autopilot
         say(f"{sitl.autopilot} (pid {autopilot.pid}): {sitl.binary} instance {sitl.instance} "
@@ -100,13 +112,13 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
         camera = Process("follow camera", [
             "sim", "--config", str(cfg_path), "--seed", str(spec.seed), "--follow",
             f"udpin:127.0.0.1:{sitl.follow_port}", "--follow-truth",
-            "--log", str(out_dir / "truth")], out_dir / "camera.out", env)
+            "--log", str(out_dir / "truth")], out_dir / "camera.out", env, own_session=True)
         processes.append(camera)
         wait_for_tcp(ports.frames, camera, 60.0)
         say(f"follow camera (pid {camera.pid}): the simulator's true pose, frames tcp "
             f"{ports.frames}, view http://127.0.0.1:{ports.mjpeg}/")
         companion = Process("companion", ["run", "--config", str(cfg_path)],
-                            out_dir / "companion.out", env)
+                            out_dir / "companion.out", env, own_session=True)
         processes.append(companion)
         peer.companion = companion
         say(f"companion (pid {companion.pid}): ibvs run, gains {spec.gains}, API port "
@@ -124,6 +136,7 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
                 raise FlightFailed(f"nothing from the {sitl.autopilot} on "
                                    f"{sitl.demo_url} for {limit:g} s (phase {plan.phase})")
 
+        _wait_for_socket(socket_path, alive)
         loop_wall0 = peer.last_rx_wall = time.monotonic()
         last_t = -1.0
         while not plan.done:

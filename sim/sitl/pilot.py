@@ -28,7 +28,11 @@ def disengage_summary(out_dir: Path, switches: Sequence, mode_log: Sequence[tupl
     logs = sorted((out_dir / "companion").glob("flight-*.jsonl"))
     if logs:
         log = read_companion_log(logs[-1])
-        dis = log.t_disengaged
+        # the first disengagement after the switch was sent (an earlier failsafe is not it)
+        dis = next((float(r["t"]) for r in log.transitions()
+                    if r.get("from") == "engaged" and float(r["t"]) >= sw.sent_t), None)
+        before = [r for r in log.transitions() if float(r["t"]) < sw.sent_t]
+        entry["engaged_at_switch"] = bool(before) and before[-1]["to"] == "engaged"
         entry["companion_disengaged_s"] = None if dis is None else round(dis, 3)
         entry["engagements"] = log.engagements
         if dis is not None and sw.accepted_t is not None:
