@@ -152,8 +152,11 @@ def run(args: argparse.Namespace) -> int:
                                                  soft_wrap=True)}
     title = f"ibvs demo: {args.dialect}, gains {args.gains}, seed {args.seed}"
     if sitl:
+        from sim.sitl.flight import sitl_spec_fields
+
         try:
-            sitl_options = sitl_spec_options(args)
+            sitl_options = sitl_spec_fields(args.autopilot, args.sitl_binary,
+                                            args.sitl_instance, args.sitl_defaults)
         except ValueError as exc:
             console.print(f"ibvs demo: {exc}")
             return EXIT_USAGE
@@ -161,7 +164,9 @@ def run(args: argparse.Namespace) -> int:
         title = (f"ibvs demo: {args.autopilot} ({sitl_options['sitl_binary']}), gains "
                  f"{args.gains}, seed {args.seed}")
     if args.pilot_switch is not None:
-        options.update(pilot_switch_options(args.pilot_switch))
+        from sim.demo.spec import pilot_switch_fields
+
+        options.update(pilot_switch_fields(args.pilot_switch))
     dialect = options.pop("dialect", args.dialect)  # a SITL's is its autopilot's
     if args.randomize:
         from sim.sweep.campaign import flight_spec
@@ -210,33 +215,6 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_OK
     console.print(f"[red]FAILED[/red]: {verdict}")
     return EXIT_FAILED
-
-
-# A real autopilot's position hold sits where its estimator says: PX4 SIH's wanders by
-# 0.1-0.3 m (docs/SITL.md §5.2), so the plan takes the start within 0.3 m
-SITL_START_TOLERANCE_M = 0.3
-SITL_ARM_TRIES = 60  # ArduCopter refuses to arm for ~20-30 s, until its EKF has converged
-
-
-def sitl_spec_options(args: argparse.Namespace) -> dict:
-    """FlightSpec fields of a SITL flight (ValueError naming what is missing)."""
-    from sim.sitl.launch import Autopilot, find_sitl
-
-    autopilot = Autopilot(args.autopilot)
-    found = find_sitl(autopilot, args.sitl_binary, args.sitl_instance, args.sitl_defaults)
-    return {"autopilot": autopilot.value, "sitl_binary": found.binary,
-            "sitl_instance": found.instance, "sitl_defaults": found.copter_defaults,
-            "dialect": autopilot.dialect, "realtime": True, "camera": "ideal",
-            "start_tolerance_m": SITL_START_TOLERANCE_M, "arm_tries": SITL_ARM_TRIES}
-
-
-def pilot_switch_options(after_s: float) -> dict:
-    """The pilot's switch to hold `after_s` s after engagement; the scores end there and the
-    companion is watched 5 s more."""
-    from sim.demo.spec import PlanEvent
-
-    return {"events": [PlanEvent(after_s, "pilot_mode", "hold")], "servo_s": after_s + 5.0,
-            "score_until_pilot": True}
 
 
 def _verdict(result) -> str | None:

@@ -29,6 +29,9 @@ class Process:
         (a real-time flight's processes must not share one with the terminal's other work)."""
         self.name = name
         self.log_path = log_path
+        # both programs flush their logs on SIGINT; PX4's daemon ignores it, and stops on
+        # SIGTERM as ArduPilot's SITL does
+        self.stop_signal = signal.SIGTERM if program else signal.SIGINT
         self._log = open(log_path, "w")  # noqa: SIM115 - closed in stop()
         # run in the output folder (there is no source tree in a wheel install), with this
         # process's import root first on the path, so a checkout runs its own code
@@ -55,10 +58,10 @@ class Process:
             os.kill(self.pid, signal.SIGKILL)
 
     def stop(self, grace_s: float = 10.0) -> None:
-        """SIGINT (both programs flush their logs on it), then SIGKILL; by our own PID only."""
+        """`stop_signal`, then SIGKILL; by our own PID only."""
         if self.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, signal.SIGINT)
+                os.kill(self.pid, self.stop_signal)
             try:
                 self.proc.wait(grace_s)
             except subprocess.TimeoutExpired:

@@ -134,6 +134,13 @@ class FlightSpec:
                              f"{self.takeoff_altitude_m():g} m (start_ned_m z = {start[2]:g})")
 
 
+def pilot_switch_fields(after_s: float) -> dict:
+    """FlightSpec fields of a flight where the pilot switches the autopilot to hold `after_s`
+    s after the engagement: the scores end there, the companion is watched 5 s more."""
+    return {"events": [PlanEvent(after_s, "pilot_mode", "hold")], "servo_s": after_s + 5.0,
+            "score_until_pilot": True}
+
+
 @dataclass
 class FlightResult:
     ok: bool

@@ -18,6 +18,7 @@ import subprocess
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from sim.demo.flight import finish_flight
@@ -29,8 +30,24 @@ from sim.sitl.launch import Autopilot, SitlSetup, find_sitl
 from sim.sitl.peer import SitlPeer
 from sim.sitl.pilot import disengage_summary
 
+# A real autopilot's position hold sits where its estimator says: PX4 SIH's wanders by
+# 0.1-0.3 m (docs/SITL.md §5.2), so the plan takes the start within 0.3 m
+SITL_START_TOLERANCE_M = 0.3
+SITL_ARM_TRIES = 60  # ArduCopter refuses to arm for ~20-40 s, until its EKF uses the GPS
 SILENT_LIMIT_S = 5.0  # nothing from the SITL for this long: it is gone
 START_LIMIT_S = 30.0  # ... or, before its first message, it never came up
+
+
+def sitl_spec_fields(autopilot: str, binary: str | Path | None = None, instance: int = 0,
+                     copter_defaults: str | Path | None = None) -> dict:
+    """FlightSpec fields of a flight against this SITL (SitlError, a ValueError, naming what
+    is missing). The camera is the ideal one: the follow camera renders no other."""
+    kind = Autopilot(autopilot)
+    found = find_sitl(kind, binary, instance, copter_defaults)
+    return {"autopilot": kind.value, "sitl_binary": found.binary,
+            "sitl_instance": found.instance, "sitl_defaults": found.copter_defaults,
+            "dialect": kind.dialect, "realtime": True, "camera": "ideal",
+            "start_tolerance_m": SITL_START_TOLERANCE_M, "arm_tries": SITL_ARM_TRIES}
 
 
 def sitl_of(spec: FlightSpec) -> SitlSetup:
@@ -75,10 +92,22 @@ def _wait_for_socket(path: Path, alive: Callable[[], None], timeout_s: float = 6
         time.sleep(0.2)
 
 
-def run_sitl_flight(spec: FlightSpec) -> FlightResult:
-    """Fly `spec` against its SITL; never raises for a failed flight (FlightResult.failure),
-    ValueError for a bad spec or a SITL that cannot be found."""
-    say = spec.say or (lambda _text: None)
+@dataclass(frozen=True)
+class SitlRun:
+    """A SITL flight's files and settings, before anything starts."""
+
+    spec: FlightSpec  # as flown: real time, the SITL's tables
+    sitl: SitlSetup
+    out_dir: Path
+    sitl_dir: Path  # the SITL's own working folder
+    cfg_path: Path  # the one TOML file the camera and the companion read
+    socket_path: Path  # the companion's control socket
+    env: dict[str, str]
+
+
+def prepare(spec: FlightSpec) -> SitlRun:
+    """The output folder cleaned and the flight's config written (ValueError for a bad spec
+    or a SITL that cannot be found)."""
     spec.check()
     sitl = sitl_of(spec)
     out_dir = Path(spec.out_dir).resolve()
@@ -87,13 +116,45 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     sitl_dir.mkdir(parents=True)
     (out_dir / "truth").mkdir()
-    ports = sitl.ports()
-    sock_dir = Path(tempfile.mkdtemp(prefix="ibvs-sitl-"))
-    socket_path = sock_dir / "companion.sock"
+    socket_path = Path(tempfile.mkdtemp(prefix="ibvs-sitl-")) / "companion.sock"
     cfg_path = out_dir / "flight.toml"
     flown = dataclasses.replace(spec, realtime=True, tables=sitl_tables(spec, sitl))
-    cfg_path.write_text(flight_config(flown, ports, out_dir, socket_path))
+    cfg_path.write_text(flight_config(flown, sitl.ports(), out_dir, socket_path))
     env = {**os.environ, "IBVS_CONTROL_SOCKET": str(socket_path), "MAVLINK20": "1"}
+    return SitlRun(flown, sitl, out_dir, sitl_dir, cfg_path, socket_path, env)
+
+
+def start_autopilot_and_camera(run: SitlRun, say: Callable[[str], None]
+                               ) -> tuple[Process, Process]:
+    """The SITL, then the follow camera on the simulator's true state, once its frame
+    server is up (FlightFailed if either exits at start; stop both by their PIDs)."""
+    sitl = run.sitl
+    autopilot = Process(sitl.autopilot.value, sitl.argv(run.sitl_dir), run.out_dir / "sitl.out",
+                        sitl.env(run.env), program=True, cwd=run.sitl_dir, own_session=True)
+    say(f"{sitl.autopilot} (pid {autopilot.pid}): {sitl.binary} instance {sitl.instance}")
+    camera = Process("follow camera", [
+        "sim", "--config", str(run.cfg_path), "--seed", str(run.spec.seed), "--follow",
+        f"udpin:127.0.0.1:{sitl.follow_port}", "--follow-truth",
+        "--log", str(run.out_dir / "truth")], run.out_dir / "camera.out", run.env,
+        own_session=True)
+    try:
+        wait_for_tcp(sitl.ports().frames, camera, 60.0)
+    except FlightFailed:
+        camera.stop()
+        autopilot.stop()
+        raise
+    say(f"follow camera (pid {camera.pid}): the simulator's true pose, frames tcp "
+        f"{sitl.ports().frames}, view http://127.0.0.1:{sitl.ports().mjpeg}/")
+    return autopilot, camera
+
+
+def run_sitl_flight(spec: FlightSpec) -> FlightResult:
+    """Fly `spec` against its SITL; never raises for a failed flight (FlightResult.failure),
+    ValueError for a bad spec or a SITL that cannot be found."""
+    say = spec.say or (lambda _text: None)
+    run = prepare(spec)
+    flown, sitl, out_dir, socket_path = run.spec, run.sitl, run.out_dir, run.socket_path
+    cfg_path, env, ports = run.cfg_path, run.env, sitl.ports()
     wall0 = time.monotonic()
     peer = SitlPeer(flown, sitl, say)
     tel = peer.telemetry
@@ -102,21 +163,11 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
     failure: str | None = None
     loop_wall = loop_sim = 0.0
     version = tree_version(sitl.binary)
+    say(f"{sitl.autopilot} version {version}")
     try:
-        autopilot = Process(sitl.autopilot.value, sitl.argv(sitl_dir), out_dir / "sitl.out",
-                            sitl.env(env), program=True, cwd=sitl_dir, own_session=True)
-        processes.append(autopilot)
+        autopilot, camera = start_autopilot_and_camera(run, say)
+        processes += [autopilot, camera]
         peer.sitl_process = autopilot
-        say(f"{sitl.autopilot} (pid {autopilot.pid}): {sitl.binary} instance {sitl.instance} "
-            f"({version})")
-        camera = Process("follow camera", [
-            "sim", "--config", str(cfg_path), "--seed", str(spec.seed), "--follow",
-            f"udpin:127.0.0.1:{sitl.follow_port}", "--follow-truth",
-            "--log", str(out_dir / "truth")], out_dir / "camera.out", env, own_session=True)
-        processes.append(camera)
-        wait_for_tcp(ports.frames, camera, 60.0)
-        say(f"follow camera (pid {camera.pid}): the simulator's true pose, frames tcp "
-            f"{ports.frames}, view http://127.0.0.1:{ports.mjpeg}/")
         companion = Process("companion", ["run", "--config", str(cfg_path)],
                             out_dir / "companion.out", env, own_session=True)
         processes.append(companion)
@@ -158,7 +209,7 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
         peer.close()
         for p in reversed(processes):
             p.stop()
-        shutil.rmtree(sock_dir, ignore_errors=True)
+        shutil.rmtree(socket_path.parent, ignore_errors=True)
 
     def extra(summary: dict) -> dict:
         return {"autopilot": sitl.autopilot.value, "autopilot_version": version,
