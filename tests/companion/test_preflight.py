@@ -19,6 +19,7 @@ from companion.preflight import (
     check_heartbeat,
     check_px4_params,
     check_streams,
+    check_system_id,
     failed,
 )
 
@@ -147,6 +148,29 @@ def test_camera_and_blobs():
     assert check_blobs(4, 4, 4, "4/4")[0].severity == "ok"
     assert check_blobs(3, 4, 3, "3/4 found")[0].severity == "warn"
     assert check_blobs(2, 4, 4, "2/4 found, missing red")[0].severity == "fail"
+
+
+def test_missing_blobs_on_the_ground_are_a_warning_in_the_air_a_failure():
+    # on the floor the camera rarely sees the pattern (a SITL's vehicle rests on top of it)
+    ground = check_blobs(0, 4, 4, "0/4 targets found", on_ground=True)
+    assert [f.severity for f in ground] == ["warn"] and "on the ground" in ground[0].message
+    assert check_blobs(0, 4, 4, "0/4 targets found", on_ground=False)[0].severity == "fail"
+
+
+def test_without_a_configured_hover_only_the_autopilots_value_is_judged():
+    # hover_thrust_source = "autopilot": check.py passes no config value to compare with
+    assert _sev(check_ardupilot_params({**GOOD_AP, "MOT_THST_HOVER": 0.37}),
+                "MOT_THST_HOVER") == "ok"
+    assert _sev(check_ardupilot_params({**GOOD_AP, "MOT_THST_HOVER": 0.05}),
+                "MOT_THST_HOVER") == "fail"
+
+
+def test_the_system_id_is_named_as_each_current_release_names_it():
+    assert check_system_id(Dialect.ARDUPILOT, 1, 1)[0].severity == "ok"
+    wrong = check_system_id(Dialect.ARDUPILOT, 1, 2)[0]
+    assert wrong.severity == "fail" and "MAV_SYSID" in wrong.message  # ArduCopter 4.7
+    wrong = check_system_id(Dialect.PX4, 2, 1)[0]
+    assert wrong.severity == "fail" and "MAV_SYS_ID" in wrong.message and "2" in wrong.message
 
 
 def test_lines_read_like_a_checklist():
