@@ -28,7 +28,7 @@ from sim.demo.processes import Process, wait_for_tcp
 from sim.demo.spec import FlightFailed, FlightResult, FlightSpec
 from sim.sitl.launch import Autopilot, SitlSetup, find_sitl
 from sim.sitl.peer import SitlPeer
-from sim.sitl.pilot import disengage_summary
+from sim.sitl.pilot import disengage_summary, reported_version
 
 # A real autopilot's position hold sits where its estimator says: PX4 SIH's wanders by
 # 0.1-0.3 m (docs/SITL.md §5.2), so the plan takes the start within 0.3 m
@@ -213,7 +213,7 @@ def run_sitl_flight(spec: FlightSpec) -> FlightResult:
 
     def extra(summary: dict) -> dict:
         return {"autopilot": sitl.autopilot.value, "autopilot_version": version,
-                "sitl_instance": sitl.instance,
+                "sitl_instance": sitl.instance, **reported_version(out_dir),
                 **disengage_summary(out_dir, peer.pilot_switches, tel.mode_log)}
 
     return finish_flight(flown, out_dir, plan, tel, ports, False, tuple(processes), failure,

@@ -1,5 +1,5 @@
-"""How the companion answered the pilot's mode switch in a SITL flight (pure apart from
-reading its flight log): summary.json's `pilot_switch`.
+"""What a SITL flight's companion log says of the autopilot and of the pilot's mode switch
+(pure apart from reading the log): summary.json's `autopilot_reports` and `pilot_switch`.
 
 The switch is timed on the autopilot's clock when the autopilot accepted it (its COMMAND_ACK
 on the demo's link) and when its HEARTBEAT first showed the new mode there; the companion's
@@ -12,6 +12,20 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sim.demo.analysis import read_companion_log
+
+
+def reported_version(out_dir: Path) -> dict:
+    """{"autopilot_reports": ...}: the version the autopilot gave the companion
+    (AUTOPILOT_VERSION, in the log's `autopilot` record); empty when it is not there."""
+    logs = sorted((out_dir / "companion").glob("flight-*.jsonl"))
+    if not logs:
+        return {}
+    record = next((r for r in read_companion_log(logs[-1]).records
+                   if r.get("kind") == "autopilot"), None)
+    if record is None:
+        return {}
+    return {"autopilot_reports": {k: record.get(k) for k in (
+        "flight_sw_version_text", "flight_custom_version", "capabilities")}}
 
 
 def disengage_summary(out_dir: Path, switches: Sequence, mode_log: Sequence[tuple[float, str]]
