@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sim.demo.analysis import read_companion_log
+from sim.demo.plan import OFFBOARD_MODES
 
 
 def reported_version(out_dir: Path) -> dict:
@@ -37,7 +38,8 @@ def disengage_summary(out_dir: Path, switches: Sequence, mode_log: Sequence[tupl
     entry: dict = {"mode": sw.mode, "sent_s": round(sw.sent_t, 3),
                    "accepted_s": None if sw.accepted_t is None else round(sw.accepted_t, 3),
                    "result": sw.result}
-    seen = next((t for t, m in mode_log if t >= sw.sent_t and m == sw.mode), None)
+    # the autopilot's name of the mode may differ from the pilot's ("hold" is LOITER)
+    seen = next((t for t, m in mode_log if t >= sw.sent_t and m not in OFFBOARD_MODES), None)
     entry["heartbeat_s"] = None if seen is None else round(seen, 3)
     logs = sorted((out_dir / "companion").glob("flight-*.jsonl"))
     if logs:
