@@ -15,4 +15,7 @@
 - `figures.py`: the paper's four figures (companion/plotting) plus the true 3-D trajectory.
 - `command.py`: the `ibvs demo` command line.
 - `bench.py`: the closed loop's real-time factor for `ibvs bench`.
+
+Against a real autopilot's SITL (`FlightSpec.autopilot`), `run_flight` hands over to
+sim/sitl/flight.py, which flies the same plan and scores with `finish_flight`.
 """

@@ -15,6 +15,9 @@ under way (`Orchestrator.ack`): the companion's command retries are timed on the
 
 Every failure (a process exits, the stand-in falls silent, a step of the plan is refused, the
 time limits) ends both processes by their PIDs and is reported in `FlightResult.failure`.
+
+A spec for a real SITL (`FlightSpec.autopilot`) is flown by sim/sitl/flight.py instead, with
+the same plan, and scored by the same `finish_flight`.
 """
 
 from __future__ import annotations
