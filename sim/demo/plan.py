@@ -38,6 +38,7 @@ STEPPED_WAIT_S = 5.0  # generous: a timeout costs the flight its determinism
 LOOK_AHEAD_S = 0.2
 # Wall time we wait for a command's thread once the telemetry shows its effect.
 CONFIRM_WAIT_S = 0.5  # below the companion's 1 s lockstep stall fallback
+BOOT_LIMIT_S = 120.0  # the autopilot's position estimate by then
 
 
 class PlanPeer(Protocol):
@@ -194,13 +195,18 @@ class Plan:
     def on_tick(self, t: float) -> None:
         o, spec = self.peer.telemetry, self.spec
         if self.phase == "boot":
-            if t >= 2.0:
+            # a real autopilot first needs its position estimate (the stand-in has one)
+            if t >= 2.0 and o.estimate_ready:
                 self._enter("guided" if spec.dialect == Dialect.ARDUPILOT else "arm", t)
+            elif t > BOOT_LIMIT_S:
+                raise FlightFailed(f"the autopilot had no position estimate {BOOT_LIMIT_S:g} s "
+                                   "after its start")
         elif self.phase == "guided":
             self._step_cmd(t, cmd.mode("guided"), "arm", "ibvs mode guided",
                            done=lambda: o.mode == "guided")
         elif self.phase == "arm":
-            self._step_cmd(t, cmd.arm(), "takeoff", "ibvs arm", tries=10, done=lambda: o.armed)
+            self._step_cmd(t, cmd.arm(), "takeoff", "ibvs arm", tries=spec.arm_tries,
+                           done=lambda: o.armed)
         elif self.phase == "takeoff":
             self._step_cmd(t, cmd.takeoff(spec.takeoff_altitude_m()), "climb", "ibvs takeoff",
                            done=lambda: o.airborne())
@@ -263,11 +269,13 @@ class Plan:
                 return
             else:
                 raise FlightFailed(f"unknown plan event {ev.action!r}")
-        scripted = bool(spec.events) or spec.allow_mode_change
-        # Judged from HEARTBEATs that came after the engagement only: on a lossy link the
-        # last one we got may be older than the switch to offboard.
+        # A scripted event may change the mode (a pilot's switch, a failsafe); before the
+        # first one nothing may. Judged from HEARTBEATs that came after the engagement only:
+        # on a lossy link the last one we got may be older than the switch to offboard.
+        scripted_from = (self.engaged_at + min(e.after_s for e in spec.events)
+                         if spec.events else math.inf)
         left = o.first_mode_since(self.engaged_at, exclude=OFFBOARD_MODES)
-        if not scripted and left is not None:
+        if not spec.allow_mode_change and left is not None and left[0] < scripted_from:
             raise FlightFailed(f"the autopilot left offboard control (mode {left[1]}) at "
                                f"t = {left[0]:.2f} s")
         err = o.goal_error()
