@@ -225,6 +225,16 @@ class IntegralConfig(Section):
     limit: PositiveFloat = 3.0  # the largest correction of U, 1/s^2 (acceleration / height)
 
 
+class DisturbanceObserverConfig(Section):
+    """The unmodelled force from the accelerometer, subtracted from the command (an extension
+    beyond the paper, docs/SHAPING.md 7): wind, gusts, a tilted thrust axis. It includes the
+    trim, so with it on `service.trim_compensation` is not applied. Off: the paper's law."""
+
+    enabled: bool = False
+    time_constant_s: PositiveFloat = 0.3  # of the low-pass, well below the loop's ~0.7 s
+    max_m_s2: PositiveFloat = 3.0  # the estimate's bound (about g tan 17 degrees)
+
+
 # ---------------------------------------------------------------------------------- vehicle
 
 
@@ -272,6 +282,8 @@ class ControlConfig(Section):
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
     approach: ApproachConfig = Field(default_factory=ApproachConfig)
     integral: IntegralConfig = Field(default_factory=IntegralConfig)
+    disturbance_observer: DisturbanceObserverConfig = Field(
+        default_factory=DisturbanceObserverConfig)
     vehicle: VehicleConfig = Field(default_factory=VehicleConfig)
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
 

@@ -86,6 +86,7 @@ class FrameInput:
     engaged: bool
     hover_thrust: float  # the hover thrust the command is derived with
     trim_xy: np.ndarray = field(default_factory=lambda: np.zeros(2))  # m/s^2, body x, y
+    disturbance_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2, NED
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,8 @@ class ServoTask:
     yaw_mode: str = "hold"  # "hold" (the yaw when engaging) or "fixed" (yaw_rad)
     yaw_rad: float = 0.0
     trim_compensation: bool = False  # subtract m trim from F (the frame's trim_xy)
+    # subtract the observed unmodelled force from F (the frame's disturbance_ned)
+    disturbance_compensation: bool = False
     input_gain: gain_id.InputGainParams | None = None  # None: no identification
     input_gain_reapply_change: float = 0.15  # relative change of a that sets rhohat again
     # The approach reference (an extension, docs/SHAPING.md): None tracks the fixed goal q*
@@ -322,6 +325,9 @@ class ServoTask:
             if self.trim_compensation:
                 # Cancel the thrust axis's tilt: the actual force is the commanded one plus m trim.
                 F = F - self.mass_kg * np.array([x.trim_xy[0], x.trim_xy[1], 0.0])
+            if self.disturbance_compensation:
+                # The vehicle feels F plus m a_d: command F - m a_d (docs/SHAPING.md 7).
+                F = F - self.mass_kg * (rec.R.T @ x.disturbance_ned)
             cmd = force_to_attitude(F, rec.R, state.yaw_ref, self.mass_kg, x.hover_thrust,
                                     self.limits)
         except CoreError as exc:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from companion.core import attitude_history as history
+from companion.core import disturbance_observer as dob
 from companion.core import features as feat
 from companion.core import flow_estimator as imu_flow
 from companion.core import hover_estimator as hover
@@ -127,6 +128,7 @@ class LoopSettings:
     targets_ned: np.ndarray | None = None
     rhohat_from_plan: bool = False
     integral: integral_action.IntegralParams | None = None  # docs/SHAPING.md 5; None: off
+    disturbance: dob.DisturbanceParams | None = None  # docs/SHAPING.md 7; None: off
     # W from the IMU-driven filter instead of differencing (docs/GAINS.md 7).
     flow_estimator: str = "differenced"
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
@@ -169,7 +171,8 @@ class LoopSettings:
             hover_estimator=params,
             compensate_angle_boost=svc.ardupilot_compensate_angle_boost,
             accel_bias_calibration=he.accel_bias_calibration,
-            trim_compensation=svc.trim_compensation,
+            # the disturbance observer's estimate includes the trim: never both
+            trim_compensation=svc.trim_compensation and not cfg.disturbance_observer.enabled,
             trim_time_constant_s=svc.trim_time_constant_s,
             trim_max_m_s2=svc.trim_max_m_s2,
             input_gain=gain_id.InputGainParams(
@@ -182,6 +185,9 @@ class LoopSettings:
             rhohat_from_plan=cfg.approach.enabled and cfg.approach.rhohat_from_plan,
             integral=integral_action.IntegralParams(cfg.integral.gain, cfg.integral.limit)
             if cfg.integral.enabled else None,
+            disturbance=dob.DisturbanceParams(cfg.disturbance_observer.time_constant_s,
+                                              cfg.disturbance_observer.max_m_s2)
+            if cfg.disturbance_observer.enabled else None,
             flow_estimator=cfg.estimator.flow_estimator,
             flow_filter=imu_flow.FlowFilterParams(
                 ray_noise_rad=cfg.estimator.flow_filter_ray_noise_rad,
@@ -262,7 +268,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         yaw_mode=s.yaw_mode, yaw_rad=s.yaw_rad, trim_compensation=s.trim_compensation,
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
         approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
-        integral=s.integral,
+        integral=s.integral, disturbance_compensation=s.disturbance is not None,
         flow_estimator=s.flow_estimator, flow_filter=s.flow_filter,
     )
 
@@ -291,6 +297,7 @@ class ControlLoop:
         self.telemetry = LoopTelemetry(hover_thrust=settings.hover_thrust)
         self.accel_bias = trim.AccelBias()
         self.trim = trim.TrimEstimate()
+        self.disturbance = dob.DisturbanceEstimate()
         self._trim_params = trim.TrimParams(settings.trim_time_constant_s, settings.trim_max_m_s2,
                                             settings.trim_max_flow_per_s)
 
@@ -380,6 +387,9 @@ class ControlLoop:
                 airborne=airborne and (engaged or flying_our_setpoints),
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
+        if self.s.disturbance is not None:
+            self._observe_disturbance(t_s, None if fxy is None else fxy - bias.xy,
+                                      airborne and (engaged or flying_our_setpoints))
         if self.s.trim_compensation and fxy is not None and flying:
             rec = self.state.latest
             self.trim = trim.update_trim(self.trim, self._trim_params, t_s, fxy - bias.xy,
@@ -393,6 +403,14 @@ class ControlLoop:
                 f = np.array([fxy[0] - bias.xy[0], fxy[1] - bias.xy[1],
                               specific_force_z - bias.z])
                 self.state, _ = self.task.step(self.state, ImuSample(t_s, pose[0], f))
+
+    def _observe_disturbance(self, t_s: float, f_xy: np.ndarray | None, flying: bool) -> None:
+        """The unmodelled acceleration while the vehicle flies our setpoints; zero otherwise."""
+        pose = self.attitude.at(t_s)
+        if not flying or f_xy is None or pose is None:
+            self.disturbance = dob.DisturbanceEstimate()
+            return
+        self.disturbance = dob.update(self.disturbance, self.s.disturbance, t_s, pose[0], f_xy)
 
     def thrust_in_effect(self, t_s: float) -> float | None:
         """The commanded thrust the vehicle flew just before `t_s` (None: no command then):
@@ -428,7 +446,8 @@ class ControlLoop:
             self.telemetry.frames_rejected += 1
             return None
         R, omega = pose
-        frame = FrameInput(t_s, rays_body, R, omega, engaged, self.hover_thrust, self.trim.xy)
+        frame = FrameInput(t_s, rays_body, R, omega, engaged, self.hover_thrust, self.trim.xy,
+                           self.disturbance.accel_ned)
         self.state, out = self.task.step(self.state, frame)
         self.targets_visible = out.targets_visible
         if out.rejected:

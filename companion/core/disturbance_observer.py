@@ -1,0 +1,84 @@
+"""The external force from the accelerometer: a disturbance observer (an extension beyond the
+paper, docs/SHAPING.md 7).
+
+The law commands a force; what the vehicle really feels is that force plus whatever it does
+not model: rotor drag in wind and gusts, a tilted thrust axis. The accelerometer measures it.
+The rotors push along body -z only, so the specific force's body x and y components (FRD,
+bias-corrected) are exactly the unmodelled force's, whatever the thrust:
+
+    a_d = R [f_x, f_y, 0]           (NED, m/s^2; R body -> NED)
+
+No thrust model enters. The body-z component is left out on purpose: there the reading is
+the thrust itself, and what differs from the thrust model belongs to the hover estimate
+(companion/core/hover_estimator.py). Estimating it here too would feed the motors' lag
+back: at the command's rate limit of 2/s, 40 ms of unmodelled lag reads as 1.6 m/s^2, and
+in the loop that oscillates. Of a horizontal force at a tilt theta, the part along body z,
+sin theta of it (9 % at 5 degrees), is missed; the integral action takes the rest.
+
+It is low-passed in the inertial frame (a steady wind is steady there, not in the turning
+body frame) with a time constant well below the closed loop's (about 0.7 s) and well above
+the IMU's sample interval, and bounded. The servo subtracts m a_d from the force it
+commands, so the law sees the vehicle it was derived for. The integral action stays for what
+the accelerometer cannot see (an image offset, a calibration error, the vertical residual).
+It includes the thrust axis's trim, which the trim estimate (trim_estimator.py) otherwise
+finds more slowly, so the two are never on together.
+
+Pure: state in, state out; time on the autopilot clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core.errors import CoreError
+
+MAX_SAMPLE_GAP_S = 0.5  # a longer gap between samples restarts the observer from zero
+
+
+@dataclass(frozen=True)
+class DisturbanceParams:
+    time_constant_s: float = 0.3  # of the inertial-frame low-pass
+    max_m_s2: float = 3.0  # the estimate's bound (about g tan 17 degrees)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.time_constant_s) and self.time_constant_s > 0):
+            raise CoreError(
+                f"disturbance time constant must be positive, got {self.time_constant_s!r}")
+        if not (math.isfinite(self.max_m_s2) and self.max_m_s2 > 0):
+            raise CoreError(f"disturbance bound must be positive, got {self.max_m_s2!r}")
+
+
+@dataclass(frozen=True)
+class DisturbanceEstimate:
+    """The unmodelled acceleration, NED, m/s^2, and the time of the sample it includes."""
+
+    accel_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    t_s: float | None = None
+
+
+def update(est: DisturbanceEstimate, params: DisturbanceParams, t_s: float, R: np.ndarray,
+           specific_force_xy: np.ndarray) -> DisturbanceEstimate:
+    """One accelerometer sample's body x and y (bias-corrected, m/s^2) at attitude R (body ->
+    NED). A first sample or a gap restarts the low-pass from zero (as after a landing); a
+    non-finite sample changes nothing."""
+    f = np.asarray(specific_force_xy, dtype=float).reshape(2)
+    if not (np.all(np.isfinite(f)) and math.isfinite(t_s) and np.all(np.isfinite(R))):
+        return est
+    prev = est.t_s
+    if prev is None or not 0.0 < t_s - prev < MAX_SAMPLE_GAP_S:
+        return DisturbanceEstimate(np.zeros(3), t_s)
+    residual = R[:, 0] * f[0] + R[:, 1] * f[1]
+    alpha = 1.0 - math.exp(-(t_s - prev) / params.time_constant_s)
+    accel = est.accel_ned + alpha * (residual - est.accel_ned)
+    size = float(np.linalg.norm(accel))
+    if size > params.max_m_s2:
+        accel = accel * (params.max_m_s2 / size)
+    return DisturbanceEstimate(accel, t_s)
+
+
+def compensation_body(est: DisturbanceEstimate, R: np.ndarray, mass_kg: float) -> np.ndarray:
+    """What the servo subtracts from its body-frame force: m R^T a_d (N)."""
+    return mass_kg * (R.T @ est.accel_ned)
