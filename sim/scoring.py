@@ -5,7 +5,8 @@ engages (or the start of a simulation).
 - Settling time for a band b: the earliest time after which |e| <= b |e(0)| for the rest of
   the run (None if never). "Settling" without a band means 5 %.
 - Overshoot of axis i: max over t of max(0, -sign(e_i(0)) e_i(t)) / |e_i(0)|, in percent; the
-  overshoot in x-y is the larger of x and y.
+  overshoot in x-y is along the initial horizontal offset: how far past the goal in that
+  direction, over the offset.
 - Final error: the mean |e| over the last 2 s of a 10 s hold after settling (or of the run).
 - Converged: settled within 60 s, final error <= 5 cm, no failsafe, no ground contact.
 
@@ -46,6 +47,19 @@ def overshoot_percent(err: np.ndarray) -> float:
     return float(max(0.0, np.max(-np.sign(err[0]) * err)) / abs(err[0]) * 100.0)
 
 
+def overshoot_along_start_percent(err_xy: np.ndarray) -> float:
+    """How far past the goal the vehicle went along its initial horizontal offset, relative
+    to that offset: max over t of max(0, -e(t) . u) / |e(0)|, u = e(0) / |e(0)|, in percent.
+    Unlike the per-axis figures it does not grow without bound for a start almost on one
+    axis (the sideways wander of such a flight is the path ratio's to judge)."""
+    err_xy = np.asarray(err_xy, float)
+    start = float(np.linalg.norm(err_xy[0]))
+    if start == 0.0:
+        return 0.0
+    along = err_xy @ (err_xy[0] / start)
+    return float(max(0.0, np.max(-along)) / start * 100.0)
+
+
 def final_error(t: np.ndarray, err_norm: np.ndarray, settled_at: float | None,
                 hold_s: float = 10.0, window_s: float = 2.0) -> float:
     """Mean |e| over the last `window_s` of a `hold_s` hold after settling (or of the run)."""
@@ -70,7 +84,7 @@ def score(t: np.ndarray, position: np.ndarray, goal: np.ndarray, *, failsafes: l
         "settling_time_2pct_s": settling_time(t, norm, 0.02),
         "overshoot_x_percent": overshoot_percent(e[:, 0]),
         "overshoot_y_percent": overshoot_percent(e[:, 1]),
-        "overshoot_xy_percent": max(overshoot_percent(e[:, 0]), overshoot_percent(e[:, 1])),
+        "overshoot_xy_percent": overshoot_along_start_percent(e[:, :2]),
         "final_position_error_m": fe,
         "failsafes": failsafes,
         "ground_contact": bool(ground_contact),

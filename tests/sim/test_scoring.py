@@ -9,6 +9,7 @@ from sim.scoring import (
     Envelope,
     final_error,
     height_excursion,
+    overshoot_along_start_percent,
     overshoot_percent,
     path_length,
     path_ratio,
@@ -32,6 +33,21 @@ def test_overshoot_counts_only_the_far_side():
     assert overshoot_percent(np.array([2.0, 1.0, -0.5, 0.1])) == pytest.approx(25.0)
     assert overshoot_percent(np.array([-2.0, -1.0, 0.4])) == pytest.approx(20.0)
     assert overshoot_percent(np.array([1.0, 0.5, 0.0])) == 0.0
+
+
+def test_xy_overshoot_is_along_the_start_offset_whatever_its_direction():
+    # a start almost on the y axis that wanders 8 cm in x: no overshoot along the approach
+    path = np.array([[0.09, 2.0], [0.05, 1.0], [-0.08, 0.2], [0.0, 0.0]])
+    assert overshoot_percent(path[:, 0]) == pytest.approx(88.9, abs=0.1)  # per axis: misleading
+    assert overshoot_along_start_percent(path) == 0.0
+    # 10 cm past the goal on the way in from (3, 4): 2 % of 5 m, in any rotation of the floor
+    e0 = np.array([3.0, 4.0])
+    for angle in (0.0, 1.0, 2.5):
+        c, s_ = np.cos(angle), np.sin(angle)
+        rot = np.array([[c, -s_], [s_, c]])
+        pts = np.array([e0, 0.5 * e0, -0.02 * e0, np.zeros(2)]) @ rot.T
+        assert overshoot_along_start_percent(pts) == pytest.approx(2.0)
+    assert overshoot_along_start_percent(np.zeros((3, 2))) == 0.0
 
 
 def test_final_error_averages_the_end_of_a_ten_second_hold():
