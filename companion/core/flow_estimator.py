@@ -137,6 +137,10 @@ def add_imu(state: FlowFilterState, params: FlowFilterParams, t_s: float,
                    np.asarray(specific_force_body, float), np.array([t_s], float))
     if state.imu and t_s < state.imu[-1].t_s - params.history_s:
         state = FlowFilterState(rho_prior=state.rho_prior)  # the clock went back: a reboot
+    if state.imu and t_s - state.imu[-1].t_s > params.max_frame_gap_s:
+        # A stall (nothing arrived): the motion in it is unknown, and carried open-loop the
+        # state grows without bound (W' = A rho + W W_z blows up in 1 / W_z). Start afresh.
+        state = FlowFilterState(rho_prior=state.rho_prior)
     if state.imu and t_s <= state.imu[-1].t_s:
         return state
     if state.anchor is not None and t_s <= state.anchor.t_s:
@@ -155,6 +159,11 @@ def _bound_history(state: FlowFilterState, params: FlowFilterParams) -> FlowFilt
     if state.anchor is None or state.Q_A is None:
         keep = [r for r in imu if r.t_s >= horizon]
         return replace(state, imu=tuple(keep))
+    if state.t_frame is not None and horizon - state.t_frame > 2.0 * params.max_frame_gap_s:
+        # No frame for long: the next one restarts anyway (add_frame), and an open-loop
+        # prediction over seconds is worthless and can diverge; forget the anchor.
+        keep = [r for r in imu if r.t_s >= horizon]
+        return replace(state, imu=tuple(keep), anchor=None, t_frame=None, Q_A=None)
     if state.anchor.t_s >= horizon:
         return _trim_before(state, state.anchor.t_s)
     anchor = _checked(_propagate(state.anchor, imu, horizon, state.Q_A, params), state, params)

@@ -258,3 +258,20 @@ def test_turning_the_world_about_the_vertical_turns_the_estimate(psi):
     turned = fly(MOVING, duration_s=1.0, noise_px=1.0, seed=4, rotate_world=Rz)
     np.testing.assert_allclose(turned.W_filter, base.W_filter @ Rz.T, atol=1e-9)
     assert rho_of(turned.state) == pytest.approx(rho_of(base.state), rel=1e-9)
+
+
+def test_a_stall_of_seconds_with_neither_imu_nor_frames_restarts_cleanly():
+    """A process stalled for 4 s (nothing arrives, then everything resumes): the last state
+    must not be carried open-loop across the stall. W' = A rho + W W_z grows without bound
+    in finite time (1 / W_z: hitting the floor at the last descent rate), so carrying it
+    overflowed; the filter restarts from the next frame instead, finite and converging."""
+    def alive(t):
+        return not 9.8 <= t < 13.8  # stalls descending fastest (W_z 0.45 1/s at 10 s)
+
+    with np.errstate(over="raise", invalid="raise"):
+        run = fly(MOVING, duration_s=18.0, imu_ok=alive, frame_ok=alive)
+    assert np.all(np.isfinite(run.W_filter))
+    # A fresh start, its depth prior the first guess (the depth has since changed): within
+    # the tolerance of a start with a wrong depth guess 2 s on (measured 0.011 1/s at worst)
+    after = run.t_frames >= 15.8
+    assert np.abs(run.W_filter[after] - run.W_true[after]).max() < 0.03 * PEAK_W
