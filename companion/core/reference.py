@@ -38,6 +38,39 @@ MIN_JERK_PEAK_ACCELERATION = 10.0 / math.sqrt(3.0)
 
 
 @dataclass(frozen=True)
+class FieldBorder:
+    """Where the image ends, seen from the camera: for rays at azimuths `azimuths_rad` about
+    the optical axis (from the camera's x axis towards its y axis, sorted, over a full turn),
+    the angle from the axis to the image's border, inset by the tracker's margin. An image
+    is wider than its inscribed cone: 73 degrees along the long side of the default 640x480
+    fisheye against 55 along the short one."""
+
+    axis_body: tuple[float, float, float]
+    x_body: tuple[float, float, float]  # the camera's x axis in the body frame (azimuth 0)
+    azimuths_rad: tuple[float, ...]
+    angles_rad: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        az, ang = np.asarray(self.azimuths_rad, float), np.asarray(self.angles_rad, float)
+        if (az.ndim != 1 or az.shape != ang.shape or len(az) < 4 or not np.all(np.isfinite(az))
+                or not np.all(np.diff(az) > 0) or az[-1] - az[0] >= 2.0 * math.pi
+                or not np.all((ang > 0) & (ang < math.pi))):
+            raise CoreError("field border needs >= 4 sorted azimuths within one turn and "
+                            "angles in (0, pi)")
+
+    def room_rad(self, rays_body: np.ndarray) -> float:
+        """The smallest angle between a ray and the border in its own azimuth."""
+        axis, x = np.asarray(self.axis_body, float), np.asarray(self.x_body, float)
+        y = np.cross(axis, x)
+        rays = np.asarray(rays_body, float)
+        theta = np.arccos(np.clip(rays @ axis, -1.0, 1.0))
+        azimuth = np.arctan2(rays @ y, rays @ x)
+        border = np.interp(azimuth, np.asarray(self.azimuths_rad, float),
+                           np.asarray(self.angles_rad, float), period=2.0 * math.pi)
+        return float(np.min(border - theta))
+
+
+@dataclass(frozen=True)
 class ApproachLimits:
     """The envelope a plan is timed for (SI units). The plan's own peaks are `margin` of
     these, leaving the rest for the tracking error and disturbances."""
@@ -54,6 +87,9 @@ class ApproachLimits:
     field_half_angle_rad: float | None = None
     camera_axis_body: tuple[float, float, float] = (0.0, 0.0, 1.0)
     field_fraction: float = 0.6
+    # The image's border per azimuth: with it the room is each ray's own to the border in
+    # its direction, not to the inscribed cone (which it replaces).
+    field_border: FieldBorder | None = None
 
     def __post_init__(self) -> None:
         for name in ("max_speed_horizontal_m_s", "max_speed_vertical_m_s",
@@ -165,13 +201,18 @@ MIN_VISIBLE_TILT_RAD = math.radians(1.0)
 
 def visible_acceleration(rays_A: np.ndarray, R: np.ndarray, limits: ApproachLimits
                          ) -> float | None:
-    """The largest acceleration whose tilt keeps the engagement frame's rays inside the
-    image's inscribed cone by the limits' field fraction (None: no field given)."""
-    if limits.field_half_angle_rad is None:
+    """The largest horizontal acceleration whose tilt keeps the engagement frame's rays
+    inside the image by the limits' field fraction of their room: to the border in each
+    ray's direction (`field_border`), else to the inscribed cone (None: no field given)."""
+    R = np.asarray(R, float)
+    if limits.field_border is not None:
+        room = limits.field_border.room_rad(np.asarray(rays_A, float) @ R)  # rays in the body
+    elif limits.field_half_angle_rad is not None:
+        axis_A = R @ np.asarray(limits.camera_axis_body, float)
+        cos_off = np.clip(np.asarray(rays_A, float) @ axis_A, -1.0, 1.0)
+        room = limits.field_half_angle_rad - float(np.arccos(cos_off.min()))
+    else:
         return None
-    axis_A = np.asarray(R, float) @ np.asarray(limits.camera_axis_body, float)
-    cos_off = np.clip(np.asarray(rays_A, float) @ axis_A, -1.0, 1.0)
-    room = limits.field_half_angle_rad - float(np.arccos(cos_off.min()))
     tilt = max(limits.field_fraction * room, MIN_VISIBLE_TILT_RAD)
     return GRAVITY * math.tan(tilt)
 
@@ -198,8 +239,8 @@ def plan_approach(points_ned: np.ndarray, rays_A: np.ndarray, goal: GoalFeature,
         math.sqrt(MIN_JERK_PEAK_ACCELERATION * length / (m * limits.max_acceleration_m_s2)),
     )
     visible = visible_acceleration(rays, np.eye(3) if R is None else R, limits)
-    if visible is not None:
-        duration = max(duration, math.sqrt(MIN_JERK_PEAK_ACCELERATION * length / visible))
+    if visible is not None:  # only the horizontal acceleration tilts the vehicle
+        duration = max(duration, math.sqrt(MIN_JERK_PEAK_ACCELERATION * horizontal / visible))
     q_start, _ = feature_at(points, start)
     q_goal, _ = feature_at(points, goal_ned)
     return ApproachPlan(

@@ -201,11 +201,12 @@ def _approach_limits(cfg, camera_cfg) -> ref.ApproachLimits | None:
     if not cfg.enabled:
         return None
     half_angle, axis = _inscribed_field(camera_cfg)
+    border = _field_border(camera_cfg)
     return ref.ApproachLimits(
         max_speed_horizontal_m_s=cfg.max_speed_horizontal_m_s,
         max_speed_vertical_m_s=cfg.max_speed_vertical_m_s,
         max_acceleration_m_s2=cfg.max_acceleration_m_s2, margin=cfg.margin,
-        min_duration_s=cfg.min_duration_s, field_half_angle_rad=half_angle,
+        min_duration_s=cfg.min_duration_s, field_half_angle_rad=half_angle, field_border=border,
         camera_axis_body=axis, field_fraction=cfg.field_fraction,
     )
 
@@ -224,6 +225,38 @@ def _inscribed_field(camera_cfg) -> tuple[float | None, tuple[float, float, floa
     rays = camera.pixels_to_rays_body(edges)
     half = float(np.arccos(np.clip(rays @ axis, -1.0, 1.0)).min())
     return half, (float(axis[0]), float(axis[1]), float(axis[2]))
+
+
+FIELD_BORDER_INSET_PX = 16.0  # a disc's radius at the start heights and the tracker's margin
+FIELD_BORDER_AZIMUTHS = 720  # a quarter degree: the corners, where the border kinks
+
+
+def _field_border(camera_cfg) -> ref.FieldBorder | None:
+    """The image's border, inset, as angles from the optical axis per azimuth (body frame);
+    None for the spherical camera, which sees everything."""
+    from companion.core.camera_model import CameraModel
+
+    if camera_cfg.model == "sphere":
+        return None
+    camera = CameraModel.from_config(camera_cfg)
+    cx, cy = camera.K[0, 2], camera.K[1, 2]
+    lo_u, hi_u = FIELD_BORDER_INSET_PX, camera.width - 1.0 - FIELD_BORDER_INSET_PX
+    lo_v, hi_v = FIELD_BORDER_INSET_PX, camera.height - 1.0 - FIELD_BORDER_INSET_PX
+    phi = np.linspace(-math.pi, math.pi, FIELD_BORDER_AZIMUTHS, endpoint=False)
+    du, dv = np.cos(phi), np.sin(phi)
+    with np.errstate(divide="ignore"):  # the first side of the inset box each direction meets
+        t_u = np.where(du > 0, (hi_u - cx) / du, np.where(du < 0, (lo_u - cx) / du, np.inf))
+        t_v = np.where(dv > 0, (hi_v - cy) / dv, np.where(dv < 0, (lo_v - cy) / dv, np.inf))
+    t = np.minimum(t_u, t_v)
+    rays = camera.pixels_to_rays_body(np.column_stack([cx + t * du, cy + t * dv]))
+    axis = camera.R_body_cam @ np.array([0.0, 0.0, 1.0])
+    x_cam = camera.R_body_cam @ np.array([1.0, 0.0, 0.0])
+    azimuth = np.arctan2(rays @ np.cross(axis, x_cam), rays @ x_cam)
+    angle = np.arccos(np.clip(rays @ axis, -1.0, 1.0))
+    order = np.argsort(azimuth)
+    return ref.FieldBorder(tuple(float(v) for v in axis), tuple(float(v) for v in x_cam),
+                           tuple(float(v) for v in azimuth[order]),
+                           tuple(float(v) for v in angle[order]))
 
 
 def _goal_as_measured(cfg, goal_ned: np.ndarray) -> feat.GoalFeature:

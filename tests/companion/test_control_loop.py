@@ -333,3 +333,32 @@ def test_the_loop_is_the_servo_task_s_pure_steps(x, y, z, v, yaw_rate):
             np.testing.assert_array_equal(cmd.q_wxyz, out.command.q_wxyz)
             assert cmd.thrust == out.command.thrust
     assert loop.adaptive == state.adaptive
+
+
+def test_the_field_border_of_the_default_camera_is_where_its_image_ends():
+    """A pixel on the inset border has no room left; the long side has more room than the
+    inscribed cone (the approach plan's visibility bound, docs/SHAPING.md 2)."""
+    import math
+
+    from companion.config import CONFIG_DIR, load_control
+    from companion.core.camera_model import CameraModel
+    from companion.service.control_loop import (
+        FIELD_BORDER_INSET_PX,
+        _field_border,
+        _inscribed_field,
+    )
+
+    cfg = load_control(CONFIG_DIR / "companion_default.toml")
+    border = _field_border(cfg.camera)
+    camera = CameraModel.from_config(cfg.camera)
+    cx, cy = camera.K[0, 2], camera.K[1, 2]
+    inset = FIELD_BORDER_INSET_PX
+    edge_pixels = np.array([[camera.width - 1 - inset, cy], [cx, inset], [cx + 100.0, inset],
+                            [inset, camera.height - 1 - inset]])
+    for ray in camera.pixels_to_rays_body(edge_pixels):
+        # interpolated between azimuths: at most a little short of the border (conservative)
+        room = border.room_rad(ray[None, :])
+        assert -math.radians(0.5) <= room <= math.radians(0.05)
+    half, _ = _inscribed_field(cfg.camera)
+    assert max(border.angles_rad) > half + math.radians(15)  # the corners and the long side
+    assert min(border.angles_rad) > half - math.radians(5)  # the short side, less the inset

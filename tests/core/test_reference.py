@@ -242,11 +242,57 @@ def test_a_pattern_near_the_edge_of_the_image_gets_a_gentler_plan():
     assert math.degrees(math.atan(a / GRAVITY)) == pytest.approx(0.6 * 5.0, rel=1e-9)
     gentle, free = _plan(position=far, limits=limits), _plan(position=far)
     assert gentle.duration_s > free.duration_s
-    length = np.linalg.norm(GOAL.position_ned - far)
-    assert MIN_JERK_PEAK_ACCELERATION * length / gentle.duration_s**2 == pytest.approx(a)
+    # only the horizontal acceleration tilts the vehicle: the plan's horizontal peak is it
+    horizontal = np.linalg.norm((GOAL.position_ned - far)[:2])
+    assert MIN_JERK_PEAK_ACCELERATION * horizontal / gentle.duration_s**2 == pytest.approx(a)
     # with the pattern already at the field's edge the plan still exists, at a 1 degree tilt
     edge = visible_acceleration(rays, np.eye(3), ApproachLimits(
         field_half_angle_rad=math.radians(outermost - 1.0)))
     assert edge == pytest.approx(GRAVITY * math.tan(math.radians(1.0)))
     with pytest.raises(CoreError, match="half-angle"):
         ApproachLimits(field_half_angle_rad=4.0)
+
+
+def _rectangle_border(half_short_deg: float, half_long_deg: float, n: int = 144):
+    """A border like a rectangular image's seen from its centre: the long side along the
+    camera's x (body y, as the default mount), the short along its y, corners wider."""
+    from companion.core.reference import FieldBorder
+
+    phi = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    a, b = math.tan(math.radians(half_long_deg)), math.tan(math.radians(half_short_deg))
+    # a pinhole-like rectangle: tan(theta) to the edge of a |x| <= a, |y| <= b box
+    t = np.minimum(np.where(np.cos(phi) != 0, a / np.abs(np.cos(phi) + 1e-300), np.inf),
+                   np.where(np.sin(phi) != 0, b / np.abs(np.sin(phi) + 1e-300), np.inf))
+    return FieldBorder((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), tuple(phi), tuple(np.arctan(t)))
+
+
+def test_the_border_gives_each_ray_the_room_in_its_own_direction():
+    border = _rectangle_border(50.0, 70.0)
+    along_long = np.array([[0.0, math.sin(math.radians(60)), math.cos(math.radians(60))]])
+    along_short = np.array([[math.sin(math.radians(45)), 0.0, math.cos(math.radians(45))]])
+    assert math.degrees(border.room_rad(along_long)) == pytest.approx(10.0, abs=0.05)
+    assert math.degrees(border.room_rad(along_short)) == pytest.approx(5.0, abs=0.05)
+    # the smallest room decides
+    both = np.vstack([along_long, along_short])
+    assert border.room_rad(both) == pytest.approx(border.room_rad(along_short))
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=st.floats(-3.5, 3.5), y=st.floats(-3.5, 3.5), h=st.floats(2.0, 4.0))
+def test_a_border_wider_than_the_inscribed_cone_never_slows_the_plan(x, y, h):
+    from companion.core.reference import visible_acceleration
+
+    rays = _rays_A(np.array([x, y, -h]))
+    cone = ApproachLimits(field_half_angle_rad=math.radians(50.0))
+    wide = ApproachLimits(field_half_angle_rad=math.radians(50.0),
+                          field_border=_rectangle_border(50.0, 70.0))
+    assert visible_acceleration(rays, LEVEL, wide) >= visible_acceleration(rays, LEVEL, cone) - 1e-12
+
+
+def test_a_bad_border_is_refused():
+    from companion.core.reference import FieldBorder
+
+    with pytest.raises(CoreError, match="field border"):
+        FieldBorder((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.5, 2.0), (0.5,) * 4)
+    with pytest.raises(CoreError, match="field border"):
+        FieldBorder((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 2.0, 3.0), (0.5, 0.5, 4.0, 0.5))
