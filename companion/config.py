@@ -233,6 +233,9 @@ class DisturbanceObserverConfig(Section):
     enabled: bool = False
     time_constant_s: PositiveFloat = 0.3  # of the low-pass, well below the loop's ~0.7 s
     max_m_s2: PositiveFloat = 3.0  # the estimate's bound (about g tan 17 degrees)
+    # Also along the thrust axis, against the thrust model (vertical drag, gusts): the
+    # hover estimate learns only near hover, so this is what sees a fast descent's drag.
+    vertical: bool = False
 
 
 # ---------------------------------------------------------------------------------- vehicle

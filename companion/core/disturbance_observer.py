@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.errors import CoreError
+from companion.core.thrust_model import GRAVITY, thrust_curve
 
 MAX_SAMPLE_GAP_S = 0.5  # a longer gap between samples restarts the observer from zero
 
@@ -42,6 +43,7 @@ MAX_SAMPLE_GAP_S = 0.5  # a longer gap between samples restarts the observer fro
 class DisturbanceParams:
     time_constant_s: float = 0.3  # of the inertial-frame low-pass
     max_m_s2: float = 3.0  # the estimate's bound (about g tan 17 degrees)
+    vertical: bool = False  # also the body-z residual against the thrust model
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_constant_s) and self.time_constant_s > 0):
@@ -59,18 +61,29 @@ class DisturbanceEstimate:
     t_s: float | None = None
 
 
+def thrust_specific_force_z(applied_thrust: float, hover_thrust: float,
+                            motor_curve_factor: float) -> float:
+    """Body-z specific force (FRD, m/s^2) the produced thrust gives by the thrust model
+    c(u) / c(u_h) (docs/WIRE.md 2.8): the reference of the vertical residual."""
+    return -GRAVITY * (thrust_curve(applied_thrust, motor_curve_factor)
+                       / thrust_curve(hover_thrust, motor_curve_factor))
+
+
 def update(est: DisturbanceEstimate, params: DisturbanceParams, t_s: float, R: np.ndarray,
-           specific_force_xy: np.ndarray) -> DisturbanceEstimate:
+           specific_force_xy: np.ndarray, vertical_residual: float = 0.0) -> DisturbanceEstimate:
     """One accelerometer sample's body x and y (bias-corrected, m/s^2) at attitude R (body ->
-    NED). A first sample or a gap restarts the low-pass from zero (as after a landing); a
-    non-finite sample changes nothing."""
+    NED), and with `params.vertical` its body-z reading minus what the thrust model explains
+    (`thrust_specific_force_z`). A first sample or a gap restarts the low-pass from zero (as
+    after a landing); a non-finite sample changes nothing."""
     f = np.asarray(specific_force_xy, dtype=float).reshape(2)
-    if not (np.all(np.isfinite(f)) and math.isfinite(t_s) and np.all(np.isfinite(R))):
+    f_z = float(vertical_residual) if params.vertical else 0.0
+    if not (np.all(np.isfinite(f)) and math.isfinite(t_s) and np.all(np.isfinite(R))
+            and math.isfinite(f_z)):
         return est
     prev = est.t_s
     if prev is None or not 0.0 < t_s - prev < MAX_SAMPLE_GAP_S:
         return DisturbanceEstimate(np.zeros(3), t_s)
-    residual = R[:, 0] * f[0] + R[:, 1] * f[1]
+    residual = R[:, 0] * f[0] + R[:, 1] * f[1] + R[:, 2] * f_z
     alpha = 1.0 - math.exp(-(t_s - prev) / params.time_constant_s)
     accel = est.accel_ned + alpha * (residual - est.accel_ned)
     size = float(np.linalg.norm(accel))

@@ -186,7 +186,8 @@ class LoopSettings:
             integral=integral_action.IntegralParams(cfg.integral.gain, cfg.integral.limit)
             if cfg.integral.enabled else None,
             disturbance=dob.DisturbanceParams(cfg.disturbance_observer.time_constant_s,
-                                              cfg.disturbance_observer.max_m_s2)
+                                              cfg.disturbance_observer.max_m_s2,
+                                              cfg.disturbance_observer.vertical)
             if cfg.disturbance_observer.enabled else None,
             flow_estimator=cfg.estimator.flow_estimator,
             flow_filter=imu_flow.FlowFilterParams(
@@ -422,6 +423,7 @@ class ControlLoop:
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
         if self.s.disturbance is not None:
             self._observe_disturbance(t_s, None if fxy is None else fxy - bias.xy,
+                                      specific_force_z - bias.z, thrust,
                                       airborne and (engaged or flying_our_setpoints))
         if self.s.trim_compensation and fxy is not None and flying:
             rec = self.state.latest
@@ -437,13 +439,20 @@ class ControlLoop:
                               specific_force_z - bias.z])
                 self.state, _ = self.task.step(self.state, ImuSample(t_s, pose[0], f))
 
-    def _observe_disturbance(self, t_s: float, f_xy: np.ndarray | None, flying: bool) -> None:
-        """The unmodelled acceleration while the vehicle flies our setpoints; zero otherwise."""
+    def _observe_disturbance(self, t_s: float, f_xy: np.ndarray | None, f_z: float,
+                             thrust: float, flying: bool) -> None:
+        """The unmodelled acceleration while the vehicle flies our setpoints; zero otherwise.
+        The vertical residual is against the thrust the motors produce now (the hover
+        estimator's lagged command) at the current hover estimate."""
         pose = self.attitude.at(t_s)
         if not flying or f_xy is None or pose is None:
             self.disturbance = dob.DisturbanceEstimate()
             return
-        self.disturbance = dob.update(self.disturbance, self.s.disturbance, t_s, pose[0], f_xy)
+        applied = self.hover_est.applied_thrust if self.hover_est is not None else thrust
+        curve = self.s.hover_estimator.motor_curve_factor if self.s.hover_estimator else 0.0
+        vertical = f_z - dob.thrust_specific_force_z(applied, self.hover_thrust, curve)
+        self.disturbance = dob.update(self.disturbance, self.s.disturbance, t_s, pose[0], f_xy,
+                                      vertical)
 
     def thrust_in_effect(self, t_s: float) -> float | None:
         """The commanded thrust the vehicle flew just before `t_s` (None: no command then):
