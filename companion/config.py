@@ -233,8 +233,8 @@ class DisturbanceObserverConfig(Section):
     enabled: bool = False
     time_constant_s: PositiveFloat = 0.3  # of the low-pass, well below the loop's ~0.7 s
     max_m_s2: PositiveFloat = 3.0  # the estimate's bound (about g tan 17 degrees)
-    # Also along the thrust axis, against the thrust model (vertical drag, gusts): the
-    # hover estimate learns only near hover, so this is what sees a fast descent's drag.
+    # Also along the thrust axis, against the thrust model (vertical drag and gusts, the
+    # thrust the model gets wrong away from hover, where the hover estimate does not learn).
     vertical: bool = False
 
 

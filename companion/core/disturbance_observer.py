@@ -2,26 +2,29 @@
 paper, docs/SHAPING.md 7).
 
 The law commands a force; what the vehicle really feels is that force plus whatever it does
-not model: rotor drag in wind and gusts, a tilted thrust axis. The accelerometer measures it.
-The rotors push along body -z only, so the specific force's body x and y components (FRD,
-bias-corrected) are exactly the unmodelled force's, whatever the thrust:
+not model: drag in wind and gusts and in its own motion, a tilted thrust axis, a thrust
+that is not the thrust model's. The accelerometer measures all of it. The rotors push along
+body -z only, so the specific force's body x and y components (FRD, bias-corrected) are
+exactly the unmodelled force's, whatever the thrust. Along body z the reading is the
+thrust itself, and the residual is taken against the thrust model (`vertical`): what the
+produced thrust u (the command through the motors' lag, as the hover estimator tracks it)
+gives at the hover estimate u_h,
 
-    a_d = R [f_x, f_y, 0]           (NED, m/s^2; R body -> NED)
-
-No thrust model enters. The body-z component is left out on purpose: there the reading is
-the thrust itself, and what differs from the thrust model belongs to the hover estimate
-(companion/core/hover_estimator.py). Estimating it here too would feed the motors' lag
-back: at the command's rate limit of 2/s, 40 ms of unmodelled lag reads as 1.6 m/s^2, and
-in the loop that oscillates. Of a horizontal force at a tilt theta, the part along body z,
-sin theta of it (9 % at 5 degrees), is missed; the integral action takes the rest.
+    f_thrust = -g c(u) / c(u_h)       c(u) = f u^2 + (1 - f) u   (docs/WIRE.md 2.8)
+    a_d = LP_tau( R [f_x, f_y, f_z - f_thrust] )     (NED, m/s^2; R body -> NED)
 
 It is low-passed in the inertial frame (a steady wind is steady there, not in the turning
-body frame) with a time constant well below the closed loop's (about 0.7 s) and well above
-the IMU's sample interval, and bounded. The servo subtracts m a_d from the force it
-commands, so the law sees the vehicle it was derived for. The integral action stays for what
-the accelerometer cannot see (an image offset, a calibration error, the vertical residual).
-It includes the thrust axis's trim, which the trim estimate (trim_estimator.py) otherwise
-finds more slowly, so the two are never on together.
+body frame), bounded, and the servo subtracts m a_d from the force it commands, so the law
+sees the vehicle it was derived for. The integral action stays for what the accelerometer
+cannot see (an image offset, a calibration error).
+
+The vertical residual and the hover estimate explain the same thing: the observer takes it
+at once, and as the hover estimate learns, the residual moves from one to the other. A
+motor lag the model does not know reads as a residual during thrust changes (15 ms of it at
+the command's 2/s rate limit: 0.6 m/s^2); through the low-pass it is a small-gain feedback
+on the thrust's rate, about the unmodelled lag over tau. The estimate includes the thrust
+axis's trim, which the trim estimate (trim_estimator.py) otherwise finds more slowly, so the
+two are never on together.
 
 Pure: state in, state out; time on the autopilot clock.
 """
