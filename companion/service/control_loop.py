@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from companion.core import attitude_history as history
+from companion.core import disturbance_observer as dob
 from companion.core import features as feat
 from companion.core import flow_estimator as imu_flow
 from companion.core import hover_estimator as hover
@@ -127,6 +128,7 @@ class LoopSettings:
     targets_ned: np.ndarray | None = None
     rhohat_from_plan: bool = False
     integral: integral_action.IntegralParams | None = None  # docs/SHAPING.md 5; None: off
+    disturbance: dob.DisturbanceParams | None = None  # docs/SHAPING.md 7; None: off
     # W from the IMU-driven filter instead of differencing (docs/GAINS.md 7).
     flow_estimator: str = "differenced"
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
@@ -169,7 +171,8 @@ class LoopSettings:
             hover_estimator=params,
             compensate_angle_boost=svc.ardupilot_compensate_angle_boost,
             accel_bias_calibration=he.accel_bias_calibration,
-            trim_compensation=svc.trim_compensation,
+            # the disturbance observer's estimate includes the trim: never both
+            trim_compensation=svc.trim_compensation and not cfg.disturbance_observer.enabled,
             trim_time_constant_s=svc.trim_time_constant_s,
             trim_max_m_s2=svc.trim_max_m_s2,
             input_gain=gain_id.InputGainParams(
@@ -182,6 +185,10 @@ class LoopSettings:
             rhohat_from_plan=cfg.approach.enabled and cfg.approach.rhohat_from_plan,
             integral=integral_action.IntegralParams(cfg.integral.gain, cfg.integral.limit)
             if cfg.integral.enabled else None,
+            disturbance=dob.DisturbanceParams(cfg.disturbance_observer.time_constant_s,
+                                              cfg.disturbance_observer.max_m_s2,
+                                              cfg.disturbance_observer.vertical)
+            if cfg.disturbance_observer.enabled else None,
             flow_estimator=cfg.estimator.flow_estimator,
             flow_filter=imu_flow.FlowFilterParams(
                 ray_noise_rad=cfg.estimator.flow_filter_ray_noise_rad,
@@ -195,11 +202,12 @@ def _approach_limits(cfg, camera_cfg) -> ref.ApproachLimits | None:
     if not cfg.enabled:
         return None
     half_angle, axis = _inscribed_field(camera_cfg)
+    border = _field_border(camera_cfg)
     return ref.ApproachLimits(
         max_speed_horizontal_m_s=cfg.max_speed_horizontal_m_s,
         max_speed_vertical_m_s=cfg.max_speed_vertical_m_s,
         max_acceleration_m_s2=cfg.max_acceleration_m_s2, margin=cfg.margin,
-        min_duration_s=cfg.min_duration_s, field_half_angle_rad=half_angle,
+        min_duration_s=cfg.min_duration_s, field_half_angle_rad=half_angle, field_border=border,
         camera_axis_body=axis, field_fraction=cfg.field_fraction,
     )
 
@@ -218,6 +226,38 @@ def _inscribed_field(camera_cfg) -> tuple[float | None, tuple[float, float, floa
     rays = camera.pixels_to_rays_body(edges)
     half = float(np.arccos(np.clip(rays @ axis, -1.0, 1.0)).min())
     return half, (float(axis[0]), float(axis[1]), float(axis[2]))
+
+
+FIELD_BORDER_INSET_PX = 16.0  # a disc's radius at the start heights and the tracker's margin
+FIELD_BORDER_AZIMUTHS = 720  # a quarter degree: the corners, where the border kinks
+
+
+def _field_border(camera_cfg) -> ref.FieldBorder | None:
+    """The image's border, inset, as angles from the optical axis per azimuth (body frame);
+    None for the spherical camera, which sees everything."""
+    from companion.core.camera_model import CameraModel
+
+    if camera_cfg.model == "sphere":
+        return None
+    camera = CameraModel.from_config(camera_cfg)
+    cx, cy = camera.K[0, 2], camera.K[1, 2]
+    lo_u, hi_u = FIELD_BORDER_INSET_PX, camera.width - 1.0 - FIELD_BORDER_INSET_PX
+    lo_v, hi_v = FIELD_BORDER_INSET_PX, camera.height - 1.0 - FIELD_BORDER_INSET_PX
+    phi = np.linspace(-math.pi, math.pi, FIELD_BORDER_AZIMUTHS, endpoint=False)
+    du, dv = np.cos(phi), np.sin(phi)
+    with np.errstate(divide="ignore"):  # the first side of the inset box each direction meets
+        t_u = np.where(du > 0, (hi_u - cx) / du, np.where(du < 0, (lo_u - cx) / du, np.inf))
+        t_v = np.where(dv > 0, (hi_v - cy) / dv, np.where(dv < 0, (lo_v - cy) / dv, np.inf))
+    t = np.minimum(t_u, t_v)
+    rays = camera.pixels_to_rays_body(np.column_stack([cx + t * du, cy + t * dv]))
+    axis = camera.R_body_cam @ np.array([0.0, 0.0, 1.0])
+    x_cam = camera.R_body_cam @ np.array([1.0, 0.0, 0.0])
+    azimuth = np.arctan2(rays @ np.cross(axis, x_cam), rays @ x_cam)
+    angle = np.arccos(np.clip(rays @ axis, -1.0, 1.0))
+    order = np.argsort(azimuth)
+    return ref.FieldBorder(tuple(float(v) for v in axis), tuple(float(v) for v in x_cam),
+                           tuple(float(v) for v in azimuth[order]),
+                           tuple(float(v) for v in angle[order]))
 
 
 def _goal_as_measured(cfg, goal_ned: np.ndarray) -> feat.GoalFeature:
@@ -262,7 +302,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         yaw_mode=s.yaw_mode, yaw_rad=s.yaw_rad, trim_compensation=s.trim_compensation,
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
         approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
-        integral=s.integral,
+        integral=s.integral, disturbance_compensation=s.disturbance is not None,
         flow_estimator=s.flow_estimator, flow_filter=s.flow_filter,
     )
 
@@ -291,6 +331,7 @@ class ControlLoop:
         self.telemetry = LoopTelemetry(hover_thrust=settings.hover_thrust)
         self.accel_bias = trim.AccelBias()
         self.trim = trim.TrimEstimate()
+        self.disturbance = dob.DisturbanceEstimate()
         self._trim_params = trim.TrimParams(settings.trim_time_constant_s, settings.trim_max_m_s2,
                                             settings.trim_max_flow_per_s)
 
@@ -380,6 +421,10 @@ class ControlLoop:
                 airborne=airborne and (engaged or flying_our_setpoints),
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
+        if self.s.disturbance is not None:
+            self._observe_disturbance(t_s, None if fxy is None else fxy - bias.xy,
+                                      specific_force_z - bias.z, thrust,
+                                      airborne and (engaged or flying_our_setpoints))
         if self.s.trim_compensation and fxy is not None and flying:
             rec = self.state.latest
             self.trim = trim.update_trim(self.trim, self._trim_params, t_s, fxy - bias.xy,
@@ -393,6 +438,21 @@ class ControlLoop:
                 f = np.array([fxy[0] - bias.xy[0], fxy[1] - bias.xy[1],
                               specific_force_z - bias.z])
                 self.state, _ = self.task.step(self.state, ImuSample(t_s, pose[0], f))
+
+    def _observe_disturbance(self, t_s: float, f_xy: np.ndarray | None, f_z: float,
+                             thrust: float, flying: bool) -> None:
+        """The unmodelled acceleration while the vehicle flies our setpoints; zero otherwise.
+        The vertical residual is against the thrust the motors produce now (the hover
+        estimator's lagged command) at the current hover estimate."""
+        pose = self.attitude.at(t_s)
+        if not flying or f_xy is None or pose is None:
+            self.disturbance = dob.DisturbanceEstimate()
+            return
+        applied = self.hover_est.applied_thrust if self.hover_est is not None else thrust
+        curve = self.s.hover_estimator.motor_curve_factor if self.s.hover_estimator else 0.0
+        vertical = f_z - dob.thrust_specific_force_z(applied, self.hover_thrust, curve)
+        self.disturbance = dob.update(self.disturbance, self.s.disturbance, t_s, pose[0], f_xy,
+                                      vertical)
 
     def thrust_in_effect(self, t_s: float) -> float | None:
         """The commanded thrust the vehicle flew just before `t_s` (None: no command then):
@@ -428,7 +488,8 @@ class ControlLoop:
             self.telemetry.frames_rejected += 1
             return None
         R, omega = pose
-        frame = FrameInput(t_s, rays_body, R, omega, engaged, self.hover_thrust, self.trim.xy)
+        frame = FrameInput(t_s, rays_body, R, omega, engaged, self.hover_thrust, self.trim.xy,
+                           self.disturbance.accel_ned)
         self.state, out = self.task.step(self.state, frame)
         self.targets_visible = out.targets_visible
         if out.rejected:
