@@ -24,6 +24,7 @@ import numpy as np
 from sim.camera.disc_exposure import DiscTruth
 from sim.camera.pose_track import PoseTrack
 from sim.config import SimConfig
+from sim.physics.state import POS, QUAT
 from sim.truth_log import CentroidLog
 
 # Pose recording starts this long before an exposure's first row (one physics step and more).
@@ -186,7 +187,8 @@ class CameraFeed:
     def _expose_realistic(self, t_s: float, t_us: int, truth) -> None:
         """Record the pose; open exposures as their recording starts, render those whose
         last row has been read, and queue them with their delivery delay."""
-        self.track.add(t_s, truth.position_ned, truth.quat_wxyz)
+        f = truth.floats  # plain floats (POS, VEL, QUAT, ...): no arrays per physics step
+        self.track.add(t_s, f[POS], f[QUAT])
         while t_us >= self._next_exposure_us - self._lead_us:
             mid_us = self._next_exposure_us
             self._next_exposure_us += self._frame_period_us

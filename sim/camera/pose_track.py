@@ -32,10 +32,13 @@ def quats_to_matrices(q: np.ndarray) -> np.ndarray:
 
 
 class PoseTrack:
-    """The last `capacity` pose samples, in time order, interpolated by `at`."""
+    """The last `capacity` pose samples, in time order, interpolated by `at`.
+
+    Samples are kept as plain floats (one is added every physics step, most are never
+    read) and stacked into arrays once per batch of queries."""
 
     def __init__(self, capacity: int = 64) -> None:
-        self._samples: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=capacity)
+        self._samples: deque[tuple[float, ...]] = deque(maxlen=capacity)
         self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def __len__(self) -> int:
@@ -43,13 +46,18 @@ class PoseTrack:
 
     def add(self, t_s: float, position_ned, quat_wxyz) -> None:
         """Append a sample; a time not after the last one replaces it (a repeated step)."""
-        pos = np.array(position_ned, dtype=np.float64).reshape(3)
-        q = np.array(quat_wxyz, dtype=np.float64).reshape(4)
-        if self._samples and t_s <= self._samples[-1][0]:
-            self._samples.pop()
-        if self._samples and float(np.dot(q, self._samples[-1][2])) < 0.0:
-            q = -q  # the same attitude, on the side of the last sample (for interpolation)
-        self._samples.append((float(t_s), pos, q))
+        x, y, z = (float(v) for v in np.ravel(position_ned))
+        w, qx, qy, qz = (float(v) for v in np.ravel(quat_wxyz))
+        samples = self._samples
+        t_s = float(t_s)
+        if samples and t_s <= samples[-1][0]:
+            samples.pop()
+        if samples:
+            last = samples[-1]
+            if w * last[4] + qx * last[5] + qy * last[6] + qz * last[7] < 0.0:
+                # the same attitude, on the side of the last sample (for interpolation)
+                w, qx, qy, qz = -w, -qx, -qy, -qz
+        samples.append((t_s, x, y, z, w, qx, qy, qz))
         self._arrays = None
 
     def clear(self) -> None:
@@ -58,9 +66,8 @@ class PoseTrack:
 
     def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self._arrays is None:
-            samples = self._samples
-            self._arrays = (np.fromiter((s[0] for s in samples), np.float64, len(samples)),
-                            np.stack([s[1] for s in samples]), np.stack([s[2] for s in samples]))
+            table = np.array(self._samples, dtype=np.float64)
+            self._arrays = (table[:, 0].copy(), table[:, 1:4].copy(), table[:, 4:8].copy())
         return self._arrays
 
     def at(self, times_s) -> tuple[np.ndarray, np.ndarray]:

@@ -37,7 +37,7 @@ from sim.camera.floor_texture import base_colour, floor_pyramid
 from sim.camera.floor_view import GRID_STEP, FloorView
 from sim.camera.lens import Lens
 from sim.camera.pose_track import PoseTrack
-from sim.camera.tone import LINEAR_TABLE, noise_std_table, to_linear, to_output
+from sim.camera.tone import LINEAR_TABLE, noise_std_table, to_linear, to_output_u8
 
 _FLOOR_SUBFRAMES = 3
 _FLOOR_STEP_PX = 2.0
@@ -160,20 +160,18 @@ class RealisticRenderer:
         """The largest image motion (px) of the floor samples and disc centres from t0 to t1."""
         pos, R = track.at([t0_s, t1_s])
         lens = self.lens
-        pose0, pose1 = lens.pose(pos[0], R[0]), lens.pose(pos[1], R[1])
-        d = self._motion_rays @ pose0.A.T  # the sample rays in NED at t0
-        c0 = pose0.centre_ned
-        s = np.maximum(-c0[2], 0.0) / np.maximum(d[:, 2], 0.05)
-        points = np.vstack([c0 + s[:, None] * d, self._centres])
-        cam0, cam1 = pose0.to_cam(points), pose1.to_cam(points)
+        A = R @ lens.mount  # (2, 3, 3): the optical axes in NED at t0 and t1
+        c = pos + R @ lens.offset_body  # (2, 3): the optical centres
+        d = self._motion_rays @ A[0].T  # the sample rays in NED at t0
+        s = max(-float(c[0, 2]), 0.0) / np.maximum(d[:, 2], 0.05)
+        points = np.vstack([c[0] + s[:, None] * d, self._centres])
+        cam = (points[None] - c[:, None]) @ A  # (2, m, 3): the points at t0 and t1
         # only points in the lens's field at both ends (a disc far out of view moves nothing)
-        cos_field = lens.cos_field
-        front = ((cam0[:, 2] > cos_field * np.linalg.norm(cam0, axis=1))
-                 & (cam1[:, 2] > cos_field * np.linalg.norm(cam1, axis=1)))
+        front = (cam[..., 2] > lens.cos_field * np.linalg.norm(cam, axis=2)).all(axis=0)
         if not front.any():
             return 0.0
-        moved = lens.project(cam1[front]) - lens.project(cam0[front])
-        return float(np.max(np.linalg.norm(moved, axis=1)))
+        px = lens.project(cam[:, front])  # one lens call for both ends
+        return float(np.max(np.linalg.norm(px[1] - px[0], axis=1)))
 
     # ------------------------------------------------------------------------------ parts
 
@@ -240,7 +238,7 @@ class RealisticRenderer:
             disc_light = disc_light * shade[y0:y0 + h, x0:x0 + w, None]
         c = cov.coverage[..., None]
         light = floor_light + c * (disc_light - floor_light)
-        roi[...] = np.clip(np.rint(to_output(light)), 0, 255).astype(np.uint8)
+        roi[...] = to_output_u8(light)
         return x0, y0, x0 + w, y0 + h
 
     def _add_noise(self, frame: np.ndarray, boxes) -> None:
