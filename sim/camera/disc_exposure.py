@@ -82,7 +82,10 @@ class DiscExposure:
         # the outline at the first and last rows' times too: each vertex then moves along
         # the parabola through the three (exact at a constant image acceleration)
         half_s = (lens.height - 1) / 2.0 * line_time_s
-        early, late = (lens.project(lens.pose(pos[j], R[j]).to_cam(rims)) for j in (1, 2))
+        A = R[1:3] @ lens.mount  # the first and last rows' optical axes in NED
+        centres = pos[1:3] + R[1:3] @ lens.offset_body
+        cam = (rims[None] - centres[:, None, None]) @ A[:, None]  # (2, discs, n, 3)
+        early, late = lens.project(cam)  # one lens call for both
         velocity = (late - early) / (2.0 * half_s)
         accel = (late - 2.0 * mid + early) / (half_s * half_s)
         middle_row = (lens.height - 1) / 2.0
@@ -151,6 +154,7 @@ class DiscExposure:
             return None
         bx0, by0, bx1, by1, _ = box
         acc = np.zeros((by1 - by0, bx1 - bx0), np.float32)
+        first = True
         for polygon, (lo, hi) in zip(polygons, extents, strict=True):
             own = box_from_extent(lo[0], lo[1], hi[0], hi[1], hi[0] - lo[0] + hi[1] - lo[1],
                                   width, height)
@@ -159,10 +163,15 @@ class DiscExposure:
             x0, y0, x1, y1, _ = own
             s = supersample_factor(x1 - x0, y1 - y0, self.supersample)
             mask = fill_coverage(fixed_outline(polygon, own, s), x1 - x0, y1 - y0, s)
-            acc[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0] += mask
+            part = acc[y0 - by0:y1 - by0, x0 - bx0:x1 - bx0]
+            if first:  # onto zeros: the same numbers as adding, one pass fewer
+                part[...] = mask
+                first = False
+            else:
+                part += mask
         acc *= 1.0 / (255.0 * k)
         if defocus_px > 0:
-            acc = cv2.GaussianBlur(acc, (0, 0), defocus_px, borderType=cv2.BORDER_CONSTANT)
+            cv2.GaussianBlur(acc, (0, 0), defocus_px, dst=acc, borderType=cv2.BORDER_CONSTANT)
         return DiscCoverage(index, bx0, by0, acc)
 
 

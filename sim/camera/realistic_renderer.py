@@ -183,10 +183,10 @@ class RealisticRenderer:
         view = self.floor
         k = min(max(math.ceil(motion / _FLOOR_STEP_PX - 1e-6), 1), _FLOOR_SUBFRAMES)
         row_offsets = (view.row_y - (self.height - 1) / 2.0) * self.line_time_s
-        pos_mid, _ = track.at([mid_s])
-        level = view.level(-float(pos_mid[0, 2]))
         offsets = ((np.arange(k) + 0.5) / k - 0.5) * self.exposure_s
-        pos, R = track.at((mid_s + offsets[:, None] + row_offsets[None, :]).ravel())
+        times = np.append((mid_s + offsets[:, None] + row_offsets[None, :]).ravel(), mid_s)
+        pos, R = track.at(times)  # every grid row of every sub-exposure, then the middle
+        level = view.level(-float(pos[-1, 2]))
         rows = len(row_offsets)
         patches = [view.sample(pos[j * rows:(j + 1) * rows], R[j * rows:(j + 1) * rows], level)
                    for j in range(k)]
