@@ -99,6 +99,9 @@ class Simulation:
             self.centroid_log = CentroidLog(self.log_dir / "centroids.csv")
             self.feed.centroid_log = self.centroid_log
         self._log_every = cfg.log.truth_every_steps
+        # CPU seconds by part of the loop ("plant", "links", "camera", "log", "lockstep"),
+        # collected while set (`ibvs bench`); None: not measured, no clock read per step
+        self.part_cpu_s: Counter[str] | None = None
 
     # ------------------------------------------------------------------ the parts
 
@@ -184,16 +187,46 @@ class Simulation:
 
     def step(self) -> None:
         """Advance one physics step (messages must have been applied before)."""
+        if self.part_cpu_s is not None:
+            self._step_timed(self.part_cpu_s)
+            return
         self.plant.step()
         t = self.clock.t_s
+        self._links_after_step()
+        self._camera_after_step(t)
+        self._log_after_step(t)
+
+    def _links_after_step(self) -> None:
         if self.clock.step_index % self._hb_every == 0:
             self.pump.send_heartbeats()
         self.pump.after_step()
+
+    def _camera_after_step(self, t: float) -> None:
         # a frame due (exposure or release of a latent one): most steps have none
         if self.feed.due(self.ap.time_usec):
             self.feed.step(t, self.plant.truth)
+
+    def _log_after_step(self, t: float) -> None:
         if self.truth_log is not None and self.clock.step_index % self._log_every == 0:
             self.truth_log.write(t, self.plant.truth, self.ap)
+
+    def _step_timed(self, cpu: Counter[str]) -> None:
+        """`step`, with the thread's CPU time of each part added to `cpu`."""
+        clock = time.thread_time
+        t0 = clock()
+        self.plant.step()
+        t1 = clock()
+        t = self.clock.t_s
+        self._links_after_step()
+        t2 = clock()
+        self._camera_after_step(t)
+        t3 = clock()
+        self._log_after_step(t)
+        t4 = clock()
+        cpu["plant"] += t1 - t0
+        cpu["links"] += t2 - t1
+        cpu["camera"] += t3 - t2
+        cpu["log"] += t4 - t3
 
     # ------------------------------------------------------------------ the loop
 
@@ -224,7 +257,7 @@ class Simulation:
         while not self._stop and (end_step is None or clock.step_index < end_step):
             if self.lockstep:
                 if clock.step_index % self._steps_per_tick == 0:
-                    self.sync.tick_boundary()
+                    self._tick_boundary()
             else:
                 self.pacer.wait(clock.step_index)
             self.step()
@@ -235,6 +268,14 @@ class Simulation:
         if self.centroid_log is not None:
             self.centroid_log.flush()
         return self.summary(time.monotonic() - wall0)
+
+    def _tick_boundary(self) -> None:
+        if self.part_cpu_s is None:
+            self.sync.tick_boundary()
+            return
+        t0 = time.thread_time()
+        self.sync.tick_boundary()
+        self.part_cpu_s["lockstep"] += time.thread_time() - t0
 
     def summary(self, wall_s: float) -> RunSummary:
         counters = Counter(self.counters)
