@@ -30,7 +30,12 @@ from sim.camera.coverage import (
     fixed_outline,
     supersample_factor,
 )
-from sim.camera.disc_outlines import DiscOutlines, DiscView, FrameOutlines
+from sim.camera.disc_outlines import (
+    DiscOutlines,
+    DiscView,
+    FrameOutlines,
+    stacked_area_centroids,
+)
 from sim.camera.pose_track import PoseTrack
 
 
@@ -173,18 +178,6 @@ class DiscExposure:
         if defocus_px > 0:
             cv2.GaussianBlur(acc, (0, 0), defocus_px, dst=acc, borderType=cv2.BORDER_CONSTANT)
         return DiscCoverage(index, bx0, by0, acc)
-
-
-def stacked_area_centroids(polys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """`disc_outlines.area_and_centroid` over stacked polygons (..., n, 2): areas (...) and
-    area centroids (..., 2), the same shoelace sums about each first vertex."""
-    origin = polys[..., :1, :]
-    p = polys - origin
-    q = np.roll(p, -1, axis=-2)
-    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
-    twice = cross.sum(axis=-1)
-    moment = (cross[..., None] * (p + q)).sum(axis=-2)
-    return 0.5 * np.abs(twice), origin[..., 0, :] + moment / (3.0 * twice[..., None])
 
 
 def _truth(name: str, views: list[DiscView]) -> DiscTruth:

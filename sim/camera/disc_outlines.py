@@ -85,6 +85,18 @@ def area_and_centroid(polygon: np.ndarray) -> tuple[float, np.ndarray | None]:
     return 0.5 * abs(twice_area), origin + moment / (3.0 * twice_area)
 
 
+def stacked_area_centroids(polys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`area_and_centroid` over stacked polygons (..., n, 2): areas (...) and
+    area centroids (..., 2), the same shoelace sums about each first vertex."""
+    origin = polys[..., :1, :]
+    p = polys - origin
+    q = np.roll(p, -1, axis=-2)
+    cross = p[..., 0] * q[..., 1] - q[..., 0] * p[..., 1]
+    twice = cross.sum(axis=-1)
+    moment = (cross[..., None] * (p + q)).sum(axis=-2)
+    return 0.5 * np.abs(twice), origin[..., 0, :] + moment / (3.0 * twice[..., None])
+
+
 def clip_to_half_space(ring: np.ndarray, signed: np.ndarray) -> np.ndarray:
     """The part of a closed ring (n, d) where `signed` (one value per vertex) is >= 0, by one
     Sutherland-Hodgman pass: each vertex kept if inside, each crossing edge adds its
@@ -196,6 +208,12 @@ class DiscOutlines:
 
     def views(self, frame: FrameOutlines) -> list[DiscView]:
         """Each disc's visible part, area and area centroid, from its outline."""
+        if frame.stacked is not None:  # every disc wholly in view: one vectorized pass
+            areas, centroids = stacked_area_centroids(frame.stacked)
+            if float(areas.min()) >= MIN_VISIBLE_AREA_PX2:
+                return [DiscView(name, outline, outline, centroid, area, area, True)
+                        for name, outline, centroid, area in zip(
+                            self.names, frame.stacked, centroids, areas.tolist(), strict=True)]
         bounds = self.lens.image_bounds
         views = []
         for name, outline, in_field, inside in zip(self.names, frame.outlines, frame.in_field,
