@@ -126,8 +126,10 @@ class DiscExposure:
                 {f.stacked.shape for f in frames}) == 1:  # every disc in view, alike: stacked
             polys = np.stack([f.stacked for f in frames], axis=1)  # (discs, k, n, 2)
             areas, centroids = stacked_area_centroids(polys)
-            truths = [DiscTruth(name, (areas[i, :, None] * centroids[i]).sum(axis=0)
-                                / areas[i].sum(), math.sqrt(areas[i].mean() / math.pi), 1.0)
+            # area-weighted over the sub-exposures, every disc at once (the same sums)
+            means = ((areas[..., None] * centroids).sum(axis=1) / areas.sum(axis=1)[:, None])
+            radii = np.sqrt(areas.mean(axis=1) / math.pi).tolist()
+            truths = [DiscTruth(name, means[i], radii[i], 1.0)
                       for i, name in enumerate(self.projector.names)]
             return [self._coverage(i, list(polys[i]), k, margin, defocus_px)
                     for i in range(len(polys))], truths
