@@ -31,6 +31,12 @@ def quats_to_matrices(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def _flat(values):
+    """An array's numbers in order (any shape); other sequences (tuples of floats from the
+    physics) as they are."""
+    return values.ravel() if isinstance(values, np.ndarray) else values
+
+
 class PoseTrack:
     """The last `capacity` pose samples, in time order, interpolated by `at`.
 
@@ -46,8 +52,8 @@ class PoseTrack:
 
     def add(self, t_s: float, position_ned, quat_wxyz) -> None:
         """Append a sample; a time not after the last one replaces it (a repeated step)."""
-        x, y, z = (float(v) for v in np.ravel(position_ned))
-        w, qx, qy, qz = (float(v) for v in np.ravel(quat_wxyz))
+        x, y, z = map(float, _flat(position_ned))
+        w, qx, qy, qz = map(float, _flat(quat_wxyz))
         samples = self._samples
         t_s = float(t_s)
         if samples and t_s <= samples[-1][0]:
