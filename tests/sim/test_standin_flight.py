@@ -263,13 +263,21 @@ def test_return_to_launch_climbs_flies_home_and_lands():
 def test_bench_standin_reports_its_figures():
     from sim.bench import bench_standin
 
-    figures = bench_standin(sim_seconds=1.0)
+    figures = bench_standin(sim_seconds=1.0, repeats=1)
     # the camera really rendered at 25 Hz: 25 exposures in the second, the last arriving
     # 40 +- 3 ms after its exposure (the realistic camera's jitter may carry it past the end)
     # and one in 50 late or one in 200 lost (seeded)
     assert 23 <= figures["frames"] <= 25
     assert figures["realtime_factor_with_camera_25hz"] > 0
     assert figures["realtime_factor_without_camera"] > 0
+    for case in ("with_camera_25hz", "ideal_camera_25hz", "without_camera"):
+        total = figures[f"cpu_ms_per_sim_s_hovering_{case}"]
+        parts = figures[f"cpu_ms_per_sim_s_hovering_{case}_parts"]
+        assert set(parts) >= {"plant", "links", "camera", "log", "lockstep"}
+        assert min(parts.values()) >= 0
+        # the loop's thread is part of the process: its parts (each rounded to 0.1 ms)
+        # add up to no more than the process's CPU time of the same run
+        assert sum(parts.values()) <= total + 0.05 * len(parts) + 0.05
 
 
 def test_px4_offboard_velocity_and_position_targets():
