@@ -116,16 +116,17 @@ class FloorView:
         ny, nx = self.grid_shape
         big = cv2.resize(grid, (nx * GRID_STEP, ny * GRID_STEP), interpolation=cv2.INTER_LINEAR)
         mapping = big[GRID_STEP:GRID_STEP + self.half_h, GRID_STEP:GRID_STEP + self.half_w]
-        # fixed-point maps (1/32 texel): converting costs less than remap saves with them.
-        # Wrapped after the interpolation (the texture repeats): the tile is a power of two,
-        # so the integer parts wrap with a mask (exactly m - floor(m / size) size, rounded
-        # to 1/32 as before); remap's fast path then takes every sample, BORDER_WRAP
-        # serves the last texel's edge
+        # wrapped after the interpolation (the texture repeats): remap's fast path takes
+        # only samples inside the texture, BORDER_WRAP then serves the last texel's edge
+        # (m - floor(m / size) size: np.remainder is ten times slower)
+        turns = mapping * np.float32(1.0 / size)
+        np.floor(turns, out=turns)
+        turns *= np.float32(size)
+        mapping = mapping - turns
+        # fixed-point maps (1/32 texel): converting costs less than remap saves with them
         xy, frac = cv2.convertMaps(mapping, None, cv2.CV_16SC2)
-        np.bitwise_and(xy, np.int16(size - 1), out=xy)
         return cv2.remap(self.pyramid[level], xy, frac, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_WRAP)
 
 
 assert TILE % (1 << 5) == 0  # the pyramid halves the tile exactly
-assert TILE & (TILE - 1) == 0  # a power of two: maps wrap with a mask

@@ -37,7 +37,7 @@ from sim.camera.floor_texture import base_colour, floor_pyramid
 from sim.camera.floor_view import GRID_STEP, FloorView
 from sim.camera.lens import Lens
 from sim.camera.pose_track import PoseTrack
-from sim.camera.tone import LINEAR_TABLE, noise_std_table, to_linear, to_output_u8
+from sim.camera.tone import LINEAR_TABLE, noise_std_table, to_linear, to_output
 
 _FLOOR_SUBFRAMES = 3
 _FLOOR_STEP_PX = 2.0
@@ -238,7 +238,7 @@ class RealisticRenderer:
             disc_light = disc_light * shade[y0:y0 + h, x0:x0 + w, None]
         c = cov.coverage[..., None]
         light = floor_light + c * (disc_light - floor_light)
-        roi[...] = to_output_u8(light)
+        roi[...] = np.clip(np.rint(to_output(light)), 0, 255).astype(np.uint8)
         return x0, y0, x0 + w, y0 + h
 
     def _add_noise(self, frame: np.ndarray, boxes) -> None:

@@ -49,20 +49,6 @@ def slope(level: np.ndarray) -> np.ndarray:
 # Output level -> light, as a float32 table for cv2.LUT.
 LINEAR_TABLE = to_linear(np.arange(256)).astype(np.float32).reshape(1, 256)
 
-# Light -> rounded output level, a table over light in steps of 1 / OUTPUT_STEPS: its
-# rounding of the light moves an output level by at most 0.02 (the curve is steepest at the
-# toe, 4.5 x 255 levels per unit of light), so it differs from rounding `to_output` only for
-# levels within 0.02 of a half.
-OUTPUT_STEPS = 65535
-OUTPUT_TABLE = np.clip(np.rint(to_output(np.arange(OUTPUT_STEPS + 1) / OUTPUT_STEPS)), 0,
-                       255).astype(np.uint8)
-
-
-def to_output_u8(light: np.ndarray) -> np.ndarray:
-    """Rounded output levels (uint8) of light (float32, clipped to 0..1) by `OUTPUT_TABLE`."""
-    index = np.clip(light, 0.0, 1.0) * np.float32(OUTPUT_STEPS) + np.float32(0.5)
-    return OUTPUT_TABLE[index.astype(np.uint16)]
-
 
 def noise_std_table(read_dn: float, shot_dn: float) -> np.ndarray:
     """(256,) float64: the output-domain noise std at each clean output level.

@@ -9,14 +9,12 @@ import math
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from companion.config import CameraConfig, TargetsConfig
 from sim.camera.pose_track import PoseTrack, quats_to_matrices
 from sim.camera.realistic_renderer import RealisticRenderer
-from sim.camera.tone import to_linear, to_output, to_output_u8
+from sim.camera.tone import to_linear
 from sim.config import CameraRealismConfig
 from sim.rotations import quat_to_matrix
 
@@ -219,16 +217,3 @@ def test_bad_realism_values_are_clear_errors():
         CameraRealismConfig(exposure_ms=-1.0)
     with pytest.raises(ValidationError, match="floor"):
         CameraRealismConfig(floor="marble")
-
-
-@given(st.lists(st.floats(min_value=-0.5, max_value=1.5, allow_nan=False, width=32),
-                min_size=1, max_size=64))
-def test_tone_table_rounds_light_like_the_curve(lights):
-    # The table over 65536 steps of light moves an output level by at most 4.5 * 255 / 65535
-    # / 2 = 0.009 (the curve's steepest slope, at the toe) plus float32's rounding of the
-    # light: so it gives the curve's rounded level, or the other one within 0.02 of a half.
-    light = np.array(lights, np.float32)
-    exact = to_output(np.clip(light.astype(np.float64), 0.0, 1.0))
-    table = to_output_u8(light).astype(np.float64)
-    assert np.all(np.abs(table - exact) <= 0.5 + 0.02)
-    assert table.min() >= 0 and table.max() <= 255
