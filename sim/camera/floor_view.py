@@ -94,7 +94,7 @@ class FloorView:
         (positions (ny, 3), R (ny, 3, 3))."""
         A = R @ self.lens.mount  # (ny, 3, 3): optical axes in NED
         centres = positions + R @ self.lens.offset_body
-        d = np.einsum("rij,rcj->rci", A, self.rays)
+        d = self.rays @ A.transpose(0, 2, 1)  # (ny, nx, 3): each row's rays in NED
         down = np.maximum(d[..., 2], _MIN_DOWN)
         s = np.maximum(-centres[:, 2:3], 0.0) / down  # along the ray to the floor
         return centres[:, None, :2] + s[..., None] * d[..., :2]
