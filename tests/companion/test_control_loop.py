@@ -129,8 +129,9 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: floa
     vehicle weighs `heavier` kg; attitude tracks with a 50 ms lag, motors 30 ms, drag 0.25/s;
     ideal 25 Hz camera, 100 Hz attitude/IMU, 50 Hz setpoints. The fixed goal q* (the
     paper's), as in `_loop`."""
+    # the paper's law with the hover estimate alone: no approach, integral or observer
     settings = replace(LoopSettings.from_config(CFG), approach=None, rhohat_from_plan=False,
-                       integral=None)
+                       integral=None, disturbance=None)
     if not estimator:
         settings = replace(settings, hover_estimator=None)
     settings = replace(settings, trim_compensation=trim_compensation)
