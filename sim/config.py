@@ -326,6 +326,36 @@ class SimConfig(Section):
     signing: SigningConfig = Field(default_factory=SigningConfig)
 
 
+# What the stand-in's vehicle and inner loops do per dialect where a key is left unset
+# (None), identified against each real autopilot's SITL with `python -m sim.identification`
+# (docs/STANDIN.md "Calibrated against the real autopilots": the source of each value).
+DIALECT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
+    # ArduCopter 4.7.0-dev SITL, quad, Tools/autotest/default_params/copter.parm
+    Dialect.ARDUPILOT: {
+        "flight_control": {"attitude_input_tc_s": 0.21, "setpoint_delay_ms": 5.0},
+        "physics": {"motor_time_constant_ms": 5.0, "vertical_drag_per_s": 0.46,
+                    "rotor_drag_per_s": 0.25},
+    },
+    # PX4 SIH, airframe 10040_sihsim_quadx
+    Dialect.PX4: {
+        "flight_control": {"attitude_input_tc_s": 0.23, "setpoint_delay_ms": 45.0},
+        "physics": {"motor_time_constant_ms": 35.0, "vertical_drag_per_s": 1.0,
+                    "rotor_drag_per_s": 1.0},
+    },
+}
+
+
+def calibrated(cfg: SimConfig) -> SimConfig:
+    """`cfg` with every calibrated key left unset filled from its dialect's calibration."""
+    changes = {}
+    for section, values in DIALECT_CALIBRATION[cfg.autopilot.dialect].items():
+        table = getattr(cfg, section)
+        unset = {k: v for k, v in values.items() if getattr(table, k) is None}
+        if unset:
+            changes[section] = table.model_copy(update=unset)
+    return cfg.model_copy(update=changes) if changes else cfg
+
+
 def load_sim_config(path: str | Path | None = None) -> SimConfig:
     """Load a stand-in config (default `configs/sim_default.toml`); raises ConfigError."""
     return load(SimConfig, DEFAULT_CONFIG if path is None else path)

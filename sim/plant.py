@@ -9,7 +9,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sim.autopilot.core import Autopilot, AutopilotSettings
-from sim.config import SimConfig
+from sim.config import SimConfig, calibrated
 
 
 class StepClock:
@@ -63,6 +63,7 @@ class Plant:
         from sim.flight import FlightController
         from sim.physics import Multicopter
 
+        cfg = calibrated(cfg)  # the dialect's identified vehicle and inner loops
         spawn = tuple(float(v) for v in cfg.scenario.spawn_ned_m)
         self.mc = Multicopter(cfg.vehicle, cfg.physics, rng, spawn_ned=spawn,
                               spawn_yaw_rad=math.radians(cfg.scenario.spawn_yaw_deg))

@@ -70,6 +70,8 @@ class TelemetryBuilders:
             tel.AUTOPILOT_VERSION: self._autopilot_version, tel.RAW_IMU: self._raw_imu,
             tel.SCALED_PRESSURE: self._scaled_pressure,
         }
+        b[tel.HIL_STATE_QUATERNION if self.px4 else tel.SIM_STATE] = (
+            self._hil_state_quaternion if self.px4 else self._sim_state)
         if self.position_available:
             b.update({
                 tel.LOCAL_POSITION_NED: self._local_position, tel.GLOBAL_POSITION_INT:
@@ -276,6 +278,32 @@ class TelemetryBuilders:
         return mavlink.MAVLink_home_position_message(
             lat, lon, alt, float(self.home_ned[0]), float(self.home_ned[1]),
             float(self.home_ned[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.obs.time_usec)
+
+    def _sim_state(self):
+        """ArduPilot SITL's SIM_STATE: the physics' attitude, position and NED speeds."""
+        kin = self.obs.kinematics()
+        if kin is None:
+            return None
+        q, (roll, pitch, yaw) = kin.quat, kin.euler()
+        lat, lon, alt_mm = self._vehicle_geodetic(kin)
+        imu = self.obs.imu
+        a = imu.accel_body.tolist() if imu is not None else [0.0, 0.0, 0.0]
+        p, r, y = kin.rates
+        v = kin.vel
+        return mavlink.MAVLink_sim_state_message(
+            q[0], q[1], q[2], q[3], roll, pitch, yaw, a[0], a[1], a[2], p, r, y, float(lat),
+            float(lon), alt_mm * 1e-3, 0.0, 0.0, v[0], v[1], v[2], lat, lon)
+
+    def _hil_state_quaternion(self):
+        """PX4's HIL_STATE_QUATERNION from the ground truth (SIH's groundtruth topics)."""
+        kin = self.obs.kinematics()
+        if kin is None:
+            return None
+        lat, lon, alt_mm = self._vehicle_geodetic(kin)
+        v = kin.vel
+        return mavlink.MAVLink_hil_state_quaternion_message(
+            self.obs.time_usec, [float(c) for c in kin.quat], *kin.rates, lat, lon, alt_mm,
+            int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), 0, 0, 0, 0, 0)
 
     def _gps_origin(self):
         lat, lon, alt = self._geodetic((0.0, 0.0, 0.0))

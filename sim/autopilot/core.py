@@ -105,6 +105,7 @@ class Autopilot:
             home_alt_m=settings.home_alt_m)
         self.links: dict[int, tel.StreamTable] = {}
         self._supported = frozenset(self.telemetry.by_id)
+        self._reported_mode = None  # the mode of the last HEARTBEAT-worthy state
 
     # ------------------------------------------------------------------------ plumbing
 
@@ -129,9 +130,20 @@ class Autopilot:
         self.outbox.statustext(severity, text)
 
     def _said(self, result: int) -> int:
-        """Queue what the commander said while handling the last event; pass on `result`."""
+        """Queue what the commander said while handling the last event; pass on `result`.
+
+        ArduPilot also sends a HEARTBEAT as soon as its mode changes (ArduCopter/mode.cpp
+        `set_mode`: `gcs().send_message(MSG_HEARTBEAT)`; identified: reported 3-13 ms after
+        the request), so a ground station sees the new mode at once; PX4 reports it with its
+        next 1 Hz HEARTBEAT (docs/STANDIN.md "Calibrated against the real autopilots").
+        """
         for severity, text in self.commander.take_notices():
             self.outbox.statustext(severity, text)
+        mode = self.commander.state.mode
+        if mode is not self._reported_mode:
+            if self._reported_mode is not None and not self.px4:
+                self.outbox.send(self.heartbeat(), None)
+            self._reported_mode = mode
         return result
 
     @property

@@ -37,6 +37,10 @@ EXTENDED_SYS_STATE = 245
 GPS_GLOBAL_ORIGIN = 49
 RAW_IMU = 27
 SCALED_PRESSURE = 29
+# The simulator's true state, as the real SITLs send it on request: ArduPilot SITL's
+# SIM_STATE (libraries/SITL/SITL.cpp), PX4 SIH's HIL_STATE_QUATERNION (its ground truth).
+SIM_STATE = 108
+HIL_STATE_QUATERNION = 115
 
 # Messages whose content is a position (none of them with --no-position).
 POSITION_MESSAGES = frozenset(

@@ -133,3 +133,21 @@ class RateController:
         return (kp[0] * e0 + integral[0] - kd[0] * (rate[0] - prev[0]) / dt,
                 kp[1] * e1 + integral[1] - kd[1] * (rate[1] - prev[1]) / dt,
                 kp[2] * e2 + integral[2] - kd[2] * (rate[2] - prev[2]) / dt)
+
+
+def shape_toward(shaped: Quat, target: Quat, alpha: float, dt: float) -> tuple[Quat, Vec3]:
+    """One step of a first-order attitude shaping: move `shaped` the fraction `alpha` of the
+    way to `target` (about the body-frame error axis, the shorter way) and return it with the
+    body rate of that move (rad/s), the rate a shaped target feeds forward."""
+    err = quat_mul(quat_conj(shaped), target)
+    if err[0] < 0.0:
+        err = (-err[0], -err[1], -err[2], -err[3])
+    vx, vy, vz = err[1], err[2], err[3]
+    s = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if s < 1e-12:
+        return target, (0.0, 0.0, 0.0)
+    angle = 2.0 * math.atan2(s, err[0]) * alpha
+    axis = (vx / s, vy / s, vz / s)
+    moved = quat_normalize(quat_mul(shaped, quat_from_axis_angle(axis, angle)))
+    rate = angle / dt
+    return moved, (axis[0] * rate, axis[1] * rate, axis[2] * rate)

@@ -13,6 +13,7 @@ returns the four motor commands for that step.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -24,6 +25,7 @@ from sim.flight.attitude import (
     limit_tilt,
     quat_normalize,
     quat_to_euler,
+    shape_toward,
 )
 from sim.flight.mixer import QuadXMixer
 from sim.physics.config import FlightControlConfig
@@ -86,6 +88,13 @@ class FlightController:
         self._max_rate_yaw = math.radians(g.max_rate_yaw_deg_s)
         self._tilt_clamp = math.radians(g.max_tilt_deg)
         self._tilt_auto = math.radians(min(limits.max_tilt_deg, g.max_tilt_deg))
+        tc = g.attitude_input_tc_s or 0.0
+        self._shaping_alpha = 1.0 - math.exp(-dt_s / tc) if tc > 0 else 0.0
+        self._q_shaped: tuple[float, float, float, float] | None = None
+        # The drivers set an attitude target once per physics step: a target takes effect
+        # this many calls (steps) after it was given.
+        self._delay_steps = round((g.setpoint_delay_ms or 0.0) * 1e-3 / dt_s)
+        self._pending: deque[tuple] = deque()
         self._outer_every = max(1, round(1.0 / (g.outer_loop_hz * dt_s)))
         self._outer_dt = self._outer_every * dt_s
         self._tick = 0
@@ -123,7 +132,16 @@ class FlightController:
         Attitude given: attitude control, given body rates are a feed-forward. Attitude
         ignored: the body rates are the rate setpoint (zero if also ignored). Thrust ignored:
         the previous collective stays. Tilt is clamped to FlightControlConfig.max_tilt_deg.
+        With a setpoint delay the target given `setpoint_delay_ms` earlier is applied.
         """
+        if self._delay_steps:
+            if self.mode != "attitude":
+                self._pending.clear()
+            self._pending.append((quat_wxyz, thrust_norm, body_rates, ignore_attitude,
+                                  ignore_rates, ignore_thrust))
+            (quat_wxyz, thrust_norm, body_rates, ignore_attitude, ignore_rates,
+             ignore_thrust) = (self._pending.popleft() if len(self._pending) > self._delay_steps
+                               else self._pending[0])
         if not ignore_attitude:
             raw = _finite(quat_wxyz, 4, "attitude quaternion")
             if raw != self._last_raw_q:  # the same setpoint streams in every step
@@ -228,7 +246,11 @@ class FlightController:
                 return [0.0, 0.0, 0.0, 0.0]
         if self._ignore_attitude and self.mode == "attitude":
             rate_sp = self._rate_ff or (0.0, 0.0, 0.0)
+            self._q_shaped = None
+        elif self._shaping_alpha and self.mode == "attitude":
+            rate_sp = self._shaped_rates(q)
         else:
+            self._q_shaped = None
             rate_sp = attitude_error_rates(q, self.q_target, self.gains.attitude_p_roll_pitch,
                                            self.gains.attitude_p_yaw, self._max_rate_rp,
                                            self._max_rate_yaw)
@@ -252,6 +274,20 @@ class FlightController:
         )
         collective = relative_thrust(self.thrust_target, self.curve)
         return self.mixer.mix(collective, torque)
+
+    def _shaped_rates(self, q) -> tuple[float, float, float]:
+        """Rate setpoint toward the shaped attitude target, its own rate fed forward (as
+        ArduPilot's input shaping with ATC_RATE_FF_ENAB): the shaping starts from the
+        attitude the vehicle has when the offboard attitude control begins."""
+        if self._q_shaped is None:
+            self._q_shaped = tuple(q)  # type: ignore[assignment]
+        self._q_shaped, ff = shape_toward(self._q_shaped, self.q_target, self._shaping_alpha,
+                                          self.dt_s)
+        g = self.gains
+        r = attitude_error_rates(q, self._q_shaped, g.attitude_p_roll_pitch, g.attitude_p_yaw,
+                                 self._max_rate_rp, self._max_rate_yaw)
+        extra = self._rate_ff or (0.0, 0.0, 0.0)
+        return (r[0] + ff[0] + extra[0], r[1] + ff[1] + extra[1], r[2] + ff[2] + extra[2])
 
     def _update_land_detector(self, truth: TruthState, v: tuple[float, ...]) -> None:
         dt = self.dt_s

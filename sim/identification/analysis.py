@@ -4,9 +4,9 @@
 What comes out (times on the recorder's clock, so the delays include the loopback link):
 - attitude: each roll/pitch step's fit (`fitting.fit_step` on the true angle) and the delay
   from the first SET_ATTITUDE_TARGET of the step to the vehicle's motion;
-- thrust: the hover thrust of the altitude-held hover, the curve of specific thrust (the true
-  vertical acceleration plus gravity, over the attitude's tilt) against the commanded thrust
-  up to the limit, and the response time to a thrust step (on HIGHRES_IMU's z);
+- thrust: the hover thrust of the altitude-held hover, the curve of specific thrust (HIGHRES_IMU's
+  body z, level) against the commanded thrust up to the limit, and the response time to a
+  thrust step;
 - streams: rate and arrival jitter of each stream the companion uses;
 - modes: seconds from each mode request to the first HEARTBEAT reporting it;
 - hold: the vertical speed in the hold mode with the sticks centred and at minimum throttle;
@@ -58,11 +58,15 @@ class Recording:
                 self.messages[kind].append({**msg, "t": r["t"]})
             sample = truth_from_message(msg)
             if sample is not None:
+                w, x, y, z = sample.quat_wxyz
+                # body z in NED (third column of R): where the thrust axis leans
+                zx, zy, zz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
                 truth.append((r["t"], sample.roll, sample.pitch, sample.alt_m,
-                              sample.climb_m_s))
+                              sample.climb_m_s, sample.north_m_s, sample.east_m_s, zx, zy, zz))
         if len(truth) < 10:
             raise RecordingError("no true state (SIM_STATE / HIL_STATE_QUATERNION) recorded")
-        self.truth = np.array(truth)  # t, roll, pitch, alt, climb
+        # t, roll, pitch, alt, climb, v north, v east, body z in NED (3)
+        self.truth = np.array(truth)
         if not self.sent:
             raise RecordingError("no SET_ATTITUDE_TARGET was sent")
         self.sp = np.array([(r["t"], r["roll"], r["pitch"], r["thrust"]) for r in self.sent])
@@ -76,10 +80,13 @@ class Recording:
         return array[(array[:, 0] >= t0) & (array[:, 0] < t1)]
 
 
-def _climb_accel(truth: np.ndarray) -> np.ndarray:
-    """(t, vertical acceleration up) from the true climb rate, by central differences."""
-    t, climb = truth[:, 0], truth[:, 4]
-    return np.column_stack([t, np.gradient(climb, t)])
+def _body_z_force(rec: Recording) -> np.ndarray:
+    """(t, specific force along body -z, m/s^2) from HIGHRES_IMU: what the thrust does, as
+    the companion's hover estimate feels it (rotor drag included)."""
+    imu = rec.messages["HIGHRES_IMU"]
+    if not imu:
+        raise RecordingError("no HIGHRES_IMU recorded")
+    return np.array([(m["t"], -m["zacc"]) for m in imu])
 
 
 def attitude_steps(rec: Recording) -> dict[str, dict]:
@@ -103,43 +110,38 @@ def attitude_steps(rec: Recording) -> dict[str, dict]:
 
 
 def hover_and_thrust(rec: Recording) -> dict:
-    accel = _climb_accel(rec.truth)
-    points_t, points_a = [], []
+    force = _body_z_force(rec)
+    points: list[tuple[float, float, float]] = []  # thrust, specific force, climb speed
     hover = None
     for name, t0, t1 in rec.segments():
         if name == "hover_probe":
             w = rec.window(rec.sp, t0, t1)
             hover = float(np.mean(w[:, 3]))
-            points_t.append(hover)
-            climb = rec.window(accel, t0, t1)
-            points_a.append(STANDARD_GRAVITY + float(np.mean(climb[:, 1])))
+            points.append((hover, float(np.mean(rec.window(force, t0, t1)[:, 1])),
+                           float(np.mean(rec.window(rec.truth, t0, t1)[:, 4]))))
         elif name.startswith(("thrust_", "brake_")):
             # The last 40 % of the pulse: past the motors' and the loop's response.
             tail0 = t0 + 0.6 * (t1 - t0)
-            a = rec.window(accel, tail0, t1)
+            a = rec.window(force, tail0, t1)
             w = rec.window(rec.sp, t0, t1)
-            if a.size == 0 or w.size == 0:
+            climb = rec.window(rec.truth, tail0, t1)
+            if a.size == 0 or w.size == 0 or climb.size == 0:
                 continue
-            tilt = rec.window(rec.truth, tail0, t1)
-            cos_tilt = float(np.mean(np.cos(tilt[:, 1]) * np.cos(tilt[:, 2])))
-            points_t.append(float(w[0, 3]))
-            points_a.append((STANDARD_GRAVITY + float(np.mean(a[:, 1]))) / cos_tilt)
-    result: dict = {"hover_thrust_held": hover,
-                    "points": [[t, a] for t, a in zip(points_t, points_a, strict=True)]}
+            points.append((float(w[0, 3]), float(np.mean(a[:, 1])),
+                           float(np.mean(climb[:, 4]))))
+    result: dict = {"hover_thrust_held": hover, "points": [list(p) for p in points]}
     try:
-        result["curve"] = fit_thrust_curve(np.array(points_t), np.array(points_a)).as_dict()
+        thrust, accel, climb = (np.array(c) for c in zip(*points, strict=True))
+        result["curve"] = fit_thrust_curve(thrust, accel, climb).as_dict()
     except FitError as exc:
         result["curve_error"] = str(exc)
-    result["response"] = thrust_response(rec)
+    result["response"] = thrust_response(rec, force)
     return result
 
 
-def thrust_response(rec: Recording) -> dict[str, dict]:
+def thrust_response(rec: Recording, imu: np.ndarray) -> dict[str, dict]:
     """Fit the specific force along body z (HIGHRES_IMU zacc) at each thrust pulse."""
-    imu = np.array([(m["t"], -m["zacc"]) for m in rec.messages["HIGHRES_IMU"]])
     out = {}
-    if imu.size == 0:
-        return out
     for name, t0, t1 in rec.segments():
         if not name.startswith("thrust_"):
             continue
@@ -153,6 +155,29 @@ def thrust_response(rec: Recording) -> dict[str, dict]:
         except FitError:
             continue
     return out
+
+
+def horizontal_drag(rec: Recording) -> dict:
+    """The horizontal drag k (1/s) of a_h = g tilt - k v over the attitude steps, where the
+    height is held, so the thrust's horizontal part is g times the thrust axis's lean."""
+    rows = []
+    for name, t0, t1 in rec.segments():
+        if name.startswith(("roll_", "pitch_")):
+            rows.append(rec.window(rec.truth, t0, t1))
+    if not rows:
+        return {}
+    k_num = k_den = 0.0
+    for w in rows:
+        if len(w) < 10:
+            continue
+        t = w[:, 0]
+        for v_col, z_col in ((5, 7), (6, 8)):
+            accel = np.gradient(w[:, v_col], t)
+            thrust_part = -STANDARD_GRAVITY * w[:, z_col] / w[:, 9]
+            # least squares of accel - thrust_part = -k v
+            k_num += float(np.sum((thrust_part - accel) * w[:, v_col]))
+            k_den += float(np.sum(w[:, v_col] ** 2))
+    return {"horizontal_drag_per_s": k_num / k_den} if k_den > 0 else {}
 
 
 def streams(rec: Recording) -> dict[str, dict]:
@@ -218,6 +243,7 @@ def analyse(records: list[dict]) -> dict:
     return {"attitude_steps": attitude_steps(rec), "thrust": hover_and_thrust(rec),
             "streams": streams(rec), "mode_reports": mode_reports(rec),
             "hold": hold_behaviour(rec), "local_origin": local_origin(rec),
+            "drag": horizontal_drag(rec),
             "system": link.get("system")}
 
 

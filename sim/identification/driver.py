@@ -40,6 +40,13 @@ HOLD_KI_1_S3 = 0.6
 G = 9.80665
 
 
+def _plain(value: object) -> object:
+    """JSON for what pymavlink's `to_dict` leaves as bytes (payloads, signatures)."""
+    if isinstance(value, bytes | bytearray):
+        return list(value)
+    raise TypeError(f"cannot record a {type(value).__name__}")
+
+
 class RecorderError(RuntimeError):
     """The SITL did not do what the experiment needs (no link, arming refused, ...)."""
 
@@ -69,7 +76,7 @@ class Recorder:
     def log(self, record: dict) -> None:
         record["t"] = time.monotonic()
         with self._lock:
-            self._file.write(json.dumps(record) + "\n")
+            self._file.write(json.dumps(record, default=_plain) + "\n")
 
     def event(self, event: str, **fields) -> None:
         self.log({"event": event, **fields})

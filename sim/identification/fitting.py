@@ -3,9 +3,10 @@
 - `fit_step`: a first-order-plus-dead-time response y0 + k (1 - exp(-(t - t0 - delay) / tau))
   to a step commanded at t0 (attitude steps, thrust steps), with the 10-90 % rise time and
   the overshoot read off the samples.
-- `fit_thrust_curve`: specific thrust against normalized thrust, a / g = min(c(T), c_max) /
-  c(T_h) with c(u) = f u^2 + (1 - f) u (docs/WIRE.md §2.8), so hover T_h, the curve factor f
-  and where the thrust stops growing (T_max) come out together.
+- `fit_thrust_curve`: specific thrust against normalized thrust, a = g min(c(T), c_max) /
+  c(T_h) - k v with c(u) = f u^2 + (1 - f) u (docs/WIRE.md §2.8) and k the vertical drag on
+  the climb speed v, so hover T_h, the curve factor f, where the thrust stops growing (T_max)
+  and the drag come out together.
 - `stream_timing`: a stream's rate and the jitter of its arrivals.
 - `report_latency`: the time from a request to the first report showing it.
 """
@@ -105,6 +106,7 @@ class ThrustCurveFit:
     curve_factor: float  # f of c(u) = f u^2 + (1 - f) u
     max_effective_thrust: float  # T above which the specific thrust stops growing
     max_accel_m_s2: float  # the specific thrust there (m/s^2)
+    vertical_drag_per_s: float  # k: specific force lost per m/s of climb
     rms_residual_m_s2: float
 
     def as_dict(self) -> dict[str, float]:
@@ -119,29 +121,34 @@ def thrust_curve_model(thrust: np.ndarray, hover: float, f: float, t_max: float,
 
 
 def fit_thrust_curve(thrust: np.ndarray, accel_m_s2: np.ndarray,
+                     climb_m_s: np.ndarray | None = None,
                      g: float = STANDARD_GRAVITY) -> ThrustCurveFit:
-    """Fit hover, curve factor and the effective limit to (thrust, specific thrust) points."""
+    """Fit hover, curve factor, effective limit and (with the climb speeds) the vertical drag
+    to (thrust, specific thrust) points."""
     thrust = np.asarray(thrust, dtype=float)
     accel = np.asarray(accel_m_s2, dtype=float)
-    if thrust.shape != accel.shape or thrust.size < 4:
+    climb = np.zeros_like(thrust) if climb_m_s is None else np.asarray(climb_m_s, dtype=float)
+    if thrust.shape != accel.shape or thrust.shape != climb.shape or thrust.size < 4:
         raise FitError(f"thrust curve needs at least 4 (thrust, accel) points, got {thrust.size}")
     if np.any((thrust <= 0) | (thrust > 1)):
         raise FitError("normalized thrust must be in (0, 1]")
+    drag_hi = 5.0 if climb_m_s is not None else 1e-9
 
     def residual(p: np.ndarray) -> np.ndarray:
-        return thrust_curve_model(thrust, p[0], p[1], p[2], g) - accel
+        return thrust_curve_model(thrust, p[0], p[1], p[2], g) - p[3] * climb - accel
 
     best = None
     for t_max0 in (float(thrust.max()), 0.9, 0.8):
-        p0 = [float(np.interp(g, np.sort(accel), thrust[np.argsort(accel)])), 0.3, t_max0]
+        p0 = [float(np.interp(g, np.sort(accel), thrust[np.argsort(accel)])), 0.3, t_max0, 0.0]
         p0[0] = min(max(p0[0], 0.06), 0.94)
-        sol = least_squares(residual, p0, bounds=([0.05, 0.0, 0.05], [0.95, 1.0, 1.0]))
+        sol = least_squares(residual, p0, bounds=([0.05, 0.0, 0.05, 0.0],
+                                                  [0.95, 1.0, 1.0, drag_hi]))
         if best is None or sol.cost < best.cost:
             best = sol
-    hover, f, t_max = (float(v) for v in best.x)
+    hover, f, t_max, drag = (float(v) for v in best.x)
     a_max = float(thrust_curve_model(np.array([1.0]), hover, f, t_max, g)[0])
     rms = float(np.sqrt(np.mean(best.fun ** 2)))
-    return ThrustCurveFit(hover, f, t_max, a_max, rms)
+    return ThrustCurveFit(hover, f, t_max, a_max, drag, rms)
 
 
 @dataclass(frozen=True)

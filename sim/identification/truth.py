@@ -18,7 +18,8 @@ TRUTH_MESSAGE = {"ardupilot": ("SIM_STATE", 108), "px4": ("HIL_STATE_QUATERNION"
 
 @dataclass(frozen=True)
 class TruthSample:
-    """True attitude (rad), height above mean sea level (m, up) and vertical speed (m/s, up)."""
+    """True attitude (rad), height above mean sea level (m, up), vertical speed (m/s, up) and
+    the horizontal velocity (m/s, north and east)."""
 
     roll: float
     pitch: float
@@ -26,6 +27,8 @@ class TruthSample:
     alt_m: float
     climb_m_s: float
     quat_wxyz: tuple[float, float, float, float]
+    north_m_s: float = 0.0
+    east_m_s: float = 0.0
 
 
 def euler_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
@@ -42,10 +45,10 @@ def truth_from_message(fields: dict) -> TruthSample | None:
     if kind == "SIM_STATE":
         q = (fields["q1"], fields["q2"], fields["q3"], fields["q4"])
         return TruthSample(fields["roll"], fields["pitch"], fields["yaw"], fields["alt"],
-                           -fields["vd"], q)
+                           -fields["vd"], q, fields["vn"], fields["ve"])
     if kind == "HIL_STATE_QUATERNION":
         q = tuple(fields["attitude_quaternion"])
         roll, pitch, yaw = euler_from_quat(*q)
         return TruthSample(roll, pitch, yaw, fields["alt"] * 1e-3, -fields["vz"] * 1e-2,
-                           q)  # type: ignore[arg-type]
+                           q, fields["vx"] * 1e-2, fields["vy"] * 1e-2)  # type: ignore[arg-type]
     return None

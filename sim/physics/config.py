@@ -46,8 +46,12 @@ class PhysicsConfig(Section):
     yaw_moment_per_thrust_m: PositiveFloat = 0.016
     # Rotor (momentum) drag of the in-plane airspeed and axial inflow damping, per second at
     # hover thrust (scales with thrust). None takes VehicleConfig.rotor_drag_per_s.
+    # None: the dialect's calibrated value (sim/config.py DIALECT_CALIBRATION), else
+    # VehicleConfig.rotor_drag_per_s / 0.05 / VehicleConfig.motor_time_constant_ms.
     rotor_drag_per_s: NonNegFloat | None = None
-    vertical_drag_per_s: NonNegFloat = 0.05
+    vertical_drag_per_s: NonNegFloat | None = None
+    # The true motors' first-order lag (the vehicle table holds the companion's belief).
+    motor_time_constant_ms: PositiveFloat | None = None
     # Attitude trim bias: a small tilt of the thrust axis against the body z axis (motor
     # mounting, CG offset), given as the horizontal acceleration it causes in level hover,
     # body x/y (docs/GAINS.md §6.2: 0.01-0.03 m/s^2).
@@ -93,6 +97,13 @@ class FlightControlConfig(Section):
     attitude_p_yaw: PositiveFloat = 2.8
     max_rate_roll_pitch_deg_s: PositiveFloat = 220.0
     max_rate_yaw_deg_s: PositiveFloat = 200.0
+    # Offboard attitude targets reach the attitude loop through a first-order shaping of
+    # this time constant, its rate fed forward (ArduPilot's ATC_INPUT_TC); 0: no shaping.
+    # None: the dialect's calibrated value (sim/config.py DIALECT_CALIBRATION), else 0.
+    attitude_input_tc_s: NonNegFloat | None = None
+    # Offboard attitude targets take effect this long after they arrive (the autopilot's
+    # own pipeline); None: the dialect's calibrated value, else 0.
+    setpoint_delay_ms: NonNegFloat | None = None
     # Hard clamp on any attitude setpoint's tilt (PX4 MPC_TILTMAX_AIR).
     max_tilt_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 45.0
     # Rate PID in angular acceleration per rate error (1/s, 1/s^2, -), times nominal inertia.

@@ -181,7 +181,9 @@ class Multicopter:
         spread = 1.0 + physics.max_thrust_run_std * float(run_rng.standard_normal())
         self._fmax0 = nominal_total_max / 4.0 * physics.max_thrust_scale * spread
         self._sag_per_s = physics.max_thrust_sag_per_min / 60.0
-        self._alpha = 1.0 - math.exp(-self.dt_s / (vehicle.motor_time_constant_ms * 1e-3))
+        motor_tc_ms = (vehicle.motor_time_constant_ms if physics.motor_time_constant_ms is None
+                       else physics.motor_time_constant_ms)
+        self._alpha = 1.0 - math.exp(-self.dt_s / (motor_tc_ms * 1e-3))
         self._k_yaw = physics.yaw_moment_per_thrust_m
         self._arm_xy = vehicle.arm_length_m / math.sqrt(2.0)
         # per motor: (x d, y d, spin k), the factors of its thrust in the body moments
@@ -192,7 +194,8 @@ class Multicopter:
         # Drag coefficients per newton of thrust: at hover thrust (m g) they give
         # a = -drag * v_air.
         self._drag_xy = drag / self.gravity_m_s2
-        self._drag_z = physics.vertical_drag_per_s / self.gravity_m_s2
+        drag_z = 0.05 if physics.vertical_drag_per_s is None else physics.vertical_drag_per_s
+        self._drag_z = drag_z / self.gravity_m_s2
         bx, by = (b / self.gravity_m_s2 for b in physics.trim_bias_m_s2)
         norm = math.sqrt(1.0 + bx * bx + by * by)
         self._thrust_dir = (bx / norm, by / norm, -1.0 / norm)
