@@ -132,16 +132,18 @@ class FlightController:
         Attitude given: attitude control, given body rates are a feed-forward. Attitude
         ignored: the body rates are the rate setpoint (zero if also ignored). Thrust ignored:
         the previous collective stays. Tilt is clamped to FlightControlConfig.max_tilt_deg.
-        With a setpoint delay the target given `setpoint_delay_ms` earlier is applied.
+        With a setpoint delay the attitude (and rates) given `setpoint_delay_ms` earlier are
+        applied, with the thrust given now.
         """
         if self._delay_steps:
+            # the attitude part waits (the collective does not: identified on PX4 SIH, its
+            # thrust answers within 22 ms while its attitude starts moving after 105 ms)
             if self.mode != "attitude":
                 self._pending.clear()
-            self._pending.append((quat_wxyz, thrust_norm, body_rates, ignore_attitude,
-                                  ignore_rates, ignore_thrust))
-            (quat_wxyz, thrust_norm, body_rates, ignore_attitude, ignore_rates,
-             ignore_thrust) = (self._pending.popleft() if len(self._pending) > self._delay_steps
-                               else self._pending[0])
+            self._pending.append((quat_wxyz, body_rates, ignore_attitude, ignore_rates))
+            quat_wxyz, body_rates, ignore_attitude, ignore_rates = (
+                self._pending.popleft() if len(self._pending) > self._delay_steps
+                else self._pending[0])
         if not ignore_attitude:
             raw = _finite(quat_wxyz, 4, "attitude quaternion")
             if raw != self._last_raw_q:  # the same setpoint streams in every step

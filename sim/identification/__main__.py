@@ -21,7 +21,21 @@ def main(argv: list[str] | None = None) -> int:
     ana = sub.add_parser("analyse", help="identify the autopilot from a recording")
     ana.add_argument("recording", type=Path)
     ana.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
+    ovl = sub.add_parser("overlay", help="overlay a real SITL's flight and the stand-in's")
+    ovl.add_argument("--real", type=Path, required=True, help="ibvs demo --autopilot ... output")
+    ovl.add_argument("--standin", type=Path, required=True, help="ibvs demo --dialect ... output")
+    ovl.add_argument("--title", default="real SITL against the stand-in")
+    ovl.add_argument("--out", type=Path, required=True, help="the figure (.png)")
     args = parser.parse_args(argv)
+    if args.action == "overlay":
+        from sim.identification.overlay import OverlayError, draw
+        try:
+            scores = draw(args.real, args.standin, args.out, args.title)
+        except (OSError, OverlayError) as exc:
+            print(f"cannot overlay: {exc}", file=sys.stderr)
+            return 1
+        print(json.dumps(scores, indent=2))
+        return 0 if all(v["within"] for v in scores.values()) else 2
     if args.action == "record":
         from sim.identification.driver import Recorder, RecorderError
         if not 0.05 < args.hover_guess < 0.95:

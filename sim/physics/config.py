@@ -101,8 +101,8 @@ class FlightControlConfig(Section):
     # this time constant, its rate fed forward (ArduPilot's ATC_INPUT_TC); 0: no shaping.
     # None: the dialect's calibrated value (sim/config.py DIALECT_CALIBRATION), else 0.
     attitude_input_tc_s: NonNegFloat | None = None
-    # Offboard attitude targets take effect this long after they arrive (the autopilot's
-    # own pipeline); None: the dialect's calibrated value, else 0.
+    # Offboard attitude targets (not their thrust) take effect this long after they arrive
+    # (the autopilot's own pipeline); None: the dialect's calibrated value, else 0.
     setpoint_delay_ms: NonNegFloat | None = None
     # Hard clamp on any attitude setpoint's tilt (PX4 MPC_TILTMAX_AIR).
     max_tilt_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 45.0
