@@ -25,12 +25,14 @@ def main(argv: list[str] | None = None) -> int:
     ovl.add_argument("--real", type=Path, required=True, help="ibvs demo --autopilot ... output")
     ovl.add_argument("--standin", type=Path, required=True, help="ibvs demo --dialect ... output")
     ovl.add_argument("--title", default="real SITL against the stand-in")
+    ovl.add_argument("--until", type=float, default=None, metavar="S",
+                     help="score both flights again over S seconds from engagement")
     ovl.add_argument("--out", type=Path, required=True, help="the figure (.png)")
     args = parser.parse_args(argv)
     if args.action == "overlay":
         from sim.identification.overlay import OverlayError, draw
         try:
-            scores = draw(args.real, args.standin, args.out, args.title)
+            scores = draw(args.real, args.standin, args.out, args.title, args.until)
         except (OSError, OverlayError) as exc:
             print(f"cannot overlay: {exc}", file=sys.stderr)
             return 1

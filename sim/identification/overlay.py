@@ -3,7 +3,10 @@
 Both flights' folders are `ibvs demo` outputs (`--autopilot ardupilot-sitl|px4-sitl` and the
 stand-in's `--dialect`): their truth/truth.csv (the simulator's true state on both sides)
 and summary.json (the scores and the engagement time). Time is counted from each flight's
-engagement. `compare_scores` is pure; `draw` writes the figure (matplotlib, Agg).
+engagement. The thrust is the one the companion commanded (its flight log's steps). With
+`until_s` both flights are scored again (`sim.scoring.score`) over the same window from
+engagement, for a real-time SITL flight whose end the host's load disturbed.
+`compare_scores` is pure; `draw` writes the figure (matplotlib, Agg).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import math
 from pathlib import Path
 
 import numpy as np
+
+from sim.scoring import score
 
 # The fidelity the stand-in is held to (docs/STANDIN.md "Calibrated against the real
 # autopilots"): the two flights' scores may differ by at most this much.
@@ -56,8 +61,28 @@ def load_flight(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
         return np.array([float(r[name]) if r.get(name) not in (None, "") else math.nan
                          for r in rows])
 
-    names = ("t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz", "sp_thrust")
-    return summary, {n: column(n) for n in names if n in rows[0]}
+    names = ("t_s", "x_m", "y_m", "z_m", "qw", "qx", "qy", "qz")
+    truth = {n: column(n) for n in names}
+    steps = []
+    for log in sorted((folder / "companion").glob("flight-*.jsonl")):
+        with log.open() as f:
+            for line in f:
+                if '"kind":"step"' in line:
+                    rec = json.loads(line)
+                    if rec.get("thrust") is not None:
+                        steps.append((rec["t"], rec["thrust"]))
+    truth["thrust_t_s"], truth["thrust"] = (np.array(c) for c in zip(*steps, strict=True)) \
+        if steps else (np.array([]), np.array([]))
+    return summary, truth
+
+
+def rescore(summary: dict, truth: dict[str, np.ndarray], until_s: float,
+            goal: tuple[float, float, float]) -> dict:
+    """The flight's scores over [engagement, engagement + until_s] from its truth."""
+    t = truth["t_s"] - summary["engaged_at_s"]
+    sel = (t >= 0.0) & (t <= until_s)
+    position = np.column_stack([truth["x_m"], truth["y_m"], truth["z_m"]])[sel]
+    return score(t[sel], position, np.array(goal))
 
 
 def euler_deg(truth: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +92,9 @@ def euler_deg(truth: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return roll, pitch
 
 
-def draw(real_dir: Path, standin_dir: Path, out_png: Path, title: str) -> dict[str, dict]:
+def draw(real_dir: Path, standin_dir: Path, out_png: Path, title: str,
+         until_s: float | None = None,
+         goal: tuple[float, float, float] = (0.0, 0.0, -1.0)) -> dict[str, dict]:
     """The overlay figure (position, attitude, thrust against time since engagement) and the
     score comparison, which is also returned."""
     import matplotlib
@@ -83,7 +110,9 @@ def draw(real_dir: Path, standin_dir: Path, out_png: Path, title: str) -> dict[s
         if t0 is None:
             raise OverlayError(f"{label}: its summary.json has no engaged_at_s")
         t = truth["t_s"] - t0
-        window = (t >= -1.0) & (t <= float(summary.get("scored_until_s", t[-1] + t0)) - t0)
+        end = float(summary.get("scored_until_s", t[-1] + t0)) - t0
+        end = end if until_s is None else min(end, until_s)
+        window = (t >= -1.0) & (t <= end)
         ls = styles[label]
         for name, colour in (("x_m", "C0"), ("y_m", "C1"), ("z_m", "C2")):
             axes[0].plot(t[window], truth[name][window], ls, color=colour,
@@ -91,9 +120,10 @@ def draw(real_dir: Path, standin_dir: Path, out_png: Path, title: str) -> dict[s
         roll, pitch = euler_deg(truth)
         axes[1].plot(t[window], roll[window], ls, color="C3", label=f"roll {label}")
         axes[1].plot(t[window], pitch[window], ls, color="C4", label=f"pitch {label}")
-        if "sp_thrust" in truth:
-            axes[2].plot(t[window], truth["sp_thrust"][window], ls, color="C5",
-                         label=f"commanded thrust {label}")
+        tt = truth["thrust_t_s"] - t0
+        keep = (tt >= -1.0) & (tt <= end)
+        axes[2].plot(tt[keep], truth["thrust"][keep], ls, color="C5",
+                     label=f"commanded thrust {label}")
     axes[0].set_ylabel("position (m, NED, pattern frame)")
     axes[1].set_ylabel("attitude (deg)")
     axes[2].set_ylabel("normalized thrust")
@@ -101,7 +131,11 @@ def draw(real_dir: Path, standin_dir: Path, out_png: Path, title: str) -> dict[s
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, ncol=3)
-    scores = compare_scores(flights["real SITL"][0], flights["stand-in"][0])
+    if until_s is None:
+        real, standin = flights["real SITL"][0], flights["stand-in"][0]
+    else:
+        real, standin = (rescore(*flights[k], until_s, goal) for k in ("real SITL", "stand-in"))
+    scores = compare_scores(real, standin)
     lines = [f"{k}: real {v['real']:.4g}, stand-in {v['standin']:.4g}"
              if v["real"] is not None and v["standin"] is not None else f"{k}: missing"
              for k, v in scores.items()]
