@@ -179,3 +179,16 @@ def test_analysis_identifies_a_synthetic_attitude_lag():
 def test_analysis_refuses_a_recording_without_truth():
     with pytest.raises(RecordingError, match="true state"):
         analyse([{"event": "link", "t": 0.0}])
+
+
+def test_score_comparison_holds_each_score_to_its_tolerance():
+    from sim.identification.overlay import compare_scores
+
+    real = {"settling_time_s": 4.0, "overshoot_xy_percent": 1.0, "final_position_error_m": 0.010}
+    close = {"settling_time_s": 4.4, "overshoot_xy_percent": 3.9, "final_position_error_m": 0.014}
+    far = {"settling_time_s": 4.6, "overshoot_xy_percent": 4.1, "final_position_error_m": 0.016}
+    assert all(v["within"] for v in compare_scores(real, close).values())
+    assert not any(v["within"] for v in compare_scores(real, far).values())
+    # a flight that never settled cannot be within
+    assert not compare_scores(real, {**close, "settling_time_s": None})["settling_time_s"][
+        "within"]
