@@ -237,7 +237,12 @@ class Recorder:
     def run(self, hover_guess: float) -> None:
         self._t0 = time.monotonic()
         self.start()
+        deadline = time.monotonic() + 30.0
         while self.truth is None or self.heartbeat is None:
+            if time.monotonic() > deadline or not self._reader.is_alive():
+                raise RecorderError("no true state (SIM_STATE / HIL_STATE_QUATERNION) within "
+                                    "30 s: is this a SITL, and does it answer "
+                                    "SET_MESSAGE_INTERVAL?")
             time.sleep(0.1)
         time.sleep(2.0)
         ground_alt = self.truth.alt_m
