@@ -332,14 +332,14 @@ class SimConfig(Section):
 DIALECT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
     # ArduCopter 4.7.0-dev SITL, quad, Tools/autotest/default_params/copter.parm
     Dialect.ARDUPILOT: {
-        "flight_control": {"attitude_input_tc_s": 0.21, "setpoint_delay_ms": 5.0},
+        "flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0},
         "physics": {"motor_time_constant_ms": 8.0, "vertical_drag_per_s": 0.46,
                     "rotor_drag_per_s": 0.25},
     },
     # PX4 SIH, airframe 10040_sihsim_quadx
     Dialect.PX4: {
-        "flight_control": {"attitude_input_tc_s": 0.25, "setpoint_delay_ms": 35.0},
-        "physics": {"motor_time_constant_ms": 60.0, "vertical_drag_per_s": 1.0,
+        "flight_control": {"attitude_input_tc_s": 0.28, "setpoint_delay_ms": 50.0},
+        "physics": {"motor_time_constant_ms": 45.0, "vertical_drag_per_s": 1.0,
                     "rotor_drag_per_s": 1.0},
     },
 }

@@ -28,7 +28,26 @@ def main(argv: list[str] | None = None) -> int:
     ovl.add_argument("--until", type=float, default=None, metavar="S",
                      help="score both flights again over S seconds from engagement")
     ovl.add_argument("--out", type=Path, required=True, help="the figure (.png)")
+    fig = sub.add_parser("figure", help="a recording's responses against the stand-in's")
+    fig.add_argument("recording", type=Path)
+    fig.add_argument("--dialect", choices=("ardupilot", "px4"), required=True)
+    fig.add_argument("--title", default="real SITL against the stand-in")
+    fig.add_argument("--out", type=Path, required=True, help="the figure (.png)")
     args = parser.parse_args(argv)
+    if args.action == "figure":
+        from companion.dialect import Dialect
+        from sim.config import load_sim_config
+        from sim.identification.analysis import RecordingError
+        from sim.identification.response_figure import dialect_config
+        from sim.identification.response_figure import draw as draw_responses
+        try:
+            cfg = dialect_config(load_sim_config(), Dialect(args.dialect))
+            draw_responses(args.recording, cfg, args.out, args.title)
+        except (OSError, ValueError, RecordingError) as exc:
+            print(f"cannot draw {args.recording}: {exc}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.out}")
+        return 0
     if args.action == "overlay":
         from sim.identification.overlay import OverlayError, draw
         try:

@@ -41,8 +41,22 @@ def _fly(quad: SimulatedQuad, seconds: float, q, thrust: float, column, out: lis
             out.append((quad.t_s, column(truth)))
 
 
+def attitude_step_trace(cfg: SimConfig, amplitude_deg: float = 10.0,
+                        axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(t from the step, fraction of the step) of a roll (axis 0) or pitch (1) step."""
+    t, y, t_step = _attitude_samples(cfg, amplitude_deg, axis)
+    y0 = float(np.mean(y[t < t_step]))
+    return t - t_step, (y - y0) / (math.radians(amplitude_deg) - y0)
+
+
 def attitude_step(cfg: SimConfig, amplitude_deg: float = 10.0, axis: int = 0) -> StepFit:
     """A roll (axis 0) or pitch (1) step from level hover, fitted on the true angle."""
+    t, y, t_step = _attitude_samples(cfg, amplitude_deg, axis)
+    return fit_step(t, y, t_step)
+
+
+def _attitude_samples(cfg: SimConfig, amplitude_deg: float,
+                      axis: int) -> tuple[np.ndarray, np.ndarray, float]:
     quad = _quad(cfg)
     hover = quad.true_hover_thrust()
     level = (1.0, 0.0, 0.0, 0.0)
@@ -62,7 +76,7 @@ def attitude_step(cfg: SimConfig, amplitude_deg: float = 10.0, axis: int = 0) ->
     _fly(quad, 1.5, tilted, hover / math.cos(math.radians(amplitude_deg)), angle, samples)
     t, y = np.array(samples).T
     keep = t >= t_step - 0.3
-    return fit_step(t[keep], y[keep], t_step)
+    return t[keep], y[keep], t_step
 
 
 def thrust_step(cfg: SimConfig, thrust: float) -> StepFit:
