@@ -137,7 +137,11 @@ _PAPER_DISCS = [
 PAPER_LIKE = {
     "vehicle": {"rotor_drag_per_s": 0.0},
     "physics": {"rotor_drag_per_s": 0.0, "vertical_drag_per_s": 0.0, "max_thrust_scale": 1.0,
-                "max_thrust_run_std": 0.0, "trim_bias_m_s2": [0.0, 0.0]},
+                "max_thrust_run_std": 0.0, "trim_bias_m_s2": [0.0, 0.0],
+                # the vehicle table's motors, not a real autopilot's SITL (docs/STANDIN.md)
+                "motor_time_constant_ms": 30.0},
+    # nor its attitude pipeline: the setpoint's attitude at once, unshaped
+    "flight_control": {"attitude_input_tc_s": 0.0, "setpoint_delay_ms": 0.0},
     # the paper's ideal camera: no sensor noise, and the rendered pixels themselves (no JPEG)
     "frames": {"noise_std": 0.0, "encoding": "raw"},
     "targets": {"blobs": _PAPER_DISCS},
