@@ -326,33 +326,44 @@ class SimConfig(Section):
     signing: SigningConfig = Field(default_factory=SigningConfig)
 
 
-# What the stand-in's vehicle and inner loops do per dialect where a key is left unset
-# (None), identified against each real autopilot's SITL with `python -m sim.identification`
-# (docs/STANDIN.md "Calibrated against the real autopilots": the source of each value).
-DIALECT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
-    # ArduCopter 4.7.0-dev SITL, quad, Tools/autotest/default_params/copter.parm
-    Dialect.ARDUPILOT: {
-        "flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0},
-        "physics": {"motor_time_constant_ms": 8.0, "vertical_drag_per_s": 0.46,
-                    "rotor_drag_per_s": 0.25},
-    },
+# What each autopilot's inner loops do where a key is left unset (None), identified against
+# its SITL with `python -m sim.identification` (docs/STANDIN.md "Calibrated against the real
+# autopilots": the source of each value). Always applied: it is the autopilot's behaviour.
+AUTOPILOT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
+    # ArduCopter 4.7.0-dev SITL, Tools/autotest/default_params/copter.parm
+    Dialect.ARDUPILOT: {"flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0}},
+    # PX4 SIH, the PX4 tree of docs/SITL.md
+    Dialect.PX4: {"flight_control": {"attitude_input_tc_s": 0.28, "setpoint_delay_ms": 50.0}},
+}
+
+# The airframe each SITL simulates (its motors and drag), applied only with
+# `[physics] airframe = "sitl"`: to compare the stand-in with that SITL flight for flight. The
+# default airframe is the stand-in's own vehicle (configs/vehicle_default.toml): a SITL's
+# airframe is a simulator's model, not the vehicle the companion flies (PX4 SIH's 1.0 /s of
+# drag is four times a real quad's rotor drag).
+SITL_AIRFRAME: dict[Dialect, dict[str, dict[str, float]]] = {
+    # ArduCopter SITL, --model quad
+    Dialect.ARDUPILOT: {"physics": {"motor_time_constant_ms": 8.0, "vertical_drag_per_s": 0.46,
+                                    "rotor_drag_per_s": 0.25}},
     # PX4 SIH, airframe 10040_sihsim_quadx
-    Dialect.PX4: {
-        "flight_control": {"attitude_input_tc_s": 0.28, "setpoint_delay_ms": 50.0},
-        "physics": {"motor_time_constant_ms": 45.0, "vertical_drag_per_s": 1.0,
-                    "rotor_drag_per_s": 1.0},
-    },
+    Dialect.PX4: {"physics": {"motor_time_constant_ms": 45.0, "vertical_drag_per_s": 1.0,
+                              "rotor_drag_per_s": 1.0}},
 }
 
 
 def calibrated(cfg: SimConfig) -> SimConfig:
-    """`cfg` with every calibrated key left unset filled from its dialect's calibration."""
+    """`cfg` with every calibrated key left unset filled: its autopilot's inner loops, and
+    with `physics.airframe = "sitl"` its SITL's airframe."""
+    tables = [AUTOPILOT_CALIBRATION[cfg.autopilot.dialect]]
+    if cfg.physics.airframe == "sitl":
+        tables.append(SITL_AIRFRAME[cfg.autopilot.dialect])
     changes = {}
-    for section, values in DIALECT_CALIBRATION[cfg.autopilot.dialect].items():
-        table = getattr(cfg, section)
-        unset = {k: v for k, v in values.items() if getattr(table, k) is None}
-        if unset:
-            changes[section] = table.model_copy(update=unset)
+    for calibration in tables:
+        for section, values in calibration.items():
+            table = changes.get(section, getattr(cfg, section))
+            unset = {k: v for k, v in values.items() if getattr(table, k) is None}
+            if unset:
+                changes[section] = table.model_copy(update=unset)
     return cfg.model_copy(update=changes) if changes else cfg
 
 

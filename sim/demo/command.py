@@ -55,7 +55,7 @@ SUMMARY_ROWS = [
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from sim.demo.spec import AUTOPILOTS, CAMERAS
+    from sim.demo.spec import AIRFRAMES, AUTOPILOTS, CAMERAS
 
     parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
                         help="the stand-in's autopilot personality (default px4)")
@@ -85,6 +85,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "shutter, lens and sensor defects, a textured floor with "
                              "look-alikes, MJPEG) or ideal (sensor noise only, raw frames); "
                              "docs/CAMERA.md")
+    parser.add_argument("--airframe", choices=AIRFRAMES, default="standin",
+                        help="the stand-in's vehicle: its own (default, configs/vehicle_default.toml) "
+                             "or the airframe the dialect's SITL simulates (motors, drag), to "
+                             "compare with that SITL flight for flight (docs/STANDIN.md)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random draw")
     parser.add_argument("--randomize", action="store_true",
                         help="fly the randomized scenario of this seed (start, dhat(0), mass, "
@@ -146,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     options = {"realtime": args.realtime, "sim_limit_s": args.sim_limit,
                "wall_limit_s": args.wall_limit,
                "signing_passphrase": secrets.token_hex(16) if args.signing else "",
-               "camera": args.camera,
+               "camera": args.camera, "airframe": args.airframe,
                "envelope": envelope,
                "say": lambda text: console.print(f"[dim]demo[/dim] {text}", markup=True,
                                                  soft_wrap=True)}

@@ -55,6 +55,8 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
         tables["service"].update(signing_passphrase=spec.signing_passphrase,
                                  signing_state_file=str(out_dir / "companion" / "signing.json"))
     camera_tables = IDEAL_CAMERA_TABLES if spec.camera == "ideal" else {}
+    if spec.airframe != "standin":
+        camera_tables = {**camera_tables, "physics": {"airframe": spec.airframe}}
     for name, values in [*camera_tables.items(), *spec.tables.items()]:
         base = tables
         for part in name.split("."):

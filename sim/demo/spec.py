@@ -18,6 +18,7 @@ START_NED_M = (2.0, 1.5, -3.0)
 # sent as MJPEG) or the ideal one (no defects but the sensor noise, raw frames), for tests
 # of what the camera does not touch (docs/CAMERA.md).
 CAMERAS = ("realistic", "ideal")
+AIRFRAMES = ("standin", "sitl")
 IDEAL_CAMERA_TABLES = {"camera_realism": {"enabled": False}, "frames": {"encoding": "raw"}}
 GAINS_FILES = {"tuned": CONFIG_DIR / "gains_tuned.toml", "paper": CONFIG_DIR / "gains_paper.toml",
                "unshaped": CONFIG_DIR / "gains_unshaped.toml"}
@@ -67,6 +68,9 @@ class FlightSpec:
     sitl_defaults: Path | None = None
     gains: str = "tuned"  # "tuned", "paper" or a TOML file with a [gains] table
     camera: str = "realistic"  # one of CAMERAS
+    # The stand-in's airframe: its own vehicle, or the dialect's SITL's (sim/config.py
+    # SITL_AIRFRAME), to compare a flight with that SITL's (docs/STANDIN.md)
+    airframe: str = "standin"
     seed: int = 0
     realtime: bool = False
     out_dir: Path = Path("out/demo")
@@ -125,6 +129,9 @@ class FlightSpec:
                              f"{self.autopilot!r}")
         if self.camera not in CAMERAS:
             raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {self.camera!r}")
+        if self.airframe not in AIRFRAMES:
+            raise ValueError(f"airframe must be one of {', '.join(AIRFRAMES)}, got "
+                             f"{self.airframe!r}")
         start = tuple(self.start_ned_m)
         if len(start) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v)
                                       for v in start):

@@ -69,7 +69,8 @@ def draw(recording: Path, cfg: SimConfig, out_png: Path, title: str) -> None:
                     label=f"fit: hover {curve['hover_thrust']:.3f}, limit "
                           f"{curve['max_effective_thrust']:.2f}, drag "
                           f"{curve['vertical_drag_per_s']:.2f}/s (at zero climb)")
-    cal = calibrated(cfg)
+    cal = calibrated(cfg.model_copy(update={
+        "physics": cfg.physics.model_copy(update={"airframe": "sitl"})}))
     hover = cal.vehicle.hover_thrust / cal.physics.max_thrust_scale
     ax_thr.plot(grid, STANDARD_GRAVITY * grid / hover, "--", color="C3",
                 label=f"stand-in: true hover {hover:.3f}, linear to 1.0")

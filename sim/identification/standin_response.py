@@ -22,7 +22,9 @@ SAMPLE_EVERY_S = 0.01
 
 
 def _quad(cfg: SimConfig) -> SimulatedQuad:
-    cfg = calibrated(cfg)
+    # the stand-in as it stands in for the SITL: the autopilot's loops and its airframe
+    cfg = calibrated(cfg.model_copy(update={
+        "physics": cfg.physics.model_copy(update={"airframe": "sitl"})}))
     # No IMU noise, vibration, gusts or trim: the responses alone (the recorder averages
     # over several steps for the same reason).
     quiet = cfg.physics.model_copy(update={

@@ -8,7 +8,7 @@ own limits, like PX4's MC_* / MPC_* parameters. Units live in key names; degrees
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
@@ -46,12 +46,15 @@ class PhysicsConfig(Section):
     yaw_moment_per_thrust_m: PositiveFloat = 0.016
     # Rotor (momentum) drag of the in-plane airspeed and axial inflow damping, per second at
     # hover thrust (scales with thrust). None takes VehicleConfig.rotor_drag_per_s.
-    # None: the dialect's calibrated value (sim/config.py DIALECT_CALIBRATION), else
-    # VehicleConfig.rotor_drag_per_s / 0.05 / VehicleConfig.motor_time_constant_ms.
+    # None: with `airframe = "sitl"` the dialect's SITL airframe (sim/config.py SITL_AIRFRAME),
+    # else VehicleConfig.rotor_drag_per_s / 0.05 / VehicleConfig.motor_time_constant_ms.
     rotor_drag_per_s: NonNegFloat | None = None
     vertical_drag_per_s: NonNegFloat | None = None
     # The true motors' first-order lag (the vehicle table holds the companion's belief).
     motor_time_constant_ms: PositiveFloat | None = None
+    # "standin": the vehicle of the [vehicle] table; "sitl": the airframe the dialect's SITL
+    # simulates (PX4 SIH's quad, ArduCopter SITL's), for flight-for-flight comparisons.
+    airframe: Literal["standin", "sitl"] = "standin"
     # Attitude trim bias: a small tilt of the thrust axis against the body z axis (motor
     # mounting, CG offset), given as the horizontal acceleration it causes in level hover,
     # body x/y (docs/GAINS.md §6.2: 0.01-0.03 m/s^2).
@@ -99,7 +102,7 @@ class FlightControlConfig(Section):
     max_rate_yaw_deg_s: PositiveFloat = 200.0
     # Offboard attitude targets reach the attitude loop through a first-order shaping of
     # this time constant, its rate fed forward (ArduPilot's ATC_INPUT_TC); 0: no shaping.
-    # None: the dialect's calibrated value (sim/config.py DIALECT_CALIBRATION), else 0.
+    # None: the dialect's calibrated value (sim/config.py AUTOPILOT_CALIBRATION), else 0.
     attitude_input_tc_s: NonNegFloat | None = None
     # Offboard attitude targets (not their thrust) take effect this long after they arrive
     # (the autopilot's own pipeline); None: the dialect's calibrated value, else 0.

@@ -1,4 +1,4 @@
-"""The stand-in calibrated per dialect (sim/config.py DIALECT_CALIBRATION, docs/STANDIN.md
+"""The stand-in calibrated per dialect (sim/config.py AUTOPILOT_CALIBRATION and SITL_AIRFRAME, docs/STANDIN.md
 "Calibrated against the real autopilots"): its own step responses reproduce what was
 identified on each real SITL, explicit settings win over the calibration, and ArduPilot's
 mode changes are reported at once."""
@@ -12,7 +12,13 @@ from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot import mavconst as mav
 from sim.autopilot.core import Autopilot, AutopilotSettings
-from sim.config import DIALECT_CALIBRATION, SimConfig, calibrated, load_sim_config
+from sim.config import (
+    AUTOPILOT_CALIBRATION,
+    SITL_AIRFRAME,
+    SimConfig,
+    calibrated,
+    load_sim_config,
+)
 from sim.identification.standin_response import attitude_step, thrust_step
 
 # Identified on the real SITLs with `python -m sim.identification` (docs/STANDIN.md, the
@@ -24,9 +30,11 @@ IDENTIFIED = {
 }
 
 
-def config(dialect: Dialect, **flight_control) -> SimConfig:
+def config(dialect: Dialect, airframe: str = "sitl", **flight_control) -> SimConfig:
+    """The stand-in as it stands in for that dialect's SITL (its airframe too, by default)."""
     cfg = load_sim_config()
-    update = {"autopilot": cfg.autopilot.model_copy(update={"dialect": dialect})}
+    update = {"autopilot": cfg.autopilot.model_copy(update={"dialect": dialect}),
+              "physics": cfg.physics.model_copy(update={"airframe": airframe})}
     if flight_control:
         update["flight_control"] = cfg.flight_control.model_copy(update=flight_control)
     return cfg.model_copy(update=update)
@@ -58,13 +66,26 @@ def test_calibration_fills_only_what_is_unset():
     cfg = config(Dialect.PX4, attitude_input_tc_s=0.0)
     out = calibrated(cfg)
     assert out.flight_control.attitude_input_tc_s == 0.0  # given: kept
-    px4 = DIALECT_CALIBRATION[Dialect.PX4]
+    px4 = AUTOPILOT_CALIBRATION[Dialect.PX4]
     assert out.flight_control.setpoint_delay_ms == px4["flight_control"]["setpoint_delay_ms"]
-    assert out.physics.rotor_drag_per_s == px4["physics"]["rotor_drag_per_s"]
+    assert out.physics.rotor_drag_per_s == SITL_AIRFRAME[Dialect.PX4]["physics"]["rotor_drag_per_s"]
     ap = calibrated(config(Dialect.ARDUPILOT))
-    assert ap.physics.vertical_drag_per_s == DIALECT_CALIBRATION[Dialect.ARDUPILOT][
+    assert ap.physics.vertical_drag_per_s == SITL_AIRFRAME[Dialect.ARDUPILOT][
         "physics"]["vertical_drag_per_s"]
     assert calibrated(out) == out  # nothing left to fill
+
+
+def test_the_default_airframe_is_the_standins_own_vehicle_with_the_autopilots_loops():
+    """Without `airframe = "sitl"` only the autopilot's behaviour is calibrated: the motors and
+    drag stay the [vehicle] table's (a SITL's airframe is its simulator's model)."""
+    for dialect in (Dialect.PX4, Dialect.ARDUPILOT):
+        out = calibrated(config(dialect, airframe="standin"))
+        loops = AUTOPILOT_CALIBRATION[dialect]["flight_control"]
+        assert out.flight_control.attitude_input_tc_s == loops["attitude_input_tc_s"]
+        assert out.flight_control.setpoint_delay_ms == loops["setpoint_delay_ms"]
+        assert out.physics.rotor_drag_per_s is None  # -> VehicleConfig.rotor_drag_per_s
+        assert out.physics.vertical_drag_per_s is None
+        assert out.physics.motor_time_constant_ms is None
 
 
 class _Idle:
