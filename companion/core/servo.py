@@ -22,7 +22,8 @@ Inputs:
 - `SetpointTick` (>= 20 Hz and >= the camera rate): dhat and rhohat integrated with the
   latest frame's W, eta and U held; the held thrust vector re-sent (the attitude re-derived)
   through the tilt/thrust rate limiter; or the neutral / failsafe setpoint (level, the
-  thrust braking the tick's measured climb rate: `braking_thrust`).
+  thrust braking the tick's measured climb rate: `braking_thrust`); or the hold's (brake,
+  then hold where the vehicle stopped, from the tick's local position: `hold.py`).
 - `ImuSample` (the IMU's specific force and attitude): the input-gain identification's
   samples, and the flow filter's prediction (`flow_estimator = "imu"`).
 - `Engage`: start the servo (dhat and rhohat from their configured start).
@@ -42,6 +43,7 @@ import numpy as np
 
 from companion.core import features as feat
 from companion.core import flow_estimator as imu_flow
+from companion.core import hold as hold_loop
 from companion.core import input_gain as gain_id
 from companion.core import integral_action, law
 from companion.core import reference as ref
@@ -72,6 +74,7 @@ class SetpointMode(str, Enum):
     NEUTRAL = "neutral"  # level at the current yaw: 0 thrust on the ground, hover in the air
     CONTROL = "control"  # the servo's command
     FAILSAFE_LEVEL = "failsafe_level"  # level at the yaw reference, braking thrust
+    HOLD = "hold"  # the companion's closed-loop hold (companion/core/hold.py)
 
 
 # ------------------------------------------------------------------------------- inputs
@@ -96,6 +99,7 @@ class SetpointTick:
     hover_thrust: float
     current_yaw: float  # rad, of the newest attitude sample (0 without one)
     climb_rate_m_s: float | None = None  # up, measured (LOCAL_POSITION_NED); None: unknown
+    position: hold_loop.LocalPosition | None = None  # fresh LOCAL_POSITION_NED; None: unknown
 
 
 @dataclass(frozen=True)
@@ -149,6 +153,7 @@ class ServoState:
     plan: ref.ApproachPlan | None = None  # the approach reference, from the first engaged frame
     integral_A: np.ndarray = field(default_factory=lambda: np.zeros(3))  # integral action's z_A
     flow_filter: imu_flow.FlowFilterState | None = None  # flow_estimator "imu" only
+    hold: hold_loop.HoldState | None = None  # while the ticks hold (SetpointMode.HOLD)
 
 
 @dataclass(frozen=True)
@@ -204,6 +209,7 @@ class ServoTask:
     integral: integral_action.IntegralParams | None = None
     flow_estimator: str = "differenced"  # `FLOW_ESTIMATORS`
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
+    hold: hold_loop.HoldParams = hold_loop.HoldParams()
 
     def __post_init__(self) -> None:
         check_flow_form(self.flow)
@@ -424,31 +430,38 @@ class ServoTask:
         t_s, hover_u = x.t_s, x.hover_thrust
         dt = 0.0 if state.last_tick_t is None else max(0.0, t_s - state.last_tick_t)
         if x.mode == SetpointMode.NONE:
-            return replace(state, last_tick_t=t_s, last_command=None), TickOutcome(None)
+            return replace(state, last_tick_t=t_s, last_command=None, hold=None), TickOutcome(None)
         fault, limits = None, self.limits
         adaptive, t_integrated, yaw_ref = state.adaptive, state.t_integrated, state.yaw_ref
-        integral_A = state.integral_A
-        if x.mode == SetpointMode.CONTROL:
+        integral_A, held = state.integral_A, None
+        if x.mode == SetpointMode.HOLD and x.position is not None and x.position.is_finite():
+            if state.hold is None:  # a new hold keeps the heading it starts with
+                yaw_ref = self._heading(x)
+            held, desired = hold_loop.command(state.hold, self.hold, x.position, t_s, yaw_ref,
+                                              self.mass_kg, hover_u, limits)
+        elif x.mode == SetpointMode.CONTROL:
             t_integrated, adaptive, integral_A, fault = self._integrate(state, t_s)
-            if state.held_thrust_ned is None:
-                desired = level_command(yaw_ref, hover_u)  # no frame yet since engaging
-            else:
-                desired = self._held_command(state, hover_u)
+            desired = (level_command(yaw_ref, hover_u) if state.held_thrust_ned is None
+                       else self._held_command(state, hover_u))  # level: no frame yet
         elif x.mode == SetpointMode.FAILSAFE_LEVEL:
             desired = level_command(yaw_ref, braking_thrust(hover_u, x.climb_rate_m_s,
                                                             self.limits))
             limits = replace(limits, max_thrust_rate_per_s=max(
                 limits.max_thrust_rate_per_s, FAILSAFE_THRUST_RATE_PER_S))
-        else:  # neutral: level, the current yaw, 0 on the ground and hover in the air
-            yaw_ref = x.current_yaw if self.yaw_mode == "hold" else self.yaw_rad
+        else:  # neutral (or a hold without a position): level, 0 on the ground, hover above
+            yaw_ref = self._heading(x)
             desired = level_command(yaw_ref, hover_u if x.landed is False else 0.0)
         cmd = rate_limit(state.last_command, desired, dt, self.mass_kg, hover_u, limits)
         if not (np.all(np.isfinite(cmd.q_wxyz)) and math.isfinite(cmd.thrust)):
             fault = ServoFault(FaultKind.NON_FINITE_SETPOINT, "non-finite setpoint")
             cmd = level_command(yaw_ref, hover_u)
         state = replace(state, last_tick_t=t_s, t_integrated=t_integrated, adaptive=adaptive,
-                        yaw_ref=yaw_ref, last_command=cmd, integral_A=integral_A)
+                        yaw_ref=yaw_ref, last_command=cmd, integral_A=integral_A, hold=held)
         return state, TickOutcome(cmd, fault)
+
+    def _heading(self, x: SetpointTick) -> float:
+        """The yaw a neutral or a new hold setpoint flies: the current one, or the fixed."""
+        return x.current_yaw if self.yaw_mode == "hold" else self.yaw_rad
 
     def _integrate(self, state: ServoState, t_s: float
                    ) -> tuple[float, law.AdaptiveState, np.ndarray, ServoFault | None]:

@@ -212,6 +212,27 @@ _ALIASES: dict[Dialect, dict[str, str]] = {Dialect.PX4: _PX4_ALIASES,
 ATTITUDE_CONTROL_MODE: dict[Dialect, str] = {Dialect.PX4: "offboard",
                                              Dialect.ARDUPILOT: "guided_nogps"}
 
+# What a failsafe asks for, per `[service] failsafe_action` and dialect (docs/SAFETY.md 13):
+# modes that hold or land whatever the sticks are doing. ArduPilot's LOITER reads the
+# throttle stick as a climb-rate demand (at minimum it descends at full rate into the
+# ground); BRAKE reads no stick at all, stops and holds position and altitude. PX4's
+# AUTO.LOITER holds whatever the sticks' positions; moving them (COM_RC_OVERRIDE) hands the
+# vehicle to the pilot in POSCTL. LAND reads no throttle on either.
+FAILSAFE_MODES: dict[tuple[str, Dialect], str] = {
+    ("hold", Dialect.PX4): "hold",
+    ("hold", Dialect.ARDUPILOT): "brake",
+    ("land", Dialect.PX4): "land",
+    ("land", Dialect.ARDUPILOT): "land",
+}
+
+
+def failsafe_mode(dialect: Dialect, action: str) -> str:
+    """The canonical mode name a failsafe `action` ("hold" or "land") asks `dialect` for."""
+    try:
+        return FAILSAFE_MODES[(action, check_dialect(dialect))]
+    except KeyError:
+        raise ModeError(f"unknown failsafe action {action!r}; expected 'hold' or 'land'") from None
+
 
 def check_dialect(dialect: str) -> Dialect:
     """The `Dialect` named by `dialect`, else raise ModeError naming the valid ones."""

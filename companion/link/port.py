@@ -98,6 +98,10 @@ class PositionStamp:
     time_s: float  # autopilot boot time
     z_m: float | None = None  # NED down from the local origin; None: not a finite number
     vz_m_s: float | None = None  # NED down; None: not a finite number
+    # The whole sample (m, m/s, NED) for the companion's hold (companion/core/hold.py);
+    # None when any of it is not a finite number.
+    position_ned: tuple[float, float, float] | None = None
+    velocity_ned: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)

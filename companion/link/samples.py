@@ -49,8 +49,12 @@ def imu_sample(msg: Any) -> ImuSample:
 def position_stamp(msg: Any) -> PositionStamp:
     """LOCAL_POSITION_NED."""
     z, vz = float(msg.z), float(msg.vz)
+    p = (float(msg.x), float(msg.y), z)
+    v = (float(msg.vx), float(msg.vy), vz)
     return PositionStamp(boot_s(msg.time_boot_ms), z if math.isfinite(z) else None,
-                         vz if math.isfinite(vz) else None)
+                         vz if math.isfinite(vz) else None,
+                         p if all(map(math.isfinite, p)) else None,
+                         v if all(map(math.isfinite, v)) else None)
 
 
 def named_int(msg: Any, from_autopilot: bool = True) -> NamedInt:

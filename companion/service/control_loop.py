@@ -34,6 +34,7 @@ from companion.core import reference as ref
 from companion.core import trim_estimator as trim
 from companion.core.actuation import ActuationLimits, AttitudeCommand, yaw_of
 from companion.core.faults import ServoFault
+from companion.core.hold import LocalPosition
 from companion.core.quaternion import quat_from_euler
 from companion.core.servo import (
     Engage,
@@ -452,11 +453,17 @@ class ControlLoop:
     # --------------------------------------------------------------------------- ticks
 
     def tick(self, t_s: float, kind: SetpointKind, landed: bool | None,
-             climb_rate_m_s: float | None = None) -> AttitudeCommand | None:
+             climb_rate_m_s: float | None = None, position: LocalPosition | None = None,
+             autopilot_follows: bool = True) -> AttitudeCommand | None:
         """One setpoint period: the command to send now (None: send nothing). The climb rate
-        (m/s up, None: unknown) is what a failsafe setpoint brakes."""
+        (m/s up, None: unknown) is what a failsafe setpoint brakes; the local position what
+        a hold holds on. While the autopilot does not fly our setpoints yet
+        (`autopilot_follows` False: PX4 before OFFBOARD) a hold starts afresh every tick, so
+        the one it flies starts where the vehicle is when it switches."""
+        if not autopilot_follows:
+            self.state = replace(self.state, hold=None)
         tick = SetpointTick(t_s, SetpointMode(kind.value), landed, self.hover_thrust,
-                            self._current_yaw(), climb_rate_m_s)
+                            self._current_yaw(), climb_rate_m_s, position)
         self.state, out = self.task.step(self.state, tick)
         if out.fault is not None:
             self.fault = out.fault

@@ -14,6 +14,9 @@ from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
+
+from companion.core.hold import LocalPosition
 from companion.link import modes
 from companion.link.port import (
     AttitudeSample,
@@ -60,6 +63,7 @@ class AutopilotInputs:
         self.position_t: float | None = None
         self.position_z_m: float | None = None  # LOCAL_POSITION_NED z (down) at position_t
         self.position_vz_m_s: float | None = None  # and its vz (down)
+        self.local_position: LocalPosition | None = None  # the whole sample, for the hold
         self._last_stamp_s: float | None = None  # the newest autopilot time stamp seen
 
     def subscribe(self, link: AutopilotPort) -> list[Unsubscribe]:
@@ -134,6 +138,10 @@ class AutopilotInputs:
         self.position_t = self._stamp(stamp.time_s)
         self.position_z_m = stamp.z_m
         self.position_vz_m_s = stamp.vz_m_s
+        self.local_position = None
+        if stamp.position_ned is not None and stamp.velocity_ned is not None:
+            self.local_position = LocalPosition(self.position_t, np.array(stamp.position_ned),
+                                                np.array(stamp.velocity_ned))
 
     def _on_named_int(self, value: NamedInt) -> None:
         self._ctx.pacer.on_named_int(value)
@@ -209,6 +217,7 @@ class AutopilotInputs:
             height_m=None if z is None else -z,
             climb_rate_m_s=None if vz is None else -vz,
             tilt_deg=self._tilt_deg(),
+            local_position=self.local_position if position_fresh else None,
         )
 
     def _tilt_deg(self) -> float | None:

@@ -64,6 +64,7 @@ class SetpointLoop:
         self.tick_hooks: list[Callable[[float], Any]] = []  # scripted runs (sim time)
         self._last_step_s = 0.0
         self._last_telemetry_t = -math.inf
+        self._hold_unavailable: str | None = None  # why the companion cannot hold, said once
 
     def forget_telemetry_time(self) -> None:
         """The autopilot's clock restarted: publish telemetry at the next step."""
@@ -121,7 +122,9 @@ class SetpointLoop:
         if pending is not None and not pending.future.done():
             pending.future.set_result(sm.Reply(pending.request, False, "not handled"))
         kind = sm.setpoint_kind(ctx.machine, obs)
-        cmd = control.tick(t, kind, obs.landed, obs.climb_rate_m_s)
+        cmd = control.tick(t, kind, obs.landed, obs.climb_rate_m_s, obs.local_position,
+                           obs.in_control_mode)
+        self._report_hold(sm.hold_unavailable(ctx.machine, obs))
         link = ctx.link
         assert link is not None
         ms = ctx.pacer.stamp_ms(t, link)
@@ -157,6 +160,12 @@ class SetpointLoop:
                 "prev_step_ms": self._last_step_s * 1000.0,
                 "setpoint_gap_ms": ctx.setpoint_gaps.last_gap_s * 1000.0,
             })
+
+    def _report_hold(self, why: str | None) -> None:
+        """Say once, when it starts, that the companion cannot hold (docs/SAFETY.md 13)."""
+        if why is not None and self._hold_unavailable is None:
+            self._event(why, severity=sm.SEVERITY_WARNING)
+        self._hold_unavailable = why
 
     def _watch_gap(self, t: float, sent: bool, kind: sm.SetpointKind) -> None:
         gaps = self._ctx.setpoint_gaps

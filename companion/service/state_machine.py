@@ -1,8 +1,10 @@
 """The companion's safety state machine (pure): it never fights the pilot.
 
-States: idle (link not open), waiting_for_autopilot, ready (streaming neutral setpoints),
+States: idle (link not open), waiting_for_autopilot, ready (in the air: the companion's
+closed-loop hold from the local position, or nothing when there is none, so the autopilot's
+own hold or its setpoint-loss action takes over; on the ground: level at zero thrust),
 engaged (the visual servo flies), failsafe (level, the thrust braking the measured vertical
-speed around hover, then ask the autopilot for hold or land).
+speed around hover, then ask the autopilot for its hold or land: `modes.failsafe_mode`).
 
 Rules (docs/WIRE.md §4.5):
 - Engaging needs the autopilot armed, in the attitude-control mode (PX4 OFFBOARD, ArduPilot
@@ -17,8 +19,9 @@ Rules (docs/WIRE.md §4.5):
   runtime envelope: depth estimate out of bounds, height above the engagement point, climb
   or descent rate, or measured tilt over their limits (docs/SAFETY.md 12). The companion
   then levels and brakes the vertical speed for a configured time (companion/core/servo.py)
-  and asks for hold (only with a valid position) or land, retrying until the autopilot
-  changes mode.
+  and asks for the dialect's hold (PX4 AUTO.LOITER, ArduPilot BRAKE: neither reads the
+  throttle stick; only with a valid position) or land, retrying until the autopilot changes
+  mode (docs/SAFETY.md 13).
 - A lost autopilot heartbeat stops all commanding (waiting_for_autopilot).
 
 `step(machine, observation, config, request)` returns the next machine and a list of
@@ -33,7 +36,9 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 
 from companion.core.faults import ServoFault
+from companion.core.hold import LocalPosition
 from companion.dialect import Dialect
+from companion.link.modes import failsafe_mode
 
 
 class State(str, Enum):
@@ -46,7 +51,8 @@ class State(str, Enum):
 
 class SetpointKind(str, Enum):
     NONE = "none"  # send nothing (ArduPilot outside GUIDED_NOGPS, no autopilot)
-    NEUTRAL = "neutral"  # level, yaw held, thrust 0 on the ground / hover in the air
+    NEUTRAL = "neutral"  # level, yaw held, thrust 0 on the ground (hover: docs/SAFETY.md 13)
+    HOLD = "hold"  # the companion's closed-loop hold (companion/core/hold.py), in the air
     CONTROL = "control"  # the visual servo's command
     FAILSAFE_LEVEL = "failsafe_level"  # level, yaw held, thrust braking the vertical speed
 
@@ -128,6 +134,7 @@ class Observation:
     height_m: float | None = None  # up, from a fresh LOCAL_POSITION_NED; None: unknown
     climb_rate_m_s: float | None = None  # up, the same sample's -vz; None: unknown
     tilt_deg: float | None = None  # the vehicle's measured tilt (latest attitude)
+    local_position: LocalPosition | None = None  # a fresh LOCAL_POSITION_NED; None: none
 
 
 @dataclass(frozen=True)
@@ -161,7 +168,7 @@ class Transition:
 
 @dataclass(frozen=True)
 class RequestMode:
-    mode: str  # "hold" or "land"
+    mode: str  # the dialect's mode name (`modes.failsafe_mode`): "hold", "brake", "land"
     reason: str
 
 
@@ -434,10 +441,10 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         return
     reason = m.failsafe.text if m.failsafe is not None else ""
     if cfg.failsafe_action == "hold" and obs.position_valid:
-        mode = "hold"
-        why = f"failsafe ({reason}): asking the autopilot to hold"
+        mode = failsafe_mode(obs.dialect, "hold")
+        why = f"failsafe ({reason}): asking the autopilot to hold ({mode.upper()})"
     else:
-        mode = "land"
+        mode = failsafe_mode(obs.dialect, "land")
         no_pos = " (no valid position for hold)" if cfg.failsafe_action == "hold" else ""
         why = f"failsafe ({reason}): asking the autopilot to land{no_pos}"
     s.actions.append(RequestMode(mode, why))
@@ -449,6 +456,8 @@ def setpoint_kind(machine: Machine, obs: Observation) -> SetpointKind:
 
     PX4 needs the stream from `ready` on, so the switch to OFFBOARD is accepted. ArduPilot
     must not see a setpoint outside GUIDED_NOGPS: in GUIDED it would end position hold.
+    Ready in the air, the companion holds in closed loop (docs/SAFETY.md 13); without a
+    valid local position it sends nothing in the control mode (`hold_unavailable`).
     """
     state = machine.state
     if state in (State.IDLE, State.WAITING_FOR_AUTOPILOT):
@@ -459,4 +468,22 @@ def setpoint_kind(machine: Machine, obs: Observation) -> SetpointKind:
         return SetpointKind.CONTROL
     if state == State.FAILSAFE:
         return SetpointKind.FAILSAFE_LEVEL
-    return SetpointKind.NEUTRAL
+    if obs.landed is not False:
+        return SetpointKind.NEUTRAL
+    if obs.local_position is not None:
+        return SetpointKind.HOLD
+    return SetpointKind.NONE if obs.in_control_mode else SetpointKind.NEUTRAL
+
+
+def hold_unavailable(machine: Machine, obs: Observation) -> str | None:
+    """Why the companion does not hold the vehicle although it should (ready, in the air
+    and in the control mode, without a valid local position): the autopilot's own behaviour
+    without setpoints takes over (docs/SAFETY.md 13). None when it holds or need not."""
+    if machine.state != State.READY or obs.landed is not False or not obs.in_control_mode:
+        return None
+    if obs.local_position is not None:
+        return None
+    then = ("ArduPilot levels and holds its altitude after GUID_TIMEOUT"
+            if obs.dialect == Dialect.ARDUPILOT
+            else "PX4 takes its offboard-loss action (COM_OBL_RC_ACT) after COM_OF_LOSS_T")
+    return f"no valid local position to hold on: setpoints stopped, {then}"

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from companion.core.faults import FaultKind, ServoFault
+from companion.core.hold import LocalPosition
 from companion.service.state_machine import (
     SEVERITY_CRITICAL,
     FailsafeCause,
@@ -20,6 +22,7 @@ from companion.service.state_machine import (
     SetpointKind,
     State,
     Transition,
+    hold_unavailable,
     setpoint_kind,
     step,
 )
@@ -364,6 +367,21 @@ def test_failsafe_hovers_then_asks_hold_with_position():
     assert m.state == State.READY
 
 
+def test_the_failsafe_hold_is_one_that_reads_no_throttle_stick():
+    """docs/SAFETY.md 13: ArduPilot's hold is BRAKE (LOITER reads the throttle stick as a
+    climb rate: at minimum it descends into the ground), PX4's is AUTO.LOITER."""
+    for dialect, mode in (("px4", "hold"), ("ardupilot", "brake")):
+        obs = replace(GOOD, dialect=dialect)
+        m, _ = run(engaged_machine(), replace(obs, t_s=0.1, fault=Q_SINGULAR))
+        m, actions = run(m, replace(obs, t_s=2.2))
+        (req,) = [a for a in actions if isinstance(a, RequestMode)]
+        assert req.mode == mode and mode.upper() in req.reason
+        m, _ = run(engaged_machine(), replace(obs, t_s=0.1, fault=Q_SINGULAR))
+        m, actions = run(m, replace(obs, t_s=2.2, position_valid=False))
+        (req,) = [a for a in actions if isinstance(a, RequestMode)]
+        assert req.mode == "land"
+
+
 def test_failsafe_lands_without_position():
     m = _into_failsafe()
     m, actions = run(m, replace(GOOD, t_s=2.2, position_valid=False))
@@ -408,7 +426,34 @@ def test_setpoint_kinds_ardupilot_only_in_guided_nogps():
     ap = replace(GOOD, dialect="ardupilot", mode_name="GUIDED", in_control_mode=False)
     m = ready_machine(ap)
     assert setpoint_kind(m, ap) == SetpointKind.NONE
-    assert setpoint_kind(m, replace(ap, in_control_mode=True)) == SetpointKind.NEUTRAL
+    in_mode = replace(ap, in_control_mode=True, mode_name="GUIDED_NOGPS")
+    assert setpoint_kind(m, replace(in_mode, landed=True)) == SetpointKind.NEUTRAL
+    assert setpoint_kind(m, replace(in_mode, local_position=HERE)) == SetpointKind.HOLD
+    assert setpoint_kind(m, replace(ap, local_position=HERE)) == SetpointKind.NONE
+
+
+HERE = LocalPosition(0.0, np.array([1.0, 2.0, -3.0]), np.zeros(3))
+
+
+def test_ready_in_the_air_holds_in_closed_loop_and_says_when_it_cannot():
+    """docs/SAFETY.md 13: ready in the air the companion holds on the local position; in the
+    control mode without one it sends nothing (the autopilot's own hold or setpoint-loss
+    action) and says why; on the ground it stays level at zero thrust."""
+    for dialect, then in (("px4", "COM_OBL_RC_ACT"), ("ardupilot", "GUID_TIMEOUT")):
+        obs = replace(GOOD, dialect=dialect, local_position=HERE)
+        m = ready_machine(obs)
+        assert setpoint_kind(m, obs) == SetpointKind.HOLD
+        assert hold_unavailable(m, obs) is None
+        blind = replace(obs, local_position=None, position_valid=False)
+        assert setpoint_kind(m, blind) == SetpointKind.NONE
+        assert then in hold_unavailable(m, blind)
+        assert setpoint_kind(m, replace(blind, landed=True)) == SetpointKind.NEUTRAL
+        assert hold_unavailable(m, replace(blind, landed=True)) is None
+        # engaged, the servo flies: no hold
+        assert hold_unavailable(engaged_machine(), blind) is None
+    # PX4 outside OFFBOARD without a position: the level stream that lets the switch happen
+    px4_blind = replace(GOOD, in_control_mode=False, mode_name="POSCTL")
+    assert setpoint_kind(ready_machine(), px4_blind) == SetpointKind.NEUTRAL
 
 
 def test_transition_text_for_statustext():
