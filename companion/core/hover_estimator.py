@@ -15,6 +15,17 @@ motors' first-order lag) and u_h the true hover thrust. With the state theta = 1
 the model is linear in theta (z = g c(u) theta), so the filter is an exact linear Kalman
 filter; theta follows a random walk so a draining battery or a new payload is tracked.
 
+Where the model holds. Near hover, and only there: with the command far from hover the
+motors and the autopilot's mixer are where a linear thrust model is wrong (the top of the
+throttle range, the mixer's attitude priority, ArduCopter SITL's thrust falling with the
+climb speed), and a fast vertical speed adds rotor inflow and drag the model does not
+have. A saturated climb on ArduCopter SITL inflated the estimate from 0.37 to 0.42 that
+way. So a sample updates the estimate only while the thrust in effect is within
+`max_offset_from_hover` of the estimate (relative thrust), the command was not clipped or
+rate-limited, the measured vertical speed is under `max_vertical_speed_m_s`, and
+`settle_s` has passed since the last sample that was not (the motors' lag, the mixer's
+and the autopilot's throttle path recover).
+
 Pure: state in, state out; time on the autopilot clock.
 """
 
@@ -39,10 +50,17 @@ class HoverEstimatorParams:
     min_thrust_for_update: float = 0.15  # below this the vehicle may be on the ground
     innovation_gate_sigma: float = 3.0  # innovations are clipped to this many sigmas
     hover_bounds: tuple[float, float] = (0.05, 0.95)
+    # Where the measurement model holds (see the module's docstring).
+    max_offset_from_hover: float = 0.25  # |c(u) / c(u_h) - 1|: within 0.25 g of hover
+    max_vertical_speed_m_s: float = 1.0
+    settle_s: float = 0.5
 
     def __post_init__(self) -> None:
         if not (self.accel_noise_m_s2 > 0 and self.process_noise_per_s >= 0 and self.initial_std > 0):
             raise CoreError("hover estimator noises must be positive")
+        if not (self.max_offset_from_hover > 0 and self.max_vertical_speed_m_s > 0
+                and self.settle_s >= 0):
+            raise CoreError("hover estimator validity band must be positive")
         lo, hi = self.hover_bounds
         if not 0.0 < lo < hi < 1.0:
             raise CoreError(f"hover bounds must satisfy 0 < lo < hi < 1, got {self.hover_bounds}")
@@ -57,6 +75,7 @@ class HoverThrustEstimate:
     curve_factor: float = 0.0
     updates: int = 0
     last_innovation_m_s2: float = 0.0
+    outside_model_s: float | None = None  # the last sample outside the model's validity
 
     @property
     def hover_thrust(self) -> float:
@@ -103,12 +122,16 @@ def update(
     specific_force_z_m_s2: float,
     *,
     airborne: bool = True,
+    command_limited: bool = False,
+    vertical_speed_m_s: float | None = None,
 ) -> HoverThrustEstimate:
     """One accelerometer sample: propagate the motor lag and theta, then correct.
 
-    `commanded_thrust` is the normalized thrust last sent (held since the previous sample);
-    `specific_force_z_m_s2` is HIGHRES_IMU zacc (FRD, about -9.81 in hover). Samples taken
-    on the ground, at low thrust, or that are not finite only advance the time.
+    `commanded_thrust` is the normalized thrust last sent (held since the previous sample),
+    `command_limited` whether a limit clipped or rate-limited it; `specific_force_z_m_s2` is
+    HIGHRES_IMU zacc (FRD, about -9.81 in hover); `vertical_speed_m_s` the measured one
+    (None: unknown). Samples taken on the ground, at low thrust, outside the model's
+    validity (and `settle_s` after it), or that are not finite only advance the time.
     """
     if est.t_s is None or not math.isfinite(t_s) or t_s <= est.t_s:
         # First sample, or time went backwards (a reboot, a replay): restart the clock only.
@@ -126,6 +149,11 @@ def update(
     )
     if not usable:
         return est
+    if not _model_holds(est, params, applied, commanded_thrust, command_limited,
+                        vertical_speed_m_s):
+        return replace(est, outside_model_s=t_s)
+    if est.outside_model_s is not None and t_s - est.outside_model_s < params.settle_s:
+        return est
     H = GRAVITY * thrust_curve(applied, params.motor_curve_factor)
     z = -specific_force_z_m_s2
     innovation = z - H * est.theta
@@ -142,3 +170,18 @@ def update(
     return replace(
         est, theta=theta, variance=variance, updates=est.updates + 1, last_innovation_m_s2=innovation
     )
+
+
+def _model_holds(est: HoverThrustEstimate, params: HoverEstimatorParams, applied: float,
+                 commanded: float, command_limited: bool, vertical_speed_m_s: float | None
+                 ) -> bool:
+    """Whether the thrust model is right for this sample: near hover, both the thrust in
+    effect and the command, unclipped, at a low vertical speed."""
+    if command_limited:
+        return False
+    if vertical_speed_m_s is not None and abs(vertical_speed_m_s) > params.max_vertical_speed_m_s:
+        return False
+    f = params.motor_curve_factor
+    c_hover = 1.0 / est.theta
+    return all(abs(thrust_curve(u, f) / c_hover - 1.0) <= params.max_offset_from_hover
+               for u in (applied, commanded))

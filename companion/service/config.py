@@ -38,6 +38,13 @@ class HoverEstimatorConfig(Section):
     process_noise_per_s: NonNegFloat = 1e-5
     initial_std: PositiveFloat = 0.1
     min_thrust_for_update: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.15
+    # Learn only where the thrust model holds (docs/GAINS.md, the hover estimate): thrust in
+    # effect and command within this relative thrust of hover, neither clipped nor
+    # rate-limited, the vertical speed under max_vertical_speed_m_s, and settle_s after the
+    # last sample that was not.
+    max_offset_from_hover: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.25
+    max_vertical_speed_m_s: PositiveFloat = 1.0
+    settle_s: NonNegFloat = 0.5
     # Measure the accelerometer's z bias while resting on the ground disarmed (before
     # takeoff) and remove it from the flight samples.
     accel_bias_calibration: bool = True

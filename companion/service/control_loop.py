@@ -151,6 +151,9 @@ class LoopSettings:
                 motor_time_constant_s=cfg.vehicle.motor_time_constant_ms / 1000.0,
                 motor_curve_factor=svc.motor_curve_factor,
                 min_thrust_for_update=he.min_thrust_for_update,
+                max_offset_from_hover=he.max_offset_from_hover,
+                max_vertical_speed_m_s=he.max_vertical_speed_m_s,
+                settle_s=he.settle_s,
             )
         return cls(
             mass_kg=cfg.vehicle.mass_kg,
@@ -281,7 +284,8 @@ class ControlLoop:
         # (docs/LOCKSTEP.md). The hover estimator pairs each IMU sample with the thrust in
         # effect when it was measured.
         self.actuation_delay_s = 0.0
-        self._thrust_history: deque[tuple[float, float | None]] = deque(maxlen=32)
+        # (time it takes effect, thrust, whether a limit clipped or rate-limited it)
+        self._thrust_history: deque[tuple[float, float | None, bool]] = deque(maxlen=32)
         self.targets_visible = False
         self.fault: ServoFault | None = None
         self.hover_est = (
@@ -350,14 +354,17 @@ class ControlLoop:
     def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool,
                on_ground_idle: bool = False,
                specific_force_xy: tuple[float, float] | None = None,
-               flying_our_setpoints: bool = False) -> None:
+               flying_our_setpoints: bool = False,
+               vertical_speed_m_s: float | None = None) -> None:
         """A HIGHRES_IMU sample: refine the hover thrust (and the trim) while flying the servo.
 
         The hover thrust is refined whenever the vehicle flies our setpoints: engaged, and also
         in the control mode before engaging (`flying_our_setpoints`), where the neutral
         setpoint holds the hover value. A vehicle 15 % lighter than the configured hover
         thrust assumes otherwise climbs at 1.7 m/s^2 in the second between the switch to
-        OFFBOARD and the engagement (seen in `ibvs sweep`, seed 78). Resting on the ground
+        OFFBOARD and the engagement (seen in `ibvs sweep`, seed 78). Only where the thrust
+        model holds (`hover_estimator`: near hover, unclipped, slow vertically; the vertical
+        speed from LOCAL_POSITION_NED, None: unknown). Resting on the ground
         with the motors off, the samples measure the accelerometer's bias
         (`companion.core.trim_estimator`).
         """
@@ -369,7 +376,7 @@ class ControlLoop:
                 self.accel_bias = trim.calibrate_on_ground(self.accel_bias, specific_force_z,
                                                            fxy, latest[0][2, :])
             return
-        thrust = self.thrust_in_effect(t_s)
+        thrust, limited = self._command_in_effect(t_s)
         if thrust is None:
             return
         flying = airborne and engaged
@@ -379,6 +386,7 @@ class ControlLoop:
                 self.hover_est, self.s.hover_estimator, t_s, thrust,
                 specific_force_z - bias.z,
                 airborne=airborne and (engaged or flying_our_setpoints),
+                command_limited=limited, vertical_speed_m_s=vertical_speed_m_s,
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
         if self.s.trim_compensation and fxy is not None and flying:
@@ -398,13 +406,17 @@ class ControlLoop:
     def thrust_in_effect(self, t_s: float) -> float | None:
         """The commanded thrust the vehicle flew just before `t_s` (None: no command then):
         the newest command that took effect (its time + actuation_delay_s) before t_s."""
-        thrust = None
-        for t_effect, u in self._thrust_history:
+        return self._command_in_effect(t_s)[0]
+
+    def _command_in_effect(self, t_s: float) -> tuple[float | None, bool]:
+        """(thrust, limited) of the newest command that took effect before t_s."""
+        command: tuple[float | None, bool] = (None, False)
+        for t_effect, u, limited in self._thrust_history:
             if t_effect < t_s - 1e-9:
-                thrust = u
+                command = (u, limited)
             else:
                 break
-        return thrust
+        return command
 
     def _current_yaw(self) -> float:
         latest = self.attitude.latest()
@@ -469,7 +481,8 @@ class ControlLoop:
             self.fault = out.fault
         cmd = out.command
         self._thrust_history.append((t_s + self.actuation_delay_s,
-                                     cmd.thrust if cmd is not None else None))
+                                     cmd.thrust if cmd is not None else None,
+                                     cmd is not None and cmd.limited))
         if cmd is not None:
             self.telemetry.dhat = self.state.adaptive.dhat
             self.telemetry.rhohat = self.state.adaptive.rhohat

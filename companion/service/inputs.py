@@ -132,7 +132,14 @@ class AutopilotInputs:
                            engaged=ctx.machine.state == sm.State.ENGAGED,
                            on_ground_idle=landed is True and disarmed,
                            specific_force_xy=(fx, fy),
-                           flying_our_setpoints=self.flying_our_setpoints())
+                           flying_our_setpoints=self.flying_our_setpoints(),
+                           vertical_speed_m_s=self._fresh_vertical_speed(sample.time_s))
+
+    def _fresh_vertical_speed(self, t: float) -> float | None:
+        """LOCAL_POSITION_NED's vz (down) when fresh at t, else None."""
+        if self.position_t is None or t - self.position_t > POSITION_FRESH_S:
+            return None
+        return self.position_vz_m_s
 
     def _on_local_position(self, stamp: PositionStamp) -> None:
         self.position_t = self._stamp(stamp.time_s)

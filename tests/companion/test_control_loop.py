@@ -169,7 +169,8 @@ def fly(heavier: float, estimator: bool, seconds: float = 30.0, accel_bias: floa
         if i % 4 == 0:
             f_body = R.T @ specific
             loop.on_imu(t, float(f_body[2]) + accel_bias, airborne=True, engaged=True,
-                        specific_force_xy=(float(f_body[0]), float(f_body[1])))
+                        specific_force_xy=(float(f_body[0]), float(f_body[1])),
+                        vertical_speed_m_s=float(v[2]))
     return p, loop
 
 
