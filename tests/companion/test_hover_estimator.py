@@ -104,3 +104,60 @@ def test_bounds_hold():
         est = update(est, PARAMS, i * 0.01, 0.9, -1.0)  # absurdly weak motors
     lo, hi = PARAMS.hover_bounds
     assert lo - 1e-9 <= est.hover_thrust <= hi + 1e-9
+
+
+def fly_saturated_climb(params: HoverEstimatorParams, gated: bool, true_hover: float = 0.37,
+                        seed: int = 5):
+    """Hover, a 5 s climb at a command clipped to 0.9, then a PD brings it back to hover.
+
+    The motors are not the linear model near the top: their thrust flattens above 0.7 (the
+    mixer's attitude headroom and the motors' limit) and falls with the climb speed (rotor
+    inflow, as ArduCopter SITL's motor model has, 1/20 per m/s). This is what inflated
+    ArduCopter SITL's estimate from 0.37 to 0.42. Returns the largest relative error of the
+    estimate from 0.5 s before the climb on (before it, the filter converges from its
+    initial uncertainty, `initial_std`)."""
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / IMU_RATE_HZ
+    est = initial_estimate(true_hover, params)
+    vz, applied, worst = 0.0, true_hover, 0.0
+    for i in range(int(20.0 * IMU_RATE_HZ)):
+        t = i * dt
+        climbing = 3.0 <= t < 8.0
+        if climbing:
+            u_cmd, limited = 0.9, True  # the demand sat on limits.max_thrust
+        else:
+            a_up_wanted = -1.5 * (-vz) if t >= 8.0 else 0.0
+            u_cmd = min(max(est.hover_thrust * (1.0 + a_up_wanted / GRAVITY), 0.05), 0.9)
+            limited = False
+        applied += (u_cmd - applied) * (1.0 - math.exp(-dt / params.motor_time_constant_s))
+        delivered = applied if applied <= 0.7 else 0.7 + 0.3 * (applied - 0.7)
+        inflow = max(0.0, 1.0 - max(-vz, 0.0) / 20.0)
+        thrust_acc = GRAVITY * delivered * inflow / true_hover
+        vz += (GRAVITY - thrust_acc) * dt
+        f_z = -thrust_acc + 0.5 * rng.standard_normal()
+        if gated:
+            est = update(est, params, t, u_cmd, f_z, command_limited=limited,
+                         vertical_speed_m_s=vz)
+        else:
+            est = update(est, params, t, u_cmd, f_z)
+        if t >= 2.5:
+            worst = max(worst, abs(est.hover_thrust / true_hover - 1.0))
+    return worst
+
+
+def test_the_estimate_stays_within_2_percent_through_a_saturated_climb():
+    """The requirement: within 2 % of the true hover thrust through saturated transients."""
+    worst = fly_saturated_climb(PARAMS, gated=True)
+    print(f"worst hover-estimate error through a saturated climb: {worst * 100:.2f} %")
+    assert worst <= 0.02
+
+
+def test_learning_from_the_saturated_climb_would_inflate_the_estimate():
+    # The same flight learning from every airborne sample (the model trusted everywhere):
+    # the estimate inflates out of the 2 % band, as on ArduCopter SITL: the gate is what
+    # keeps it right.
+    everywhere = HoverEstimatorParams(max_offset_from_hover=1.0, max_vertical_speed_m_s=1e9,
+                                      settle_s=0.0)
+    worst = fly_saturated_climb(everywhere, gated=False)
+    print(f"learning everywhere: {worst * 100:.2f} %")
+    assert worst > 0.02
