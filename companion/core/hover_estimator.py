@@ -52,7 +52,7 @@ class HoverEstimatorParams:
     hover_bounds: tuple[float, float] = (0.05, 0.95)
     # Where the measurement model holds (see the module's docstring).
     max_offset_from_hover: float = 0.25  # |c(u) / c(u_h) - 1|: within 0.25 g of hover
-    max_vertical_speed_m_s: float = 1.0
+    max_vertical_speed_m_s: float = 0.3
     settle_s: float = 0.5
 
     def __post_init__(self) -> None:

@@ -43,7 +43,7 @@ class HoverEstimatorConfig(Section):
     # rate-limited, the vertical speed under max_vertical_speed_m_s, and settle_s after the
     # last sample that was not.
     max_offset_from_hover: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.25
-    max_vertical_speed_m_s: PositiveFloat = 1.0
+    max_vertical_speed_m_s: PositiveFloat = 0.3
     settle_s: NonNegFloat = 0.5
     # Measure the accelerometer's z bias while resting on the ground disarmed (before
     # takeoff) and remove it from the flight samples.
