@@ -1,5 +1,6 @@
 """`ibvs disengage`: ask the running companion to stop the visual servo (back to ready,
-streaming a neutral setpoint). The pilot then takes over with `ibvs mode hold` or the RC."""
+holding the vehicle in closed loop, docs/SAFETY.md 13). The pilot then takes over with a mode
+or the RC."""
 
 from __future__ import annotations
 

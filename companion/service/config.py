@@ -26,8 +26,8 @@ from companion.vision.config import VisionConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ServiceConfig", "HoverEstimatorConfig", "CompanionConfig", "load_companion_config",
-           "ConfigError"]
+__all__ = ["ServiceConfig", "HoverEstimatorConfig", "HoldConfig", "CompanionConfig",
+           "load_companion_config", "ConfigError"]
 
 
 class HoverEstimatorConfig(Section):
@@ -48,6 +48,18 @@ class HoverEstimatorConfig(Section):
     # Measure the accelerometer's z bias while resting on the ground disarmed (before
     # takeoff) and remove it from the flight samples.
     accel_bias_calibration: bool = True
+
+
+class HoldConfig(Section):
+    """The companion's closed-loop hold while it does not servo (docs/SAFETY.md 13): brake,
+    then a PID per axis on LOCAL_POSITION_NED."""
+
+    vertical_omega_rad_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 1.5
+    horizontal_omega_rad_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 1.0
+    integral_time_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.0
+    brake_accel_m_s2: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 3.0
+    stop_accel_m_s2: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 1.5
+    max_tilt_deg: Annotated[float, Field(gt=0, lt=45, allow_inf_nan=False)] = 15.0
 
 
 class ServiceConfig(Section):
@@ -129,6 +141,7 @@ class ServiceConfig(Section):
     hover_thrust_source: Literal["config", "autopilot"] = "config"
     motor_curve_factor: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
     hover_estimator: HoverEstimatorConfig = Field(default_factory=HoverEstimatorConfig)
+    hold: HoldConfig = Field(default_factory=HoldConfig)
     # Trim compensation (an extension beyond the paper): the tilt of the thrust axis against
     # body z (motor mounting, CG offset), read from HIGHRES_IMU's sideways specific force in
     # steady flight, is cancelled in the command. The law alone leaves it as a position error.

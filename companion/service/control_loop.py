@@ -34,7 +34,7 @@ from companion.core import reference as ref
 from companion.core import trim_estimator as trim
 from companion.core.actuation import ActuationLimits, AttitudeCommand, yaw_of
 from companion.core.faults import ServoFault
-from companion.core.hold import LocalPosition
+from companion.core.hold import HoldParams, LocalPosition
 from companion.core.quaternion import quat_from_euler
 from companion.core.servo import (
     Engage,
@@ -131,6 +131,7 @@ class LoopSettings:
     # W from the IMU-driven filter instead of differencing (docs/GAINS.md 7).
     flow_estimator: str = "differenced"
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
+    hold: HoldParams = HoldParams()  # ready in the air (docs/SAFETY.md 13)
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -190,6 +191,7 @@ class LoopSettings:
             flow_filter=imu_flow.FlowFilterParams(
                 ray_noise_rad=cfg.estimator.flow_filter_ray_noise_rad,
                 accel_noise_m_s2=cfg.estimator.flow_filter_accel_noise_m_s2),
+            hold=HoldParams(**svc.hold.model_dump()),
         )
 
 
@@ -267,7 +269,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
         approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
         integral=s.integral,
-        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter,
+        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter, hold=s.hold,
     )
 
 
@@ -359,8 +361,8 @@ class ControlLoop:
         """A HIGHRES_IMU sample: refine the hover thrust (and the trim) while flying the servo.
 
         The hover thrust is refined whenever the vehicle flies our setpoints: engaged, and also
-        in the control mode before engaging (`flying_our_setpoints`), where the neutral
-        setpoint holds the hover value. A vehicle 15 % lighter than the configured hover
+        in the control mode before engaging (`flying_our_setpoints`), where the companion's
+        hold flies (docs/SAFETY.md 13). A vehicle 15 % lighter than the configured hover
         thrust assumes otherwise climbs at 1.7 m/s^2 in the second between the switch to
         OFFBOARD and the engagement (seen in `ibvs sweep`, seed 78). Only where the thrust
         model holds (`hover_estimator`: near hover, unclipped, slow vertically; the vertical

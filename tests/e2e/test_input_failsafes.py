@@ -69,7 +69,7 @@ def test_a_camera_that_dies_brings_the_vehicle_to_the_configured_hold_safely(cam
 FLIGHT_AWAY = {"approach": {"enabled": False}}
 STOPPED_WITHIN_M = 2.0  # the requirement (docs/SAFETY.md 12)
 CLIMB_LIMIT_M_S = 2.5  # service.max_climb_rate_m_s's default
-HOLD = {"px4": "hold", "ardupilot": "loiter"}  # what failsafe_action "hold" asks for
+HOLD = {"px4": "hold", "ardupilot": "brake"}  # what failsafe_action "hold" asks for
 
 
 @pytest.fixture(scope="module", params=["px4", "ardupilot"])
