@@ -1,6 +1,7 @@
 """Closed loop, both dialects, lockstep (docs/SAFETY.md 13): the companion's hold after the
-mode is handed back, the hover-thrust estimate through a saturated climb, and the failsafe's
-hold mode. Both programs as separate processes, as in test_closed_loop.py."""
+mode is handed back. (The hover estimate through a saturated climb and the failsafe's hold
+mode: test_input_failsafes.py's flight-away.) Both programs as separate processes, as in
+test_closed_loop.py."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ import pytest
 from sim.demo.analysis import read_companion_log, read_truth
 from sim.demo.spec import PlanEvent
 from tests.e2e.test_closed_loop import fly
-from tests.e2e.test_input_failsafes import FLIGHT_AWAY
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -44,46 +44,3 @@ def test_after_the_mode_is_handed_back_the_companion_holds_within_0_2_m(handed_b
     drift = float(np.linalg.norm(p - p[0], axis=1).max())
     print(f"{dialect}: the hold after the hand-back drifts {drift:.3f} m in {WINDOW_S:g} s")
     assert drift <= DRIFT_M
-
-
-@pytest.fixture(scope="module", params=["px4", "ardupilot"])
-def saturated_climb(request, tmp_path_factory):
-    # The flight-away of test_input_failsafes.py (a climb at up to 6.4 m/s, the thrust on its
-    # limit) with the motor strength's run-to-run spread off, so the true hover thrust is
-    # known: vehicle.hover_thrust / physics.max_thrust_scale (a linear motor curve).
-    tables = {**FLIGHT_AWAY, "physics": {"max_thrust_run_std": 0.0}}
-    return request.param, fly(tmp_path_factory, f"saturated_{request.param}",
-                              dialect=request.param, tables=tables, servo_s=10.0,
-                              allow_mode_change=True)
-
-
-def test_the_hover_estimate_stays_within_2_percent_through_a_saturated_climb(saturated_climb):
-    from sim.physics.config import PhysicsConfig
-
-    dialect, r = saturated_climb
-    assert r.failure is None, r.failure
-    log = read_companion_log(r.flight_log)
-    steps = [rec for rec in log.records if rec.get("kind") == "step"]
-    hover_cfg = log.records[0]["config"]["vehicle"]["hover_thrust"]
-    true_hover = hover_cfg / PhysicsConfig().max_thrust_scale
-    engaged = [s for s in steps if s["t"] >= log.t_engaged]
-    assert any(s["saturated"] for s in engaged)  # the climb did sit on the limits
-    err = np.array([s["hover"] / true_hover - 1.0 for s in engaged])
-    print(f"{dialect}: hover estimate {min(s['hover'] for s in engaged):.4f}.."
-          f"{max(s['hover'] for s in engaged):.4f}, true {true_hover:.4f}: error "
-          f"{err.min() * 100:.2f}..{err.max() * 100:.2f} %")
-    assert np.abs(err).max() <= 0.02
-
-
-def test_the_failsafe_asks_for_a_hold_that_reads_no_stick_and_it_holds(saturated_climb):
-    dialect, r = saturated_climb
-    truth = read_truth(r.truth_csv)
-    log = read_companion_log(r.flight_log)
-    hold_mode = {"px4": "hold", "ardupilot": "brake"}[dialect]
-    after = truth.window(log.t_engaged, r.plan_times["servo_end"])
-    modes = np.array([m for m, keep in zip(truth.mode, after, strict=True) if keep])
-    assert hold_mode in set(modes) and "loiter" not in set(modes), set(modes)
-    t = truth.t[after][modes == hold_mode]
-    held = truth.window(t[0] + 3.0, t[-1])  # stopped by then (docs/SAFETY.md 12)
-    climb = -np.gradient(truth.position[held, 2], truth.t[held])
-    assert abs(climb).max() < 0.3 and not truth.on_ground[after].any()

@@ -74,8 +74,11 @@ HOLD = {"px4": "hold", "ardupilot": "brake"}  # what failsafe_action "hold" asks
 
 @pytest.fixture(scope="module", params=["px4", "ardupilot"])
 def flies_away(request, tmp_path_factory):
+    # the motor strength's run-to-run spread off, so the true hover thrust is known:
+    # vehicle.hover_thrust / physics.max_thrust_scale (a linear motor curve)
+    tables = {**FLIGHT_AWAY, "physics": {"max_thrust_run_std": 0.0}}
     return request.param, fly(tmp_path_factory, f"flies_away_{request.param}",
-                              dialect=request.param, tables=FLIGHT_AWAY, servo_s=10.0,
+                              dialect=request.param, tables=tables, servo_s=10.0,
                               allow_mode_change=True)
 
 
@@ -108,3 +111,21 @@ def test_the_default_envelope_stops_a_flight_away_within_2_m_and_holds(flies_awa
     assert not truth.on_ground[after].any()
     _safe_after(truth, t0, truth.t[-1])
     assert not truth.armed[-1] and truth.on_ground[-1]
+
+
+def test_the_hover_estimate_stays_within_2_percent_through_the_saturated_climb(flies_away):
+    """docs/GAINS.md 6.1: the estimate learns only where its thrust model holds, so the
+    climb on the thrust limit and the brake after it leave it within 2 % of the truth."""
+    from sim.physics.config import PhysicsConfig
+
+    dialect, r = flies_away
+    log = read_companion_log(r.flight_log)
+    steps = [rec for rec in log.records if rec.get("kind") == "step"]
+    true_hover = (log.records[0]["config"]["vehicle"]["hover_thrust"]
+                  / PhysicsConfig().max_thrust_scale)
+    engaged = [s for s in steps if s["t"] >= log.t_engaged]
+    assert any(s["saturated"] for s in engaged)  # the climb did sit on the limits
+    err = np.array([s["hover"] / true_hover - 1.0 for s in engaged])
+    print(f"{dialect}: hover estimate error {err.min() * 100:.2f}..{err.max() * 100:.2f} % "
+          f"of the true {true_hover:.4f} from the engagement on")
+    assert np.abs(err).max() <= 0.02
