@@ -34,12 +34,17 @@ def test_after_the_mode_is_handed_back_the_companion_holds_within_0_2_m(handed_b
     log = read_companion_log(r.flight_log)
     assert log.engagements == 1  # the hand-back never re-engages
     steps = [rec for rec in log.records if rec.get("kind") == "step"]
-    t_back = log.t_engaged + BACK_AT_S
-    held = [s for s in steps if s["t"] > t_back + 0.1 and s["state"] == "ready"]
-    assert held and all(s["setpoint"] == "hold" for s in held), {s["setpoint"] for s in held}
+    back = [s for s in steps if s["t"] > log.t_engaged + BACK_AT_S]
+    # from the first step whose HEARTBEAT shows the control mode again (ArduPilot's come at
+    # 1 Hz), every step holds in closed loop
+    i0 = next(i for i, s in enumerate(back) if s["setpoint"] != "none")
+    assert {s["setpoint"] for s in back[i0:]} == {"hold"}
+    assert {s["state"] for s in back[i0:]} == {"ready"}
+    t_hold = back[i0]["t"]
     truth = read_truth(r.truth_csv)
-    # from the hand-back on (the vehicle is at rest then: it converged, the autopilot held)
-    w = truth.window(t_back, t_back + WINDOW_S)
+    # from there on (the vehicle was at rest: it had converged, the autopilot held it)
+    w = truth.window(t_hold, t_hold + WINDOW_S)
+    assert truth.t[w][-1] - truth.t[w][0] >= WINDOW_S - 0.1
     p = truth.position[w]
     drift = float(np.linalg.norm(p - p[0], axis=1).max())
     print(f"{dialect}: the hold after the hand-back drifts {drift:.3f} m in {WINDOW_S:g} s")
