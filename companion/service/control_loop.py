@@ -412,13 +412,8 @@ class ControlLoop:
 
     def _command_in_effect(self, t_s: float) -> tuple[float | None, bool]:
         """(thrust, limited) of the newest command that took effect before t_s."""
-        command: tuple[float | None, bool] = (None, False)
-        for t_effect, u, limited in self._thrust_history:
-            if t_effect < t_s - 1e-9:
-                command = (u, limited)
-            else:
-                break
-        return command
+        earlier = [(u, lim) for t_effect, u, lim in self._thrust_history if t_effect < t_s - 1e-9]
+        return earlier[-1] if earlier else (None, False)
 
     def _current_yaw(self) -> float:
         latest = self.attitude.latest()
@@ -469,11 +464,9 @@ class ControlLoop:
     def tick(self, t_s: float, kind: SetpointKind, landed: bool | None,
              climb_rate_m_s: float | None = None, position: LocalPosition | None = None,
              autopilot_follows: bool = True) -> AttitudeCommand | None:
-        """One setpoint period: the command to send now (None: send nothing). The climb rate
-        (m/s up, None: unknown) is what a failsafe setpoint brakes; the local position what
-        a hold holds on. While the autopilot does not fly our setpoints yet
-        (`autopilot_follows` False: PX4 before OFFBOARD) a hold starts afresh every tick, so
-        the one it flies starts where the vehicle is when it switches."""
+        """One setpoint period: the command to send now (None: send nothing). A failsafe
+        brakes the climb rate (m/s up), a hold holds on the local position; before the
+        autopilot flies our setpoints (PX4 before OFFBOARD) a hold restarts every tick."""
         if not autopilot_follows:
             self.state = replace(self.state, hold=None)
         tick = SetpointTick(t_s, SetpointMode(kind.value), landed, self.hover_thrust,

@@ -119,12 +119,14 @@ def test_the_hover_estimate_stays_within_2_percent_through_the_saturated_climb(f
     from sim.physics.config import PhysicsConfig
 
     dialect, r = flies_away
+    assert r.failure is None, r.failure
     log = read_companion_log(r.flight_log)
     steps = [rec for rec in log.records if rec.get("kind") == "step"]
     true_hover = (log.records[0]["config"]["vehicle"]["hover_thrust"]
                   / PhysicsConfig().max_thrust_scale)
     engaged = [s for s in steps if s["t"] >= log.t_engaged]
-    assert any(s["saturated"] for s in engaged)  # the climb did sit on the limits
+    # the climb sat on the limits (the thrust's and the tilt's, or their rate limits)
+    assert sum(1 for s in engaged if s["saturated"] or s["rate_limited"]) >= 5
     err = np.array([s["hover"] / true_hover - 1.0 for s in engaged])
     print(f"{dialect}: hover estimate error {err.min() * 100:.2f}..{err.max() * 100:.2f} % "
           f"of the true {true_hover:.4f} from the engagement on")
