@@ -19,8 +19,8 @@ Where the model holds. Near hover, and only there: with the command far from hov
 motors and the autopilot's mixer are where a linear thrust model is wrong (the top of the
 throttle range, the mixer's attitude priority, ArduCopter SITL's thrust falling with the
 climb speed), and a fast vertical speed adds rotor inflow and drag the model does not
-have. A saturated climb on ArduCopter SITL inflated the estimate from 0.37 to 0.42 that
-way. So a sample updates the estimate only while the thrust in effect is within
+have: learning from every sample, the estimate inflates from 0.37 to 0.42 that way in a
+saturated climb on ArduCopter SITL. So a sample updates the estimate only while the thrust in effect is within
 `max_offset_from_hover` of the estimate (relative thrust), the command was not clipped or
 rate-limited, the measured vertical speed is under `max_vertical_speed_m_s`, and
 `settle_s` has passed since the last sample that was not (the motors' lag, the mixer's

@@ -112,8 +112,8 @@ def fly_saturated_climb(params: HoverEstimatorParams, gated: bool, true_hover: f
 
     The motors are not the linear model near the top: their thrust flattens above 0.7 (the
     mixer's attitude headroom and the motors' limit) and falls with the climb speed (rotor
-    inflow, as ArduCopter SITL's motor model has, 1/20 per m/s). This is what inflated
-    ArduCopter SITL's estimate from 0.37 to 0.42. Returns the largest relative error of the
+    inflow, as ArduCopter SITL's motor model has, 1/20 per m/s): what inflates an estimate
+    learning everywhere from 0.37 to 0.42 on ArduCopter SITL. Returns the largest relative error of the
     estimate from 0.5 s before the climb on (before it, the filter converges from its
     initial uncertainty, `initial_std`)."""
     rng = np.random.default_rng(seed)
