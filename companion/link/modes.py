@@ -216,7 +216,7 @@ ATTITUDE_CONTROL_MODE: dict[Dialect, str] = {Dialect.PX4: "offboard",
 # modes that hold or land whatever the sticks are doing. ArduPilot's LOITER reads the
 # throttle stick as a climb-rate demand (at minimum it descends at full rate into the
 # ground); BRAKE reads no stick at all, stops and holds position and altitude. PX4's
-# AUTO.LOITER holds whatever the sticks' positions; moving them (COM_RC_OVERRIDE) hands the
+# AUTO.LOITER holds whatever the sticks' positions; moving them (MAN_OVERRIDE_SPD) hands the
 # vehicle to the pilot in POSCTL. LAND reads no throttle on either.
 FAILSAFE_MODES: dict[tuple[str, Dialect], str] = {
     ("hold", Dialect.PX4): "hold",
