@@ -11,11 +11,13 @@ while moving keeps moving. So the hold closes the loop on the autopilot's local 
   `max_stop_distance_m` away): braking comes first, with no turn-back to where the hold
   began, and the loop (which may brake at twice that) reaches the target without
   overshooting it;
-- per axis a PID on the position error e = p - target, a_des = -w^2 e - 2 zeta w v -
-  w^2 / T_i integral(e), the vertical and horizontal axes with their own w; the
-  proportional and derivative part is at most `brake_accel_m_s2`; the integral (a
-  hover-thrust error, a trim tilt) at most `integral_limit_m_s2`, and it runs only below
-  `integrate_below_m_s`, so braking does not wind it up.
+- per axis a PD on the position error e = p - target, a_des = -w^2 e - 2 zeta w v, the
+  vertical and horizontal axes with their own w, at most `brake_accel_m_s2`; vertically
+  plus - w^2 / T_i integral(e_z) for a hover-thrust error, at most `integral_limit_m_s2`,
+  running only below `integrate_below_m_s` so braking does not wind it up. Horizontally no
+  integral: a trim tilt leaves a constant offset of trim / w^2 (2 cm for the stand-in's),
+  not a drift, and the slow mode an integral adds is the first to oscillate when the
+  position stream comes late.
 
 The desired acceleration becomes the thrust vector m (a_des - g e3) in NED, and that an
 attitude and a normalized thrust within the tilt and thrust limits and the hold's own tilt
@@ -106,7 +108,8 @@ def start(params: HoldParams, pos: LocalPosition) -> HoldState:
 def _gains(params: HoldParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     w = np.array([params.horizontal_omega_rad_s] * 2 + [params.vertical_omega_rad_s])
     kp = w * w
-    return kp, 2.0 * params.damping * w, kp / params.integral_time_s
+    ki = np.array([0.0, 0.0, kp[2] / params.integral_time_s])  # vertical only
+    return kp, 2.0 * params.damping * w, ki
 
 
 def acceleration(state: HoldState, params: HoldParams, pos: LocalPosition, t_s: float
@@ -123,7 +126,7 @@ def acceleration(state: HoldState, params: HoldParams, pos: LocalPosition, t_s: 
         pd *= params.brake_accel_m_s2 / norm
     # the integral waits while braking, so the approach to the target does not wind it up
     if norm <= params.brake_accel_m_s2 and float(np.linalg.norm(v)) <= params.integrate_below_m_s:
-        lim = params.integral_limit_m_s2 / ki  # the integral's share stays within its limit
+        lim = params.integral_limit_m_s2 / ki[2]  # the integral's share stays within it
         integral = np.clip(integral + e * dt, -lim, lim)
     return replace(state, integral=integral, t_s=t_s), pd - ki * integral
 

@@ -52,7 +52,7 @@ class HoverEstimatorConfig(Section):
 
 class HoldConfig(Section):
     """The companion's closed-loop hold while it does not servo (docs/SAFETY.md 13): brake,
-    then a PID per axis on LOCAL_POSITION_NED."""
+    then a PD per axis on LOCAL_POSITION_NED with an integral vertically."""
 
     vertical_omega_rad_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 1.5
     horizontal_omega_rad_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 1.0
