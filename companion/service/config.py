@@ -26,8 +26,8 @@ from companion.vision.config import VisionConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ServiceConfig", "HoverEstimatorConfig", "CompanionConfig", "load_companion_config",
-           "ConfigError"]
+__all__ = ["ServiceConfig", "HoverEstimatorConfig", "HoldConfig", "CompanionConfig",
+           "load_companion_config", "ConfigError"]
 
 
 class HoverEstimatorConfig(Section):
@@ -38,9 +38,28 @@ class HoverEstimatorConfig(Section):
     process_noise_per_s: NonNegFloat = 1e-5
     initial_std: PositiveFloat = 0.1
     min_thrust_for_update: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.15
+    # Learn only where the thrust model holds (docs/GAINS.md, the hover estimate): thrust in
+    # effect and command within this relative thrust of hover, neither clipped nor
+    # rate-limited, the vertical speed under max_vertical_speed_m_s, and settle_s after the
+    # last sample that was not.
+    max_offset_from_hover: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.25
+    max_vertical_speed_m_s: PositiveFloat = 0.3
+    settle_s: NonNegFloat = 0.5
     # Measure the accelerometer's z bias while resting on the ground disarmed (before
     # takeoff) and remove it from the flight samples.
     accel_bias_calibration: bool = True
+
+
+class HoldConfig(Section):
+    """The companion's closed-loop hold while it does not servo (docs/SAFETY.md 13): brake,
+    then a PD per axis on LOCAL_POSITION_NED with an integral vertically."""
+
+    vertical_omega_rad_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 1.5
+    horizontal_omega_rad_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 1.0
+    integral_time_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] = 2.0
+    brake_accel_m_s2: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 3.0
+    stop_accel_m_s2: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 1.5
+    max_tilt_deg: Annotated[float, Field(gt=0, lt=45, allow_inf_nan=False)] = 15.0
 
 
 class ServiceConfig(Section):
@@ -122,6 +141,7 @@ class ServiceConfig(Section):
     hover_thrust_source: Literal["config", "autopilot"] = "config"
     motor_curve_factor: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
     hover_estimator: HoverEstimatorConfig = Field(default_factory=HoverEstimatorConfig)
+    hold: HoldConfig = Field(default_factory=HoldConfig)
     # Trim compensation (an extension beyond the paper): the tilt of the thrust axis against
     # body z (motor mounting, CG offset), read from HIGHRES_IMU's sideways specific force in
     # steady flight, is cancelled in the command. The law alone leaves it as a position error.

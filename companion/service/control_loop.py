@@ -35,6 +35,7 @@ from companion.core import reference as ref
 from companion.core import trim_estimator as trim
 from companion.core.actuation import ActuationLimits, AttitudeCommand, yaw_of
 from companion.core.faults import ServoFault
+from companion.core.hold import HoldParams, LocalPosition
 from companion.core.quaternion import quat_from_euler
 from companion.core.servo import (
     Engage,
@@ -132,6 +133,7 @@ class LoopSettings:
     # W from the IMU-driven filter instead of differencing (docs/GAINS.md 7).
     flow_estimator: str = "differenced"
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
+    hold: HoldParams = HoldParams()  # ready in the air (docs/SAFETY.md 13)
 
     @classmethod
     def from_config(cls, cfg, hover_thrust: float | None = None) -> LoopSettings:
@@ -152,6 +154,9 @@ class LoopSettings:
                 motor_time_constant_s=cfg.vehicle.motor_time_constant_ms / 1000.0,
                 motor_curve_factor=svc.motor_curve_factor,
                 min_thrust_for_update=he.min_thrust_for_update,
+                max_offset_from_hover=he.max_offset_from_hover,
+                max_vertical_speed_m_s=he.max_vertical_speed_m_s,
+                settle_s=he.settle_s,
             )
         return cls(
             mass_kg=cfg.vehicle.mass_kg,
@@ -193,6 +198,7 @@ class LoopSettings:
             flow_filter=imu_flow.FlowFilterParams(
                 ray_noise_rad=cfg.estimator.flow_filter_ray_noise_rad,
                 accel_noise_m_s2=cfg.estimator.flow_filter_accel_noise_m_s2),
+            hold=HoldParams(**svc.hold.model_dump()),
         )
 
 
@@ -303,7 +309,7 @@ def servo_task(s: LoopSettings) -> ServoTask:
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
         approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
         integral=s.integral, disturbance_compensation=s.disturbance is not None,
-        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter,
+        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter, hold=s.hold,
     )
 
 
@@ -320,7 +326,8 @@ class ControlLoop:
         # (docs/LOCKSTEP.md). The hover estimator pairs each IMU sample with the thrust in
         # effect when it was measured.
         self.actuation_delay_s = 0.0
-        self._thrust_history: deque[tuple[float, float | None]] = deque(maxlen=32)
+        # (time it takes effect, thrust, whether a limit clipped or rate-limited it)
+        self._thrust_history: deque[tuple[float, float | None, bool]] = deque(maxlen=32)
         self.targets_visible = False
         self.fault: ServoFault | None = None
         self.hover_est = (
@@ -390,14 +397,17 @@ class ControlLoop:
     def on_imu(self, t_s: float, specific_force_z: float, airborne: bool, engaged: bool,
                on_ground_idle: bool = False,
                specific_force_xy: tuple[float, float] | None = None,
-               flying_our_setpoints: bool = False) -> None:
+               flying_our_setpoints: bool = False,
+               vertical_speed_m_s: float | None = None) -> None:
         """A HIGHRES_IMU sample: refine the hover thrust (and the trim) while flying the servo.
 
         The hover thrust is refined whenever the vehicle flies our setpoints: engaged, and also
-        in the control mode before engaging (`flying_our_setpoints`), where the neutral
-        setpoint holds the hover value. A vehicle 15 % lighter than the configured hover
+        in the control mode before engaging (`flying_our_setpoints`), where the companion's
+        hold flies (docs/SAFETY.md 13). A vehicle 15 % lighter than the configured hover
         thrust assumes otherwise climbs at 1.7 m/s^2 in the second between the switch to
-        OFFBOARD and the engagement (seen in `ibvs sweep`, seed 78). Resting on the ground
+        OFFBOARD and the engagement (seen in `ibvs sweep`, seed 78). Only where the thrust
+        model holds (`hover_estimator`: near hover, unclipped, slow vertically; the vertical
+        speed from LOCAL_POSITION_NED, None: unknown). Resting on the ground
         with the motors off, the samples measure the accelerometer's bias
         (`companion.core.trim_estimator`).
         """
@@ -409,7 +419,7 @@ class ControlLoop:
                 self.accel_bias = trim.calibrate_on_ground(self.accel_bias, specific_force_z,
                                                            fxy, latest[0][2, :])
             return
-        thrust = self.thrust_in_effect(t_s)
+        thrust, limited = self._command_in_effect(t_s)
         if thrust is None:
             return
         flying = airborne and engaged
@@ -419,6 +429,7 @@ class ControlLoop:
                 self.hover_est, self.s.hover_estimator, t_s, thrust,
                 specific_force_z - bias.z,
                 airborne=airborne and (engaged or flying_our_setpoints),
+                command_limited=limited, vertical_speed_m_s=vertical_speed_m_s,
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
         if self.s.disturbance is not None:
@@ -457,13 +468,12 @@ class ControlLoop:
     def thrust_in_effect(self, t_s: float) -> float | None:
         """The commanded thrust the vehicle flew just before `t_s` (None: no command then):
         the newest command that took effect (its time + actuation_delay_s) before t_s."""
-        thrust = None
-        for t_effect, u in self._thrust_history:
-            if t_effect < t_s - 1e-9:
-                thrust = u
-            else:
-                break
-        return thrust
+        return self._command_in_effect(t_s)[0]
+
+    def _command_in_effect(self, t_s: float) -> tuple[float | None, bool]:
+        """(thrust, limited) of the newest command that took effect before t_s."""
+        earlier = [(u, lim) for t_effect, u, lim in self._thrust_history if t_effect < t_s - 1e-9]
+        return earlier[-1] if earlier else (None, False)
 
     def _current_yaw(self) -> float:
         latest = self.attitude.latest()
@@ -513,17 +523,22 @@ class ControlLoop:
     # --------------------------------------------------------------------------- ticks
 
     def tick(self, t_s: float, kind: SetpointKind, landed: bool | None,
-             climb_rate_m_s: float | None = None) -> AttitudeCommand | None:
-        """One setpoint period: the command to send now (None: send nothing). The climb rate
-        (m/s up, None: unknown) is what a failsafe setpoint brakes."""
+             climb_rate_m_s: float | None = None, position: LocalPosition | None = None,
+             autopilot_follows: bool = True) -> AttitudeCommand | None:
+        """One setpoint period: the command to send now (None: send nothing). A failsafe
+        brakes the climb rate (m/s up), a hold holds on the local position; before the
+        autopilot flies our setpoints (PX4 before OFFBOARD) a hold restarts every tick."""
+        if not autopilot_follows:
+            self.state = replace(self.state, hold=None)
         tick = SetpointTick(t_s, SetpointMode(kind.value), landed, self.hover_thrust,
-                            self._current_yaw(), climb_rate_m_s)
+                            self._current_yaw(), climb_rate_m_s, position)
         self.state, out = self.task.step(self.state, tick)
         if out.fault is not None:
             self.fault = out.fault
         cmd = out.command
         self._thrust_history.append((t_s + self.actuation_delay_s,
-                                     cmd.thrust if cmd is not None else None))
+                                     cmd.thrust if cmd is not None else None,
+                                     cmd is not None and cmd.limited))
         if cmd is not None:
             self.telemetry.dhat = self.state.adaptive.dhat
             self.telemetry.rhohat = self.state.adaptive.rhohat
