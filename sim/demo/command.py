@@ -78,7 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gains", default="tuned",
                         help="tuned (configs/gains_tuned.toml, default), paper "
                              "(configs/gains_paper.toml), unshaped (the tuned gains without "
-                             "the approach reference and integral, configs/gains_unshaped.toml) "
+                             "the approach reference, integral and disturbance observer, "
+                             "configs/gains_unshaped.toml) "
                              "or a TOML file with a [gains] table")
     parser.add_argument("--camera", choices=CAMERAS, default="realistic",
                         help="the stand-in's camera: realistic (default: motion blur, rolling "
