@@ -89,3 +89,18 @@ def test_the_flow_estimator_is_differenced_unless_asked_and_named_when_wrong(tmp
     p = write(tmp_path, BASE + gains + '[estimator]\nflow_estimator = "kalman"\n')
     with pytest.raises(ConfigError, match=r"estimator\.flow_estimator"):
         load(ControlConfig, p)
+
+
+def test_the_paper_and_unshaped_profiles_switch_every_extension_off(tmp_path):
+    """They are laid over companion_default.toml, which includes the tuned profile: every
+    extension the tuned profile adds must be switched off again by name."""
+    from companion.service.config import load_companion_config
+
+    for name in ("gains_paper.toml", "gains_unshaped.toml"):
+        flight = tmp_path / f"{name}.flight.toml"
+        flight.write_text('include = ["%s", "%s"]\n' % (CONFIG_DIR / "companion_default.toml",
+                                                        CONFIG_DIR / name))
+        cfg = load_companion_config(flight)
+        assert not cfg.integral.enabled, name
+        assert not cfg.disturbance_observer.enabled, name
+        assert not cfg.approach.enabled, name
