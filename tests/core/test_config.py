@@ -98,8 +98,8 @@ def test_the_paper_and_unshaped_profiles_switch_every_extension_off(tmp_path):
 
     for name in ("gains_paper.toml", "gains_unshaped.toml"):
         flight = tmp_path / f"{name}.flight.toml"
-        flight.write_text('include = ["%s", "%s"]\n' % (CONFIG_DIR / "companion_default.toml",
-                                                        CONFIG_DIR / name))
+        base = CONFIG_DIR / "companion_default.toml"
+        flight.write_text(f'include = ["{base}", "{CONFIG_DIR / name}"]\n')
         cfg = load_companion_config(flight)
         assert not cfg.integral.enabled, name
         assert not cfg.disturbance_observer.enabled, name
