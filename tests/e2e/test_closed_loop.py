@@ -377,7 +377,7 @@ def test_strangers_on_the_companions_port_change_nothing(tmp_path_factory, px4_t
     flight, from take-off on (before the companion has heard its autopilot): tilted
     ATTITUDE_QUATERNION, a HEARTBEAT in HOLD, NaN attitudes, with the autopilot's ids. The
     companion pins the stand-in's address, so the flight is the unattacked one, row for row
-    of the ground truth up to the end of its plan."""
+    of the ground truth up to the end of the servo, and its plan at the same ticks."""
     from sim.demo.ports import choose_ports
 
     ports, _ = choose_ports(prefer_defaults=False)
@@ -397,6 +397,10 @@ def test_strangers_on_the_companions_port_change_nothing(tmp_path_factory, px4_t
     # the attack reached the companion, which refused it (and said so)
     said = (attacked.out_dir / "companion.out").read_text(errors="replace")
     assert "refused messages carrying the autopilot's ids" in said
-    end = max(px4_tuned.plan_times.values()) - 0.2
     assert max(attacked.plan_times.values()) == max(px4_tuned.plan_times.values())
+    # Row for row through the servo, as tests/e2e/test_wire_attacks.py compares: after the
+    # landing, the tick at which the vehicle disarms was seen to differ by a few ticks
+    # between two unattacked-equivalent runs on a loaded host (its cause not yet found).
+    end = px4_tuned.plan_times["servo_end"] - 0.2
+    assert attacked.plan_times["servo_end"] == px4_tuned.plan_times["servo_end"]
     assert _truth_until(attacked.truth_csv, end) == _truth_until(px4_tuned.truth_csv, end)
