@@ -423,46 +423,46 @@ class ControlLoop:
         if thrust is None:
             return
         flying = airborne and engaged
+        ours = airborne and (engaged or flying_our_setpoints)  # our setpoints are flown
         bias = self.accel_bias
         if self.hover_est is not None:
             self.hover_est = hover.update(
                 self.hover_est, self.s.hover_estimator, t_s, thrust,
-                specific_force_z - bias.z,
-                airborne=airborne and (engaged or flying_our_setpoints),
+                specific_force_z - bias.z, airborne=ours,
                 command_limited=limited, vertical_speed_m_s=vertical_speed_m_s,
             )
             self.telemetry.hover_thrust = self.hover_est.hover_thrust
-        if self.s.disturbance is not None:
-            self._observe_disturbance(t_s, None if fxy is None else fxy - bias.xy,
-                                      specific_force_z - bias.z, thrust,
-                                      airborne and (engaged or flying_our_setpoints))
         if self.s.trim_compensation and fxy is not None and flying:
             rec = self.state.latest
             self.trim = trim.update_trim(self.trim, self._trim_params, t_s, fxy - bias.xy,
                                          rec.W_body if rec is not None else None)
+        f = None if fxy is None else np.array([fxy[0] - bias.xy[0], fxy[1] - bias.xy[1],
+                                               specific_force_z - bias.z])
+        observe = self.s.disturbance is not None and ours and f is not None
         # The identification takes the engaged flight's samples; the flow filter every
         # airborne one (its record must cover a frame's exposure before the engagement).
         wanted = flying if not self.task.needs_imu else airborne
-        if (self.s.input_gain is not None or self.task.needs_imu) and fxy is not None and wanted:
-            pose = self.attitude.at(t_s)
-            if pose is not None:
-                f = np.array([fxy[0] - bias.xy[0], fxy[1] - bias.xy[1],
-                              specific_force_z - bias.z])
-                self.state, _ = self.task.step(self.state, ImuSample(t_s, pose[0], f))
+        step = (self.s.input_gain is not None or self.task.needs_imu) and f is not None and wanted
+        pose = self.attitude.at(t_s) if observe or step else None  # one slerp for both
+        if self.s.disturbance is not None:
+            self._observe_disturbance(t_s, f if observe else None,
+                                      None if pose is None else pose[0], thrust)
+        if step and pose is not None:
+            self.state, _ = self.task.step(self.state, ImuSample(t_s, pose[0], f))
 
-    def _observe_disturbance(self, t_s: float, f_xy: np.ndarray | None, f_z: float,
-                             thrust: float, flying: bool) -> None:
-        """The unmodelled acceleration while the vehicle flies our setpoints; zero otherwise.
-        The vertical residual is against the thrust the motors produce now (the hover
-        estimator's lagged command) at the current hover estimate."""
-        pose = self.attitude.at(t_s)
-        if not flying or f_xy is None or pose is None:
+    def _observe_disturbance(self, t_s: float, f_body: np.ndarray | None, R: np.ndarray | None,
+                             thrust: float) -> None:
+        """The unmodelled acceleration while the vehicle flies our setpoints (a bias-corrected
+        sample and its attitude); zero otherwise. The vertical residual is against the thrust
+        the motors produce now (the hover estimator's lagged command) at the current hover
+        estimate."""
+        if f_body is None or R is None:
             self.disturbance = dob.DisturbanceEstimate()
             return
         applied = self.hover_est.applied_thrust if self.hover_est is not None else thrust
         curve = self.s.hover_estimator.motor_curve_factor if self.s.hover_estimator else 0.0
-        vertical = f_z - dob.thrust_specific_force_z(applied, self.hover_thrust, curve)
-        self.disturbance = dob.update(self.disturbance, self.s.disturbance, t_s, pose[0], f_xy,
+        vertical = f_body[2] - dob.thrust_specific_force_z(applied, self.hover_thrust, curve)
+        self.disturbance = dob.update(self.disturbance, self.s.disturbance, t_s, R, f_body[:2],
                                       vertical)
 
     def thrust_in_effect(self, t_s: float) -> float | None:
@@ -471,9 +471,14 @@ class ControlLoop:
         return self._command_in_effect(t_s)[0]
 
     def _command_in_effect(self, t_s: float) -> tuple[float | None, bool]:
-        """(thrust, limited) of the newest command that took effect before t_s."""
-        earlier = [(u, lim) for t_effect, u, lim in self._thrust_history if t_effect < t_s - 1e-9]
-        return earlier[-1] if earlier else (None, False)
+        """(thrust, limited) of the newest command that took effect before t_s (the history
+        is in time order: stop at the first one still to come)."""
+        found: tuple[float | None, bool] = (None, False)
+        for t_effect, u, lim in self._thrust_history:
+            if t_effect >= t_s - 1e-9:
+                break
+            found = (u, lim)
+        return found
 
     def _current_yaw(self) -> float:
         latest = self.attitude.latest()
