@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.errors import CoreError
-from companion.core.thrust_model import GRAVITY, thrust_curve
+from companion.core.thrust_model import thrust_to_newtons
 
 MAX_SAMPLE_GAP_S = 0.5  # a longer gap between samples restarts the observer from zero
 
@@ -67,9 +67,8 @@ class DisturbanceEstimate:
 def thrust_specific_force_z(applied_thrust: float, hover_thrust: float,
                             motor_curve_factor: float) -> float:
     """Body-z specific force (FRD, m/s^2) the produced thrust gives by the thrust model
-    c(u) / c(u_h) (docs/WIRE.md 2.8): the reference of the vertical residual."""
-    return -GRAVITY * (thrust_curve(applied_thrust, motor_curve_factor)
-                       / thrust_curve(hover_thrust, motor_curve_factor))
+    (`thrust_model.thrust_to_newtons` per kilogram): the reference of the vertical residual."""
+    return -thrust_to_newtons(applied_thrust, 1.0, hover_thrust, motor_curve_factor)
 
 
 def update(est: DisturbanceEstimate, params: DisturbanceParams, t_s: float, R: np.ndarray,
