@@ -9,6 +9,8 @@
   dialect's parameters, then the pacer's join;
 - `frames` (`frames`): camera frames -> blob tracker -> body rays -> control loop;
 - `setpoints` (`setpoints`): the fixed-rate step, state machine -> SET_ATTITUDE_TARGET;
+- `mode_reports` (`mode_reports`): each HEARTBEAT's mode change to the flight log and to the
+  state machine at its receipt (a pilot's switch ends the servo before the next setpoint);
 - `requests` (`requests`): engage/disengage, and the control socket;
 - `event` (`events`): events to the log, the flight log and the pilot (STATUSTEXT);
 - `supervisor` (`supervisor`): runs the tasks, restarts a crashed one and reports it.
@@ -45,6 +47,7 @@ from companion.service.flight_log import FlightLog, TelemetryLog, run_stamp
 from companion.service.frames import FrameLike, FramePipeline
 from companion.service.inputs import AutopilotInputs
 from companion.service.log_files import LogFile, Opener
+from companion.service.mode_reports import ModeReports
 from companion.service.pacing import make_pacer
 from companion.service.requests import RequestQueue, ServiceError, start_control_socket
 from companion.service.setpoints import SetpointLoop
@@ -106,6 +109,8 @@ class CompanionService:
             self.ctx, self.event, observe=self.observe, requests=self.requests,
             thrust_is_climb_rate=lambda: self.setup.thrust_is_climb_rate,
             frames_for_tick=self.frames.frames_for_tick, spawn=self._spawn)
+        self.mode_reports = ModeReports(self.ctx, self.inputs.control_mode,
+                                        self.setpoints.mode_report)
         self.supervisor = TaskSupervisor(self._report_crash, self._essential_task_crashed)
         self._open_log_file = open_log_file
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -237,6 +242,7 @@ class CompanionService:
             # Raw frames both ways: the .tlog without making the link decode everything.
             self._unsubscribe.append(link.record_traffic(self.tlog.write_frame))
         self._unsubscribe += self.inputs.subscribe(link)
+        self._unsubscribe += self.mode_reports.subscribe(link)
         if self._use_control_socket:
             self._control_server = await start_control_socket(self.ctx, self.requests,
                                                               self.status)

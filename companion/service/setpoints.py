@@ -161,6 +161,14 @@ class SetpointLoop:
                 "setpoint_gap_ms": ctx.setpoint_gaps.last_gap_s * 1000.0,
             })
 
+    def mode_report(self, report: sm.ModeReport) -> None:
+        """A HEARTBEAT's mode change, at its receipt: the state machine's transition now, so
+        the next step already sends what the new state sends (no control setpoint)."""
+        ctx = self._ctx
+        ctx.machine, actions = sm.on_mode_report(ctx.machine, report)
+        for action in actions:
+            self._apply(action, report.t_s, None)
+
     def _report_hold(self, why: str | None) -> None:
         """Say once, when it starts, that the companion cannot hold (docs/SAFETY.md 13)."""
         if why is not None and self._hold_unavailable is None:

@@ -12,7 +12,8 @@ Rules (docs/WIRE.md §4.5):
   attitude stream, all targets in view, and an explicit engage request or the configured
   engage-on-mode, which fires at most once per run.
 - Engaged only while armed and in that mode: leaving it disengages at once, back to ready,
-  and nothing ever re-engages by itself.
+  and nothing ever re-engages by itself. "At once" is the HEARTBEAT's receipt
+  (`on_mode_report`), not the next step.
 - Failsafes while engaged: targets lost longer than a configured time, attitude stream stale,
   camera frames stale (every input has an age limit: a dead camera is a lost target),
   non-finite numbers or Q near singular (reported by the control loop), and leaving the
@@ -407,11 +408,17 @@ def _operator_disengaged(s: _Step, request: Request | None, reason: str) -> bool
     return True
 
 
+def _hand_back(s: _Step, left: str) -> None:
+    """Out of the companion's control while engaged or in failsafe: back to READY."""
+    failsafe = s.machine.state == State.FAILSAFE
+    s.go(State.READY, f"failsafe over: {left}" if failsafe else left, SEVERITY_WARNING)
+
+
 def _engaged(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
     obs = s.obs
     left = _left_control(obs)
     if left is not None:
-        s.go(State.READY, left, SEVERITY_WARNING)
+        _hand_back(s, left)
         _reply_refused(s, request, left)
         return
     if _operator_disengaged(s, request, "disengaged by operator"):
@@ -427,7 +434,7 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
     obs = s.obs
     left = _left_control(obs)
     if left is not None:
-        s.go(State.READY, f"failsafe over: {left}", SEVERITY_WARNING)
+        _hand_back(s, left)
         _reply_refused(s, request, left)
         return
     if _operator_disengaged(s, request, "failsafe cancelled by operator"):
@@ -449,6 +456,33 @@ def _failsafe(s: _Step, cfg: SafetyConfig, request: Request | None) -> None:
         why = f"failsafe ({reason}): asking the autopilot to land{no_pos}"
     s.actions.append(RequestMode(mode, why))
     s.machine = replace(m, failsafe_request_s=obs.t_s)
+
+
+@dataclass(frozen=True)
+class ModeReport:
+    """What one HEARTBEAT says of the vehicle's control, at its receipt (service clock)."""
+
+    t_s: float
+    armed: bool
+    in_control_mode: bool
+    mode_name: str
+    system_critical: bool
+
+
+def on_mode_report(machine: Machine, report: ModeReport) -> tuple[Machine, list[Action]]:
+    """A HEARTBEAT that shows the vehicle out of the companion's control (disarmed, in
+    another mode, critical) ends the servo or the failsafe when it arrives, with the step's
+    own transition, so no control setpoint follows its receipt (the step would only see it
+    at the next setpoint period). Any other report changes nothing."""
+    if machine.state not in (State.ENGAGED, State.FAILSAFE):
+        return machine, []
+    s = _Step(machine, Observation(
+        t_s=report.t_s, armed=report.armed, in_control_mode=report.in_control_mode,
+        mode_name=report.mode_name, system_critical=report.system_critical))
+    left = _left_control(s.obs)
+    if left is not None:
+        _hand_back(s, left)
+    return s.machine, s.actions
 
 
 def setpoint_kind(machine: Machine, obs: Observation) -> SetpointKind:

@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the SITL's binary (default $IBVS_ARDUPILOT_SITL or "
                              "$IBVS_PX4_SITL)")
     parser.add_argument("--sitl-instance", type=int, default=0, metavar="I",
-                        help="the SITL's instance number, 0 or 1: its ports and the "
+                        help="the SITL's instance number, 0 to 4: its ports and the "
                              "demo's move with it (docs/SITL.md §6)")
     parser.add_argument("--sitl-defaults", metavar="PATH",
                         help="ArduCopter: the autotest's copter.parm (default: beside the "

@@ -24,7 +24,9 @@ from companion.dialect import Dialect
 from sim.demo.ports import Ports
 from sim.sitl.params import ARDUPILOT_PARAMS, PX4_PARAMS, parm_file_text
 
-INSTANCES = (0, 1)
+# 0-4: each instance's ports are its own (the demo's 14545+I would be instance I+5's companion
+# port, the camera view 8090+I instance I+5's companion view)
+INSTANCES = tuple(range(5))
 # Where to find each SITL when no --sitl-binary is given (the tests read the same ones)
 BINARY_ENV = {"ardupilot-sitl": "IBVS_ARDUPILOT_SITL", "px4-sitl": "IBVS_PX4_SITL"}
 COPTER_DEFAULTS_ENV = "IBVS_ARDUPILOT_DEFAULTS"

@@ -4,6 +4,9 @@
 The switch is timed on the autopilot's clock when the autopilot accepted it (its COMMAND_ACK
 on the demo's link) and when its HEARTBEAT first showed the new mode there; the companion's
 disengagement is the first transition out of "engaged" in its own log, on the same clock.
+The companion's log also has its own receipt of that HEARTBEAT ("heartbeat" records, on its
+estimate of the autopilot's clock): the latency from it, and the control setpoints that left
+after it, are what the companion answers for.
 """
 
 from __future__ import annotations
@@ -55,4 +58,25 @@ def disengage_summary(out_dir: Path, switches: Sequence, mode_log: Sequence[tupl
             entry["latency_from_accept_ms"] = round((dis - sw.accepted_t) * 1000.0, 1)
         if dis is not None and seen is not None:
             entry["latency_from_heartbeat_ms"] = round((dis - seen) * 1000.0, 1)
+        entry.update(_companion_receipt(log.records, sw.sent_t, dis))
     return {"pilot_switch": entry}
+
+
+def _companion_receipt(records: Sequence[dict], sent_t: float, dis: float | None) -> dict:
+    """When the companion received the first HEARTBEAT out of its control mode after the
+    switch was sent, how long it then took to disengage, and how many control setpoints it
+    sent after that receipt (its steps stamped later with a control setpoint)."""
+    # In the log's order after the last step before the switch: until the autopilot's clock
+    # is known the service clock reads the local one, so a time alone could mislead.
+    start = 1 + max((i for i, r in enumerate(records)
+                     if r.get("kind") == "step" and float(r["t"]) < sent_t), default=-1)
+    receipt = next((float(r["t"]) for r in records[start:] if r.get("kind") == "heartbeat"
+                    and not r["in_control_mode"]), None)
+    if receipt is None:
+        return {"companion_heartbeat_s": None}
+    late = [r for r in records if r.get("kind") == "step" and r.get("setpoint") == "control"
+            and float(r["t"]) > receipt]
+    out = {"companion_heartbeat_s": round(receipt, 4), "control_setpoints_after_receipt": len(late)}
+    if dis is not None:
+        out["latency_from_companion_receipt_ms"] = round((dis - receipt) * 1000.0, 1)
+    return out

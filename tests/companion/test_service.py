@@ -280,7 +280,7 @@ async def test_ready_streams_neutral_setpoints_px4(tmp_path):
         assert any(c == 512 for c, *_ in h.ap.commands)
 
 
-async def test_engage_then_disengage_on_mode_change_within_one_period(tmp_path):
+async def test_engage_then_disengage_on_mode_change_at_the_heartbeats_receipt(tmp_path):
     async with Harness(tmp_path) as h:
         reply = await h.engage()
         assert reply.accepted, reply.message
@@ -289,25 +289,33 @@ async def test_engage_then_disengage_on_mode_change_within_one_period(tmp_path):
                        and h.service.control.latest.terms is not None, 3.0, "a control frame")
         await wait_for(lambda: any(t.startswith("IBVS engaged") for t in h.ap.statustexts),
                        2.0, "the transition's STATUSTEXT at the autopilot")
-        # The pilot switches to POSCTL: record the step count when that HEARTBEAT arrives.
+        # The pilot switches to POSCTL: record the step count and the state when that
+        # HEARTBEAT arrives (this subscriber runs after the service's own).
         seen: dict = {}
 
         def on_hb(msg):
             if "hb_step" not in seen and msg.custom_mode == modes.resolve("px4", "position").custom_mode:
                 seen["hb_step"] = h.service.steps
+                seen["state"] = h.service.machine.state
         unsub = h.service.link.subscribe("HEARTBEAT", on_hb)
         h.ap.set_mode_by_pilot("position")
         await wait_for(lambda: h.service.machine.state == sm.State.READY, 2.0, "disengaged")
         unsub()
         i = next(i for i, tr in enumerate(h.service.transitions)
                  if tr.to_state == sm.State.READY and "left the control mode" in tr.reason)
-        # The first step after the HEARTBEAT arrived disengaged: within one setpoint period.
-        assert h.service.transition_steps[i] == seen["hb_step"] + 1
+        # Disengaged on the HEARTBEAT's receipt, before any further step could send a
+        # control setpoint.
+        assert seen["state"] == sm.State.READY
+        assert h.service.transition_steps[i] == seen["hb_step"]
         # Never re-engages by itself, even back in OFFBOARD.
         h.ap.set_mode_by_pilot("offboard")
         await asyncio.sleep(0.3)
         assert h.service.machine.state == sm.State.READY
         assert finite_setpoints(h.ap.setpoints)
+    # The flight log has each mode change at its receipt, on the service clock.
+    reports = [r for r in read_flight_log(h.service.log_path) if r.get("kind") == "heartbeat"]
+    modes_seen = [(r["mode"], r["in_control_mode"]) for r in reports]
+    assert modes_seen[-3:] == [("OFFBOARD", True), ("POSCTL", False), ("OFFBOARD", True)], reports
 
 
 async def test_engage_refused_when_disarmed(tmp_path):

@@ -6,6 +6,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from companion.core.faults import FaultKind, ServoFault
 from companion.core.hold import LocalPosition
@@ -13,6 +15,7 @@ from companion.service.state_machine import (
     SEVERITY_CRITICAL,
     FailsafeCause,
     Machine,
+    ModeReport,
     Observation,
     Reply,
     Request,
@@ -23,6 +26,7 @@ from companion.service.state_machine import (
     State,
     Transition,
     hold_unavailable,
+    on_mode_report,
     setpoint_kind,
     step,
 )
@@ -408,6 +412,45 @@ def test_pilot_taking_over_during_failsafe():
     m = _into_failsafe()
     m, _ = run(m, replace(GOOD, t_s=0.5, in_control_mode=False, mode_name="POSCTL"))
     assert m.state == State.READY
+
+
+# ------------------------------------------------- a HEARTBEAT's mode report, at its receipt
+
+
+def _machine_in(state: State) -> Machine:
+    return {State.READY: ready_machine, State.ENGAGED: engaged_machine,
+            State.FAILSAFE: _into_failsafe}[state]()
+
+
+@given(state=st.sampled_from([State.READY, State.ENGAGED, State.FAILSAFE]),
+       armed=st.booleans(), in_mode=st.booleans(), critical=st.booleans())
+def test_a_mode_report_hands_back_at_once_as_the_next_step_would(state, armed, in_mode,
+                                                                 critical):
+    """The report's transition is the one the next step would make on the same HEARTBEAT,
+    made at its receipt; that step then has nothing left to do about it."""
+    m = _machine_in(state)
+    mode = "OFFBOARD" if in_mode else "POSCTL"
+    report = ModeReport(t_s=0.3, armed=armed, in_control_mode=in_mode, mode_name=mode,
+                        system_critical=critical)
+    obs = replace(GOOD, t_s=0.3, armed=armed, in_control_mode=in_mode, mode_name=mode,
+                  system_critical=critical)
+    now, now_actions = on_mode_report(m, report)
+    later, later_actions = run(m, obs)
+    out_of_control = not armed or not in_mode or critical
+    if state != State.READY and out_of_control:
+        assert now.state == later.state == State.READY
+        assert now_actions == [a for a in later_actions if isinstance(a, Transition)]
+        _, after = run(now, obs)
+        assert not transitions(after)
+    else:
+        assert now == m and not now_actions
+
+
+def test_a_mode_report_never_engages():
+    m = ready_machine()
+    report = ModeReport(t_s=0.1, armed=True, in_control_mode=True, mode_name="OFFBOARD",
+                        system_critical=False)
+    assert on_mode_report(m, report) == (m, [])
 
 
 # ------------------------------------------------------------------------ setpoint semantics

@@ -45,10 +45,11 @@ def test_the_flight_meets_the_goals_on_the_real_autopilot(flight):
 def test_the_pilots_mode_switch_disengages_within_one_setpoint_period(flight):
     switch = flight.summary["pilot_switch"]
     assert switch["engaged_at_switch"] and switch["result"] == 0  # accepted
-    # The companion learns of the switch from the HEARTBEAT that shows it; it must stop
-    # within one setpoint period of it. The demo's link stamps that HEARTBEAT on its own
-    # receipt, which may differ from the companion's by up to another period.
-    assert switch["latency_from_heartbeat_ms"] <= 2 * SETPOINT_PERIOD_S * 1000.0, switch
+    # The companion learns of the switch from the HEARTBEAT that shows it: on its own clock
+    # it must disengage within one setpoint period of receiving it, and no control setpoint
+    # may leave after that receipt.
+    assert switch["latency_from_companion_receipt_ms"] <= SETPOINT_PERIOD_S * 1000.0, switch
+    assert switch["control_setpoints_after_receipt"] == 0, switch
     log = read_companion_log(flight.flight_log)
     assert log.engagements == 1  # never re-engaged by itself
     after = [r for r in log.records if r.get("kind") == "step"

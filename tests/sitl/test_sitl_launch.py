@@ -55,7 +55,7 @@ def test_a_file_that_is_not_a_sitl_is_refused(tmp_path):
 
 def test_arducopter_finds_copter_parm_in_its_tree_and_moves_its_ports(tmp_path):
     binary = _fake_tree(tmp_path, Autopilot.ARDUPILOT_SITL)
-    for instance in (0, 1):
+    for instance in (0, 4):
         sitl = find_sitl(Autopilot.ARDUPILOT_SITL, binary, instance)
         argv = sitl.argv(tmp_path)
         assert argv[argv.index("-I") + 1] == str(instance)
@@ -88,3 +88,20 @@ def test_ibvs_demo_without_a_sitl_binary_says_what_to_give(tmp_path):
         env=companion_cli_env(env))
     assert result.returncode == 2, result.stdout + result.stderr
     assert "IBVS_ARDUPILOT_SITL" in result.stdout and "Traceback" not in result.stderr
+
+
+def test_no_two_instances_share_a_port(tmp_path):
+    """Flights on different instances run side by side: every port any of them uses (the
+    SITL's, the companion's, the camera's, the demo's) belongs to one instance only."""
+    owners: dict[int, int] = {}
+    for autopilot in (Autopilot.ARDUPILOT_SITL, Autopilot.PX4_SITL):
+        binary = _fake_tree(tmp_path / autopilot.value, autopilot)
+        for instance in range(5):
+            sitl = find_sitl(autopilot, binary, instance)
+            p = sitl.ports()
+            used = {p.api_bind, p.companion, p.gcs_bind, p.gcs, p.frames, p.mjpeg,
+                    p.debug_view, int(sitl.demo_url.rsplit(":", 1)[1])}
+            if sitl.rc_port is not None:
+                used |= {sitl.rc_port, 5760 + 10 * instance}  # RC in, SERIAL0's TCP port
+            for port in used:
+                assert owners.setdefault(port, instance) == instance, (autopilot, port)
