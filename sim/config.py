@@ -77,6 +77,10 @@ class AutopilotConfig(Section):
     ap_streams: Literal["mavproxy", "bare"] = "mavproxy"
     # Parameter overrides at start, by name (values in the parameter's own units).
     params: dict[str, float] = Field(default_factory=dict)
+    # ArduPilot's throttle stick (PWM) until an RC_CHANNELS_OVERRIDE moves it: what its
+    # LOITER, ALT_HOLD and POSHOLD read as a climb rate (sim/autopilot/sticks.py). None: the
+    # dialect's calibration (ArduCopter SITL without a transmitter: 1000, stick down).
+    rc_throttle_pwm: Annotated[float, Field(ge=800, le=2200, allow_inf_nan=False)] | None = None
 
 
 class TelemetryConfig(Section):
@@ -330,8 +334,10 @@ class SimConfig(Section):
 # its SITL with `python -m sim.identification` (docs/STANDIN.md "Calibrated against the real
 # autopilots": the source of each value). Always applied: it is the autopilot's behaviour.
 AUTOPILOT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
-    # ArduCopter 4.7.0-dev SITL, Tools/autotest/default_params/copter.parm
-    Dialect.ARDUPILOT: {"flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0}},
+    # ArduCopter 4.7.0-dev SITL, Tools/autotest/default_params/copter.parm (RC input at
+    # throttle 1000 until something sends RC)
+    Dialect.ARDUPILOT: {"flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0},
+                        "autopilot": {"rc_throttle_pwm": 1000.0}},
     # PX4 SIH, the PX4 tree of docs/SITL.md
     Dialect.PX4: {"flight_control": {"attitude_input_tc_s": 0.28, "setpoint_delay_ms": 50.0}},
 }

@@ -39,7 +39,8 @@ def autopilot_settings(cfg: SimConfig) -> AutopilotSettings:
         forced_results={int(k): v for k, v in cfg.faults.forced_results.items()},
         ack_wrong_target=cfg.faults.ack_wrong_target,
         offboard_min_stream_s=cfg.faults.offboard_min_stream_s,
-        silent_ftp=cfg.faults.silent_ftp)
+        silent_ftp=cfg.faults.silent_ftp,
+        rc_throttle_pwm=1500.0 if ap_cfg.rc_throttle_pwm is None else ap_cfg.rc_throttle_pwm)
 
 
 def _rate_overrides(cfg: SimConfig) -> dict[str, dict[int, float]]:

@@ -66,6 +66,7 @@ class AutopilotSettings:
     ack_wrong_target: bool = False
     offboard_min_stream_s: float = 1.0
     silent_ftp: bool = False
+    rc_throttle_pwm: float = 1500.0  # ArduPilot's throttle stick before any RC override
 
 
 class Autopilot:
@@ -94,7 +95,8 @@ class Autopilot:
                            settings.offboard_min_stream_s, settings.home_alt_m,
                            self._home_ned),
             self.params, self.offboard, self.counters)
-        self.drivers = ModeDrivers(flight_controller, self.params, self.px4, self._home_ned)
+        self.drivers = ModeDrivers(flight_controller, self.params, self.px4, self._home_ned,
+                                   settings.rc_throttle_pwm)
         self.outbox = Outbox(self.counters)
         self.battery = tel.BatteryModel()
         self._battery_dt = 0.0

@@ -31,19 +31,36 @@ from sim.autopilot.mavconst import (
 from sim.autopilot.params import ParamStore
 from sim.autopilot.ports import FlightControl, Now
 from sim.autopilot.setpoints import LocalSetpoint, OffboardInput
+from sim.autopilot.sticks import (
+    RC_OVERRIDE_IGNORE,
+    THROTTLE_STICK_MODES,
+    pilot_climb_rate_m_s,
+    ramp_toward,
+)
 
 
 class ModeDrivers:
     """Turns the active mode into flight-controller setpoints."""
 
     def __init__(self, fc: FlightControl, params: ParamStore, px4: bool,
-                 home_ned: np.ndarray) -> None:
+                 home_ned: np.ndarray, throttle_pwm: float = 1500.0) -> None:
+        """`throttle_pwm`: ArduPilot's throttle stick until RC_CHANNELS_OVERRIDE moves it."""
         self.fc = fc
         self.params = params
         self.px4 = px4
         self.home_ned = home_ned
         self._hold_source: np.ndarray | None = None
         self._hold_tuple: tuple[float, ...] = ()
+        self._default_throttle_pwm = float(throttle_pwm)
+        self.throttle_pwm = float(throttle_pwm)
+        self._pilot_climb_m_s = 0.0  # the stick's climb demand, acceleration-limited
+
+    def override_throttle(self, pwm: int) -> None:
+        """RC_CHANNELS_OVERRIDE's throttle channel: 0 releases it, UINT16_MAX leaves it."""
+        if pwm == RC_OVERRIDE_IGNORE[0]:
+            self.throttle_pwm = self._default_throttle_pwm
+        elif pwm != RC_OVERRIDE_IGNORE[1]:
+            self.throttle_pwm = float(pwm)
 
     def drive(self, st: CommanderState, offboard: OffboardInput, now: Now, dt: float) -> bool:
         """Send this step's setpoint; True when a takeoff climb has just reached its
@@ -67,11 +84,30 @@ class ModeDrivers:
         elif st.landed and not st.airborne_since_arming:
             fc.idle()  # armed on the floor in a hold mode: spin at idle
         elif st.mode.needs_manual_control and name not in ("position", "poshold"):
-            # no pilot: keep wings level and hold height (never happens without RC)
-            self._level_hold_altitude(st, now, dt)
+            # no pilot on the attitude sticks: keep wings level and hold height (ArduPilot's
+            # ALT_HOLD climbs at the throttle stick's rate)
+            self._level_hold_altitude(st, now, dt, self._stick_climb(name, dt))
         else:
-            fc.position_setpoint(self._hold_floats(st), st.hold_yaw)
+            climb = self._stick_climb(name, dt)
+            if climb == 0.0:
+                fc.position_setpoint(self._hold_floats(st), st.hold_yaw)
+            else:  # the hold's height follows the stick's climb rate (NED: down)
+                st.hold_pos = st.hold_pos + np.array([0.0, 0.0, -climb * dt])
+                fc.position_setpoint(self._hold_floats(st), st.hold_yaw, climb)
         return False
+
+    def _stick_climb(self, mode: str, dt: float) -> float:
+        """The climb rate (m/s, up) ArduPilot's LOITER, ALT_HOLD and POSHOLD take from the
+        throttle stick (sim/autopilot/sticks.py); 0 in every other mode and on PX4."""
+        if self.px4 or mode not in THROTTLE_STICK_MODES:
+            self._pilot_climb_m_s = 0.0
+            return 0.0
+        p = self.params.get
+        target = pilot_climb_rate_m_s(self.throttle_pwm, p("PILOT_SPEED_UP"),
+                                      p("PILOT_SPEED_DN"), p("THR_DZ"))
+        self._pilot_climb_m_s = ramp_toward(self._pilot_climb_m_s, target,
+                                            p("PILOT_ACCEL_Z") * 0.01 * dt)
+        return self._pilot_climb_m_s
 
     def _hold_floats(self, st: CommanderState) -> tuple[float, ...]:
         """The hold position as a tuple, converted once per new hold (`hold_pos` is only
@@ -176,9 +212,10 @@ class ModeDrivers:
         hover = self.params.get("MOT_THST_HOVER")
         return min(max(hover * (1.0 + accel / 9.80665), 0.0), 1.0)
 
-    def _level_hold_altitude(self, st: CommanderState, now: Now, dt: float) -> None:
+    def _level_hold_altitude(self, st: CommanderState, now: Now, dt: float,
+                             climb_m_s: float = 0.0) -> None:
         q = quat_from_euler(0.0, 0.0, st.hold_yaw)
-        throttle = self._boost(self._climb_rate_throttle(st, 0.0, now, dt), now)
+        throttle = self._boost(self._climb_rate_throttle(st, climb_m_s, now, dt), now)
         self.fc.attitude_setpoint(q, throttle)
 
     def _drive_ap_attitude(self, st: CommanderState, offboard: OffboardInput, now: Now,

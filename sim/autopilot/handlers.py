@@ -228,6 +228,14 @@ def on_request_data_stream(ap: Autopilot, msg, link: int) -> None:
                 table.set_rate_hz(msgid, rate, ap.time_usec)
 
 
+def on_rc_channels_override(ap: Autopilot, msg, link: int) -> None:
+    """ArduPilot takes the sticks from RC_CHANNELS_OVERRIDE (the throttle is what its
+    LOITER, ALT_HOLD and POSHOLD read); PX4 takes MANUAL_CONTROL instead and ignores it."""
+    if ap.px4 or msg.target_system not in (0, ap.sysid):
+        return
+    ap.drivers.override_throttle(int(msg.chan3_raw))
+
+
 HANDLERS: dict[str, Handler] = {
     "HEARTBEAT": on_heartbeat,
     "SET_MODE": on_set_mode,
@@ -243,6 +251,7 @@ HANDLERS: dict[str, Handler] = {
     "MISSION_REQUEST_LIST": on_mission_request_list,
     "FILE_TRANSFER_PROTOCOL": on_ftp,
     "REQUEST_DATA_STREAM": on_request_data_stream,
+    "RC_CHANNELS_OVERRIDE": on_rc_channels_override,
 }
 
 

@@ -88,6 +88,11 @@ def ardupilot_params(hover_thrust: float, sysid: int) -> list[ParamDef]:
         ParamDef("ARMING_CHECK", INT32, 1, 0, 2**20, "pre-arm checks (bitmask)"),
         ParamDef("LAND_SPEED", INT16, 50, 30, 200, "final landing speed, cm/s"),
         ParamDef("PILOT_TKOFF_ALT", REAL32, 0.0, 0.0, 1000.0, "takeoff altitude, cm"),
+        ParamDef("PILOT_SPEED_UP", INT16, 250, 50, 500, "pilot's max climb rate, cm/s"),
+        ParamDef("PILOT_SPEED_DN", INT16, 0, 0, 500,
+                 "pilot's max descent rate, cm/s (0: PILOT_SPEED_UP)"),
+        ParamDef("PILOT_ACCEL_Z", INT16, 250, 50, 500, "pilot's vertical acceleration, cm/s/s"),
+        ParamDef("THR_DZ", INT16, 100, 0, 300, "throttle deadzone around mid-stick, PWM"),
         ParamDef("RTL_ALT", INT32, 1500, 200, 300000, "RTL altitude, cm"),
         ParamDef("FS_GCS_ENABLE", INT8, 0, 0, 7, "GCS failsafe"),
     ]

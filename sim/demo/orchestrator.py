@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from companion.dialect import Dialect
 from companion.wire import lockstep as wire
 from sim.demo.ports import Ports
 from sim.demo.probe import CompanionProbe
@@ -143,6 +144,13 @@ class Orchestrator:
 
         dialect = self.spec.dialect
         p1, p2, p3 = modes.resolve(dialect, name).set_mode_params()
+        if dialect == Dialect.ARDUPILOT:
+            # The pilot's throttle at mid-stick (ArduPilot's LOITER reads it as a climb
+            # rate; without RC it is at minimum), as the demo does on ArduCopter SITL
+            # (sim/sitl/peer.py); 65535: the other channels as they are.
+            leave = 65535
+            self.conn.mav.rc_channels_override_send(1, 1, leave, leave, 1500, leave, leave,
+                                                    leave, leave, leave)
         # DO_SET_MODE, sent before this tick's acknowledgement on the same socket: the
         # stand-in applies it at this tick
         self.conn.mav.command_long_send(1, 1, 176, 0, p1, p2, p3, 0, 0, 0, 0)

@@ -112,6 +112,7 @@ class FlightController:
         self._ignore_attitude = False
         # Outer-loop targets.
         self._pos_sp: tuple[float, float, float] | None = None
+        self._climb_ff = 0.0  # m/s up: the position setpoint's own climb rate
         self._vel_sp: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._yaw_sp = 0.0
         self._descent = 0.7
@@ -159,13 +160,17 @@ class FlightController:
         self._ignore_attitude = ignore_attitude
         self.mode = "attitude"
 
-    def position_setpoint(self, position_ned, yaw_rad: float) -> None:
-        """Hold (or fly to) a NED position with a heading, e.g. takeoff to (x, y, -3)."""
+    def position_setpoint(self, position_ned, yaw_rad: float, climb_m_s: float = 0.0) -> None:
+        """Hold (or fly to) a NED position with a heading, e.g. takeoff to (x, y, -3).
+        `climb_m_s`: the setpoint's height moves at this rate (up), fed forward, with the
+        vertical speed limit widened to it (ArduPilot's LOITER flies the pilot's climb rate)."""
         if (self.mode == "position" and position_ned.__class__ is tuple
-                and position_ned == self._pos_sp and yaw_rad == self._yaw_sp):
+                and position_ned == self._pos_sp and yaw_rad == self._yaw_sp
+                and climb_m_s == self._climb_ff):
             return  # a hold streams the same (immutable, already checked) setpoint every step
         self._pos_sp = _finite(position_ned, 3, "position setpoint")  # type: ignore[assignment]
         self._yaw_sp = _finite_scalar(yaw_rad, "yaw")
+        self._climb_ff = _finite_scalar(climb_m_s, "climb rate")
         self._enter_outer("position")
 
     def velocity_setpoint(self, velocity_ned, yaw_rad: float) -> None:
@@ -334,7 +339,7 @@ class FlightController:
             sp = self._pos_sp
             assert sp is not None
             want = [g.position_p * (sp[0] - pos[0]), g.position_p * (sp[1] - pos[1]),
-                    g.position_p_z * (sp[2] - pos[2])]
+                    g.position_p_z * (sp[2] - pos[2]) - self._climb_ff]
         elif self.mode == "velocity":
             want = list(self._vel_sp)
         else:  # land: hold where the landing began, heading as it was
@@ -348,7 +353,10 @@ class FlightController:
         if hs > g.max_speed_xy_m_s:
             want[0] *= g.max_speed_xy_m_s / hs
             want[1] *= g.max_speed_xy_m_s / hs
-        want[2] = max(-g.max_speed_up_m_s, min(g.max_speed_down_m_s, want[2]))
+        up, down = g.max_speed_up_m_s, g.max_speed_down_m_s
+        if self.mode == "position" and self._climb_ff:
+            up, down = max(up, self._climb_ff), max(down, -self._climb_ff)
+        want[2] = max(-up, min(down, want[2]))
         # Slew the velocity setpoint (acceleration-limited) for smooth starts and stops.
         if self._vel_cmd is None:
             self._vel_cmd = list(vel)

@@ -45,7 +45,7 @@ class FakeFC:
     def idle(self):
         self.last = ("idle",)
 
-    def position_setpoint(self, pos, yaw):
+    def position_setpoint(self, pos, yaw, climb_m_s=0.0):
         self.last = ("position", np.array(pos), yaw)
 
     def velocity_setpoint(self, v, yaw):
