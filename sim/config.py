@@ -336,7 +336,8 @@ class SimConfig(Section):
 AUTOPILOT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
     # ArduCopter 4.7.0-dev SITL, Tools/autotest/default_params/copter.parm (RC input at
     # throttle 1000 until something sends RC)
-    Dialect.ARDUPILOT: {"flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0},
+    Dialect.ARDUPILOT: {"flight_control": {"attitude_input_tc_s": 0.19, "setpoint_delay_ms": 10.0,
+                                           "collective_limit": 0.925},
                         "autopilot": {"rc_throttle_pwm": 1000.0}},
     # PX4 SIH, the PX4 tree of docs/SITL.md
     Dialect.PX4: {"flight_control": {"attitude_input_tc_s": 0.28, "setpoint_delay_ms": 50.0}},
@@ -348,12 +349,12 @@ AUTOPILOT_CALIBRATION: dict[Dialect, dict[str, dict[str, float]]] = {
 # airframe is a simulator's model, not the vehicle the companion flies (PX4 SIH's 1.0 /s of
 # drag is four times a real quad's rotor drag).
 SITL_AIRFRAME: dict[Dialect, dict[str, dict[str, float]]] = {
-    # ArduCopter SITL, --model quad
+    # ArduCopter SITL, --model quad (hovering at 0.363)
     Dialect.ARDUPILOT: {"physics": {"motor_time_constant_ms": 8.0, "vertical_drag_per_s": 0.46,
-                                    "rotor_drag_per_s": 0.25}},
-    # PX4 SIH, airframe 10040_sihsim_quadx
+                                    "rotor_drag_per_s": 0.25, "hover_thrust": 0.363}},
+    # PX4 SIH, airframe 10040_sihsim_quadx (1 kg, 5 N per rotor: hovering at 0.490)
     Dialect.PX4: {"physics": {"motor_time_constant_ms": 45.0, "vertical_drag_per_s": 1.0,
-                              "rotor_drag_per_s": 1.0}},
+                              "rotor_drag_per_s": 1.0, "hover_thrust": 0.490}},
 }
 
 

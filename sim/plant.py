@@ -8,8 +8,11 @@ import math
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from companion.dialect import Dialect
 from sim.autopilot.core import Autopilot, AutopilotSettings
 from sim.config import SimConfig, calibrated
+
+HOVER_PARAM = {Dialect.PX4: "MPC_THR_HOVER", Dialect.ARDUPILOT: "MOT_THST_HOVER"}
 
 
 class StepClock:
@@ -71,6 +74,9 @@ class Plant:
         self.clock = StepClock(self.mc.dt_s)
         self.fc = FlightController(cfg.vehicle, cfg.limits, cfg.flight_control, self.mc.dt_s)
         self.ap = Autopilot(autopilot_settings(cfg), self.fc, home_ned=spawn)
+        # the outer loops' thrust scales with the autopilot's hover parameter, as on PX4
+        # (MPC_THR_HOVER) and ArduPilot (MOT_THST_HOVER)
+        self.fc.set_hover_thrust(self.ap.params.get(HOVER_PARAM[cfg.autopilot.dialect]))
         self.ap.imu_source = self.mc.imu
         self.ap.lockstep_clock = lockstep
         self.truth = self.mc.truth()

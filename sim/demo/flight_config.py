@@ -12,6 +12,7 @@ from companion.config import CONFIG_DIR
 from companion.dialect import Dialect
 from sim.demo.ports import Ports
 from sim.demo.spec import IDEAL_CAMERA_TABLES, FlightSpec, gains_file
+from sim.sitl.params import sitl_hover_param
 
 HEADER = "# Written by `ibvs demo`: both processes read this file.\n"
 
@@ -57,6 +58,10 @@ def flight_tables(spec: FlightSpec, ports: Ports, out_dir: Path,
     camera_tables = IDEAL_CAMERA_TABLES if spec.camera == "ideal" else {}
     if spec.airframe != "standin":
         camera_tables = {**camera_tables, "physics": {"airframe": spec.airframe}}
+        # the SITL's airframe hovers at its own thrust: the autopilot's hover parameter and
+        # the companion's source of it as a SITL flight sets them (sim/sitl/params.py)
+        tables["autopilot"].setdefault("params", {}).update(sitl_hover_param(spec.dialect))
+        tables["service"]["hover_thrust_source"] = "autopilot"
     for name, values in [*camera_tables.items(), *spec.tables.items()]:
         base = tables
         for part in name.split("."):

@@ -87,6 +87,7 @@ class FlightController:
         self._max_rate_rp = math.radians(g.max_rate_roll_pitch_deg_s)
         self._max_rate_yaw = math.radians(g.max_rate_yaw_deg_s)
         self._tilt_clamp = math.radians(g.max_tilt_deg)
+        self._collective_max = 1.0 if g.collective_limit is None else g.collective_limit
         self._tilt_auto = math.radians(min(limits.max_tilt_deg, g.max_tilt_deg))
         tc = g.attitude_input_tc_s or 0.0
         self._shaping_alpha = 1.0 - math.exp(-dt_s / tc) if tc > 0 else 0.0
@@ -152,7 +153,7 @@ class FlightController:
                 self._last_raw_q = raw
         if not ignore_thrust:
             t = _finite_scalar(thrust_norm, "thrust")
-            self.thrust_target = min(1.0, max(0.0, t))
+            self.thrust_target = min(self._collective_max, max(0.0, t))
         if ignore_rates or body_rates is None:
             self._rate_ff = None if not ignore_attitude else (0.0, 0.0, 0.0)
         else:

@@ -40,6 +40,10 @@ class PhysicsConfig(Section):
     # Battery sag: the true maximum thrust falls by this fraction per minute of flight time,
     # so the true hover thrust creeps up during a run (0 = a perfect battery).
     max_thrust_sag_per_min: Annotated[float, Field(ge=0, le=0.1, allow_inf_nan=False)] = 0.0
+    # The true hover thrust at the nominal mass, when it is not the [vehicle] table's
+    # (ArduCopter SITL's quad: 0.363); None: VehicleConfig.hover_thrust over max_thrust_scale.
+    # None with `airframe = "sitl"`: the dialect's SITL airframe (sim/config.py SITL_AIRFRAME).
+    hover_thrust: Annotated[float, Field(gt=0.05, lt=0.95, allow_inf_nan=False)] | None = None
     # Motor curve factor f of the true motors: relative thrust = f u^2 + (1 - f) u.
     thrust_curve_factor: Fraction = 0.0
     # Rotor reaction torque per newton of thrust (m), sets yaw authority.
@@ -107,6 +111,9 @@ class FlightControlConfig(Section):
     # Offboard attitude targets (not their thrust) take effect this long after they arrive
     # (the autopilot's own pipeline); None: the dialect's calibrated value, else 0.
     setpoint_delay_ms: NonNegFloat | None = None
+    # Attitude targets' collective thrust above this gives no more thrust (ArduCopter SITL:
+    # flat above 0.925 commanded); None: the dialect's calibrated value, else 1 (none).
+    collective_limit: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = None
     # Hard clamp on any attitude setpoint's tilt (PX4 MPC_TILTMAX_AIR).
     max_tilt_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 45.0
     # Rate PID in angular acceleration per rate error (1/s, 1/s^2, -), times nominal inertia.

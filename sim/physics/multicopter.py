@@ -173,13 +173,16 @@ class Multicopter:
         self.gravity_m_s2 = effective_gravity(lat0, physics.home_alt_m)  # refined below
         f_true = physics.thrust_curve_factor
         nominal_total_max = vehicle.total_max_thrust_n(G_NOMINAL)
-        if vehicle.max_thrust_per_motor_n is None:
+        scale = physics.max_thrust_scale
+        if vehicle.max_thrust_per_motor_n is None or physics.hover_thrust is not None:
             # F_max = m g / c(T_h) (docs/WIRE.md §2.8) with the motors' own curve, so the
-            # configured hover thrust is right up to max_thrust_scale and the run spread.
-            nominal_total_max = vehicle.mass_kg * G_NOMINAL / relative_thrust(
-                vehicle.hover_thrust, f_true)
+            # configured hover thrust is right up to max_thrust_scale and the run spread
+            # (a true hover thrust of its own is right up to the spread alone).
+            hover, scale = ((vehicle.hover_thrust, scale) if physics.hover_thrust is None
+                            else (physics.hover_thrust, 1.0))
+            nominal_total_max = vehicle.mass_kg * G_NOMINAL / relative_thrust(hover, f_true)
         spread = 1.0 + physics.max_thrust_run_std * float(run_rng.standard_normal())
-        self._fmax0 = nominal_total_max / 4.0 * physics.max_thrust_scale * spread
+        self._fmax0 = nominal_total_max / 4.0 * scale * spread
         self._sag_per_s = physics.max_thrust_sag_per_min / 60.0
         motor_tc_ms = (vehicle.motor_time_constant_ms if physics.motor_time_constant_ms is None
                        else physics.motor_time_constant_ms)

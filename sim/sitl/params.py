@@ -3,6 +3,8 @@ current releases: ArduCopter 4.7, PX4 main; docs/SITL.md §4)."""
 
 from __future__ import annotations
 
+from companion.dialect import Dialect
+
 ARDUPILOT_PARAMS: dict[str, float] = {
     "GUID_OPTIONS": 8,  # required: the setpoint's thrust is a thrust, not a climb rate
     "GUID_TIMEOUT": 1,  # GUIDED_NOGPS levels and holds after 1 s without a setpoint
@@ -17,6 +19,13 @@ PX4_PARAMS: dict[str, float] = {
     "COM_OF_LOSS_T": 1.0,  # ... after 1 s
     "MPC_THR_HOVER": 0.49,  # the SIH quad-X's hover thrust (1 kg, 5 N per rotor)
 }
+
+
+def sitl_hover_param(dialect: Dialect) -> dict[str, float]:
+    """The hover-thrust parameter a SITL flight of `dialect` sets, by name."""
+    if dialect == Dialect.ARDUPILOT:
+        return {"MOT_THST_HOVER": ARDUPILOT_PARAMS["MOT_THST_HOVER"]}
+    return {"MPC_THR_HOVER": PX4_PARAMS["MPC_THR_HOVER"]}
 
 
 def parm_file_text(params: dict[str, float]) -> str:

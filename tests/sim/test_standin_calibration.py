@@ -119,3 +119,64 @@ def test_a_mode_change_is_reported_at_once_on_ardupilot_only(dialect, immediate)
         assert [b.custom_mode for b in beats] == [info.custom_mode]
     else:  # PX4 reports it with the next periodic HEARTBEAT
         assert beats == []
+
+
+# Identified on the real SITLs (docs/STANDIN.md): the hover thrust of each SITL's airframe,
+# and ArduCopter's collective, flat above 0.925 commanded (PX4 SIH: linear to 1.0)
+IDENTIFIED_HOVER = {Dialect.ARDUPILOT: 0.363, Dialect.PX4: 0.490}
+ARDUCOPTER_COLLECTIVE_LIMIT = 0.925
+
+
+@pytest.mark.parametrize("dialect", [Dialect.ARDUPILOT, Dialect.PX4])
+def test_the_sitl_airframe_hovers_at_the_identified_thrust(dialect):
+    import numpy as np
+
+    from sim.physics.quad import SimulatedQuad
+
+    def hover(airframe: str) -> float:
+        cfg = calibrated(config(dialect, airframe=airframe))
+        return SimulatedQuad(cfg.vehicle, cfg.physics, cfg.flight_control, cfg.limits,
+                             rng=np.random.default_rng(0)).true_hover_thrust()
+
+    # within the run-to-run motor spread (physics.max_thrust_run_std 0.4 %, 3 sigma)
+    assert hover("sitl") == pytest.approx(IDENTIFIED_HOVER[dialect], rel=0.012)
+    assert hover("standin") == pytest.approx(0.494, rel=0.012)  # its vehicle: 0.5 / 1.012
+
+
+def _specific_force_at(cfg: SimConfig, thrust: float) -> float:
+    """The level specific force (m/s^2) 0.3 s into a thrust step from hover."""
+    from sim.identification.standin_response import _fly, _quad
+
+    quad = _quad(cfg)
+    level = (1.0, 0.0, 0.0, 0.0)
+    out: list = []
+    _fly(quad, 0.5, level, quad.true_hover_thrust(), lambda _t: 0.0, out)
+    _fly(quad, 0.3, level, thrust, lambda _t: -float(quad.body.imu().accel_body[2]), out)
+    return out[-1][1]
+
+
+def test_ardupilot_gives_no_more_thrust_above_its_collective_limit():
+    ap = config(Dialect.ARDUPILOT)
+    at_limit = _specific_force_at(ap, ARDUCOPTER_COLLECTIVE_LIMIT)
+    assert _specific_force_at(ap, 1.0) == pytest.approx(at_limit, rel=1e-6)
+    # below it the collective is linear (thrust_curve_factor 0): 0.85 gives 0.85 / 0.925
+    # of the force at the limit, the vertical drag of the climb aside (0.46 /s x < 0.6 m/s)
+    assert _specific_force_at(ap, 0.85) == pytest.approx(at_limit * 0.85 / 0.925, rel=0.05)
+    # PX4 SIH is linear to 1.0: 8 % more force there than at 0.925, less the vertical drag
+    # of the faster climb (SIH_KDV 1.0 /s: about 0.4 m/s^2 more after 0.3 s)
+    px4 = config(Dialect.PX4)
+    assert _specific_force_at(px4, 1.0) > 1.03 * _specific_force_at(px4, 0.925)
+
+
+def test_the_standins_outer_loops_take_the_autopilots_hover_parameter():
+    """The stand-in's own hold and take-off scale their thrust with MPC_THR_HOVER /
+    MOT_THST_HOVER, as the autopilots do: set to the SITL airframe's, they hold it."""
+    import numpy as np
+
+    from sim.config import updated
+    from sim.plant import Plant
+
+    cfg = updated(load_sim_config(), autopilot={"dialect": "px4",
+                                                "params": {"MPC_THR_HOVER": 0.42}})
+    assert Plant(cfg, np.random.default_rng(0), lockstep=True).fc.hover_thrust == \
+        pytest.approx(0.42, abs=1e-6)  # a REAL32 parameter: float32 rounding
