@@ -88,6 +88,12 @@ class TelemetryConfig(Section):
 
     onboard: dict[str, NonNegFloat] = Field(default_factory=dict)
     normal: dict[str, NonNegFloat] = Field(default_factory=dict)
+    # The streams' timing as a real autopilot's (sim/mavlink_io/stream_timing.py; off by
+    # default, seeded): each streamed message held by a half-normal delay of this scale
+    # (ms), and with this probability per message the link stalls for `stall_ms`.
+    jitter_ms: NonNegFloat = 0.0
+    stall_probability: Probability = 0.0
+    stall_ms: NonNegFloat = 0.0
 
 
 class FaultsConfig(Section):

@@ -22,6 +22,7 @@ from sim.config import SimConfig
 from sim.lockstep import Lockstep, is_control
 from sim.mavlink_io.framing import Signing
 from sim.mavlink_io.links import LinkFaults, TcpLink, UdpLink, is_for
+from sim.mavlink_io.stream_timing import StreamDelays, StreamTiming
 from sim.plant import StepClock
 
 API_LINK, GCS_LINK, TCP_LINK = 0, 1, 2
@@ -48,6 +49,9 @@ class LinkPump:
         self.keep_outbox = keep_outbox  # scripted runs keep what the autopilot sent
         self.outbox_log: list[Outgoing] = []
         self._hb_faults = (cfg.faults.heartbeat_gap_start_s, cfg.faults.heartbeat_gap_end_s)
+        tel = cfg.telemetry
+        self._timing = StreamTiming(tel.jitter_ms, tel.stall_probability, tel.stall_ms)
+        self._stream_delays: dict[int, StreamDelays] = {}  # per link, with the timing on
 
     # ------------------------------------------------------------------ setting up
 
@@ -74,6 +78,9 @@ class LinkPump:
         except OSError:
             self.close()
             raise
+        if self._timing.active:
+            self._stream_delays = {link_id: StreamDelays(self._timing, self.seed, link_id)
+                                   for link_id in self.links}
 
     def attach(self) -> None:
         """Register the links with the autopilot; follow MAV_PROTO_VER and signing."""
@@ -217,8 +224,12 @@ class LinkPump:
         for link_id, link in self.links.items():
             # most steps have no stream due on a link: skip building the (empty) list
             if now_us >= tables[link_id].earliest_us:
+                delays = self._stream_delays.get(link_id)
                 for msg in ap.telemetry_due(link_id):
-                    link.send(msg, t)
+                    if delays is None:
+                        link.send(msg, t)
+                    else:
+                        link.send_at(msg, delays.release_s(msg.get_msgId(), t))
             if link.has_delayed:
                 link.flush(t)
         if ap.has_outbox:

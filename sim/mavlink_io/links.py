@@ -163,11 +163,7 @@ class Link:
 
     def send(self, msg, now_s: float, exempt: bool = False) -> None:
         """Pack with this link's sequence and send (subject to the faults unless exempt)."""
-        if self._suppress and msg.get_type() in self._suppress:
-            self.counters["tx_suppressed_fault"] += 1
-            return
-        if self._v1 and msg.get_msgId() > 255:
-            self.counters["tx_not_in_mavlink1"] += 1
+        if self._refused(msg):
             return
         buf = self.pack(msg)
         if exempt or not self._faults_active:
@@ -209,6 +205,25 @@ class Link:
                 heapq.heappush(self._delayed, (now_s + delay / 1000.0, self._delay_seq, buf))
                 return
         self._out(buf)
+
+    def _refused(self, msg) -> bool:
+        """Suppressed by the fault, or not in MAVLink 1 while the link speaks it (counted)."""
+        if self._suppress and msg.get_type() in self._suppress:
+            self.counters["tx_suppressed_fault"] += 1
+            return True
+        if self._v1 and msg.get_msgId() > 255:
+            self.counters["tx_not_in_mavlink1"] += 1
+            return True
+        return False
+
+    def send_at(self, msg, release_s: float) -> None:
+        """Pack `msg` now (its sequence number in order) and send it at simulated time
+        `release_s` (the stream timing's hold), past the MAVLink faults."""
+        if self._refused(msg):
+            return
+        self.counters["tx_messages"] += 1
+        self._delay_seq += 1
+        heapq.heappush(self._delayed, (release_s, self._delay_seq, self.pack(msg)))
 
     @property
     def has_delayed(self) -> bool:

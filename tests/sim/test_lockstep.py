@@ -105,11 +105,13 @@ class PipelinedPeer(ScriptedPeer):
         return super().on_tick(t_ms)
 
 
-def _lockstep_run(tmp_path, name: str, faults: dict | None = None, peer_factory=None):
+def _lockstep_run(tmp_path, name: str, faults: dict | None = None, peer_factory=None,
+                  tables_extra: dict | None = None):
     log_dir = tmp_path / name
     rs = RunningSim("px4", lockstep=True, seed=42, log_dir=log_dir, max_sim_s=RUN_S,
                     tables={"lockstep": {"wait_for_peers": 1, "join_timeout_s": 20.0,
-                                         "peer_timeout_s": 1.0}, "faults": faults or {}})
+                                         "peer_timeout_s": 1.0}, "faults": faults or {},
+                            **(tables_extra or {})})
     peer = ScriptedPeer(rs.api_port) if peer_factory is None else peer_factory(rs.api_port)
     rs.start()
     try:
