@@ -360,7 +360,8 @@ SITL_AIRFRAME: dict[Dialect, dict[str, dict[str, float]]] = {
                                     "rotor_drag_per_s": 0.25, "hover_thrust": 0.363}},
     # PX4 SIH, airframe 10040_sihsim_quadx (1 kg, 5 N per rotor: hovering at 0.490)
     Dialect.PX4: {"physics": {"motor_time_constant_ms": 45.0, "vertical_drag_per_s": 1.0,
-                              "rotor_drag_per_s": 1.0, "hover_thrust": 0.490}},
+                              "rotor_drag_per_s": 1.0, "hover_thrust": 0.490,
+                              "collective_time_constant_ms": 15.0}},
 }
 
 

@@ -56,6 +56,10 @@ class PhysicsConfig(Section):
     vertical_drag_per_s: NonNegFloat | None = None
     # The true motors' first-order lag (the vehicle table holds the companion's belief).
     motor_time_constant_ms: PositiveFloat | None = None
+    # A first-order lag of the collective thrust alone, on top of the motors' (PX4 SIH's
+    # thrust answers slower than its attitude); None or 0: none. None with `airframe =
+    # "sitl"`: the dialect's SITL airframe (sim/config.py SITL_AIRFRAME).
+    collective_time_constant_ms: NonNegFloat | None = None
     # "standin": the vehicle of the [vehicle] table; "sitl": the airframe the dialect's SITL
     # simulates (PX4 SIH's quad, ArduCopter SITL's), for flight-for-flight comparisons.
     airframe: Literal["standin", "sitl"] = "standin"

@@ -187,6 +187,9 @@ class Multicopter:
         motor_tc_ms = (vehicle.motor_time_constant_ms if physics.motor_time_constant_ms is None
                        else physics.motor_time_constant_ms)
         self._alpha = 1.0 - math.exp(-self.dt_s / (motor_tc_ms * 1e-3))
+        ctc_ms = physics.collective_time_constant_ms
+        self._beta = 1.0 if not ctc_ms else 1.0 - math.exp(-self.dt_s / (ctc_ms * 1e-3))
+        self._collective = 0.0  # the collective (mean relative thrust) through its own lag
         self._k_yaw = physics.yaw_moment_per_thrust_m
         self._arm_xy = vehicle.arm_length_m / math.sqrt(2.0)
         # per motor: (x d, y d, spin k), the factors of its thrust in the body moments
@@ -301,6 +304,11 @@ class Multicopter:
             b = 1.0 - f_curve
             r0, r1 = f_curve * u0 * u0 + b * u0, f_curve * u1 * u1 + b * u1
             r2, r3 = f_curve * u2 * u2 + b * u2, f_curve * u3 * u3 + b * u3
+        if self._beta < 1.0:  # the collective lags on its own: the differential does not
+            mean = 0.25 * (r0 + r1 + r2 + r3)
+            self._collective += self._beta * (mean - self._collective)
+            d = self._collective - mean
+            r0, r1, r2, r3 = max(r0 + d, 0.0), max(r1 + d, 0.0), max(r2 + d, 0.0), max(r3 + d, 0.0)
         t0, t1, t2, t3 = thrust
         thrust[0] = t0 + alpha * (fmax * r0 - t0)
         thrust[1] = t1 + alpha * (fmax * r1 - t1)
@@ -366,6 +374,7 @@ class Multicopter:
             self._command[i] = u
             self._thrust[i] = self.max_thrust_per_motor_n * relative_thrust(
                 u, self.physics.thrust_curve_factor)
+        self._collective = sum(self._thrust) / (4.0 * self.max_thrust_per_motor_n)
         self._apply_forces()
         if self._steps == 0:
             # JSBSim's multistep integrators start from the derivatives run_ic computed:

@@ -58,8 +58,8 @@ def test_the_standin_attitude_step_matches_the_identified_autopilot(dialect):
 def test_the_standin_thrust_step_matches_the_identified_autopilot(dialect):
     tau = IDENTIFIED[dialect][3]
     fit = thrust_step(config(dialect), 0.7)
-    # within 10 ms: one sample of the 100 Hz HIGHRES_IMU the real ones were fitted on
-    assert fit.tau_s == pytest.approx(tau, abs=0.010)
+    # within 5 ms: half a sample of the 100 Hz HIGHRES_IMU the real ones were fitted on
+    assert fit.tau_s == pytest.approx(tau, abs=0.005)
 
 
 def test_calibration_fills_only_what_is_unset():
@@ -86,6 +86,7 @@ def test_the_default_airframe_is_the_standins_own_vehicle_with_the_autopilots_lo
         assert out.physics.rotor_drag_per_s is None  # -> VehicleConfig.rotor_drag_per_s
         assert out.physics.vertical_drag_per_s is None
         assert out.physics.motor_time_constant_ms is None
+        assert out.physics.hover_thrust is None and out.physics.collective_time_constant_ms is None
 
 
 class _Idle:
@@ -180,3 +181,16 @@ def test_the_standins_outer_loops_take_the_autopilots_hover_parameter():
                                                 "params": {"MPC_THR_HOVER": 0.42}})
     assert Plant(cfg, np.random.default_rng(0), lockstep=True).fc.hover_thrust == \
         pytest.approx(0.42, abs=1e-6)  # a REAL32 parameter: float32 rounding
+
+
+def test_the_collective_lag_slows_the_thrust_alone():
+    """PX4 SIH's thrust answers slower than its attitude (docs/STANDIN.md): the collective's
+    own lag leaves the attitude step's fit as it is and slows the thrust step."""
+    px4 = config(Dialect.PX4)
+    none = px4.model_copy(update={"physics": px4.physics.model_copy(
+        update={"collective_time_constant_ms": 0.0})})
+    lagged, free = attitude_step(px4), attitude_step(none)
+    # an attitude step moves the collective a little too (hover / cos tilt): within 1 %
+    assert lagged.tau_s == pytest.approx(free.tau_s, rel=0.01)
+    assert lagged.onset_s == pytest.approx(free.onset_s, abs=0.0025)  # a physics step
+    assert thrust_step(px4, 0.7).tau_s > thrust_step(none, 0.7).tau_s + 0.005
