@@ -628,20 +628,23 @@ async def test_against_the_stand_in_engage_disengage_and_targets_lost(tmp_path):
             await wait_sim_time(service, service.clock.now() + 8.0)
             assert service.machine.state == sm.State.ENGAGED
             assert service.control.telemetry.delta_norm < 0.3 * delta0  # converging
-            # The pilot takes over (HOLD): disengaged at once, within a setpoint period.
+            # The pilot takes over (HOLD): disengaged at once, at the HEARTBEAT's receipt
+            # (this subscriber runs after the service's own), before any further step.
             seen: dict = {}
             hold = modes.resolve("px4", "hold").custom_mode
 
             def on_hb(msg):
                 if msg.custom_mode == hold and "step" not in seen:
                     seen["step"] = service.steps
+                    seen["state"] = service.machine.state
             unsub = link.subscribe("HEARTBEAT", on_hb)
             assert (await link.set_mode("hold")).ok
             await wait_for(lambda: service.machine.state == sm.State.READY, 10.0, "ready")
             unsub()
             i = next(i for i, tr in enumerate(service.transitions)
                      if tr.to_state == sm.State.READY and "left the control mode" in tr.reason)
-            assert service.transition_steps[i] == seen["step"] + 1
+            assert service.transition_steps[i] == seen["step"]
+            assert seen["state"] == sm.State.READY
             # Back in OFFBOARD (the pilot again), engaged again; then the red disc is hidden.
             assert (await link.set_mode("offboard")).ok
             assert (await service.request(sm.Request.ENGAGE)).accepted
