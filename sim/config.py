@@ -81,6 +81,9 @@ class AutopilotConfig(Section):
     # LOITER, ALT_HOLD and POSHOLD read as a climb rate (sim/autopilot/sticks.py). None: the
     # dialect's calibration (ArduCopter SITL without a transmitter: 1000, stick down).
     rc_throttle_pwm: Annotated[float, Field(ge=800, le=2200, allow_inf_nan=False)] | None = None
+    # LOCAL_POSITION_NED's origin: the pattern frame's (the demo and the follow camera read
+    # it as the pattern frame), or the spawn point, where both real SITLs put it.
+    local_origin: Literal["pattern", "spawn"] = "pattern"
 
 
 class TelemetryConfig(Section):

@@ -43,7 +43,8 @@ def autopilot_settings(cfg: SimConfig) -> AutopilotSettings:
         ack_wrong_target=cfg.faults.ack_wrong_target,
         offboard_min_stream_s=cfg.faults.offboard_min_stream_s,
         silent_ftp=cfg.faults.silent_ftp,
-        rc_throttle_pwm=1500.0 if ap_cfg.rc_throttle_pwm is None else ap_cfg.rc_throttle_pwm)
+        rc_throttle_pwm=1500.0 if ap_cfg.rc_throttle_pwm is None else ap_cfg.rc_throttle_pwm,
+        local_origin_at_spawn=ap_cfg.local_origin == "spawn")
 
 
 def _rate_overrides(cfg: SimConfig) -> dict[str, dict[int, float]]:

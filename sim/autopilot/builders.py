@@ -1,8 +1,10 @@
 """The telemetry messages the autopilot streams or sends on request, built from what it
 observed (ground truth, IMU), its commander state and its setpoints.
 
-The local frame is the ground truth's NED frame (origin on the floor at home altitude); the
-GPS-like messages are flat-earth geodetic positions around the configured home.
+The local frame is the ground truth's NED frame (origin on the floor at home altitude), or
+with `local_origin_ned` that frame moved to a point of it (the spawn point, where the real
+SITLs' estimators put it); the GPS-like messages are flat-earth geodetic positions around the
+configured home.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import math
 import time
 from collections.abc import Callable
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.link import modes
@@ -41,7 +44,8 @@ class TelemetryBuilders:
 
     def __init__(self, obs: Observation, commander: Commander, offboard: OffboardInput,
                  battery: tel.BatteryModel, *, mav_type: int, home_lat_deg: float,
-                 home_lon_deg: float, home_alt_m: float) -> None:
+                 home_lon_deg: float, home_alt_m: float,
+                 local_origin_ned: np.ndarray | None = None) -> None:
         self.obs = obs
         self.commander = commander
         self.offboard = offboard
@@ -49,6 +53,9 @@ class TelemetryBuilders:
         self.px4 = commander.px4
         self.position_available = commander.rules.position_available
         self.home_ned = commander.rules.home_ned
+        # the local frame's origin in the truth's frame (fixed, as an estimator's origin)
+        self.local_origin = (np.zeros(3) if local_origin_ned is None
+                             else np.asarray(local_origin_ned, dtype=float).copy())
         self.mav_type = mav_type
         self.home = (home_lat_deg, home_lon_deg, home_alt_m)
         lat0 = math.radians(home_lat_deg)
@@ -246,9 +253,9 @@ class TelemetryBuilders:
         kin = self.obs.kinematics()
         if kin is None:
             return None
-        p, v = kin.pos, kin.vel
+        p, v, o = kin.pos, kin.vel, self.local_origin
         return mavlink.MAVLink_local_position_ned_message(
-            self.obs.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+            self.obs.time_boot_ms, p[0] - o[0], p[1] - o[1], p[2] - o[2], v[0], v[1], v[2])
 
     def _global_position(self):
         kin = self.obs.kinematics()
@@ -275,9 +282,9 @@ class TelemetryBuilders:
 
     def _home_position(self):
         lat, lon, alt = self._geodetic(self.home_ned)
+        x, y, z = (float(c) for c in self.home_ned - self.local_origin)
         return mavlink.MAVLink_home_position_message(
-            lat, lon, alt, float(self.home_ned[0]), float(self.home_ned[1]),
-            float(self.home_ned[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.obs.time_usec)
+            lat, lon, alt, x, y, z, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, self.obs.time_usec)
 
     def _sim_state(self):
         """ArduPilot SITL's SIM_STATE: the physics' attitude, position and NED speeds."""
@@ -306,5 +313,5 @@ class TelemetryBuilders:
             int(v[0] * 100), int(v[1] * 100), int(v[2] * 100), 0, 0, 0, 0, 0)
 
     def _gps_origin(self):
-        lat, lon, alt = self._geodetic((0.0, 0.0, 0.0))
+        lat, lon, alt = self._geodetic(self.local_origin)
         return mavlink.MAVLink_gps_global_origin_message(lat, lon, alt, self.obs.time_usec)

@@ -67,6 +67,7 @@ class AutopilotSettings:
     offboard_min_stream_s: float = 1.0
     silent_ftp: bool = False
     rc_throttle_pwm: float = 1500.0  # ArduPilot's throttle stick before any RC override
+    local_origin_at_spawn: bool = False  # LOCAL_POSITION_NED from the spawn point, as SITLs
 
 
 class Autopilot:
@@ -104,7 +105,8 @@ class Autopilot:
         self.telemetry = TelemetryBuilders(
             self.obs, self.commander, self.offboard, self.battery, mav_type=settings.mav_type,
             home_lat_deg=settings.home_lat_deg, home_lon_deg=settings.home_lon_deg,
-            home_alt_m=settings.home_alt_m)
+            home_alt_m=settings.home_alt_m,
+            local_origin_ned=self._home_ned.copy() if settings.local_origin_at_spawn else None)
         self.links: dict[int, tel.StreamTable] = {}
         self._supported = frozenset(self.telemetry.by_id)
         self._reported_mode = None  # the mode of the last HEARTBEAT-worthy state

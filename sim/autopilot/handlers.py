@@ -98,6 +98,8 @@ def on_set_position_target_local_ned(ap: Autopilot, msg, link: int) -> None:
         ap.counters["bad_setpoint"] += 1
         return
     kind, vector, yaw = target
+    if kind == "position":  # the local frame to the truth's (docs/STANDIN.md: local origin)
+        vector = vector + ap.telemetry.local_origin
     if not ap.px4 and ap.mode.name != "guided":
         ap.counters["setpoint_ignored_mode"] += 1
         return
