@@ -10,33 +10,16 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.dialect import Dialect
-from companion.link import modes
 from sim.autopilot import telemetry as tel
-from sim.autopilot.mavconst import ACCEPTED
-from sim.config import load_sim_config, updated
 from sim.plant import Plant
+from tests.sim.plant_harness import airborne_ardupilot
 
 SPAWN = np.array([2.0, 1.5, 0.0])  # the scenario's default spawn (configs/sim_default.toml)
 POSITION_ONLY = 0b110111111000  # type_mask: position given, velocity/accel/yaw ignored
 
 
 def _airborne(origin: str) -> Plant:
-    cfg = updated(load_sim_config(), autopilot={"dialect": "ardupilot", "local_origin": origin},
-                  physics={"gust_std_m_s": 0.0})
-    plant = Plant(cfg, np.random.default_rng(0), lockstep=True)
-    ap = plant.ap
-    ap.add_link(0, "normal")
-    assert ap.request_mode(modes.resolve(Dialect.ARDUPILOT, "guided")) == ACCEPTED
-    _fly(plant, 0.5)
-    assert ap.arm(False) == ACCEPTED and ap.takeoff_command(3.0) == ACCEPTED
-    _fly(plant, 8.0)
-    return plant
-
-
-def _fly(plant: Plant, seconds: float) -> None:
-    for _ in range(round(seconds / plant.clock.dt_s)):
-        plant.step()
+    return airborne_ardupilot(local_origin=origin)
 
 
 def _local(plant: Plant) -> np.ndarray:

@@ -7,7 +7,6 @@ The stand-in's own physics and loops in-process (sim/plant.py), in simulated tim
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -17,35 +16,19 @@ from companion.dialect import Dialect
 from companion.link import modes
 from sim.autopilot.mavconst import ACCEPTED
 from sim.autopilot.sticks import pilot_climb_rate_m_s
-from sim.config import load_sim_config, updated
 from sim.plant import Plant
+from tests.sim.plant_harness import airborne_ardupilot, fly
 
 PILOT_SPEED_M_S = 2.5  # ArduCopter's PILOT_SPEED_UP default (PILOT_SPEED_DN 0: the same)
 
 
 def _airborne_plant(**autopilot) -> Plant:
-    """The ArduPilot stand-in hovering at 3 m in GUIDED after its own take-off."""
-    cfg = updated(load_sim_config(), autopilot={"dialect": "ardupilot", **autopilot},
-                  physics={"gust_std_m_s": 0.0})
-    plant = Plant(cfg, np.random.default_rng(0), lockstep=True)
-    ap = plant.ap
-    ap.add_link(0, "normal")
-    assert ap.request_mode(modes.resolve(Dialect.ARDUPILOT, "guided")) == ACCEPTED
-    _fly(plant, 0.5)
-    assert ap.arm(False) == ACCEPTED
-    assert ap.takeoff_command(3.0) == ACCEPTED
-    _fly(plant, 8.0)
+    plant = airborne_ardupilot(**autopilot)
     assert plant.truth.position_ned[2] == pytest.approx(-3.0, abs=0.2)
     return plant
 
 
-def _fly(plant: Plant, seconds: float) -> list[float]:
-    """Step the plant; the heights (m, up) at each step."""
-    heights = []
-    for _ in range(round(seconds / plant.clock.dt_s)):
-        plant.step()
-        heights.append(-float(plant.truth.position_ned[2]))
-    return heights
+_fly = fly
 
 
 def _rc_throttle(plant: Plant, pwm: int) -> None:
