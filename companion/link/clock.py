@@ -35,6 +35,9 @@ class AutopilotClock:
         self.window_s = window_s
         self._sync: deque[tuple[float, float, float]] = deque(maxlen=max_samples)
         self._oneway: deque[tuple[float, float]] = deque(maxlen=max_samples)
+        # The estimate depends on the samples alone: kept until they change (the service
+        # asks for it several times per message, the samples change once per stamp).
+        self._estimate: ClockEstimate | None = None
 
     def add_timesync(self, local_sent_s: float, autopilot_s: float, local_recv_s: float) -> None:
         """One TIMESYNC round trip: our send time, the autopilot's reply time, our receive time."""
@@ -44,11 +47,13 @@ class AutopilotClock:
         offset = autopilot_s - 0.5 * (local_sent_s + local_recv_s)
         self._sync.append((local_recv_s, offset, rtt))
         self._trim(local_recv_s)
+        self._estimate = None
 
     def add_one_way(self, autopilot_s: float, local_recv_s: float) -> None:
         """A message stamped `autopilot_s` (its time since boot) that arrived at `local_recv_s`."""
         self._oneway.append((local_recv_s, autopilot_s - local_recv_s))
         self._trim(local_recv_s)
+        self._estimate = None
 
     def _trim(self, now_s: float) -> None:
         for dq in (self._sync, self._oneway):
@@ -57,6 +62,11 @@ class AutopilotClock:
 
     def estimate(self) -> ClockEstimate | None:
         """The current estimate, or None before any evidence."""
+        if self._estimate is None:
+            self._estimate = self._estimate_now()
+        return self._estimate
+
+    def _estimate_now(self) -> ClockEstimate | None:
         if self._sync:
             _, offset, rtt = min(self._sync, key=lambda s: s[2])
             return ClockEstimate(offset, 0.5 * rtt, "timesync", len(self._sync))
@@ -70,6 +80,7 @@ class AutopilotClock:
         """Forget everything (the autopilot rebooted: its time went backwards)."""
         self._sync.clear()
         self._oneway.clear()
+        self._estimate = None
 
     def to_autopilot_s(self, local_s: float) -> float | None:
         est = self.estimate()

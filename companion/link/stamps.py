@@ -20,6 +20,8 @@ from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
+MAX_SAMPLES = 512  # accepted offsets kept at most (the newest), whatever their age
+
 
 class Stamp(Enum):
     ACCEPT = "accept"
@@ -47,21 +49,40 @@ class StampCheck:
         self.evidence = evidence
         self.window_s = window_s
         self.reference_window_s = reference_window_s
-        self._samples: deque[tuple[float, float]] = deque(maxlen=512)  # (local, offset)
+        self._samples: deque[tuple[float, float]] = deque(maxlen=MAX_SAMPLES)  # (local, offset)
+        # The samples' running maximum: (sample number, offset), offsets decreasing, so the
+        # reference is its first entry still among the samples (no scan per message).
+        self._maxima: deque[tuple[int, float]] = deque()
+        self._appended = 0  # samples ever appended: the next one's number
         self._new: _NewClock | None = None
 
     def reference_s(self, local_s: float) -> float | None:
         """The largest accepted offset of the recent past (None before any)."""
-        while len(self._samples) > 1 and local_s - self._samples[0][0] > self.reference_window_s:
-            self._samples.popleft()
-        return max((o for _, o in self._samples), default=None)
+        samples = self._samples
+        while len(samples) > 1 and local_s - samples[0][0] > self.reference_window_s:
+            samples.popleft()
+        if not samples:
+            return None
+        maxima = self._maxima
+        oldest = self._appended - len(samples)  # the number of the oldest sample kept
+        while maxima[0][0] < oldest:
+            maxima.popleft()
+        return maxima[0][1]
+
+    def _append(self, local_s: float, offset_s: float) -> None:
+        self._samples.append((local_s, offset_s))
+        maxima = self._maxima
+        while maxima and maxima[-1][1] <= offset_s:
+            maxima.pop()  # never the maximum again while this newer sample is kept
+        maxima.append((self._appended, offset_s))
+        self._appended += 1
 
     def stamped(self, autopilot_s: float, local_s: float) -> Stamp:
         """The verdict on a message stamped `autopilot_s` that arrived at `local_s`."""
         offset = autopilot_s - local_s
         ref = self.reference_s(local_s)
         if ref is None or -self.reboot_step_s <= offset - ref <= self.forward_tolerance_s:
-            self._samples.append((local_s, offset))
+            self._append(local_s, offset)
             self._expire(local_s)
             return Stamp.ACCEPT
         if offset > ref:
@@ -92,15 +113,19 @@ class StampCheck:
         if new is None or not new.heartbeat or new.stamps < self.evidence:
             return None
         self._new = None
-        self._samples.clear()
-        self._samples.append((local_s, max(offset_s, new.offset_s)))
+        self._clear()
+        self._append(local_s, max(offset_s, new.offset_s))
         return Stamp.REBOOT
 
     def _expire(self, local_s: float) -> None:
         if self._new is not None and local_s - self._new.first_s > self.window_s:
             self._new = None
 
+    def _clear(self) -> None:
+        self._samples.clear()
+        self._maxima.clear()
+
     def forget(self) -> None:
         """The link reopened or the autopilot restarted: no reference any more."""
-        self._samples.clear()
+        self._clear()
         self._new = None

@@ -8,6 +8,8 @@ import math
 import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.link.clock import AutopilotClock
 from companion.link.mavlink_link import (
@@ -28,6 +30,7 @@ from companion.link.params import (
     encode_value,
     values_equal,
 )
+from companion.link.stamps import MAX_SAMPLES, Stamp, StampCheck
 from companion.link.statustext import StatustextAssembler, chunk_text
 from companion.link.urls import ConnectionUrlError, parse_connection_url
 
@@ -122,6 +125,58 @@ def test_clock_one_way_takes_the_least_delayed_sample():
         clock.add_one_way(t_ap, t_ap - 7.0 + latency)  # autopilot = local + 7
     assert clock.estimate().offset_s == pytest.approx(7.0 - 0.004)
     assert clock.to_local_s(17.0) == pytest.approx(10.004)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.5), st.floats(-2.0, 2.0), st.booleans()),
+                min_size=1, max_size=120))
+def test_clock_estimate_is_that_of_its_current_samples(steps):
+    """Asked after every sample, the estimate is the one a clock given the same samples and
+    asked only at the end has."""
+    def feed(clock: AutopilotClock, upto: int) -> None:
+        local = 0.0
+        for dt, offset, timesync in steps[:upto]:
+            local += dt
+            if timesync:
+                clock.add_timesync(local - 0.01, local + offset, local)
+            else:
+                clock.add_one_way(local + offset, local)
+
+    asked = AutopilotClock(window_s=3.0, max_samples=40)
+    local = 0.0
+    for n, (dt, offset, timesync) in enumerate(steps, 1):
+        local += dt
+        if timesync:
+            asked.add_timesync(local - 0.01, local + offset, local)
+        else:
+            asked.add_one_way(local + offset, local)
+        fresh = AutopilotClock(window_s=3.0, max_samples=40)
+        feed(fresh, n)
+        assert asked.estimate() == fresh.estimate()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.3), st.floats(-0.4, 0.4)), min_size=1,
+                max_size=700))
+def test_stamp_reference_is_the_largest_recent_offset(steps):
+    """The reference offset is the largest accepted offset among the newest MAX_SAMPLES
+    accepted within the reference window (the newest always counts): a stamp is accepted
+    exactly when it fits that largest one."""
+    check = StampCheck()
+    accepted: list[tuple[float, float]] = []  # (local, offset), every accepted stamp
+    local = 0.0
+    for dt, offset in steps:
+        local += dt
+        kept = accepted[-MAX_SAMPLES:]
+        recent = [o for t, o in kept if local - t <= check.reference_window_s] or (
+            [kept[-1][1]] if kept else [])
+        ref = max(recent) if recent else None
+        verdict = check.stamped(100.0 + local + offset, local)
+        fits = ref is None or -check.reboot_step_s <= 100.0 + offset - ref <= (
+            check.forward_tolerance_s)
+        assert (verdict is Stamp.ACCEPT) == fits
+        if fits:
+            accepted.append((local, 100.0 + offset))
 
 # -------------------------------------------------------------------------------- urls
 
