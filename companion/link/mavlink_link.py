@@ -426,6 +426,13 @@ class MavlinkLink:
     def send_named_value_int(self, time_boot_ms: int, name: str, value: int) -> None:
         self.offboard.send_named_value_int(time_boot_ms, name, value)
 
+    # ------------------------------------------------------------------------ reading
+    def read_when_asked(self, max_wait_s: float) -> None:
+        self.transport.read_when_asked(max_wait_s)
+
+    def read_pending(self) -> None:
+        self.transport.read_pending()
+
     # ------------------------------------------------------------------------ tick gate
     @property
     def tick_gate(self) -> bool:

@@ -172,6 +172,13 @@ class AutopilotPort(Protocol):
         """Never take a pause or a time jump for an autopilot restart (a lockstep
         simulation: it pauses at will and its time is the tick's)."""
 
+    def read_when_asked(self, max_wait_s: float) -> None:
+        """Read the inputs only in `read_pending`, or when nobody asked for `max_wait_s`:
+        no event-loop wake-up per message (a link that cannot is unchanged)."""
+
+    def read_pending(self) -> None:
+        """Take in every input that has arrived, now (callbacks run before it returns)."""
+
     # ---------------------------------------------------------------- inputs
     def on_heartbeat(self, callback: Callable[[HeartbeatState], None]) -> Unsubscribe: ...
 

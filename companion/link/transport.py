@@ -3,7 +3,11 @@
 pymavlink's sockets are non-blocking and every connection has a file descriptor (UDP/TCP
 socket, serial tty): it is registered with `loop.add_reader`, and when it becomes readable
 the parser is drained (bounded per call) and the messages handed on. No reader thread, so no
-locks. A connection without a descriptor is polled every 2 ms. UDP datagrams are read whole
+locks. A connection without a descriptor is polled every 2 ms. A UDP link may instead be read
+only when asked (`read_when_asked`): its owner drains it when it needs the inputs (the
+service, before each step and frame), so the event loop does not wake for every datagram
+(each wake-up costs more CPU than reading a datagram); a fallback reads it when nobody asked
+for a while. UDP datagrams are read whole
 (`companion.link.datagrams`). A TCP/serial link that closed (peer gone, read error, USB
 unplugged) is reopened in the background with exponential backoff; meanwhile sends are
 dropped and counted, and `closed_reason` says why.
@@ -65,6 +69,9 @@ class Transport:
         self._reader_fd: int | None = None
         self._poll_task: asyncio.Task | None = None
         self._reopen_task: asyncio.Task | None = None
+        self._asked_wait_s: float | None = None  # read when asked, at least this often
+        self._asked_task: asyncio.Task | None = None
+        self._last_read_s = 0.0  # the loop's time of the last read when asked
         self.buffer = WriteBuffer(self._write)
         # Sends are packed here (sequence numbers, our ids) and written to the buffer.
         self.packer = mavlink.MAVLink(self.buffer, srcSystem=source_system,
@@ -144,12 +151,49 @@ class Transport:
 
     def _attach_reader(self) -> None:
         assert self.loop is not None
+        if self._asked_wait_s is not None:
+            self._start_asked_reads()
+            return
         fd = getattr(self.conn, "fd", None)  # pymavlink's connections differ: None = no fd
         if isinstance(fd, int) and fd >= 0:
             self._reader_fd = fd
             self.loop.add_reader(fd, self._on_readable)
         else:
             self._poll_task = asyncio.create_task(self._poll_loop(), name="mavlink-poll")
+
+    def read_when_asked(self, max_wait_s: float) -> None:
+        """From now on read a UDP link only in `read_pending`, or when nobody asked for
+        `max_wait_s` (other links keep reading as their data arrives)."""
+        if self.parsed.kind not in ("udpin", "udpout") or self._asked_wait_s is not None:
+            return
+        self._asked_wait_s = max_wait_s
+        if self.conn is not None and self.loop is not None and self.closed_reason is None:
+            self._detach_reader()
+            self._start_asked_reads()
+
+    def read_pending(self) -> None:
+        """Read what has arrived, now (a link read when asked; others read by themselves)."""
+        if self._asked_wait_s is None or self.loop is None:
+            return
+        self._last_read_s = self.loop.time()
+        if self.closed_reason is None:  # a lost link is not read (as its reader is removed)
+            self._on_readable()
+
+    def _start_asked_reads(self) -> None:
+        assert self.loop is not None
+        if self._asked_task is None or self._asked_task.done():
+            self._asked_task = self.loop.create_task(self._asked_fallback(),
+                                                     name="mavlink-read-fallback")
+
+    async def _asked_fallback(self) -> None:
+        """Read when nobody asked for `max_wait_s` (the service is not stepping)."""
+        assert self.loop is not None and self._asked_wait_s is not None
+        while True:
+            left = self._last_read_s + self._asked_wait_s - self.loop.time()
+            if left > 0:
+                await asyncio.sleep(left)
+            else:
+                self.read_pending()
 
     async def _reopen_loop(self) -> None:
         """Reopen a lost link with backoff until it works or the link is closed by us."""
@@ -179,12 +223,13 @@ class Transport:
             return
 
     def tasks(self) -> list[asyncio.Task]:
-        return [t for t in (self._reopen_task, self._poll_task) if t is not None]
+        return [t for t in (self._reopen_task, self._poll_task, self._asked_task)
+                if t is not None]
 
     def close(self) -> None:
         """Stop reading and close the port (its tasks are cancelled by the caller)."""
         self.closing = True
-        self._reopen_task = self._poll_task = None
+        self._reopen_task = self._poll_task = self._asked_task = None
         self._detach_reader()
         self.signing.save(0.0, force=True)
         if self.conn is not None:

@@ -61,6 +61,12 @@ class RealTimeClock:
         self._estimator.add_one_way(autopilot_s, self._monotonic())
 
     async def wait_period(self, period_s: float) -> float:
+        """Sleep to the next deadline of a fixed-rate schedule (skipping missed deadlines);
+        the time then."""
+        await self.sleep_period(period_s)
+        return self.now()
+
+    async def sleep_period(self, period_s: float) -> None:
         """Sleep to the next deadline of a fixed-rate schedule; skip missed deadlines."""
         local = self._monotonic()
         if self._next_deadline_local is None:
@@ -70,7 +76,6 @@ class RealTimeClock:
             # Overran by more than a period: restart the schedule instead of bursting.
             self._next_deadline_local = local
         await asyncio.sleep(max(0.0, self._next_deadline_local - local))
-        return self.now()
 
 
 class LockstepClock:

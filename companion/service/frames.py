@@ -128,6 +128,9 @@ class FramePipeline:
             if frame is None:
                 await asyncio.sleep(0.005)  # none within the read's timeout
                 continue
+            link = self._ctx.link
+            if link is not None:
+                link.read_pending()  # the attitude up to now (a link read when asked)
             try:
                 t = self.exposure_s(frame)
                 result = self.servo_detections(t, detections)

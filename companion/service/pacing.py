@@ -29,6 +29,8 @@ log = logging.getLogger("companion.service")
 LOCKSTEP_SETTLE_PASSES = 3
 JOIN_ATTEMPTS = 30  # joins sent before giving up on an answer
 JOIN_ANSWER_POLLS = 20  # 50 ms looks for the answer after each join
+# In real time the link is read at each step; when the steps stall, at least this often.
+READ_FALLBACK_S = 0.1
 
 
 class Pacer(Protocol):
@@ -44,6 +46,9 @@ class Pacer(Protocol):
     @property
     def joined(self) -> bool:
         """The stand-in answered our join (and we have not left)."""
+
+    def use_link(self, link: AutopilotPort) -> None:
+        """The link is open: how it is to be read."""
 
     async def next_step(self, period_s: float) -> float:
         """Wait for the next step; its time on the service clock (s)."""
@@ -80,6 +85,7 @@ class RealTimePacer:
     def __init__(self, clock: RealTimeClock | None = None) -> None:
         self._clock = clock if clock is not None else RealTimeClock()
         self.ignored_control = 0
+        self._link: AutopilotPort | None = None
 
     @property
     def clock(self) -> RealTimeClock:
@@ -89,8 +95,17 @@ class RealTimePacer:
     def joined(self) -> bool:
         return False
 
+    def use_link(self, link: AutopilotPort) -> None:
+        """Read the link at each step, just before it (and as each frame is servoed), rather
+        than as each datagram arrives: the event loop wakes per step, not per message."""
+        self._link = link
+        link.read_when_asked(READ_FALLBACK_S)
+
     async def next_step(self, period_s: float) -> float:
-        return await self._clock.wait_period(period_s)
+        await self._clock.sleep_period(period_s)
+        if self._link is not None:
+            self._link.read_pending()  # the inputs up to now, then the step's time
+        return self._clock.now()
 
     def stamp_ms(self, t: float, link: AutopilotPort) -> int:
         return link.time_boot_ms()
@@ -142,6 +157,9 @@ class LockstepPacer:
     @property
     def pipelined(self) -> bool:
         return self._clock.pipelined
+
+    def use_link(self, link: AutopilotPort) -> None:
+        pass  # read as the messages arrive: the tick gate files them by tick
 
     @property
     def joined(self) -> bool:

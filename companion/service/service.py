@@ -217,6 +217,7 @@ class CompanionService:
             flight_log.write("event", {"t": self.clock.now(), "text": f"link failed: {exc}"})
             flight_log.close()
             raise ServiceError(str(exc)) from None
+        self.pacer.use_link(link)
         if self._open_camera:
             from companion.service.camera import CameraError, open_camera
 

@@ -427,6 +427,12 @@ class FakePort:
     def ignore_restarts(self) -> None:
         self.restarts_ignored = True
 
+    def read_when_asked(self, max_wait_s: float) -> None:
+        pass  # pushed samples reach their callbacks at once
+
+    def read_pending(self) -> None:
+        pass
+
     def on_heartbeat(self, callback):
         return self._add("heartbeat", callback)
 
