@@ -11,6 +11,7 @@ lockstep ticks it runs in the step, before it, on exactly the frames the tick br
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -36,6 +37,55 @@ class FrameRejected(Exception):
     """The vision refused a frame; the message names it and says why."""
 
 
+class VisionThread:
+    """The free-running vision's own thread: `read()` (wait for a frame and track it) again
+    and again, each result (or the exception it raised) handed to `deliver` on the event
+    loop; nothing for a read that found no frame. At most `MAX_UNTAKEN` results wait for
+    the loop (`taken`), so a slow loop is never flooded. One wake-up of the loop per frame,
+    and none of the thread's: no executor round trip per frame."""
+
+    MAX_UNTAKEN = 2
+    CAMERA_RETRY_S = 0.1  # after a failed read, before the next
+
+    def __init__(self, read: Callable[[], Any], loop: asyncio.AbstractEventLoop,
+                 deliver: Callable[[Any], None]) -> None:
+        self._read = read
+        self._loop = loop
+        self._deliver = deliver
+        self._stopped = threading.Event()
+        self._room = threading.Semaphore(self.MAX_UNTAKEN)
+        self._thread = threading.Thread(target=self._run, name="ibvs-vision", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stopped.is_set():
+            self._room.acquire()
+            if self._stopped.is_set():
+                return
+            try:
+                outcome = self._read()
+            except Exception as exc:
+                outcome = exc
+            if outcome is None:
+                self._room.release()  # no frame within the read's timeout: nothing to hand
+                continue
+            try:
+                self._loop.call_soon_threadsafe(self._deliver, outcome)
+            except RuntimeError:
+                return  # the event loop is closed
+            if isinstance(outcome, Exception) and not isinstance(outcome, FrameRejected):
+                self._stopped.wait(self.CAMERA_RETRY_S)
+
+    def taken(self) -> None:
+        """The loop took a result: room for the next."""
+        self._room.release()
+
+    def stop(self) -> None:
+        """End the thread after its current read (it never blocks the caller)."""
+        self._stopped.set()
+        self._room.release()
+
+
 class FramePipeline:
     def __init__(self, ctx: ServiceContext, event: EventReporter,
                  landed: Callable[[], bool | None]) -> None:
@@ -48,7 +98,7 @@ class FramePipeline:
         self.tracker: Any = None
         self.debug_view: Any = None  # the MJPEG live view of the detections (debug_view_port)
         self.frame_to_setpoint_ms: list[float] = []  # frame arrival -> its setpoint sent
-        self._vision: ThreadPoolExecutor | None = None  # free-running: the vision's thread
+        self._vision: ThreadPoolExecutor | None = None  # free-running: the debug view's thread
 
     # ---------------------------------------------------------------- wiring
     def make_tracker(self) -> Any:
@@ -98,7 +148,7 @@ class FramePipeline:
             draw()
 
     def close(self) -> None:
-        """Stop the vision thread (after the frame task ended)."""
+        """Stop the debug view's thread (after the frame task ended)."""
         vision, self._vision = self._vision, None
         if vision is not None:
             vision.shutdown(wait=False, cancel_futures=True)
@@ -108,46 +158,47 @@ class FramePipeline:
         source = self.source
         assert source is not None
         if self._vision is None:
-            self._vision = ThreadPoolExecutor(1, thread_name_prefix="ibvs-vision")
-        loop = asyncio.get_running_loop()
-        while not stop.is_set():
-            # One hand-off per frame: the vision thread waits for the frame and tracks it,
-            # then the event loop wakes once with both.
-            try:
-                frame, detections, received = await loop.run_in_executor(
-                    self._vision, self._read_and_detect, source)
-            except asyncio.CancelledError:
-                raise
-            except FrameRejected as exc:  # a bad frame is a logged rejection
-                self._event(str(exc))
-                continue
-            except Exception as exc:  # the camera's (CameraError) or its source's own
-                self._event(f"camera read failed: {exc}")
-                await asyncio.sleep(0.1)
-                continue
-            if frame is None:
-                await asyncio.sleep(0.005)  # none within the read's timeout
-                continue
-            link = self._ctx.link
-            if link is not None:
-                link.read_pending()  # the attitude up to now (a link read when asked)
-            try:
-                t = self.exposure_s(frame)
-                result = self.servo_detections(t, detections)
-                if self._ctx.svc.setpoint_on_frame and self._ctx.machine.state == sm.State.ENGAGED:
-                    self.send_control_now(received)
-                # The log record and the debug view after the setpoint: they are not on the
-                # frame-to-setpoint path (the latency budget).
-                self.record_frame(frame, result)
-            except Exception as exc:  # a bad frame is a logged rejection
-                self._event(f"frame {frame.seq} rejected: {exc}")
+            self._vision = ThreadPoolExecutor(1, thread_name_prefix="ibvs-debug-view")
+        results: asyncio.Queue[tuple[Any, ...]] = asyncio.Queue()
+        vision = VisionThread(lambda: self._read_and_detect(source),
+                              asyncio.get_running_loop(), results.put_nowait)
+        try:
+            while not stop.is_set():
+                # One hand-off per frame: the vision thread waits for the frame and tracks
+                # it, then the event loop wakes once with both.
+                outcome = await results.get()
+                vision.taken()
+                if isinstance(outcome, FrameRejected):  # a bad frame is a logged rejection
+                    self._event(str(outcome))
+                elif isinstance(outcome, Exception):  # the camera's (CameraError) or its own
+                    self._event(f"camera read failed: {outcome}")
+                else:
+                    self._servo_received(*outcome)
+        finally:
+            vision.stop()
 
-    def _read_and_detect(self, source: ServiceCamera) -> tuple[Any, Any, float]:
+    def _servo_received(self, frame: Any, detections: Any, received: float) -> None:
+        """A frame the vision thread tracked: to the control loop, its setpoint, its record."""
+        link = self._ctx.link
+        if link is not None:
+            link.read_pending()  # the attitude up to now (a link read when asked)
+        try:
+            t = self.exposure_s(frame)
+            result = self.servo_detections(t, detections)
+            if self._ctx.svc.setpoint_on_frame and self._ctx.machine.state == sm.State.ENGAGED:
+                self.send_control_now(received)
+            # The log record and the debug view after the setpoint: they are not on the
+            # frame-to-setpoint path (the latency budget).
+            self.record_frame(frame, result)
+        except Exception as exc:  # a bad frame is a logged rejection
+            self._event(f"frame {frame.seq} rejected: {exc}")
+
+    def _read_and_detect(self, source: ServiceCamera) -> tuple[Any, Any, float] | None:
         """In the vision thread: the next frame (None after the read's timeout), its
         detections and when it was received (perf_counter)."""
         frame = source.read_blocking()
         if frame is None:
-            return None, None, 0.0
+            return None
         received = time.perf_counter()
         try:
             return frame, self.detect(frame, self.exposure_s(frame)), received
