@@ -553,3 +553,36 @@ def test_mavlink2_even_if_pymavlink_was_imported_first_without_mavlink20():
                          timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["2.0", "2.0"]
+
+
+async def test_a_link_read_when_asked_takes_in_its_messages_only_then_or_after_its_wait(px4):
+    """Read when asked: nothing is taken in between two asks (however much arrives), all of
+    it at the ask; and when nobody asks, the fallback reads within its wait."""
+    fake, link = px4
+    seen = []
+    link.subscribe("ATTITUDE", seen.append)
+    await link.set_message_interval("ATTITUDE", 50)
+    await asyncio.wait_for(link.wait_message("ATTITUDE", 2.0), 3.0)
+    link.read_when_asked(max_wait_s=60.0)  # the fallback never fires within this test
+    link.read_pending()
+    before = len(seen)
+    await asyncio.sleep(0.3)  # ~15 ATTITUDE sent meanwhile (50 Hz)
+    assert len(seen) == before  # none taken in without an ask
+    link.read_pending()
+    assert len(seen) > before  # all that arrived, at the ask
+    link.read_when_asked(max_wait_s=0.05)  # already reading when asked: unchanged
+    n = len(seen)
+    await asyncio.sleep(0.3)
+    assert len(seen) == n
+
+
+async def test_the_fallback_reads_a_link_nobody_asks(ardupilot):
+    fake, link = ardupilot
+    link.read_when_asked(max_wait_s=0.05)
+    seen = []
+    link.subscribe("ATTITUDE", seen.append)
+    await link.set_message_interval("ATTITUDE", 50)  # its COMMAND_ACK comes by the fallback
+    deadline = asyncio.get_running_loop().time() + 5.0
+    while not seen and asyncio.get_running_loop().time() < deadline:
+        await asyncio.sleep(0.05)
+    assert seen
