@@ -70,8 +70,7 @@ class Transport:
         self._poll_task: asyncio.Task | None = None
         self._reopen_task: asyncio.Task | None = None
         self._asked_wait_s: float | None = None  # read when asked, at least this often
-        self._asked_task: asyncio.Task | None = None
-        self._last_read_s = 0.0  # the loop's time of the last read when asked
+        self._fallback: asyncio.TimerHandle | None = None  # the read when nobody asks
         self.buffer = WriteBuffer(self._write)
         # Sends are packed here (sequence numbers, our ids) and written to the buffer.
         self.packer = mavlink.MAVLink(self.buffer, srcSystem=source_system,
@@ -152,7 +151,7 @@ class Transport:
     def _attach_reader(self) -> None:
         assert self.loop is not None
         if self._asked_wait_s is not None:
-            self._start_asked_reads()
+            self.read_pending()
             return
         fd = getattr(self.conn, "fd", None)  # pymavlink's connections differ: None = no fd
         if isinstance(fd, int) and fd >= 0:
@@ -169,31 +168,19 @@ class Transport:
         self._asked_wait_s = max_wait_s
         if self.conn is not None and self.loop is not None and self.closed_reason is None:
             self._detach_reader()
-            self._start_asked_reads()
+            self.read_pending()
 
     def read_pending(self) -> None:
         """Read what has arrived, now (a link read when asked; others read by themselves)."""
-        if self._asked_wait_s is None or self.loop is None:
+        if self._asked_wait_s is None or self.loop is None or self.closing:
             return
-        self._last_read_s = self.loop.time()
+        # The fallback read: re-armed at each read, so it fires only when nobody asks (a
+        # timer cancelled before its time never wakes the loop).
+        if self._fallback is not None:
+            self._fallback.cancel()
+        self._fallback = self.loop.call_later(self._asked_wait_s, self.read_pending)
         if self.closed_reason is None:  # a lost link is not read (as its reader is removed)
             self._on_readable()
-
-    def _start_asked_reads(self) -> None:
-        assert self.loop is not None
-        if self._asked_task is None or self._asked_task.done():
-            self._asked_task = self.loop.create_task(self._asked_fallback(),
-                                                     name="mavlink-read-fallback")
-
-    async def _asked_fallback(self) -> None:
-        """Read when nobody asked for `max_wait_s` (the service is not stepping)."""
-        assert self.loop is not None and self._asked_wait_s is not None
-        while True:
-            left = self._last_read_s + self._asked_wait_s - self.loop.time()
-            if left > 0:
-                await asyncio.sleep(left)
-            else:
-                self.read_pending()
 
     async def _reopen_loop(self) -> None:
         """Reopen a lost link with backoff until it works or the link is closed by us."""
@@ -223,13 +210,15 @@ class Transport:
             return
 
     def tasks(self) -> list[asyncio.Task]:
-        return [t for t in (self._reopen_task, self._poll_task, self._asked_task)
-                if t is not None]
+        return [t for t in (self._reopen_task, self._poll_task) if t is not None]
 
     def close(self) -> None:
         """Stop reading and close the port (its tasks are cancelled by the caller)."""
         self.closing = True
-        self._reopen_task = self._poll_task = self._asked_task = None
+        self._reopen_task = self._poll_task = None
+        if self._fallback is not None:
+            self._fallback.cancel()
+            self._fallback = None
         self._detach_reader()
         self.signing.save(0.0, force=True)
         if self.conn is not None:
