@@ -23,6 +23,17 @@ from companion.link.protocol import (
 )
 from companion.link.results import LinkCounters
 
+_NATIVE_CRC = mavlink.mcrf4xx  # pymavlink's native CRC function (fastcrc), None without it
+
+
+def _crc16(buf: bytes) -> int:
+    """pymavlink's MAVLink CRC of `buf`: its native function when it has one (its x25crc
+    object around it costs several times more per frame), else that object."""
+    if _NATIVE_CRC is not None:
+        return _NATIVE_CRC(buf, 0xFFFF)
+    return mavlink.x25crc(buf).crc
+
+
 # wants_decoded(type name, source system, source component): must it become a message?
 WantsDecoded = Callable[[str, int, int], bool]
 
@@ -50,8 +61,8 @@ def split_clean_datagram(mav: Any, data: bytes, wants_decoded: WantsDecoded
         crc_extra = CRC_EXTRA.get(msg_id)
         if crc_extra is None:
             return None
-        # pymavlink's CRC (native with fastcrc): header after the magic, payload, extra
-        crc = mavlink.x25crc(data[pos + 1:end - 2] + crc_extra).crc
+        # pymavlink's CRC: header after the magic, payload, extra
+        crc = _crc16(data[pos + 1:end - 2] + crc_extra)
         if crc != data[end - 2] | data[end - 1] << 8:
             return None
         spans.append((msg_id, pos, end))
