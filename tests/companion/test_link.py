@@ -133,25 +133,20 @@ def test_clock_one_way_takes_the_least_delayed_sample():
 def test_clock_estimate_is_that_of_its_current_samples(steps):
     """Asked after every sample, the estimate is the one a clock given the same samples and
     asked only at the end has."""
-    def feed(clock: AutopilotClock, upto: int) -> None:
-        local = 0.0
-        for dt, offset, timesync in steps[:upto]:
-            local += dt
-            if timesync:
-                clock.add_timesync(local - 0.01, local + offset, local)
-            else:
-                clock.add_one_way(local + offset, local)
-
-    asked = AutopilotClock(window_s=3.0, max_samples=40)
-    local = 0.0
-    for n, (dt, offset, timesync) in enumerate(steps, 1):
-        local += dt
+    def add(clock: AutopilotClock, local: float, offset: float, timesync: bool) -> None:
         if timesync:
-            asked.add_timesync(local - 0.01, local + offset, local)
+            clock.add_timesync(local - 0.01, local + offset, local)
         else:
-            asked.add_one_way(local + offset, local)
+            clock.add_one_way(local + offset, local)
+
+    stamped = [(sum(dt for dt, _, _ in steps[:n + 1]), offset, timesync)
+               for n, (_, offset, timesync) in enumerate(steps)]
+    asked = AutopilotClock(window_s=3.0, max_samples=40)
+    for n, sample in enumerate(stamped, 1):
+        add(asked, *sample)
         fresh = AutopilotClock(window_s=3.0, max_samples=40)
-        feed(fresh, n)
+        for earlier in stamped[:n]:
+            add(fresh, *earlier)
         assert asked.estimate() == fresh.estimate()
 
 

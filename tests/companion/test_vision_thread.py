@@ -18,6 +18,16 @@ async def _take(results: asyncio.Queue, vision: VisionThread, n: int) -> list:
     return out
 
 
+async def _first_results(read, n: int) -> list:
+    """The first `n` results a vision thread reading with `read` hands to the loop."""
+    results: asyncio.Queue = asyncio.Queue()
+    vision = VisionThread(read, asyncio.get_running_loop(), results.put_nowait)
+    try:
+        return await _take(results, vision, n)
+    finally:
+        vision.stop()
+
+
 async def test_results_reach_the_loop_in_order_and_empty_reads_do_not():
     counter = itertools.count()
     rejected = FrameRejected("frame 3 rejected: no blobs")
@@ -30,12 +40,7 @@ async def test_results_reach_the_loop_in_order_and_empty_reads_do_not():
             raise rejected
         return ("frame", i)
 
-    results: asyncio.Queue = asyncio.Queue()
-    vision = VisionThread(read, asyncio.get_running_loop(), results.put_nowait)
-    try:
-        got = await _take(results, vision, 5)
-    finally:
-        vision.stop()
+    got = await _first_results(read, 5)
     assert got == [("frame", 0), ("frame", 2), ("frame", 4), rejected, ("frame", 8)]
 
 
@@ -62,13 +67,7 @@ async def test_a_failed_camera_read_is_handed_on_and_retried():
             raise failure
         return "frame"
 
-    results: asyncio.Queue = asyncio.Queue()
-    vision = VisionThread(read, asyncio.get_running_loop(), results.put_nowait)
-    try:
-        got = await _take(results, vision, 2)
-    finally:
-        vision.stop()
-    assert got == [failure, "frame"]
+    assert await _first_results(read, 2) == [failure, "frame"]
 
 
 async def _wait_size(q: asyncio.Queue, n: int) -> None:
