@@ -8,6 +8,8 @@ import math
 import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.link.clock import AutopilotClock
 from companion.link.mavlink_link import (
@@ -28,6 +30,7 @@ from companion.link.params import (
     encode_value,
     values_equal,
 )
+from companion.link.stamps import MAX_SAMPLES, Stamp, StampCheck
 from companion.link.statustext import StatustextAssembler, chunk_text
 from companion.link.urls import ConnectionUrlError, parse_connection_url
 
@@ -122,6 +125,53 @@ def test_clock_one_way_takes_the_least_delayed_sample():
         clock.add_one_way(t_ap, t_ap - 7.0 + latency)  # autopilot = local + 7
     assert clock.estimate().offset_s == pytest.approx(7.0 - 0.004)
     assert clock.to_local_s(17.0) == pytest.approx(10.004)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.5), st.floats(-2.0, 2.0), st.booleans()),
+                min_size=1, max_size=120))
+def test_clock_estimate_is_that_of_its_current_samples(steps):
+    """Asked after every sample, the estimate is the one a clock given the same samples and
+    asked only at the end has."""
+    def add(clock: AutopilotClock, local: float, offset: float, timesync: bool) -> None:
+        if timesync:
+            clock.add_timesync(local - 0.01, local + offset, local)
+        else:
+            clock.add_one_way(local + offset, local)
+
+    stamped = [(sum(dt for dt, _, _ in steps[:n + 1]), offset, timesync)
+               for n, (_, offset, timesync) in enumerate(steps)]
+    asked = AutopilotClock(window_s=3.0, max_samples=40)
+    for n, sample in enumerate(stamped, 1):
+        add(asked, *sample)
+        fresh = AutopilotClock(window_s=3.0, max_samples=40)
+        for earlier in stamped[:n]:
+            add(fresh, *earlier)
+        assert asked.estimate() == fresh.estimate()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.3), st.floats(-0.4, 0.4)), min_size=1,
+                max_size=700))
+def test_stamp_reference_is_the_largest_recent_offset(steps):
+    """The reference offset is the largest accepted offset among the newest MAX_SAMPLES
+    accepted within the reference window (the newest always counts): a stamp is accepted
+    exactly when it fits that largest one."""
+    check = StampCheck()
+    accepted: list[tuple[float, float]] = []  # (local, offset), every accepted stamp
+    local = 0.0
+    for dt, offset in steps:
+        local += dt
+        kept = accepted[-MAX_SAMPLES:]
+        recent = [o for t, o in kept if local - t <= check.reference_window_s] or (
+            [kept[-1][1]] if kept else [])
+        ref = max(recent) if recent else None
+        verdict = check.stamped(100.0 + local + offset, local)
+        fits = ref is None or -check.reboot_step_s <= 100.0 + offset - ref <= (
+            check.forward_tolerance_s)
+        assert (verdict is Stamp.ACCEPT) == fits
+        if fits:
+            accepted.append((local, 100.0 + offset))
 
 # -------------------------------------------------------------------------------- urls
 
@@ -498,3 +548,36 @@ def test_mavlink2_even_if_pymavlink_was_imported_first_without_mavlink20():
                          timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["2.0", "2.0"]
+
+
+async def test_a_link_read_when_asked_takes_in_its_messages_only_then_or_after_its_wait(px4):
+    """Read when asked: nothing is taken in between two asks (however much arrives), all of
+    it at the ask; and when nobody asks, the fallback reads within its wait."""
+    fake, link = px4
+    seen = []
+    link.subscribe("ATTITUDE", seen.append)
+    await link.set_message_interval("ATTITUDE", 50)
+    await asyncio.wait_for(link.wait_message("ATTITUDE", 2.0), 3.0)
+    link.read_when_asked(max_wait_s=60.0)  # the fallback never fires within this test
+    link.read_pending()
+    before = len(seen)
+    await asyncio.sleep(0.3)  # ~15 ATTITUDE sent meanwhile (50 Hz)
+    assert len(seen) == before  # none taken in without an ask
+    link.read_pending()
+    assert len(seen) > before  # all that arrived, at the ask
+    link.read_when_asked(max_wait_s=0.05)  # already reading when asked: unchanged
+    n = len(seen)
+    await asyncio.sleep(0.3)
+    assert len(seen) == n
+
+
+async def test_the_fallback_reads_a_link_nobody_asks(ardupilot):
+    fake, link = ardupilot
+    link.read_when_asked(max_wait_s=0.05)
+    seen = []
+    link.subscribe("ATTITUDE", seen.append)
+    await link.set_message_interval("ATTITUDE", 50)  # its COMMAND_ACK comes by the fallback
+    deadline = asyncio.get_running_loop().time() + 5.0
+    while not seen and asyncio.get_running_loop().time() < deadline:
+        await asyncio.sleep(0.05)
+    assert seen
