@@ -20,7 +20,6 @@ from collections.abc import Callable, Iterator
 
 from sim.sweep.campaign import FlightJob, fly_one, lost_flight
 
-CONNECT_TIMEOUT_S = 30
 # The local cluster's dask settings. A flight is latency-bound (each lockstep datagram wakes
 # another process) on a machine whose cores it fills, so the cluster keeps its own wake-ups
 # few: no statistical profiler sampling every 10 ms, event-loop health checks every 0.5 s
@@ -36,14 +35,15 @@ LOCAL_CLUSTER_CONFIG = {
 
 
 @contextlib.contextmanager
-def dask_client(scheduler: str | None, workers: int) -> Iterator:
-    """A distributed.Client: to `scheduler` (an address, tcp://HOST:PORT) when given, else to
-    a LocalCluster of `workers` single-threaded worker processes on 127.0.0.1."""
+def dask_client(scheduler: str | None, workers: int, connect_timeout_s: float) -> Iterator:
+    """A distributed.Client: to `scheduler` (an address, tcp://HOST:PORT) when given, within
+    `connect_timeout_s`, else to a LocalCluster of `workers` single-threaded worker processes
+    on 127.0.0.1."""
     import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
-        with Client(scheduler, timeout=CONNECT_TIMEOUT_S) as client:
+        with Client(scheduler, timeout=connect_timeout_s) as client:
             yield client
         return
     # a free port: another campaign's dashboard may hold dask's default 8787

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import time
 from pathlib import Path
 
@@ -29,6 +30,7 @@ EXIT_NO_CLUSTER = 3
 MAX_FLIGHTS = 100_000
 MAX_WORKERS = 64
 DEFAULT_WORKERS = 2
+CONNECT_TIMEOUT_S = 30.0  # to reach a --scheduler (distributed.Client's timeout)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"(default {DEFAULT_WORKERS}; a flight is 2 busy processes)")
     parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
                         help="fly on this running dask cluster instead of a local one")
+    parser.add_argument("--connect-timeout", type=float, default=CONNECT_TIMEOUT_S, metavar="S",
+                        help=f"how long to try to reach --scheduler before giving up "
+                             f"(default {CONNECT_TIMEOUT_S:g} s)")
     parser.add_argument("--seed", type=int, default=0, metavar="S",
                         help="seed of the first flight; flight i uses S + i (default 0)")
     parser.add_argument("--dialect", type=dialect_argument, choices=tuple(Dialect), default=Dialect.PX4,
@@ -79,6 +84,8 @@ def _check(args: argparse.Namespace) -> str | None:
     if args.scheduler is not None:
         if args.workers is not None:
             return "--workers sizes the local cluster: a --scheduler's workers are its own"
+        if not (math.isfinite(args.connect_timeout) and args.connect_timeout > 0):
+            return f"--connect-timeout must be a positive number of seconds, got {args.connect_timeout:g}"
         if "://" not in args.scheduler:
             return f"--scheduler: expected an address like tcp://HOST:PORT, got {args.scheduler!r}"
     if args.seed < 0:
@@ -156,7 +163,7 @@ def _fly(args: argparse.Namespace, console) -> int:
     wall0 = time.monotonic()
     with contextlib.ExitStack() as stack:
         try:
-            client = stack.enter_context(dask_client(args.scheduler, workers))
+            client = stack.enter_context(dask_client(args.scheduler, workers, args.connect_timeout))
         except OSError as exc:  # distributed's connection timeout
             console.print(f"ibvs sweep: cannot reach the scheduler {args.scheduler}: {exc}",
                           markup=False, soft_wrap=True)

@@ -263,6 +263,7 @@ def test_a_scheduler_that_cannot_be_reached_is_named(tmp_path, capsys):
     with socket.socket() as s:  # a port nobody listens on: bound, never listening
         s.bind(("127.0.0.1", 0))
         address = f"tcp://127.0.0.1:{s.getsockname()[1]}"
-        assert main(["sweep", "--flights", "1", "--scheduler", address,
+        # a short timeout: nothing will ever answer there
+        assert main(["sweep", "--flights", "1", "--scheduler", address, "--connect-timeout", "2",
                      "--out", str(tmp_path / "sweep")]) == 3
     assert f"cannot reach the scheduler {address}" in capsys.readouterr().out
