@@ -22,6 +22,11 @@ from sim.demo.flight import FlightResult, FlightSpec, PlanEvent, run_flight
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
 WALL_LIMIT_S = 240.0  # per flight; a healthy one takes 10-30 s here
+# Flights whose fault is not in the picture fly the stand-in's ideal camera, which costs it
+# less than half the realistic one's CPU per simulated second (docs/STANDIN.md); the camera's
+# own faults (dropped frames, latency, occlusion, a dead camera) fly the realistic camera.
+IDEAL = "ideal"
+FAULT_CAMERA = {"packet_loss": IDEAL, "heavier": IDEAL, "gusts_2m_s": IDEAL}
 
 
 def fly(tmp_path_factory, name: str, **kwargs) -> FlightResult:
@@ -228,7 +233,7 @@ def test_occluded_blob_triggers_the_configured_failsafe_and_lands_safely(occlude
 @pytest.fixture(scope="module")
 def pilot_takes_over(tmp_path_factory):
     events = [PlanEvent(6.0, "pilot_mode", "hold"), PlanEvent(9.0, "pilot_mode", "offboard")]
-    return fly(tmp_path_factory, "pilot", events=events, servo_s=12.0)
+    return fly(tmp_path_factory, "pilot", events=events, servo_s=12.0, camera=IDEAL)
 
 
 def test_pilot_mode_switch_disengages_within_one_setpoint_period(pilot_takes_over):
@@ -257,7 +262,7 @@ def test_pilot_mode_switch_disengages_within_one_setpoint_period(pilot_takes_ove
 @pytest.fixture(scope="module")
 def companion_killed(tmp_path_factory):
     return fly(tmp_path_factory, "killed", events=[PlanEvent(8.0, "kill_companion")],
-               observe_after_event_s=20.0)
+               observe_after_event_s=20.0, camera=IDEAL)
 
 
 def test_killed_companion_hands_over_to_the_offboard_loss_failsafe(companion_killed):
@@ -278,7 +283,7 @@ def test_killed_companion_hands_over_to_the_offboard_loss_failsafe(companion_kil
 
 def test_a_crashed_stand_in_fails_the_flight_and_stops_the_companion(tmp_path_factory):
     r = fly(tmp_path_factory, "standin_crash", events=[PlanEvent(1.0, "kill_standin")],
-            sim_limit_s=60.0)
+            sim_limit_s=60.0, camera=IDEAL)
     assert not r.ok
     assert "stand-in exited" in r.failure
     assert r.exit_codes["stand-in"] == -9  # our SIGKILL
@@ -301,7 +306,7 @@ FAULTS = {
 @pytest.fixture(scope="module", params=sorted(FAULTS))
 def faulty(request, tmp_path_factory):
     return request.param, fly(tmp_path_factory, request.param, tables=FAULTS[request.param],
-                              land=False)
+                              land=False, camera=FAULT_CAMERA.get(request.param, "realistic"))
 
 
 def test_converges_despite_the_fault(faulty):
@@ -326,7 +331,8 @@ STRESS = {
 @pytest.fixture(scope="module", params=sorted(STRESS))
 def stressed(request, tmp_path_factory):
     return request.param, fly(tmp_path_factory, request.param, tables=STRESS[request.param],
-                              land=False, servo_s=30.0)
+                              land=False, servo_s=30.0,
+                              camera=FAULT_CAMERA.get(request.param, "realistic"))
 
 
 def test_stays_stable_under_stress(stressed):

@@ -10,7 +10,7 @@ import pytest
 
 from sim.demo.analysis import read_companion_log, read_truth
 from sim.demo.spec import PlanEvent
-from tests.e2e.test_closed_loop import fly
+from tests.e2e.test_closed_loop import IDEAL, fly
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -25,6 +25,7 @@ def handed_back(request, tmp_path_factory):
     return request.param, fly(
         tmp_path_factory, f"handed_back_{request.param}", dialect=request.param,
         servo_s=BACK_AT_S + 2.0 + WINDOW_S + 1.0, allow_mode_change=True, land=False,
+        camera=IDEAL,
         events=[PlanEvent(AWAY_AT_S, "pilot_mode", away), PlanEvent(BACK_AT_S, "pilot_mode", back)])
 
 

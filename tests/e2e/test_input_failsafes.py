@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sim.demo.analysis import read_companion_log, read_truth
-from tests.e2e.test_closed_loop import fly
+from tests.e2e.test_closed_loop import IDEAL, fly
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -79,7 +79,7 @@ def flies_away(request, tmp_path_factory):
     tables = {**FLIGHT_AWAY, "physics": {"max_thrust_run_std": 0.0}}
     return request.param, fly(tmp_path_factory, f"flies_away_{request.param}",
                               dialect=request.param, tables=tables, servo_s=10.0,
-                              allow_mode_change=True)
+                              allow_mode_change=True, camera=IDEAL)
 
 
 def test_the_default_envelope_stops_a_flight_away_within_2_m_and_holds(flies_away):
