@@ -195,6 +195,8 @@ class EstimatorConfig(Section):
     flow_filter_ray_noise_rad: PositiveFloat = 0.004
     # The filter's trust in the accelerometer: A's uncertainty density, m/s^2 sqrt(s).
     flow_filter_accel_noise_m_s2: PositiveFloat = 0.5
+    # The law on the frame replayed through the IMU to its arrival, not as it was exposed.
+    flow_filter_predict_to_arrival: bool = False
 
 
 class ApproachConfig(Section):

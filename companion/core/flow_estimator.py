@@ -26,7 +26,8 @@ excitation it keeps its prior, and W is still right since A rho is then ~0.
 Latency: the filter keeps its posterior at the newest frame (the anchor) and the IMU samples
 since then. A frame (arriving 40-80 ms after its exposure) is applied at its exposure time:
 the anchor is propagated through the recorded samples to that time and corrected there;
-`predict` replays the samples after it up to any later time. The IMU record is bounded by
+`predict` replays the samples after it up to any later time, e.g. the newest sample's
+(`newest_imu_time`), which gives q_A and W_A as they are when the frame arrives. The IMU record is bounded by
 `history_s`: older samples advance the anchor (prediction only), and a frame older than the
 anchor is refused (`StaleFrame`).
 
@@ -115,6 +116,7 @@ class FlowFilterEstimate:
     W_A: np.ndarray  # (3,) 1/s, NED
     rho: float  # 1/m
     W_std: np.ndarray  # (3,) 1/s, the filter's own standard deviations of W_A
+    q_A: np.ndarray  # (3,) the feature q_A at t_s (the frame's, corrected, or predicted)
 
     def in_body(self, R_ned_body: np.ndarray) -> np.ndarray:
         return np.asarray(R_ned_body, float).T @ self.W_A
@@ -212,9 +214,15 @@ def add_frame(state: FlowFilterState, params: FlowFilterParams, t_s: float, q_bo
     return new, _estimate(post)
 
 
+def newest_imu_time(state: FlowFilterState) -> float | None:
+    """The time of the newest IMU sample (s): how far the filter can replay; None: none."""
+    return state.imu[-1].t_s if state.imu else None
+
+
 def predict(state: FlowFilterState, params: FlowFilterParams, t_s: float
             ) -> FlowFilterEstimate | None:
-    """W at a time at or after the newest frame, replaying the IMU since (None: no frame)."""
+    """W and q_A at a time at or after the newest frame, replaying the IMU since (None: no
+    frame)."""
     if state.anchor is None or state.Q_A is None:
         return None
     if t_s < state.anchor.t_s:
@@ -273,7 +281,7 @@ def _in_band(rho: float, params: FlowFilterParams) -> bool:
 
 def _estimate(post: Posterior) -> FlowFilterEstimate:
     return FlowFilterEstimate(post.t_s, post.x[IW].copy(), float(post.x[IR]),
-                              np.sqrt(np.diag(post.P)[IW]))
+                              np.sqrt(np.diag(post.P)[IW]), post.x[IQ].copy())
 
 
 # --------------------------------------------------------------------------- propagation

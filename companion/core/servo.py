@@ -212,6 +212,9 @@ class ServoTask:
     integral: integral_action.IntegralParams | None = None
     flow_estimator: str = "differenced"  # `FLOW_ESTIMATORS`
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
+    # With the flow filter: run the law on the frame's features and W replayed to the newest
+    # IMU sample instead of at the frame's exposure (`_at_arrival`).
+    predict_to_arrival: bool = False
     hold: hold_loop.HoldParams = hold_loop.HoldParams()
 
     def __post_init__(self) -> None:
@@ -302,12 +305,17 @@ class ServoTask:
                         adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
                         applied = newly_applied = a
             W_in = None if est is None else (est.W_A, est.t_s)
+            t_law, q_law = rec.t_s, rec.q  # the law acts on the frame as it was exposed
             if self.flow_estimator == "imu":
                 filt, W_filtered = self._filtered_flow(state.flow_filter, rec,
                                                        len(x.rays_body))
                 state = replace(state, flow_filter=filt)
                 if W_filtered is not None:  # else the differenced W, for this frame
                     W_in = (W_filtered, rec.t_s)
+                    arrived = self._at_arrival(filt, rec.t_s)
+                    if arrived is not None:  # ... or as it is now, the latency replayed
+                        t_law, q_law = arrived.t_s, rec.R.T @ arrived.q_A
+                        W_in = (arrived.W_A, arrived.t_s)
             if W_in is not None:
                 # Low-pass in the inertial frame (the body frame turns between frames),
                 # use in the body. The filter's W goes through it too: its lag is part of
@@ -321,7 +329,7 @@ class ServoTask:
                     a = adaptive.dhat / plan.start_height_m
                     adaptive = replace(adaptive, rhohat=self._rhohat_for(a))
                     applied = newly_applied = a
-            delta, rates = self._tracking_error(plan, rec)
+            delta, rates = self._tracking_error(plan, rec, t_law, q_law)
             u_integral = (None if self.integral is None else
                           integral_action.correction(self.integral, state.integral_A, rec.R,
                                                      self.goal.Q0_inv))
@@ -349,19 +357,39 @@ class ServoTask:
         return state, FrameOutcome(rec, targets_visible=True, input_gain=newly_applied,
                                    lyapunov_measurable=law.lyapunov_measurable(self.gains, terms))
 
-    @staticmethod
-    def _tracking_error(plan: ref.ApproachPlan | None, rec: FrameRecord
-                        ) -> tuple[np.ndarray, law.ReferenceRates | None]:
-        """delta against the reference at the frame's time, and the reference's rates in the
-        body frame; once the plan is over (or without one), the paper's delta to q*."""
-        if plan is None:
+    def _tracking_error(self, plan: ref.ApproachPlan | None, rec: FrameRecord, t_s: float,
+                        q: np.ndarray) -> tuple[np.ndarray, law.ReferenceRates | None]:
+        """delta of the feature q at time t_s (body frame of the frame's attitude) against the
+        reference there, and the reference's rates in that frame; once the plan is over (or
+        without one), the paper's delta to q*."""
+        if plan is not None:
+            r = ref.reference_at(plan, t_s)
+            if not r.finished:
+                RT = rec.R.T
+                return q - RT @ r.q_A, law.ReferenceRates(
+                    feature_rate=RT @ r.q_rate_A, flow=RT @ r.W_A, flow_rate=RT @ r.W_rate_A)
+        if q is rec.q:
             return rec.delta, None
-        r = ref.reference_at(plan, rec.t_s)
-        if r.finished:
-            return rec.delta, None
-        RT = rec.R.T
-        return rec.q - RT @ r.q_A, law.ReferenceRates(feature_rate=RT @ r.q_rate_A,
-                                                     flow=RT @ r.W_A, flow_rate=RT @ r.W_rate_A)
+        return feat.image_error(q, self.goal.q_star_A, rec.R), None
+
+    def _at_arrival(self, filt: imu_flow.FlowFilterState, t_exposure: float
+                    ) -> imu_flow.FlowFilterEstimate | None:
+        """The filter's q_A and W_A replayed through the IMU from the exposure to the newest
+        sample, when the frame arrived (`predict_to_arrival`; None: off or nothing newer).
+
+        The frame is 40-80 ms old when it arrives, and the autopilot's attitude pipeline adds
+        its own delay to whatever the law commands; acting on the frame as it is now rather
+        than as it was exposed takes the camera's latency out of the loop (docs/GAINS.md 7).
+        The law then runs in the exposure's body frame (R of the frame), on features and flow
+        of the arrival time: every term is rotated consistently, and the command is turned
+        into NED with that same R."""
+        if not self.predict_to_arrival:
+            return None
+        t_now = imu_flow.newest_imu_time(filt)
+        if t_now is None or t_now <= t_exposure:
+            return None
+        horizon = t_exposure + self.flow_filter.history_s
+        return imu_flow.predict(filt, self.flow_filter, min(t_now, horizon))
 
     def _gain_to_apply(self, gain: gain_id.InputGainState, applied: float | None) -> float | None:
         """a = dhat/d once identified, unless rhohat was already set from an estimate this

@@ -133,6 +133,7 @@ class LoopSettings:
     # W from the IMU-driven filter instead of differencing (docs/GAINS.md 7).
     flow_estimator: str = "differenced"
     flow_filter: imu_flow.FlowFilterParams = imu_flow.FlowFilterParams()
+    flow_filter_predict_to_arrival: bool = False  # the law on the frame as it is on arrival
     hold: HoldParams = HoldParams()  # ready in the air (docs/SAFETY.md 13)
 
     @classmethod
@@ -198,6 +199,7 @@ class LoopSettings:
             flow_filter=imu_flow.FlowFilterParams(
                 ray_noise_rad=cfg.estimator.flow_filter_ray_noise_rad,
                 accel_noise_m_s2=cfg.estimator.flow_filter_accel_noise_m_s2),
+            flow_filter_predict_to_arrival=cfg.estimator.flow_filter_predict_to_arrival,
             hold=HoldParams(**svc.hold.model_dump()),
         )
 
@@ -309,7 +311,8 @@ def servo_task(s: LoopSettings) -> ServoTask:
         input_gain=s.input_gain, input_gain_reapply_change=s.input_gain_reapply_change,
         approach=s.approach, targets_ned=s.targets_ned, rhohat_from_plan=s.rhohat_from_plan,
         integral=s.integral, disturbance_compensation=s.disturbance is not None,
-        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter, hold=s.hold,
+        flow_estimator=s.flow_estimator, flow_filter=s.flow_filter,
+        predict_to_arrival=s.flow_filter_predict_to_arrival, hold=s.hold,
     )
 
 
