@@ -32,25 +32,31 @@ def _task(**changes) -> ServoTask:
     return ServoTask(**{**base, **changes})
 
 
-def _flight_errors(task: ServoTask, duration_s: float = 12.0, latency_s: float = 0.08,
-                   noise_px: float = 1.0, seed: int = 0) -> np.ndarray:
-    """The frames' W_body minus the exact body-frame V/d, from 3 s on."""
+def _frames(task: ServoTask, duration_s: float, latency_s: float, noise_px: float, seed: int):
+    """Fly the servo along MOVING (IMU at 100 Hz, frames at 25 Hz arriving latency_s after
+    their exposure): per frame, (its arrival time, its exposure time, R there, the servo's
+    state after it, its outcome)."""
     rng = np.random.default_rng(seed)
     state, _ = task.step(task.initial_state(), Engage(0.0, 0.0))
     n = round(duration_s / 0.01)
     events = [(k * 0.01, 0, k * 0.01) for k in range(n)]
     events += [(k * 0.01 + latency_s, 1, k * 0.01) for k in range(4, n, 4)]
-    errors = []
-    for _, kind, t in sorted(events):
+    for t_event, kind, t in sorted(events):
         R = MOVING.attitude(t)
         if kind == 0:
             state, _ = task.step(state, ImuSample(t, R, MOVING.specific_force_body(t)))
             continue
         rays = noisy_rays(MOVING.rays(t), noise_px * PIXEL_RAD, rng)
         state, out = task.step(state, FrameInput(t, rays, R, np.zeros(3), True, 0.5))
-        if t >= 3.0:
-            errors.append(out.record.W_body - R.T @ MOVING.flow_ned(t))
-    return np.array(errors)
+        yield t_event, t, R, state, out
+
+
+def _flight_errors(task: ServoTask, duration_s: float = 12.0, latency_s: float = 0.08,
+                   noise_px: float = 1.0, seed: int = 0) -> np.ndarray:
+    """The frames' W_body minus the exact body-frame V/d, from 3 s on."""
+    return np.array([out.record.W_body - R.T @ MOVING.flow_ned(t)
+                     for _, t, R, _, out in _frames(task, duration_s, latency_s, noise_px, seed)
+                     if t >= 3.0])
 
 
 def test_an_unknown_flow_estimator_is_refused():
@@ -117,21 +123,11 @@ def _arrival_errors(task: ServoTask, latency_s: float = 0.08, noise_px: float = 
                     duration_s: float = 8.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(W_body minus the exact flow, the law's delta minus the exact image error), both at
     the time each frame arrives (its exposure + latency, the newest IMU sample then), in the
-    exposure's body frame, from 3 s on. Frames at 25 Hz, IMU at 100 Hz."""
-    rng = np.random.default_rng(seed)
-    state, _ = task.step(task.initial_state(), Engage(0.0, 0.0))
-    n = round(duration_s / 0.01)
-    events = [(k * 0.01, 0, k * 0.01) for k in range(n)]
-    events += [(k * 0.01 + latency_s, 1, k * 0.01) for k in range(4, n - 10, 4)]
+    exposure's body frame, from 3 s on, while the IMU still runs."""
     w_err, d_err = [], []
-    for t_event, kind, t in sorted(events):
-        R = MOVING.attitude(t)
-        if kind == 0:
-            state, _ = task.step(state, ImuSample(t, R, MOVING.specific_force_body(t)))
-            continue
-        rays = noisy_rays(MOVING.rays(t), noise_px * PIXEL_RAD, rng)
-        state, out = task.step(state, FrameInput(t, rays, R, np.zeros(3), True, 0.5))
-        if t < 3.0:
+    last_imu = round(duration_s / 0.01) * 0.01 - 0.01
+    for t_event, t, R, state, out in _frames(task, duration_s, latency_s, noise_px, seed):
+        if t < 3.0 or t_event > last_imu:
             continue
         t_now = state.flow_filter.imu[-1].t_s
         assert t_now == pytest.approx(t_event, abs=1e-9)
