@@ -238,6 +238,8 @@ class DisturbanceObserverConfig(Section):
     # Also along the thrust axis, against the thrust model (vertical drag and gusts, the
     # thrust the model gets wrong away from hover, where the hover estimate does not learn).
     vertical: bool = False
+    # Horizontal lead over the autopilot's attitude pipeline, s (0: the plain low-pass).
+    lead_s: NonNegFloat = 0.0
 
 
 # ---------------------------------------------------------------------------------- vehicle

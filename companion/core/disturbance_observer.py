@@ -47,6 +47,11 @@ class DisturbanceParams:
     time_constant_s: float = 0.3  # of the inertial-frame low-pass
     max_m_s2: float = 3.0  # the estimate's bound (about g tan 17 degrees)
     vertical: bool = False  # also the body-z residual against the thrust model
+    # Horizontal lead (s): the estimate is (1 + lead s) / (1 + tau s) of the residual instead
+    # of the plain low-pass, to be ahead of the autopilot's attitude pipeline by that much
+    # (docs/SHAPING.md 7); 0: none. Its fast part is itself low-passed by `lead_filter_s`.
+    lead_s: float = 0.0
+    lead_filter_s: float = 0.03
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_constant_s) and self.time_constant_s > 0):
@@ -54,14 +59,22 @@ class DisturbanceParams:
                 f"disturbance time constant must be positive, got {self.time_constant_s!r}")
         if not (math.isfinite(self.max_m_s2) and self.max_m_s2 > 0):
             raise CoreError(f"disturbance bound must be positive, got {self.max_m_s2!r}")
+        if not (math.isfinite(self.lead_s) and self.lead_s >= 0):
+            raise CoreError(f"disturbance lead must be >= 0 s, got {self.lead_s!r}")
+        if not (math.isfinite(self.lead_filter_s) and self.lead_filter_s > 0):
+            raise CoreError(
+                f"disturbance lead filter must be positive, got {self.lead_filter_s!r}")
 
 
 @dataclass(frozen=True)
 class DisturbanceEstimate:
-    """The unmodelled acceleration, NED, m/s^2, and the time of the sample it includes."""
+    """The unmodelled acceleration, NED, m/s^2 (what the servo cancels), and the time of the
+    sample it includes; `lowpass_ned` and `fast_ned` are the two low-passes it comes from."""
 
     accel_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
     t_s: float | None = None
+    lowpass_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    fast_ned: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 def thrust_specific_force_z(applied_thrust: float, hover_thrust: float,
@@ -86,12 +99,26 @@ def update(est: DisturbanceEstimate, params: DisturbanceParams, t_s: float, R: n
     if prev is None or not 0.0 < t_s - prev < MAX_SAMPLE_GAP_S:
         return DisturbanceEstimate(np.zeros(3), t_s)
     residual = R[:, 0] * f[0] + R[:, 1] * f[1] + R[:, 2] * f_z
-    alpha = 1.0 - math.exp(-(t_s - prev) / params.time_constant_s)
-    accel = est.accel_ned + alpha * (residual - est.accel_ned)
+    dt = t_s - prev
+    lowpass = _bounded(_low_pass(est.lowpass_ned, residual, dt, params.time_constant_s), params)
+    if params.lead_s == 0.0:
+        return DisturbanceEstimate(lowpass, t_s, lowpass, est.fast_ned)
+    # (1 + T s) / (1 + tau s) x = y + (T / tau) (x - y) with y = x / (1 + tau s): no
+    # derivative of the accelerometer, only the fast part of x scaled (horizontal only: the
+    # thrust axis has no attitude pipeline to lead).
+    fast = _low_pass(est.fast_ned, residual, dt, params.lead_filter_s)
+    accel = lowpass.copy()
+    accel[:2] += params.lead_s / params.time_constant_s * (fast[:2] - lowpass[:2])
+    return DisturbanceEstimate(_bounded(accel, params), t_s, lowpass, fast)
+
+
+def _low_pass(y: np.ndarray, x: np.ndarray, dt: float, tau: float) -> np.ndarray:
+    return y + (1.0 - math.exp(-dt / tau)) * (x - y)
+
+
+def _bounded(accel: np.ndarray, params: DisturbanceParams) -> np.ndarray:
     size = float(np.linalg.norm(accel))
-    if size > params.max_m_s2:
-        accel = accel * (params.max_m_s2 / size)
-    return DisturbanceEstimate(accel, t_s)
+    return accel * (params.max_m_s2 / size) if size > params.max_m_s2 else accel
 
 
 def compensation_body(est: DisturbanceEstimate, R: np.ndarray, mass_kg: float) -> np.ndarray:

@@ -193,7 +193,8 @@ class LoopSettings:
             if cfg.integral.enabled else None,
             disturbance=dob.DisturbanceParams(cfg.disturbance_observer.time_constant_s,
                                               cfg.disturbance_observer.max_m_s2,
-                                              cfg.disturbance_observer.vertical)
+                                              cfg.disturbance_observer.vertical,
+                                              cfg.disturbance_observer.lead_s)
             if cfg.disturbance_observer.enabled else None,
             flow_estimator=cfg.estimator.flow_estimator,
             flow_filter=imu_flow.FlowFilterParams(

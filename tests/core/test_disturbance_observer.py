@@ -153,3 +153,51 @@ def test_in_the_loop_the_observer_cancels_wind_and_gusts():
     # the residual is the observer's lag on the gust: 2 pi 0.5 Hz x 0.3 s ~ 0.9 of it at
     # worst, so at least a factor of 3 better than the law alone
     assert with_observer < without / 3
+
+
+def _ramp_response(params: dob.DisturbanceParams, rate: float, seconds: float
+                   ) -> dob.DisturbanceEstimate:
+    est = dob.DisturbanceEstimate()
+    for i in range(int(round(seconds / DT)) + 1):
+        t = i * DT
+        x = rate * t
+        est = dob.update(est, params, t, np.eye(3), np.array([x, x]), vertical_residual=x)
+    return est
+
+
+def test_the_lead_puts_the_horizontal_estimate_ahead_by_the_lead_time():
+    tau, lead, fast = 0.15, 0.28, 0.03
+    plain = dob.DisturbanceParams(time_constant_s=tau, max_m_s2=50.0, vertical=True)
+    leading = dob.DisturbanceParams(time_constant_s=tau, max_m_s2=50.0, vertical=True,
+                                    lead_s=lead, lead_filter_s=fast)
+    rate, seconds = 0.5, 3.0  # a ramp of 0.5 m/s^2 per second, 20 time constants long
+    x_end = rate * seconds
+    lag_plain = x_end - _ramp_response(plain, rate, seconds).accel_ned
+    lag_lead = x_end - _ramp_response(leading, rate, seconds).accel_ned
+    # On a ramp the low-pass lags by tau; (1 + T s) / (1 + tau s), its fast part low-passed by
+    # tau_f, by tau - T + (T / tau) tau_f, negative here (ahead). The 50 Hz sampling of the
+    # exact exponential discretisation shifts each by under DT / 2 (the ramp held between
+    # samples), whence the tolerance.
+    ahead = tau - lead + lead / tau * fast
+    np.testing.assert_allclose(lag_plain, rate * tau, atol=rate * DT)
+    np.testing.assert_allclose(lag_lead[:2], rate * ahead, atol=rate * DT * (1 + lead / tau))
+    assert lag_lead[2] == pytest.approx(lag_plain[2])  # the thrust axis has no lead
+
+
+def test_without_a_lead_the_estimate_is_the_low_pass_itself():
+    params = dob.DisturbanceParams(time_constant_s=0.15, max_m_s2=3.0, vertical=True)
+    rng = np.random.default_rng(3)
+    est, y = dob.DisturbanceEstimate(), np.zeros(3)
+    for i in range(200):
+        t = i * DT
+        x = rng.normal(0.0, 0.3, 3)
+        est = dob.update(est, params, t, np.eye(3), x[:2], vertical_residual=x[2])
+        if i > 0:  # the first sample restarts the observer at zero
+            y = y + (1.0 - math.exp(-DT / 0.15)) * (x - y)
+        np.testing.assert_array_equal(est.accel_ned, est.lowpass_ned)
+        np.testing.assert_allclose(est.accel_ned, y, atol=1e-12)
+
+
+def test_a_negative_lead_is_refused():
+    with pytest.raises(CoreError, match="lead"):
+        dob.DisturbanceParams(lead_s=-0.1)
