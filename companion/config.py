@@ -195,6 +195,8 @@ class EstimatorConfig(Section):
     flow_filter_ray_noise_rad: PositiveFloat = 0.004
     # The filter's trust in the accelerometer: A's uncertainty density, m/s^2 sqrt(s).
     flow_filter_accel_noise_m_s2: PositiveFloat = 0.5
+    # The law on the frame replayed through the IMU to its arrival, not as it was exposed.
+    flow_filter_predict_to_arrival: bool = False
 
 
 class ApproachConfig(Section):
@@ -236,6 +238,8 @@ class DisturbanceObserverConfig(Section):
     # Also along the thrust axis, against the thrust model (vertical drag and gusts, the
     # thrust the model gets wrong away from hover, where the hover estimate does not learn).
     vertical: bool = False
+    # Horizontal lead over the autopilot's attitude pipeline, s (0: the plain low-pass).
+    lead_s: NonNegFloat = 0.0
 
 
 # ---------------------------------------------------------------------------------- vehicle
