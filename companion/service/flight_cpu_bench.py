@@ -263,6 +263,10 @@ if __name__ == "__main__":  # pragma: no cover - a manual run
     args = sys.argv[1:]
     keep = Path(args.pop(args.index("--keep") + 1)) if "--keep" in args else None
     args = [a for a in args if a != "--keep"] or ["realtime_25Hz_640x480"]
+    known = [f"{m}_{c[0]}" for m in ("realtime", "lockstep") for c in CAMERAS]
+    unknown = [a for a in args if a not in known]
+    if unknown:
+        sys.exit(f"flight_cpu_bench: unknown case {unknown[0]!r}; the cases: {', '.join(known)}")
     for arg in args:
         mode, rest = arg.split("_", 1)
         cam = next(c for c in CAMERAS if c[0] == rest)
